@@ -1,0 +1,190 @@
+"""Engines, sessions and migrations for SQLite and PostgreSQL.
+
+SQLite is the default engine, so it is configured to behave like a real transactional database:
+
+* ``journal_mode=WAL`` lets readers run while one writer writes;
+* ``foreign_keys=ON`` because SQLite ignores foreign keys otherwise;
+* ``busy_timeout`` makes a writer wait for the lock instead of failing at once;
+* the ``sqlite3`` module's own transaction handling is switched off and SQLAlchemy emits
+  ``BEGIN`` itself (the recipe in SQLAlchemy's SQLite docs): without it SELECTs run outside the
+  transaction and SAVEPOINTs do not work.
+
+Sessions from :func:`make_session_factory` begin with ``BEGIN IMMEDIATE`` on SQLite, i.e. they
+take the single write lock up front. A unit of work that reads and then writes therefore never
+fails half-way with ``SQLITE_BUSY`` (a WAL snapshot cannot be upgraded to a writer once another
+connection has written), and a job claim is exactly-once. Read-only factories begin ``DEFERRED``
+and run concurrently with the writer.
+
+The statements below (``SELECT 1``, advisory locks) are connection plumbing rather than domain
+queries, which is why they live here and not in a ``*_repository.py`` module.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from alembic import command
+from alembic.config import Config
+from sqlalchemy import Connection, Engine, create_engine, event, text
+from sqlalchemy.engine import URL, make_url
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
+
+from storage.errors import StorageUnavailableError
+
+
+#: Execution option read by the SQLite ``begin`` hook: "IMMEDIATE" or "DEFERRED".
+SQLITE_BEGIN_OPTION = "den3d_sqlite_begin"
+
+#: How long a SQLite writer waits for the lock before giving up (milliseconds).
+SQLITE_BUSY_TIMEOUT_MS = 5_000
+
+#: Seconds a PostgreSQL connection attempt may take before we call the database unavailable.
+PG_CONNECT_TIMEOUT_S = 5
+
+#: Key of the PostgreSQL advisory lock that serialises concurrent ``run_migrations`` calls
+#: (an arbitrary constant: "den3d" in ASCII).
+MIGRATION_LOCK_KEY = 0x64656E3364
+
+_PACKAGE_DIR = Path(__file__).resolve().parent
+MIGRATIONS_DIR = _PACKAGE_DIR / "migrations"
+ALEMBIC_INI = _PACKAGE_DIR / "alembic.ini"
+
+
+def normalise_url(url: str | URL) -> URL:
+    """Parse ``url``; a bare ``postgresql://`` / ``postgres://`` URL gets the psycopg 3 driver.
+
+    psycopg 3 is the only PostgreSQL driver we install, and SQLAlchemy's default would be psycopg2.
+    """
+    parsed = make_url(url) if isinstance(url, str) else url
+    if parsed.drivername in ("postgresql", "postgres"):
+        parsed = parsed.set(drivername="postgresql+psycopg")
+    return parsed
+
+
+def _is_sqlite_memory(url: URL) -> bool:
+    database = url.database or ""
+    return database in ("", ":memory:") or "mode=memory" in str(url)
+
+
+def make_engine(url: str | URL, *, echo: bool = False, **kwargs: Any) -> Engine:
+    """Create an engine for a SQLite or PostgreSQL URL with den3d's connection settings.
+
+    For a SQLite file URL the parent directory is created. Extra ``kwargs`` go to
+    :func:`sqlalchemy.create_engine`.
+    """
+    parsed = normalise_url(url)
+    if parsed.get_backend_name() == "sqlite":
+        return _make_sqlite_engine(parsed, echo=echo, **kwargs)
+    if parsed.get_backend_name() == "postgresql":
+        connect_args = dict(kwargs.pop("connect_args", {}))
+        if "connect_timeout" not in parsed.query:
+            connect_args.setdefault("connect_timeout", PG_CONNECT_TIMEOUT_S)
+        # pre_ping: a restarted PostgreSQL leaves dead pooled connections behind.
+        kwargs.setdefault("pool_pre_ping", True)
+        return create_engine(parsed, echo=echo, connect_args=connect_args, **kwargs)
+    raise ValueError(f"unsupported database URL {parsed.render_as_string(hide_password=True)!r}")
+
+
+def _make_sqlite_engine(url: URL, *, echo: bool, **kwargs: Any) -> Engine:
+    memory = _is_sqlite_memory(url)
+    if not memory and url.database and not url.database.startswith("file:"):
+        Path(url.database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+    engine = create_engine(url, echo=echo, **kwargs)
+
+    @event.listens_for(engine, "connect")
+    def _configure(dbapi_connection: Any, connection_record: Any) -> None:
+        # Hand transaction control to SQLAlchemy (see module docstring).
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        try:
+            if not memory:
+                cursor.execute("PRAGMA journal_mode=WAL")
+                # NORMAL is durable across application crashes in WAL mode and much faster.
+                cursor.execute("PRAGMA synchronous=NORMAL")
+            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        finally:
+            cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _begin(conn: Connection) -> None:
+        mode = conn.get_execution_options().get(SQLITE_BEGIN_OPTION, "IMMEDIATE")
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if mode == "IMMEDIATE" else "BEGIN DEFERRED")
+
+    return engine
+
+
+def make_session_factory(engine: Engine, *, read_only: bool = False) -> sessionmaker[Session]:
+    """Return a session factory bound to ``engine``.
+
+    ``expire_on_commit=False`` so objects returned from a committed unit of work can still be
+    read to build a response without a second round trip. With ``read_only=True`` SQLite
+    sessions begin DEFERRED (no write lock, concurrent with the writer) and PostgreSQL
+    transactions are ``READ ONLY``.
+    """
+    bind = engine
+    if read_only:
+        if engine.dialect.name == "sqlite":
+            bind = engine.execution_options(**{SQLITE_BEGIN_OPTION: "DEFERRED"})
+        elif engine.dialect.name == "postgresql":
+            bind = engine.execution_options(postgresql_readonly=True)
+    return sessionmaker(bind=bind, expire_on_commit=False)
+
+
+def alembic_config(url: str | URL | None = None) -> Config:
+    """An Alembic config pointing at the migrations shipped inside this package."""
+    config = Config(str(ALEMBIC_INI)) if ALEMBIC_INI.exists() else Config()
+    config.set_main_option("script_location", str(MIGRATIONS_DIR))
+    if url is not None:
+        rendered = normalise_url(url).render_as_string(hide_password=False)
+        # ConfigParser treats "%" as interpolation; URL-encoded passwords contain it.
+        config.set_main_option("sqlalchemy.url", rendered.replace("%", "%%"))
+    return config
+
+
+def run_migrations(engine_or_url: Engine | str | URL) -> None:
+    """Upgrade the database to the newest schema (``alembic upgrade head``).
+
+    Safe when several processes start at once: on PostgreSQL the upgrade runs inside one
+    transaction holding an advisory lock, so the second process waits and then finds the schema
+    at head; on SQLite the ``BEGIN IMMEDIATE`` write lock does the same. Raises
+    :class:`StorageUnavailableError` if the database cannot be reached.
+    """
+    owned = not isinstance(engine_or_url, Engine)
+    engine = engine_or_url if isinstance(engine_or_url, Engine) else make_engine(engine_or_url)
+    try:
+        connection = _connect(engine)
+        with connection, connection.begin():
+            if connection.dialect.name == "postgresql":
+                # Transaction-scoped: released at COMMIT/ROLLBACK, even if this process dies.
+                connection.execute(
+                    text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK_KEY}
+                )
+            config = alembic_config()
+            # env.py runs on this connection, inside this transaction (see migrations/env.py).
+            config.attributes["connection"] = connection
+            command.upgrade(config, "head")
+    finally:
+        if owned:
+            engine.dispose()
+
+
+def _connect(engine: Engine) -> Connection:
+    try:
+        return engine.connect()
+    except SQLAlchemyError as exc:
+        url = engine.url.render_as_string(hide_password=True)
+        raise StorageUnavailableError(f"database {url} is unavailable: {exc}") from exc
+
+
+def check_connection(engine: Engine) -> None:
+    """Round-trip ``SELECT 1``; raise :class:`StorageUnavailableError` if the database is unreachable."""
+    connection = _connect(engine)
+    try:
+        with connection:
+            connection.execute(text("SELECT 1"))
+    except SQLAlchemyError as exc:
+        url = engine.url.render_as_string(hide_password=True)
+        raise StorageUnavailableError(f"database {url} is unavailable: {exc}") from exc

@@ -1,0 +1,51 @@
+"""Domain errors raised by :mod:`storage`.
+
+Repositories translate driver exceptions into these classes so the service can map them to HTTP
+problem responses in one place without importing SQLAlchemy or psycopg.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class StorageError(Exception):
+    """Base class of every error ``storage`` raises on purpose."""
+
+
+class StorageUnavailableError(StorageError):
+    """The database cannot be reached (refused connection, bad host, timeout, locked too long)."""
+
+
+class NotFoundError(StorageError, LookupError):
+    """A row the caller named (job id, model version, recognition id...) does not exist."""
+
+
+class ConflictError(StorageError):
+    """The request contradicts the stored state (e.g. an idempotency key reused with another body)."""
+
+
+class LeaseLostError(ConflictError):
+    """A worker acted on a job it no longer holds: another worker re-claimed it or it finished."""
+
+
+class DuplicateRequestError(StorageError):
+    """A concurrent request with the same idempotency key and body committed first.
+
+    The caller should roll back its own unit of work and replay ``response``/``status_code``.
+    """
+
+    def __init__(self, key: str, scope: str, response: Any, status_code: int) -> None:
+        super().__init__(f"request {scope}:{key} was already completed by a concurrent request")
+        self.key = key
+        self.scope = scope
+        self.response = response
+        self.status_code = status_code
+
+
+class IntegrityViolation(StorageError, ValueError):
+    """A write that would break a rule of the schema (bad enum value, wrong feature length...)."""
+
+
+class ImmutableFieldError(IntegrityViolation):
+    """An attempt to change a field that is written once (a model version's head bytes)."""
