@@ -33,9 +33,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from storage.errors import StorageUnavailableError
 
-
 #: Execution option read by the SQLite ``begin`` hook: "IMMEDIATE" or "DEFERRED".
 SQLITE_BEGIN_OPTION = "den3d_sqlite_begin"
+
+#: Pass as ``session.connection(execution_options=DEFERRED_BEGIN)`` as the first statement of a
+#: read-only unit of work: on SQLite it then takes no write lock (ignored on PostgreSQL).
+DEFERRED_BEGIN = {SQLITE_BEGIN_OPTION: "DEFERRED"}
 
 #: How long a SQLite writer waits for the lock before giving up (milliseconds).
 SQLITE_BUSY_TIMEOUT_MS = 5_000
@@ -127,7 +130,7 @@ def make_session_factory(engine: Engine, *, read_only: bool = False) -> sessionm
     bind = engine
     if read_only:
         if engine.dialect.name == "sqlite":
-            bind = engine.execution_options(**{SQLITE_BEGIN_OPTION: "DEFERRED"})
+            bind = engine.execution_options(**DEFERRED_BEGIN)
         elif engine.dialect.name == "postgresql":
             bind = engine.execution_options(postgresql_readonly=True)
     return sessionmaker(bind=bind, expire_on_commit=False)
@@ -180,7 +183,7 @@ def _connect(engine: Engine) -> Connection:
 
 
 def check_connection(engine: Engine) -> None:
-    """Round-trip ``SELECT 1``; raise :class:`StorageUnavailableError` if the database is unreachable."""
+    """Round-trip ``SELECT 1``; raise :class:`StorageUnavailableError` if that fails."""
     connection = _connect(engine)
     try:
         with connection:

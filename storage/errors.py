@@ -22,7 +22,7 @@ class NotFoundError(StorageError, LookupError):
 
 
 class ConflictError(StorageError):
-    """The request contradicts the stored state (e.g. an idempotency key reused with another body)."""
+    """The request contradicts stored state (e.g. an idempotency key reused with another body)."""
 
 
 class LeaseLostError(ConflictError):

@@ -69,7 +69,7 @@ class JobKind(StrEnum):
 
 
 class JobStatus(StrEnum):
-    """Life cycle of a job: queued -> running -> succeeded | failed (running -> queued on requeue)."""
+    """Life cycle: queued -> running -> succeeded | failed; running -> queued on requeue."""
 
     QUEUED = "queued"
     RUNNING = "running"
@@ -198,7 +198,9 @@ class ModelVersion(Base):
 
 
 @event.listens_for(ModelVersion, "before_update")
-def _refuse_head_change(mapper: Mapper[ModelVersion], connection: Any, target: ModelVersion) -> None:
+def _refuse_head_change(
+    mapper: Mapper[ModelVersion], connection: Any, target: ModelVersion
+) -> None:
     """Heads are content-addressed history; rewriting one would falsify a rollback target."""
     state = inspect(target)
     for name in ("head", "head_sha256"):
@@ -228,7 +230,9 @@ class Example(Base):
         CheckConstraint("feature_dim > 0", name="feature_dim_positive"),
         # Counting and sampling always go per category within one feature identity.
         Index("ix_examples_category_id_feature_identity", "category_id", "feature_identity"),
-        Index("ix_examples_feature_identity_learned_version", "feature_identity", "learned_version"),
+        Index(
+            "ix_examples_feature_identity_learned_version", "feature_identity", "learned_version"
+        ),
     )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)

@@ -75,7 +75,9 @@ class MobileNetV2(nn.Module):
     ImageNet mean and std.
     """
 
-    def __init__(self, num_classes: int = 1000, dropout: float = 0.2) -> None:
+    def __init__(
+        self, num_classes: int = 1000, dropout: float = 0.2, init_weights: bool = True
+    ) -> None:
         super().__init__()
         layers: list[nn.Module] = [ConvBNReLU6(3, STEM_CHANNELS, stride=2)]
         in_channels = STEM_CHANNELS
@@ -85,8 +87,11 @@ class MobileNetV2(nn.Module):
                 in_channels = c
         layers.append(ConvBNReLU6(in_channels, LAST_CHANNELS, kernel_size=1))
         self.features = nn.Sequential(*layers)
-        self.classifier = nn.Sequential(nn.Dropout(p=dropout), nn.Linear(LAST_CHANNELS, num_classes))
-        _init_like_torchvision(self)
+        self.classifier = nn.Sequential(
+            nn.Dropout(p=dropout), nn.Linear(LAST_CHANNELS, num_classes)
+        )
+        if init_weights:  # False when the weights will be loaded (e.g. built on meta)
+            _init_like_torchvision(self)
 
     def feature_extractor(self) -> nn.Module:
         """The convolutional part plus global average pooling: input -> (B, 1280).

@@ -31,7 +31,9 @@ class VGG16(nn.Module):
     ImageNet mean and std.
     """
 
-    def __init__(self, num_classes: int = 1000, dropout: float = 0.5) -> None:
+    def __init__(
+        self, num_classes: int = 1000, dropout: float = 0.5, init_weights: bool = True
+    ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         in_channels = 3
@@ -40,7 +42,10 @@ class VGG16(nn.Module):
                 layers.append(nn.MaxPool2d(kernel_size=2, stride=2))
             else:
                 assert isinstance(v, int)
-                layers += [nn.Conv2d(in_channels, v, kernel_size=3, padding=1), nn.ReLU(inplace=True)]
+                layers += [
+                    nn.Conv2d(in_channels, v, kernel_size=3, padding=1),
+                    nn.ReLU(inplace=True),
+                ]
                 in_channels = v
         self.features = nn.Sequential(*layers)
         self.avgpool = nn.AdaptiveAvgPool2d((7, 7))
@@ -53,7 +58,8 @@ class VGG16(nn.Module):
             nn.Dropout(p=dropout),
             nn.Linear(4096, num_classes),
         )
-        _init_like_torchvision(self)
+        if init_weights:  # False when the weights will be loaded (e.g. built on meta)
+            _init_like_torchvision(self)
 
     def feature_extractor(self) -> nn.Module:
         """``features`` (through the last max-pool), flattened: input -> (B, 512 * (S/32)^2).

@@ -1,0 +1,165 @@
+"""Backbone features of a dataset, computed once per (dataset, backbone identity) and cached.
+
+Two kinds of feature per sample:
+
+* ``stacked``: the 3D_DEN input, the three grey views stacked as the three channels;
+* ``per-view-max``: OrthographicNet's, each grey view copied to three channels and embedded on
+  its own, then the three features max-pooled element-wise.
+
+The cache key is a hash of the dataset's fingerprint (name, parameters, file names and sizes),
+the backbone identity (architecture, weights hash, preprocessing), the image size and the kind,
+so a changed dataset, backbone or preprocessing can never be served stale features. A file is
+written to a temporary name and renamed, so an interrupted run leaves no half-written entry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Protocol
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from models.evaluation.datasets import Split, ViewDataset, ViewSample
+
+FeatureKind = Literal["stacked", "per-view-max"]
+FEATURE_KINDS: tuple[FeatureKind, ...] = ("stacked", "per-view-max")
+CACHE_ENV = "DEN3D_CACHE_DIR"
+CACHE_FORMAT = "den3d-features-v1"
+
+
+class Embedder(Protocol):
+    """What the feature step needs from :class:`models.backbone.Backbone`."""
+
+    identity: str
+    feature_dim: int
+    image_size: int
+
+    def embed(self, batch: torch.Tensor) -> np.ndarray: ...
+
+
+def default_cache_dir() -> Path:
+    """``$DEN3D_CACHE_DIR`` if set, else ``~/.cache/den3d/features``."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "den3d" / "features"
+
+
+@dataclass
+class FeatureSet:
+    """Features of every sample of a dataset, in the dataset's sample order."""
+
+    kind: FeatureKind
+    features: NDArray[np.float32]
+    categories: list[str]
+    splits: list[Split]
+    cache_hit: bool
+
+    def by_category(self, split: Split) -> dict[str, NDArray[np.float32]]:
+        """Rows of one split grouped by category."""
+        out: dict[str, list[int]] = {}
+        for i, (c, s) in enumerate(zip(self.categories, self.splits, strict=True)):
+            if s == split:
+                out.setdefault(c, []).append(i)
+        return {c: self.features[idx] for c, idx in sorted(out.items())}
+
+
+def cache_key(dataset: ViewDataset, identity: str, image_size: int, kind: FeatureKind) -> str:
+    blob = json.dumps(
+        {
+            "format": CACHE_FORMAT,
+            "dataset": dataset.name,
+            "fingerprint": dataset.fingerprint,
+            "backbone": identity,
+            "image_size": image_size,
+            "kind": kind,
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+def _grey_copies(views: NDArray[np.uint8]) -> list[NDArray[np.uint8]]:
+    return [np.repeat(views[v][None], 3, axis=0) for v in range(3)]
+
+
+def _to_unit(batch: NDArray[np.uint8]) -> torch.Tensor:
+    return torch.from_numpy(batch.astype(np.float32) / np.float32(127.5) - np.float32(1.0))
+
+
+def _embed_samples(
+    samples: Sequence[ViewSample],
+    backbone: Embedder,
+    kind: FeatureKind,
+    batch_size: int,
+    progress: bool,
+    label: str,
+) -> NDArray[np.float32]:
+    out = np.empty((len(samples), backbone.feature_dim), dtype=np.float32)
+    size = backbone.image_size
+    bar = tqdm(total=len(samples), desc=f"embed {label} [{kind}]", unit="triplet",
+               disable=not progress, leave=False)
+    for start in range(0, len(samples), batch_size):
+        chunk = samples[start : start + batch_size]
+        views = [s.render(size) for s in chunk]
+        if kind == "stacked":
+            out[start : start + len(chunk)] = backbone.embed(_to_unit(np.stack(views)))
+        else:
+            singles = np.stack([g for v in views for g in _grey_copies(v)])
+            feats = backbone.embed(_to_unit(singles)).reshape(len(chunk), 3, -1)
+            out[start : start + len(chunk)] = feats.max(axis=1)
+        bar.update(len(chunk))
+    bar.close()
+    return out
+
+
+def dataset_features(
+    dataset: ViewDataset,
+    backbone: Embedder,
+    kind: FeatureKind = "stacked",
+    *,
+    cache_dir: Path | None = None,
+    use_cache: bool = True,
+    batch_size: int = 32,
+    progress: bool = True,
+) -> FeatureSet:
+    """Features of every sample, from the cache when present, else embedded and stored."""
+    if kind not in FEATURE_KINDS:
+        raise ValueError(f"unknown feature kind {kind!r}; known: {FEATURE_KINDS}")
+    cats = [s.category for s in dataset.samples]
+    splits: list[Split] = [s.split for s in dataset.samples]
+    key = cache_key(dataset, backbone.identity, backbone.image_size, kind)
+    folder = cache_dir or default_cache_dir()
+    path = folder / f"{dataset.name}-{kind}-{key}.npz"
+    if use_cache and path.exists():
+        with np.load(path, allow_pickle=False) as z:
+            feats = np.asarray(z["features"], dtype=np.float32)
+            keys_hash = str(z["keys_hash"])
+        if feats.shape == (len(cats), backbone.feature_dim) and keys_hash == _keys_hash(dataset):
+            return FeatureSet(kind, feats, cats, splits, cache_hit=True)
+    feats = _embed_samples(dataset.samples, backbone, kind, batch_size, progress, dataset.name)
+    if use_cache:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp-{os.getpid()}.npz")
+        np.savez(
+            tmp,
+            features=feats,
+            keys_hash=np.array(_keys_hash(dataset)),
+            meta=np.array(json.dumps({"dataset": dataset.summary(), "backbone": backbone.identity,
+                                      "kind": kind})),
+        )
+        tmp.replace(path)
+    return FeatureSet(kind, feats, cats, splits, cache_hit=False)
+
+
+def _keys_hash(dataset: ViewDataset) -> str:
+    h = hashlib.sha256()
+    for s in dataset.samples:
+        h.update(f"{s.key}|{s.category}|{s.split}\n".encode())
+    return h.hexdigest()

@@ -1,0 +1,423 @@
+"""The learners compared, all behind one small interface and all on the same features.
+
+A :class:`ContinualMethod` is taught one task at a time (``learn``: category -> training rows,
+and nothing else) and asked to predict test rows. Each method keeps whatever memory it is
+entitled to itself (the rehearsal store of the replay methods, the class statistics of NCM and
+SLDA, the instances of the nearest-neighbour methods); the protocol never hands it test data
+to learn from.
+
+* ``den``: :class:`models.den.DenHead` with :meth:`DenHyperParams.fast` (ours, as served);
+* ``den-paper``: :class:`DenHead` with the reference hyper-parameters (batch 5, 50 epochs);
+* ``replay-mlp``: the same rehearsal quota, a fixed-size MLP trained whole, no DEN mechanics;
+* ``finetune``: that MLP on the new data only (the lower bound);
+* ``joint``: offline, a fresh MLP trained on all training data seen so far (the upper bound);
+* ``ncm``: nearest class mean (cosine); ``slda``: streaming LDA (Hayes & Kanan 2020);
+* ``knn``: 1-nearest neighbour (cosine) over every stored training triplet;
+* ``orthographicnet``: the same instance-based 1-NN over per-view features max-pooled
+  (OrthographicNet, Kasaei 2019), i.e. the ``per-view-max`` feature kind.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from models.den import DenHead, DenHyperParams
+from models.evaluation.features import FeatureKind
+from models.rehearsal import InMemoryRehearsal, rehearsal_quota
+
+METHODS = (
+    "den",
+    "den-paper",
+    "replay-mlp",
+    "finetune",
+    "joint",
+    "ncm",
+    "slda",
+    "knn",
+    "orthographicnet",
+)
+
+
+@dataclass
+class TaskInfo:
+    """What a method reports about one task (beyond time, which the protocol measures)."""
+
+    expanded: bool | None = None
+    units_added: list[int] | None = None
+    units_pruned: list[int] | None = None
+    val_accuracy: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class ContinualMethod(Protocol):
+    name: str
+    feature_kind: FeatureKind
+
+    def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
+        """Learn one task from training rows only (category -> rows)."""
+        ...
+
+    def predict(self, x: np.ndarray) -> list[str]:
+        """A category name per row."""
+        ...
+
+    def hidden_units(self) -> list[int] | None:
+        """Sizes of the hidden layers now, or None for methods without any."""
+        ...
+
+    def param_count(self) -> int:
+        """Numbers the method stores to predict (weights, class statistics or instances)."""
+        ...
+
+
+def _l2(x: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(x, axis=1, keepdims=True)
+    return (x / np.maximum(n, 1e-12)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- DEN
+class DenMethod:
+    """A :class:`DenHead` plus the in-memory rehearsal store the service would keep."""
+
+    feature_kind: FeatureKind = "stacked"
+
+    def __init__(self, name: str, feature_dim: int, hparams: DenHyperParams) -> None:
+        self.name = name
+        self.head = DenHead(feature_dim, hparams)
+        self.store = InMemoryRehearsal()
+
+    def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
+        rep = self.head.learn(dict(new), self.store if self.head.is_trained else None)
+        for cat, rows in new.items():
+            self.store.add(cat, rows)
+        return TaskInfo(
+            expanded=rep.expanded,
+            units_added=list(rep.units_added),
+            units_pruned=list(rep.units_pruned),
+            val_accuracy=rep.val_accuracy,
+            extra={"phases": rep.phase_names, "epochs": [p.epochs for p in rep.phases]},
+        )
+
+    def predict(self, x: np.ndarray) -> list[str]:
+        return self.head.predict_labels(x)
+
+    def hidden_units(self) -> list[int] | None:
+        return self.head.hidden_sizes
+
+    def param_count(self) -> int:
+        return self.head.param_count()
+
+
+# ----------------------------------------------------------------------------- MLP baselines
+@dataclass(frozen=True)
+class MlpConfig:
+    """Training of the fixed-size MLP baselines; the same budget knobs as DenHyperParams.fast."""
+
+    hidden: tuple[int, int] = (1024, 256)
+    optimizer: str = "adam"
+    lr: float = 1e-3
+    batch_size: int = 32
+    max_epochs: int = 40
+    val_patience: int = 5
+    val_fraction: float = 0.2
+    rho: int = 10
+    rehearsal_cap: int | None = 30
+
+
+class _Mlp:
+    """features (L2-normalised, scaled by sqrt(dim)) -> h1 -> h2 -> one output per category."""
+
+    def __init__(self, dim: int, cfg: MlpConfig, gen: torch.Generator) -> None:
+        self.dim = dim
+        self.cfg = cfg
+        self.gen = gen
+        h1, h2 = cfg.hidden
+        self.layers = [self._linear(h1, dim), self._linear(h2, h1)]
+        self.out_w = torch.zeros((0, h2))
+        self.out_b = torch.zeros(0)
+
+    def _linear(self, n_out: int, n_in: int) -> list[torch.Tensor]:
+        w = torch.empty(n_out, n_in).normal_(0.0, math.sqrt(2.0 / n_in), generator=self.gen)
+        return [w, torch.zeros(n_out)]
+
+    def grow(self, n: int) -> None:
+        h2 = self.out_w.shape[1]
+        w = torch.empty(n, h2).normal_(0.0, math.sqrt(1.0 / h2), generator=self.gen)
+        self.out_w = torch.cat([self.out_w, w])
+        self.out_b = torch.cat([self.out_b, torch.zeros(n)])
+
+    def prepare(self, x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(_l2(x) * np.float32(math.sqrt(self.dim)))
+
+    def params(self) -> list[torch.Tensor]:
+        return [*self.layers[0], *self.layers[1], self.out_w, self.out_b]
+
+    def forward(self, x: torch.Tensor, p: list[torch.Tensor]) -> torch.Tensor:
+        h = torch.relu(x @ p[0].T + p[1])
+        h = torch.relu(h @ p[2].T + p[3])
+        return h @ p[4].T + p[5]
+
+    def fit(self, xs: list[np.ndarray], ys: list[int]) -> float:
+        """Train every weight on the given rows; returns the validation accuracy kept."""
+        cfg = self.cfg
+        x_tr, y_tr, x_va, y_va = [], [], [], []
+        for rows, label in zip(xs, ys, strict=True):
+            n = len(rows)
+            n_val = 0 if n < 3 else max(1, round(n * cfg.val_fraction))
+            perm = torch.randperm(n, generator=self.gen).numpy()
+            x_va.append(rows[perm[:n_val]])
+            y_va += [label] * n_val
+            x_tr.append(rows[perm[n_val:]])
+            y_tr += [label] * (n - n_val)
+        xt, yt = self.prepare(np.concatenate(x_tr)), torch.tensor(y_tr)
+        if y_va:
+            xv, yv = self.prepare(np.concatenate(x_va)), torch.tensor(y_va)
+        else:
+            xv, yv = xt, yt
+        p = [t.clone().requires_grad_(True) for t in self.params()]
+        opt: torch.optim.Optimizer
+        if cfg.optimizer == "sgd":
+            opt = torch.optim.SGD(p, lr=cfg.lr, momentum=0.9)
+        else:
+            opt = torch.optim.Adam(p, lr=cfg.lr)
+        best, best_p, since = -1.0, [t.detach().clone() for t in p], 0
+        for _ in range(cfg.max_epochs):
+            perm = torch.randperm(len(yt), generator=self.gen)
+            for s in range(0, len(yt), cfg.batch_size):
+                idx = perm[s : s + cfg.batch_size]
+                opt.zero_grad(set_to_none=True)
+                F.cross_entropy(self.forward(xt[idx], p), yt[idx]).backward()
+                opt.step()
+            with torch.no_grad():
+                acc = float((self.forward(xv, p).argmax(1) == yv).float().mean())
+            if acc > best:
+                best, best_p, since = acc, [t.detach().clone() for t in p], 0
+            else:
+                since += 1
+                if since >= cfg.val_patience:
+                    break
+        self.layers = [[best_p[0], best_p[1]], [best_p[2], best_p[3]]]
+        self.out_w, self.out_b = best_p[4], best_p[5]
+        return best
+
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.forward(self.prepare(x), self.params()).numpy()
+
+    def count(self) -> int:
+        return int(sum(t.numel() for t in self.params()))
+
+
+class MlpMethod:
+    """``replay-mlp`` (rehearsal as Algorithm 1), ``finetune`` (none) or ``joint`` (everything)."""
+
+    feature_kind: FeatureKind = "stacked"
+
+    def __init__(
+        self, name: str, dim: int, cfg: MlpConfig, seed: int, replay: str = "quota"
+    ) -> None:
+        if replay not in ("quota", "none", "all"):
+            raise ValueError(f"replay must be quota, none or all, got {replay!r}")
+        self.name = name
+        self.dim = dim
+        self.cfg = cfg
+        self.replay = replay
+        self.gen = torch.Generator().manual_seed(seed)
+        self.seed = seed
+        self.categories: list[str] = []
+        self.store = InMemoryRehearsal()
+        self.net = _Mlp(dim, cfg, self.gen)
+        self.tasks = 0
+
+    def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
+        fresh = sorted(c for c in new if c not in self.categories)
+        old = list(self.categories)
+        self.categories += fresh
+        rows: dict[str, np.ndarray] = {}
+        if self.replay == "all":
+            rows = {c: self.store.sample({c: 10**9}, 0)[c] for c in old}
+            self.net = _Mlp(self.dim, self.cfg, self.gen)  # offline: from scratch every time
+            self.net.grow(len(self.categories))
+        else:
+            if self.replay == "quota" and old:
+                n_new = sum(len(v) for v in new.values())
+                quota = rehearsal_quota(n_new, old, self.cfg.rho, self.cfg.rehearsal_cap)
+                rows = self.store.sample(quota, self.seed + self.tasks)
+            self.net.grow(len(fresh))
+        for c, r in new.items():
+            rows[c] = np.concatenate([rows[c], r]) if c in rows else np.asarray(r, np.float32)
+            self.store.add(c, r)
+        names = sorted(rows, key=self.categories.index)
+        val = self.net.fit([rows[c] for c in names], [self.categories.index(c) for c in names])
+        self.tasks += 1
+        return TaskInfo(val_accuracy=val)
+
+    def predict(self, x: np.ndarray) -> list[str]:
+        return [self.categories[i] for i in self.net.logits(x).argmax(1)]
+
+    def hidden_units(self) -> list[int] | None:
+        return list(self.cfg.hidden)
+
+    def param_count(self) -> int:
+        return self.net.count()
+
+
+# ----------------------------------------------------------------------------- prototypes
+class NcmMethod:
+    """Nearest class mean, cosine similarity on L2-normalised features."""
+
+    feature_kind: FeatureKind = "stacked"
+
+    def __init__(self, name: str = "ncm") -> None:
+        self.name = name
+        self.sums: dict[str, np.ndarray] = {}
+        self.counts: dict[str, int] = {}
+
+    def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
+        for c, rows in new.items():
+            z = _l2(np.asarray(rows, np.float32)).astype(np.float64)
+            self.sums[c] = self.sums.get(c, 0.0) + z.sum(0)
+            self.counts[c] = self.counts.get(c, 0) + len(z)
+        return TaskInfo()
+
+    def predict(self, x: np.ndarray) -> list[str]:
+        names = list(self.sums)
+        means = _l2(np.stack([self.sums[c] / self.counts[c] for c in names]))
+        return [names[i] for i in (_l2(x) @ means.T).argmax(1)]
+
+    def hidden_units(self) -> list[int] | None:
+        return None
+
+    def param_count(self) -> int:
+        return int(sum(v.size for v in self.sums.values()))
+
+
+class SldaMethod:
+    """Streaming LDA (Hayes & Kanan, CVPR-W 2020): class means + one shared covariance.
+
+    The covariance is updated per task with the exact parallel (Chan et al.) merge, which equals
+    Hayes & Kanan's one-sample-at-a-time update; prediction uses the precision of
+    ``(1 - eps) * Sigma + eps * I`` with their shrinkage ``eps = 1e-4``.
+    """
+
+    feature_kind: FeatureKind = "stacked"
+
+    def __init__(self, dim: int, name: str = "slda", shrinkage: float = 1e-4) -> None:
+        self.name = name
+        self.dim = dim
+        self.shrinkage = shrinkage
+        self.means: dict[str, np.ndarray] = {}
+        self.counts: dict[str, int] = {}
+        self.cov = np.zeros((dim, dim))
+        self.n = 0
+        self._w: np.ndarray | None = None
+        self._b: np.ndarray | None = None
+
+    def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
+        for c, rows in new.items():
+            x = np.asarray(rows, np.float64)
+            k = len(x)
+            m_old = self.means.get(c, np.zeros(self.dim))
+            n_old = self.counts.get(c, 0)
+            m_batch = x.mean(0)
+            # Within-class scatter of the batch, plus the shift of this class's mean.
+            d = x - m_batch
+            scatter = d.T @ d
+            delta = m_batch - m_old
+            scatter += np.outer(delta, delta) * (n_old * k / (n_old + k))
+            total = self.n + k
+            self.cov = (self.cov * self.n + scatter) / total
+            self.n = total
+            self.means[c] = (m_old * n_old + x.sum(0)) / (n_old + k)
+            self.counts[c] = n_old + k
+        precision = np.linalg.inv(
+            (1 - self.shrinkage) * self.cov + self.shrinkage * np.eye(self.dim)
+        )
+        mu = np.stack(list(self.means.values()))
+        self._w = mu @ precision
+        self._b = -0.5 * np.sum(self._w * mu, axis=1)
+        return TaskInfo()
+
+    def predict(self, x: np.ndarray) -> list[str]:
+        assert self._w is not None and self._b is not None
+        names = list(self.means)
+        scores = np.asarray(x, np.float64) @ self._w.T + self._b
+        return [names[i] for i in scores.argmax(1)]
+
+    def hidden_units(self) -> list[int] | None:
+        return None
+
+    def param_count(self) -> int:
+        return int(len(self.means) * self.dim + self.dim * self.dim)
+
+
+class NearestNeighbourMethod:
+    """Instance-based 1-NN with cosine similarity over every training row seen."""
+
+    def __init__(self, name: str, feature_kind: FeatureKind) -> None:
+        self.name = name
+        self.feature_kind = feature_kind
+        self.rows: list[np.ndarray] = []
+        self.labels: list[str] = []
+
+    def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
+        for c, rows in new.items():
+            self.rows.append(_l2(np.asarray(rows, np.float32)))
+            self.labels += [c] * len(rows)
+        return TaskInfo()
+
+    def predict(self, x: np.ndarray) -> list[str]:
+        memory = np.concatenate(self.rows)
+        return [self.labels[i] for i in (_l2(x) @ memory.T).argmax(1)]
+
+    def hidden_units(self) -> list[int] | None:
+        return None
+
+    def param_count(self) -> int:
+        return int(sum(r.size for r in self.rows))
+
+
+# ----------------------------------------------------------------------------- registry
+MethodFactory = Callable[[int, int], ContinualMethod]
+"""(feature_dim, seed) -> a fresh method for one trial."""
+
+
+def method_factory(
+    name: str,
+    *,
+    den_overrides: Mapping[str, Any] | None = None,
+    joint_config: MlpConfig | None = None,
+) -> MethodFactory:
+    """A factory for the method ``name`` (one of :data:`METHODS`)."""
+    over = dict(den_overrides or {})
+    if name == "den":
+        return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **over))
+    if name == "den-paper":
+        return lambda dim, seed: DenMethod(name, dim, DenHyperParams.paper(seed=seed))
+    if name == "replay-mlp":
+        return lambda dim, seed: MlpMethod(name, dim, MlpConfig(), seed, replay="quota")
+    if name == "finetune":
+        return lambda dim, seed: MlpMethod(name, dim, MlpConfig(), seed, replay="none")
+    if name == "joint":
+        cfg = joint_config or MlpConfig()
+        return lambda dim, seed: MlpMethod(name, dim, cfg, seed, replay="all")
+    if name == "ncm":
+        return lambda dim, seed: NcmMethod(name)
+    if name == "slda":
+        return lambda dim, seed: SldaMethod(dim, name)
+    if name == "knn":
+        return lambda dim, seed: NearestNeighbourMethod(name, "stacked")
+    if name == "orthographicnet":
+        return lambda dim, seed: NearestNeighbourMethod(name, "per-view-max")
+    raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+
+
+def feature_kind_of(name: str) -> FeatureKind:
+    return "per-view-max" if name == "orthographicnet" else "stacked"

@@ -1,0 +1,225 @@
+"""The paper's open-ended protocol (Algorithm 4 of 3D_DEN), done right.
+
+Per trial: a seeded random category order, shared by every method; task 1 teaches the first two
+categories, every later task one more. A method is only ever given *training* rows of the
+task's categories (:meth:`ContinualMethod.learn`); whatever it decides internally (expansion,
+early stopping) it must decide on its own split of those. Test rows are only passed to
+``predict``, after the task, to fill row ``i`` of the accuracy matrix.
+
+The time of a task is the wall time of ``learn`` alone (as the paper's plot: no feature
+extraction, no testing). Peak memory is the resident set size sampled every 20 ms during a
+trial, minus the size at its start: what the method's learning and its memory cost.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from types import TracebackType
+
+import numpy as np
+from tqdm import tqdm
+
+from models.evaluation.features import FeatureKind
+from models.evaluation.methods import MethodFactory
+from models.evaluation.metrics import TrialMetrics, trial_metrics
+
+Rows = Mapping[str, np.ndarray]
+
+
+def category_orders(categories: Sequence[str], trials: int, seed: int) -> list[list[str]]:
+    """One seeded random order per trial; the same arguments always give the same orders."""
+    base = sorted(categories)
+    orders = []
+    for t in range(trials):
+        order = list(base)
+        random.Random(f"den3d-order:{seed}:{t}").shuffle(order)
+        orders.append(order)
+    return orders
+
+
+def tasks_of(order: Sequence[str]) -> list[list[str]]:
+    """Task 1: the first two categories; then one category per task."""
+    if len(order) < 2:
+        raise ValueError("the protocol needs at least two categories")
+    return [list(order[:2])] + [[c] for c in order[2:]]
+
+
+def _rss_bytes() -> int:
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        import os
+
+        return pages * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        import resource
+
+        return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+class PeakRss:
+    """Context manager: peak resident memory above the level at entry, sampled in a thread."""
+
+    def __init__(self, interval: float = 0.02) -> None:
+        self.interval = interval
+        self.start = 0
+        self.peak = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            self.peak = max(self.peak, _rss_bytes())
+
+    def __enter__(self) -> PeakRss:
+        self.start = self.peak = _rss_bytes()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self.peak = max(self.peak, _rss_bytes())
+
+    @property
+    def peak_above_start_mb(self) -> float:
+        return (self.peak - self.start) / 2**20
+
+
+@dataclass
+class TrialResult:
+    """Everything measured in one trial of one method."""
+
+    order: list[str]
+    task_of: list[int]
+    accuracy: list[float]
+    """Accuracy on the test rows of all categories seen, after each task."""
+    matrix: list[list[float]]
+    """R[i][j], categories in ``order``; NaN while unseen."""
+    seconds: list[float]
+    hidden_units: list[list[int]] | None
+    params: list[int]
+    expanded: list[bool | None]
+    val_accuracy: list[float | None]
+    peak_memory_mb: float
+    test_counts: list[int]
+    metrics: TrialMetrics | None = None
+
+
+@dataclass
+class MethodResult:
+    name: str
+    feature_kind: FeatureKind
+    trials: list[TrialResult] = field(default_factory=list)
+
+
+def run_trial(
+    factory: MethodFactory,
+    train: Rows,
+    test: Rows,
+    order: Sequence[str],
+    seed: int,
+    *,
+    progress: bool = False,
+    label: str = "",
+) -> TrialResult:
+    """Teach ``order`` task by task and measure on the test rows after each task."""
+    missing = [c for c in order if c not in train or c not in test]
+    if missing:
+        raise ValueError(f"categories without train or test rows: {missing[:5]}")
+    dim = int(next(iter(train.values())).shape[1])
+    tasks = tasks_of(order)
+    index = {c: j for j, c in enumerate(order)}
+    task_of = [0] * len(order)
+    for i, cats in enumerate(tasks):
+        for c in cats:
+            task_of[index[c]] = i
+    test_counts = [len(test[c]) for c in order]
+    matrix = np.full((len(tasks), len(order)), np.nan)
+    accuracy: list[float] = []
+    seconds: list[float] = []
+    hidden: list[list[int]] = []
+    params: list[int] = []
+    expanded: list[bool | None] = []
+    val_acc: list[float | None] = []
+    has_hidden = True
+    with PeakRss() as mem:
+        method = factory(dim, seed)
+        seen: list[str] = []
+        bar = tqdm(tasks, desc=label, unit="task", disable=not progress, leave=False)
+        for i, cats in enumerate(bar):
+            # Only training rows of this task's categories reach the learner.
+            new = {c: np.array(train[c], dtype=np.float32, copy=True) for c in cats}
+            t0 = time.perf_counter()
+            info = method.learn(new)
+            seconds.append(time.perf_counter() - t0)
+            seen += cats
+            x = np.concatenate([test[c] for c in seen])
+            truth = np.concatenate([[c] * len(test[c]) for c in seen])
+            correct = np.asarray(method.predict(x)) == truth
+            start = 0
+            for c in seen:
+                n = len(test[c])
+                matrix[i, index[c]] = float(correct[start : start + n].mean())
+                start += n
+            accuracy.append(float(correct.mean()))
+            units = method.hidden_units()
+            if units is None:
+                has_hidden = False
+            else:
+                hidden.append(list(units))
+            params.append(method.param_count())
+            expanded.append(info.expanded)
+            val_acc.append(info.val_accuracy)
+            bar.set_postfix(acc=f"{accuracy[-1]:.3f}")
+        bar.close()
+    result = TrialResult(
+        order=list(order),
+        task_of=task_of,
+        accuracy=accuracy,
+        matrix=matrix.tolist(),
+        seconds=seconds,
+        hidden_units=hidden if has_hidden else None,
+        params=params,
+        expanded=expanded,
+        val_accuracy=val_acc,
+        peak_memory_mb=mem.peak_above_start_mb,
+        test_counts=test_counts,
+    )
+    result.metrics = trial_metrics(matrix, accuracy, task_of, test_counts)
+    return result
+
+
+def run_method(
+    name: str,
+    factory: MethodFactory,
+    feature_kind: FeatureKind,
+    train: Mapping[FeatureKind, Rows],
+    test: Mapping[FeatureKind, Rows],
+    orders: Sequence[Sequence[str]],
+    seed: int,
+    *,
+    progress: bool = True,
+) -> MethodResult:
+    """All trials of one method, on the shared orders (trial ``t`` uses seed ``seed + t``)."""
+    result = MethodResult(name, feature_kind)
+    for t, order in enumerate(orders):
+        label = f"{name} trial {t + 1}/{len(orders)}"
+        result.trials.append(
+            run_trial(
+                factory, train[feature_kind], test[feature_kind], order, seed + t,
+                progress=progress, label=label,
+            )
+        )
+    return result

@@ -1,0 +1,237 @@
+"""``den3d`` command line: serve, worker, models, jobs, reembed, evaluate."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+from typing import Any
+
+from pydantic import ValidationError
+
+from service.settings import Settings
+
+log = logging.getLogger("den3d.cli")
+
+
+def _settings(**overrides: Any) -> Settings:
+    try:
+        return Settings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        raise SystemExit(f"den3d: invalid settings:\n{exc}") from exc
+
+
+def _logging(level: str) -> None:
+    logging.basicConfig(
+        level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+
+
+def _sessions(settings: Settings) -> Any:
+    from storage.db import make_engine, make_session_factory, run_migrations
+
+    engine = make_engine(settings.database_url)
+    run_migrations(engine)
+    return make_session_factory(engine)
+
+
+def _print(data: Any, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(data, indent=2, default=str))
+        return
+    if isinstance(data, list):
+        for row in data:
+            print("  ".join(f"{k}={v}" for k, v in row.items()))
+    elif isinstance(data, dict):
+        for k, v in data.items():
+            print(f"{k}: {v}")
+
+
+# ---------------------------------------------------------------------- commands
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.app import create_app
+
+    settings = _settings(host=args.host, port=args.port)
+    _logging(settings.log_level)
+    worker: subprocess.Popen[bytes] | None = None
+    if settings.start_worker and not args.no_worker:
+        env = dict(os.environ, DEN3D_DATABASE_URL=settings.database_url)
+        worker = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=env)
+        log.info("started learning worker pid %s", worker.pid)
+    try:
+        uvicorn.run(
+            create_app(settings),
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level,
+            timeout_graceful_shutdown=10,
+        )
+    finally:
+        if worker is not None and worker.poll() is None:
+            worker.send_signal(signal.SIGTERM)
+            try:
+                worker.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    from models.backbone import build_backbone
+    from service.worker import LearningWorker
+
+    settings = _settings()
+    _logging(settings.log_level)
+    sessions = _sessions(settings)
+    bb = build_backbone(settings.backbone, image_size=settings.image_size, num_threads=1)
+    worker = LearningWorker(
+        settings, sessions, feature_identity=bb.identity, feature_dim=bb.feature_dim
+    )
+    del bb  # the worker learns on stored features; it never embeds
+    worker.install_signal_handlers()
+    if args.once:
+        worker.run_once()
+    else:
+        worker.run_forever()
+    return 0
+
+
+def cmd_models(args: argparse.Namespace) -> int:
+    from service.core import version_to_dict
+    from storage import model_repository
+    from storage.errors import NotFoundError
+
+    settings = _settings()
+    sessions = _sessions(settings)
+    if args.action == "list":
+        with sessions() as s:
+            active = model_repository.get_active(s)
+            rows = [version_to_dict(r) for r in model_repository.list_versions(s, limit=1000)]
+        for r in rows:
+            r["active"] = bool(active and active.version == r["version"])
+        if args.json:
+            _print(rows, True)
+        else:
+            for r in rows:
+                mark = "*" if r["active"] else " "
+                print(
+                    f"{mark} v{r['version']:<4} parent={r['parent_version']} "
+                    f"categories={len(r['categories'])} hidden={r['hidden_sizes']} "
+                    f"params={r['params']} val_acc={r['validation_accuracy']} "
+                    f"created={r['created_at']}"
+                )
+        return 0
+    if args.version is None:
+        raise SystemExit("den3d models show|activate needs a VERSION")
+    if args.action == "show":
+        with sessions() as s:
+            try:
+                row = model_repository.get_version(s, args.version)
+            except NotFoundError as exc:
+                raise SystemExit(str(exc)) from exc
+            out = version_to_dict(row)
+            out["report"] = row.report
+        _print(out, args.json)
+        return 0
+    # activate: validate with the configured backbone identity first.
+    from models.backbone import build_backbone
+    from service.registry import load_head
+
+    bb = build_backbone(settings.backbone, image_size=settings.image_size)
+    with sessions.begin() as s:
+        try:
+            row = model_repository.get_version(s, args.version)
+        except NotFoundError as exc:
+            raise SystemExit(str(exc)) from exc
+        try:
+            load_head(bytes(row.head), feature_identity=bb.identity, feature_dim=bb.feature_dim)
+        except Exception as exc:
+            raise SystemExit(f"version {args.version} cannot be activated: {exc}") from exc
+        model_repository.set_active(s, args.version, "cli")
+    print(f"active version is now {args.version}")
+    return 0
+
+
+def cmd_jobs(args: argparse.Namespace) -> int:
+    from service.core import job_to_dict
+    from storage import job_repository
+
+    sessions = _sessions(_settings())
+    with sessions() as s:
+        rows = [job_to_dict(j) for j in job_repository.list_jobs(s, args.limit, args.status)]
+    if args.json:
+        _print(rows, True)
+    else:
+        for r in rows:
+            note = (r["message"] or r["error"] or "").strip().splitlines()
+            print(
+                f"{r['id']}  {r['status']:<9} result=v{r['result_version']} "
+                f"attempts={r['attempts']} created={r['created_at']} {note[0] if note else ''}"
+            )
+    return 0
+
+
+def cmd_reembed(args: argparse.Namespace) -> int:
+    from service.reembed import reembed_all
+
+    settings = _settings()
+    _logging(settings.log_level)
+    n = reembed_all(settings, batch_size=args.batch_size)
+    print(f"re-embedded {n} examples; a learning job rebuilds the head on the new features")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="den3d", description="Open-ended 3D object recognition service (3D_DEN)."
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("serve", help="run the HTTP API (and one learning worker)")
+    s.add_argument("--host", default=None, help="bind address (DEN3D_HOST, default 127.0.0.1)")
+    s.add_argument("--port", type=int, default=None, help="port (DEN3D_PORT, default 8000)")
+    s.add_argument("--no-worker", action="store_true", help="do not start a learning worker")
+    s.set_defaults(func=cmd_serve)
+
+    w = sub.add_parser("worker", help="run a learning worker")
+    w.add_argument("--once", action="store_true", help="run at most one job, then exit")
+    w.set_defaults(func=cmd_worker)
+
+    m = sub.add_parser("models", help="list, show or activate model versions")
+    m.add_argument("action", choices=["list", "show", "activate"])
+    m.add_argument("version", nargs="?", type=int)
+    m.add_argument("--json", action="store_true")
+    m.set_defaults(func=cmd_models)
+
+    j = sub.add_parser("jobs", help="list learning jobs")
+    j.add_argument("action", choices=["list"])
+    j.add_argument("--limit", type=int, default=20)
+    j.add_argument("--status", choices=["queued", "running", "succeeded", "failed"])
+    j.add_argument("--json", action="store_true")
+    j.set_defaults(func=cmd_jobs)
+
+    r = sub.add_parser("reembed", help="re-embed stored originals with the configured backbone")
+    r.add_argument("--batch-size", type=int, default=64)
+    r.set_defaults(func=cmd_reembed)
+
+    from service import evaluate_command
+
+    e = sub.add_parser("evaluate", help="open-ended evaluation on a dataset")
+    evaluate_command.add_arguments(e)
+    e.set_defaults(func=evaluate_command.run)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

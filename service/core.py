@@ -1,0 +1,514 @@
+"""The transport-agnostic core: recognize / teach / correct, callable from REST, CLI and tests.
+
+Routers parse HTTP into these calls; everything that decides something lives here, every SQL
+statement lives in ``storage``, every learning step in ``models``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import re
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import timedelta
+from typing import Any
+
+import numpy as np
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.backbone import Backbone
+from models.den import validate_category_name
+from models.errors import ImageDecodeError, LearningError
+from models.views import ViewTriplet, stack_tensors
+from service.errors import Conflict, NotFound, NotReadyError, Unavailable, Unprocessable
+from service.registry import HeadRegistry, load_head
+from service.settings import Settings
+from storage import (
+    category_repository,
+    example_repository,
+    idempotency_repository,
+    job_repository,
+    model_repository,
+    recognition_repository,
+)
+from storage.errors import ConflictError, DuplicateRequestError, NotFoundError, StorageError
+from storage.example_repository import NewExample
+from storage.features import decode_features, encode_features
+
+log = logging.getLogger("den3d.core")
+
+VIEWS_MEDIA_TYPE = "application/x-den3d-views+npz"
+MONTAGE_MEDIA_TYPE = "image/png;den3d-montage=3"
+LABEL_RE = re.compile(r"^[\w][\w .,'()+/-]*$", re.UNICODE)
+
+
+def validate_label(label: str) -> str:
+    """Labels: 1-64 printable characters, letters/digits first, no leading/trailing space."""
+    try:
+        validate_category_name(label)
+    except LearningError as exc:
+        raise Unprocessable(f"label: {exc}") from exc
+    if not LABEL_RE.match(label):
+        raise Unprocessable(
+            "label: use letters, digits, spaces and . , ' ( ) + / - _ (starting with a letter "
+            f"or digit); got {label!r}"
+        )
+    return label
+
+
+def pack_views(originals: Sequence[bytes]) -> bytes:
+    """The client's original encoded views, kept so a new backbone can re-embed them."""
+    buf = io.BytesIO()
+    arrays = {f"view_{i}": np.frombuffer(b, dtype=np.uint8) for i, b in enumerate(originals)}
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
+    return buf.getvalue()
+
+
+def unpack_views(blob: bytes, media_type: str | None) -> list[bytes]:
+    """Inverse of :func:`pack_views`; a montage PNG (from ``correct``) is split into 3 views."""
+    if media_type == MONTAGE_MEDIA_TYPE:
+        from PIL import Image
+
+        img = np.asarray(Image.open(io.BytesIO(blob)).convert("L"))
+        side = img.shape[0]
+        out = []
+        for i in range(3):
+            part = io.BytesIO()
+            Image.fromarray(img[:, i * side : (i + 1) * side]).save(part, format="PNG")
+            out.append(part.getvalue())
+        return out
+    with np.load(io.BytesIO(blob), allow_pickle=False) as data:
+        return [data[f"view_{i}"].tobytes() for i in range(len(data.files))]
+
+
+@dataclass
+class Scored:
+    label: str
+    score: float
+
+
+@dataclass
+class RecognitionResult:
+    label: str
+    confidence: float
+    known: bool
+    top_k: list[Scored]
+    model_version: int
+    recognition_id: str | None
+    timings_ms: dict[str, float]
+
+
+@dataclass
+class TeachResult:
+    job_id: str
+    category: str
+    examples_stored: int
+    status_code: int = 202
+    replayed: bool = False
+    job: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def body(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "job_id": self.job_id,
+            "category": self.category,
+            "examples_stored": self.examples_stored,
+        }
+        if self.job is not None:
+            out["job"] = self.job
+        return out
+
+
+class Den3dService:
+    """One API process's view of den3d: a backbone, the active head and the database."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        backbone: Backbone,
+        session_factory: sessionmaker[Session],
+        registry: HeadRegistry,
+    ) -> None:
+        self.settings = settings
+        self.backbone = backbone
+        self.sessions = session_factory
+        self.registry = registry
+        self._recognitions_since_prune = 0
+
+    @property
+    def feature_identity(self) -> str:
+        return self.backbone.identity
+
+    # ------------------------------------------------------------------ input
+    def triplet_from_images(self, images: Sequence[bytes]) -> ViewTriplet:
+        """Decode three encoded views (domain errors name the bad view)."""
+        return ViewTriplet.from_images(
+            list(images),
+            image_size=self.settings.image_size,
+            max_pixels=self.settings.max_image_pixels,
+            max_bytes=self.settings.max_image_bytes,
+        )
+
+    def embed(self, triplets: Sequence[ViewTriplet]) -> np.ndarray:
+        return self.backbone.embed(stack_tensors(list(triplets)))
+
+    # ------------------------------------------------------------------ recognize
+    def recognize(
+        self, triplet: ViewTriplet, *, top_k: int = 3, decode_ms: float = 0.0
+    ) -> RecognitionResult:
+        if not 1 <= top_k <= self.settings.max_top_k:
+            raise Unprocessable(f"top_k must be between 1 and {self.settings.max_top_k}")
+        loaded = self.registry.current
+        if loaded is None:
+            raise NotReadyError(self.not_ready_message())
+        t0 = time.perf_counter()
+        features = self.embed([triplet])
+        t1 = time.perf_counter()
+        probs = loaded.head.predict(features)[0]
+        t2 = time.perf_counter()
+        order = np.argsort(-probs)
+        cats = loaded.head.categories
+        best = int(order[0])
+        confidence = float(probs[best])
+        rec_id = self._remember(features[0], triplet, cats[best], confidence, loaded.version)
+        return RecognitionResult(
+            label=cats[best],
+            confidence=confidence,
+            known=confidence >= self.settings.rejection_threshold,
+            top_k=[Scored(cats[int(i)], float(probs[int(i)])) for i in order[:top_k]],
+            model_version=loaded.version,
+            recognition_id=rec_id,
+            timings_ms={
+                "decode": round(decode_ms, 3),
+                "embed": round((t1 - t0) * 1000, 3),
+                "head": round((t2 - t1) * 1000, 3),
+            },
+        )
+
+    def not_ready_message(self) -> str:
+        try:
+            with self.sessions() as session:
+                cats = category_repository.list_with_counts(session)
+        except StorageError:
+            return "no model is loaded yet and the database is unreachable"
+        taught = [c.name for c in cats if c.example_count > 0]
+        if not taught:
+            return "no categories learned yet: teach at least two categories (POST /v1/teach)"
+        if len(taught) == 1:
+            return (
+                f"only one category taught so far ({taught[0]!r}): teach a second category "
+                "so a model can be learned"
+            )
+        return "the first model is still being learned; retry shortly"
+
+    def _remember(
+        self, features: np.ndarray, triplet: ViewTriplet, label: str, conf: float, version: int
+    ) -> str | None:
+        """Keep the recognition for ``correct``; a database outage must not fail recognize."""
+        try:
+            with self.sessions.begin() as session:
+                rec = recognition_repository.add(
+                    session,
+                    features=encode_features(features),
+                    feature_dim=int(features.shape[0]),
+                    feature_identity=self.feature_identity,
+                    views_png=triplet.to_png(),
+                    label=label,
+                    confidence=conf,
+                    model_version=version,
+                )
+                rec_id = str(rec.id)
+            self._recognitions_since_prune += 1
+            if self._recognitions_since_prune >= 500:
+                self._recognitions_since_prune = 0
+                with self.sessions.begin() as session:
+                    recognition_repository.prune(
+                        session,
+                        older_than=timedelta(seconds=self.settings.recognition_ttl_s),
+                        keep_last=self.settings.recognition_keep,
+                    )
+            return rec_id
+        except StorageError as exc:
+            if not self.settings.serve_stale_on_db_error:
+                raise Unavailable(f"database unavailable: {exc}") from exc
+            log.warning("recognition not stored (database: %s)", exc)
+            return None
+
+    # ------------------------------------------------------------------ teach
+    def teach(
+        self,
+        label: str,
+        examples: Sequence[tuple[ViewTriplet, Sequence[bytes] | None]],
+        *,
+        idempotency_key: str | None = None,
+        request_digest: str | None = None,
+        source: str = "teach",
+        views_media_type: str = VIEWS_MEDIA_TYPE,
+        packed_views: Sequence[bytes | None] | None = None,
+        features: np.ndarray | None = None,
+    ) -> TeachResult:
+        """Store examples durably and queue learning; replay a stored answer for a retried key."""
+        validate_label(label)
+        if not examples and features is None:
+            raise Unprocessable("teach needs at least one example")
+        n = len(examples) if features is None else len(features)
+        if n > self.settings.max_examples_per_request:
+            raise Unprocessable(
+                f"at most {self.settings.max_examples_per_request} examples per request, got {n}"
+            )
+        if idempotency_key is not None:
+            replay = self._replay(idempotency_key, source, request_digest or "")
+            if replay is not None:
+                return replay
+        feats = self.embed([t for t, _ in examples]) if features is None else features
+        if packed_views is None:
+            packed_views = [pack_views(o) if o is not None else None for _, o in examples]
+        try:
+            with self.sessions.begin() as session:
+                category = category_repository.get_or_create(session, label)
+                active = model_repository.get_active(session)
+                job = job_repository.enqueue_learn_job(
+                    session, active.version if active else None
+                )
+                rows = [
+                    NewExample(
+                        features=encode_features(f),
+                        feature_dim=int(f.shape[0]),
+                        feature_identity=self.feature_identity,
+                        source=source,
+                        views=v,
+                        views_media_type=views_media_type if v is not None else None,
+                        idempotency_key=idempotency_key,
+                    )
+                    for f, v in zip(feats, packed_views, strict=True)
+                ]
+                example_repository.add_examples(session, category, rows)
+                result = TeachResult(job_id=str(job.id), category=label, examples_stored=n)
+                if idempotency_key is not None:
+                    idempotency_repository.save(
+                        session,
+                        key=idempotency_key,
+                        scope=source,
+                        request_sha256=request_digest or "",
+                        response=result.body(),
+                        status_code=202,
+                    )
+        except IntegrityError:
+            # A concurrent request with the same key won the race: answer what it answered.
+            if idempotency_key is not None:
+                replay = self._replay(idempotency_key, source, request_digest or "")
+                if replay is not None:
+                    return replay
+            raise
+        except DuplicateRequestError as exc:
+            return TeachResult(replayed=True, status_code=exc.status_code, **_teach_fields(exc))
+        except ConflictError as exc:
+            raise Conflict(str(exc)) from exc
+        return result
+
+    def _replay(self, key: str, scope: str, digest: str) -> TeachResult | None:
+        with self.sessions() as session:
+            try:
+                record = idempotency_repository.get(session, key, scope, digest)
+            except ConflictError as exc:
+                raise Conflict(
+                    f"{exc}: an Idempotency-Key must not be reused for another request"
+                ) from exc
+            if record is None:
+                return None
+            body = dict(record.response)
+            return TeachResult(
+                job_id=body["job_id"],
+                category=body["category"],
+                examples_stored=int(body["examples_stored"]),
+                status_code=int(record.status_code),
+                replayed=True,
+            )
+
+    # ------------------------------------------------------------------ correct
+    def correct(
+        self,
+        recognition_id: str,
+        label: str,
+        *,
+        idempotency_key: str | None = None,
+        request_digest: str | None = None,
+    ) -> TeachResult:
+        """Store a kept recognition's features as a corrected example of ``label``."""
+        validate_label(label)
+        with self.sessions() as session:
+            try:
+                rec = recognition_repository.get(session, recognition_id, with_views=True)
+            except NotFoundError as exc:
+                raise NotFound(
+                    f"recognition {recognition_id} is unknown or expired; send the views instead"
+                ) from exc
+            if rec.feature_identity != self.feature_identity:
+                raise Conflict("that recognition was made with another backbone; resend views")
+            feats = decode_features(rec.features, rec.feature_dim)[None, :]
+            png = rec.views_png
+        return self.teach(
+            label,
+            [],
+            idempotency_key=idempotency_key,
+            request_digest=request_digest,
+            source="correct",
+            views_media_type=MONTAGE_MEDIA_TYPE,
+            packed_views=[png],
+            features=feats,
+        )
+
+    # ------------------------------------------------------------------ wait
+    def wait_for_job(self, job_id: str, timeout_s: float) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            job = self.job(job_id)
+            if job["status"] in ("succeeded", "failed") or time.monotonic() >= deadline:
+                return job
+            time.sleep(0.1)
+
+    # ------------------------------------------------------------------ read side
+    def job(self, job_id: str) -> dict[str, Any]:
+        with self.sessions() as session:
+            try:
+                return job_to_dict(job_repository.get_job(session, job_id))
+            except NotFoundError as exc:
+                raise NotFound(f"job {job_id} not found") from exc
+
+    def jobs(self, limit: int = 50, status: str | None = None) -> list[dict[str, Any]]:
+        with self.sessions() as session:
+            return [job_to_dict(j) for j in job_repository.list_jobs(session, limit, status)]
+
+    def models(self, limit: int = 100, offset: int = 0) -> dict[str, Any]:
+        with self.sessions() as session:
+            active = model_repository.get_active(session)
+            rows = model_repository.list_versions(session, limit=limit, offset=offset)
+            return {
+                "active_version": active.version if active else None,
+                "versions": [version_to_dict(r) for r in rows],
+            }
+
+    def model(self, version: int) -> dict[str, Any]:
+        with self.sessions() as session:
+            try:
+                row = model_repository.get_version(session, version)
+            except NotFoundError as exc:
+                raise NotFound(f"model version {version} not found") from exc
+            active = model_repository.get_active(session)
+            out = version_to_dict(row)
+            out["active"] = bool(active and active.version == version)
+            out["report"] = row.report
+            return out
+
+    def activate(self, version: int, by: str) -> dict[str, Any]:
+        """Point the fleet at ``version``, after proving the head loads for this backbone."""
+        with self.sessions.begin() as session:
+            try:
+                row = model_repository.get_version(session, version)
+            except NotFoundError as exc:
+                raise NotFound(f"model version {version} not found") from exc
+            try:
+                load_head(
+                    bytes(row.head),
+                    feature_identity=self.feature_identity,
+                    feature_dim=self.backbone.feature_dim,
+                )
+            except Exception as exc:
+                raise Conflict(f"version {version} cannot be activated: {exc}") from exc
+            model_repository.set_active(session, version, by)
+        self.registry.refresh()
+        return self.model(version)
+
+    def categories(self) -> list[dict[str, Any]]:
+        loaded = self.registry.current
+        index = {c: i for i, c in enumerate(loaded.head.categories)} if loaded else {}
+        with self.sessions() as session:
+            return [
+                {
+                    "name": c.name,
+                    "example_count": c.example_count,
+                    "first_taught_at": c.first_taught_at,
+                    "created_at": c.created_at,
+                    "output_index": index.get(c.name),
+                }
+                for c in category_repository.list_with_counts(session)
+            ]
+
+    def recognition_png(self, recognition_id: str) -> bytes:
+        with self.sessions() as session:
+            try:
+                rec = recognition_repository.get(session, recognition_id, with_views=True)
+            except NotFoundError as exc:
+                raise NotFound(f"recognition {recognition_id} not found") from exc
+            if rec.views_png is None:
+                raise NotFound("no views were kept for this recognition")
+            return bytes(rec.views_png)
+
+
+def _teach_fields(exc: DuplicateRequestError) -> dict[str, Any]:
+    body = dict(exc.response)
+    return {
+        "job_id": body["job_id"],
+        "category": body["category"],
+        "examples_stored": int(body["examples_stored"]),
+    }
+
+
+def job_to_dict(job: Any) -> dict[str, Any]:
+    return {
+        "id": job.id,
+        "kind": job.kind,
+        "status": job.status,
+        "base_version": job.base_version,
+        "result_version": job.result_version,
+        "attempts": job.attempts,
+        "error": job.error,
+        "message": job.message,
+        "report": job.report,
+        "created_at": job.created_at,
+        "started_at": job.started_at,
+        "finished_at": job.finished_at,
+    }
+
+
+def version_to_dict(row: Any) -> dict[str, Any]:
+    return {
+        "version": row.version,
+        "parent_version": row.parent_version,
+        "categories": list(row.categories),
+        "hidden_sizes": list(row.hidden_sizes),
+        "params": row.params,
+        "validation_accuracy": row.validation_accuracy,
+        "backbone_identity": row.backbone_identity,
+        "head_sha256": row.head_sha256,
+        "job_id": row.job_id,
+        "created_at": row.created_at,
+    }
+
+
+def request_digest(*parts: bytes | str) -> str:
+    """SHA-256 over the request's meaningful parts (for idempotency comparison)."""
+    h = hashlib.sha256()
+    for p in parts:
+        data = p.encode("utf-8") if isinstance(p, str) else p
+        h.update(len(data).to_bytes(8, "little"))
+        h.update(data)
+    return h.hexdigest()
+
+
+def new_request_id() -> str:
+    return str(uuid.uuid4())
+
+
+__all__ = [
+    "Den3dService",
+    "ImageDecodeError",
+    "RecognitionResult",
+    "TeachResult",
+    "request_digest",
+]

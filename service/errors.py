@@ -1,0 +1,157 @@
+"""Service errors and their one mapping to RFC 9457 problem responses."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from models.errors import (
+    BackboneUnavailableError,
+    Den3dError,
+    HeadFormatError,
+    ImageTooLargeError,
+    InvalidInputError,
+    LearningError,
+)
+from storage.errors import (
+    ConflictError,
+    NotFoundError,
+    StorageError,
+    StorageUnavailableError,
+)
+
+log = logging.getLogger("den3d.errors")
+PROBLEM = "application/problem+json"
+
+
+class ServiceError(Exception):
+    """An error the service raises on purpose, with its HTTP status."""
+
+    status = 400
+    title = "Bad request"
+
+    def __init__(self, detail: str, *, headers: dict[str, str] | None = None) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.headers = headers or {}
+
+
+class AuthError(ServiceError):
+    status = 401
+    title = "Unauthorized"
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail, headers={"WWW-Authenticate": "Bearer"})
+
+
+class ForbiddenError(ServiceError):
+    status = 403
+    title = "Forbidden"
+
+
+class NotFound(ServiceError):
+    status = 404
+    title = "Not found"
+
+
+class NotReadyError(ServiceError):
+    """Recognition asked of a service with no usable head yet."""
+
+    status = 409
+    title = "No model yet"
+
+
+class Conflict(ServiceError):
+    status = 409
+    title = "Conflict"
+
+
+class PayloadTooLarge(ServiceError):
+    status = 413
+    title = "Payload too large"
+
+
+class UnsupportedMediaType(ServiceError):
+    status = 415
+    title = "Unsupported media type"
+
+
+class Unprocessable(ServiceError):
+    status = 422
+    title = "Unprocessable input"
+
+
+class Unavailable(ServiceError):
+    status = 503
+    title = "Service unavailable"
+
+    def __init__(self, detail: str, retry_after: int = 5) -> None:
+        super().__init__(detail, headers={"Retry-After": str(retry_after)})
+
+
+def problem(
+    status: int, title: str, detail: str, request: Request, headers: dict[str, str] | None = None,
+    **extra: Any,
+) -> JSONResponse:
+    body = {"type": "about:blank", "title": title, "status": status, "detail": detail,
+            "instance": request.url.path, **extra}
+    return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
+
+
+def _classify(exc: Exception) -> tuple[int, str, dict[str, str]]:
+    if isinstance(exc, ServiceError):
+        return exc.status, exc.title, exc.headers
+    if isinstance(exc, ImageTooLargeError | InvalidInputError | LearningError):
+        return 422, "Unprocessable input", {}
+    if isinstance(exc, StorageUnavailableError):
+        return 503, "Database unavailable", {"Retry-After": "5"}
+    if isinstance(exc, NotFoundError):
+        return 404, "Not found", {}
+    if isinstance(exc, ConflictError):
+        return 409, "Conflict", {}
+    if isinstance(exc, HeadFormatError):
+        return 409, "Incompatible model version", {}
+    if isinstance(exc, BackboneUnavailableError):
+        return 503, "Backbone unavailable", {"Retry-After": "30"}
+    if isinstance(exc, StorageError | Den3dError):
+        return 400, "Bad request", {}
+    return 500, "Internal server error", {}
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Map every domain error to a problem response, in this one place."""
+
+    async def domain(request: Request, exc: Exception) -> JSONResponse:
+        status, title, headers = _classify(exc)
+        if status >= 500 and not isinstance(exc, StorageUnavailableError | ServiceError):
+            log.exception("unhandled error on %s", request.url.path, exc_info=exc)
+            return problem(500, title, "internal error; see the server log", request)
+        return problem(status, title, str(exc), request, headers)
+
+    async def validation(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestValidationError)
+        errors = [
+            {"loc": list(e.get("loc", [])), "msg": str(e.get("msg", "")), "type": e.get("type")}
+            for e in exc.errors()
+        ]
+        first = errors[0] if errors else {"loc": [], "msg": "invalid request"}
+        where = ".".join(str(p) for p in first["loc"])
+        return problem(422, "Invalid request", f"{where}: {first['msg']}", request,
+                       errors=errors)
+
+    async def http(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, StarletteHTTPException)
+        return problem(exc.status_code, str(exc.detail), str(exc.detail), request,
+                       dict(exc.headers or {}))
+
+    app.add_exception_handler(RequestValidationError, validation)
+    app.add_exception_handler(StarletteHTTPException, http)
+    app.add_exception_handler(ServiceError, domain)
+    app.add_exception_handler(Den3dError, domain)
+    app.add_exception_handler(StorageError, domain)
+    app.add_exception_handler(Exception, domain)

@@ -1,0 +1,106 @@
+"""Turning HTTP bodies (multipart or JSON) into view bytes, with 4xx errors that say why."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from fastapi import Request
+from pydantic import BaseModel, ValidationError
+from starlette.datastructures import UploadFile
+
+from service.errors import PayloadTooLarge, Unprocessable, UnsupportedMediaType
+
+VIEW_FIELDS = ("view_0", "view_1", "view_2")
+
+
+@dataclass
+class ParsedBody:
+    fields: dict[str, str]
+    examples: list[list[bytes]]  # each: three encoded views
+    json: dict[str, Any] | None
+
+
+def media_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+async def read_json(request: Request, model: type[BaseModel]) -> Any:
+    raw = await request.body()
+    try:
+        data = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise Unprocessable(f"body is not valid JSON: {exc}") from exc
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "body"
+        raise Unprocessable(f"{where}: {first['msg']}") from exc
+
+
+def decode_b64_views(views: list[str], max_bytes: int, where: str = "views") -> list[bytes]:
+    if len(views) != 3:
+        raise Unprocessable(f"{where}: expected exactly 3 views (view_0, view_1, view_2), "
+                            f"got {len(views)}")
+    out = []
+    for i, item in enumerate(views):
+        if len(item) > (max_bytes * 4) // 3 + 8:
+            raise PayloadTooLarge(f"{where}[{i}]: image larger than {max_bytes} bytes")
+        try:
+            out.append(base64.b64decode(item, validate=True))
+        except (binascii.Error, ValueError) as exc:
+            raise Unprocessable(f"{where}[{i}]: not valid base64 ({exc})") from exc
+    return out
+
+
+async def read_multipart(request: Request, max_bytes: int) -> ParsedBody:
+    """Multipart with files view_0..view_2 (one example) and plain text fields."""
+    try:
+        form = await request.form(max_files=8, max_fields=16)
+    except Exception as exc:  # the parser raises several types on malformed bodies
+        raise Unprocessable(f"malformed multipart body: {exc}") from exc
+    fields: dict[str, str] = {}
+    files: dict[str, bytes] = {}
+    try:
+        for name, value in form.multi_items():
+            if isinstance(value, UploadFile):
+                if name not in VIEW_FIELDS:
+                    raise Unprocessable(f"unexpected file field {name!r}; send {VIEW_FIELDS}")
+                if name in files:
+                    raise Unprocessable(f"file field {name!r} sent twice")
+                data = await value.read(max_bytes + 1)
+                if len(data) > max_bytes:
+                    raise PayloadTooLarge(f"{name}: image larger than {max_bytes} bytes")
+                files[name] = data
+            else:
+                fields[name] = str(value)
+    finally:
+        await form.close()
+    missing = [f for f in VIEW_FIELDS if f not in files]
+    if missing:
+        raise Unprocessable(
+            f"expected exactly 3 views as files {', '.join(VIEW_FIELDS)}; missing {missing}"
+        )
+    return ParsedBody(fields=fields, examples=[[files[f] for f in VIEW_FIELDS]], json=None)
+
+
+def require_media(request: Request, allowed: tuple[str, ...]) -> str:
+    mt = media_type(request)
+    if mt not in allowed:
+        raise UnsupportedMediaType(
+            f"Content-Type {mt or '(none)'!r} is not supported here; use one of {list(allowed)}"
+        )
+    return mt
+
+
+def int_field(value: str | int | None, name: str, default: int) -> int:
+    if value is None or value == "":
+        return default
+    try:
+        return int(value)
+    except (TypeError, ValueError) as exc:
+        raise Unprocessable(f"{name} must be an integer, got {value!r}") from exc

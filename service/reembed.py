@@ -1,0 +1,71 @@
+"""Re-embed every stored original with the configured backbone (after a backbone change)."""
+
+from __future__ import annotations
+
+import logging
+
+from models.backbone import build_backbone
+from models.errors import InvalidInputError
+from models.views import ViewTriplet, stack_tensors
+from service.core import unpack_views
+from service.settings import Settings
+from storage import example_repository, job_repository, model_repository
+from storage.db import make_engine, make_session_factory, run_migrations
+from storage.features import encode_features
+
+log = logging.getLogger("den3d.reembed")
+
+
+def reembed_all(settings: Settings, *, batch_size: int = 64) -> int:
+    """Embed stored originals whose features are of another identity; queue a rebuild.
+
+    The re-embedded examples are marked not learned, so the next learn job (queued here) builds
+    a fresh head on the new features; the old versions stay listed for the record but cannot be
+    activated with this backbone.
+    """
+    engine = make_engine(settings.database_url)
+    run_migrations(engine)
+    sessions = make_session_factory(engine)
+    backbone = build_backbone(
+        settings.backbone, image_size=settings.image_size, num_threads=settings.torch_threads
+    )
+    done = 0
+    after: str | None = None
+    while True:
+        with sessions() as session:
+            items = example_repository.examples_for_reembed(
+                session, backbone.identity, batch_size, after_id=after
+            )
+        if not items:
+            break
+        after = items[-1].id
+        triplets: list[tuple[str, ViewTriplet]] = []
+        for item in items:
+            try:
+                views = unpack_views(item.views, item.views_media_type)
+                triplets.append(
+                    (item.id, ViewTriplet.from_images(views, image_size=settings.image_size))
+                )
+            except (InvalidInputError, ValueError, OSError) as exc:
+                log.error("example %s: stored views unusable (%s); skipped", item.id, exc)
+        if not triplets:
+            continue
+        feats = backbone.embed(stack_tensors([t for _, t in triplets]))
+        with sessions.begin() as session:
+            for (example_id, _), f in zip(triplets, feats, strict=True):
+                example_repository.update_features(
+                    session,
+                    example_id,
+                    encode_features(f),
+                    int(f.shape[0]),
+                    backbone.identity,
+                    reset_learned=True,
+                )
+        done += len(triplets)
+        log.info("re-embedded %d examples", done)
+    if done:
+        with sessions.begin() as session:
+            active = model_repository.get_active(session)
+            job_repository.enqueue_learn_job(session, active.version if active else None)
+    engine.dispose()
+    return done

@@ -1,0 +1,131 @@
+"""The active head of an API process: load, validate and warm a version, then swap atomically.
+
+A recognize in flight keeps the :class:`LoadedHead` it read, so a swap never changes the head
+under it. A version that fails to load is remembered and not retried in a loop; the old head
+stays in service.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.den import DenHead
+from models.errors import HeadFormatError
+from storage import model_repository
+from storage.errors import StorageError
+
+log = logging.getLogger("den3d.registry")
+
+
+@dataclass(frozen=True)
+class LoadedHead:
+    version: int
+    head: DenHead
+
+
+def load_head(blob: bytes, *, feature_identity: str, feature_dim: int) -> DenHead:
+    """Decode and validate a head for this process's backbone; HeadFormatError if unusable."""
+    head = DenHead.from_bytes(blob)
+    if head.feature_dim != feature_dim:
+        raise HeadFormatError(
+            f"head expects {head.feature_dim}-d features, the backbone gives {feature_dim}"
+        )
+    if head.backbone_identity != feature_identity:
+        raise HeadFormatError(
+            "head was trained on features of another backbone/preprocessing "
+            f"({head.backbone_identity!r}); this service uses {feature_identity!r}"
+        )
+    if not head.is_trained:
+        raise HeadFormatError("head has fewer than two categories")
+    # Warm: the first real request should not pay for lazy allocations.
+    head.predict(np.zeros((1, feature_dim), dtype=np.float32))
+    return head
+
+
+class HeadRegistry:
+    """Holds the active head and follows the database's active-version pointer."""
+
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        *,
+        feature_identity: str,
+        feature_dim: int,
+        poll_s: float,
+    ) -> None:
+        self._sessions = session_factory
+        self._identity = feature_identity
+        self._dim = feature_dim
+        self._poll_s = poll_s
+        self._current: LoadedHead | None = None
+        self._rejected: set[int] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.last_error: str | None = None
+        self.db_ok = False
+
+    @property
+    def current(self) -> LoadedHead | None:
+        return self._current
+
+    def refresh(self) -> bool:
+        """Check the active pointer once; swap if it moved. Returns True when it swapped."""
+        with self._lock:
+            try:
+                with self._sessions() as session:
+                    active = model_repository.get_active(session)
+                    self.db_ok = True
+                    if active is None:
+                        if self._current is not None:
+                            log.warning("active version pointer is gone; keeping the loaded head")
+                        return False
+                    version = active.version
+                    if self._current is not None and self._current.version == version:
+                        return False
+                    if version in self._rejected:
+                        return False
+                    row = model_repository.get_version(session, version)
+                    blob = bytes(row.head)
+            except StorageError as exc:
+                self.db_ok = False
+                self.last_error = str(exc)
+                return False
+            try:
+                head = load_head(blob, feature_identity=self._identity, feature_dim=self._dim)
+            except HeadFormatError as exc:
+                self._rejected.add(version)
+                self.last_error = f"version {version} rejected: {exc}"
+                log.error("not activating version %s: %s", version, exc)
+                return False
+            old = self._current.version if self._current else None
+            self._current = LoadedHead(version, head)
+            self.last_error = None
+            log.info("active head %s -> %s (%d categories)", old, version, head.num_categories)
+            return True
+
+    def start(self) -> None:
+        """Follow the pointer in a daemon thread every ``poll_s`` seconds."""
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="den3d-registry", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._poll_s):
+            try:
+                self.refresh()
+            except Exception:  # a poller that dies silently would freeze the version
+                log.exception("registry refresh failed")

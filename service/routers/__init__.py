@@ -1,0 +1,1 @@
+"""HTTP routers: thin adapters from requests to :class:`service.core.Den3dService` calls."""

@@ -1,0 +1,91 @@
+"""Jobs, model versions, categories, recognitions: what ops look at."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from fastapi import APIRouter, Path, Query
+from fastapi.responses import Response
+from starlette.concurrency import run_in_threadpool
+
+from service.auth import AdminRole, ReadRole
+from service.deps import ServiceDep
+from service.routers.objects import ERRORS
+from service.schemas import CategoryList, Job, JobList, ModelList, ModelVersionDetail, Problem
+
+router = APIRouter(prefix="/v1", tags=["ops"])
+NOT_FOUND = {**ERRORS, 404: {"model": Problem, "description": "not found"}}
+
+
+@router.get("/jobs/{job_id}", operation_id="getJob", response_model=Job, responses=NOT_FOUND)
+async def get_job(
+    service: ServiceDep, _role: ReadRole, job_id: str = Path(..., max_length=64)
+) -> Job:
+    return Job.model_validate(await run_in_threadpool(service.job, job_id))
+
+
+@router.get("/jobs", operation_id="listJobs", response_model=JobList, responses=ERRORS)
+async def list_jobs(
+    service: ServiceDep,
+    _role: ReadRole,
+    limit: int = Query(50, ge=1, le=500),
+    status: Literal["queued", "running", "succeeded", "failed"] | None = None,
+) -> JobList:
+    jobs = await run_in_threadpool(service.jobs, limit, status)
+    return JobList(jobs=[Job.model_validate(j) for j in jobs])
+
+
+@router.get("/models", operation_id="listModels", response_model=ModelList, responses=ERRORS)
+async def list_models(
+    service: ServiceDep,
+    _role: ReadRole,
+    limit: int = Query(100, ge=1, le=1000),
+    offset: int = Query(0, ge=0),
+) -> ModelList:
+    return ModelList.model_validate(await run_in_threadpool(service.models, limit, offset))
+
+
+@router.get(
+    "/models/{version}",
+    operation_id="getModel",
+    response_model=ModelVersionDetail,
+    responses=NOT_FOUND,
+)
+async def get_model(
+    service: ServiceDep, _role: ReadRole, version: int = Path(..., ge=1, le=2**31 - 1)
+) -> ModelVersionDetail:
+    return ModelVersionDetail.model_validate(await run_in_threadpool(service.model, version))
+
+
+@router.post(
+    "/models/{version}/activate",
+    operation_id="activateModel",
+    response_model=ModelVersionDetail,
+    responses=NOT_FOUND,
+    summary="Roll back or forward to a version (admin)",
+)
+async def activate_model(
+    service: ServiceDep, role: AdminRole, version: int = Path(..., ge=1, le=2**31 - 1)
+) -> ModelVersionDetail:
+    detail = await run_in_threadpool(service.activate, version, f"api:{role}")
+    return ModelVersionDetail.model_validate(detail)
+
+
+@router.get(
+    "/categories", operation_id="listCategories", response_model=CategoryList, responses=ERRORS
+)
+async def list_categories(service: ServiceDep, _role: ReadRole) -> CategoryList:
+    return CategoryList.model_validate({"categories": await run_in_threadpool(service.categories)})
+
+
+@router.get(
+    "/recognitions/{recognition_id}/views.png",
+    operation_id="getRecognitionViews",
+    responses={**NOT_FOUND, 200: {"content": {"image/png": {}}, "description": "the 3 views"}},
+    response_class=Response,
+)
+async def recognition_views(
+    service: ServiceDep, _role: ReadRole, recognition_id: str = Path(..., max_length=64)
+) -> Response:
+    png = await run_in_threadpool(service.recognition_png, recognition_id)
+    return Response(png, media_type="image/png")

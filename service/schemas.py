@@ -1,0 +1,138 @@
+"""Pydantic models of the HTTP API (shared with the client library)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details; every error response has this shape."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str
+    instance: str | None = None
+    errors: list[dict[str, Any]] | None = None
+
+
+class ViewsIn(BaseModel):
+    """One object as three base64-encoded PNG/JPEG views, about 120 degrees apart."""
+
+    model_config = ConfigDict(extra="forbid")
+    views: list[str] = Field(..., description="base64 PNG/JPEG: view_0, view_1, view_2")
+
+
+class RecognizeIn(ViewsIn):
+    top_k: int = Field(3, ge=1, description="how many ranked labels to return")
+
+
+class TeachIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    label: str = Field(..., min_length=1, max_length=64)
+    examples: list[ViewsIn] = Field(..., min_length=1)
+
+
+class CorrectIn(BaseModel):
+    """Either a ``recognition_id`` the service kept, or the views themselves, plus the label."""
+
+    model_config = ConfigDict(extra="forbid")
+    label: str = Field(..., min_length=1, max_length=64)
+    recognition_id: str | None = None
+    views: list[str] | None = None
+
+
+class ScoredLabel(BaseModel):
+    label: str
+    score: float
+
+
+class Recognition(BaseModel):
+    label: str
+    confidence: float
+    known: bool = Field(..., description="false below the rejection threshold: ask to be taught")
+    top_k: list[ScoredLabel]
+    model_version: int
+    recognition_id: str | None = Field(
+        None, description="pass to POST /v1/correct; null if it could not be stored"
+    )
+    timings_ms: dict[str, float]
+
+
+JobStatus = Literal["queued", "running", "succeeded", "failed"]
+
+
+class Job(BaseModel):
+    id: str
+    kind: str
+    status: JobStatus
+    base_version: int | None
+    result_version: int | None
+    attempts: int
+    error: str | None
+    message: str | None
+    report: dict[str, Any] | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+
+class TeachAccepted(BaseModel):
+    job_id: str
+    category: str
+    examples_stored: int
+    job: Job | None = Field(None, description="the finished job, with ?wait=true")
+
+
+class ModelVersion(BaseModel):
+    version: int
+    parent_version: int | None
+    categories: list[str]
+    hidden_sizes: list[int]
+    params: int
+    validation_accuracy: float | None
+    backbone_identity: str
+    head_sha256: str
+    job_id: str | None
+    created_at: datetime
+
+
+class ModelVersionDetail(ModelVersion):
+    active: bool
+    report: dict[str, Any] | None
+
+
+class ModelList(BaseModel):
+    active_version: int | None
+    versions: list[ModelVersion]
+
+
+class Category(BaseModel):
+    name: str
+    example_count: int
+    first_taught_at: datetime | None
+    created_at: datetime
+    output_index: int | None = Field(None, description="output unit in the active head")
+
+
+class JobList(BaseModel):
+    jobs: list[Job]
+
+
+class CategoryList(BaseModel):
+    categories: list[Category]
+
+
+class Health(BaseModel):
+    status: str
+
+
+class Ready(BaseModel):
+    status: Literal["ready", "not ready"]
+    database: bool
+    backbone: str
+    active_version: int | None
+    detail: str | None = None

@@ -1,0 +1,138 @@
+"""One settings class for every den3d process (API, worker, CLI), read from ``DEN3D_*`` env vars."""
+
+from __future__ import annotations
+
+import ipaddress
+from functools import cached_property
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ROLES = ("read", "teach", "admin")
+
+
+class Settings(BaseSettings):
+    """Validated at start-up; a bad value stops the process with a message naming the field."""
+
+    model_config = SettingsConfigDict(env_prefix="DEN3D_", extra="ignore", frozen=True)
+
+    database_url: str = "sqlite:///./var/den3d.db"
+    """SQLAlchemy URL: SQLite (default, one machine) or postgresql+psycopg://... (a fleet)."""
+    api_keys: str = ""
+    """Comma-separated ``role:key`` pairs; roles read < teach < admin (``read:K1,admin:K3``)."""
+    auth_disabled: bool = False
+    """Run without any key check. Only for local development; refused off loopback."""
+    host: str = "127.0.0.1"
+    """Address ``den3d serve`` binds to."""
+    port: int = Field(8000, ge=1, le=65535)
+    """Port ``den3d serve`` binds to."""
+
+    backbone: str = "efficientnet-lite0"
+    """Feature extractor spec: efficientnet-lite0 | mobilenet-v2:/path.pth | vgg16:/path.pth."""
+    image_size: int = 128
+    """Side of the stacked-view input in pixels (multiple of 32, paper: 128)."""
+    torch_threads: int | None = Field(None, ge=1)
+    """Torch intra-op threads per process (None: torch's default)."""
+    den_preset: Literal["fast", "paper"] = "fast"
+    """Hyper-parameter preset of the head: bounded-cost 'fast' or the reference 'paper' values."""
+    learn_seed: int = 0
+    """Seed of head initialisation and of rehearsal sampling (plus the task number)."""
+
+    rejection_threshold: float = Field(0.5, ge=0.0, le=1.0)
+    """Recognitions with confidence below this answer ``known: false`` (ask to be taught)."""
+    max_body_bytes: int = Field(25 * 1024 * 1024, ge=1024)
+    """Largest request body accepted (413 above)."""
+    max_image_bytes: int = Field(10 * 1024 * 1024, ge=1024)
+    """Largest single encoded image accepted."""
+    max_image_pixels: int = Field(16_000_000, ge=1024)
+    """Largest decoded image (width x height): decompression-bomb guard (422 above)."""
+    max_examples_per_request: int = Field(64, ge=1)
+    """Most view triplets one teach request may carry."""
+    max_top_k: int = Field(20, ge=1)
+    """Largest ``top_k`` a recognize may ask for."""
+
+    recognition_ttl_s: int = Field(24 * 3600, ge=60)
+    """How long a recognition's features are kept for ``correct``."""
+    recognition_keep: int = Field(10_000, ge=10)
+    """How many recent recognitions are kept at most."""
+    version_poll_s: float = Field(0.5, gt=0.0, le=10.0)
+    """How often an API process checks the active version (swaps within this time)."""
+    worker_poll_s: float = Field(0.25, gt=0.0, le=10.0)
+    """How often an idle worker looks for a queued job."""
+    job_lease_s: float = Field(60.0, ge=2.0)
+    """A running job whose worker stops heart-beating for this long is re-queued."""
+    job_max_attempts: int = Field(3, ge=1)
+    """Attempts before a job is marked failed."""
+    teach_wait_timeout_s: float = Field(120.0, gt=0.0)
+    """Longest ``?wait=true`` blocks before answering 202 with the job still running."""
+    start_worker: bool = True
+    """``den3d serve`` also starts one learning worker process."""
+    serve_stale_on_db_error: bool = True
+    """Keep answering recognize from the loaded head while the database is unreachable."""
+    log_level: str = "info"
+    """Log level of den3d and uvicorn."""
+
+    @field_validator("image_size")
+    @classmethod
+    def _image_size(cls, v: int) -> int:
+        if v < 32 or v > 1024 or v % 32:
+            raise ValueError("image_size must be a multiple of 32 between 32 and 1024")
+        return v
+
+    @field_validator("api_keys")
+    @classmethod
+    def _keys(cls, v: str) -> str:
+        parse_api_keys(v)
+        return v
+
+    @model_validator(mode="after")
+    def _loopback_without_keys(self) -> Settings:
+        if self.auth_disabled and not is_loopback(self.host):
+            raise ValueError(
+                f"DEN3D_AUTH_DISABLED=true is only allowed on a loopback host, not {self.host!r}"
+            )
+        if not self.api_keys and not self.auth_disabled and not is_loopback(self.host):
+            raise ValueError(
+                f"no DEN3D_API_KEYS configured: refusing to serve on non-loopback {self.host!r}"
+            )
+        return self
+
+    @cached_property
+    def keys(self) -> dict[str, str]:
+        """key -> role."""
+        return parse_api_keys(self.api_keys)
+
+    @property
+    def open_access(self) -> bool:
+        """No key check at all (no keys configured, or auth explicitly disabled)."""
+        return self.auth_disabled or not self.keys
+
+
+def parse_api_keys(spec: str) -> dict[str, str]:
+    """Parse ``role:key,role:key`` into ``{key: role}``; raise ValueError naming the bad entry."""
+    keys: dict[str, str] = {}
+    for raw in spec.split(","):
+        item = raw.strip()
+        if not item:
+            continue
+        role, sep, key = item.partition(":")
+        role = role.strip()
+        key = key.strip()
+        if not sep or role not in ROLES:
+            raise ValueError(f"API key entries look like 'role:key' with role in {ROLES}")
+        if len(key) < 8:
+            raise ValueError(f"API keys must be at least 8 characters (role {role})")
+        if key in keys:
+            raise ValueError(f"the same API key is listed twice (role {role})")
+        keys[key] = role
+    return keys
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False

@@ -1,0 +1,226 @@
+"""The learning worker: claims queued jobs and turns pending examples into a new model version.
+
+It runs as its own process (``den3d worker``, or started by ``den3d serve``) so learning never
+competes with recognize inside one interpreter. One job = one task for the head: every example
+pending when the job starts, coalesced. Examples taught while it runs wait for the next job.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.den import DenHead, DenHyperParams
+from models.errors import HeadFormatError
+from service.settings import Settings
+from storage import example_repository, job_repository, model_repository
+from storage.errors import LeaseLostError, StorageError
+from storage.rehearsal import DatabaseRehearsal
+
+log = logging.getLogger("den3d.worker")
+
+
+def hyper_parameters(settings: Settings) -> DenHyperParams:
+    if settings.den_preset == "paper":
+        return DenHyperParams.paper(seed=settings.learn_seed)
+    return DenHyperParams.fast(seed=settings.learn_seed)
+
+
+class LearningWorker:
+    """Claims jobs from the database; safe to run several (claims are exclusive)."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        session_factory: sessionmaker[Session],
+        *,
+        feature_identity: str,
+        feature_dim: int,
+        worker_id: str | None = None,
+    ) -> None:
+        self.settings = settings
+        self.sessions = session_factory
+        self.identity = feature_identity
+        self.dim = feature_dim
+        self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}"
+        self.stop_event = threading.Event()
+        self.jobs_done = 0
+
+    # ------------------------------------------------------------------ loop
+    def run_forever(self) -> None:
+        log.info("worker %s started", self.worker_id)
+        while not self.stop_event.is_set():
+            try:
+                worked = self.run_once()
+            except StorageError as exc:
+                log.warning("database unavailable (%s); retrying", exc)
+                worked = False
+                self.stop_event.wait(2.0)
+            if not worked:
+                self.stop_event.wait(self.settings.worker_poll_s)
+        log.info("worker %s stopped", self.worker_id)
+
+    def install_signal_handlers(self) -> None:
+        def stop(signum: int, _frame: Any) -> None:
+            log.info("signal %s: finishing the current job, then stopping", signum)
+            self.stop_event.set()
+
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, stop)
+
+    def run_once(self) -> bool:
+        """Claim and run one job; False when there was none."""
+        with self.sessions.begin() as session:
+            job = job_repository.claim_next_job(
+                session, self.worker_id, lease_seconds=self.settings.job_lease_s
+            )
+            if job is None:
+                return False
+            job_id, kind = str(job.id), str(job.kind)
+        log.info("claimed job %s (%s)", job_id, kind)
+        beat = _Heartbeat(self._heartbeat(job_id), self.settings.job_lease_s / 3)
+        beat.start()
+        try:
+            outcome = self._learn(job_id)
+        except LeaseLostError:
+            log.warning("lost the lease on job %s; another worker will finish it", job_id)
+            return True
+        except Exception as exc:
+            log.exception("job %s failed", job_id)
+            beat.stop()
+            with self.sessions.begin() as session:
+                job_repository.finish_job(
+                    session,
+                    job_id,
+                    self.worker_id,
+                    status="failed",
+                    error=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=5)}",
+                )
+            return True
+        finally:
+            beat.stop()
+        log.info("job %s done: %s", job_id, outcome)
+        self.jobs_done += 1
+        return True
+
+    def _heartbeat(self, job_id: str) -> Callable[[], None]:
+        def beat() -> None:
+            with self.sessions.begin() as session:
+                job_repository.heartbeat(
+                    session, job_id, self.worker_id, lease_seconds=self.settings.job_lease_s
+                )
+
+        return beat
+
+    # ------------------------------------------------------------------ one task
+    def _learn(self, job_id: str) -> str:
+        t0 = time.perf_counter()
+        with self.sessions() as session:
+            active = model_repository.get_active(session)
+            base_version = active.version if active else None
+            head: DenHead | None = None
+            if base_version is not None:
+                row = model_repository.get_version(session, base_version)
+                try:
+                    head = DenHead.from_bytes(bytes(row.head))
+                except HeadFormatError as exc:
+                    raise RuntimeError(f"active version {base_version} is unusable: {exc}") from exc
+                if head.backbone_identity != self.identity or head.feature_dim != self.dim:
+                    # A new backbone: start a fresh head over the re-embedded examples.
+                    head, base_version = None, None
+            pending = example_repository.pending_examples(session, self.identity)
+        if head is None:
+            head = DenHead(
+                self.dim, hyper_parameters(self.settings), backbone_identity=self.identity
+            )
+        if not pending.ids:
+            self._finish(job_id, "succeeded", message="nothing new to learn")
+            return "nothing to learn"
+        known = set(head.categories) | set(pending.ids)
+        if not head.is_trained and len(known) < 2:
+            only = ", ".join(sorted(known))
+            msg = (
+                f"a model needs two categories; only {only!r} has been taught so far. "
+                "Teach a second category and the first model will be learned."
+            )
+            self._finish(job_id, "succeeded", message=msg)
+            return msg
+        rehearsal = DatabaseRehearsal(self.sessions, self.identity)
+        report = head.learn(
+            pending.features, rehearsal, seed=self.settings.learn_seed + head.tasks_learned
+        )
+        blob = head.to_bytes()
+        meta = head.describe()
+        report_dict = report.to_dict()
+        report_dict["total_seconds"] = time.perf_counter() - t0
+        with self.sessions.begin() as session:
+            # Fail before writing anything if another worker took the job over meanwhile.
+            job_repository.heartbeat(
+                session, job_id, self.worker_id, lease_seconds=self.settings.job_lease_s
+            )
+            version = model_repository.add_version(
+                session,
+                head=blob,
+                parent_version=base_version,
+                backbone_identity=self.identity,
+                categories=meta["categories"],
+                hidden_sizes=meta["hidden_sizes"],
+                params=meta["params"],
+                validation_accuracy=report.val_accuracy,
+                report=report_dict,
+                job_id=job_id,
+            )
+            example_repository.mark_learned(
+                session, pending.all_ids, version.version, job_id=job_id
+            )
+            model_repository.set_active(session, version.version, f"job:{job_id}")
+            job_repository.finish_job(
+                session,
+                job_id,
+                self.worker_id,
+                status="succeeded",
+                result_version=version.version,
+                report=report_dict,
+            )
+            new_version = version.version
+        return f"version {new_version} ({', '.join(report.phase_names)})"
+
+    def _finish(self, job_id: str, status: str, *, message: str) -> None:
+        with self.sessions.begin() as session:
+            job_repository.finish_job(
+                session, job_id, self.worker_id, status=status, message=message
+            )
+
+
+class _Heartbeat:
+    """Extends the job lease in the background while a long task runs."""
+
+    def __init__(self, beat: Callable[[], None], every_s: float) -> None:
+        self._beat = beat
+        self._every = every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="den3d-heartbeat", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=5)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._every):
+            try:
+                self._beat()
+            except Exception as exc:
+                log.warning("heartbeat failed: %s", exc)

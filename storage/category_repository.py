@@ -1,0 +1,75 @@
+"""Categories: the labels clients teach."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from storage.errors import IntegrityViolation
+from storage.tables import Category, Example
+
+#: Longest category name the schema accepts (``categories.name`` is VARCHAR(64)).
+MAX_NAME_LENGTH = 64
+
+
+@dataclass(frozen=True, slots=True)
+class CategorySummary:
+    """A category with how many examples it holds (all feature identities together)."""
+
+    name: str
+    example_count: int
+    first_taught_at: datetime | None
+    created_at: datetime
+
+
+def _check_name(name: str) -> None:
+    if not name or len(name) > MAX_NAME_LENGTH:
+        raise IntegrityViolation(f"category name must be 1..{MAX_NAME_LENGTH} characters: {name!r}")
+
+
+def get_by_name(session: Session, name: str) -> Category | None:
+    """The category called ``name``, or ``None``."""
+    return session.scalars(select(Category).where(Category.name == name)).one_or_none()
+
+
+def get_or_create(session: Session, name: str) -> Category:
+    """The category called ``name``, created (and flushed) if it does not exist yet.
+
+    Two transactions creating the same new name at once both succeed: the loser's INSERT hits
+    the unique constraint inside a SAVEPOINT and it reads the winner's row instead.
+    """
+    _check_name(name)
+    existing = get_by_name(session, name)
+    if existing is not None:
+        return existing
+    category = Category(name=name)
+    try:
+        with session.begin_nested():
+            session.add(category)
+    except IntegrityError:
+        winner = get_by_name(session, name)
+        if winner is None:
+            raise
+        return winner
+    return category
+
+
+def list_with_counts(session: Session) -> list[CategorySummary]:
+    """Every category with its example count, ordered by name, in one query."""
+    count = func.count(Example.id)
+    rows = session.execute(
+        select(Category.name, count, Category.first_taught_at, Category.created_at)
+        .outerjoin(Example, Example.category_id == Category.id)
+        .group_by(Category.id, Category.name, Category.first_taught_at, Category.created_at)
+        .order_by(Category.name)
+    ).all()
+    return [
+        CategorySummary(
+            name=name, example_count=int(n), first_taught_at=first_taught_at, created_at=created
+        )
+        for name, n, first_taught_at, created in rows
+    ]

@@ -1,0 +1,324 @@
+"""Examples: taught views and their features, grouped by category and feature identity.
+
+Feature identity names the backbone + preprocessing that produced a blob; features of two
+identities are never mixed in one result.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Collection, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar, cast
+
+import numpy as np
+import numpy.typing as npt
+from sqlalchemy import CursorResult, func, select, update
+from sqlalchemy.orm import Session
+
+from storage.errors import IntegrityViolation, NotFoundError
+from storage.features import check_feature_blob, stack_features
+from storage.tables import Category, Example, ExampleSource, Split, utcnow
+
+#: Most ids bound into one ``IN (...)`` clause: SQLite allows 32766 variables, but short
+#: statements keep memory per round trip bounded and plan caching effective on both engines.
+IN_CLAUSE_CHUNK = 500
+
+_T = TypeVar("_T")
+
+
+def chunked(items: Sequence[_T], size: int = IN_CLAUSE_CHUNK) -> Iterator[Sequence[_T]]:
+    """Yield consecutive slices of ``items`` of at most ``size`` elements."""
+    for start in range(0, len(items), size):
+        yield items[start : start + size]
+
+
+@dataclass(frozen=True, slots=True)
+class NewExample:
+    """One example to store; ``features`` are float32 little-endian bytes of ``feature_dim``."""
+
+    features: bytes
+    feature_dim: int
+    feature_identity: str
+    source: str = ExampleSource.TEACH.value
+    split: str = Split.TRAIN.value
+    views: bytes | None = None
+    views_media_type: str | None = None
+    idempotency_key: str | None = None
+    job_id: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class PendingExamples:
+    """Examples not yet learned: ``ids[c][i]`` is the example behind row ``features[c][i]``."""
+
+    ids: dict[str, list[str]]
+    features: dict[str, npt.NDArray[np.float32]]
+
+    @property
+    def all_ids(self) -> list[str]:
+        """Every pending id, category by category."""
+        return [example_id for ids in self.ids.values() for example_id in ids]
+
+
+@dataclass(frozen=True, slots=True)
+class ReembedItem:
+    """What re-embedding one example needs: its stored views and category."""
+
+    id: str
+    category: str
+    views: bytes
+    views_media_type: str | None
+    feature_identity: str
+
+
+def _validate(row: NewExample) -> None:
+    check_feature_blob(row.features, row.feature_dim)
+    if row.source not in set(ExampleSource):
+        raise IntegrityViolation(f"unknown example source {row.source!r}")
+    if row.split not in set(Split):
+        raise IntegrityViolation(f"unknown split {row.split!r}")
+
+
+def add_examples(session: Session, category: Category, rows: Iterable[NewExample]) -> list[Example]:
+    """Store ``rows`` under ``category`` and flush; sets ``first_taught_at`` on the first one."""
+    now = utcnow()
+    examples = []
+    for row in rows:
+        _validate(row)
+        examples.append(
+            Example(
+                category_id=category.id,
+                source=row.source,
+                views=row.views,
+                views_media_type=row.views_media_type,
+                features=row.features,
+                feature_dim=row.feature_dim,
+                feature_identity=row.feature_identity,
+                split=row.split,
+                idempotency_key=row.idempotency_key,
+                job_id=row.job_id,
+                created_at=now,
+            )
+        )
+    if examples and category.first_taught_at is None:
+        category.first_taught_at = now
+    session.add_all(examples)
+    session.flush()
+    return examples
+
+
+def get_example(session: Session, example_id: str) -> Example:
+    """The example with this id; :class:`NotFoundError` if there is none."""
+    example = session.get(Example, example_id)
+    if example is None:
+        raise NotFoundError(f"example {example_id} not found")
+    return example
+
+
+def counts_by_category(
+    session: Session,
+    feature_identity: str,
+    *,
+    learned_only: bool = False,
+    split: str | None = None,
+) -> dict[str, int]:
+    """Number of examples per category name for one feature identity (absent means zero).
+
+    ``learned_only`` counts only examples a model version has learned; ``split`` only that split.
+    """
+    query = (
+        select(Category.name, func.count(Example.id))
+        .join(Example, Example.category_id == Category.id)
+        .where(Example.feature_identity == feature_identity)
+        .group_by(Category.name)
+    )
+    if learned_only:
+        query = query.where(Example.learned_version.is_not(None))
+    if split is not None:
+        query = query.where(Example.split == split)
+    return {name: int(n) for name, n in session.execute(query).all()}
+
+
+def example_ids_by_category(
+    session: Session,
+    feature_identity: str,
+    category_names: Collection[str] | None = None,
+    *,
+    learned_only: bool = False,
+    split: str | None = None,
+) -> dict[str, list[str]]:
+    """Example ids per category name, each list sorted by id (a deterministic order).
+
+    Only ids travel here, never blobs, so this stays small even for large collections.
+    ``category_names`` restricts to those categories; ``learned_only`` and ``split`` filter as in
+    :func:`counts_by_category`.
+    """
+    query = (
+        select(Category.name, Example.id)
+        .join(Example, Example.category_id == Category.id)
+        .where(Example.feature_identity == feature_identity)
+        .order_by(Category.name, Example.id)
+    )
+    if category_names is not None:
+        names = sorted(set(category_names))
+        if not names:
+            return {}
+        query = query.where(Category.name.in_(names))
+    if learned_only:
+        query = query.where(Example.learned_version.is_not(None))
+    if split is not None:
+        query = query.where(Example.split == split)
+    result: dict[str, list[str]] = defaultdict(list)
+    for name, example_id in session.execute(query).all():
+        result[name].append(example_id)
+    return dict(result)
+
+
+def load_features(session: Session, ids: Sequence[str]) -> dict[str, npt.NDArray[np.float32]]:
+    """Features of ``ids`` as one ``(n, dim)`` float32 array per category name.
+
+    Rows keep the order of ``ids``; unknown ids are ignored. Blobs are fetched in chunks of
+    :data:`IN_CLAUSE_CHUNK` ids. Raises :class:`IntegrityViolation` if one category mixes dims.
+    """
+    blobs: dict[str, dict[str, tuple[bytes, int]]] = defaultdict(dict)
+    unique_ids = list(dict.fromkeys(ids))
+    for chunk in chunked(unique_ids):
+        rows = session.execute(
+            select(Example.id, Category.name, Example.features, Example.feature_dim)
+            .join(Category, Category.id == Example.category_id)
+            .where(Example.id.in_(chunk))
+        ).all()
+        for example_id, name, features, dim in rows:
+            blobs[name][example_id] = (features, dim)
+    position = {example_id: i for i, example_id in enumerate(unique_ids)}
+    return {name: _stack(name, by_id, position) for name, by_id in blobs.items()}
+
+
+def _stack(
+    name: str, by_id: dict[str, tuple[bytes, int]], position: dict[str, int]
+) -> npt.NDArray[np.float32]:
+    ordered = sorted(by_id, key=position.__getitem__)
+    dims = {by_id[example_id][1] for example_id in ordered}
+    if len(dims) != 1:
+        raise IntegrityViolation(f"category {name!r} mixes feature dims {sorted(dims)}")
+    return stack_features([by_id[example_id][0] for example_id in ordered], dims.pop())
+
+
+def pending_examples(
+    session: Session, feature_identity: str, *, split: str | None = None
+) -> PendingExamples:
+    """Examples of ``feature_identity`` that no model version has learned yet.
+
+    ``split`` restricts to ``"train"`` or ``"val"`` examples; ``None`` returns both.
+    """
+    query = (
+        select(Category.name, Example.id)
+        .join(Example, Example.category_id == Category.id)
+        .where(Example.feature_identity == feature_identity, Example.learned_version.is_(None))
+        .order_by(Category.name, Example.id)
+    )
+    if split is not None:
+        query = query.where(Example.split == split)
+    ids: dict[str, list[str]] = defaultdict(list)
+    for name, example_id in session.execute(query).all():
+        ids[name].append(example_id)
+    flat = [example_id for name in ids for example_id in ids[name]]
+    return PendingExamples(ids=dict(ids), features=load_features(session, flat))
+
+
+def mark_learned(
+    session: Session, example_ids: Sequence[str], version: int, *, job_id: str | None = None
+) -> int:
+    """Record ``version`` as the first model that learned these examples; returns rows changed.
+
+    Examples already marked keep their earlier version (it is the *first* version that
+    included them). ``job_id``, when given, records the job that actually learned them.
+    """
+    values: dict[str, object] = {"learned_version": version}
+    if job_id is not None:
+        values["job_id"] = job_id
+    changed = 0
+    for chunk in chunked(list(dict.fromkeys(example_ids))):
+        result = session.execute(
+            update(Example)
+            .where(Example.id.in_(chunk), Example.learned_version.is_(None))
+            .values(**values)
+        )
+        changed += _rowcount(result)
+    return changed
+
+
+def examples_for_reembed(
+    session: Session, target_identity: str, batch: int, *, after_id: str | None = None
+) -> list[ReembedItem]:
+    """Up to ``batch`` examples whose features are not of ``target_identity`` and that kept views.
+
+    Ordered by id; pass the last id seen as ``after_id`` to page on (an example that fails to
+    re-embed is then not handed out again in the same pass).
+    """
+    query = (
+        select(
+            Example.id,
+            Category.name,
+            Example.views,
+            Example.views_media_type,
+            Example.feature_identity,
+        )
+        .join(Category, Category.id == Example.category_id)
+        .where(Example.feature_identity != target_identity, Example.views.is_not(None))
+        .order_by(Example.id)
+        .limit(batch)
+    )
+    if after_id is not None:
+        query = query.where(Example.id > after_id)
+    items = []
+    for example_id, name, views, media_type, identity in session.execute(query).all():
+        if views is None:  # excluded by the WHERE clause; narrows the type for mypy
+            continue
+        items.append(
+            ReembedItem(
+                id=example_id,
+                category=name,
+                views=views,
+                views_media_type=media_type,
+                feature_identity=identity,
+            )
+        )
+    return items
+
+
+def update_features(
+    session: Session,
+    example_id: str,
+    features: bytes,
+    dim: int,
+    identity: str,
+    *,
+    reset_learned: bool = False,
+) -> None:
+    """Replace an example's features (after re-embedding with another backbone).
+
+    ``reset_learned=True`` also clears ``learned_version`` so the next learn job treats the
+    example as new. Raises :class:`NotFoundError` for an unknown id.
+    """
+    check_feature_blob(features, dim)
+    values: dict[str, object] = {
+        "features": features,
+        "feature_dim": dim,
+        "feature_identity": identity,
+    }
+    if reset_learned:
+        values["learned_version"] = None
+    result = session.execute(
+        update(Example)
+        .where(Example.id == example_id)
+        .values(**values)
+    )
+    if _rowcount(result) == 0:
+        raise NotFoundError(f"example {example_id} not found")
+
+
+def _rowcount(result: object) -> int:
+    # Session.execute() is typed as Result; for UPDATE/DELETE it is a CursorResult.
+    return cast(CursorResult[Any], result).rowcount

@@ -1,0 +1,287 @@
+"""Background jobs: a queue with leases, safe for several worker processes.
+
+A worker claims a job for ``lease_seconds`` and must :func:`heartbeat` before the lease runs
+out. A job whose lease expired (its worker died) is claimable again; each claim counts one
+attempt and a job whose lease expires on its last attempt becomes ``failed``.
+
+Exactly-once claiming rests on two things: the row is locked while it is chosen
+(``SELECT ... FOR UPDATE SKIP LOCKED`` on PostgreSQL; on SQLite the session already holds the
+single write lock because it began with ``BEGIN IMMEDIATE``, see :mod:`storage.db`), and the
+UPDATE that takes the job re-checks that it is still claimable and unchanged (compare-and-set),
+so even a session without those locks cannot take a job twice.
+
+Times come from the application clock (``now`` parameters exist for tests); run workers on
+hosts with synchronised clocks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection
+from datetime import datetime, timedelta
+from typing import Any, cast
+
+from sqlalchemy import ColumnElement, CursorResult, and_, case, func, or_, select, update
+from sqlalchemy.orm import Session
+
+from storage.errors import IntegrityViolation, LeaseLostError, NotFoundError
+from storage.tables import Job, JobKind, JobStatus, ModelVersion, utcnow
+
+#: Default number of claims a job gets before an expired lease fails it.
+DEFAULT_MAX_ATTEMPTS = 3
+
+#: First half of the PostgreSQL advisory lock key that serialises enqueues ("d3d3" in ASCII);
+#: the second half is the job kind's index, so learn and reembed enqueues do not wait on each other.
+ENQUEUE_LOCK_KEY = 0x64336433
+
+#: How many compare-and-set misses a claim tolerates before reporting "nothing to claim".
+MAX_CLAIM_ROUNDS = 100
+
+_FINAL_STATUSES = (JobStatus.SUCCEEDED.value, JobStatus.FAILED.value)
+
+
+def _rowcount(result: object) -> int:
+    # Session.execute() is typed as Result; for UPDATE it is a CursorResult.
+    return cast(CursorResult[Any], result).rowcount
+
+
+def enqueue_learn_job(
+    session: Session, base_version: int | None, *, max_attempts: int = DEFAULT_MAX_ATTEMPTS
+) -> Job:
+    """A queued learn job: the one already waiting, if any, else a new one (flushed).
+
+    Coalescing means a burst of teach requests yields one learn job, which learns everything
+    pending when it runs. A running job does not count: examples taught while it runs need
+    another job. An existing job keeps its own ``base_version``.
+    """
+    return _enqueue(session, JobKind.LEARN, base_version, max_attempts)
+
+
+def enqueue_reembed_job(
+    session: Session, base_version: int | None = None, *, max_attempts: int = DEFAULT_MAX_ATTEMPTS
+) -> Job:
+    """A queued re-embed job, coalesced like :func:`enqueue_learn_job`."""
+    return _enqueue(session, JobKind.REEMBED, base_version, max_attempts)
+
+
+def _enqueue(
+    session: Session, kind: JobKind, base_version: int | None, max_attempts: int
+) -> Job:
+    if max_attempts < 1:
+        raise IntegrityViolation(f"max_attempts must be at least 1, got {max_attempts}")
+    if base_version is not None and session.get(ModelVersion, base_version) is None:
+        raise NotFoundError(f"model version {base_version} not found")
+    if session.get_bind().dialect.name == "postgresql":
+        # Without it two concurrent enqueues would both see no queued job and both insert.
+        # Transaction-scoped, so it is released when the caller's unit of work ends.
+        kind_index = list(JobKind).index(kind)
+        session.execute(select(func.pg_advisory_xact_lock(ENQUEUE_LOCK_KEY, kind_index)))
+    existing = session.scalars(
+        select(Job)
+        .where(Job.kind == kind.value, Job.status == JobStatus.QUEUED.value)
+        .order_by(Job.created_at, Job.id)
+        .limit(1)
+    ).first()
+    if existing is not None:
+        return existing
+    job = Job(
+        kind=kind.value,
+        status=JobStatus.QUEUED.value,
+        base_version=base_version,
+        attempts=0,
+        max_attempts=max_attempts,
+        created_at=utcnow(),
+    )
+    session.add(job)
+    session.flush()
+    return job
+
+
+def _claimable(now: datetime) -> ColumnElement[bool]:
+    return or_(
+        Job.status == JobStatus.QUEUED.value,
+        and_(Job.status == JobStatus.RUNNING.value, Job.lease_expires_at < now),
+    )
+
+
+def claim_next_job(
+    session: Session,
+    worker_id: str,
+    lease_seconds: float,
+    *,
+    kinds: Collection[str] | None = None,
+    now: datetime | None = None,
+) -> Job | None:
+    """Claim the oldest claimable job for ``worker_id``, or return ``None``.
+
+    Claimable: queued, or running with an expired lease. The claim sets ``running``, the worker,
+    ``started_at`` (start of this attempt), a lease until ``now + lease_seconds`` and
+    ``attempts + 1``. An expired job that has used all ``max_attempts`` is marked ``failed`` on
+    the way. The caller must commit promptly so other workers see the claim; on SQLite use a
+    session from :func:`storage.db.make_session_factory` without ``read_only``.
+    """
+    now = now or utcnow()
+    lease = timedelta(seconds=lease_seconds)
+    for _ in range(MAX_CLAIM_ROUNDS):
+        query = select(Job.id, Job.status, Job.attempts, Job.max_attempts).where(_claimable(now))
+        if kinds is not None:
+            query = query.where(Job.kind.in_(list(kinds)))
+        candidate = session.execute(
+            query.order_by(Job.created_at, Job.id).limit(1).with_for_update(skip_locked=True)
+        ).one_or_none()
+        if candidate is None:
+            return None
+        unchanged = update(Job).where(
+            Job.id == candidate.id,
+            Job.status == candidate.status,
+            Job.attempts == candidate.attempts,
+            _claimable(now),
+        )
+        if candidate.status == JobStatus.RUNNING.value and (
+            candidate.attempts >= candidate.max_attempts
+        ):
+            session.execute(
+                unchanged.values(
+                    status=JobStatus.FAILED.value,
+                    error=(
+                        f"lease expired on attempt {candidate.attempts} of "
+                        f"{candidate.max_attempts}: the worker stopped heart-beating"
+                    ),
+                    lease_expires_at=None,
+                    finished_at=now,
+                )
+            )
+            continue
+        claimed = session.execute(
+            unchanged.values(
+                status=JobStatus.RUNNING.value,
+                worker_id=worker_id,
+                attempts=candidate.attempts + 1,
+                started_at=now,
+                lease_expires_at=now + lease,
+            )
+        )
+        if _rowcount(claimed) == 1:
+            return session.get(Job, candidate.id, populate_existing=True)
+    return None
+
+
+def _held_by(job_id: str, worker_id: str) -> ColumnElement[bool]:
+    return and_(
+        Job.id == job_id, Job.worker_id == worker_id, Job.status == JobStatus.RUNNING.value
+    )
+
+
+def _raise_not_held(session: Session, job_id: str, worker_id: str) -> None:
+    job = session.get(Job, job_id, populate_existing=True)
+    if job is None:
+        raise NotFoundError(f"job {job_id} not found")
+    raise LeaseLostError(
+        f"worker {worker_id} no longer holds job {job_id}: it is {job.status}"
+        f" (worker {job.worker_id})"
+    )
+
+
+def heartbeat(
+    session: Session,
+    job_id: str,
+    worker_id: str,
+    lease_seconds: float,
+    *,
+    now: datetime | None = None,
+) -> datetime:
+    """Extend the lease of a job ``worker_id`` holds; return the new expiry.
+
+    Raises :class:`LeaseLostError` if the job was re-claimed by another worker or is no
+    longer running (the worker should stop), :class:`NotFoundError` if it does not exist.
+    """
+    expires = (now or utcnow()) + timedelta(seconds=lease_seconds)
+    result = session.execute(
+        update(Job).where(_held_by(job_id, worker_id)).values(lease_expires_at=expires)
+    )
+    if _rowcount(result) == 0:
+        _raise_not_held(session, job_id, worker_id)
+    return expires
+
+
+def finish_job(
+    session: Session,
+    job_id: str,
+    worker_id: str,
+    status: str,
+    *,
+    result_version: int | None = None,
+    report: dict[str, Any] | None = None,
+    error: str | None = None,
+    message: str | None = None,
+    now: datetime | None = None,
+) -> Job:
+    """Record the outcome (``succeeded`` or ``failed``) of a job ``worker_id`` holds.
+
+    ``message`` is for the client ("need a second category"), ``error`` for operators.
+    Raises :class:`LeaseLostError` / :class:`NotFoundError` as :func:`heartbeat` does.
+    """
+    if status not in _FINAL_STATUSES:
+        raise IntegrityViolation(f"a job finishes as one of {_FINAL_STATUSES}, not {status!r}")
+    result = session.execute(
+        update(Job)
+        .where(_held_by(job_id, worker_id))
+        .values(
+            status=status,
+            result_version=result_version,
+            report=report,
+            error=error,
+            message=message,
+            lease_expires_at=None,
+            finished_at=now or utcnow(),
+        )
+    )
+    if _rowcount(result) == 0:
+        _raise_not_held(session, job_id, worker_id)
+    return get_job(session, job_id)
+
+
+def requeue(session: Session, job_id: str, worker_id: str) -> Job:
+    """Give a held job back to the queue (graceful shutdown); the attempt is refunded.
+
+    A worker stopped on purpose did not fail the job, so it should not use up an attempt.
+    Raises :class:`LeaseLostError` / :class:`NotFoundError` as :func:`heartbeat` does.
+    """
+    result = session.execute(
+        update(Job)
+        .where(_held_by(job_id, worker_id))
+        .values(
+            status=JobStatus.QUEUED.value,
+            worker_id=None,
+            lease_expires_at=None,
+            started_at=None,
+            attempts=case((Job.attempts > 0, Job.attempts - 1), else_=0),
+        )
+    )
+    if _rowcount(result) == 0:
+        _raise_not_held(session, job_id, worker_id)
+    return get_job(session, job_id)
+
+
+def get_job(session: Session, job_id: str) -> Job:
+    """The job with this id (freshly read); :class:`NotFoundError` if there is none."""
+    job = session.get(Job, job_id, populate_existing=True)
+    if job is None:
+        raise NotFoundError(f"job {job_id} not found")
+    return job
+
+
+def list_jobs(
+    session: Session,
+    limit: int = 50,
+    status: str | None = None,
+    *,
+    kind: str | None = None,
+    offset: int = 0,
+) -> list[Job]:
+    """Jobs newest first, optionally only those with ``status`` and/or ``kind``."""
+    query = select(Job).order_by(Job.created_at.desc(), Job.id.desc()).limit(limit).offset(offset)
+    if status is not None:
+        query = query.where(Job.status == status)
+    if kind is not None:
+        query = query.where(Job.kind == kind)
+    return list(session.scalars(query))

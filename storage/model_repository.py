@@ -1,0 +1,143 @@
+"""Model versions (immutable learned heads) and the pointer to the active one."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.orm import Session, defer, undefer
+
+from storage.errors import NotFoundError
+from storage.tables import ActiveVersion, ModelVersion, utcnow
+
+#: The only row of ``active_version``.
+ACTIVE_ROW_ID = 1
+
+
+@dataclass(frozen=True, slots=True)
+class ActivePointer:
+    """Which version the service recognises with, since when and who switched it."""
+
+    version: int
+    updated_at: datetime
+    updated_by: str
+
+
+def add_version(
+    session: Session,
+    head: bytes,
+    *,
+    backbone_identity: str,
+    categories: Sequence[str],
+    hidden_sizes: Sequence[int],
+    params: int,
+    parent_version: int | None = None,
+    validation_accuracy: float | None = None,
+    report: dict[str, Any] | None = None,
+    job_id: str | None = None,
+) -> ModelVersion:
+    """Store a new head and its metadata; flushes so ``.version`` is assigned.
+
+    ``categories`` is the head's output order. ``head_sha256`` is computed here so it always
+    describes the stored bytes. Raises :class:`NotFoundError` if ``parent_version`` is unknown.
+    """
+    if parent_version is not None:
+        _require_version(session, parent_version)
+    model = ModelVersion(
+        parent_version=parent_version,
+        head=bytes(head),
+        head_sha256=hashlib.sha256(head).hexdigest(),
+        backbone_identity=backbone_identity,
+        categories=list(categories),
+        hidden_sizes=[int(size) for size in hidden_sizes],
+        params=int(params),
+        validation_accuracy=validation_accuracy,
+        report=dict(report or {}),
+        job_id=job_id,
+        created_at=utcnow(),
+    )
+    session.add(model)
+    session.flush()
+    return model
+
+
+def _require_version(session: Session, version: int) -> None:
+    found = session.scalar(select(ModelVersion.version).where(ModelVersion.version == version))
+    if found is None:
+        raise NotFoundError(f"model version {version} not found")
+
+
+def get_version(session: Session, version: int, *, with_head: bool = True) -> ModelVersion:
+    """The model version ``version``; its head bytes are loaded unless ``with_head=False``.
+
+    Raises :class:`NotFoundError` if it does not exist.
+    """
+    option = undefer(ModelVersion.head) if with_head else defer(ModelVersion.head, raiseload=True)
+    model = session.scalars(
+        select(ModelVersion).where(ModelVersion.version == version).options(option)
+    ).one_or_none()
+    if model is None:
+        raise NotFoundError(f"model version {version} not found")
+    return model
+
+
+def list_versions(session: Session, limit: int = 50, offset: int = 0) -> list[ModelVersion]:
+    """Versions newest first, without their head blobs (touching ``.head`` raises)."""
+    return list(
+        session.scalars(
+            select(ModelVersion)
+            .options(defer(ModelVersion.head, raiseload=True))
+            .order_by(ModelVersion.version.desc())
+            .limit(limit)
+            .offset(offset)
+        )
+    )
+
+
+def count_versions(session: Session) -> int:
+    """How many model versions exist (for paging)."""
+    return int(session.scalar(select(func.count(ModelVersion.version))) or 0)
+
+
+def latest_version(session: Session) -> int | None:
+    """The highest version number, or ``None`` before the first head is stored."""
+    return session.scalar(select(func.max(ModelVersion.version)))
+
+
+def get_active(session: Session) -> ActivePointer | None:
+    """The active version pointer, or ``None`` if no version was ever activated."""
+    row = session.execute(
+        select(ActiveVersion.version, ActiveVersion.updated_at, ActiveVersion.updated_by).where(
+            ActiveVersion.id == ACTIVE_ROW_ID
+        )
+    ).one_or_none()
+    if row is None:
+        return None
+    return ActivePointer(version=row.version, updated_at=row.updated_at, updated_by=row.updated_by)
+
+
+def set_active(
+    session: Session, version: int, by: str, *, now: datetime | None = None
+) -> ActivePointer:
+    """Point the service at ``version`` (activate or roll back); ``by`` says who asked.
+
+    One atomic upsert on the singleton row, so concurrent switches never create two rows and
+    the last committed switch wins. Raises :class:`NotFoundError` for an unknown version.
+    """
+    _require_version(session, version)
+    when = now or utcnow()
+    values = {"id": ACTIVE_ROW_ID, "version": version, "updated_at": when, "updated_by": by}
+    insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
+    statement = insert(ActiveVersion).values(**values)
+    statement = statement.on_conflict_do_update(
+        index_elements=[ActiveVersion.id],
+        set_={"version": version, "updated_at": when, "updated_by": by},
+    )
+    session.execute(statement)
+    return ActivePointer(version=version, updated_at=when, updated_by=by)

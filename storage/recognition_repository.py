@@ -1,0 +1,79 @@
+"""Recognitions the service answered, kept for corrections and audits."""
+
+from __future__ import annotations
+
+from datetime import datetime, timedelta
+from typing import Any, cast
+
+from sqlalchemy import CursorResult, delete, select
+from sqlalchemy.orm import Session, undefer
+
+from storage.errors import IntegrityViolation, NotFoundError
+from storage.features import check_feature_blob
+from storage.tables import Recognition, utcnow
+
+
+def add(
+    session: Session,
+    *,
+    features: bytes,
+    feature_dim: int,
+    feature_identity: str,
+    label: str,
+    confidence: float,
+    model_version: int | None,
+    views_png: bytes | None = None,
+    created_at: datetime | None = None,
+) -> Recognition:
+    """Store one recognition (flushed; ``.id`` is a fresh UUID4 string)."""
+    check_feature_blob(features, feature_dim)
+    recognition = Recognition(
+        features=features,
+        feature_dim=feature_dim,
+        feature_identity=feature_identity,
+        label=label,
+        confidence=float(confidence),
+        model_version=model_version,
+        views_png=views_png,
+        created_at=created_at or utcnow(),
+    )
+    session.add(recognition)
+    session.flush()
+    return recognition
+
+
+def get(session: Session, recognition_id: str, *, with_views: bool = False) -> Recognition:
+    """The recognition with this id; :class:`NotFoundError` if it does not exist (or was pruned).
+
+    ``views_png`` is deferred and loaded with the row only when ``with_views=True``.
+    """
+    query = select(Recognition).where(Recognition.id == recognition_id)
+    if with_views:
+        query = query.options(undefer(Recognition.views_png))
+    recognition = session.scalars(query).one_or_none()
+    if recognition is None:
+        raise NotFoundError(f"recognition {recognition_id} not found")
+    return recognition
+
+
+def prune(
+    session: Session, older_than: timedelta, keep_last: int, *, now: datetime | None = None
+) -> int:
+    """Delete recognitions older than ``older_than``, always keeping the newest ``keep_last``.
+
+    Returns how many rows were deleted.
+    """
+    if keep_last < 0:
+        raise IntegrityViolation(f"keep_last must be >= 0, got {keep_last}")
+    cutoff = (now or utcnow()) - older_than
+    newest = (
+        select(Recognition.id)
+        .order_by(Recognition.created_at.desc(), Recognition.id.desc())
+        .limit(keep_last)
+    )
+    statement = delete(Recognition).where(Recognition.created_at < cutoff)
+    if keep_last > 0:
+        # Wrapped in a derived table: PostgreSQL and SQLite both accept LIMIT there.
+        statement = statement.where(Recognition.id.not_in(select(newest.subquery().c.id)))
+    result = session.execute(statement.execution_options(synchronize_session=False))
+    return cast(CursorResult[Any], result).rowcount

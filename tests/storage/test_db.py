@@ -1,0 +1,124 @@
+"""Engine configuration, session factories and the connectivity check."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime, timedelta, timezone
+from pathlib import Path
+
+import pytest
+from sqlalchemy import Engine, text
+from sqlalchemy.exc import DBAPIError, IntegrityError, StatementError
+from sqlalchemy.orm import Session, sessionmaker
+
+from storage import category_repository
+from storage.db import check_connection, make_engine, make_session_factory, normalise_url
+from storage.errors import IntegrityViolation, StorageUnavailableError
+from storage.tables import Category, Example
+from tests.db_helpers import migrated_engine, sqlite_url
+
+
+def test_sqlite_engine_creates_parent_dir_and_sets_pragmas(tmp_path: Path) -> None:
+    path = tmp_path / "nested" / "dir" / "den3d.db"
+    engine = make_engine(f"sqlite:///{path}")
+    try:
+        with engine.connect() as connection:
+            assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+            assert connection.exec_driver_sql("PRAGMA busy_timeout").scalar() == 5000
+        assert path.exists()
+    finally:
+        engine.dispose()
+
+
+def test_postgres_urls_get_the_psycopg_driver() -> None:
+    assert normalise_url("postgresql://u@h/db").drivername == "postgresql+psycopg"
+    assert normalise_url("postgres://u@h/db").drivername == "postgresql+psycopg"
+    assert normalise_url("sqlite:///x.db").drivername == "sqlite"
+
+
+def test_check_connection_passes_on_a_live_database(engine: Engine) -> None:
+    check_connection(engine)
+
+
+def test_check_connection_raises_storage_unavailable() -> None:
+    # Port 1 on localhost refuses connections at once.
+    engine = make_engine("postgresql+psycopg://postgres@127.0.0.1:1/nothing")
+    try:
+        with pytest.raises(StorageUnavailableError):
+            check_connection(engine)
+    finally:
+        engine.dispose()
+
+
+def test_check_connection_raises_for_unopenable_sqlite_file(tmp_path: Path) -> None:
+    # A directory where the database file should be: SQLite cannot open it.
+    (tmp_path / "den3d.db").mkdir()
+    engine = make_engine(f"sqlite:///{tmp_path / 'den3d.db'}")
+    try:
+        with pytest.raises(StorageUnavailableError):
+            check_connection(engine)
+    finally:
+        engine.dispose()
+
+
+def test_foreign_keys_are_enforced(session_factory: sessionmaker[Session]) -> None:
+    with pytest.raises(IntegrityError), session_factory.begin() as session:
+        session.add(
+            Example(
+                category_id=12345,
+                source="teach",
+                features=b"\0" * 8,
+                feature_dim=2,
+                feature_identity="x",
+            )
+        )
+
+
+def test_datetimes_come_back_timezone_aware_utc(session_factory: sessionmaker[Session]) -> None:
+    plus_two = timezone(timedelta(hours=2))
+    local = datetime(2024, 5, 1, 12, 0, tzinfo=plus_two)
+    with session_factory.begin() as session:
+        session.add(Category(name="mug", created_at=local))
+    with session_factory() as session:
+        stored = category_repository.get_by_name(session, "mug")
+        assert stored is not None
+        assert stored.created_at.tzinfo is not None
+        assert stored.created_at.utcoffset() == timedelta(0)
+        assert stored.created_at == datetime(2024, 5, 1, 10, 0, tzinfo=UTC)
+
+
+def test_naive_datetimes_are_refused(session_factory: sessionmaker[Session]) -> None:
+    with pytest.raises(StatementError) as caught, session_factory.begin() as session:
+        session.add(Category(name="mug", created_at=datetime(2024, 5, 1, 12, 0)))
+        session.flush()
+    assert isinstance(caught.value.orig, IntegrityViolation)
+
+
+def test_read_only_factory_reads_but_cannot_write_on_postgres(
+    engine: Engine, session_factory: sessionmaker[Session]
+) -> None:
+    with session_factory.begin() as session:
+        category_repository.get_or_create(session, "mug")
+    read_only = make_session_factory(engine, read_only=True)
+    with read_only() as session:
+        assert category_repository.get_by_name(session, "mug") is not None
+    if engine.dialect.name == "postgresql":
+        with pytest.raises(DBAPIError), read_only.begin() as session:
+            session.execute(text("INSERT INTO categories (name, created_at) VALUES ('x', now())"))
+
+
+def test_read_only_sqlite_session_does_not_block_a_writer(tmp_path: Path) -> None:
+    with migrated_engine(sqlite_url(tmp_path)) as engine:
+        _reader_then_writer(engine)
+
+
+def _reader_then_writer(engine: Engine) -> None:
+    session_factory = make_session_factory(engine)
+    read_only = make_session_factory(engine, read_only=True)
+    with read_only() as reader:
+        assert category_repository.get_by_name(reader, "mug") is None
+        # A reader transaction is open; a writer still commits at once thanks to WAL + DEFERRED.
+        with session_factory.begin() as writer:
+            category_repository.get_or_create(writer, "mug")
+    with read_only() as reader:
+        assert category_repository.get_by_name(reader, "mug") is not None
