@@ -141,8 +141,11 @@ def _build_efficientnet_lite0(image_size: int) -> nn.Module:
 def _check_tf_lite_settings(net: nn.Module) -> None:
     norms = [m for m in net.modules() if isinstance(m, nn.BatchNorm2d)]
     kinds = {type(m).__name__ for m in net.modules()}
-    if not norms or any(m.eps != 1e-3 for m in norms) or "ReLU6" not in kinds or any(
-        "Swish" in kind for kind in kinds
+    if (
+        not norms
+        or any(m.eps != 1e-3 for m in norms)
+        or "ReLU6" not in kinds
+        or any("Swish" in kind for kind in kinds)
     ):
         raise BackboneUnavailableError(
             "efficientnet-lite-pytorch built efficientnet-lite0 without BatchNorm eps 1e-3 and "
@@ -268,11 +271,8 @@ class Backbone:
 
     def _check_batch(self, batch: torch.Tensor) -> None:
         side = self.image_size
-        if not isinstance(batch, torch.Tensor) or batch.ndim != 4 or tuple(batch.shape[1:]) != (
-            3,
-            side,
-            side,
-        ):
+        triplet = (3, side, side)
+        if not isinstance(batch, torch.Tensor) or batch.ndim != 4 or batch.shape[1:] != triplet:
             raise InvalidInputError(
                 f"expected a batch of shape (B, 3, {side}, {side}) (three grey views stacked as "
                 f"channels, side {side} as the backbone was built), got {_describe(batch)}"
@@ -358,8 +358,10 @@ def build_backbone(
     Raises :class:`BackboneUnavailableError` for every reason the backbone cannot be built: bad
     spec, missing package or file, a file that is not the architecture's state dict, bad sizes.
     """
-    if isinstance(image_size, bool) or not isinstance(image_size, int) or (
-        image_size < _DOWNSAMPLING or image_size % _DOWNSAMPLING
+    if (
+        isinstance(image_size, bool)
+        or not isinstance(image_size, int)
+        or (image_size < _DOWNSAMPLING or image_size % _DOWNSAMPLING)
     ):
         raise BackboneUnavailableError(
             f"image_size must be a positive multiple of {_DOWNSAMPLING} (the CNNs downsample by "

@@ -47,6 +47,9 @@ class Metrics:
 
 def route_template(request: Request) -> str:
     """The matched route's path template, so ids do not explode label cardinality."""
+    matched = request.scope.get("route")
+    if matched is not None and hasattr(matched, "path"):
+        return str(matched.path)
     for route in request.app.router.routes:
         match, _ = route.matches(request.scope)
         if match == Match.FULL:

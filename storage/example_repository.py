@@ -310,11 +310,7 @@ def update_features(
     }
     if reset_learned:
         values["learned_version"] = None
-    result = session.execute(
-        update(Example)
-        .where(Example.id == example_id)
-        .values(**values)
-    )
+    result = session.execute(update(Example).where(Example.id == example_id).values(**values))
     if _rowcount(result) == 0:
         raise NotFoundError(f"example {example_id} not found")
 

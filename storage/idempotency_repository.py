@@ -39,8 +39,10 @@ def get(
             IdempotencyRecord.key == key, IdempotencyRecord.scope == scope
         )
     ).one_or_none()
-    if record is not None and request_sha256 is not None and (
-        record.request_sha256 != request_sha256
+    if (
+        record is not None
+        and request_sha256 is not None
+        and (record.request_sha256 != request_sha256)
     ):
         raise _conflict(key, scope)
     return record

@@ -63,9 +63,7 @@ def enqueue_reembed_job(
     return _enqueue(session, JobKind.REEMBED, base_version, max_attempts)
 
 
-def _enqueue(
-    session: Session, kind: JobKind, base_version: int | None, max_attempts: int
-) -> Job:
+def _enqueue(session: Session, kind: JobKind, base_version: int | None, max_attempts: int) -> Job:
     if max_attempts < 1:
         raise IntegrityViolation(f"max_attempts must be at least 1, got {max_attempts}")
     if base_version is not None and session.get(ModelVersion, base_version) is None:
@@ -166,9 +164,7 @@ def claim_next_job(
 
 
 def _held_by(job_id: str, worker_id: str) -> ColumnElement[bool]:
-    return and_(
-        Job.id == job_id, Job.worker_id == worker_id, Job.status == JobStatus.RUNNING.value
-    )
+    return and_(Job.id == job_id, Job.worker_id == worker_id, Job.status == JobStatus.RUNNING.value)
 
 
 def _raise_not_held(session: Session, job_id: str, worker_id: str) -> None:

@@ -32,7 +32,11 @@ class ConvBNReLU6(nn.Sequential):
     """Conv (no bias) -> BatchNorm -> ReLU6; torchvision's ``Conv2dNormActivation`` (keys 0, 1)."""
 
     def __init__(
-        self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        stride: int = 1,
         groups: int = 1,
     ) -> None:
         padding = (kernel_size - 1) // 2

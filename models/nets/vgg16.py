@@ -10,9 +10,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-# Output channels per conv layer, "M" for a 2x2 max-pool: configuration "D".
-VGG16_CONFIG: tuple[int | str, ...] = (
-    64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M",
+# Output channels of each 3x3 conv, stage by stage; every stage ends with a 2x2 max-pool.
+VGG16_STAGES: tuple[tuple[int, ...], ...] = (
+    (64, 64),
+    (128, 128),
+    (256, 256, 256),
+    (512, 512, 512),
+    (512, 512, 512),
 )
 FEATURE_CHANNELS = 512
 DOWNSAMPLING = 32
@@ -37,16 +41,14 @@ class VGG16(nn.Module):
         super().__init__()
         layers: list[nn.Module] = []
         in_channels = 3
-        for v in VGG16_CONFIG:
-            if v == "M":
-                layers.append(nn.MaxPool2d(kernel_size=2, stride=2))
-            else:
-                assert isinstance(v, int)
+        for stage in VGG16_STAGES:
+            for channels in stage:
                 layers += [
-                    nn.Conv2d(in_channels, v, kernel_size=3, padding=1),
+                    nn.Conv2d(in_channels, channels, kernel_size=3, padding=1),
                     nn.ReLU(inplace=True),
                 ]
-                in_channels = v
+                in_channels = channels
+            layers.append(nn.MaxPool2d(kernel_size=2, stride=2))
         self.features = nn.Sequential(*layers)
         self.avgpool = nn.AdaptiveAvgPool2d((7, 7))
         self.classifier = nn.Sequential(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -44,12 +45,16 @@ def rgb_input(image: np.ndarray, size: int = 224) -> torch.Tensor:
     h, w = image.shape[:2]
     s = min(h, w)
     top, left = (h - s) // 2, (w - s) // 2
-    square = transform.resize(image[top : top + s, left : left + s], (size, size), anti_aliasing=True)
+    square = transform.resize(
+        image[top : top + s, left : left + s], (size, size), anti_aliasing=True
+    )
     return torch.from_numpy(square).permute(2, 0, 1)[None].float() * 2 - 1
 
 
-def grey_triplet(image: np.ndarray, offsets: list[tuple[int, int]], size: int = 128) -> torch.Tensor:
-    """Three grey crops of a photo, shifted by ``offsets``, stacked as (3, size, size) in [-1, 1]."""
+def grey_triplet(
+    image: np.ndarray, offsets: list[tuple[int, int]], size: int = 128
+) -> torch.Tensor:
+    """Three grey crops of a photo, shifted by ``offsets``, as (3, size, size) in [-1, 1]."""
     grey = color.rgb2gray(image)
     h, w = grey.shape
     s = min(h, w) - 40
@@ -87,16 +92,25 @@ def random_mobilenet_v2_state(seed: int = 0) -> StateDict:
 
 
 def small_vgg16_state(seed: int = 0) -> StateDict:
-    """A torchvision-layout VGG16 state dict whose two big classifier weights cost no memory.
+    """A random torchvision-layout VGG16 state dict whose two big classifier weights cost nothing.
 
     The classifier is not part of the features, but a strict load needs it; the 100M-value
     ``classifier.0/3.weight`` are stored as broadcast views of one zero (torch.save keeps the
-    stride-0 view), so the file is 75 MB instead of 528 MB.
+    stride-0 view), so the file is 75 MB instead of 528 MB, and building it skips initialising
+    them.
     """
-    torch.manual_seed(seed)
-    state = VGG16().state_dict()
-    for key in ("classifier.0.weight", "classifier.3.weight"):
-        state[key] = torch.zeros(()).expand(state[key].shape)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.device("meta"):
+        shapes = {k: v.shape for k, v in VGG16(init_weights=False).state_dict().items()}
+    state = {}
+    for key, shape in shapes.items():
+        if key in ("classifier.0.weight", "classifier.3.weight"):
+            state[key] = torch.zeros(()).expand(shape)
+        elif key.endswith("weight"):  # He initialisation, as torchvision's
+            fan_out = shape[0] * shape[2:].numel()
+            state[key] = torch.randn(shape, generator=gen) * (2 / fan_out) ** 0.5
+        else:
+            state[key] = torch.randn(shape, generator=gen) * 0.01
     return state
 
 
@@ -135,6 +149,7 @@ def vgg_file(tmp_path_factory: pytest.TempPathFactory, vgg_state: StateDict) -> 
 
 def test_lite0_loads_every_weight_of_the_package_file(lite0_classifier: nn.Module) -> None:
     file_state = package_weights()
+    assert isinstance(lite0_classifier, nn.Sequential)
     loaded = lite0_classifier[1].state_dict()
     assert list(loaded) == list(file_state)  # strict: same 296 keys, nothing left random
     assert len(loaded) == 296
@@ -300,7 +315,7 @@ def test_mobilenet_v2_keys_match_torchvision_mobilenet_v2() -> None:
         "classifier.1.bias": (1000,),
     }
     assert {k: tuple(state[k].shape) for k in expected} == expected
-    assert list(state)[0] == "features.0.0.weight" and list(state)[-1] == "classifier.1.bias"
+    assert list(state)[::313] == ["features.0.0.weight", "classifier.1.bias"]
     assert {m.eps for m in net.modules() if isinstance(m, nn.BatchNorm2d)} == {1e-5}
 
 
@@ -394,8 +409,14 @@ def test_identity_changes_when_the_weights_file_changes(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
-        (lambda s: s.pop("features.18.0.weight"), r"1 missing keys \(e.g. features\.18\.0\.weight\)"),
-        (lambda s: s.update({"fc.weight": torch.zeros(2)}), r"1 unexpected keys \(e.g. fc\.weight\)"),
+        (
+            lambda s: s.pop("features.18.0.weight"),
+            r"1 missing keys \(e.g. features\.18\.0\.weight\)",
+        ),
+        (
+            lambda s: s.update({"fc.weight": torch.zeros(2)}),
+            r"1 unexpected keys \(e.g. fc\.weight\)",
+        ),
         (
             lambda s: s.update({"classifier.1.weight": torch.zeros(10, 1280)}),
             r"classifier\.1\.weight: \(10, 1280\) in file, \(1000, 1280\) expected",
@@ -471,7 +492,10 @@ def test_parse_backbone_spec(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("spec", "message"),
     [
-        ("resnet50", r"unknown backbone 'resnet50'.*known backbones: efficientnet-lite0, mobilenet"),
+        (
+            "resnet50",
+            r"unknown backbone 'resnet50'.*known backbones: efficientnet-lite0, mobilenet",
+        ),
         ("", r"unknown backbone ''"),
         ("mobilenet-v2", r"'mobilenet-v2' has no bundled weights.*'mobilenet-v2:/path/to/weights"),
         ("vgg16", r"'vgg16' has no bundled weights.*torchvision vgg16 state_dict"),
@@ -501,7 +525,7 @@ def test_a_directory_is_not_a_weights_file(tmp_path: Path) -> None:
         {"num_threads": 0},
     ],
 )
-def test_bad_build_arguments_are_explained(kwargs: dict[str, int]) -> None:
+def test_bad_build_arguments_are_explained(kwargs: dict[str, Any]) -> None:
     with pytest.raises(BackboneUnavailableError, match=next(iter(kwargs))):
         build_backbone(preprocessing=PREPROCESSING, **kwargs)
 

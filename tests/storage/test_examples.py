@@ -2,59 +2,25 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
-
 import numpy as np
 import pytest
-from sqlalchemy import Engine, event
+from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-from storage import category_repository, example_repository, model_repository
+from storage import category_repository, example_repository
 from storage.errors import IntegrityViolation, NotFoundError
 from storage.example_repository import NewExample
 from storage.features import decode_features, encode_features
+from tests.storage.builders import (
+    DIM,
+    IDENTITY,
+    OTHER_IDENTITY,
+    add_one_version,
+    count_statements,
+    new_example,
+)
 
-DIM = 8
-IDENTITY = "efficientnet_lite0@v1+resize224"
-OTHER_IDENTITY = "efficientnet_lite0@v2+resize256"
-
-
-def new_example(vector: np.ndarray, identity: str = IDENTITY, **kwargs: object) -> NewExample:
-    """A NewExample holding ``vector`` as a feature blob."""
-    return NewExample(
-        features=encode_features(vector),
-        feature_dim=int(vector.shape[0]),
-        feature_identity=identity,
-        **kwargs,  # type: ignore[arg-type]
-    )
-
-
-@contextmanager
-def count_statements(engine: Engine) -> Iterator[list[str]]:
-    """Collect every SQL statement ``engine`` runs inside the block."""
-    statements: list[str] = []
-
-    def record(conn: object, cursor: object, statement: str, *args: object) -> None:
-        statements.append(statement)
-
-    event.listen(engine, "before_cursor_execute", record)
-    try:
-        yield statements
-    finally:
-        event.remove(engine, "before_cursor_execute", record)
-
-
-def add_one_version(session: Session) -> int:
-    """Store a throw-away head and return its version number."""
-    return model_repository.add_version(
-        session,
-        b"head",
-        backbone_identity=IDENTITY,
-        categories=["a", "b"],
-        hidden_sizes=[4],
-        params=10,
-    ).version
+MEDIA_TYPE = "application/x-den3d-triplet+npz"
 
 
 def test_get_or_create_returns_the_same_category(session_factory: sessionmaker[Session]) -> None:
@@ -82,10 +48,7 @@ def test_features_round_trip_bytes_to_numpy(session_factory: sessionmaker[Sessio
         stored = example_repository.add_examples(
             session,
             mug,
-            [
-                new_example(v, views=b"npz-bytes", views_media_type="application/x-den3d-triplet+npz")
-                for v in vectors
-            ],
+            [new_example(v, views=b"npz-bytes", views_media_type=MEDIA_TYPE) for v in vectors],
         )
         ids = [example.id for example in stored]
         assert all(len(example_id) == 36 for example_id in ids)
@@ -97,7 +60,7 @@ def test_features_round_trip_bytes_to_numpy(session_factory: sessionmaker[Sessio
         np.testing.assert_array_equal(loaded["mug"], vectors)
         example = example_repository.get_example(session, ids[0])
         assert example.views == b"npz-bytes"
-        assert example.views_media_type == "application/x-den3d-triplet+npz"
+        assert example.views_media_type == MEDIA_TYPE
         np.testing.assert_array_equal(decode_features(example.features, DIM), vectors[0])
         # Float32 little-endian exactly, whatever the host byte order.
         assert example.features == vectors[0].astype("<f4").tobytes()
@@ -111,12 +74,16 @@ def test_load_features_keeps_order_groups_by_category_and_chunks(
     with session_factory.begin() as session:
         big = category_repository.get_or_create(session, "big")
         small = category_repository.get_or_create(session, "small")
-        big_ids = [e.id for e in example_repository.add_examples(
-            session, big, [new_example(v) for v in vectors]
-        )]
-        small_ids = [e.id for e in example_repository.add_examples(
-            session, small, [new_example(np.full(3, 7.0))]
-        )]
+        big_ids = [
+            e.id
+            for e in example_repository.add_examples(
+                session, big, [new_example(v) for v in vectors]
+            )
+        ]
+        small_ids = [
+            e.id
+            for e in example_repository.add_examples(session, small, [new_example(np.full(3, 7.0))])
+        ]
     order = list(reversed(big_ids)) + small_ids + ["no-such-id"]
     with session_factory() as session, count_statements(engine) as statements:
         loaded = example_repository.load_features(session, order)
@@ -172,9 +139,7 @@ def test_pending_then_mark_learned_keeps_the_first_version(
         mug = category_repository.get_or_create(session, "mug")
         cup = category_repository.get_or_create(session, "cup")
         example_repository.add_examples(session, mug, [new_example(np.full(DIM, 1.0))] * 2)
-        example_repository.add_examples(
-            session, cup, [new_example(np.full(DIM, 2.0), split="val")]
-        )
+        example_repository.add_examples(session, cup, [new_example(np.full(DIM, 2.0), split="val")])
         example_repository.add_examples(
             session, cup, [new_example(np.ones(4), identity=OTHER_IDENTITY)]
         )

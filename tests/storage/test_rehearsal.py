@@ -10,12 +10,12 @@ from sqlalchemy.orm import Session, sessionmaker
 from storage import category_repository, example_repository
 from storage.features import encode_features
 from storage.rehearsal import DatabaseRehearsal
-from tests.storage.test_examples import (
+from tests.storage.builders import (
     IDENTITY,
     OTHER_IDENTITY,
     add_one_version,
-    count_statements,
     new_example,
+    record_statements,
 )
 
 DIM = 4
@@ -118,13 +118,15 @@ def test_sample_includes_pending_only_when_asked(
 def test_sample_loads_only_the_picked_blobs(
     engine: Engine, session_factory: sessionmaker[Session], stored: dict[str, set[bytes]]
 ) -> None:
-    with count_statements(engine) as statements:
+    with record_statements(engine) as recorded:
         DatabaseRehearsal(session_factory, IDENTITY).sample({"mug": 6, "cup": 2}, seed=3)
-    blob_queries = [s for s in statements if "examples.features" in s]
+    blob_queries = [(sql, params) for sql, params in recorded if "examples.features" in sql]
     assert len(blob_queries) == 1
-    # One bound parameter per picked id, plus none for anything else.
-    placeholders = blob_queries[0].count("?") + blob_queries[0].count("%(")
-    assert placeholders == 8 or "POSTCOMPILE" in blob_queries[0] or placeholders >= 1
+    # The blob query binds exactly the 8 picked ids and nothing else.
+    _, params = blob_queries[0]
+    bound = list(params.values()) if isinstance(params, dict) else list(params)
+    assert len(bound) == 8
+    assert all(isinstance(value, str) and len(value) == 36 for value in bound)
 
 
 def test_sample_with_nothing_to_do(session_factory: sessionmaker[Session]) -> None:

@@ -1,0 +1,98 @@
+"""Service fixtures: an isolated app per test on SQLite and on PostgreSQL."""
+
+from __future__ import annotations
+
+import base64
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+
+from models.backbone import Backbone
+from service.app import create_app
+from service.core import Den3dService
+from service.settings import Settings
+from service.worker import LearningWorker
+from tests.db_helpers import (
+    BACKENDS,
+    pg_admin_url,
+    pg_required,
+    pg_unavailable_reason,
+    temporary_database_url,
+)
+
+KEYS = "read:read-key-0001,teach:teach-key-0001,admin:admin-key-0001"
+READ = {"Authorization": "Bearer read-key-0001"}
+TEACH = {"Authorization": "Bearer teach-key-0001"}
+ADMIN = {"Authorization": "Bearer admin-key-0001"}
+
+
+@pytest.fixture(params=BACKENDS)
+def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    if request.param == "postgresql":
+        reason = pg_unavailable_reason(pg_admin_url())
+        if reason is not None:
+            if pg_required():
+                pytest.fail(reason)
+            pytest.skip(reason)
+    with temporary_database_url(request.param, tmp_path) as url:
+        yield url
+
+
+@pytest.fixture
+def make_client(
+    database_url: str, backbone: Backbone
+) -> Iterator[Callable[..., TestClient]]:
+    clients: list[TestClient] = []
+
+    def make(**overrides: Any) -> TestClient:
+        values: dict[str, Any] = {"database_url": database_url, "api_keys": KEYS}
+        values.update(overrides)
+        app = create_app(Settings(**values), backbone=backbone)
+        client = TestClient(app)
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield make
+    for c in clients:
+        c.__exit__(None, None, None)
+
+
+@pytest.fixture
+def client(make_client: Callable[..., TestClient]) -> TestClient:
+    return make_client()
+
+
+def service_of(client: TestClient) -> Den3dService:
+    app: FastAPI = client.app  # type: ignore[assignment]
+    svc: Den3dService = app.state.service
+    return svc
+
+
+def run_worker(client: TestClient) -> int:
+    """Run queued jobs in-process until none is left; refresh the app's head. Returns jobs run."""
+    svc = service_of(client)
+    worker = LearningWorker(
+        svc.settings,
+        svc.sessions,
+        feature_identity=svc.backbone.identity,
+        feature_dim=svc.backbone.feature_dim,
+        worker_id="test-worker",
+    )
+    n = 0
+    while worker.run_once():
+        n += 1
+    svc.registry.refresh()
+    return n
+
+
+def b64(views: list[bytes]) -> list[str]:
+    return [base64.b64encode(v).decode() for v in views]
+
+
+def multipart(views: list[bytes]) -> dict[str, tuple[str, bytes, str]]:
+    return {f"view_{i}": (f"view_{i}.png", v, "image/png") for i, v in enumerate(views)}
