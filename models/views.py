@@ -80,7 +80,7 @@ _DECODE_FORMATS = ("PNG", "JPEG")
 _ACCEPTED_FORMATS = frozenset({"PNG", "JPEG", "MPO"})
 
 # Relative extent below which a cloud counts as a single point: float64 noise after centring is
-# ~1e-16 of the coordinate magnitude, so 1e-10 still leaves ~10^4 ulps across a 128-pixel view.
+# ~1e-16 of the coordinate magnitude, so 1e-10 still leaves ~4000 ulps per pixel at size 128.
 _DEGENERATE_RELATIVE_EXTENT = 1e-10
 # Standardised skewness (or tail asymmetry) below this is treated as "no preferred direction";
 # a rotated copy of a cloud reproduces these statistics to ~1e-15, far inside the tolerance.
@@ -137,7 +137,8 @@ def decode_image(
       :class:`ImageDecodeError` naming it. More than ``max_bytes`` bytes, or a header announcing
       more than ``max_pixels`` pixels, raises :class:`ImageTooLargeError` before any pixel is
       decoded. Empty, zero-size, truncated or corrupt data raises :class:`ImageDecodeError`.
-      The EXIF orientation is applied, so a phone photo comes out upright.
+      The EXIF orientation is applied, so a phone photo comes out upright; of a multi-frame file
+      (APNG, MPO) only the first frame is used.
     * ``np.ndarray``: ``HxW``, ``HxWx1`` (grey), ``HxWx2`` (grey + alpha), ``HxWx3`` (RGB) or
       ``HxWx4`` (RGBA); ``uint8``, ``bool`` (True = 255), ``uint16`` (16-bit, rounded to 8 bits),
       other integers within [0, 255], or floats within [0, 1] (NaN or outside -> error).
@@ -176,7 +177,8 @@ def _decode_bytes(
         # Only the PNG and JPEG plugins ever parse client bytes on the decode path.
         image = Image.open(io.BytesIO(data), formats=_DECODE_FORMATS)
     except Image.DecompressionBombError as exc:
-        raise ImageTooLargeError(f"image is too large: {exc}") from exc
+        # Pillow's own guard (2 * MAX_IMAGE_PIXELS), hit before ours when the header is absurd.
+        raise ImageTooLargeError(f"image header announces too many pixels: {exc}") from exc
     except UnidentifiedImageError:
         raise ImageDecodeError(_unsupported_format_message(data)) from None
     except Exception as exc:
@@ -212,34 +214,44 @@ def _pil_to_grey(image: Image.Image, *, max_pixels: int, owned: bool) -> NDArray
             upright = image
         else:
             upright = ImageOps.exif_transpose(image)
-        pixels = _pil_pixels(upright)
+        grey, alpha = _pil_grey_and_alpha(upright)
     except InvalidInputError:
         raise
     except Exception as exc:
         # Truncated or corrupt pixel data surfaces here, when Pillow actually decodes.
         raise ImageDecodeError(f"cannot decode image: {exc}") from exc
-    return _array_to_grey(pixels, max_pixels=max_pixels)
+    if alpha is not None:
+        grey = _composite_on_black(grey, alpha)
+    return np.array(grey, dtype=np.uint8, order="C", copy=True)
 
 
-def _pil_pixels(image: Image.Image) -> np.ndarray:
-    """Pixels as an array of a layout :func:`_array_to_grey` understands (decodes the image)."""
+def _pil_grey_and_alpha(image: Image.Image) -> tuple[NDArray[np.uint8], NDArray[np.uint8] | None]:
+    """Decode ``image`` to 8-bit grey, plus its alpha channel when it has one.
+
+    Colour is converted by Pillow's ``convert("L")`` (BT.601, in C): converting a 25 MP photo
+    through numpy RGB arrays would cost ten times the time and memory.
+    """
     mode = image.mode
-    has_transparency = image.info.get("transparency") is not None
-    if mode.startswith("I;16"):
-        # 16-bit grey PNGs; byte order normalised so uint16 scaling applies.
-        return np.asarray(image).astype(np.uint16)
-    if mode in ("I", "F"):
-        return np.asarray(image)  # range-checked like any integer / float array
-    if mode in ("1", "L", "RGB") and has_transparency:
-        return np.asarray(image.convert("RGBA"))  # tRNS colour key becomes alpha
-    if mode in ("1", "L", "LA", "RGB", "RGBA"):
-        return np.asarray(image)
-    if mode == "La":
-        return np.asarray(image.convert("LA"))
-    if mode in ("P", "PA", "RGBa"):
-        # Palettes may carry alpha (tRNS); RGBA keeps it so compositing treats it like RGBA.
-        return np.asarray(image.convert("RGBA"))
-    return np.asarray(image.convert("RGB"))  # CMYK, YCbCr, LAB, HSV...
+    if mode.startswith("I;16") or mode in ("I", "F"):
+        # 16-bit grey PNGs (byte order normalised), and 32-bit int / float images from callers:
+        # scaled or range-checked exactly like arrays of those dtypes.
+        values = np.asarray(image)
+        if mode.startswith("I;16"):
+            values = values.astype(np.uint16)
+        return _to_uint8(values), None
+    has_alpha = mode in ("LA", "La", "PA", "RGBA", "RGBa")
+    if image.info.get("transparency") is not None:
+        has_alpha = True  # a tRNS colour key or palette transparency becomes alpha
+    if not has_alpha:
+        if mode not in ("1", "L", "P", "RGB"):
+            image = image.convert("RGB")  # CMYK, YCbCr, LAB, HSV...
+        grey = image if image.mode == "L" else image.convert("L")
+        return np.asarray(grey), None
+    if mode != "LA":
+        image = image.convert("RGBA")  # premultiplied modes and palettes are expanded first
+    alpha = np.asarray(image.getchannel("A"))
+    grey = image.getchannel("L") if image.mode == "LA" else image.convert("L")
+    return np.asarray(grey), alpha
 
 
 def _check_pixel_count(width: int, height: int, max_pixels: int) -> None:
@@ -274,7 +286,7 @@ def _array_to_grey(array: np.ndarray, *, max_pixels: int) -> NDArray[np.uint8]:
     elif channels == 3:
         grey = _bt601_luma(pixels)
     else:
-        grey = _composite_on_black(_bt601_luma(pixels[..., :3]), pixels[..., 3])
+        grey = _composite_on_black(_bt601_luma(pixels), pixels[..., 3])
     # A contiguous copy: the caller's buffer must not alias a view we later keep.
     return np.array(grey, dtype=np.uint8, order="C", copy=True)
 
@@ -308,11 +320,12 @@ def _to_uint8(array: np.ndarray) -> NDArray[np.uint8]:
     raise ImageDecodeError(f"unsupported pixel dtype {array.dtype}; send uint8 or float in [0, 1]")
 
 
-def _bt601_luma(rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """ITU-R BT.601 luma with Pillow's fixed-point weights, so arrays match ``convert("L")``."""
-    wide = rgb.astype(np.uint32)
-    luma = wide[..., 0] * 19595 + wide[..., 1] * 38470 + wide[..., 2] * 7471 + 0x8000
-    return (luma >> 16).astype(np.uint8)
+def _bt601_luma(pixels: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """ITU-R BT.601 luma of ``HxWx3`` or ``HxWx4`` pixels (alpha ignored), by Pillow.
+
+    The same code as for decoded files, so an array and its PNG give identical grey.
+    """
+    return np.asarray(Image.fromarray(np.ascontiguousarray(pixels)).convert("L"))
 
 
 def _composite_on_black(grey: NDArray[np.uint8], alpha: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -330,8 +343,7 @@ def to_model_input(grey: np.ndarray, image_size: int) -> NDArray[np.uint8]:
     ``round(W * S / max(H, W)) x round(H * S / max(H, W))`` (at least 1 pixel) pasted centred on
     a black canvas: the same picture as pad-then-resize up to the half-pixel blend at the border,
     without allocating a ``max(H, W)``-squared canvas (a 25 MP one-pixel-high image would need
-    petabytes). When the long side is odd-sized against the canvas, the extra pixel of margin goes
-    to the bottom/right.
+    petabytes). When the padding is odd, its extra pixel goes to the bottom/right.
     """
     size = check_image_size(image_size)
     if not isinstance(grey, np.ndarray) or grey.dtype != np.uint8 or grey.ndim != 2:
@@ -390,7 +402,7 @@ class ViewTriplet:
     @classmethod
     def from_images(
         cls,
-        images: Sequence[ImageSource],
+        images: Sequence[ImageSource] | np.ndarray,
         *,
         image_size: int = DEFAULT_IMAGE_SIZE,
         max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS,

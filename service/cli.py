@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import json
 import logging
 import os
@@ -220,11 +222,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--batch-size", type=int, default=64)
     r.set_defaults(func=cmd_reembed)
 
-    from service import evaluate_command
-
-    e = sub.add_parser("evaluate", help="open-ended evaluation on a dataset")
-    evaluate_command.add_arguments(e)
-    e.set_defaults(func=evaluate_command.run)
+    # Imported lazily: the evaluation harness pulls in plotting, which serving never needs.
+    if importlib.util.find_spec("service.evaluate_command") is not None:
+        evaluate_command = importlib.import_module("service.evaluate_command")
+        e = sub.add_parser("evaluate", help="open-ended evaluation on a dataset")
+        evaluate_command.add_arguments(e)
+        e.set_defaults(func=evaluate_command.run)
     return p
 
 

@@ -7,12 +7,12 @@ import struct
 import time
 import zlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from PIL import Image
@@ -509,7 +509,7 @@ def test_downscaling_is_antialiased() -> None:
     stripes = np.zeros((512, 512), np.uint8)
     stripes[:, ::4] = 255
     out = to_model_input(stripes, 128)
-    assert 40 <= out.min() and out.max() <= 90
+    assert out.min() >= 40 and out.max() <= 90
     assert abs(float(out.mean()) - 255 / 4) < 3
 
 
@@ -553,7 +553,7 @@ def test_known_grey_level_maps_to_expected_tensor_value() -> None:
 
 
 def test_from_images_accepts_mixed_sources_and_shapes() -> None:
-    sources = [
+    sources: list[bytes | np.ndarray] = [
         encode(Image.new("RGB", (40, 20), (255, 0, 0)), "PNG"),
         encode(Image.new("L", (10, 30), 120), "JPEG", quality=95),
         np.full((5, 5, 4), [0, 255, 0, 255], np.uint8),
@@ -613,9 +613,9 @@ def test_errors_name_the_offending_view(
 
 
 def test_from_images_passes_limits_through() -> None:
-    with pytest.raises(ImageTooLargeError, match="^view_0: "):
+    with pytest.raises(ImageTooLargeError, match=r"^view_0: "):
         ViewTriplet.from_images([grey_png(1, (50, 50))] * 3, max_pixels=2_499)
-    with pytest.raises(ImageTooLargeError, match="^view_0: .*bytes"):
+    with pytest.raises(ImageTooLargeError, match=r"^view_0: .*bytes"):
         ViewTriplet.from_images([grey_png(1)] * 3, max_bytes=10)
 
 
@@ -849,9 +849,7 @@ def test_other_image_sizes(cloud: np.ndarray) -> None:
 
 def test_from_points(cloud: np.ndarray) -> None:
     triplet = ViewTriplet.from_points(cloud, image_size=64, splat=2)
-    np.testing.assert_array_equal(
-        triplet.views, orthographic_views(cloud, image_size=64, splat=2)
-    )
+    np.testing.assert_array_equal(triplet.views, orthographic_views(cloud, image_size=64, splat=2))
     assert triplet.image_size == 64
     assert triplet.to_tensor().shape == (3, 64, 64)
     assert triplet.preprocessing == preprocessing_identity(64)
@@ -945,8 +943,10 @@ def test_non_numeric_points(points: Any) -> None:
     [
         lambda: np.zeros((100, 3)),
         lambda: np.tile([1.5, -2.0, 3.0], (100, 1)),
-        lambda: np.tile([1e6, 1e6, 1e6], (100, 1)) + np.random.default_rng(0).normal(size=(100, 3))
-        * 1e-12,
+        lambda: (
+            np.tile([1e6, 1e6, 1e6], (100, 1))
+            + np.random.default_rng(0).normal(size=(100, 3)) * 1e-12
+        ),
     ],
     ids=["all-zero", "identical", "identical-up-to-rounding"],
 )
@@ -989,6 +989,9 @@ def test_bad_arguments_are_value_errors_not_client_errors(
 # Fuzzing: hostile input only ever raises the documented client errors
 # --------------------------------------------------------------------------------------------
 
+# hypothesis wants the float width as a literal; keyed by numpy itemsize.
+FLOAT_WIDTHS: dict[int, Literal[16, 32, 64]] = {2: 16, 4: 32, 8: 64}
+
 _VALID_PNG = encode(
     Image.fromarray(np.random.default_rng(13).integers(0, 256, (24, 20, 3), dtype=np.uint8)),
     "PNG",
@@ -1011,7 +1014,7 @@ def mutated_images(draw: st.DrawFn) -> bytes:
     )
     for position, value in edits:
         data[position] = value
-    cut = draw(st.integers(1, len(data)))
+    cut = draw(st.one_of(st.just(len(data)), st.integers(1, len(data))))
     return bytes(data[:cut])
 
 
@@ -1033,36 +1036,58 @@ def check_decoded(result: np.ndarray) -> None:
 @given(data=image_bytes)
 def test_fuzz_decode_image_bytes(data: bytes) -> None:
     try:
-        check_decoded(decode_image(data))
-    except InvalidInputError:
-        pass
+        result = decode_image(data)
+    except InvalidInputError as exc:
+        event(f"rejected: {type(exc).__name__}")
+        return
+    event("decoded")
+    check_decoded(result)
 
 
 @FUZZ
-@given(
-    array=hnp.arrays(
-        dtype=st.sampled_from(
+@given(data=st.data())
+def test_fuzz_decode_image_arrays(data: st.DataObject) -> None:
+    dtype = data.draw(
+        st.sampled_from(
             [np.uint8, np.uint16, np.int16, np.int64, np.float16, np.float32, np.float64, bool]
         ),
-        shape=hnp.array_shapes(min_dims=0, max_dims=4, min_side=0, max_side=5),
+        label="dtype",
     )
-)
-def test_fuzz_decode_image_arrays(array: np.ndarray) -> None:
+    shape = data.draw(
+        st.one_of(
+            hnp.array_shapes(min_dims=0, max_dims=4, min_side=0, max_side=5),
+            st.tuples(st.integers(1, 5), st.integers(1, 5), st.sampled_from([1, 2, 3, 4])),
+        ),
+        label="shape",
+    )
+    elements: st.SearchStrategy[Any] | None = None
+    if np.dtype(dtype).kind == "f" and data.draw(st.booleans(), label="unit range"):
+        elements = st.floats(0.0, 1.0, width=FLOAT_WIDTHS[np.dtype(dtype).itemsize])
+    array = data.draw(hnp.arrays(dtype=dtype, shape=shape, elements=elements), label="array")
     try:
         result = decode_image(array)
-    except InvalidInputError:
+    except InvalidInputError as exc:
+        event(f"rejected: {type(exc).__name__}")
         return
+    event("decoded")
     check_decoded(result)
     assert result.shape == array.shape[:2]
 
 
 @FUZZ
-@given(images=st.lists(st.one_of(image_bytes, st.just(_VALID_PNG)), max_size=4))
+@given(
+    images=st.one_of(
+        st.lists(st.one_of(image_bytes, st.just(_VALID_PNG)), max_size=4),
+        st.lists(st.one_of(mutated_images(), st.just(_VALID_JPEG)), min_size=3, max_size=3),
+    )
+)
 def test_fuzz_from_images(images: list[bytes]) -> None:
     try:
         triplet = ViewTriplet.from_images(images, image_size=32)
-    except InvalidInputError:
+    except InvalidInputError as exc:
+        event(f"rejected: {type(exc).__name__}")
         return
+    event("accepted")
     assert len(images) == 3
     assert triplet.views.shape == (3, 32, 32)
 
@@ -1082,13 +1107,15 @@ def test_fuzz_orthographic_views(data: st.DataObject) -> None:
     if dtype is np.int64:
         elements: st.SearchStrategy[Any] = st.integers(-(2**62), 2**62)
     else:
-        width = 32 if dtype is np.float32 else 64
+        width = FLOAT_WIDTHS[np.dtype(dtype).itemsize]
         elements = st.floats(allow_nan=not finite, allow_infinity=not finite, width=width)
     points = data.draw(hnp.arrays(dtype=dtype, shape=shape, elements=elements), label="points")
     try:
         views = orthographic_views(points, image_size=32, min_points=4)
     except PointCloudError:
+        event("rejected")
         return
+    event("rendered")
     assert views.shape == (3, 32, 32)
     assert views.dtype == np.uint8
     assert all(view.max() == 255 for view in views)

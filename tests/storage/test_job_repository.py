@@ -11,9 +11,9 @@ import pytest
 from sqlalchemy.orm import Session, sessionmaker
 
 from storage import job_repository
-from storage.db import make_engine, make_session_factory
 from storage.errors import IntegrityViolation, LeaseLostError, NotFoundError
 from storage.tables import Job, JobStatus
+from tests.storage.claimer import claim_until_empty
 
 T0 = datetime(2024, 3, 1, 12, 0, tzinfo=UTC)
 LEASE = 30.0
@@ -45,16 +45,6 @@ def claim_all(session_factory: sessionmaker[Session], worker: str) -> list[str]:
         if job is None:
             return got
         got.append(job.id)
-
-
-def _claim_all_in_process(url: str, worker: str, start: object, out: object) -> None:
-    # Runs in a spawned process: its own engine, its own connections.
-    engine = make_engine(url)
-    try:
-        start.wait()  # type: ignore[attr-defined]
-        out.put(claim_all(make_session_factory(engine), worker))  # type: ignore[attr-defined]
-    finally:
-        engine.dispose()
 
 
 def test_enqueue_coalesces_while_a_job_is_queued(session_factory: sessionmaker[Session]) -> None:
@@ -149,16 +139,16 @@ def test_processes_racing_claim_every_job_exactly_once(
 ) -> None:
     ids = add_queued_jobs(session_factory, 20)
     context = multiprocessing.get_context("spawn")
-    start = context.Event()
+    ready = context.Barrier(5)  # 4 workers + this process: all start claiming together
     out = context.Queue()
     processes = [
-        context.Process(target=_claim_all_in_process, args=(database_url, f"p{i}", start, out))
+        context.Process(target=claim_until_empty, args=(database_url, f"p{i}", ready, out))
         for i in range(4)
     ]
     for process in processes:
         process.start()
-    start.set()
-    got = [out.get(timeout=60) for _ in processes]
+    ready.wait(timeout=120)
+    got = [out.get(timeout=120) for _ in processes]
     for process in processes:
         process.join(timeout=60)
         assert process.exitcode == 0

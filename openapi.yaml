@@ -1,0 +1,1265 @@
+components:
+  schemas:
+    Category:
+      properties:
+        created_at:
+          format: date-time
+          title: Created At
+          type: string
+        example_count:
+          title: Example Count
+          type: integer
+        first_taught_at:
+          anyOf:
+          - format: date-time
+            type: string
+          - type: 'null'
+          title: First Taught At
+        name:
+          title: Name
+          type: string
+        output_index:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          description: output unit in the active head
+          title: Output Index
+      required:
+      - name
+      - example_count
+      - first_taught_at
+      - created_at
+      title: Category
+      type: object
+    CategoryList:
+      properties:
+        categories:
+          items:
+            $ref: '#/components/schemas/Category'
+          title: Categories
+          type: array
+      required:
+      - categories
+      title: CategoryList
+      type: object
+    CorrectIn:
+      additionalProperties: false
+      description: Either a ``recognition_id`` the service kept, or the views themselves, plus the label.
+      properties:
+        label:
+          maxLength: 64
+          minLength: 1
+          title: Label
+          type: string
+        recognition_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Recognition Id
+        views:
+          anyOf:
+          - items:
+              type: string
+            type: array
+          - type: 'null'
+          title: Views
+      required:
+      - label
+      title: CorrectIn
+      type: object
+    Health:
+      properties:
+        status:
+          title: Status
+          type: string
+      required:
+      - status
+      title: Health
+      type: object
+    Job:
+      properties:
+        attempts:
+          title: Attempts
+          type: integer
+        base_version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Base Version
+        created_at:
+          format: date-time
+          title: Created At
+          type: string
+        error:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Error
+        finished_at:
+          anyOf:
+          - format: date-time
+            type: string
+          - type: 'null'
+          title: Finished At
+        id:
+          title: Id
+          type: string
+        kind:
+          title: Kind
+          type: string
+        message:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Message
+        report:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Report
+        result_version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Result Version
+        started_at:
+          anyOf:
+          - format: date-time
+            type: string
+          - type: 'null'
+          title: Started At
+        status:
+          enum:
+          - queued
+          - running
+          - succeeded
+          - failed
+          title: Status
+          type: string
+      required:
+      - id
+      - kind
+      - status
+      - base_version
+      - result_version
+      - attempts
+      - error
+      - message
+      - report
+      - created_at
+      - started_at
+      - finished_at
+      title: Job
+      type: object
+    JobList:
+      properties:
+        jobs:
+          items:
+            $ref: '#/components/schemas/Job'
+          title: Jobs
+          type: array
+      required:
+      - jobs
+      title: JobList
+      type: object
+    ModelList:
+      properties:
+        active_version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Active Version
+        versions:
+          items:
+            $ref: '#/components/schemas/ModelVersion'
+          title: Versions
+          type: array
+      required:
+      - active_version
+      - versions
+      title: ModelList
+      type: object
+    ModelVersion:
+      properties:
+        backbone_identity:
+          title: Backbone Identity
+          type: string
+        categories:
+          items:
+            type: string
+          title: Categories
+          type: array
+        created_at:
+          format: date-time
+          title: Created At
+          type: string
+        head_sha256:
+          title: Head Sha256
+          type: string
+        hidden_sizes:
+          items:
+            type: integer
+          title: Hidden Sizes
+          type: array
+        job_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Job Id
+        params:
+          title: Params
+          type: integer
+        parent_version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Parent Version
+        validation_accuracy:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Validation Accuracy
+        version:
+          title: Version
+          type: integer
+      required:
+      - version
+      - parent_version
+      - categories
+      - hidden_sizes
+      - params
+      - validation_accuracy
+      - backbone_identity
+      - head_sha256
+      - job_id
+      - created_at
+      title: ModelVersion
+      type: object
+    ModelVersionDetail:
+      properties:
+        active:
+          title: Active
+          type: boolean
+        backbone_identity:
+          title: Backbone Identity
+          type: string
+        categories:
+          items:
+            type: string
+          title: Categories
+          type: array
+        created_at:
+          format: date-time
+          title: Created At
+          type: string
+        head_sha256:
+          title: Head Sha256
+          type: string
+        hidden_sizes:
+          items:
+            type: integer
+          title: Hidden Sizes
+          type: array
+        job_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Job Id
+        params:
+          title: Params
+          type: integer
+        parent_version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Parent Version
+        report:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Report
+        validation_accuracy:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Validation Accuracy
+        version:
+          title: Version
+          type: integer
+      required:
+      - version
+      - parent_version
+      - categories
+      - hidden_sizes
+      - params
+      - validation_accuracy
+      - backbone_identity
+      - head_sha256
+      - job_id
+      - created_at
+      - active
+      - report
+      title: ModelVersionDetail
+      type: object
+    Problem:
+      description: RFC 9457 problem details; every error response has this shape.
+      properties:
+        detail:
+          title: Detail
+          type: string
+        errors:
+          anyOf:
+          - items:
+              additionalProperties: true
+              type: object
+            type: array
+          - type: 'null'
+          title: Errors
+        instance:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Instance
+        status:
+          title: Status
+          type: integer
+        title:
+          title: Title
+          type: string
+        type:
+          default: about:blank
+          title: Type
+          type: string
+      required:
+      - title
+      - status
+      - detail
+      title: Problem
+      type: object
+    Ready:
+      properties:
+        active_version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Active Version
+        backbone:
+          title: Backbone
+          type: string
+        database:
+          title: Database
+          type: boolean
+        detail:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Detail
+        status:
+          enum:
+          - ready
+          - not ready
+          title: Status
+          type: string
+      required:
+      - status
+      - database
+      - backbone
+      - active_version
+      title: Ready
+      type: object
+    Recognition:
+      properties:
+        confidence:
+          title: Confidence
+          type: number
+        known:
+          description: 'false below the rejection threshold: ask to be taught'
+          title: Known
+          type: boolean
+        label:
+          title: Label
+          type: string
+        model_version:
+          title: Model Version
+          type: integer
+        recognition_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: pass to POST /v1/correct; null if it could not be stored
+          title: Recognition Id
+        timings_ms:
+          additionalProperties:
+            type: number
+          title: Timings Ms
+          type: object
+        top_k:
+          items:
+            $ref: '#/components/schemas/ScoredLabel'
+          title: Top K
+          type: array
+      required:
+      - label
+      - confidence
+      - known
+      - top_k
+      - model_version
+      - timings_ms
+      title: Recognition
+      type: object
+    ScoredLabel:
+      properties:
+        label:
+          title: Label
+          type: string
+        score:
+          title: Score
+          type: number
+      required:
+      - label
+      - score
+      title: ScoredLabel
+      type: object
+    TeachAccepted:
+      properties:
+        category:
+          title: Category
+          type: string
+        examples_stored:
+          title: Examples Stored
+          type: integer
+        job:
+          anyOf:
+          - $ref: '#/components/schemas/Job'
+          - type: 'null'
+          description: the finished job, with ?wait=true
+        job_id:
+          title: Job Id
+          type: string
+      required:
+      - job_id
+      - category
+      - examples_stored
+      title: TeachAccepted
+      type: object
+info:
+  description: 'Open-ended 3D object recognition: recognize objects from three views, teach new categories
+    while running (3D_DEN: a dynamically expandable network head on frozen ImageNet features). Errors
+    are RFC 9457 problem details.'
+  title: den3d
+  version: 1.0.0
+openapi: 3.1.0
+paths:
+  /healthz:
+    get:
+      description: The process is alive.
+      operationId: healthz
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+          description: Successful Response
+      summary: Healthz
+      tags:
+      - health
+  /metrics:
+    get:
+      description: Prometheus metrics.
+      operationId: metrics
+      responses:
+        '200':
+          description: Successful Response
+      summary: Metrics
+      tags:
+      - health
+  /readyz:
+    get:
+      description: Database reachable, backbone and an active head loaded.
+      operationId: readyz
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Ready'
+          description: Successful Response
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Ready'
+          description: not ready
+      summary: Readyz
+      tags:
+      - health
+  /v1/categories:
+    get:
+      operationId: listCategories
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/CategoryList'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: List Categories
+      tags:
+      - ops
+  /v1/correct:
+    post:
+      operationId: correct
+      parameters:
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      - in: header
+        name: Idempotency-Key
+        required: false
+        schema:
+          anyOf:
+          - maxLength: 200
+            type: string
+          - type: 'null'
+          title: Idempotency-Key
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/CorrectIn'
+        required: true
+      responses:
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/TeachAccepted'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: recognition unknown/expired
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: Correct a recognition (by id, or by resending the views) with the right label
+      tags:
+      - objects
+  /v1/jobs:
+    get:
+      operationId: listJobs
+      parameters:
+      - in: query
+        name: limit
+        required: false
+        schema:
+          default: 50
+          maximum: 500
+          minimum: 1
+          title: Limit
+          type: integer
+      - in: query
+        name: status
+        required: false
+        schema:
+          anyOf:
+          - enum:
+            - queued
+            - running
+            - succeeded
+            - failed
+            type: string
+          - type: 'null'
+          title: Status
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobList'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: List Jobs
+      tags:
+      - ops
+  /v1/jobs/{job_id}:
+    get:
+      operationId: getJob
+      parameters:
+      - in: path
+        name: job_id
+        required: true
+        schema:
+          maxLength: 64
+          title: Job Id
+          type: string
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: not found
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: Get Job
+      tags:
+      - ops
+  /v1/models:
+    get:
+      operationId: listModels
+      parameters:
+      - in: query
+        name: limit
+        required: false
+        schema:
+          default: 100
+          maximum: 1000
+          minimum: 1
+          title: Limit
+          type: integer
+      - in: query
+        name: offset
+        required: false
+        schema:
+          default: 0
+          minimum: 0
+          title: Offset
+          type: integer
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ModelList'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: List Models
+      tags:
+      - ops
+  /v1/models/{version}:
+    get:
+      operationId: getModel
+      parameters:
+      - in: path
+        name: version
+        required: true
+        schema:
+          maximum: 2147483647
+          minimum: 1
+          title: Version
+          type: integer
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ModelVersionDetail'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: not found
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: Get Model
+      tags:
+      - ops
+  /v1/models/{version}/activate:
+    post:
+      operationId: activateModel
+      parameters:
+      - in: path
+        name: version
+        required: true
+        schema:
+          maximum: 2147483647
+          minimum: 1
+          title: Version
+          type: integer
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ModelVersionDetail'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: not found
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: Roll back or forward to a version (admin)
+      tags:
+      - ops
+  /v1/recognitions/{recognition_id}/views.png:
+    get:
+      operationId: getRecognitionViews
+      parameters:
+      - in: path
+        name: recognition_id
+        required: true
+        schema:
+          maxLength: 64
+          title: Recognition Id
+          type: string
+      responses:
+        '200':
+          content:
+            image/png: {}
+          description: the 3 views
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: not found
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: Recognition Views
+      tags:
+      - ops
+  /v1/recognize:
+    post:
+      operationId: recognize
+      parameters:
+      - description: overrides the body's top_k
+        in: query
+        name: top_k
+        required: false
+        schema:
+          anyOf:
+          - minimum: 1
+            type: integer
+          - type: 'null'
+          description: overrides the body's top_k
+          title: Top K
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/RecognizeIn'
+          multipart/form-data:
+            schema:
+              properties:
+                top_k:
+                  minimum: 1
+                  type: integer
+                view_0:
+                  format: binary
+                  type: string
+                view_1:
+                  format: binary
+                  type: string
+                view_2:
+                  format: binary
+                  type: string
+              required:
+              - view_0
+              - view_1
+              - view_2
+              type: object
+        required: true
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Recognition'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: Recognize one object from a view triplet
+      tags:
+      - objects
+  /v1/teach:
+    post:
+      operationId: teach
+      parameters:
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      - in: header
+        name: Idempotency-Key
+        required: false
+        schema:
+          anyOf:
+          - maxLength: 200
+            type: string
+          - type: 'null'
+          title: Idempotency-Key
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/TeachIn'
+          multipart/form-data:
+            schema:
+              properties:
+                label:
+                  type: string
+                view_0:
+                  format: binary
+                  type: string
+                view_1:
+                  format: binary
+                  type: string
+                view_2:
+                  format: binary
+                  type: string
+              required:
+              - view_0
+              - view_1
+              - view_2
+              - label
+              type: object
+        required: true
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/TeachAccepted'
+          description: learned (?wait=true)
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/TeachAccepted'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: Teach a label with one or more view triplets
+      tags:
+      - objects

@@ -1,0 +1,145 @@
+"""End to end: a real `den3d serve` (uvicorn + worker process) on 127.0.0.1 and a temp SQLite."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.conftest import coil20_triplet
+
+KEYS = "read:e2e-read-key,teach:e2e-teach-key,admin:e2e-admin-key"
+TEACH = {"Authorization": "Bearer e2e-teach-key"}
+READ = {"Authorization": "Bearer e2e-read-key"}
+ADMIN = {"Authorization": "Bearer e2e-admin-key"}
+OBJECTS = {"duck": 1, "block": 2, "car": 3, "cat": 4, "cup": 5}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Server:
+    def __init__(self, db: Path, log: Path) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.db = db
+        self.log = log
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        env = dict(
+            os.environ,
+            DEN3D_DATABASE_URL=f"sqlite:///{self.db}",
+            DEN3D_API_KEYS=KEYS,
+            DEN3D_TORCH_THREADS="1",
+        )
+        with self.log.open("ab") as out:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
+                 "--port", str(self.port)],
+                env=env, stdout=out, stderr=subprocess.STDOUT,
+            )
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            assert self.proc.poll() is None, self.log.read_text()[-3000:]
+            try:
+                if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise AssertionError("server did not start:\n" + self.log.read_text()[-3000:])
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.proc = None
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[Server]:
+    srv = Server(tmp_path / "den3d.db", tmp_path / "server.log")
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def files(views: list[bytes]) -> dict[str, tuple[str, bytes, str]]:
+    return {f"view_{i}": (f"v{i}.png", v, "image/png") for i, v in enumerate(views)}
+
+
+def recognize_all(client: httpx.Client, coil20: Path, labels: list[str]) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for label in labels:
+        obj = OBJECTS[label]
+        out[label] = []
+        for start in (12, 15, 18, 21):  # held-out triplets: view indices never taught
+            r = client.post("/v1/recognize", files=files(coil20_triplet(coil20, obj, start)),
+                            headers=READ)
+            assert r.status_code == 200, r.text
+            out[label].append(r.json()["label"])
+    return out
+
+
+def test_teach_recognize_restart_rollback(server: Server, coil20: Path) -> None:
+    with httpx.Client(base_url=server.url, timeout=120) as client:
+        versions = []
+        for label, obj in OBJECTS.items():
+            for start in range(0, 12, 3):  # training triplets: view indices 0..11
+                r = client.post(
+                    "/v1/teach",
+                    data={"label": label},
+                    files=files(coil20_triplet(coil20, obj, start)),
+                    headers={**TEACH, "Idempotency-Key": f"{label}-{start}"},
+                )
+                assert r.status_code == 202, r.text
+            r = client.post(
+                "/v1/teach?wait=true",
+                data={"label": label},
+                files=files(coil20_triplet(coil20, obj, 11)),
+                headers=TEACH,
+            )
+            assert r.status_code == 200, r.text
+            job = r.json()["job"]
+            assert job["status"] == "succeeded", job
+            versions.append(job["result_version"])
+        assert versions[0] is None  # one category: no head yet, and the job said why
+        assert versions[1:] == [1, 2, 3, 4]
+        time.sleep(1.5)  # the API follows the active pointer within version_poll_s
+        before = recognize_all(client, coil20, list(OBJECTS))
+        correct = sum(p == label for label, preds in before.items() for p in preds)
+        assert correct >= 18, before  # 20 held-out triplets
+        r = client.get("/v1/models", headers=READ).json()
+        assert r["active_version"] == 4 and len(r["versions"]) == 4
+
+    server.stop()
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=120) as client:
+        after = recognize_all(client, coil20, list(OBJECTS))
+        assert after == before  # the same head, loaded from the database
+        cats = client.get("/v1/categories", headers=READ).json()["categories"]
+        assert {c["name"]: c["example_count"] for c in cats} == {k: 5 for k in OBJECTS}
+        # Roll back to version 3 (4 categories): the fifth is no longer recognized.
+        r = client.post("/v1/models/3/activate", headers=ADMIN)
+        assert r.status_code == 200, r.text
+        rolled = recognize_all(client, coil20, ["cup"])
+        assert "cup" not in rolled["cup"]
+        r = client.post("/v1/recognize", files=files(coil20_triplet(coil20, 5, 12)),
+                        headers=READ)
+        assert r.json()["model_version"] == 3
