@@ -358,15 +358,7 @@ def build_backbone(
     Raises :class:`BackboneUnavailableError` for every reason the backbone cannot be built: bad
     spec, missing package or file, a file that is not the architecture's state dict, bad sizes.
     """
-    if (
-        isinstance(image_size, bool)
-        or not isinstance(image_size, int)
-        or (image_size < _DOWNSAMPLING or image_size % _DOWNSAMPLING)
-    ):
-        raise BackboneUnavailableError(
-            f"image_size must be a positive multiple of {_DOWNSAMPLING} (the CNNs downsample by "
-            f"{_DOWNSAMPLING}), got {image_size!r}"
-        )
+    _check_image_size(image_size)
     if batch_size < 1:
         raise BackboneUnavailableError(f"batch_size must be at least 1, got {batch_size}")
     if num_threads is not None and num_threads < 1:
@@ -398,10 +390,23 @@ def load_imagenet_classifier(spec: str = DEFAULT_BACKBONE, *, image_size: int = 
     For checking that weights are real (a photo lands in its ImageNet class), not for serving.
     Frozen and in eval mode; raises :class:`BackboneUnavailableError` as :func:`build_backbone`.
     """
+    _check_image_size(image_size)
     name, path = parse_backbone_spec(spec)
     net, _ = _load_classifier(name, path, image_size)
     model = nn.Sequential(ARCHITECTURES[name].input_scaling(), net)
     return model.eval().requires_grad_(False)
+
+
+def _check_image_size(image_size: int) -> None:
+    if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
+        valid = False
+    else:
+        valid = image_size % _DOWNSAMPLING == 0
+    if not valid:
+        raise BackboneUnavailableError(
+            f"image_size must be a positive multiple of {_DOWNSAMPLING} (the CNNs downsample by "
+            f"{_DOWNSAMPLING}), got {image_size!r}"
+        )
 
 
 def _load_classifier(name: str, path: Path | None, image_size: int) -> tuple[nn.Module, str]:

@@ -74,6 +74,11 @@ class DenHyperParams:
     """Epoch budget per training phase (reference code)."""
     perfect_epochs_to_stop: int = 10
     """Stop a phase after this many epochs at 100 % training accuracy (reference code)."""
+    max_steps: int | None = None
+    """Optional bound on optimiser steps per phase (None: epochs only, as the reference code).
+    With rehearsal the task data grows with every known category, so an epoch budget alone makes
+    a task's cost grow linearly with the categories (the paper's ~9x); a step budget keeps it
+    flat."""
     val_patience: int = 0
     """>0: also stop when validation accuracy has not improved for this many epochs and keep the
     best epoch's weights (not in the reference code; 0 keeps it faithful)."""
@@ -102,6 +107,8 @@ class DenHyperParams:
             raise ValueError("hidden must be two positive sizes")
         if self.k < 1 or self.batch_size < 1 or self.max_epochs < 1:
             raise ValueError("k, batch_size and max_epochs must be >= 1")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError("max_steps must be >= 1 or None")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError("val_fraction must be in [0, 1)")
         if self.tau < 0.0:
@@ -747,11 +754,18 @@ class DenHead:
         epochs = 0
         train_acc = 0.0
         val_acc: float | None = None
+        steps = 0
         for _epoch in range(hp.max_epochs):
+            if hp.max_steps is not None and steps >= hp.max_steps:
+                break
             epochs += 1
             perm = torch.randperm(n, generator=gen)
             correct = 0
+            seen = 0
             for start in range(0, n, hp.batch_size):
+                if hp.max_steps is not None and steps >= hp.max_steps:
+                    break
+                steps += 1
                 idx = perm[start : start + hp.batch_size]
                 opt.zero_grad(set_to_none=True)
                 out = forward(idx, False)
@@ -765,7 +779,8 @@ class DenHead:
                 if after_step is not None:
                     after_step()
                 correct += int((out.detach().argmax(dim=1) == data.y_train[idx]).sum())
-            train_acc = correct / max(n, 1)
+                seen += len(idx)
+            train_acc = correct / max(seen, 1)
             with torch.no_grad():
                 val_acc = float((forward(None, True).argmax(dim=1) == data.y_val).float().mean())
             if hp.val_patience > 0:

@@ -247,8 +247,10 @@ def _pil_grey_and_alpha(image: Image.Image) -> tuple[NDArray[np.uint8], NDArray[
             image = image.convert("RGB")  # CMYK, YCbCr, LAB, HSV...
         grey = image if image.mode == "L" else image.convert("L")
         return np.asarray(grey), None
-    if mode != "LA":
-        image = image.convert("RGBA")  # premultiplied modes and palettes are expanded first
+    if mode == "La":
+        image = image.convert("LA")  # Pillow converts premultiplied grey only to LA
+    elif mode != "LA":
+        image = image.convert("RGBA")  # palettes and colour keys are expanded first
     alpha = np.asarray(image.getchannel("A"))
     grey = image.getchannel("L") if image.mode == "LA" else image.convert("L")
     return np.asarray(grey), alpha
@@ -422,17 +424,15 @@ class ViewTriplet:
                 f"got a single {type(images).__name__}"
             )
         try:
-            items = list(images)
+            count = len(images)
         except TypeError:
             raise ViewCountError(
                 f"expected exactly 3 views (view_0, view_1, view_2), got {type(images).__name__}"
             ) from None
-        if len(items) != 3:
-            raise ViewCountError(
-                f"expected exactly 3 views (view_0, view_1, view_2), got {len(items)}"
-            )
+        if count != 3:
+            raise ViewCountError(f"expected exactly 3 views (view_0, view_1, view_2), got {count}")
         views = np.empty((3, size, size), dtype=np.uint8)
-        for index, item in enumerate(items):
+        for index, item in enumerate(images):
             try:
                 grey = decode_image(item, max_pixels=max_pixels, max_bytes=max_bytes)
                 views[index] = to_model_input(grey, size)
@@ -561,8 +561,8 @@ def orthographic_views(
     """
     size = check_image_size(image_size)
     _check_projection_arguments(size, splat, min_points, max_points, margin)
-    cloud = _validated_cloud(points, min_points=min_points, max_points=max_points)
-    frame = _principal_coordinates(cloud)
+    cloud, magnitude = _validated_cloud(points, min_points=min_points, max_points=max_points)
+    frame = _principal_coordinates(cloud, magnitude)
     return _render_depth_views(frame, size=size, splat=splat, margin=margin)
 
 
@@ -577,8 +577,11 @@ def _check_projection_arguments(
         raise ValueError(f"margin must lie in [0, 0.5), got {margin!r}")
 
 
-def _validated_cloud(points: ArrayLike, *, min_points: int, max_points: int) -> np.ndarray:
-    """The points as a numeric ``(N, 3)`` array (dtype unchanged), or :class:`PointCloudError`."""
+def _validated_cloud(
+    points: ArrayLike, *, min_points: int, max_points: int
+) -> tuple[np.ndarray, float]:
+    """The points as a numeric ``(N, 3)`` array (dtype unchanged) and their largest absolute
+    coordinate, or :class:`PointCloudError`."""
     try:
         array = np.asarray(points)
     except Exception as exc:
@@ -593,20 +596,20 @@ def _validated_cloud(points: ArrayLike, *, min_points: int, max_points: int) -> 
         raise PointCloudError(f"too few points: got {count}, need at least {min_points}")
     if count > max_points:
         raise PointCloudError(f"too many points: got {count}, the limit is {max_points}")
-    # Fast path: max/min propagate NaN and see inf, so a clean cloud costs no boolean N x 3 mask.
-    if array.dtype.kind == "f" and not (np.isfinite(array.max()) and np.isfinite(array.min())):
+    # max/min propagate NaN and see inf, so a clean cloud costs no boolean N x 3 mask.
+    high, low = array.max(), array.min()
+    if array.dtype.kind == "f" and not (np.isfinite(high) and np.isfinite(low)):
         bad = count - int(np.count_nonzero(np.isfinite(array).all(axis=1)))
         raise PointCloudError(f"{bad} of {count} points have NaN or infinite coordinates")
-    return array
+    return array, max(float(high), -float(low))
 
 
-def _principal_coordinates(cloud: np.ndarray) -> NDArray[np.float64]:
+def _principal_coordinates(cloud: np.ndarray, magnitude: float) -> NDArray[np.float64]:
     """The cloud in its canonical right-handed principal frame, as ``(3, N)`` float64.
 
     Rows are the coordinates along axes 1, 2, 3. The result carries an arbitrary positive scale
     factor, which rendering removes again.
     """
-    magnitude = max(float(cloud.max()), -float(cloud.min()))
     if magnitude == 0.0:
         raise PointCloudError("degenerate point cloud: all points are identical")
     # One copy does three jobs: float64, units of the largest coordinate (squares and cubes stay
@@ -614,7 +617,7 @@ def _principal_coordinates(cloud: np.ndarray) -> NDArray[np.float64]:
     # a (3, N) layout whose rows are contiguous. Thin products below use einsum rather than BLAS:
     # an N x 3 @ 3 x 3 matmul through threaded OpenBLAS is 100x slower on a busy machine.
     centred = np.empty((3, cloud.shape[0]), dtype=np.float64)
-    np.divide(cloud.T, magnitude, out=centred)
+    np.divide(cloud.T, magnitude, out=centred, dtype=np.float64)
     centred -= centred.mean(axis=1, keepdims=True)
     covariance = np.einsum("in,jn->ij", centred, centred) / centred.shape[1]
     _, eigenvectors = np.linalg.eigh(covariance)  # ascending eigenvalues, unit columns
@@ -667,38 +670,40 @@ def _render_depth_views(
 ) -> NDArray[np.uint8]:
     """Z-buffer ``(3, N)`` principal coordinates into three ``size x size`` depth images.
 
-    ``coords`` is overwritten. The work happens in place and in reused scratch rows: at 500k
-    points every fresh temporary is megabytes of page faults.
+    Every pass over the points goes through one reused scratch row: at 500k points each fresh
+    temporary costs megabytes of page faults and memory traffic.
     """
     count = coords.shape[1]
     low = coords.min(axis=1)
     high = coords.max(axis=1)
     largest = float((high - low).max())
-    depth_step = 254.0 / largest
-    scratch = np.empty(count, dtype=np.float64)
-    depth = np.empty((3, count), dtype=np.uint8)
-    for view, (_, _, depth_axis, camera_side) in enumerate(_VIEW_LAYOUT):
-        nearest = float(high[depth_axis] if camera_side > 0 else -low[depth_axis])
-        # Nearest point -> 255; 254 levels per largest extent, so the farthest is still >= 1.
-        np.multiply(coords[depth_axis], camera_side * depth_step, out=scratch)
-        scratch += 255.0 - nearest * depth_step
-        np.rint(scratch, out=scratch)
-        np.clip(scratch, 1.0, 255.0, out=scratch)
-        depth[view] = scratch
-    # Pixel index along each principal axis, with the bounding box centred in the view.
     scale = size * (1.0 - 2.0 * margin) / largest
-    coords *= scale
-    coords += (size / 2.0 - (low + high) / 2.0 * scale)[:, None]
-    np.floor(coords, out=coords)
-    np.clip(coords, 0.0, size - 1.0, out=coords)
-    cells = coords.astype(np.int32)
+    offset = size / 2.0 - (low + high) / 2.0 * scale  # centres the bounding box
+    scratch = np.empty(count, dtype=np.float64)
+    cells = np.empty((3, count), dtype=np.int32)
+    for axis in range(3):
+        np.multiply(coords[axis], scale, out=scratch)
+        scratch += offset[axis]
+        # Pixel positions lie in [S * margin, S * (1 - margin)] up to rounding, so the truncating
+        # cast is floor (a rounding-negative -1e-13 becomes 0, as clipping would make it) and
+        # only the far edge, exactly S when margin is 0, needs clipping.
+        cells[axis] = scratch
+    np.minimum(cells, size - 1, out=cells)
+    depth_step = 254.0 / largest
+    depth = np.empty(count, dtype=np.uint8)
     pixel = np.empty(count, dtype=np.int32)
     views = np.zeros((3, size * size), dtype=np.uint8)
-    for view, (column_axis, up_axis, _, _) in enumerate(_VIEW_LAYOUT):
+    for view, (column_axis, up_axis, depth_axis, camera_side) in enumerate(_VIEW_LAYOUT):
+        nearest = float(high[depth_axis] if camera_side > 0 else -low[depth_axis])
+        # Nearest point -> 255, 254 levels per largest extent, so the farthest is still >= 1.
+        # The values lie in [1.5, 255.5] up to rounding: +0.5 and truncation round half up.
+        np.multiply(coords[depth_axis], camera_side * depth_step, out=scratch)
+        scratch += 255.5 - nearest * depth_step
+        depth[:] = scratch
         np.subtract(size - 1, cells[up_axis], out=pixel)  # rows run bottom to top
         pixel *= size
         pixel += cells[column_axis]
-        np.maximum.at(views[view], pixel, depth[view])  # z-buffer: the nearest (brightest) wins
+        np.maximum.at(views[view], pixel, depth)  # z-buffer: the nearest (brightest) point wins
     images = views.reshape(3, size, size)
     if splat:
         images = _max_filter(images, splat)

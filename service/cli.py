@@ -222,6 +222,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--batch-size", type=int, default=64)
     r.set_defaults(func=cmd_reembed)
 
+    b = sub.add_parser("bench", help="benchmarks against a real server on loopback")
+    b.add_argument("target", choices=["service"])
+    from service import bench
+
+    bench.add_arguments(b)
+    b.set_defaults(func=bench.run)
+
     # Imported lazily: the evaluation harness pulls in plotting, which serving never needs.
     if importlib.util.find_spec("service.evaluate_command") is not None:
         evaluate_command = importlib.import_module("service.evaluate_command")

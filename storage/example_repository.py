@@ -89,13 +89,13 @@ def add_examples(session: Session, category: Category, rows: Iterable[NewExample
         examples.append(
             Example(
                 category_id=category.id,
-                source=row.source,
+                source=ExampleSource(row.source).value,
                 views=row.views,
                 views_media_type=row.views_media_type,
                 features=row.features,
                 feature_dim=row.feature_dim,
                 feature_identity=row.feature_identity,
-                split=row.split,
+                split=Split(row.split).value,
                 idempotency_key=row.idempotency_key,
                 job_id=row.job_id,
                 created_at=now,
@@ -172,7 +172,8 @@ def example_ids_by_category(
     result: dict[str, list[str]] = defaultdict(list)
     for name, example_id in session.execute(query).all():
         result[name].append(example_id)
-    return dict(result)
+    # Sorted in Python, not by the database collation, so the order is the same on every engine.
+    return {name: sorted(ids) for name, ids in result.items()}
 
 
 def load_features(session: Session, ids: Sequence[str]) -> dict[str, npt.NDArray[np.float32]]:

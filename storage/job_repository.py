@@ -222,7 +222,7 @@ def finish_job(
         update(Job)
         .where(_held_by(job_id, worker_id))
         .values(
-            status=status,
+            status=JobStatus(status).value,
             result_version=result_version,
             report=report,
             error=error,

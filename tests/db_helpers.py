@@ -71,17 +71,38 @@ def sqlite_url(directory: Path, name: str = "den3d.db") -> str:
     return f"sqlite:///{(directory / name).resolve()}"
 
 
-def create_pg_database(admin_url: str | None = None, prefix: str = "den3d_test") -> str:
-    """Create an empty PostgreSQL database; return its URL."""
+def create_pg_database(
+    admin_url: str | None = None, prefix: str = "den3d_test", template: str | None = None
+) -> str:
+    """Create a PostgreSQL database (empty, or a copy of database ``template``); return its URL.
+
+    Copying a migrated template is several times faster than migrating each test database.
+    """
     admin = make_url(admin_url or pg_admin_url())
     name = f"{prefix}_{uuid.uuid4().hex[:8]}"
+    copy = f' TEMPLATE "{template}"' if template else ""
     engine = create_engine(admin, isolation_level="AUTOCOMMIT")
     try:
         with engine.connect() as connection:
-            connection.execute(text(f'CREATE DATABASE "{name}"'))
+            connection.execute(text(f'CREATE DATABASE "{name}"{copy}'))
     finally:
         engine.dispose()
     return admin.set(database=name).render_as_string(hide_password=False)
+
+
+def create_migrated_pg_template(admin_url: str | None = None) -> str:
+    """Create a database migrated to head, to copy with ``create_pg_database(template=...)``.
+
+    Returns its URL; drop it with :func:`drop_pg_database` when the test session ends.
+    """
+    url = create_pg_database(admin_url, prefix="den3d_template")
+    engine = make_engine(url)
+    try:
+        run_migrations(engine)
+    finally:
+        # CREATE DATABASE ... TEMPLATE refuses while anyone is connected to the template.
+        engine.dispose()
+    return url
 
 
 def drop_pg_database(database_url: str, admin_url: str | None = None) -> None:
@@ -103,11 +124,14 @@ def drop_pg_database(database_url: str, admin_url: str | None = None) -> None:
 
 
 @contextmanager
-def temporary_database_url(backend: str, directory: Path) -> Iterator[str]:
-    """Yield the URL of a fresh, empty database of ``backend`` ("sqlite" or "postgresql").
+def temporary_database_url(
+    backend: str, directory: Path, *, pg_template: str | None = None
+) -> Iterator[str]:
+    """Yield the URL of a fresh database of ``backend`` ("sqlite" or "postgresql").
 
     SQLite lives in a file under ``directory``; PostgreSQL gets its own database, dropped on
-    exit. Raises :class:`RuntimeError` with :func:`pg_unavailable_reason` if PostgreSQL is down.
+    exit, empty or copied from the database named ``pg_template``. Raises
+    :class:`RuntimeError` with :func:`pg_unavailable_reason` if PostgreSQL is down.
     """
     if backend == "sqlite":
         yield sqlite_url(directory)
@@ -118,7 +142,7 @@ def temporary_database_url(backend: str, directory: Path) -> Iterator[str]:
     reason = pg_unavailable_reason(admin)
     if reason is not None:
         raise RuntimeError(reason)
-    url = create_pg_database(admin)
+    url = create_pg_database(admin, template=pg_template)
     try:
         yield url
     finally:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -112,6 +112,16 @@ def small_vgg16_state(seed: int = 0) -> StateDict:
         else:
             state[key] = torch.randn(shape, generator=gen) * 0.01
     return state
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    # Tests share 2 cores with other work; with 2 intra-op threads on a busy machine OpenMP
+    # spin-waits and this file ran 5x slower. One thread keeps it under a minute regardless.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

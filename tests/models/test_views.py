@@ -6,7 +6,6 @@ import io
 import struct
 import time
 import zlib
-from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
@@ -938,21 +937,25 @@ def test_non_numeric_points(points: Any) -> None:
         orthographic_views(points)
 
 
+def far_away_cloud(spread: float) -> np.ndarray:
+    """100 points 1e6 from the origin, scattered by ``spread``."""
+    noise = np.random.default_rng(0).normal(size=(100, 3)) * spread
+    return np.tile([1e6, 1e6, 1e6], (100, 1)) + noise
+
+
 @pytest.mark.parametrize(
-    "make",
-    [
-        lambda: np.zeros((100, 3)),
-        lambda: np.tile([1.5, -2.0, 3.0], (100, 1)),
-        lambda: (
-            np.tile([1e6, 1e6, 1e6], (100, 1))
-            + np.random.default_rng(0).normal(size=(100, 3)) * 1e-12
-        ),
-    ],
-    ids=["all-zero", "identical", "identical-up-to-rounding"],
+    "points",
+    [np.zeros((100, 3)), np.tile([1.5, -2.0, 3.0], (100, 1)), far_away_cloud(1e-5)],
+    ids=["all-zero", "identical", "spread-1e-11-of-position"],
 )
-def test_degenerate_clouds(make: Callable[[], np.ndarray]) -> None:
+def test_degenerate_clouds(points: np.ndarray) -> None:
     with pytest.raises(PointCloudError, match="degenerate"):
-        orthographic_views(make())
+        orthographic_views(points)
+
+
+def test_small_but_resolvable_cloud_far_away_is_fine() -> None:
+    views = orthographic_views(far_away_cloud(1e-3))  # 1e-9 of its distance: well above noise
+    assert all(view.max() == 255 for view in views)
 
 
 def test_flat_and_thin_clouds_are_fine() -> None:

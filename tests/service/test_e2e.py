@@ -120,13 +120,20 @@ def test_teach_recognize_restart_rollback(server: Server, coil20: Path) -> None:
             assert job["status"] == "succeeded", job
             versions.append(job["result_version"])
         assert versions[0] is None  # one category: no head yet, and the job said why
-        assert versions[1:] == [1, 2, 3, 4]
+        # Teaches that arrive while a job runs go into the next job, so a category may take
+        # more than one version; the versions still only grow.
+        assert all(v is not None for v in versions[1:])
+        assert versions[1:] == sorted(versions[1:]) and len(set(versions[1:])) == 4
         time.sleep(1.5)  # the API follows the active pointer within version_poll_s
         before = recognize_all(client, coil20, list(OBJECTS))
         correct = sum(p == label for label, preds in before.items() for p in preds)
         assert correct >= 18, before  # 20 held-out triplets
-        r = client.get("/v1/models", headers=READ).json()
-        assert r["active_version"] == 4 and len(r["versions"]) == 4
+        models = client.get("/v1/models", headers=READ).json()
+        assert models["active_version"] == versions[-1]
+        assert sorted(models["versions"][0]["categories"]) == sorted(OBJECTS)
+        without_cup = max(
+            v["version"] for v in models["versions"] if "cup" not in v["categories"]
+        )
 
     server.stop()
     server.start()
@@ -135,11 +142,11 @@ def test_teach_recognize_restart_rollback(server: Server, coil20: Path) -> None:
         assert after == before  # the same head, loaded from the database
         cats = client.get("/v1/categories", headers=READ).json()["categories"]
         assert {c["name"]: c["example_count"] for c in cats} == {k: 5 for k in OBJECTS}
-        # Roll back to version 3 (4 categories): the fifth is no longer recognized.
-        r = client.post("/v1/models/3/activate", headers=ADMIN)
+        # Roll back to the last version without "cup": cup is no longer recognized.
+        r = client.post(f"/v1/models/{without_cup}/activate", headers=ADMIN)
         assert r.status_code == 200, r.text
         rolled = recognize_all(client, coil20, ["cup"])
         assert "cup" not in rolled["cup"]
         r = client.post("/v1/recognize", files=files(coil20_triplet(coil20, 5, 12)),
                         headers=READ)
-        assert r.json()["model_version"] == 3
+        assert r.json()["model_version"] == without_cup

@@ -63,14 +63,3 @@ def add_one_version(session: Session) -> int:
         hidden_sizes=[4],
         params=10,
     ).version
-
-
-def run_second_while_first_is_uncommitted(
-    first: Callable[[], None], second: Callable[[], T], hold_seconds: float = 0.3
-) -> T:
-    """Run ``second`` in a thread while ``first``'s writes are flushed but not yet committed.
-
-    ``first`` must be a function that writes in its own unit of work and returns before the
-    commit is wanted... it is given as a generator-free callable pair instead: see callers.
-    """
-    raise NotImplementedError

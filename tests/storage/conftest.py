@@ -10,11 +10,14 @@ from pathlib import Path
 
 import pytest
 from sqlalchemy import Engine
+from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
-from storage.db import make_session_factory
+from storage.db import make_engine, make_session_factory
 from tests.db_helpers import (
     BACKENDS,
+    create_migrated_pg_template,
+    drop_pg_database,
     migrated_engine,
     pg_admin_url,
     pg_required,
@@ -43,10 +46,28 @@ def database_url(backend: str, tmp_path: Path) -> Iterator[str]:
         yield url
 
 
+@pytest.fixture(scope="session")
+def pg_migrated_template() -> Iterator[str]:
+    """Name of a PostgreSQL database at Alembic head, copied for each test (session-wide)."""
+    url = create_migrated_pg_template(pg_admin_url())
+    try:
+        yield str(make_url(url).database)
+    finally:
+        drop_pg_database(url)
+
+
 @pytest.fixture
-def engine(database_url: str) -> Iterator[Engine]:
-    """An engine on a fresh database migrated to head."""
-    with migrated_engine(database_url) as migrated:
+def engine(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Engine]:
+    """An engine on a fresh database migrated to head (its own database, not ``database_url``)."""
+    if backend == "postgresql":
+        # Requested lazily so a SQLite-only run never touches PostgreSQL.
+        template: str = request.getfixturevalue("pg_migrated_template")
+        with temporary_database_url(backend, tmp_path, pg_template=template) as url:
+            migrated = make_engine(url)
+            yield migrated
+            migrated.dispose()
+        return
+    with temporary_database_url(backend, tmp_path) as url, migrated_engine(url) as migrated:
         yield migrated
 
 
@@ -54,3 +75,9 @@ def engine(database_url: str) -> Iterator[Engine]:
 def session_factory(engine: Engine) -> sessionmaker[Session]:
     """The service's default (read-write) session factory on :func:`engine`."""
     return make_session_factory(engine)
+
+
+@pytest.fixture
+def engine_url(engine: Engine) -> str:
+    """The URL of :func:`engine`'s database, password included (for child processes)."""
+    return engine.url.render_as_string(hide_password=False)

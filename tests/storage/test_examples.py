@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 import pytest
 from sqlalchemy import Engine
@@ -203,3 +206,32 @@ def test_bad_rows_are_refused(session_factory: sessionmaker[Session]) -> None:
         ):
             with pytest.raises(IntegrityViolation):
                 example_repository.add_examples(session, mug, [bad])
+
+
+def test_concurrent_get_or_create_of_a_new_name(session_factory: sessionmaker[Session]) -> None:
+    # The first transaction has inserted "mug" but not committed when the second asks for it:
+    # PostgreSQL blocks the second INSERT on the unique index and then reports a violation,
+    # which get_or_create absorbs in a SAVEPOINT; SQLite makes the second wait at BEGIN.
+    inserted = threading.Event()
+    results: dict[str, int] = {}
+    errors: list[BaseException] = []
+
+    def second() -> None:
+        try:
+            inserted.wait(timeout=10)
+            with session_factory.begin() as session:
+                results["second"] = category_repository.get_or_create(session, "mug").id
+        except BaseException as exc:
+            errors.append(exc)
+
+    thread = threading.Thread(target=second)
+    thread.start()
+    with session_factory.begin() as session:
+        results["first"] = category_repository.get_or_create(session, "mug").id
+        inserted.set()
+        time.sleep(0.3)
+    thread.join(timeout=30)
+    assert errors == []
+    assert results["first"] == results["second"]
+    with session_factory() as session:
+        assert [s.name for s in category_repository.list_with_counts(session)] == ["mug"]

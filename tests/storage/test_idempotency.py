@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from datetime import UTC, datetime, timedelta
 
 import pytest
@@ -70,3 +72,31 @@ def test_prune_drops_old_records(session_factory: sessionmaker[Session]) -> None
     with session_factory() as session:
         assert idempotency_repository.get(session, "old", "teach") is None
         assert idempotency_repository.get(session, "new", "teach") is not None
+
+
+def test_concurrent_duplicate_is_told_to_replay(session_factory: sessionmaker[Session]) -> None:
+    # Two requests with the same key and body: the second saves while the first's record is
+    # flushed but uncommitted. It must learn the first's response, not store its own.
+    saved = threading.Event()
+    outcome: list[BaseException] = []
+
+    def second() -> None:
+        saved.wait(timeout=10)
+        try:
+            with session_factory.begin() as session:
+                idempotency_repository.save(session, "k", "teach", HASH_A, {"job_id": "j2"}, 202)
+        except BaseException as exc:
+            outcome.append(exc)
+
+    thread = threading.Thread(target=second)
+    thread.start()
+    with session_factory.begin() as session:
+        idempotency_repository.save(session, "k", "teach", HASH_A, {"job_id": "j1"}, 202)
+        saved.set()
+        time.sleep(0.3)
+    thread.join(timeout=30)
+    assert len(outcome) == 1 and isinstance(outcome[0], DuplicateRequestError)
+    assert outcome[0].response == {"job_id": "j1"}
+    with session_factory() as session:
+        record = idempotency_repository.get(session, "k", "teach")
+        assert record is not None and record.response == {"job_id": "j1"}

@@ -135,14 +135,14 @@ def test_threads_racing_claim_every_job_exactly_once(
 
 @pytest.mark.slow
 def test_processes_racing_claim_every_job_exactly_once(
-    database_url: str, session_factory: sessionmaker[Session]
+    engine_url: str, session_factory: sessionmaker[Session]
 ) -> None:
     ids = add_queued_jobs(session_factory, 20)
     context = multiprocessing.get_context("spawn")
     ready = context.Barrier(5)  # 4 workers + this process: all start claiming together
     out = context.Queue()
     processes = [
-        context.Process(target=claim_until_empty, args=(database_url, f"p{i}", ready, out))
+        context.Process(target=claim_until_empty, args=(engine_url, f"p{i}", ready, out))
         for i in range(4)
     ]
     for process in processes:
