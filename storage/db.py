@@ -27,8 +27,8 @@ from typing import Any
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import Connection, Engine, create_engine, event, text
-from sqlalchemy.engine import URL, make_url
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.engine import URL, ExceptionContext, make_url
+from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from storage.errors import StorageUnavailableError
@@ -52,6 +52,7 @@ MIGRATION_LOCK_KEY = 0x64656E3364
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 MIGRATIONS_DIR = _PACKAGE_DIR / "migrations"
+#: For the command line: ``alembic -c <ALEMBIC_INI> upgrade head``.
 ALEMBIC_INI = _PACKAGE_DIR / "alembic.ini"
 
 
@@ -71,26 +72,62 @@ def _is_sqlite_memory(url: URL) -> bool:
     return database in ("", ":memory:") or "mode=memory" in str(url)
 
 
-def make_engine(url: str | URL, *, echo: bool = False, **kwargs: Any) -> Engine:
+def make_engine(
+    url: str | URL,
+    *,
+    echo: bool = False,
+    sqlite_busy_timeout_ms: int = SQLITE_BUSY_TIMEOUT_MS,
+    **kwargs: Any,
+) -> Engine:
     """Create an engine for a SQLite or PostgreSQL URL with den3d's connection settings.
 
     For a SQLite file URL the parent directory is created. Extra ``kwargs`` go to
-    :func:`sqlalchemy.create_engine`.
+    :func:`sqlalchemy.create_engine`. On either engine, a lost or refused connection (and on
+    SQLite a write lock not obtained within the busy timeout) surfaces from any statement as
+    :class:`StorageUnavailableError`, so callers can answer "try again later".
     """
     parsed = normalise_url(url)
-    if parsed.get_backend_name() == "sqlite":
-        return _make_sqlite_engine(parsed, echo=echo, **kwargs)
-    if parsed.get_backend_name() == "postgresql":
+    backend = parsed.get_backend_name()
+    if backend == "sqlite":
+        engine = _make_sqlite_engine(parsed, echo, sqlite_busy_timeout_ms, **kwargs)
+    elif backend == "postgresql":
         connect_args = dict(kwargs.pop("connect_args", {}))
         if "connect_timeout" not in parsed.query:
             connect_args.setdefault("connect_timeout", PG_CONNECT_TIMEOUT_S)
         # pre_ping: a restarted PostgreSQL leaves dead pooled connections behind.
         kwargs.setdefault("pool_pre_ping", True)
-        return create_engine(parsed, echo=echo, connect_args=connect_args, **kwargs)
-    raise ValueError(f"unsupported database URL {parsed.render_as_string(hide_password=True)!r}")
+        engine = create_engine(parsed, echo=echo, connect_args=connect_args, **kwargs)
+    else:
+        shown = parsed.render_as_string(hide_password=True)
+        raise ValueError(f"unsupported database URL {shown!r}")
+    event.listen(engine, "handle_error", _translate_unavailable)
+    return engine
 
 
-def _make_sqlite_engine(url: URL, *, echo: bool, **kwargs: Any) -> Engine:
+#: SQLite messages that mean "retry later" rather than "your statement is wrong".
+_SQLITE_UNAVAILABLE = ("database is locked", "unable to open database file", "disk i/o error")
+
+
+def _translate_unavailable(context: ExceptionContext) -> BaseException | None:
+    # Replacing the exception here covers every statement and every connect, so repositories
+    # need no try/except of their own for an unreachable or locked database.
+    original = context.original_exception
+    unavailable = context.is_disconnect or (
+        isinstance(context.sqlalchemy_exception, OperationalError)
+        and (
+            context.connection is None  # failed while connecting
+            or any(text_ in str(original).lower() for text_ in _SQLITE_UNAVAILABLE)
+        )
+    )
+    if not unavailable:
+        return None
+    url = context.engine.url.render_as_string(hide_password=True) if context.engine else "?"
+    error = StorageUnavailableError(f"database {url} is unavailable: {original}")
+    error.__cause__ = context.sqlalchemy_exception or original
+    return error
+
+
+def _make_sqlite_engine(url: URL, echo: bool, busy_timeout_ms: int, **kwargs: Any) -> Engine:
     memory = _is_sqlite_memory(url)
     if not memory and url.database and not url.database.startswith("file:"):
         Path(url.database).expanduser().parent.mkdir(parents=True, exist_ok=True)
@@ -102,12 +139,13 @@ def _make_sqlite_engine(url: URL, *, echo: bool, **kwargs: Any) -> Engine:
         dbapi_connection.isolation_level = None
         cursor = dbapi_connection.cursor()
         try:
+            # First, so that switching to WAL also waits for a concurrent opener.
+            cursor.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
             if not memory:
                 cursor.execute("PRAGMA journal_mode=WAL")
                 # NORMAL is durable across application crashes in WAL mode and much faster.
                 cursor.execute("PRAGMA synchronous=NORMAL")
             cursor.execute("PRAGMA foreign_keys=ON")
-            cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
         finally:
             cursor.close()
 
@@ -137,8 +175,12 @@ def make_session_factory(engine: Engine, *, read_only: bool = False) -> sessionm
 
 
 def alembic_config(url: str | URL | None = None) -> Config:
-    """An Alembic config pointing at the migrations shipped inside this package."""
-    config = Config(str(ALEMBIC_INI)) if ALEMBIC_INI.exists() else Config()
+    """An Alembic config pointing at the migrations shipped inside this package.
+
+    Built in code rather than read from ``alembic.ini`` (which serves the ``alembic`` command
+    line) so that running migrations never touches ``sys.path`` or logging configuration.
+    """
+    config = Config()
     config.set_main_option("script_location", str(MIGRATIONS_DIR))
     if url is not None:
         rendered = normalise_url(url).render_as_string(hide_password=False)

@@ -122,3 +122,27 @@ def _reader_then_writer(engine: Engine) -> None:
             category_repository.get_or_create(writer, "mug")
     with read_only() as reader:
         assert category_repository.get_by_name(reader, "mug") is not None
+
+
+def test_sqlite_lock_timeout_is_storage_unavailable(tmp_path: Path) -> None:
+    url = sqlite_url(tmp_path)
+    with migrated_engine(url):
+        pass
+    engine = make_engine(url, sqlite_busy_timeout_ms=100)
+    try:
+        factory = make_session_factory(engine)
+        with factory.begin() as holder:
+            category_repository.get_or_create(holder, "mug")  # holds the write lock
+            with pytest.raises(StorageUnavailableError), factory.begin() as blocked:
+                category_repository.get_or_create(blocked, "cup")
+    finally:
+        engine.dispose()
+
+
+def test_unreachable_postgres_fails_from_a_repository_call_too() -> None:
+    engine = make_engine("postgresql+psycopg://postgres@127.0.0.1:1/nothing")
+    try:
+        with pytest.raises(StorageUnavailableError), make_session_factory(engine)() as session:
+            category_repository.get_by_name(session, "mug")
+    finally:
+        engine.dispose()
