@@ -66,7 +66,7 @@ def test_teach_two_then_recognize_held_out(client: TestClient, coil20: Path) -> 
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["label"] == label and body["known"] is True
-        assert [s["label"] for s in body["top_k"]][0] == label and len(body["top_k"]) == 2
+        assert body["top_k"][0]["label"] == label and len(body["top_k"]) == 2
         assert body["model_version"] == 1 and body["recognition_id"]
         assert set(body["timings_ms"]) == {"decode", "embed", "head"}
     cats = client.get("/v1/categories", headers=READ).json()["categories"]
@@ -211,7 +211,8 @@ def test_bad_labels_are_rejected(client: TestClient) -> None:
 def test_roles(client: TestClient) -> None:
     views = b64([png(), png(), png()])
     assert client.get("/v1/models").status_code == 401
-    assert client.get("/v1/models", headers={"Authorization": "Bearer wrong-key-123"}).status_code == 401
+    wrong = {"Authorization": "Bearer wrong-key-123"}
+    assert client.get("/v1/models", headers=wrong).status_code == 401
     assert client.get("/v1/models", headers=READ).status_code == 200
     r = client.post("/v1/teach", json={"label": "a", "examples": [{"views": views}]}, headers=READ)
     assert r.status_code == 403 and "teach" in r.json()["detail"]
