@@ -85,6 +85,8 @@ _DEGENERATE_RELATIVE_EXTENT = 1e-10
 # Standardised skewness (or tail asymmetry) below this is treated as "no preferred direction";
 # a rotated copy of a cloud reproduces these statistics to ~1e-15, far inside the tolerance.
 _SIGN_TOLERANCE = 1e-6
+# Points per block when rotating into the principal frame: 3 x 16384 float64 = 384 KiB, in L2.
+_PROJECTION_BLOCK = 16_384
 
 ImageSource: TypeAlias = bytes | bytearray | memoryview | np.ndarray | Image.Image
 """One view as a client may send it: encoded PNG/JPEG bytes, a pixel array, or a Pillow image."""
@@ -615,14 +617,17 @@ def _principal_coordinates(cloud: np.ndarray, magnitude: float) -> NDArray[np.fl
     # One copy does three jobs: float64, units of the largest coordinate (squares and cubes stay
     # far from overflow when clients send 1e300, and the degeneracy test becomes relative), and
     # a (3, N) layout whose rows are contiguous. Thin products below use einsum rather than BLAS:
-    # an N x 3 @ 3 x 3 matmul through threaded OpenBLAS is 100x slower on a busy machine.
+    # an N x 3 @ 3 x 3 matmul through threaded OpenBLAS ran 100x slower on a busy machine.
     centred = np.empty((3, cloud.shape[0]), dtype=np.float64)
     np.divide(cloud.T, magnitude, out=centred, dtype=np.float64)
     centred -= centred.mean(axis=1, keepdims=True)
     covariance = np.einsum("in,jn->ij", centred, centred) / centred.shape[1]
     _, eigenvectors = np.linalg.eigh(covariance)  # ascending eigenvalues, unit columns
     axes = np.ascontiguousarray(eigenvectors[:, ::-1])
-    coords = np.einsum("ji,jn->in", axes, centred)
+    coords = centred  # projected in place, block by block, so the temporaries stay in cache
+    for start in range(0, coords.shape[1], _PROJECTION_BLOCK):
+        block = coords[:, start : start + _PROJECTION_BLOCK]
+        block[...] = np.einsum("ji,jn->in", axes, block)
     extent = float(np.ptp(coords[0]))
     if not extent > _DEGENERATE_RELATIVE_EXTENT:
         raise PointCloudError(
@@ -644,9 +649,10 @@ def _principal_coordinates(cloud: np.ndarray, magnitude: float) -> NDArray[np.fl
 
 def _preferred_sign(projection: NDArray[np.float64]) -> float:
     """+1 or -1, intrinsic to the values: towards the long tail, else towards the farther end."""
-    squared = projection * projection
-    second = float(squared.mean())
-    third = float(np.dot(squared, projection)) / projection.shape[0]
+    # einsum, not np.dot: a long ddot goes through threaded OpenBLAS, which spins on a busy box.
+    count = projection.shape[0]
+    second = float(np.einsum("n,n->", projection, projection)) / count
+    third = float(np.einsum("n,n,n->", projection, projection, projection)) / count
     if abs(third) > _SIGN_TOLERANCE * second**1.5:
         return 1.0 if third > 0 else -1.0
     low, high = float(projection.min()), float(projection.max())

@@ -67,6 +67,8 @@ def test_list_is_newest_first_without_head_blobs(session_factory: sessionmaker[S
             _ = listed[0].head  # raiseload: a list must never pull blobs lazily
         assert [m.version for m in model_repository.list_versions(session, 3, offset=3)] == [2, 1]
         assert all(len(m.head_sha256) == 64 for m in listed)
+        # Asking for the head later in the same session still loads it.
+        assert model_repository.get_version(session, 5).head == b"x" * 1000 + bytes([4])
 
 
 def test_get_version_without_head_and_missing(session_factory: sessionmaker[Session]) -> None:
