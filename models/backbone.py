@@ -9,6 +9,12 @@ Weights are only ever read from local files (nothing is downloaded at run time),
 ``torch.load(weights_only=True)`` and a strict key/shape check, and the file's SHA-256 goes into
 :attr:`Backbone.identity` so that a head trained on one backbone is never silently used with
 features from another.
+
+Speed (2-core CPU VM, EfficientNet-Lite0 at 128 px, 2 torch threads, medians): one triplet
+14.5 ms in NCHW, 9.0 ms in channels_last; 8.1 vs 5.4 ms per triplet at batch 32. MobileNetV2
+and VGG16 gain 1.2-1.3x too, hence ``channels_last=True`` by default. When the cores are busy
+with other work (load ~6), 2 intra-op threads were 4-40x slower than 1 (OpenMP spin-waiting),
+while ``num_threads=1`` still gave 9-10 ms per triplet.
 """
 
 from __future__ import annotations
@@ -352,8 +358,8 @@ def build_backbone(
     how many items one forward pass holds; ``num_threads``, when given, is passed to
     ``torch.set_num_threads`` (process-wide). ``preprocessing`` names how the views were made and
     goes into the identity; by default ``models.views.preprocessing_identity(image_size)``.
-    ``channels_last`` runs the CNN in NHWC memory layout: same features to float rounding
-    (~1e-5), and 1.3-1.6x faster on CPU for all three architectures (see the module docstring).
+    ``channels_last`` runs the CNN in NHWC memory layout: the same features up to float rounding
+    (~1e-5) and faster on CPU for all three architectures (numbers in the module docstring).
 
     Raises :class:`BackboneUnavailableError` for every reason the backbone cannot be built: bad
     spec, missing package or file, a file that is not the architecture's state dict, bad sizes.
