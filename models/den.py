@@ -75,10 +75,15 @@ class DenHyperParams:
     perfect_epochs_to_stop: int = 10
     """Stop a phase after this many epochs at 100 % training accuracy (reference code)."""
     max_steps: int | None = None
-    """Optional bound on optimiser steps per phase (None: epochs only, as the reference code).
-    With rehearsal the task data grows with every known category, so an epoch budget alone makes
-    a task's cost grow linearly with the categories (the paper's ~9x); a step budget keeps it
-    flat."""
+    """Optional cap on mini-batch steps per phase in the epoch mode (None: epochs only, as the
+    reference code): early stopping still ends small tasks sooner, the cap bounds large ones
+    (not in the paper)."""
+    steps_per_phase: int | None = None
+    """None: epochs and early stopping as the reference code. An int: every phase runs exactly
+    this many mini-batch steps (batches drawn across epochs), checks validation accuracy ten
+    times and keeps the best weights. With rehearsal the task data grows with every known
+    category, so an epoch budget makes a task's cost grow linearly with the categories (the
+    paper's ~9x); a step budget makes it flat (not in the paper)."""
     val_patience: int = 0
     """>0: also stop when validation accuracy has not improved for this many epochs and keep the
     best epoch's weights (not in the reference code; 0 keeps it faithful)."""
@@ -99,6 +104,13 @@ class DenHyperParams:
     """'penalty': ``mu * |W|`` in the loss, as the paper writes it (Adam then leaves weights
     hovering near zero, so few are ever exactly zero); 'proximal': a soft-threshold step after
     every update (ISTA), which produces the exact zeros Algorithm 2's selection relies on."""
+    cosine_scale: float | None = None
+    """None: a linear output layer (paper). A float ``s``: cosine outputs,
+    ``s * cos(h2, w_c)`` with no bias, and each new category's weights imprinted with the mean
+    of its training rows' h2 activations (not in the paper). Old and new categories then score
+    on one scale, so the head is not biased towards the category trained last, and the
+    imprinted row is exactly zero on the units the new category does not use, which gives
+    Algorithm 2 a real sub-network to select."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -109,6 +121,8 @@ class DenHyperParams:
             raise ValueError("k, batch_size and max_epochs must be >= 1")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError("max_steps must be >= 1 or None")
+        if self.steps_per_phase is not None and self.steps_per_phase < 1:
+            raise ValueError("steps_per_phase must be >= 1 or None")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError("val_fraction must be in [0, 1)")
         if self.tau < 0.0:
@@ -117,6 +131,8 @@ class DenHyperParams:
             raise ValueError("input_norm must be 'none' or 'l2'")
         if self.l1_mode not in ("penalty", "proximal"):
             raise ValueError("l1_mode must be 'penalty' or 'proximal'")
+        if self.cosine_scale is not None and self.cosine_scale <= 0:
+            raise ValueError("cosine_scale must be > 0 or None")
 
     @classmethod
     def paper(cls, **overrides: Any) -> DenHyperParams:
@@ -127,18 +143,26 @@ class DenHyperParams:
     def fast(cls, **overrides: Any) -> DenHyperParams:
         """Service/evaluation defaults: the same method, with a bounded cost per task.
 
-        Bigger batches and validation early stopping keep a task to a few hundred steps; the
-        rehearsal cap keeps the replayed set from growing with stored examples; normalised
-        inputs make one learning rate fit every backbone.
+        Measured on COIL-100 / synthetic-40 (docs/evaluation): a cap on the steps of a phase
+        bounds a task's cost however many categories are known (early stopping still ends
+        small tasks sooner; ``steps_per_phase`` makes it exactly flat but measured ~2.5 GCA
+        points lower on COIL-100, one trial); the rehearsal cap bounds
+        the replayed set; normalised inputs make one learning rate fit every backbone; a cosine
+        output layer with imprinted new weights removes the bias towards the newest category
+        (the main source of forgetting of the linear head); hidden 256/128 starts at 384 units
+        instead of 1,280, enough for 1,280-d ImageNet features and 4x cheaper per step.
         """
         base: dict[str, Any] = {
+            "hidden": (256, 128),
             "batch_size": 32,
             "max_epochs": 40,
             "perfect_epochs_to_stop": 3,
             "val_patience": 5,
+            "max_steps": 150,
             "rehearsal_cap": 30,
             "rho": 10,
             "input_norm": "l2",
+            "cosine_scale": 16.0,
         }
         base.update(overrides)
         return cls(**base)
@@ -310,7 +334,26 @@ class DenHead:
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         h1 = torch.relu(x @ self.w1.T + self.b1)
         h2 = torch.relu(h1 @ self.w2.T + self.b2)
-        return h2 @ self.wo.T + self.bo
+        return self._outputs(h2, self.wo, self.bo)
+
+    def _outputs(self, h2: torch.Tensor, wo: torch.Tensor, bo: torch.Tensor) -> torch.Tensor:
+        """The output layer: linear (paper) or scaled cosine (``cosine_scale``)."""
+        scale = self.hparams.cosine_scale
+        if scale is None:
+            return h2 @ wo.T + bo
+        return scale * (F.normalize(h2, dim=1, eps=1e-8) @ F.normalize(wo, dim=1, eps=1e-8).T)
+
+    def _imprint(self, data: _TaskData, labels: Sequence[int]) -> None:
+        """Cosine mode: a new category's weights = mean h2 activation of its training rows."""
+        with torch.no_grad():
+            h1 = torch.relu(data.x_train @ self.w1.T + self.b1)
+            h2 = F.normalize(torch.relu(h1 @ self.w2.T + self.b2), dim=1, eps=1e-8)
+            old = [i for i in range(self.wo.shape[0]) if i not in set(labels)]
+            norm = float(self.wo[old].norm(dim=1).mean()) if old else 1.0
+            for label in labels:
+                rows = h2[data.y_train == label]
+                if len(rows):
+                    self.wo[label] = F.normalize(rows.mean(0), dim=0, eps=1e-8) * norm
 
     def logits(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
         """Raw output scores (n x categories)."""
@@ -377,6 +420,8 @@ class DenHead:
         self.categories.extend(new_names)
         self._grow_outputs(len(new_names), gen)
         data = self._split(new, replay, gen)
+        if hp.cosine_scale is not None and not initial and new_names:
+            self._imprint(data, [self.categories.index(n) for n in new_names])
         report = LearningReport(
             kind=kind,
             new_categories=new_names,
@@ -534,7 +579,7 @@ class DenHead:
 
         def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
             h = h2_va if val else (h2_tr if idx is None else h2_tr[idx])
-            return h @ wo.T + bo
+            return self._outputs(h, wo, bo)
 
         rep = self._fit("output-layer", data, [wo, bo], forward, [(wo, None)], gen)
         self.wo = self._zero_small(wo.detach(), torch.ones_like(self.wo, dtype=torch.bool))
@@ -573,7 +618,7 @@ class DenHead:
             x = data.x_val if val else (data.x_train if idx is None else data.x_train[idx])
             h1 = torch.relu(x @ params["w1"].T + params["b1"])
             h2 = torch.relu(h1 @ params["w2"].T + params["b2"])
-            return h2 @ params["wo"].T + params["bo"]
+            return self._outputs(h2, params["wo"], params["bo"])
 
         def drift_penalty() -> torch.Tensor:
             total = torch.zeros(())
@@ -648,7 +693,7 @@ class DenHead:
             def frozen(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
                 a1 = torch.relu(x @ self.w1[:o1].T + self.b1[:o1])
                 a2 = torch.relu(a1 @ self.w2[:o2, :o1].T + self.b2[:o2])
-                return a1, a2 @ self.wo[:, :o2].T + self.bo
+                return a1, a2
 
             a1_tr, base_tr = frozen(data.x_train)
             a1_va, base_va = frozen(data.x_val)
@@ -667,7 +712,10 @@ class DenHead:
                 x, a1, base = data.x_train[idx], a1_tr[idx], base_tr[idx]
             n1 = torch.relu(x @ w1n.T + b1n)
             n2 = torch.relu(torch.cat([a1, n1], dim=1) @ w2n.T + b2n)
-            return base + n2 @ won.T
+            if self.hparams.cosine_scale is not None:
+                return self._outputs(torch.cat([base, n2], dim=1),
+                                     torch.cat([self.wo[:, :o2], won], dim=1), self.bo)
+            return base @ self.wo[:, :o2].T + self.bo + n2 @ won.T
 
         rep = self._fit(
             "dynamic-expansion",
@@ -754,32 +802,60 @@ class DenHead:
         epochs = 0
         train_acc = 0.0
         val_acc: float | None = None
+
+        def step(idx: torch.Tensor) -> int:
+            opt.zero_grad(set_to_none=True)
+            out = forward(idx, False)
+            loss = F.cross_entropy(out, data.y_train[idx]) + penalty()
+            loss.backward()
+            if grad_hook is not None:
+                grad_hook()
+            opt.step()
+            if proximal:
+                shrink()
+            if after_step is not None:
+                after_step()
+            return int((out.detach().argmax(dim=1) == data.y_train[idx]).sum())
+
+        def validate() -> float:
+            with torch.no_grad():
+                return float((forward(None, True).argmax(dim=1) == data.y_val).float().mean())
+
+        if hp.steps_per_phase is not None:
+            # Fixed budget: the same work whatever the amount of task data; best-on-validation.
+            budget = hp.steps_per_phase
+            check = max(1, budget // 10)
+            done = correct = seen = 0
+            while done < budget:
+                epochs += 1
+                perm = torch.randperm(n, generator=gen)
+                for start in range(0, n, hp.batch_size):
+                    idx = perm[start : start + hp.batch_size]
+                    correct += step(idx)
+                    seen += len(idx)
+                    done += 1
+                    if done % check == 0 or done == budget:
+                        val_acc = validate()
+                        if val_acc >= best_val:  # ties: the later (longer trained) weights
+                            best_val = val_acc
+                            best_state = [p.detach().clone() for p in params]
+                    if done >= budget:
+                        break
+            train_acc = correct / max(seen, 1)
         steps = 0
-        for _epoch in range(hp.max_epochs):
+        for _epoch in range(0 if hp.steps_per_phase is not None else hp.max_epochs):
             if hp.max_steps is not None and steps >= hp.max_steps:
                 break
             epochs += 1
             perm = torch.randperm(n, generator=gen)
-            correct = 0
-            seen = 0
+            correct = seen = 0
             for start in range(0, n, hp.batch_size):
                 if hp.max_steps is not None and steps >= hp.max_steps:
                     break
-                steps += 1
                 idx = perm[start : start + hp.batch_size]
-                opt.zero_grad(set_to_none=True)
-                out = forward(idx, False)
-                loss = F.cross_entropy(out, data.y_train[idx]) + penalty()
-                loss.backward()
-                if grad_hook is not None:
-                    grad_hook()
-                opt.step()
-                if proximal:
-                    shrink()
-                if after_step is not None:
-                    after_step()
-                correct += int((out.detach().argmax(dim=1) == data.y_train[idx]).sum())
+                correct += step(idx)
                 seen += len(idx)
+                steps += 1
             train_acc = correct / max(seen, 1)
             with torch.no_grad():
                 val_acc = float((forward(None, True).argmax(dim=1) == data.y_val).float().mean())

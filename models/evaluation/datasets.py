@@ -124,8 +124,13 @@ def _view_order(files: list[Path]) -> list[Path]:
     """By the last number in the name (an angle or view index) when every name has one."""
     numbers = [_NUMBER.search(f.stem) for f in files]
     if all(numbers):
-        return [f for _, f in sorted(zip([int(m.group(1)) for m in numbers if m], files,
-                                          strict=True), key=lambda t: (t[0], t[1].name))]
+        return [
+            f
+            for _, f in sorted(
+                zip([int(m.group(1)) for m in numbers if m], files, strict=True),
+                key=lambda t: (t[0], t[1].name),
+            )
+        ]
     return sorted(files, key=lambda f: f.name)
 
 
@@ -265,7 +270,11 @@ def load_coil(
             split: Split = "train" if k < layout.train_below else "test"
             paths = (views[k], views[b], views[c])
             samples.append(_file_sample(root, f"obj{obj:03d}", f"obj{obj:03d}", split, paths))
-    params = {"layout": variant, "max_categories": max_categories, "train_below": layout.train_below}
+    params = {
+        "layout": variant,
+        "max_categories": max_categories,
+        "train_below": layout.train_below,
+    }
     return ViewDataset(variant, params, samples)
 
 
@@ -309,14 +318,22 @@ def load_modelnet_mvcnn(
                 for a, b, c in chosen:
                     samples.append(
                         _file_sample(
-                            root, cat_dir.name, obj, split, (views[a], views[b], views[c])  # type: ignore[arg-type]
+                            root,
+                            cat_dir.name,
+                            obj,
+                            split,
+                            (views[a], views[b], views[c]),
                         )
                     )
     if not samples:
         raise DatasetError(
             f"no MVCNN objects under {root}: expected <category>/<train|test>/<name>_001..012.png"
         )
-    params = {"layout": "modelnet-mvcnn", "all_triplets": all_triplets, "max_categories": max_categories}
+    params = {
+        "layout": "modelnet-mvcnn",
+        "all_triplets": all_triplets,
+        "max_categories": max_categories,
+    }
     return ViewDataset("modelnet40", params, samples)
 
 
@@ -333,8 +350,11 @@ def load_dataset(
     if name == "synthetic":
         from models.evaluation.synthetic import synthetic_dataset
 
-        n = synthetic_categories if max_categories is None else min(max_categories,
-                                                                    synthetic_categories)
+        n = (
+            synthetic_categories
+            if max_categories is None
+            else min(max_categories, synthetic_categories)
+        )
         return synthetic_dataset(n_categories=n, n_instances=synthetic_instances, seed=seed)
     if data_dir is None:
         raise DatasetError(f"dataset {name!r} needs --data-dir")

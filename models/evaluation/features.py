@@ -103,8 +103,13 @@ def _embed_samples(
 ) -> NDArray[np.float32]:
     out = np.empty((len(samples), backbone.feature_dim), dtype=np.float32)
     size = backbone.image_size
-    bar = tqdm(total=len(samples), desc=f"embed {label} [{kind}]", unit="triplet",
-               disable=not progress, leave=False)
+    bar = tqdm(
+        total=len(samples),
+        desc=f"embed {label} [{kind}]",
+        unit="triplet",
+        disable=not progress,
+        leave=False,
+    )
     for start in range(0, len(samples), batch_size):
         chunk = samples[start : start + batch_size]
         views = [s.render(size) for s in chunk]
@@ -151,8 +156,11 @@ def dataset_features(
             tmp,
             features=feats,
             keys_hash=np.array(_keys_hash(dataset)),
-            meta=np.array(json.dumps({"dataset": dataset.summary(), "backbone": backbone.identity,
-                                      "kind": kind})),
+            meta=np.array(
+                json.dumps(
+                    {"dataset": dataset.summary(), "backbone": backbone.identity, "kind": kind}
+                )
+            ),
         )
         tmp.replace(path)
     return FeatureSet(kind, feats, cats, splits, cache_hit=False)

@@ -167,7 +167,10 @@ class _Mlp:
     def fit(self, xs: list[np.ndarray], ys: list[int]) -> float:
         """Train every weight on the given rows; returns the validation accuracy kept."""
         cfg = self.cfg
-        x_tr, y_tr, x_va, y_va = [], [], [], []
+        x_tr: list[np.ndarray] = []
+        x_va: list[np.ndarray] = []
+        y_tr: list[int] = []
+        y_va: list[int] = []
         for rows, label in zip(xs, ys, strict=True):
             n = len(rows)
             n_val = 0 if n < 3 else max(1, round(n * cfg.val_fraction))
@@ -177,10 +180,7 @@ class _Mlp:
             x_tr.append(rows[perm[n_val:]])
             y_tr += [label] * (n - n_val)
         xt, yt = self.prepare(np.concatenate(x_tr)), torch.tensor(y_tr)
-        if y_va:
-            xv, yv = self.prepare(np.concatenate(x_va)), torch.tensor(y_va)
-        else:
-            xv, yv = xt, yt
+        xv, yv = (self.prepare(np.concatenate(x_va)), torch.tensor(y_va)) if y_va else (xt, yt)
         p = [t.clone().requires_grad_(True) for t in self.params()]
         opt: torch.optim.Optimizer
         if cfg.optimizer == "sgd":
@@ -189,9 +189,9 @@ class _Mlp:
             opt = torch.optim.Adam(p, lr=cfg.lr)
         best, best_p, since = -1.0, [t.detach().clone() for t in p], 0
         for _ in range(cfg.max_epochs):
-            perm = torch.randperm(len(yt), generator=self.gen)
+            order = torch.randperm(len(yt), generator=self.gen)
             for s in range(0, len(yt), cfg.batch_size):
-                idx = perm[s : s + cfg.batch_size]
+                idx = order[s : s + cfg.batch_size]
                 opt.zero_grad(set_to_none=True)
                 F.cross_entropy(self.forward(xt[idx], p), yt[idx]).backward()
                 opt.step()

@@ -218,8 +218,13 @@ def run_method(
         label = f"{name} trial {t + 1}/{len(orders)}"
         result.trials.append(
             run_trial(
-                factory, train[feature_kind], test[feature_kind], order, seed + t,
-                progress=progress, label=label,
+                factory,
+                train[feature_kind],
+                test[feature_kind],
+                order,
+                seed + t,
+                progress=progress,
+                label=label,
             )
         )
     return result

@@ -17,20 +17,23 @@ training object seen differently.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 from collections.abc import Callable
 from functools import partial
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from models.evaluation.datasets import Split, ViewDataset, ViewSample
 from models.views import orthographic_views
 
 GENERATOR_VERSION = "synthetic-v1"
-POINTS_PER_OBJECT = 3000
+POINTS_PER_OBJECT = 8000
 
 Points = NDArray[np.float64]
+Vec = ArrayLike
+"""A 3-vector argument: a tuple or an array."""
 Rng = np.random.Generator
 
 
@@ -52,24 +55,26 @@ class Parts:
         return np.concatenate(chunks)
 
 
-def _frame(axis: Points) -> tuple[Points, Points, Points]:
-    a = axis / np.linalg.norm(axis)
+def _frame(axis: Vec) -> tuple[Points, Points, Points]:
+    a = np.asarray(axis, float)
+    a = a / np.linalg.norm(a)
     helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = np.cross(a, helper)
     u /= np.linalg.norm(u)
     return a, u, np.cross(a, u)
 
 
-def revolve(profile: list[tuple[float, float]], centre: Points | None = None) -> Parts:
+def revolve(profile: list[tuple[float, float]], centre: Vec | None = None) -> Parts:
     """Surface of revolution around +z of a polyline of (radius, height) points."""
     c = np.zeros(3) if centre is None else np.asarray(centre, float)
     parts = Parts()
-    for (r0, z0), (r1, z1) in zip(profile[:-1], profile[1:], strict=True):
+    for (r0, z0), (r1, z1) in itertools.pairwise(profile):
         length = math.hypot(r1 - r0, z1 - z0)
         area = math.pi * (r0 + r1) * length
 
-        def seg(n: int, rng: Rng, r0: float = r0, z0: float = z0, r1: float = r1,
-                z1: float = z1) -> Points:
+        def seg(
+            n: int, rng: Rng, r0: float = r0, z0: float = z0, r1: float = r1, z1: float = z1
+        ) -> Points:
             t = rng.random(n)
             if r0 + r1 > 0:  # area-uniform along a cone segment
                 w = r0 * t + 0.5 * (r1 - r0) * t * t
@@ -84,72 +89,78 @@ def revolve(profile: list[tuple[float, float]], centre: Points | None = None) ->
     return parts
 
 
-def box(centre: Points, size: Points) -> Parts:
-    centre, size = np.asarray(centre, float), np.asarray(size, float)
+def box(centre: Vec, size: Vec) -> Parts:
+    c0, sz = np.asarray(centre, float), np.asarray(size, float)
     parts = Parts()
     for axis in range(3):
         for side in (-0.5, 0.5):
             others = [a for a in range(3) if a != axis]
-            area = size[others[0]] * size[others[1]]
+            area = float(sz[others[0]] * sz[others[1]])
 
             def face(n: int, rng: Rng, axis: int = axis, side: float = side) -> Points:
-                p = (rng.random((n, 3)) - 0.5) * size
-                p[:, axis] = side * size[axis]
-                return p + centre
+                p = (rng.random((n, 3)) - 0.5) * sz
+                p[:, axis] = side * sz[axis]
+                return p + c0
 
             parts.add(area, face)
     return parts
 
 
-def rod(p0: Points, p1: Points, radius: float) -> Parts:
+def rod(p0: Vec, p1: Vec, radius: float) -> Parts:
     """Lateral surface of a cylinder between two points."""
-    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
-    a, u, v = _frame(p1 - p0)
-    length = float(np.linalg.norm(p1 - p0))
+    q0, q1 = np.asarray(p0, float), np.asarray(p1, float)
+    a, u, v = _frame(q1 - q0)
+    length = float(np.linalg.norm(q1 - q0))
 
     def sample(n: int, rng: Rng) -> Points:
         t = rng.random(n)[:, None] * length
         phi = rng.random(n)[:, None] * 2 * math.pi
-        return p0 + a * t + radius * (np.cos(phi) * u + np.sin(phi) * v)
+        return q0 + a * t + radius * (np.cos(phi) * u + np.sin(phi) * v)
 
     return Parts().add(2 * math.pi * radius * length, sample)
 
 
-def disc(centre: Points, radius: float, normal: Points = (0, 0, 1)) -> Parts:
-    centre = np.asarray(centre, float)
+def disc(centre: Vec, radius: float, normal: Vec = (0, 0, 1)) -> Parts:
+    c = np.asarray(centre, float)
     _, u, v = _frame(np.asarray(normal, float))
 
     def sample(n: int, rng: Rng) -> Points:
         r = radius * np.sqrt(rng.random(n))[:, None]
         phi = rng.random(n)[:, None] * 2 * math.pi
-        return centre + r * (np.cos(phi) * u + np.sin(phi) * v)
+        return c + r * (np.cos(phi) * u + np.sin(phi) * v)
 
     return Parts().add(math.pi * radius * radius, sample)
 
 
-def ellipsoid(centre: Points, radii: Points) -> Parts:
-    centre, radii = np.asarray(centre, float), np.asarray(radii, float)
+def ellipsoid(centre: Vec, radii: Vec) -> Parts:
+    c0, rad = np.asarray(centre, float), np.asarray(radii, float)
 
     def sample(n: int, rng: Rng) -> Points:
         d = rng.normal(size=(n, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        return centre + d * radii
+        return c0 + d * rad
 
     p = 1.6
-    a, b, c = radii
+    a, b, c = (float(v) for v in rad)
     area = 4 * math.pi * (((a * b) ** p + (a * c) ** p + (b * c) ** p) / 3) ** (1 / p)
     return Parts().add(area, sample)
 
 
 def torus_arc(
-    centre: Points, big: float, small: float, axis: Points = (0, 0, 1),
-    start: float = 0.0, span: float = 2 * math.pi, x_dir: Points | None = None,
+    centre: Vec,
+    big: float,
+    small: float,
+    axis: Vec = (0, 0, 1),
+    start: float = 0.0,
+    span: float = 2 * math.pi,
+    x_dir: Vec | None = None,
 ) -> Parts:
     """A torus (or an arc of one, a handle) around ``axis``."""
-    centre = np.asarray(centre, float)
+    c0 = np.asarray(centre, float)
     a, u, v = _frame(np.asarray(axis, float))
     if x_dir is not None:
-        u = np.asarray(x_dir, float) - a * float(np.dot(x_dir, a))
+        xd = np.asarray(x_dir, float)
+        u = xd - a * float(np.dot(xd, a))
         u /= np.linalg.norm(u)
         v = np.cross(a, u)
 
@@ -157,7 +168,7 @@ def torus_arc(
         th = (start + rng.random(n) * span)[:, None]
         ph = rng.random(n)[:, None] * 2 * math.pi
         radial = np.cos(th) * u + np.sin(th) * v
-        return centre + (big + small * np.cos(ph)) * radial + small * np.sin(ph) * a
+        return c0 + (big + small * np.cos(ph)) * radial + small * np.sin(ph) * a
 
     return Parts().add(span * big * 2 * math.pi * small, sample)
 
@@ -188,8 +199,18 @@ def _cup(rng: Rng, handle: bool) -> Parts:
     body = revolve([(0, 0), (r * taper, 0), (r, h)])
     if not handle:
         return body
-    return merge(body, torus_arc((r, 0, h / 2), h * U(rng, 0.22, 0.32), 0.03, axis=(0, 1, 0),
-                                 start=-math.pi / 2, span=math.pi, x_dir=(1, 0, 0)))
+    return merge(
+        body,
+        torus_arc(
+            (r, 0, h / 2),
+            h * U(rng, 0.22, 0.32),
+            0.03,
+            axis=(0, 1, 0),
+            start=-math.pi / 2,
+            span=math.pi,
+            x_dir=(1, 0, 0),
+        ),
+    )
 
 
 def cup(rng: Rng) -> Parts:
@@ -203,8 +224,18 @@ def cup_no_handle(rng: Rng) -> Parts:
 def mug(rng: Rng) -> Parts:
     r, h = U(rng, 0.4, 0.5), U(rng, 0.8, 1.0)
     body = revolve([(0, 0), (r, 0), (r, h)])
-    return merge(body, torus_arc((r, 0, h / 2), h * 0.35, 0.06, axis=(0, 1, 0),
-                                 start=-math.pi / 2, span=math.pi, x_dir=(1, 0, 0)))
+    return merge(
+        body,
+        torus_arc(
+            (r, 0, h / 2),
+            h * 0.35,
+            0.06,
+            axis=(0, 1, 0),
+            start=-math.pi / 2,
+            span=math.pi,
+            x_dir=(1, 0, 0),
+        ),
+    )
 
 
 def can(rng: Rng) -> Parts:
@@ -255,8 +286,9 @@ def flowerpot(rng: Rng) -> Parts:
 def bucket(rng: Rng) -> Parts:
     r, h = U(rng, 0.45, 0.6), U(rng, 0.7, 0.9)
     body = revolve([(0, 0), (r * 0.8, 0), (r, h)])
-    return merge(body, torus_arc((0, 0, h), r, 0.02, axis=(0, 1, 0), start=0, span=math.pi,
-                                 x_dir=(1, 0, 0)))
+    return merge(
+        body, torus_arc((0, 0, h), r, 0.02, axis=(0, 1, 0), start=0, span=math.pi, x_dir=(1, 0, 0))
+    )
 
 
 def cone(rng: Rng) -> Parts:
@@ -306,8 +338,9 @@ def egg(rng: Rng) -> Parts:
 
 def capsule(rng: Rng) -> Parts:
     r, h = U(rng, 0.2, 0.3), U(rng, 0.8, 1.4)
-    return merge(revolve([(r, 0), (r, h)]), ellipsoid((0, 0, 0), (r, r, r)),
-                 ellipsoid((0, 0, h), (r, r, r)))
+    return merge(
+        revolve([(r, 0), (r, h)]), ellipsoid((0, 0, 0), (r, r, r)), ellipsoid((0, 0, h), (r, r, r))
+    )
 
 
 def torus(rng: Rng) -> Parts:
@@ -320,8 +353,11 @@ def ring(rng: Rng) -> Parts:
 
 def dumbbell(rng: Rng) -> Parts:
     length, r = U(rng, 1.0, 1.5), U(rng, 0.2, 0.35)
-    return merge(rod((0, 0, 0), (0, 0, length), 0.06), ellipsoid((0, 0, 0), (r, r, r)),
-                 ellipsoid((0, 0, length), (r, r, r)))
+    return merge(
+        rod((0, 0, 0), (0, 0, length), 0.06),
+        ellipsoid((0, 0, 0), (r, r, r)),
+        ellipsoid((0, 0, length), (r, r, r)),
+    )
 
 
 def mushroom(rng: Rng) -> Parts:
@@ -346,8 +382,10 @@ def plank(rng: Rng) -> Parts:
 def pyramid(rng: Rng) -> Parts:
     s, h = U(rng, 0.8, 1.2), U(rng, 0.6, 1.2)
     apex = np.array([0, 0, h])
-    base = [np.array(c) for c in ((-s / 2, -s / 2, 0), (s / 2, -s / 2, 0), (s / 2, s / 2, 0),
-                                  (-s / 2, s / 2, 0))]
+    base = [
+        np.array(c)
+        for c in ((-s / 2, -s / 2, 0), (s / 2, -s / 2, 0), (s / 2, s / 2, 0), (-s / 2, s / 2, 0))
+    ]
     parts = box((0, 0, 0), (s, s, 1e-3))
     for a, b in zip(base, base[1:] + base[:1], strict=True):
         parts = merge(parts, _triangle(a, b, apex))
@@ -380,9 +418,13 @@ def tent(rng: Rng) -> Parts:
     w, h, d = U(rng, 1.2, 1.6), U(rng, 0.7, 1.0), U(rng, 1.4, 2.0)
     a, b, c = np.array([-w / 2, 0, 0]), np.array([w / 2, 0, 0]), np.array([0, 0, h])
     off = np.array([0, d, 0])
-    return merge(_triangle(a, c, c + off), _triangle(a, c + off, a + off),
-                 _triangle(b, c, c + off), _triangle(b, c + off, b + off),
-                 rod(c - off * 0.1, c + off * 1.1, 0.02))
+    return merge(
+        _triangle(a, c, c + off),
+        _triangle(a, c + off, a + off),
+        _triangle(b, c, c + off),
+        _triangle(b, c + off, b + off),
+        rod(c - off * 0.1, c + off * 1.1, 0.02),
+    )
 
 
 def table(rng: Rng) -> Parts:
@@ -400,8 +442,11 @@ def desk(rng: Rng) -> Parts:
 
 def round_table(rng: Rng) -> Parts:
     r, h = U(rng, 0.6, 0.9), U(rng, 0.6, 0.9)
-    return merge(disc((0, 0, h), r), rod((0, 0, 0), (0, 0, h), U(rng, 0.05, 0.1)),
-                 disc((0, 0, 0.01), r * U(rng, 0.3, 0.5)))
+    return merge(
+        disc((0, 0, h), r),
+        rod((0, 0, 0), (0, 0, h), U(rng, 0.05, 0.1)),
+        disc((0, 0, 0.01), r * U(rng, 0.3, 0.5)),
+    )
 
 
 def stool(rng: Rng) -> Parts:
@@ -421,7 +466,9 @@ def armchair(rng: Rng) -> Parts:
     w, h = U(rng, 0.7, 0.9), U(rng, 0.35, 0.45)
     seat = box((0, 0, h / 2), (w, w, h))
     back = box((0, -w / 2, h + 0.3), (w, 0.12, 0.6))
-    arms = merge(box((-w / 2, 0, h + 0.15), (0.12, w, 0.3)), box((w / 2, 0, h + 0.15), (0.12, w, 0.3)))
+    arms = merge(
+        box((-w / 2, 0, h + 0.15), (0.12, w, 0.3)), box((w / 2, 0, h + 0.15), (0.12, w, 0.3))
+    )
     return merge(seat, back, arms)
 
 
@@ -429,8 +476,11 @@ def sofa(rng: Rng) -> Parts:
     w, d, h = U(rng, 1.6, 2.2), U(rng, 0.7, 0.9), U(rng, 0.35, 0.45)
     parts = merge(box((0, 0, h / 2), (w, d, h)), box((0, -d / 2, h + 0.25), (w, 0.15, 0.5)))
     if rng.random() < 0.8:
-        parts = merge(parts, box((-w / 2, 0, h + 0.1), (0.15, d, 0.2)),
-                      box((w / 2, 0, h + 0.1), (0.15, d, 0.2)))
+        parts = merge(
+            parts,
+            box((-w / 2, 0, h + 0.1), (0.15, d, 0.2)),
+            box((w / 2, 0, h + 0.1), (0.15, d, 0.2)),
+        )
     return parts
 
 
@@ -441,15 +491,20 @@ def bench(rng: Rng) -> Parts:
 
 def bed(rng: Rng) -> Parts:
     w, length, h = U(rng, 1.0, 1.6), U(rng, 1.9, 2.1), U(rng, 0.3, 0.5)
-    return merge(box((0, 0, h / 2), (w, length, h)),
-                 box((0, -length / 2, h + 0.3), (w, 0.06, U(rng, 0.5, 0.9))))
+    return merge(
+        box((0, 0, h / 2), (w, length, h)),
+        box((0, -length / 2, h + 0.3), (w, 0.06, U(rng, 0.5, 0.9))),
+    )
 
 
 def bookshelf(rng: Rng) -> Parts:
     w, d, h = U(rng, 0.8, 1.2), U(rng, 0.3, 0.4), U(rng, 1.4, 2.0)
     n = int(rng.integers(3, 6))
-    sides = merge(box((-w / 2, 0, h / 2), (0.03, d, h)), box((w / 2, 0, h / 2), (0.03, d, h)),
-                  box((0, d / 2, h / 2), (w, 0.02, h)))
+    sides = merge(
+        box((-w / 2, 0, h / 2), (0.03, d, h)),
+        box((w / 2, 0, h / 2), (0.03, d, h)),
+        box((0, d / 2, h / 2), (w, 0.02, h)),
+    )
     shelves = merge(*[box((0, 0, h * i / n), (w, d, 0.03)) for i in range(n + 1)])
     return merge(sides, shelves)
 
@@ -460,15 +515,21 @@ def cabinet(rng: Rng) -> Parts:
 
 def bathtub(rng: Rng) -> Parts:
     w, length, h = U(rng, 0.7, 0.9), U(rng, 1.5, 1.8), U(rng, 0.5, 0.6)
-    walls = merge(box((0, -length / 2, h / 2), (w, 0.05, h)), box((0, length / 2, h / 2), (w, 0.05, h)),
-                  box((-w / 2, 0, h / 2), (0.05, length, h)), box((w / 2, 0, h / 2), (0.05, length, h)))
+    walls = merge(
+        box((0, -length / 2, h / 2), (w, 0.05, h)),
+        box((0, length / 2, h / 2), (w, 0.05, h)),
+        box((-w / 2, 0, h / 2), (0.05, length, h)),
+        box((w / 2, 0, h / 2), (0.05, length, h)),
+    )
     return merge(walls, box((0, 0, 0.02), (w, length, 0.04)))
 
 
 def monitor(rng: Rng) -> Parts:
     w, h = U(rng, 0.9, 1.3), U(rng, 0.55, 0.8)
     screen = box((0, 0, 0.35 + h / 2), (w, 0.05, h))
-    return merge(screen, rod((0, 0.05, 0), (0, 0.05, 0.4), 0.04), box((0, 0.05, 0), (0.4, 0.25, 0.03)))
+    return merge(
+        screen, rod((0, 0.05, 0), (0, 0.05, 0.4), 0.04), box((0, 0.05, 0), (0.4, 0.25, 0.03))
+    )
 
 
 def laptop(rng: Rng) -> Parts:
@@ -497,16 +558,19 @@ def desk_lamp(rng: Rng) -> Parts:
     head = elbow + np.array([a2, 0, U(rng, -0.05, 0.15)])
     shade_axis = np.array([0.3, 0, -1.0])
     shade = cone_at(head, shade_axis, U(rng, 0.12, 0.18), 0.2)
-    return merge(disc((0, 0, 0.01), 0.18), rod((0, 0, 0), elbow, 0.02), rod(elbow, head, 0.02), shade)
+    return merge(
+        disc((0, 0, 0.01), 0.18), rod((0, 0, 0), elbow, 0.02), rod(elbow, head, 0.02), shade
+    )
 
 
-def cone_at(apex: Points, axis: Points, radius: float, height: float) -> Parts:
+def cone_at(apex: Vec, axis: Vec, radius: float, height: float) -> Parts:
     a, u, v = _frame(np.asarray(axis, float))
+    tip = np.asarray(apex, float)
 
     def sample(n: int, rng: Rng) -> Points:
         t = np.sqrt(rng.random(n))[:, None]
         phi = rng.random(n)[:, None] * 2 * math.pi
-        return apex + a * t * height + t * radius * (np.cos(phi) * u + np.sin(phi) * v)
+        return tip + a * t * height + t * radius * (np.cos(phi) * u + np.sin(phi) * v)
 
     return Parts().add(math.pi * radius * math.hypot(radius, height), sample)
 
@@ -515,16 +579,26 @@ def teapot(rng: Rng) -> Parts:
     r = U(rng, 0.45, 0.55)
     body = ellipsoid((0, 0, r * 0.8), (r, r, r * U(rng, 0.7, 0.9)))
     spout = rod((r * 0.8, 0, r * 0.6), (r * 1.5, 0, r * 1.2), 0.06)
-    handle = torus_arc((-r, 0, r * 0.8), r * 0.4, 0.04, axis=(0, 1, 0), start=math.pi / 2,
-                       span=math.pi, x_dir=(1, 0, 0))
+    handle = torus_arc(
+        (-r, 0, r * 0.8),
+        r * 0.4,
+        0.04,
+        axis=(0, 1, 0),
+        start=math.pi / 2,
+        span=math.pi,
+        x_dir=(1, 0, 0),
+    )
     return merge(body, spout, handle, ellipsoid((0, 0, r * 1.6), (0.08, 0.08, 0.06)))
 
 
 def kettlebell(rng: Rng) -> Parts:
     r = U(rng, 0.4, 0.5)
-    return merge(ellipsoid((0, 0, 0), (r, r, r)),
-                 torus_arc((0, 0, r * 0.9), r * 0.55, 0.06, axis=(0, 1, 0), start=0, span=math.pi,
-                           x_dir=(1, 0, 0)))
+    return merge(
+        ellipsoid((0, 0, 0), (r, r, r)),
+        torus_arc(
+            (0, 0, r * 0.9), r * 0.55, 0.06, axis=(0, 1, 0), start=0, span=math.pi, x_dir=(1, 0, 0)
+        ),
+    )
 
 
 def helix(rng: Rng) -> Parts:
@@ -546,9 +620,11 @@ def cross(rng: Rng) -> Parts:
 
 def arch(rng: Rng) -> Parts:
     w, h = U(rng, 0.9, 1.3), U(rng, 0.8, 1.2)
-    return merge(box((-w / 2, 0, h / 2), (0.15, 0.3, h)), box((w / 2, 0, h / 2), (0.15, 0.3, h)),
-                 torus_arc((0, 0, h), w / 2, 0.08, axis=(0, 1, 0), start=0, span=math.pi,
-                           x_dir=(1, 0, 0)))
+    return merge(
+        box((-w / 2, 0, h / 2), (0.15, 0.3, h)),
+        box((w / 2, 0, h / 2), (0.15, 0.3, h)),
+        torus_arc((0, 0, h), w / 2, 0.08, axis=(0, 1, 0), start=0, span=math.pi, x_dir=(1, 0, 0)),
+    )
 
 
 def star(rng: Rng) -> Parts:
@@ -558,26 +634,76 @@ def star(rng: Rng) -> Parts:
     pts = Parts()
     for i, arm in enumerate(arms):
         ang = 2 * math.pi * i / n
-        rot = np.array([[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0],
-                        [0, 0, 1]])
-        for area, s in arm.parts:
-            pts.add(area, lambda k, g, s=s, rot=rot: (s(k, g) + [r_out / 2, 0, 0]) @ rot.T)
+        rot = np.array(
+            [[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0], [0, 0, 1]]
+        )
+        for area, sampler in arm.parts:
+            pts.add(area, partial(_rotated, sampler, np.array([r_out / 2, 0, 0]), rot))
     return pts
 
 
+def _rotated(
+    sampler: Callable[[int, Rng], Points], shift: Points, rot: Points, n: int, rng: Rng
+) -> Points:
+    return (sampler(n, rng) + shift) @ rot.T
+
+
 FAMILIES: dict[str, Callable[[Rng], Parts]] = {
-    "cup": cup, "cup_no_handle": cup_no_handle, "mug": mug, "can": can, "glass": glass,
-    "bottle": bottle, "wine_bottle": wine_bottle, "bowl": bowl, "plate": plate, "vase": vase,
-    "flowerpot": flowerpot, "bucket": bucket, "cone": cone, "funnel": funnel,
-    "hourglass": hourglass, "bell": bell, "lampshade": lampshade, "cylinder": cylinder,
-    "tube": tube, "sphere": sphere, "egg": egg, "capsule": capsule, "torus": torus, "ring": ring,
-    "dumbbell": dumbbell, "mushroom": mushroom, "box": box_, "cube": cube, "plank": plank,
-    "pyramid": pyramid, "prism": prism, "tent": tent, "table": table, "desk": desk,
-    "round_table": round_table, "stool": stool, "chair": chair, "armchair": armchair,
-    "sofa": sofa, "bench": bench, "bed": bed, "bookshelf": bookshelf, "cabinet": cabinet,
-    "bathtub": bathtub, "monitor": monitor, "laptop": laptop, "door": door,
-    "floor_lamp": floor_lamp, "desk_lamp": desk_lamp, "teapot": teapot,
-    "kettlebell": kettlebell, "helix": helix, "cross": cross, "arch": arch, "star": star,
+    "cup": cup,
+    "cup_no_handle": cup_no_handle,
+    "mug": mug,
+    "can": can,
+    "glass": glass,
+    "bottle": bottle,
+    "wine_bottle": wine_bottle,
+    "bowl": bowl,
+    "plate": plate,
+    "vase": vase,
+    "flowerpot": flowerpot,
+    "bucket": bucket,
+    "cone": cone,
+    "funnel": funnel,
+    "hourglass": hourglass,
+    "bell": bell,
+    "lampshade": lampshade,
+    "cylinder": cylinder,
+    "tube": tube,
+    "sphere": sphere,
+    "egg": egg,
+    "capsule": capsule,
+    "torus": torus,
+    "ring": ring,
+    "dumbbell": dumbbell,
+    "mushroom": mushroom,
+    "box": box_,
+    "cube": cube,
+    "plank": plank,
+    "pyramid": pyramid,
+    "prism": prism,
+    "tent": tent,
+    "table": table,
+    "desk": desk,
+    "round_table": round_table,
+    "stool": stool,
+    "chair": chair,
+    "armchair": armchair,
+    "sofa": sofa,
+    "bench": bench,
+    "bed": bed,
+    "bookshelf": bookshelf,
+    "cabinet": cabinet,
+    "bathtub": bathtub,
+    "monitor": monitor,
+    "laptop": laptop,
+    "door": door,
+    "floor_lamp": floor_lamp,
+    "desk_lamp": desk_lamp,
+    "teapot": teapot,
+    "kettlebell": kettlebell,
+    "helix": helix,
+    "cross": cross,
+    "arch": arch,
+    "star": star,
 }
 """Shape family name -> instance generator (random proportions and parts)."""
 

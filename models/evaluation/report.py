@@ -1,0 +1,247 @@
+"""Aggregate trial results into report.json, report.md and the paper-style plots.
+
+``report.json`` holds, per method: ``gca``, ``gca_std``, ``apa``, ``apa_std``, ``apa_paper``
+(the published off-by-one variant, labelled), ``alc``, ``forgetting``, ``bwt``,
+``old_accuracy``/``new_accuracy``, ``seconds_per_task`` (list, mean over trials),
+``hidden_units`` (list of [h1, h2] per task, mean over trials, or null), ``params``,
+``peak_memory_mb``, and the raw per-trial ``accuracy`` lists, accuracy matrices and orders.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from models.evaluation.metrics import mean_curve, mean_std
+from models.evaluation.protocol import MethodResult
+
+REPORT_KEYS = (
+    "gca",
+    "gca_std",
+    "apa",
+    "apa_std",
+    "apa_paper",
+    "alc",
+    "forgetting",
+    "bwt",
+    "seconds_per_task",
+    "hidden_units",
+    "params",
+    "accuracy",
+)
+
+
+def _clean(value: Any) -> Any:
+    """NaN/inf -> None so report.json is strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    if isinstance(value, np.floating | np.integer):
+        return _clean(value.item())
+    return value
+
+
+def summarise(result: MethodResult) -> dict[str, Any]:
+    """The per-method block of report.json."""
+    trials = result.trials
+    ms = [t.metrics for t in trials if t.metrics is not None]
+    gca, gca_std = mean_std([m.gca for m in ms])
+    apa, apa_std = mean_std([m.apa for m in ms])
+    apa_p, apa_p_std = mean_std([m.apa_paper for m in ms])
+    fgt, fgt_std = mean_std([m.forgetting for m in ms])
+    bwt, bwt_std = mean_std([m.bwt for m in ms])
+    secs = mean_curve([t.seconds for t in trials])
+    hidden = None
+    units = [t.hidden_units for t in trials if t.hidden_units is not None]
+    if units and len(units) == len(trials):
+        arr = np.mean(np.asarray(units, dtype=float), axis=0)
+        hidden = [[float(v) for v in row] for row in arr]
+    old_acc = mean_curve([m.old_accuracy for m in ms])
+    new_acc = mean_curve([m.new_accuracy for m in ms])
+    all_secs = [s for t in trials for s in t.seconds]
+    return _clean(
+        {
+            "feature_kind": result.feature_kind,
+            "trials": len(trials),
+            "gca": gca,
+            "gca_std": gca_std,
+            "apa": apa,
+            "apa_std": apa_std,
+            "apa_paper": apa_p,
+            "apa_paper_std": apa_p_std,
+            "apa_paper_note": "paper variant: sum of T per-task accuracies / (T + 1); not a mean",
+            "alc": float(np.mean([m.alc for m in ms])),
+            "forgetting": fgt,
+            "forgetting_std": fgt_std,
+            "bwt": bwt,
+            "bwt_std": bwt_std,
+            "old_accuracy": old_acc,
+            "new_accuracy": new_acc,
+            "old_accuracy_mean": mean_std(old_acc)[0],
+            "new_accuracy_mean": mean_std(new_acc)[0],
+            "accuracy_mean": mean_curve([t.accuracy for t in trials]),
+            "seconds_per_task": secs,
+            "seconds_median": float(np.median(all_secs)),
+            "seconds_total": float(np.sum(all_secs) / len(trials)),
+            "hidden_units": hidden,
+            "params": float(np.mean([t.params[-1] for t in trials])),
+            "params_per_task": mean_curve([[float(p) for p in t.params] for t in trials]),
+            "peak_memory_mb": float(np.max([t.peak_memory_mb for t in trials])),
+            "expansions": [int(sum(bool(e) for e in t.expanded)) for t in trials],
+            "accuracy": [t.accuracy for t in trials],
+            "accuracy_matrix": [t.matrix for t in trials],
+            "orders": [t.order for t in trials],
+        }
+    )
+
+
+def build_report(results: Sequence[MethodResult], meta: dict[str, Any]) -> dict[str, Any]:
+    return _clean({"meta": meta, "methods": {r.name: summarise(r) for r in results}})
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.1f}"
+
+
+def _at(curve: Sequence[float | None] | None, task: int) -> float | None:
+    if not curve:
+        return None
+    return curve[min(task, len(curve)) - 1]
+
+
+def markdown_table(report: dict[str, Any]) -> str:
+    """The results table (percentages; std over trials after ±)."""
+    methods = report["methods"]
+    n_tasks = max((len(m["seconds_per_task"]) for m in methods.values()), default=0)
+    late = n_tasks
+    early = min(10, n_tasks)
+    head = (
+        f"| method | trials | GCA % | APA % | APA % (paper variant) | ALC | forgetting % | BWT % "
+        f"| old / new acc % | s/task median | s task {early} | s task {late} "
+        f"| hidden units after task {late} | params | peak MB |\n"
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- "
+        "| --- |\n"
+    )
+    rows = []
+    for name, m in methods.items():
+        hidden = m["hidden_units"]
+        h = (
+            "-"
+            if not hidden
+            else "+".join(f"{v:.0f}" for v in hidden[-1]) + (f" = {sum(hidden[-1]):.0f}")
+        )
+        rows.append(
+            f"| {name} | {m['trials']} | {_pct(m['gca'])} ± {_pct(m['gca_std'])} "
+            f"| {_pct(m['apa'])} ± {_pct(m['apa_std'])} | {_pct(m['apa_paper'])} "
+            f"| {m['alc']:.0f} | {_pct(m['forgetting'])} | {_pct(m['bwt'])} "
+            f"| {_pct(m['old_accuracy_mean'])} / {_pct(m['new_accuracy_mean'])} "
+            f"| {m['seconds_median']:.3f} | {_fmt_s(_at(m['seconds_per_task'], early))} "
+            f"| {_fmt_s(_at(m['seconds_per_task'], late))} | {h} | {m['params'] / 1e6:.2f} M "
+            f"| {m['peak_memory_mb']:.0f} |"
+        )
+    return head + "\n".join(rows) + "\n"
+
+
+def _fmt_s(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def write_markdown(report: dict[str, Any], path: Path, plots: Sequence[str]) -> None:
+    meta = report["meta"]
+    lines = [
+        f"# Open-ended evaluation: {meta.get('dataset', {}).get('name', '?')}",
+        "",
+        f"Generated by `{meta.get('command', 'den3d evaluate')}`.",
+        "",
+        f"- dataset: `{json.dumps(meta.get('dataset', {}), sort_keys=True)}`",
+        f"- backbone: `{meta.get('backbone', '?')}`",
+        f"- trials: {meta.get('trials')} (seed {meta.get('seed')}); every method saw the same "
+        "category orders; task 1 = two categories, then one per task",
+        f"- machine: {meta.get('machine', '?')}",
+        "",
+        "GCA = accuracy on all categories after the last task; APA = mean over tasks of the "
+        "accuracy on the categories seen so far (true mean); the paper variant divides the sum "
+        "of the T per-task accuracies by T + 1, as the published numbers do. Forgetting "
+        "(Chaudhry 2018) and BWT (Lopez-Paz 2017) over the categories learned before the last "
+        "task. Seconds are the learning time of a task alone (no feature extraction, no "
+        "testing). Std over trials after ±.",
+        "",
+        markdown_table(report),
+    ]
+    notes = meta.get("notes")
+    if notes:
+        lines += ["", *[f"- {n}" for n in notes]]
+    for p in plots:
+        lines += ["", f"![{p}]({p})"]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_plots(report: dict[str, Any], out: Path) -> list[str]:
+    """accuracy.png, seconds.png, hidden_units.png; returns the file names written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = report["methods"]
+    written = []
+    specs = [
+        ("accuracy.png", "accuracy on all categories seen", "accuracy_mean", 100.0),
+        ("seconds.png", "learning seconds per task", "seconds_per_task", 1.0),
+    ]
+    for fname, ylabel, key, scale in specs:
+        fig, ax = plt.subplots(figsize=(7, 4.2))
+        for name, m in methods.items():
+            curve = m.get(key) or []
+            if curve:
+                ax.plot(
+                    range(1, len(curve) + 1),
+                    [np.nan if v is None else v * scale for v in curve],
+                    label=name,
+                    lw=1.4,
+                )
+        ax.set_xlabel("task")
+        ax.set_ylabel(ylabel + (" (%)" if scale == 100.0 else ""))
+        if key == "seconds_per_task":
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, ncol=2)
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=110)
+        plt.close(fig)
+        written.append(fname)
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for name, m in methods.items():
+        hidden = m.get("hidden_units")
+        if hidden:
+            arr = np.asarray(hidden, dtype=float)
+            x = range(1, len(arr) + 1)
+            (line,) = ax.plot(x, arr.sum(1), label=f"{name} (h1+h2)", lw=1.6)
+            ax.plot(x, arr[:, 0], ls="--", color=line.get_color(), lw=0.8, label=f"{name} h1")
+            ax.plot(x, arr[:, 1], ls=":", color=line.get_color(), lw=0.8, label=f"{name} h2")
+    ax.set_xlabel("task")
+    ax.set_ylabel("hidden units")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out / "hidden_units.png", dpi=110)
+    plt.close(fig)
+    written.append("hidden_units.png")
+    return written
+
+
+def write_report(report: dict[str, Any], out: Path) -> list[Path]:
+    """report.json, report.md and the PNGs under ``out``; returns the paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+    plots = write_plots(report, out)
+    write_markdown(report, out / "report.md", plots)
+    return [out / "report.json", out / "report.md", *(out / p for p in plots)]

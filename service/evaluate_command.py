@@ -1,0 +1,165 @@
+"""``den3d evaluate``: the open-ended evaluation harness (models/evaluation) from the shell.
+
+Example::
+
+    den3d evaluate --dataset coil-100 --data-dir ../shared/datasets/coil-100 \\
+        --methods den,ncm,slda,joint --trials 3 --seed 0 --out reports/coil100
+
+Only argument parsing lives here; the work is :func:`models.evaluation.runner.run_evaluation`.
+Heavy imports (torch, matplotlib) happen inside :func:`run`, so building the CLI stays cheap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+from typing import Any
+
+DEFAULT_METHODS = "den,den-paper,replay-mlp,finetune,joint,ncm,slda,knn,orthographicnet"
+
+
+def _key_values(items: list[str], what: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"den3d evaluate: {what} must be KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip()] = raw
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--dataset",
+        required=True,
+        help="coil-100, coil-20, modelnet40 (MVCNN 12-view renders), folder "
+        "(<root>/<category>/<instance>/<views>) or synthetic (3D shape families)",
+    )
+    parser.add_argument("--data-dir", type=Path, default=None, help="dataset folder")
+    parser.add_argument(
+        "--methods",
+        default=DEFAULT_METHODS,
+        help=f"comma-separated, in table order (default: {DEFAULT_METHODS})",
+    )
+    parser.add_argument("--trials", type=int, default=3, help="random category orders")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("reports/evaluation"))
+    parser.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="feature cache (default $DEN3D_CACHE_DIR or ~/.cache/den3d/features)",
+    )
+    parser.add_argument("--no-cache", action="store_true", help="embed again, store nothing")
+    parser.add_argument("--backbone", default="efficientnet-lite0", help="backbone spec")
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument(
+        "--max-categories", type=int, default=None, help="use only the first N categories"
+    )
+    parser.add_argument(
+        "--synthetic-categories", type=int, default=40, help="synthetic shape families"
+    )
+    parser.add_argument(
+        "--synthetic-instances", type=int, default=30, help="instances per synthetic family"
+    )
+    parser.add_argument(
+        "--method-trials",
+        action="append",
+        default=[],
+        metavar="METHOD=N",
+        help="fewer trials for a slow method, e.g. den-paper=1 (repeatable)",
+    )
+    parser.add_argument(
+        "--den-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a DenHyperParams.fast() field of `den` (JSON value; repeatable)",
+    )
+    parser.add_argument(
+        "--joint-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an MlpConfig field of `joint` (e.g. optimizer=sgd, hidden=[2048,512])",
+    )
+    parser.add_argument("--note", action="append", default=[], help="a line for report.md")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from models.backbone import build_backbone
+    from models.errors import Den3dError
+    from models.evaluation.datasets import load_dataset
+    from models.evaluation.methods import METHODS, MlpConfig
+    from models.evaluation.runner import EvaluationConfig, markdown_table, run_evaluation
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        print(
+            f"den3d evaluate: unknown method(s) {unknown}; known: {', '.join(METHODS)}",
+            file=sys.stderr,
+        )
+        return 2
+    trials_for = {k: int(v) for k, v in _key_values(args.method_trials, "--method-trials").items()}
+    den_over = _key_values(args.den_option, "--den-option")
+    if "hidden" in den_over:
+        den_over["hidden"] = tuple(den_over["hidden"])
+    joint_over = _key_values(args.joint_option, "--joint-option")
+    if "hidden" in joint_over:
+        joint_over["hidden"] = tuple(joint_over["hidden"])
+    try:
+        dataset = load_dataset(
+            args.dataset,
+            args.data_dir,
+            seed=args.seed,
+            max_categories=args.max_categories,
+            synthetic_categories=args.synthetic_categories,
+            synthetic_instances=args.synthetic_instances,
+        )
+        backbone = build_backbone(
+            args.backbone, image_size=args.image_size, num_threads=args.threads
+        )
+    except Den3dError as exc:
+        print(f"den3d evaluate: {exc}", file=sys.stderr)
+        return 2
+    print(f"dataset {json.dumps(dataset.summary())}", flush=True)
+    config = EvaluationConfig(
+        methods=methods,
+        trials=args.trials,
+        seed=args.seed,
+        out=args.out,
+        cache_dir=args.cache_dir,
+        use_cache=not args.no_cache,
+        progress=not args.no_progress,
+        trials_for=trials_for,
+        den_overrides=den_over,
+        joint_config=MlpConfig(**joint_over) if joint_over else None,
+        command="den3d evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+        if len(sys.argv) > 2 and sys.argv[1] == "evaluate"
+        else "python -m service.evaluate_command " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        notes=list(args.note),
+    )
+    report = run_evaluation(dataset, backbone, config)
+    print()
+    print(markdown_table(report))
+    print(f"wrote {config.out / 'report.json'}, report.md and plots")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="den3d evaluate", description=__doc__)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
