@@ -154,6 +154,15 @@ class Den3dService:
             max_bytes=self.settings.max_image_bytes,
         )
 
+    def triplet_from_points(self, points: np.ndarray) -> ViewTriplet:
+        """Render a segmented object's N x 3 points as three orthographic depth views."""
+        return ViewTriplet.from_points(
+            points,
+            image_size=self.settings.image_size,
+            min_points=self.settings.min_cloud_points,
+            max_points=self.settings.max_cloud_points,
+        )
+
     def embed(self, triplets: Sequence[ViewTriplet]) -> np.ndarray:
         return self.backbone.embed(stack_tensors(list(triplets)))
 

@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.den import DenHead, DenHyperParams
 from models.errors import HeadFormatError
+from service.faults import fault_point
 from service.settings import Settings
 from storage import example_repository, job_repository, model_repository
 from storage.errors import LeaseLostError, StorageError
@@ -80,8 +81,9 @@ class LearningWorker:
     def run_once(self) -> bool:
         """Claim and run one job; False when there was none."""
         with self.sessions.begin() as session:
+            # serial: one learning job at a time across all workers (children of one version)
             job = job_repository.claim_next_job(
-                session, self.worker_id, lease_seconds=self.settings.job_lease_s
+                session, self.worker_id, lease_seconds=self.settings.job_lease_s, serial=True
             )
             if job is None:
                 return False
@@ -158,6 +160,7 @@ class LearningWorker:
         report = head.learn(
             pending.features, rehearsal, seed=self.settings.learn_seed + head.tasks_learned
         )
+        fault_point("worker.learned")  # test-only (service/faults.py); a no-op in service
         blob = head.to_bytes()
         meta = head.describe()
         report_dict = report.to_dict()
@@ -192,6 +195,7 @@ class LearningWorker:
                 report=report_dict,
             )
             new_version = version.version
+            fault_point("worker.writing")  # everything above commits together, or not at all
         return f"version {new_version} ({', '.join(report.phase_names)})"
 
     def _finish(self, job_id: str, status: str, *, message: str) -> None:

@@ -10,6 +10,11 @@ single write lock because it began with ``BEGIN IMMEDIATE``, see :mod:`storage.d
 UPDATE that takes the job re-checks that it is still claimable and unchanged (compare-and-set),
 so even a session without those locks cannot take a job twice.
 
+Serial claims (``serial=True``, used by the learning worker) run jobs of one kind one at a
+time, oldest first (see :func:`_claimable`): learning is serialised, so every learned version
+is a child of the version before it, and a job enqueued while another runs waits for it and
+then learns what was taught in the meantime.
+
 Times come from the application clock (``now`` parameters exist for tests); run workers on
 hosts with synchronised clocks.
 """
@@ -20,8 +25,8 @@ from collections.abc import Collection
 from datetime import datetime, timedelta
 from typing import Any, cast
 
-from sqlalchemy import ColumnElement, CursorResult, and_, case, func, or_, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy import ColumnElement, CursorResult, and_, case, exists, func, or_, select, update
+from sqlalchemy.orm import Session, aliased
 
 from storage.errors import IntegrityViolation, LeaseLostError, NotFoundError
 from storage.tables import Job, JobKind, JobStatus, ModelVersion, utcnow
@@ -94,11 +99,37 @@ def _enqueue(session: Session, kind: JobKind, base_version: int | None, max_atte
     return job
 
 
-def _claimable(now: datetime) -> ColumnElement[bool]:
-    return or_(
+def _claimable(now: datetime, *, serial: bool) -> ColumnElement[bool]:
+    """Queued or lease-expired; with ``serial`` also first in line of its kind.
+
+    Serial claims run one job per kind at a time: two learn jobs running at once would each
+    build a child of the same active version, and the one committing last would move the
+    pointer to a head that lacks the other's categories. So a job waits while another job of
+    its kind runs (even one whose lease expired: that one is re-claimed first) or is queued
+    ahead of it.
+    """
+    free = or_(
         Job.status == JobStatus.QUEUED.value,
         and_(Job.status == JobStatus.RUNNING.value, Job.lease_expires_at < now),
     )
+    if not serial:
+        return free
+    other = aliased(Job)
+    ahead = exists().where(
+        other.kind == Job.kind,
+        other.id != Job.id,
+        or_(
+            other.status == JobStatus.RUNNING.value,
+            and_(
+                other.status == JobStatus.QUEUED.value,
+                or_(
+                    other.created_at < Job.created_at,
+                    and_(other.created_at == Job.created_at, other.id < Job.id),
+                ),
+            ),
+        ),
+    )
+    return and_(free, ~ahead)
 
 
 def claim_next_job(
@@ -107,6 +138,7 @@ def claim_next_job(
     lease_seconds: float,
     *,
     kinds: Collection[str] | None = None,
+    serial: bool = False,
     now: datetime | None = None,
 ) -> Job | None:
     """Claim the oldest claimable job for ``worker_id``, or return ``None``.
@@ -114,13 +146,17 @@ def claim_next_job(
     Claimable: queued, or running with an expired lease. The claim sets ``running``, the worker,
     ``started_at`` (start of this attempt), a lease until ``now + lease_seconds`` and
     ``attempts + 1``. An expired job that has used all ``max_attempts`` is marked ``failed`` on
-    the way. The caller must commit promptly so other workers see the claim; on SQLite use a
-    session from :func:`storage.db.make_session_factory` without ``read_only``.
+    the way. With ``serial=True`` (what the learning worker uses) a job is only claimable when
+    no other job of its kind is running and none is queued ahead of it, so jobs of one kind run
+    one at a time in order. The caller must commit promptly so other workers see the claim; on
+    SQLite use a session from :func:`storage.db.make_session_factory` without ``read_only``.
     """
     now = now or utcnow()
     lease = timedelta(seconds=lease_seconds)
     for _ in range(MAX_CLAIM_ROUNDS):
-        query = select(Job.id, Job.status, Job.attempts, Job.max_attempts).where(_claimable(now))
+        query = select(Job.id, Job.status, Job.attempts, Job.max_attempts).where(
+            _claimable(now, serial=serial)
+        )
         if kinds is not None:
             query = query.where(Job.kind.in_(list(kinds)))
         candidate = session.execute(
@@ -132,7 +168,7 @@ def claim_next_job(
             Job.id == candidate.id,
             Job.status == candidate.status,
             Job.attempts == candidate.attempts,
-            _claimable(now),
+            _claimable(now, serial=serial),
         )
         if candidate.status == JobStatus.RUNNING.value and (
             candidate.attempts >= candidate.max_attempts

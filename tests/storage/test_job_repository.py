@@ -265,3 +265,81 @@ def test_list_jobs_newest_first_and_by_status(session_factory: sessionmaker[Sess
         assert job_repository.list_jobs(session, kind="reembed") == []
         with pytest.raises(NotFoundError):
             job_repository.get_job(session, "missing")
+
+
+def serial_claim(session_factory: sessionmaker[Session], worker: str, now: datetime) -> Job | None:
+    with session_factory.begin() as session:
+        return job_repository.claim_next_job(session, worker, LEASE, serial=True, now=now)
+
+
+def test_serial_claims_run_one_job_of_a_kind_at_a_time_in_order(
+    session_factory: sessionmaker[Session],
+) -> None:
+    ids = add_queued_jobs(session_factory, 3)
+    with session_factory.begin() as session:
+        reembed = Job(kind="reembed", status="queued", created_at=T0 + timedelta(seconds=9))
+        session.add(reembed)
+        session.flush()
+        reembed_id = reembed.id
+    now = T0 + timedelta(minutes=1)
+    first = serial_claim(session_factory, "w1", now)
+    assert first is not None and first.id == ids[0]
+    # Another kind is independent; the next learn job waits for the running one.
+    other = serial_claim(session_factory, "w2", now)
+    assert other is not None and other.id == reembed_id
+    assert serial_claim(session_factory, "w2", now) is None
+    with session_factory.begin() as session:
+        job_repository.finish_job(session, ids[0], "w1", "succeeded", now=now)
+    second = serial_claim(session_factory, "w2", now)
+    assert second is not None and second.id == ids[1]
+
+
+def test_serial_claim_reclaims_an_expired_job_before_the_next(
+    session_factory: sessionmaker[Session],
+) -> None:
+    ids = add_queued_jobs(session_factory, 2)
+    now = T0 + timedelta(minutes=1)
+    assert serial_claim(session_factory, "dead", now) is not None
+    # Its lease runs out: the dead worker's job is taken over, the queued one still waits.
+    later = now + timedelta(seconds=LEASE + 1)
+    again = serial_claim(session_factory, "w2", later)
+    assert again is not None and again.id == ids[0] and again.attempts == 2
+    assert serial_claim(session_factory, "w3", later) is None
+
+
+def test_threads_racing_serial_claims_never_run_two_at_once(
+    session_factory: sessionmaker[Session],
+) -> None:
+    ids = add_queued_jobs(session_factory, 8)
+    barrier = threading.Barrier(4)
+    done: list[str] = []
+    overlaps: list[int] = []
+    errors: list[BaseException] = []
+
+    def worker(name: str) -> None:
+        try:
+            barrier.wait()
+            idle = 0
+            while idle < 50:
+                job = serial_claim(session_factory, name, datetime.now(UTC))
+                if job is None:
+                    idle += 1
+                    continue
+                idle = 0
+                done.append(job.id)  # before finishing: the next claim waits for that
+                with session_factory() as session:
+                    running = job_repository.list_jobs(session, 100, "running")
+                    overlaps.append(len(running))
+                with session_factory.begin() as session:
+                    job_repository.finish_job(session, job.id, name, "succeeded")
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, args=(f"w{i}",)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert errors == []
+    assert done == ids  # each once, oldest first
+    assert set(overlaps) == {1}
