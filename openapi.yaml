@@ -1157,6 +1157,109 @@ paths:
       summary: Recognize one object from a view triplet
       tags:
       - objects
+  /v1/recognize/cloud:
+    post:
+      operationId: recognizeCloud
+      parameters:
+      - description: overrides the body's top_k (default 3)
+        in: query
+        name: top_k
+        required: false
+        schema:
+          anyOf:
+          - minimum: 1
+            type: integer
+          - type: 'null'
+          description: overrides the body's top_k (default 3)
+          title: Top K
+      requestBody:
+        content:
+          application/json:
+            schema:
+              additionalProperties: false
+              description: One segmented object as N x 3 points (x, y, z), in any unit and any pose.
+              properties:
+                points:
+                  description: '[[x, y, z], ...]'
+                  items:
+                    items:
+                      type: number
+                    type: array
+                  title: Points
+                  type: array
+                top_k:
+                  default: 3
+                  description: how many ranked labels to return
+                  minimum: 1
+                  title: Top K
+                  type: integer
+              required:
+              - points
+              title: CloudIn
+              type: object
+          application/octet-stream:
+            schema:
+              format: binary
+              type: string
+          application/x-npy:
+            schema:
+              format: binary
+              type: string
+        description: 'one object''s N x 3 points: raw little-endian float32 (x, y, z per point), a .npy
+          file (float or integer (N, 3), or a structured array with x, y, z fields), or JSON'
+        required: true
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Recognition'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: Recognize one object from its segmented point cloud
+      tags:
+      - objects
   /v1/teach:
     post:
       operationId: teach
@@ -1261,5 +1364,134 @@ paths:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
       summary: Teach a label with one or more view triplets
+      tags:
+      - objects
+  /v1/teach/cloud:
+    post:
+      operationId: teachCloud
+      parameters:
+      - description: or JSON 'label'
+        in: query
+        name: label
+        required: false
+        schema:
+          anyOf:
+          - maxLength: 64
+            minLength: 1
+            type: string
+          - type: 'null'
+          description: or JSON 'label'
+          title: Label
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      - in: header
+        name: Idempotency-Key
+        required: false
+        schema:
+          anyOf:
+          - maxLength: 200
+            type: string
+          - type: 'null'
+          title: Idempotency-Key
+      requestBody:
+        content:
+          application/json:
+            schema:
+              additionalProperties: false
+              properties:
+                label:
+                  anyOf:
+                  - maxLength: 64
+                    minLength: 1
+                    type: string
+                  - type: 'null'
+                  description: or ?label=
+                  title: Label
+                points:
+                  description: '[[x, y, z], ...]'
+                  items:
+                    items:
+                      type: number
+                    type: array
+                  title: Points
+                  type: array
+              required:
+              - points
+              title: TeachCloudIn
+              type: object
+          application/octet-stream:
+            schema:
+              format: binary
+              type: string
+          application/x-npy:
+            schema:
+              format: binary
+              type: string
+        description: 'one object''s N x 3 points: raw little-endian float32 (x, y, z per point), a .npy
+          file (float or integer (N, 3), or a structured array with x, y, z fields), or JSON'
+        required: true
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/TeachAccepted'
+          description: learned (?wait=true)
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/TeachAccepted'
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '503':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable (Retry-After)
+      summary: Teach a label with one object's segmented point cloud
       tags:
       - objects

@@ -45,6 +45,20 @@ class CorrectIn(BaseModel):
     views: list[str] | None = None
 
 
+class CloudIn(BaseModel):
+    """One segmented object as N x 3 points (x, y, z), in any unit and any pose."""
+
+    model_config = ConfigDict(extra="forbid")
+    points: list[list[float]] = Field(..., description="[[x, y, z], ...]")
+    top_k: int = Field(3, ge=1, description="how many ranked labels to return")
+
+
+class TeachCloudIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    label: str | None = Field(None, min_length=1, max_length=64, description="or ?label=")
+    points: list[list[float]] = Field(..., description="[[x, y, z], ...]")
+
+
 class ScoredLabel(BaseModel):
     label: str
     score: float

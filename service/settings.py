@@ -51,6 +51,10 @@ class Settings(BaseSettings):
     """Most view triplets one teach request may carry."""
     max_top_k: int = Field(20, ge=1)
     """Largest ``top_k`` a recognize may ask for."""
+    min_cloud_points: int = Field(32, ge=4)
+    """Fewest points a point-cloud request may carry (422 below): fewer give no stable frame."""
+    max_cloud_points: int = Field(500_000, ge=32)
+    """Most points a point-cloud request may carry (413 above); bounds projection work."""
 
     recognition_ttl_s: int = Field(24 * 3600, ge=60)
     """How long a recognition's features are kept for ``correct``."""
@@ -96,6 +100,12 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"no DEN3D_API_KEYS configured: refusing to serve on non-loopback {self.host!r}"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _cloud_limits(self) -> Settings:
+        if self.min_cloud_points > self.max_cloud_points:
+            raise ValueError("min_cloud_points must not exceed max_cloud_points")
         return self
 
     @cached_property

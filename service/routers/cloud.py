@@ -1,0 +1,208 @@
+"""recognize / teach from a segmented object point cloud, what a robot's depth sensor gives.
+
+The body is one object's N x 3 points as little-endian float32 (``application/octet-stream``,
+N given by the length), a ``.npy`` file (``application/x-npy``) or JSON ``{"points": [...]}``.
+The service renders the three orthographic depth views (:mod:`models.views`) and continues
+exactly as for a view triplet, so the head, the rehearsal store and ``correct`` see no difference.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Header, Query, Request
+from fastapi.responses import Response
+from starlette.concurrency import run_in_threadpool
+
+from service.auth import ReadRole, TeachRole
+from service.core import MONTAGE_MEDIA_TYPE, RecognitionResult, TeachResult, request_digest
+from service.deps import ServiceDep
+from service.errors import PayloadTooLarge, Unprocessable
+from service.http_input import read_json, require_media
+from service.routers.objects import ERRORS, JSON, _accepted, _recognition
+from service.schemas import CloudIn, Recognition, TeachAccepted, TeachCloudIn
+from service.settings import Settings
+
+router = APIRouter(prefix="/v1", tags=["objects"])
+
+OCTET = "application/octet-stream"
+NPY = "application/x-npy"
+CLOUD_MEDIA = (OCTET, NPY, JSON)
+_FLOAT32_TRIPLE = 12  # bytes per point in the raw format
+
+
+def _cloud_body(json_schema: dict[str, Any]) -> dict[str, Any]:
+    binary = {"schema": {"type": "string", "format": "binary"}}
+    return {
+        "requestBody": {
+            "required": True,
+            "description": (
+                "one object's N x 3 points: raw little-endian float32 (x, y, z per point), "
+                "a .npy file (float or integer (N, 3), or a structured array with x, y, z "
+                "fields), or JSON"
+            ),
+            "content": {OCTET: binary, NPY: binary, JSON: {"schema": json_schema}},
+        }
+    }
+
+
+@dataclass
+class CloudBody:
+    points: np.ndarray  # (N, 3) float64
+    label: str | None = None
+    top_k: int | None = None
+
+
+def _check_count(count: int, settings: Settings) -> None:
+    if count > settings.max_cloud_points:
+        raise PayloadTooLarge(
+            f"too many points: got {count}, the limit is {settings.max_cloud_points} "
+            "(downsample the cloud, e.g. a voxel grid)"
+        )
+    if count < settings.min_cloud_points:
+        raise Unprocessable(
+            f"too few points: got {count}, need at least {settings.min_cloud_points} "
+            "(is the object segmented correctly?)"
+        )
+
+
+def points_from_raw(raw: bytes, settings: Settings) -> np.ndarray:
+    """Little-endian float32 x, y, z per point; N is the body length / 12."""
+    if len(raw) % _FLOAT32_TRIPLE:
+        raise Unprocessable(
+            f"body is {len(raw)} bytes, not a multiple of 12: send N x 3 little-endian float32"
+        )
+    _check_count(len(raw) // _FLOAT32_TRIPLE, settings)
+    return np.frombuffer(raw, dtype="<f4").reshape(-1, 3).astype(np.float64)
+
+
+def points_from_npy(raw: bytes, settings: Settings) -> np.ndarray:
+    """A ``.npy`` file, header checked before any data is read; never unpickled."""
+    buf = io.BytesIO(raw)
+    try:
+        version = np.lib.format.read_magic(buf)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(buf)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(buf)
+        else:
+            raise Unprocessable(f"unsupported .npy format version {version}; save with numpy")
+    except ValueError as exc:
+        raise Unprocessable(f"not a .npy file: {exc}") from exc
+    if dtype.hasobject:
+        raise Unprocessable("object arrays are not accepted: send a float (N, 3) array")
+    names = dtype.names or ()
+    if names:
+        if not {"x", "y", "z"} <= set(names) or len(shape) != 1:
+            raise Unprocessable(
+                f"a structured array needs fields x, y, z and shape (N,); got fields "
+                f"{list(names)} and shape {shape}"
+            )
+    elif len(shape) != 2 or shape[1] != 3:
+        raise Unprocessable(f"expected an (N, 3) array of points, got shape {shape}")
+    if not names and dtype.kind not in "fiu":
+        raise Unprocessable(f"points must be floats or integers, got dtype {dtype}")
+    _check_count(int(shape[0]), settings)
+    try:
+        array = np.load(io.BytesIO(raw), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise Unprocessable(f"cannot read the .npy data: {exc}") from exc
+    if names:
+        array = np.stack([array["x"], array["y"], array["z"]], axis=1)
+    return np.asarray(array, dtype=np.float64)
+
+
+def points_from_json(rows: list[list[float]], settings: Settings) -> np.ndarray:
+    _check_count(len(rows), settings)
+    if any(len(row) != 3 for row in rows):
+        bad = next(i for i, row in enumerate(rows) if len(row) != 3)
+        raise Unprocessable(f"points[{bad}]: expected [x, y, z], got {len(rows[bad])} values")
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 3)
+
+
+async def read_cloud(request: Request, settings: Settings, model: type[Any]) -> CloudBody:
+    mt = require_media(request, CLOUD_MEDIA)
+    if mt == JSON:
+        body = await read_json(request, model)
+        points = await run_in_threadpool(points_from_json, body.points, settings)
+        return CloudBody(points, getattr(body, "label", None), getattr(body, "top_k", None))
+    raw = await request.body()
+    parse = points_from_raw if mt == OCTET else points_from_npy
+    return CloudBody(await run_in_threadpool(parse, raw, settings))
+
+
+@router.post(
+    "/recognize/cloud",
+    operation_id="recognizeCloud",
+    response_model=Recognition,
+    responses=ERRORS,
+    openapi_extra=_cloud_body(CloudIn.model_json_schema()),
+    summary="Recognize one object from its segmented point cloud",
+)
+async def recognize_cloud(
+    request: Request,
+    service: ServiceDep,
+    _role: ReadRole,
+    top_k: int | None = Query(None, ge=1, description="overrides the body's top_k (default 3)"),
+) -> Recognition:
+    t0 = time.perf_counter()
+    cloud = await read_cloud(request, service.settings, CloudIn)
+    k = top_k if top_k is not None else cloud.top_k or 3
+
+    def work() -> RecognitionResult:
+        triplet = service.triplet_from_points(cloud.points)
+        decode_ms = (time.perf_counter() - t0) * 1000  # parsing + projection
+        return service.recognize(triplet, top_k=k, decode_ms=decode_ms)
+
+    return _recognition(await run_in_threadpool(work))
+
+
+@router.post(
+    "/teach/cloud",
+    operation_id="teachCloud",
+    status_code=202,
+    response_model=TeachAccepted,
+    responses={**ERRORS, 200: {"model": TeachAccepted, "description": "learned (?wait=true)"}},
+    openapi_extra=_cloud_body(TeachCloudIn.model_json_schema()),
+    summary="Teach a label with one object's segmented point cloud",
+)
+async def teach_cloud(
+    request: Request,
+    service: ServiceDep,
+    _role: TeachRole,
+    label: str | None = Query(None, min_length=1, max_length=64, description="or JSON 'label'"),
+    wait: bool = Query(False, description="block until the learning job has finished"),
+    idempotency_key: str | None = Header(None, alias="Idempotency-Key", max_length=200),
+) -> Response:
+    cloud = await read_cloud(request, service.settings, TeachCloudIn)
+    if label is not None and cloud.label is not None and label != cloud.label:
+        raise Unprocessable(f"label given twice and differently: {label!r} and {cloud.label!r}")
+    name = label if label is not None else cloud.label
+    if name is None:
+        raise Unprocessable("label: pass ?label=... (or a JSON field 'label')")
+    points = cloud.points
+    digest = request_digest("cloud", name, np.ascontiguousarray(points, dtype="<f8").tobytes())
+
+    def work() -> TeachResult:
+        triplet = service.triplet_from_points(points)
+        # The rendered views are the originals kept for re-embedding (as for `correct`).
+        return service.teach(
+            name,
+            [(triplet, None)],
+            idempotency_key=idempotency_key,
+            request_digest=digest,
+            views_media_type=MONTAGE_MEDIA_TYPE,
+            packed_views=[triplet.to_png()],
+        )
+
+    result = await run_in_threadpool(work)
+    job = None
+    if wait:
+        job = await run_in_threadpool(
+            service.wait_for_job, result.job_id, service.settings.teach_wait_timeout_s
+        )
+    return _accepted(result, job)
