@@ -15,12 +15,21 @@ Speed (2-core CPU VM, EfficientNet-Lite0 at 128 px, 2 torch threads, medians): o
 and VGG16 gain 1.2-1.3x too, hence ``channels_last=True`` by default. When the cores are busy
 with other work (load ~6), 2 intra-op threads were 4-40x slower than 1 (OpenMP spin-waiting),
 while ``num_threads=1`` still gave 9-10 ms per triplet.
+
+Runtimes (:data:`RUNTIMES`): the same frozen network can run as plain eager torch, eager in
+channels_last (the library default), a frozen TorchScript trace, ``torch.compile``, or an ONNX
+Runtime session exported at build time from the loaded torch module (no files downloaded or
+shipped), in float32 or int8. ``den3d bench backbone`` compares them (latency and top-1 agreement
+with eager); the table is in the README. Float runtimes agree with eager to ~1e-5 and keep the
+identity; int8 runtimes compute different features, so their name goes into the identity.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import tempfile
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -207,11 +216,76 @@ ARCHITECTURES: Final[dict[str, Architecture]] = {
 """Backbone name -> architecture; a new backbone is one more entry."""
 
 
+@dataclass(frozen=True)
+class Runtime:
+    """One way of executing the frozen network on CPU."""
+
+    description: str
+    changes_features: bool
+    """True when the features differ beyond float rounding: the identity then names the runtime."""
+    requires: str | None = None
+    """The pip packages it needs beyond torch, for error messages."""
+
+
+DEFAULT_RUNTIME: Final = "channels-last"
+RUNTIMES: Final[dict[str, Runtime]] = {
+    "eager": Runtime("torch eager, NCHW, under inference_mode", changes_features=False),
+    "channels-last": Runtime(
+        "torch eager, NHWC (channels_last) memory layout, under inference_mode",
+        changes_features=False,
+    ),
+    "torchscript": Runtime(
+        "torch.jit.trace + torch.jit.freeze + optimize_for_inference (channels_last)",
+        changes_features=False,
+    ),
+    "compile": Runtime(
+        "torch.compile (inductor, C++ code generated at build time; minutes on 2 cores)",
+        changes_features=False,
+    ),
+    "onnxruntime": Runtime(
+        "ONNX Runtime CPU session, float32, exported at build time from the loaded module",
+        changes_features=False,
+        requires="onnxruntime onnx",
+    ),
+    "onnxruntime-int8-dynamic": Runtime(
+        "ONNX Runtime, int8 weights with dynamically quantised activations (ConvInteger)",
+        changes_features=True,
+        requires="onnxruntime onnx",
+    ),
+    "onnxruntime-int8-static": Runtime(
+        "ONNX Runtime, int8 QDQ weights and activations, calibrated on the given views",
+        changes_features=True,
+        requires="onnxruntime onnx",
+    ),
+}
+"""Runtime name -> what it is. torch's own dynamic int8 (``quantize_dynamic``) only replaces
+nn.Linear/LSTM, of which the convolutional feature extractors have none, so int8 here means ONNX
+Runtime's quantiser."""
+
+
+def identity_equivalent_runtime(runtime: str) -> str:
+    """The cheapest-to-build runtime whose features (and identity) equal ``runtime``'s.
+
+    For processes that need the identity but never embed (the learning worker): float runtimes
+    all share the eager identity, so they need not pay an ONNX export or a compilation.
+    """
+    if runtime not in RUNTIMES:
+        raise BackboneUnavailableError(
+            f"unknown backbone runtime {runtime!r}; known: {', '.join(RUNTIMES)}"
+        )
+    return runtime if RUNTIMES[runtime].changes_features else DEFAULT_RUNTIME
+
+
+_CALIBRATION_VIEWS: Final = 32
+"""Seeded random views used to calibrate static int8 when the caller gives none."""
+
+
 class Backbone:
     """A frozen feature extractor: view triplets (B, 3, S, S) in [-1, 1] -> float32 (B, D).
 
     ``identity`` names the exact function computed (architecture, weights file hash,
-    preprocessing, input scaling); features are comparable only between equal identities.
+    preprocessing, input scaling, and the runtime when it changes the features); features are
+    comparable only between equal identities.
     """
 
     def __init__(
@@ -224,22 +298,36 @@ class Backbone:
         identity: str,
         batch_size: int = 32,
         channels_last: bool = False,
+        runtime: str | None = None,
+        calibration: torch.Tensor | None = None,
     ) -> None:
         """Wrap ``network`` (input in [-1, 1] -> (B, feature_dim)), freeze it and warm it up.
 
+        ``runtime`` (see :data:`RUNTIMES`) defaults to "channels-last" when ``channels_last``
+        else "eager". A feature-changing runtime appends ``:runtime=NAME`` to ``identity``.
+        ``calibration`` (B, 3, S, S) views calibrate static int8 (seeded random views if None).
+
         Raises :class:`BackboneUnavailableError` when the network's output is not
-        (B, feature_dim).
+        (B, feature_dim) or the runtime cannot be built.
         """
+        runtime = runtime or ("channels-last" if channels_last else "eager")
+        if runtime not in RUNTIMES:
+            raise BackboneUnavailableError(
+                f"unknown backbone runtime {runtime!r}; known: {', '.join(RUNTIMES)}"
+            )
         self.name = name
         self.feature_dim = feature_dim
         self.image_size = image_size
-        self.identity = identity
+        self.runtime = runtime
+        self.identity = identity + (f":runtime={runtime}" if RUNTIMES[runtime].changes_features
+                                    else "")
         self.batch_size = batch_size
-        self.channels_last = channels_last
+        self.channels_last = runtime in ("channels-last", "torchscript", "compile")
         self.network = network.eval().requires_grad_(False)
-        if channels_last:
+        if self.channels_last:
             # Module.to's stubs omit memory_format, which it accepts.
             self.network = self.network.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self._forward = self._build_runtime(calibration)
         self._warm_up()
 
     def embed(self, batch: torch.Tensor) -> np.ndarray:
@@ -248,6 +336,7 @@ class Backbone:
         ``batch`` is a float tensor (B, 3, S, S) with values in [-1, 1] and S = ``image_size``.
         Returns a float32 array (B, feature_dim); B = 0 gives (0, feature_dim).
         Raises :class:`InvalidInputError` (a ``ValueError``) on any other input.
+        Safe to call from several threads at once (torch modules and ONNX Runtime sessions are).
         """
         self._check_batch(batch)
         x = batch.detach().to(device="cpu", dtype=torch.float32)
@@ -255,9 +344,7 @@ class Backbone:
         with torch.inference_mode():
             for start in range(0, x.shape[0], self.batch_size):
                 chunk = x[start : start + self.batch_size]
-                if self.channels_last:
-                    chunk = chunk.contiguous(memory_format=torch.channels_last)
-                out[start : start + chunk.shape[0]] = self.network(chunk).numpy()
+                out[start : start + chunk.shape[0]] = self._forward(chunk)
         return out
 
     def embed_one(self, views: torch.Tensor) -> np.ndarray:
@@ -272,7 +359,7 @@ class Backbone:
     def __repr__(self) -> str:
         return (
             f"Backbone(identity={self.identity!r}, feature_dim={self.feature_dim}, "
-            f"batch_size={self.batch_size})"
+            f"batch_size={self.batch_size}, runtime={self.runtime!r})"
         )
 
     def _check_batch(self, batch: torch.Tensor) -> None:
@@ -295,19 +382,145 @@ class Backbone:
                     f"expected view values in [-1, 1], got min {low:.4g}, max {high:.4g}"
                 )
 
-    def _warm_up(self) -> None:
-        # The first call is slow (allocator, kernel selection); pay it at build time, and check
-        # that the network really gives feature_dim values.
+    def _build_runtime(
+        self, calibration: torch.Tensor | None
+    ) -> Callable[[torch.Tensor], np.ndarray]:
+        """The function (B, 3, S, S) NCHW float32 -> (B, feature_dim) array for this runtime."""
+        net = self.network
         probe = torch.zeros(1, 3, self.image_size, self.image_size)
-        if self.channels_last:
-            probe = probe.contiguous(memory_format=torch.channels_last)
+        if self.runtime == "eager":
+            return lambda x: net(x).numpy()
+        if self.runtime in ("channels-last", "torchscript", "compile"):
+            module: Callable[[torch.Tensor], torch.Tensor] = net
+            if self.runtime == "torchscript":
+                with torch.no_grad(), warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    example = probe.contiguous(memory_format=torch.channels_last)
+                    traced = torch.jit.trace(net, example)
+                    module = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
+            elif self.runtime == "compile":
+                module = cast(Callable[[torch.Tensor], torch.Tensor], torch.compile(net))
+
+            def run_channels_last(x: torch.Tensor) -> np.ndarray:
+                out: np.ndarray = module(x.contiguous(memory_format=torch.channels_last)).numpy()
+                return out
+
+            return run_channels_last
+        return self._onnxruntime_session(calibration)
+
+    def _onnxruntime_session(
+        self, calibration: torch.Tensor | None
+    ) -> Callable[[torch.Tensor], np.ndarray]:
+        needs = RUNTIMES[self.runtime].requires
+        try:
+            import onnxruntime as ort
+        except ImportError as exc:
+            raise BackboneUnavailableError(
+                f"backbone runtime {self.runtime!r} needs ONNX Runtime: pip install {needs}"
+            ) from exc
+        model = _export_onnx(self.network, self.image_size, self.runtime)
+        if self.runtime != "onnxruntime":
+            model = _quantize_onnx(model, self.runtime, calibration, self.image_size)
+        options = ort.SessionOptions()
+        # ORT sizes its own thread pool; follow torch's setting so num_threads means the same.
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # ORT raises its own exception types on a bad graph
+            raise BackboneUnavailableError(
+                f"ONNX Runtime cannot load the exported {self.name}: {exc}"
+            ) from exc
+        input_name = session.get_inputs()[0].name
+
+        def run_session(x: torch.Tensor) -> np.ndarray:
+            out = session.run(None, {input_name: np.ascontiguousarray(x.numpy())})[0]
+            return np.asarray(out, dtype=np.float32)
+
+        return run_session
+
+    def _warm_up(self) -> None:
+        # The first call is slow (allocator, kernel selection, compilation); pay it at build
+        # time, and check that the network really gives feature_dim values.
+        probe = torch.zeros(1, 3, self.image_size, self.image_size)
         with torch.inference_mode():
-            shape = tuple(self.network(probe).shape)
+            shape = tuple(self._forward(probe).shape)
         if shape != (1, self.feature_dim):
             raise BackboneUnavailableError(
                 f"backbone {self.name!r} gives features of shape {shape} for one "
                 f"{self.image_size}x{self.image_size} input, expected (1, {self.feature_dim})"
             )
+
+
+def _export_onnx(network: nn.Module, image_size: int, runtime: str) -> bytes:
+    """The network as an ONNX model (bytes) with a dynamic batch axis, from the loaded weights."""
+    probe = torch.zeros(1, 3, image_size, image_size)
+    buffer = io.BytesIO()
+    try:
+        with warnings.catch_warnings():
+            # The TorchScript-based exporter is deprecated in favour of dynamo=True, which needs
+            # onnxscript; it is what works with the pinned torch and no extra packages.
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                network.to(memory_format=torch.contiguous_format),  # type: ignore[call-overload]
+                (probe,),
+                buffer,  # type: ignore[arg-type]  # the TorchScript exporter takes file objects
+                dynamo=False,
+                input_names=["views"],
+                output_names=["features"],
+                dynamic_axes={"views": {0: "batch"}, "features": {0: "batch"}},
+                opset_version=17,
+            )
+    except Exception as exc:  # the exporter raises many types; all mean "cannot export"
+        raise BackboneUnavailableError(
+            f"cannot export the backbone to ONNX for runtime {runtime!r}: {exc}; "
+            f"pip install {RUNTIMES[runtime].requires}, or use another runtime"
+        ) from exc
+    return buffer.getvalue()
+
+
+def _quantize_onnx(
+    model: bytes, runtime: str, calibration: torch.Tensor | None, image_size: int
+) -> bytes:
+    """int8 version of an exported model (ORT's quantiser works on files, hence the tempdir)."""
+    try:
+        from onnxruntime import quantization as oq
+    except ImportError as exc:
+        raise BackboneUnavailableError(
+            f"backbone runtime {runtime!r} needs: pip install {RUNTIMES[runtime].requires}"
+        ) from exc
+    with tempfile.TemporaryDirectory(prefix="den3d-onnx-") as tmp:
+        plain, prepared, quantized = (Path(tmp) / n for n in ("f.onnx", "p.onnx", "q.onnx"))
+        plain.write_bytes(model)
+        oq.quant_pre_process(str(plain), str(prepared))
+        if runtime == "onnxruntime-int8-dynamic":
+            oq.quantize_dynamic(str(prepared), str(quantized), weight_type=oq.QuantType.QUInt8)
+        else:
+            if calibration is None:
+                gen = torch.Generator().manual_seed(0)
+                calibration = torch.rand(
+                    _CALIBRATION_VIEWS, 3, image_size, image_size, generator=gen
+                ) * 2 - 1
+            views = calibration.detach().float().contiguous().numpy()
+
+            class Views(oq.CalibrationDataReader):
+                def __init__(self) -> None:
+                    self.items = iter([{"views": views[i : i + 1]} for i in range(len(views))])
+
+                def get_next(self) -> dict[str, np.ndarray] | None:
+                    return next(self.items, None)
+
+            oq.quantize_static(
+                str(prepared),
+                str(quantized),
+                Views(),
+                quant_format=oq.QuantFormat.QDQ,
+                per_channel=True,
+                activation_type=oq.QuantType.QUInt8,
+                weight_type=oq.QuantType.QInt8,
+            )
+        return quantized.read_bytes()
 
 
 def parse_backbone_spec(spec: str) -> tuple[str, Path | None]:
@@ -351,6 +564,8 @@ def build_backbone(
     batch_size: int = 32,
     preprocessing: str | None = None,
     channels_last: bool = True,
+    runtime: str | None = None,
+    calibration: torch.Tensor | None = None,
 ) -> Backbone:
     """Load the backbone ``spec`` names (see :data:`BACKBONE_SPECS`), frozen and warmed up.
 
@@ -360,6 +575,8 @@ def build_backbone(
     goes into the identity; by default ``models.views.preprocessing_identity(image_size)``.
     ``channels_last`` runs the CNN in NHWC memory layout: the same features up to float rounding
     (~1e-5) and faster on CPU for all three architectures (numbers in the module docstring).
+    ``runtime`` (see :data:`RUNTIMES`) overrides ``channels_last``; ``calibration`` views are
+    used only by "onnxruntime-int8-static".
 
     Raises :class:`BackboneUnavailableError` for every reason the backbone cannot be built: bad
     spec, missing package or file, a file that is not the architecture's state dict, bad sizes.
@@ -369,6 +586,10 @@ def build_backbone(
         raise BackboneUnavailableError(f"batch_size must be at least 1, got {batch_size}")
     if num_threads is not None and num_threads < 1:
         raise BackboneUnavailableError(f"num_threads must be at least 1, got {num_threads}")
+    if runtime is not None and runtime not in RUNTIMES:
+        raise BackboneUnavailableError(
+            f"unknown backbone runtime {runtime!r}; known: {', '.join(RUNTIMES)}"
+        )
     name, path = parse_backbone_spec(spec)
     arch = ARCHITECTURES[name]
     net, digest = _load_classifier(name, path, image_size)
@@ -387,6 +608,8 @@ def build_backbone(
         identity=f"{name}:sha256={digest[:16]}:{preprocessing}:input={arch.input_note}",
         batch_size=batch_size,
         channels_last=channels_last,
+        runtime=runtime,
+        calibration=calibration,
     )
 
 

@@ -92,6 +92,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
                 settings.backbone,
                 image_size=settings.image_size,
                 num_threads=settings.torch_threads,
+                runtime=settings.backbone_runtime,
             )
         )
         registry = HeadRegistry(
@@ -107,6 +108,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
         try:
             yield
         finally:
+            app.state.service.close()
             registry.stop()
             engine.dispose()
 

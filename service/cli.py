@@ -85,13 +85,18 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
-    from models.backbone import build_backbone
+    from models.backbone import build_backbone, identity_equivalent_runtime
     from service.worker import LearningWorker
 
     settings = _settings()
     _logging(settings.log_level)
     sessions = _sessions(settings)
-    bb = build_backbone(settings.backbone, image_size=settings.image_size, num_threads=1)
+    bb = build_backbone(
+        settings.backbone,
+        image_size=settings.image_size,
+        num_threads=1,
+        runtime=identity_equivalent_runtime(settings.backbone_runtime),
+    )
     worker = LearningWorker(
         settings, sessions, feature_identity=bb.identity, feature_dim=bb.feature_dim
     )
@@ -142,10 +147,14 @@ def cmd_models(args: argparse.Namespace) -> int:
         _print(out, args.json)
         return 0
     # activate: validate with the configured backbone identity first.
-    from models.backbone import build_backbone
+    from models.backbone import build_backbone, identity_equivalent_runtime
     from service.registry import load_head
 
-    bb = build_backbone(settings.backbone, image_size=settings.image_size)
+    bb = build_backbone(
+        settings.backbone,
+        image_size=settings.image_size,
+        runtime=identity_equivalent_runtime(settings.backbone_runtime),
+    )
     with sessions.begin() as s:
         try:
             row = model_repository.get_version(s, args.version)

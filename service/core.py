@@ -25,6 +25,7 @@ from models.backbone import Backbone
 from models.den import validate_category_name
 from models.errors import ImageDecodeError, LearningError
 from models.views import ViewTriplet, stack_tensors
+from service.batching import MicroBatcher
 from service.errors import Conflict, NotFound, NotReadyError, Unavailable, Unprocessable
 from service.registry import HeadRegistry, load_head
 from service.settings import Settings
@@ -139,6 +140,16 @@ class Den3dService:
         self.sessions = session_factory
         self.registry = registry
         self._recognitions_since_prune = 0
+        # Concurrent recognize requests share backbone calls (service/batching.py).
+        self.batcher = MicroBatcher(
+            backbone.embed,
+            max_size=settings.batch_max_size,
+            max_wait_ms=settings.batch_max_wait_ms,
+        )
+
+    def close(self) -> None:
+        """Finish queued recognize work and stop the micro-batching thread."""
+        self.batcher.close()
 
     @property
     def feature_identity(self) -> str:
@@ -175,8 +186,7 @@ class Den3dService:
         loaded = self.registry.current
         if loaded is None:
             raise NotReadyError(self.not_ready_message())
-        t0 = time.perf_counter()
-        features = self.embed([triplet])
+        features, batch = self.batcher.embed(stack_tensors([triplet]))
         t1 = time.perf_counter()
         probs = loaded.head.predict(features)[0]
         t2 = time.perf_counter()
@@ -185,6 +195,7 @@ class Den3dService:
         best = int(order[0])
         confidence = float(probs[best])
         rec_id = self._remember(features[0], triplet, cats[best], confidence, loaded.version)
+        t3 = time.perf_counter()
         return RecognitionResult(
             label=cats[best],
             confidence=confidence,
@@ -194,8 +205,13 @@ class Den3dService:
             recognition_id=rec_id,
             timings_ms={
                 "decode": round(decode_ms, 3),
-                "embed": round((t1 - t0) * 1000, 3),
+                # embed: the backbone call this request's views went through (shared by its
+                # batch); batch_queue: waiting for that call to start.
+                "embed": round(batch.embed_ms, 3),
+                "batch_queue": round(batch.queue_ms, 3),
+                "batch_size": batch.batch_size,
                 "head": round((t2 - t1) * 1000, 3),
+                "store": round((t3 - t2) * 1000, 3),
             },
         )
 

@@ -27,7 +27,10 @@ def reembed_all(settings: Settings, *, batch_size: int = 64) -> int:
     run_migrations(engine)
     sessions = make_session_factory(engine)
     backbone = build_backbone(
-        settings.backbone, image_size=settings.image_size, num_threads=settings.torch_threads
+        settings.backbone,
+        image_size=settings.image_size,
+        num_threads=settings.torch_threads,
+        runtime=settings.backbone_runtime,
     )
     done = 0
     after: str | None = None

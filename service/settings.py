@@ -34,6 +34,23 @@ class Settings(BaseSettings):
     """Side of the stacked-view input in pixels (multiple of 32, paper: 128)."""
     torch_threads: int | None = Field(None, ge=1)
     """Torch intra-op threads per process (None: torch's default)."""
+    backbone_runtime: Literal[
+        "eager",
+        "channels-last",
+        "torchscript",
+        "compile",
+        "onnxruntime",
+        "onnxruntime-int8-dynamic",
+        "onnxruntime-int8-static",
+    ] = "onnxruntime"
+    """How the backbone runs on CPU (``den3d bench backbone`` compares them; README table).
+    onnxruntime: same features as torch to ~1e-5, several times faster; int8 ones change the
+    feature identity (heads must be re-learned after ``den3d reembed``)."""
+    batch_max_size: int = Field(8, ge=0, le=256)
+    """Most concurrent recognize triplets embedded in one backbone call (0 or 1: no batching)."""
+    batch_max_wait_ms: float = Field(5.0, ge=0.0, le=1000.0)
+    """Longest a recognize waits for others to share its backbone call; only waits while
+    recent traffic was concurrent, so a lone client never waits (0: never wait)."""
     den_preset: Literal["fast", "paper"] = "fast"
     """Hyper-parameter preset of the head: bounded-cost 'fast' or the reference 'paper' values."""
     learn_seed: int = 0
