@@ -1,0 +1,89 @@
+"""Backbone runtimes: float ones compute eager's features (same identity), int8 ones do not."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+
+from models.backbone import (
+    DEFAULT_RUNTIME,
+    RUNTIMES,
+    Backbone,
+    build_backbone,
+    identity_equivalent_runtime,
+)
+from models.errors import BackboneUnavailableError
+
+PREPROCESSING = "test-views-v1:size=128"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # shared cores: see tests/models/test_backbone.py
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def eager() -> Backbone:
+    return build_backbone(preprocessing=PREPROCESSING, runtime="eager")
+
+
+def views(n: int, seed: int) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 3, 128, 128, generator=gen) * 2 - 1
+
+
+@pytest.mark.parametrize("runtime", ["channels-last", "torchscript", "onnxruntime"])
+def test_float_runtimes_give_eager_features_and_identity(eager: Backbone, runtime: str) -> None:
+    bb = build_backbone(preprocessing=PREPROCESSING, runtime=runtime, batch_size=2)
+    x = views(5, seed=3)  # 5 with batch_size 2: chunks of 2, 2, 1 (dynamic batch axis)
+    np.testing.assert_allclose(bb.embed(x), eager.embed(x), rtol=1e-4, atol=1e-4)
+    assert bb.identity == eager.identity and bb.runtime == runtime
+    assert bb.embed(torch.zeros(0, 3, 128, 128)).shape == (0, 1280)
+    assert not RUNTIMES[runtime].changes_features
+
+
+def test_static_int8_changes_the_features_and_so_the_identity(eager: Backbone) -> None:
+    calibration = views(8, seed=4)
+    bb = build_backbone(
+        preprocessing=PREPROCESSING, runtime="onnxruntime-int8-static", calibration=calibration
+    )
+    x = views(3, seed=5)
+    out = bb.embed(x)
+    assert out.shape == (3, 1280) and out.dtype == np.float32 and np.isfinite(out).all()
+    assert bb.identity == f"{eager.identity}:runtime=onnxruntime-int8-static"
+    assert not np.allclose(out, eager.embed(x), atol=1e-3)  # hence the identity change
+
+
+def test_default_and_legacy_channels_last_flag() -> None:
+    assert DEFAULT_RUNTIME == "channels-last"
+    bb = build_backbone(preprocessing=PREPROCESSING)
+    assert bb.runtime == "channels-last" and bb.channels_last
+    plain = build_backbone(preprocessing=PREPROCESSING, channels_last=False)
+    assert plain.runtime == "eager" and not plain.channels_last
+
+
+def test_unknown_runtime_is_explained() -> None:
+    with pytest.raises(BackboneUnavailableError, match=r"unknown backbone runtime 'tensorrt'.*"
+                       r"onnxruntime"):
+        build_backbone(preprocessing=PREPROCESSING, runtime="tensorrt")
+    with pytest.raises(BackboneUnavailableError, match="unknown backbone runtime"):
+        identity_equivalent_runtime("tensorrt")
+
+
+def test_identity_equivalent_runtime_avoids_exports_only_when_features_are_equal() -> None:
+    assert identity_equivalent_runtime("onnxruntime") == DEFAULT_RUNTIME
+    assert identity_equivalent_runtime("compile") == DEFAULT_RUNTIME
+    assert identity_equivalent_runtime("onnxruntime-int8-static") == "onnxruntime-int8-static"
+
+
+def test_missing_onnxruntime_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import now raises ImportError
+    with pytest.raises(BackboneUnavailableError, match="pip install onnxruntime onnx"):
+        build_backbone(preprocessing=PREPROCESSING, runtime="onnxruntime")
