@@ -1,4 +1,4 @@
-"""``den3d`` command line: serve, worker, models, jobs, reembed, evaluate."""
+"""``den3d`` command line: serve, worker, models, jobs, reembed, evaluate, recognize, teach."""
 
 from __future__ import annotations
 
@@ -198,6 +198,107 @@ def cmd_reembed(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------- HTTP client commands
+# recognize / teach talk to a running server through service.client (not to the database), so
+# they work from any machine that can reach the API, with the key's role checked as usual.
+EXIT_API_ERROR = 1
+EXIT_UNREACHABLE = 3
+
+
+def _add_client_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--url", default=None,
+                   help="server URL (DEN3D_URL, default http://127.0.0.1:8000)")
+    p.add_argument("--key", default=None, help="API key, sent as Bearer (DEN3D_API_KEY)")
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds per request")
+    p.add_argument("--json", action="store_true", help="print the API's JSON answer")
+
+
+def _run_client_command(args: argparse.Namespace, call: Any, show: Any) -> int:
+    from service.client import Den3dAPIError, Den3dClient, Den3dConnectionError
+
+    try:
+        with Den3dClient(args.url, args.key, timeout_s=args.timeout) as client:
+            result = call(client)
+    except Den3dAPIError as exc:
+        if args.json:
+            print(exc.problem.model_dump_json(indent=2), file=sys.stderr)
+        else:
+            print(f"den3d: {exc.status} {exc.problem.title}: {exc.detail}", file=sys.stderr)
+        return EXIT_API_ERROR
+    except Den3dConnectionError as exc:
+        print(f"den3d: cannot reach the server ({exc}); is `den3d serve` running? "
+              "(--url / DEN3D_URL)", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except (OSError, ValueError) as exc:  # unreadable files, wrong number of views
+        print(f"den3d: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(result.model_dump_json(indent=2))
+    else:
+        show(result)
+    return 0
+
+
+def _usage(message: str) -> int:
+    print(message, file=sys.stderr)
+    return 2
+
+
+def cmd_recognize(args: argparse.Namespace) -> int:
+    if (args.cloud is None) == (not args.views):
+        return _usage("den3d recognize: give three view images or --cloud FILE (not both)")
+    if args.views and len(args.views) != 3:
+        return _usage(f"den3d recognize: expected 3 view images, got {len(args.views)}")
+
+    def show(r: Any) -> None:
+        ranked = ", ".join(f"{s.label} {s.score:.2f}" for s in r.top_k)
+        if r.known:
+            print(f"{r.label}  (confidence {r.confidence:.2f}, model v{r.model_version})")
+        else:
+            print(f"unknown object: best guess {r.label!r} at confidence {r.confidence:.2f} "
+                  f"(model v{r.model_version}); teach it with `den3d teach LABEL ...`")
+        print(f"  top {len(r.top_k)}: {ranked}")
+        if r.recognition_id:
+            print(f"  recognition {r.recognition_id}")
+
+    return _run_client_command(
+        args,
+        lambda c: c.recognize(args.views or None, cloud=args.cloud, top_k=args.top_k),
+        show,
+    )
+
+
+def cmd_teach(args: argparse.Namespace) -> int:
+    if (args.cloud is None) == (not args.views):
+        return _usage("den3d teach: give view images (3 per example) or --cloud FILE")
+    if args.views and len(args.views) % 3:
+        return _usage(f"den3d teach: views come in threes, got {len(args.views)} images")
+
+    def call(c: Any) -> Any:
+        key = args.idempotency_key
+        if args.cloud is not None:
+            return c.teach(args.label, cloud=args.cloud, wait=args.wait, idempotency_key=key)
+        examples = [args.views[i : i + 3] for i in range(0, len(args.views), 3)]
+        return c.teach(args.label, examples=examples, wait=args.wait, idempotency_key=key)
+
+    def show(r: Any) -> None:
+        stored = f"stored {r.examples_stored} example{'s' * (r.examples_stored != 1)}"
+        job = r.job
+        if job is None:
+            print(f"{stored} of {r.category!r}; learning job {r.job_id} queued "
+                  f"(den3d teach --wait blocks until it ends)")
+        elif job.status == "succeeded" and job.result_version is not None:
+            print(f"{stored} of {r.category!r}; job {job.id} succeeded: "
+                  f"model v{job.result_version} is active")
+        elif job.status == "succeeded":
+            print(f"{stored} of {r.category!r}; job {job.id} succeeded: {job.message or ''}")
+        else:
+            print(f"{stored} of {r.category!r}; job {job.id} {job.status}: "
+                  f"{job.error or job.message or 'still running'}")
+
+    return _run_client_command(args, call, show)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="den3d", description="Open-ended 3D object recognition service (3D_DEN)."
@@ -230,6 +331,22 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reembed", help="re-embed stored originals with the configured backbone")
     r.add_argument("--batch-size", type=int, default=64)
     r.set_defaults(func=cmd_reembed)
+
+    rc = sub.add_parser("recognize", help="recognize an object (3 view images or --cloud)")
+    rc.add_argument("views", nargs="*", help="view_0 view_1 view_2 (PNG/JPEG)")
+    rc.add_argument("--cloud", help="a point cloud: .npy (N x 3) or raw little-endian float32")
+    rc.add_argument("--top-k", type=int, default=3)
+    _add_client_arguments(rc)
+    rc.set_defaults(func=cmd_recognize)
+
+    t = sub.add_parser("teach", help="teach a label (view images, 3 per example, or --cloud)")
+    t.add_argument("label")
+    t.add_argument("views", nargs="*", help="view images, three per example")
+    t.add_argument("--cloud", help="a point cloud: .npy (N x 3) or raw little-endian float32")
+    t.add_argument("--wait", action="store_true", help="block until the learning job ends")
+    t.add_argument("--idempotency-key", help="reuse to make a retried command a no-op")
+    _add_client_arguments(t)
+    t.set_defaults(func=cmd_teach)
 
     b = sub.add_parser("bench", help="benchmarks against a real server on loopback")
     b.add_argument("target", choices=["service"])
