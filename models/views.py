@@ -477,7 +477,9 @@ class ViewTriplet:
         """The three views side by side, ``view_0 | view_1 | view_2``, as an ``S x 3S`` grey PNG."""
         strip = np.concatenate(list(self.views), axis=1)
         buffer = io.BytesIO()
-        Image.fromarray(strip).save(buffer, format="PNG")
+        # Level 1: 4x faster than the default 6 for ~15 % more bytes; recognize stores one per
+        # request, so this is on the request path (lossless either way).
+        Image.fromarray(strip).save(buffer, format="PNG", compress_level=1)
         return buffer.getvalue()
 
     def __eq__(self, other: object) -> bool:

@@ -299,6 +299,22 @@ def cmd_teach(args: argparse.Namespace) -> int:
     return _run_client_command(args, call, show)
 
 
+def _add_bench(sub: Any) -> None:
+    """``den3d bench service|recognize|learn|backbone`` (service/bench*.py)."""
+    b = sub.add_parser("bench", help="benchmarks (real server on loopback, or the backbone)")
+    targets = b.add_subparsers(dest="target", required=True)
+    for name, module, text in (
+        ("service", "service.bench", "teach a few categories, then sequential recognize"),
+        ("recognize", "service.bench_recognize", "recognize latency, throughput, breakdown"),
+        ("learn", "service.bench_learn", "teach-to-active seconds and worker peak memory"),
+        ("backbone", "service.bench_backbone", "backbone runtimes: latency and agreement"),
+    ):
+        bench = importlib.import_module(module)
+        t = targets.add_parser(name, help=text, description=(bench.__doc__ or "").split("\n")[0])
+        bench.add_arguments(t)
+        t.set_defaults(func=bench.run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="den3d", description="Open-ended 3D object recognition service (3D_DEN)."
@@ -348,12 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_client_arguments(t)
     t.set_defaults(func=cmd_teach)
 
-    b = sub.add_parser("bench", help="benchmarks against a real server on loopback")
-    b.add_argument("target", choices=["service"])
-    from service import bench
-
-    bench.add_arguments(b)
-    b.set_defaults(func=bench.run)
+    _add_bench(sub)
 
     # Imported lazily: the evaluation harness pulls in plotting, which serving never needs.
     if importlib.util.find_spec("service.evaluate_command") is not None:

@@ -1,0 +1,150 @@
+"""The ``den3d bench`` commands: shared helpers, the CLI, and bounded smoke runs on loopback."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+from service import bench, bench_backbone, bench_learn, bench_recognize
+from service.cli import build_parser
+
+SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
+
+
+def test_percentiles_and_summary() -> None:
+    values = [float(v) for v in range(1, 101)]
+    summary = bench.latency_summary(values)
+    assert summary == {"n": 100, "p50": 51.0, "p90": 90.0, "p99": 99.0, "max": 100.0,
+                       "mean": 50.5}
+    assert bench.percentile(values, 50) == 51.0  # the name bench service used stays
+    assert bench.latency_summary([]) == {"n": 0}
+
+
+def test_print_table_aligns_columns(capsys: pytest.CaptureFixture[str]) -> None:
+    bench.print_table(["a", "value"], [["x", 1.5], ["longer", 10]])
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4 and len({len(line) for line in lines}) == 1
+
+
+def test_write_json_creates_the_folder(tmp_path: Path) -> None:
+    out = tmp_path / "docs" / "bench" / "x.json"
+    bench.write_json(out, {"a": 1})
+    assert json.loads(out.read_text()) == {"a": 1}
+    bench.write_json(None, {"a": 1})  # no-op
+
+
+def test_cli_has_every_bench_target() -> None:
+    parser = build_parser()
+    for target in ("service", "recognize", "learn", "backbone"):
+        args = parser.parse_args(["bench", target])
+        assert callable(args.func)
+    args = parser.parse_args(["bench", "recognize", "--clients", "1,4,8", "--compare"])
+    assert args.clients == [1, 4, 8] and args.compare
+    args = parser.parse_args(["bench", "learn", "--milestones", "2,10"])
+    assert args.milestones == [2, 10] and args.out == "docs/bench/learn.json"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["bench", "recognize", "--clients", "0"])
+
+
+def _response(status: int, timings: dict[str, float] | None = None) -> httpx.Response:
+    body: dict[str, Any] = {"timings_ms": timings} if timings is not None else {"detail": "x"}
+    return httpx.Response(status, json=body)
+
+
+def test_samples_break_latency_down_and_count_errors() -> None:
+    s = bench_recognize.Samples()
+    timings = {"decode": 1.0, "embed": 5.0, "batch_queue": 0.5, "head": 0.5, "store": 1.0,
+               "batch_size": 4}
+    s.add(_response(200, timings), 10.0)
+    s.add(_response(200, timings), 12.0)
+    s.add(_response(503), 50.0)
+    out = s.summary()
+    assert out["errors"] == 1 and out["errors_by_status"] == {"503": 1}
+    assert out["latency_ms"]["n"] == 2
+    assert out["median_ms"]["framework"] == pytest.approx(3.0)  # 11 - 8 ms of server timings
+    assert out["mean_batch_size"] == 4
+
+
+def test_cloud_phase_is_skipped_with_a_message_when_the_route_is_absent() -> None:
+    transport = httpx.MockTransport(lambda request: httpx.Response(404, json={"detail": "no"}))
+    with httpx.Client(transport=transport, base_url="http://test") as client:
+        out = bench_recognize.measure_cloud(client, points=512, n=3, warmup=1)
+    assert "skipped" in out and "404" in out["skipped"]
+
+
+def test_cloud_requests_are_raw_float32_triples() -> None:
+    reqs = bench_recognize.cloud_requests(points=256)
+    assert reqs and all(len(r.content or b"") == 256 * 12 for r in reqs)
+    assert reqs[0].headers["Content-Type"] == "application/octet-stream"
+
+
+def test_milestone_medians_use_the_window_before_each_milestone() -> None:
+    rows: list[dict[str, Any]] = [{"category": 1, "version": None}]
+    rows += [{"category": c, "version": c - 1, "teach_to_active_s": float(c),
+              "learn_s": c / 2} for c in range(2, 11)]
+    m = bench_learn.milestone_figures(rows, 10, window=3)
+    assert m["teach_to_active_s"] == 10.0
+    assert m["median_teach_to_active_s"] == 9.0 and m["window"] == [8, 10]
+    assert m["median_learn_s"] == 4.5
+    first = bench_learn.milestone_figures(rows, 2, window=5)
+    assert first["median_teach_to_active_s"] == 2.0
+
+
+def test_nearest_class_mean_probe() -> None:
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(3, 16)) * 5
+    labels = np.repeat(np.arange(3), 10)
+    feats = centres[labels] + rng.normal(size=(30, 16))
+    probe = bench_backbone.ncm_fit(feats, labels)
+    assert (bench_backbone.ncm_predict(probe, feats) == labels).mean() > 0.9
+
+
+def test_learn_source_falls_back_to_synthetic(tmp_path: Path) -> None:
+    source = bench_learn.Source(tmp_path, "auto")
+    assert source.kind == "synthetic" and source.max_categories == 40
+    triplet = source.triplets(1, "train", 1)[0]
+    assert len(triplet) == 3 and triplet[0].startswith(b"\x89PNG")
+    with pytest.raises(SystemExit, match="COIL-100 not found"):
+        bench_learn.Source(tmp_path, "coil-100")
+
+
+@pytest.mark.slow
+def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) -> None:
+    coil20, coil100 = SHARED / "coil-20", SHARED / "coil-100"
+    if not (coil20 / "obj1__0.png").exists() or not (coil100 / "obj1__0.png").exists():
+        pytest.skip("COIL-20/COIL-100 not found")
+    parser = build_parser()
+    out = tmp_path / "recognize.json"
+    args = parser.parse_args([
+        "bench", "recognize", "--data-dir", str(coil20), "--categories", "2", "--requests", "5",
+        "--warmup", "1", "--clients", "1,2", "--duration-s", "1", "--learning-requests", "0",
+        "--out", str(out)])
+    assert args.func(args) == 0
+    report = json.loads(out.read_text())
+    (variant,) = report["variants"].values()
+    assert variant["png_1_client"]["errors"] == 0 and variant["png_1_client"]["latency_ms"]["n"]
+    assert [t["clients"] for t in variant["throughput"]] == [1, 2]
+    assert "cloud_1_client" in variant
+    out = tmp_path / "learn.json"
+    args = parser.parse_args([
+        "bench", "learn", "--data-dir", str(coil100), "--milestones", "2,3", "--examples", "1",
+        "--window", "1", "--test-per-category", "1", "--out", str(out)])
+    assert args.func(args) == 0
+    learn = json.loads(out.read_text())
+    assert [m["category"] for m in learn["milestones"]] == [2, 3]
+    assert all(m["teach_to_active_s"] > 0 for m in learn["milestones"])
+    assert learn["worker_peak_rss_mb"] > 50  # a real worker process with torch loaded
+
+
+def test_bench_args_namespace_is_plain() -> None:
+    # The issue-5 load test imports these helpers; the names bench service had must stay.
+    for name in ("KEY", "_free_port", "_triplet", "percentile", "run", "add_arguments",
+                 "real_server", "BenchServer", "latency_summary"):
+        assert hasattr(bench, name), name
+    assert isinstance(build_parser().parse_args(["bench", "service"]), argparse.Namespace)
