@@ -19,7 +19,7 @@ from service.core import Den3dService
 from service.errors import install_handlers, problem
 from service.metrics import Metrics, metrics_middleware
 from service.registry import HeadRegistry
-from service.routers import cloud, objects, ops
+from service.routers import cloud, objects, ops, ui
 from service.schemas import Health, Ready
 from service.settings import Settings, is_loopback
 from storage import category_repository, job_repository
@@ -131,6 +131,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.include_router(objects.router)
     app.include_router(ops.router)
     app.include_router(cloud.router)
+    app.include_router(ui.router)
 
     @app.get("/healthz", operation_id="healthz", response_model=Health, tags=["health"])
     async def healthz() -> Health:

@@ -63,7 +63,7 @@ def test_teach_then_recognize_held_out_clouds(client: TestClient, fmt: str) -> N
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["label"] == family, body
-        assert [s["label"] for s in body["top_k"]][0] == family and len(body["top_k"]) == 2
+        assert body["top_k"][0]["label"] == family and len(body["top_k"]) == 2
         assert body["timings_ms"]["decode"] > 0 and body["recognition_id"]
 
 

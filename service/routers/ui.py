@@ -1,0 +1,52 @@
+"""``GET /ui``: the ops dashboard, one self-contained HTML page over the JSON API.
+
+The page itself is public (it holds no data); its data calls send the key typed into it
+(kept in the tab's sessionStorage) as a Bearer token, so the usual roles apply. Its inline
+script and style are pinned by hash in a Content-Security-Policy: no other script can run on a
+page that handles API keys, and it can talk only to this server.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import re
+from functools import lru_cache
+from importlib.resources import files
+
+from fastapi import APIRouter
+from fastapi.responses import HTMLResponse
+
+router = APIRouter(tags=["ui"])
+
+
+def _sha256(text: str) -> str:
+    return "'sha256-" + base64.b64encode(hashlib.sha256(text.encode()).digest()).decode() + "'"
+
+
+@lru_cache(maxsize=1)
+def dashboard() -> tuple[str, dict[str, str]]:
+    """The page and its security headers (the CSP names the hashes of its inline blocks)."""
+    html = files("service").joinpath("static/dashboard.html").read_text(encoding="utf-8")
+    scripts = [_sha256(s) for s in re.findall(r"<script>(.*?)</script>", html, re.S)]
+    styles = [_sha256(s) for s in re.findall(r"<style>(.*?)</style>", html, re.S)]
+    csp = (
+        "default-src 'none'; "
+        f"script-src {' '.join(scripts)}; style-src {' '.join(styles)}; "
+        "connect-src 'self'; img-src 'self' data:; "
+        "base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+    )
+    headers = {
+        "Content-Security-Policy": csp,
+        "X-Content-Type-Options": "nosniff",
+        "Referrer-Policy": "no-referrer",
+        "Cache-Control": "no-store",
+    }
+    return html, headers
+
+
+@router.get("/ui", include_in_schema=False, response_class=HTMLResponse)
+async def ops_dashboard() -> HTMLResponse:
+    """Active version, versions, a chart of growth and accuracy, jobs, categories; activation."""
+    html, headers = dashboard()
+    return HTMLResponse(html, headers=headers)
