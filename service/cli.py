@@ -54,6 +54,12 @@ def _print(data: Any, as_json: bool) -> None:
 
 
 # ---------------------------------------------------------------------- commands
+class _Stopped(Exception):
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -66,6 +72,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
         env = dict(os.environ, DEN3D_DATABASE_URL=settings.database_url)
         worker = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=env)
         log.info("started learning worker pid %s", worker.pid)
+    # uvicorn shuts down gracefully on SIGTERM/SIGINT, then re-raises the signal under the
+    # handler that was installed before it: this one, so the `finally` below still stops the
+    # worker (the default handler would kill this process and orphan it) and we exit 0.
+    def stopped(signum: int, _frame: Any) -> None:
+        raise _Stopped(signum)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, stopped)
     try:
         uvicorn.run(
             create_app(settings),
@@ -74,6 +88,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             log_level=settings.log_level,
             timeout_graceful_shutdown=10,
         )
+    except _Stopped as stop:
+        log.info("stopped by signal %s", stop.signum)
     finally:
         if worker is not None and worker.poll() is None:
             worker.send_signal(signal.SIGTERM)

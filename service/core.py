@@ -235,6 +235,10 @@ class Den3dService:
         self, features: np.ndarray, triplet: ViewTriplet, label: str, conf: float, version: int
     ) -> str | None:
         """Keep the recognition for ``correct``; a database outage must not fail recognize."""
+        if self.settings.serve_stale_on_db_error and not self.registry.db_ok:
+            # The registry's last poll found the database down: answer now rather than wait
+            # for a connect/lock timeout on every request (it polls again every version_poll_s).
+            return None
         try:
             with self.sessions.begin() as session:
                 rec = recognition_repository.add(
