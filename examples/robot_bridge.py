@@ -35,7 +35,7 @@ from typing import TextIO
 import numpy as np
 
 from service.client import Den3dAPIError, Den3dClient, Den3dClientError
-from service.schemas import Recognition
+from service.schemas import Recognition, TeachAccepted
 
 Teacher = Callable[[Path, Recognition | None], str | None]
 
@@ -159,6 +159,7 @@ class Bridge:
                 done = self.client.correct(seen.recognition_id, truth, wait=self.wait,
                                            idempotency_key=idempotency_key(points, truth))
                 event.action, event.taught, event.job_id = "corrected", truth, done.job_id
+                self._follow(done)
             return event
         label = self.teacher(file, seen) if self.teacher else None
         if label is None:
@@ -168,7 +169,24 @@ class Bridge:
         done = self.client.teach(label, cloud=points, wait=self.wait,
                                  idempotency_key=idempotency_key(points, label))
         event.action, event.taught, event.job_id = "taught", label, done.job_id
+        self._follow(done)
         return event
+
+    def _follow(self, done: TeachAccepted, timeout_s: float = 10.0) -> None:
+        """After a waited-for job, wait until the serving process answers with its version.
+
+        The job's end is not the API process's swap: that follows within DEN3D_VERSION_POLL_S,
+        and /readyz reports the version the process actually serves.
+        """
+        version = done.job.result_version if done.job is not None else None
+        if version is None:
+            return
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            active = self.client.ready().active_version
+            if active is not None and active >= version:
+                return
+            time.sleep(0.1)
 
     def record(self, event: Event) -> None:
         s = self.summary
