@@ -177,7 +177,12 @@ def cmd_models(args: argparse.Namespace) -> int:
         except NotFoundError as exc:
             raise SystemExit(str(exc)) from exc
         try:
-            load_head(bytes(row.head), feature_identity=bb.identity, feature_dim=bb.feature_dim)
+            load_head(
+                bytes(row.head),
+                feature_identity=bb.identity,
+                feature_dim=bb.feature_dim,
+                sha256=row.head_sha256,
+            )
         except Exception as exc:
             raise SystemExit(f"version {args.version} cannot be activated: {exc}") from exc
         model_repository.set_active(s, args.version, "cli")

@@ -27,6 +27,7 @@ from models.errors import ImageDecodeError, LearningError
 from models.views import ViewTriplet, stack_tensors
 from service.batching import MicroBatcher
 from service.errors import Conflict, NotFound, NotReadyError, Unavailable, Unprocessable
+from service.faults import fault_point
 from service.registry import HeadRegistry, load_head
 from service.settings import Settings
 from storage import (
@@ -338,6 +339,7 @@ class Den3dService:
             return TeachResult(replayed=True, status_code=exc.status_code, **_teach_fields(exc))
         except ConflictError as exc:
             raise Conflict(str(exc)) from exc
+        fault_point("teach.committed")  # test-only (service/faults.py); a no-op in service
         return result
 
     def _replay(self, key: str, scope: str, digest: str) -> TeachResult | None:
@@ -446,6 +448,7 @@ class Den3dService:
                     bytes(row.head),
                     feature_identity=self.feature_identity,
                     feature_dim=self.backbone.feature_dim,
+                    sha256=row.head_sha256,
                 )
             except Exception as exc:
                 raise Conflict(f"version {version} cannot be activated: {exc}") from exc

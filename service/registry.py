@@ -7,6 +7,7 @@ stays in service.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 from dataclasses import dataclass
@@ -28,8 +29,27 @@ class LoadedHead:
     head: DenHead
 
 
-def load_head(blob: bytes, *, feature_identity: str, feature_dim: int) -> DenHead:
-    """Decode and validate a head for this process's backbone; HeadFormatError if unusable."""
+def check_digest(blob: bytes, sha256: str | None) -> None:
+    """HeadFormatError unless ``blob`` hashes to the digest recorded when it was stored.
+
+    Catches a head damaged in storage (a bad disk, a half-copied restore, a hand-edited row)
+    even where the damage leaves a well-formed safetensors file with different numbers.
+    """
+    if sha256 is not None and hashlib.sha256(blob).hexdigest() != sha256:
+        raise HeadFormatError(
+            "stored head bytes do not match their recorded SHA-256: the blob was damaged "
+            "after it was written"
+        )
+
+
+def load_head(
+    blob: bytes, *, feature_identity: str, feature_dim: int, sha256: str | None = None
+) -> DenHead:
+    """Decode and validate a head for this process's backbone; HeadFormatError if unusable.
+
+    ``sha256`` (the digest stored with the version) is checked first when given.
+    """
+    check_digest(blob, sha256)
     head = DenHead.from_bytes(blob)
     if head.feature_dim != feature_dim:
         raise HeadFormatError(
@@ -42,8 +62,12 @@ def load_head(blob: bytes, *, feature_identity: str, feature_dim: int) -> DenHea
         )
     if not head.is_trained:
         raise HeadFormatError("head has fewer than two categories")
-    # Warm: the first real request should not pay for lazy allocations.
-    head.predict(np.zeros((1, feature_dim), dtype=np.float32))
+    # Warm (the first real request should not pay for lazy allocations) and check that the
+    # weights give finite probabilities: NaN/inf weights parse fine and answer nonsense.
+    probe = np.random.default_rng(0).standard_normal((2, feature_dim)).astype(np.float32)
+    probe[0] = 0.0
+    if not np.isfinite(head.predict(probe)).all():
+        raise HeadFormatError("head weights give non-finite outputs (NaN or infinity)")
     return head
 
 
@@ -91,13 +115,15 @@ class HeadRegistry:
                     if version in self._rejected:
                         return False
                     row = model_repository.get_version(session, version)
-                    blob = bytes(row.head)
+                    blob, digest = bytes(row.head), row.head_sha256
             except StorageError as exc:
                 self.db_ok = False
                 self.last_error = str(exc)
                 return False
             try:
-                head = load_head(blob, feature_identity=self._identity, feature_dim=self._dim)
+                head = load_head(
+                    blob, feature_identity=self._identity, feature_dim=self._dim, sha256=digest
+                )
             except HeadFormatError as exc:
                 self._rejected.add(version)
                 self.last_error = f"version {version} rejected: {exc}"

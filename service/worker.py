@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from models.den import DenHead, DenHyperParams
 from models.errors import HeadFormatError
 from service.faults import fault_point
+from service.registry import check_digest
 from service.settings import Settings
 from storage import example_repository, job_repository, model_repository
 from storage.errors import LeaseLostError, StorageError
@@ -133,6 +134,7 @@ class LearningWorker:
             if base_version is not None:
                 row = model_repository.get_version(session, base_version)
                 try:
+                    check_digest(bytes(row.head), row.head_sha256)
                     head = DenHead.from_bytes(bytes(row.head))
                 except HeadFormatError as exc:
                     raise RuntimeError(f"active version {base_version} is unusable: {exc}") from exc

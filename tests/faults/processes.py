@@ -19,6 +19,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
+from typing import TypeVar
 
 import httpx
 from PIL import Image, ImageDraw
@@ -58,9 +59,10 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def wait_until(
-    condition: Callable[[], object], timeout: float, what: str, every: float = 0.1
-) -> object:
+T = TypeVar("T")
+
+
+def wait_until(condition: Callable[[], T], timeout: float, what: str, every: float = 0.1) -> T:
     """Poll ``condition`` until it returns something truthy; AssertionError after ``timeout``."""
     deadline = time.monotonic() + timeout
     while True:
@@ -127,7 +129,7 @@ class Den3dProcess:
             return found + 1
 
         try:
-            return int(wait_until(seen, timeout, f"{text!r} in {self.name}'s log")) - 1
+            return wait_until(seen, timeout, f"{text!r} in {self.name}'s log") - 1
         except AssertionError as exc:
             raise AssertionError(f"{exc}\n{self.tail()}") from None
 
@@ -282,9 +284,17 @@ class TcpProxy:
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
-            self.stop()
+            self._call(self._shutdown())
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=5)
+        self._loop.close()
+
+    async def _shutdown(self) -> None:
+        await self._stop()
+        tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
 
     async def _start(self) -> None:
         self._server = await asyncio.start_server(

@@ -6,6 +6,7 @@ start from is taught and learned in this process (see ``conftest.Seeder``).
 
 from __future__ import annotations
 
+import functools
 import time
 
 import pytest
@@ -26,7 +27,9 @@ def settled(seeder: Seeder, identity: str, job_id: str, timeout: float = 120) ->
         state = db_state(seeder.sessions(), identity)
         return state if state.job(job_id).status in ("succeeded", "failed") else None
 
-    return wait_until(done, timeout, f"job {job_id} to finish", every=0.2)  # type: ignore[return-value]
+    state = wait_until(done, timeout, f"job {job_id} to finish", every=0.2)
+    assert state is not None
+    return state
 
 
 def test_kill9_while_committing_a_version_then_restart_learns_everything_once(
@@ -113,17 +116,15 @@ def test_three_workers_claim_each_job_once_and_learn_one_version_at_a_time(
     # Slow every job down a little so the next teach arrives while one runs.
     workers = fleet.workers(3, env={FAULTS_ENV: "worker.learned=sleep:1"})
     jobs = []
+
+    def claimed(job_id: str) -> bool:
+        return bool(db_state(seeder.sessions(), backbone.identity).job(job_id).status != "queued")
+
     for category in (2, 3, 4, 5):
         job_id = seeder.teach(category, variants=(0, 1))
         jobs.append(job_id)
         # Wait for a claim, so the next teach needs a new job (a queued one would coalesce).
-        wait_until(
-            lambda j=job_id: (
-                db_state(seeder.sessions(), backbone.identity).job(j).status != "queued"
-            ),
-            60,
-            f"a worker to claim {job_id}",
-        )
+        wait_until(functools.partial(claimed, job_id), 60, f"a worker to claim {job_id}")
 
     def idle() -> DbState | None:
         state = db_state(seeder.sessions(), backbone.identity)
