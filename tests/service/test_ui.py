@@ -91,6 +91,8 @@ def test_dashboard_is_one_self_contained_page_pinned_by_its_csp(client: TestClie
 def test_dashboard_shows_the_real_versions_and_activates_one(
     chromium: Any, taught_server: Server, tmp_path: Path, coil20: Path
 ) -> None:
+    from playwright.sync_api import expect
+
     api = Den3dClient(taught_server.url, ADMIN_KEY)
     models = api.models()
     assert [v.version for v in models.versions] == [2, 1] and models.active_version == 2
@@ -144,14 +146,14 @@ def test_dashboard_shows_the_real_versions_and_activates_one(
                              wait=True)
     assert done.job is not None and done.job.result_version == 3
     page.wait_for_selector('#versions tr[data-version="3"]', timeout=30_000)
-    page.wait_for_function("document.getElementById('active-version').textContent === 'v3'")
+    # (expect() polls from the driver: the page's CSP rightly refuses wait_for_function's eval)
+    expect(page.locator("#active-version")).to_have_text("v3", timeout=30_000)
     shot = Path(os.environ.get("DEN3D_UI_SCREENSHOT") or tmp_path / "ui.png")
     page.screenshot(path=str(shot), full_page=True)
 
     # A read key may not activate: the page shows the server's reason, nothing changes.
     page.click('button[data-activate="1"]')
-    page.wait_for_function("document.getElementById('status').textContent.includes('admin')")
-    assert "needs the 'admin' role" in page.inner_text("#status")
+    expect(page.locator("#status")).to_contain_text("needs the 'admin' role")
     assert api.models().active_version == 3
 
     page.fill("#key", ADMIN_KEY)
@@ -161,7 +163,7 @@ def test_dashboard_shows_the_real_versions_and_activates_one(
     page.wait_for_selector("#status.info")
     assert page.inner_text("#status") == "v1 is now the active version"
     assert api.models().active_version == 1  # verified through the API, not the page
-    page.wait_for_function("document.getElementById('active-version').textContent === 'v1'")
+    expect(page.locator("#active-version")).to_have_text("v1")
     assert "(active)" in page.inner_text('#versions tr[data-version="1"]')
     assert page.locator('button[data-activate="1"]').is_disabled()
     assert not problems, problems
