@@ -97,10 +97,13 @@ def points_from_npy(raw: bytes, settings: Settings) -> np.ndarray:
         raise Unprocessable("object arrays are not accepted: send a float (N, 3) array")
     names = dtype.names or ()
     if names:
-        if not {"x", "y", "z"} <= set(names) or len(shape) != 1:
+        fields: dict[str, Any] = dict(dtype.fields or {})
+        if not {"x", "y", "z"} <= set(names) or len(shape) != 1 or any(
+            fields[n][0].shape != () or fields[n][0].kind not in "fiu" for n in "xyz"
+        ):
             raise Unprocessable(
-                f"a structured array needs fields x, y, z and shape (N,); got fields "
-                f"{list(names)} and shape {shape}"
+                "a structured array needs numeric scalar fields x, y, z and shape (N,); got "
+                f"{dtype} and shape {shape}"
             )
     elif len(shape) != 2 or shape[1] != 3:
         raise Unprocessable(f"expected an (N, 3) array of points, got shape {shape}")
