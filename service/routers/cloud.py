@@ -91,7 +91,11 @@ def points_from_npy(raw: bytes, settings: Settings) -> np.ndarray:
             shape, _, dtype = np.lib.format.read_array_header_2_0(buf)
         else:
             raise Unprocessable(f"unsupported .npy format version {version}; save with numpy")
-    except ValueError as exc:
+    except Unprocessable:
+        raise
+    except Exception as exc:
+        # The header is a Python literal parsed by ast.literal_eval: hostile bytes raise
+        # ValueError, SyntaxError, TokenError, MemoryError... all of them mean "not a .npy".
         raise Unprocessable(f"not a .npy file: {exc}") from exc
     if dtype.hasobject:
         raise Unprocessable("object arrays are not accepted: send a float (N, 3) array")
@@ -112,7 +116,7 @@ def points_from_npy(raw: bytes, settings: Settings) -> np.ndarray:
     _check_count(int(shape[0]), settings)
     try:
         array = np.load(io.BytesIO(raw), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
+    except Exception as exc:  # the same zoo, from the same header parser
         raise Unprocessable(f"cannot read the .npy data: {exc}") from exc
     if names:
         array = np.stack([array["x"], array["y"], array["z"]], axis=1)

@@ -217,3 +217,31 @@ def test_teach_cloud_label_rules_and_roles(client: TestClient) -> None:
     r = client.post("/v1/recognize/cloud", content=raw(points), headers={**READ, **OCTET},
                     params={"top_k": 999})
     assert r.status_code == 422 and "top_k" in r.json()["detail"]
+
+
+def _mutated_npy(data: bytes, position: int, value: int) -> bytes:
+    blob = bytearray(npy(np.random.default_rng(0).random((40, 3))))
+    blob[position % len(blob)] = value
+    return bytes(blob) + data
+
+
+@pytest.mark.parametrize("media", ["application/octet-stream", "application/x-npy"])
+def test_arbitrary_bodies_never_cause_a_server_error(client: TestClient, media: str) -> None:
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    bodies = st.one_of(
+        st.binary(max_size=2048),
+        st.builds(_mutated_npy, st.binary(max_size=64), st.integers(0, 400), st.integers(0, 255)),
+    )
+
+    @settings(max_examples=60, deadline=None, database=None,
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(body=bodies)
+    def check(body: bytes) -> None:
+        r = client.post("/v1/recognize/cloud", content=body,
+                        headers={**READ, "Content-Type": media})
+        # 409: valid input, but no model has been learned in this database
+        assert r.status_code in (409, 413, 422), (r.status_code, r.text)
+
+    check()
