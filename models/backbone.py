@@ -426,6 +426,9 @@ class Backbone:
         options.intra_op_num_threads = torch.get_num_threads()
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # No spin-waiting between calls: on 2 shared cores (API threads, the learning worker)
+        # spinning doubled the CPU time per call (1.0 vs 0.54 s for 60 single-triplet calls).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
         except Exception as exc:  # ORT raises its own exception types on a bad graph

@@ -106,6 +106,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
     settings = _settings()
     _logging(settings.log_level)
+    if settings.worker_nice and hasattr(os, "nice"):
+        os.nice(settings.worker_nice)  # recognize first on shared cores (issue 7)
     sessions = _sessions(settings)
     bb = build_backbone(
         settings.backbone,

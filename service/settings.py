@@ -89,6 +89,9 @@ class Settings(BaseSettings):
     """Longest ``?wait=true`` blocks before answering 202 with the job still running."""
     start_worker: bool = True
     """``den3d serve`` also starts one learning worker process."""
+    worker_nice: int = Field(10, ge=0, le=19)
+    """Scheduling niceness the learning worker adds to itself, so that on few cores recognize
+    requests get the CPU first and learning uses what is left (0: same priority)."""
     serve_stale_on_db_error: bool = True
     """Keep answering recognize from the loaded head while the database is unreachable."""
     log_level: str = "info"
