@@ -506,45 +506,51 @@ paths:
               schema:
                 $ref: '#/components/schemas/CategoryList'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -586,51 +592,57 @@ paths:
               schema:
                 $ref: '#/components/schemas/TeachAccepted'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '404':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: recognition unknown/expired
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -670,45 +682,51 @@ paths:
               schema:
                 $ref: '#/components/schemas/JobList'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -733,51 +751,57 @@ paths:
               schema:
                 $ref: '#/components/schemas/Job'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '404':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: not found
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -802,6 +826,7 @@ paths:
         required: false
         schema:
           default: 0
+          maximum: 2147483647
           minimum: 0
           title: Offset
           type: integer
@@ -812,45 +837,51 @@ paths:
               schema:
                 $ref: '#/components/schemas/ModelList'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -876,51 +907,57 @@ paths:
               schema:
                 $ref: '#/components/schemas/ModelVersionDetail'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '404':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: not found
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -946,51 +983,57 @@ paths:
               schema:
                 $ref: '#/components/schemas/ModelVersionDetail'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '404':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: not found
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -1013,51 +1056,57 @@ paths:
           content:
             image/png: {}
           description: the 3 views
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '404':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: not found
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -1112,45 +1161,51 @@ paths:
               schema:
                 $ref: '#/components/schemas/Recognition'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -1215,45 +1270,51 @@ paths:
               schema:
                 $ref: '#/components/schemas/Recognition'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -1321,45 +1382,51 @@ paths:
               schema:
                 $ref: '#/components/schemas/TeachAccepted'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)
@@ -1450,45 +1517,51 @@ paths:
               schema:
                 $ref: '#/components/schemas/TeachAccepted'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
         '401':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing or unknown API key
         '403':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: the key's role is too low
         '409':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: no model yet / conflict
         '413':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: body or image too large
         '415':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: unsupported Content-Type
         '422':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
         '503':
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: database unavailable (Retry-After)

@@ -16,7 +16,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from models.backbone import Backbone, build_backbone
 from service.auth import KeyRing
 from service.core import Den3dService
-from service.errors import install_handlers, problem
+from service.errors import document_problems, install_handlers, problem
 from service.metrics import Metrics, metrics_middleware
 from service.registry import HeadRegistry
 from service.routers import cloud, objects, ops, ui
@@ -126,6 +126,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.state.keyring = KeyRing(settings)
     app.state.metrics = Metrics()
     install_handlers(app)
+    document_problems(app)
     app.middleware("http")(metrics_middleware)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.include_router(objects.router)

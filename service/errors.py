@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from typing import Any
 
@@ -155,3 +156,39 @@ def install_handlers(app: FastAPI) -> None:
     app.add_exception_handler(Den3dError, domain)
     app.add_exception_handler(StorageError, domain)
     app.add_exception_handler(Exception, domain)
+
+
+def document_problems(app: FastAPI) -> None:
+    """Make ``app.openapi()`` say what the handlers above really send for errors.
+
+    FastAPI documents every error response as ``application/json`` and adds its own 422
+    ``HTTPValidationError`` body; this service answers every 4xx/5xx with an RFC 9457
+    ``application/problem+json`` :class:`~service.schemas.Problem` (see :func:`install_handlers`).
+    Found by schemathesis (``tests/faults/test_fuzz_api.py``) checking content types.
+    """
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        ours = {f"#/components/schemas/{name}" for name in ("Problem", "HTTPValidationError")}
+        for operations in schema.get("paths", {}).values():
+            for operation in operations.values():
+                for code, response in operation.get("responses", {}).items():
+                    body = response.get("content", {}).get("application/json", {})
+                    ref = body.get("schema", {}).get("$ref")
+                    # Only problem bodies: /readyz answers 503 with its own Ready model.
+                    if str(code)[:1] in ("4", "5") and (ref in ours or not body):
+                        response["content"] = {
+                            PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}
+                        }
+        text = json.dumps(schema["paths"])
+        components = schema.get("components", {}).get("schemas", {})
+        for unused in ("HTTPValidationError", "ValidationError"):
+            if f"/{unused}\"" not in text:
+                components.pop(unused, None)
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

@@ -35,6 +35,7 @@ router = APIRouter(prefix="/v1", tags=["objects"])
 ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": Problem, "description": why}
     for code, why in {
+        400: "malformed body (cannot be parsed as its Content-Type)",
         401: "missing or unknown API key",
         403: "the key's role is too low",
         409: "no model yet / conflict",
@@ -113,6 +114,8 @@ async def recognize(
         parsed = await read_multipart(request, max_bytes)
         images = parsed.examples[0]
         k = int_field(parsed.fields.get("top_k"), "top_k", 3)
+        if k < 1:  # as the JSON body's schema says; checked even when ?top_k overrides it
+            raise Unprocessable(f"top_k must be at least 1, got {k}")
     if top_k is not None:
         k = top_k
 

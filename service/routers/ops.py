@@ -40,7 +40,7 @@ async def list_models(
     service: ServiceDep,
     _role: ReadRole,
     limit: int = Query(100, ge=1, le=1000),
-    offset: int = Query(0, ge=0),
+    offset: int = Query(0, ge=0, le=2**31 - 1),  # larger overflows SQLite's OFFSET
 ) -> ModelList:
     return ModelList.model_validate(await run_in_threadpool(service.models, limit, offset))
 
