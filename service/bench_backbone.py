@@ -4,7 +4,7 @@ Builds EfficientNet-Lite0 once per runtime (:data:`models.backbone.RUNTIMES`) in
 embeds the COIL-20 triplets (train starts 0-11, test starts 12-23, 240 + 240) and reports
 
 * build seconds, median latency of ``Backbone.embed`` for batch 1 and batch 8 (ms, and ms per
-  triplet), over ``--repeats`` calls after a warm-up;
+  triplet), over ``--repeats`` calls after a warm-up, the runtimes taking turns call by call;
 * **top-1 agreement with eager**: a nearest-class-mean probe (cosine) fitted on *eager* train
   features classifies each runtime's test features; agreement = share of test triplets given
   the same class as eager features get (an existing head keeps working iff this is ~100 %), and
@@ -66,14 +66,21 @@ def ncm_predict(model: tuple[np.ndarray, np.ndarray], features: np.ndarray) -> n
     return classes[np.argmax(_unit(features) @ means.T, axis=1)]
 
 
-def latency_ms(backbone: Any, batch: Any, repeats: int) -> float:
-    backbone.embed(batch)
-    times = []
+def interleaved_latency_ms(backbones: dict[str, Any], batch: Any, repeats: int) -> dict[str, float]:
+    """Median ``embed`` ms per runtime, the runtimes taking turns call by call.
+
+    Round-robin rather than one block per runtime: on shared cores the load drifts over
+    seconds, and each runtime should see the same drift.
+    """
+    times: dict[str, list[float]] = {name: [] for name in backbones}
+    for bb in backbones.values():
+        bb.embed(batch)  # warm this batch shape
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        backbone.embed(batch)
-        times.append((time.perf_counter() - t0) * 1000)
-    return round(statistics.median(times), 2)
+        for name, bb in backbones.items():
+            t0 = time.perf_counter()
+            bb.embed(batch)
+            times[name].append((time.perf_counter() - t0) * 1000)
+    return {name: round(statistics.median(t), 2) for name, t in times.items()}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,19 +102,18 @@ def run(args: argparse.Namespace) -> int:
     batch1, batch8 = test[:1], test[:8]
     results: dict[str, dict[str, Any]] = {}
     reference: dict[str, Any] = {}
+    backbones: dict[str, Any] = {}
     for name in runtimes:
         t0 = time.perf_counter()
-        bb = build_backbone(runtime=name, batch_size=32, calibration=train[:32])
+        bb = backbones[name] = build_backbone(runtime=name, batch_size=32,
+                                              calibration=train[:32])
         build_s = round(time.perf_counter() - t0, 1)
         f_train, f_test = bb.embed(train), bb.embed(test)
         row: dict[str, Any] = {
             "build_s": build_s,
-            "batch1_ms": latency_ms(bb, batch1, args.repeats),
-            "batch8_ms": latency_ms(bb, batch8, max(3, args.repeats // 4)),
             "changes_identity": RUNTIMES[name].changes_features,
             "identity": bb.identity,
         }
-        row["batch8_ms_per_triplet"] = round(row["batch8_ms"] / 8, 2)
         if name == "eager":
             reference = {"probe": ncm_fit(f_train, train_y), "test": f_test}
             reference["pred"] = ncm_predict(reference["probe"], f_test)
@@ -122,8 +128,13 @@ def run(args: argparse.Namespace) -> int:
             min_cosine=round(float(cos.min()), 6),
         )
         results[name] = row
-        print(f"{name}: built in {build_s} s, batch 1 {row['batch1_ms']} ms, batch 8 "
-              f"{row['batch8_ms']} ms, agreement {row['top1_agreement_percent']} %", flush=True)
+        print(f"{name}: built in {build_s} s, agreement {row['top1_agreement_percent']} %",
+              flush=True)
+    one = interleaved_latency_ms(backbones, batch1, args.repeats)
+    eight = interleaved_latency_ms(backbones, batch8, max(3, args.repeats // 4))
+    for name, row in results.items():
+        row.update(batch1_ms=one[name], batch8_ms=eight[name],
+                   batch8_ms_per_triplet=round(eight[name] / 8, 2))
     eager_ms = results["eager"]["batch1_ms"]
     print()
     print_table(

@@ -106,23 +106,29 @@ class Request:
     """One recognize request, ready to send."""
 
     path: str
-    files: dict[str, tuple[str, bytes, str]] | None = None
-    content: bytes | None = None
-    headers: dict[str, str] = field(default_factory=dict)
+    content: bytes
+    headers: dict[str, str]
 
     def send(self, client: httpx.Client) -> tuple[httpx.Response, float]:
         t0 = time.perf_counter()
-        if self.files is not None:
-            r = client.post(self.path, files=self.files)
-        else:
-            r = client.post(self.path, content=self.content, headers=self.headers)
+        r = client.post(self.path, content=self.content, headers=self.headers)
         return r, (time.perf_counter() - t0) * 1000
 
 
 def png_requests(root: Path, categories: int) -> list[Request]:
-    """Test triplets (start >= 12, never taught) of the taught objects, cycled."""
-    return [Request("/v1/recognize", files=multipart_views(coil20_views(root, obj, start)))
-            for start in range(12, 24) for obj in range(1, categories + 1)]
+    """Test triplets (start >= 12, never taught) of the taught objects, cycled.
+
+    The multipart bodies are encoded once here: a robot is another machine, so the load
+    generator should not spend these 2 cores re-encoding the same bytes per request.
+    """
+    out = []
+    for start in range(12, 24):
+        for obj in range(1, categories + 1):
+            encoded = httpx.Request("POST", "http://x/v1/recognize",
+                                    files=multipart_views(coil20_views(root, obj, start)))
+            out.append(Request("/v1/recognize", content=encoded.read(),
+                               headers={"Content-Type": encoded.headers["Content-Type"]}))
+    return out
 
 
 def cloud_requests(points: int) -> list[Request]:
