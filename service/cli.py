@@ -322,6 +322,16 @@ def cmd_teach(args: argparse.Namespace) -> int:
     return _run_client_command(args, call, show)
 
 
+def _add_loadtest(sub: Any) -> None:
+    """``den3d loadtest`` (service/loadtest.py): robots streaming recognize while it learns."""
+    from service import loadtest
+
+    t = sub.add_parser("loadtest", help="loopback load: 4 robots x 30 Hz recognize during learning",
+                       description=(loadtest.__doc__ or "").split("\n")[0])
+    loadtest.add_arguments(t)
+    t.set_defaults(func=loadtest.run)
+
+
 def _add_bench(sub: Any) -> None:
     """``den3d bench service|recognize|learn|backbone`` (service/bench*.py)."""
     b = sub.add_parser("bench", help="benchmarks (real server on loopback, or the backbone)")
@@ -388,6 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_teach)
 
     _add_bench(sub)
+    _add_loadtest(sub)
 
     # Imported lazily: the evaluation harness pulls in plotting, which serving never needs.
     if importlib.util.find_spec("service.evaluate_command") is not None:
