@@ -1,0 +1,144 @@
+"""docker/: no Docker engine runs here, so check what can be checked without one.
+
+The fleet in ``docker/compose.yaml`` must run exactly what the fault tests run as real
+processes against the local PostgreSQL (``tests/faults/processes.py``: the same ``den3d``
+sub-commands and arguments, the same fleet settings), with settings the service accepts.
+The Dockerfile must install the pinned CPU torch, run as a non-root user and check ``/readyz``.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from service.cli import build_parser, cmd_serve, cmd_worker
+from service.settings import Settings
+from storage.db import normalise_url
+from tests.faults.processes import FLEET_API_ENV, FLEET_ENV, WORKER_ARGS, serve_args
+
+ROOT = Path(__file__).resolve().parents[2]
+DOCKER = ROOT / "docker"
+KEYS = "read:compose-read-key,teach:compose-teach-key,admin:compose-admin-key"
+DEN3D_SERVICES = ("api-1", "api-2", "worker")
+
+
+def interpolate(value: str, env: dict[str, str]) -> str:
+    """Compose's ``${VAR}``, ``${VAR:-default}`` and ``${VAR:?message}``."""
+
+    def one(match: re.Match[str]) -> str:
+        name, op, arg = match.group(1), match.group(2), match.group(3) or ""
+        if name in env and env[name] != "":
+            return env[name]
+        if op == ":?":
+            raise AssertionError(f"compose needs {name}: {arg}")
+        return arg if op == ":-" else ""
+
+    return re.sub(r"\$\{(\w+)(:-|:\?)?([^}]*)\}", one, value)
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict[str, Any]:
+    data = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    assert isinstance(data, dict)
+    return data
+
+
+def service_env(compose: dict[str, Any], name: str) -> dict[str, str]:
+    raw = compose["services"][name]["environment"]
+    return {k: interpolate(str(v), {"DEN3D_API_KEYS": KEYS}) for k, v in raw.items()}
+
+
+def test_the_fleet_is_postgres_two_replicas_and_a_worker(compose: dict[str, Any]) -> None:
+    services = compose["services"]
+    assert set(services) == {"postgres", *DEN3D_SERVICES}
+    assert str(services["postgres"]["image"]).startswith("postgres:")
+    for name in DEN3D_SERVICES:
+        assert services[name]["build"]["dockerfile"] == "docker/Dockerfile"
+        assert services[name]["depends_on"]["postgres"]["condition"] == "service_healthy"
+    ports = {services[n]["ports"][0] for n in ("api-1", "api-2")}
+    assert len(ports) == 2 and all(p.startswith("127.0.0.1:") for p in ports)
+    assert services["worker"]["healthcheck"] == {"disable": True}
+
+
+def test_commands_are_the_ones_the_fault_tests_run(compose: dict[str, Any]) -> None:
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["den3d"] == "service.cli:main"  # `den3d X` == `python -m service.cli X`
+    services = compose["services"]
+    for name in ("api-1", "api-2"):
+        command = services[name]["command"]
+        assert command == ["den3d", *serve_args("0.0.0.0", 8000)]
+        assert build_parser().parse_args(command[1:]).func is cmd_serve
+    assert services["worker"]["command"] == ["den3d", *WORKER_ARGS]
+    assert build_parser().parse_args(WORKER_ARGS).func is cmd_worker
+
+
+@pytest.mark.parametrize("name", DEN3D_SERVICES)
+def test_environment_is_the_fleet_settings_and_valid(
+    compose: dict[str, Any], name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    env = service_env(compose, name)
+    expected = FLEET_API_ENV if name.startswith("api") else FLEET_ENV
+    assert expected.items() <= env.items()
+    fields = set(Settings.model_fields)
+    assert {k for k in env if k.removeprefix("DEN3D_").lower() not in fields} == set()
+    # The image sets DEN3D_HOST=0.0.0.0: keys are then mandatory, and these are accepted.
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.setenv("DEN3D_HOST", "0.0.0.0")
+    settings = Settings()
+    assert settings.keys and not settings.open_access
+    url = normalise_url(settings.database_url)
+    assert url.drivername == "postgresql+psycopg"  # the driver the fault tests use
+    postgres = compose["services"]["postgres"]["environment"]
+    assert url.host == "postgres" and url.port == 5432
+    assert url.database == postgres["POSTGRES_DB"] and url.username == postgres["POSTGRES_USER"]
+    assert url.password == interpolate(postgres["POSTGRES_PASSWORD"], {})
+    assert settings.start_worker is (name == "worker")
+
+
+def test_all_den3d_services_share_one_database(compose: dict[str, Any]) -> None:
+    urls = {service_env(compose, n)["DEN3D_DATABASE_URL"] for n in DEN3D_SERVICES}
+    assert len(urls) == 1
+
+
+def dockerfile_instructions() -> list[tuple[str, str]]:
+    text = (DOCKER / "Dockerfile").read_text().replace("\\\n", " ")
+    out = []
+    for line in text.splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            word, _, rest = line.partition(" ")
+            out.append((word.upper(), rest.strip()))
+    return out
+
+
+def test_dockerfile_cpu_torch_non_root_and_readyz_healthcheck() -> None:
+    instructions = dockerfile_instructions()
+    words = [w for w, _ in instructions]
+    body = dict(instructions)
+    assert body["FROM"].startswith("python:3.11")
+    runs = [rest for w, rest in instructions if w == "RUN"]
+    torch = [r for r in runs if "torch==" in r]
+    assert torch and "torch==2.13.0" in torch[0] and "pip install" in torch[0]
+    assert runs.index(torch[0]) < next(i for i, r in enumerate(runs) if r == "pip install .")
+    user = body["USER"].split(":")[0]
+    assert user not in ("root", "0") and words.index("USER") < words.index("CMD")
+    assert "/readyz" in body["HEALTHCHECK"] and "127.0.0.1:8000" in body["HEALTHCHECK"]
+    assert yaml.safe_load(body["CMD"]) == ["den3d", *serve_args("0.0.0.0", 8000)]
+    assert "8000" in body["EXPOSE"]
+    baked = [rest for w, rest in instructions if w in ("ENV", "ARG")]
+    assert not any("DEN3D_API_KEYS" in rest for rest in baked), "no keys in the image"
+    for package in ("models/", "storage/", "service/"):
+        assert any(w == "COPY" and rest.startswith(package) for w, rest in instructions)
+
+
+def test_build_context_sends_only_what_the_image_needs() -> None:
+    ignore = (DOCKER / "Dockerfile.dockerignore").read_text().split()
+    assert ignore[ignore.index("*") if "*" in ignore else 0] == "*"
+    allowed = {line.lstrip("!").rstrip("/") for line in ignore if line.startswith("!")}
+    assert allowed == {"pyproject.toml", "README.md", "models", "storage", "service"}
