@@ -17,7 +17,7 @@ from models.backbone import Backbone, build_backbone
 from service.auth import KeyRing
 from service.core import Den3dService
 from service.errors import document_problems, install_handlers, problem
-from service.metrics import Metrics, metrics_middleware
+from service.metrics import JOB_WINDOW, Metrics, job_duration_stats, metrics_middleware
 from service.registry import HeadRegistry
 from service.routers import cloud, objects, ops, ui
 from service.schemas import Health, Ready
@@ -182,10 +182,18 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
                 cats = category_repository.list_with_counts(session)
                 m.rehearsal_size.set(sum(c.example_count for c in cats))
                 counts: dict[str, int] = {}
+                durations: list[float] = []  # newest first
                 for job in job_repository.list_jobs(session, 1000, None):
                     counts[job.status] = counts.get(job.status, 0) + 1
+                    if (
+                        job.status == "succeeded" and job.kind == "learn"
+                        and job.started_at and job.finished_at and len(durations) < JOB_WINDOW
+                    ):
+                        durations.append((job.finished_at - job.started_at).total_seconds())
                 for status in ("queued", "running", "succeeded", "failed"):
                     m.jobs.labels(status).set(counts.get(status, 0))
+                for stat, seconds in job_duration_stats(durations).items():
+                    m.job_seconds.labels(stat).set(seconds)
 
         with suppress(StorageError):
             await run_in_threadpool(db_gauges)

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from starlette.requests import Request
 from starlette.responses import Response
 from starlette.routing import Match
+
+#: How many recent succeeded learning jobs ``den3d_learning_job_seconds`` summarises.
+JOB_WINDOW = 100
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
@@ -36,9 +39,13 @@ class Metrics:
             "den3d_rehearsal_examples", "Stored examples (rehearsal store size)",
             registry=self.registry,
         )
-        self.job_seconds = Histogram(
-            "den3d_learning_job_seconds", "Duration of finished learning jobs",
-            buckets=(0.5, 1, 2, 3, 5, 10, 30, 60, 120, 300), registry=self.registry,
+        # Set at scrape time from the jobs table (see job_duration_stats): learning runs in the
+        # worker process, so a histogram observed there would never reach this registry.
+        self.job_seconds = Gauge(
+            "den3d_learning_job_seconds",
+            "Wall time of the last attempt of recent succeeded learning jobs, from the jobs "
+            f"table (last {JOB_WINDOW}): stat = last | p50 | p90 | max",
+            ["stat"], registry=self.registry,
         )
         self.jobs = Gauge(
             "den3d_learning_jobs", "Learning jobs by status", ["status"], registry=self.registry
@@ -71,3 +78,15 @@ async def metrics_middleware(
         route = route_template(request)
         metrics.requests.labels(route, request.method, str(status)).inc()
         metrics.latency.labels(route, request.method).observe(time.perf_counter() - t0)
+
+
+def job_duration_stats(newest_first: Sequence[float]) -> dict[str, float]:
+    """last / p50 / p90 / max of job durations in seconds (newest first); {} when none."""
+    if not newest_first:
+        return {}
+    ordered = sorted(newest_first)
+
+    def q(p: float) -> float:
+        return ordered[min(len(ordered) - 1, round(p * (len(ordered) - 1)))]
+
+    return {"last": newest_first[0], "p50": q(0.5), "p90": q(0.9), "max": ordered[-1]}
