@@ -154,7 +154,9 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
         try:
             await run_in_threadpool(check_connection, request.app.state.engine)
         except StorageError as exc:
-            db_ok, detail = False, f"database: {exc}"
+            # Unauthenticated endpoint: say what is wrong, not where the database lives.
+            db_ok, detail = False, "database unavailable (the server log says why)"
+            log.debug("readyz: %s", exc)
         loaded = service.registry.current
         if loaded is None and detail is None:
             detail = "no active model yet: " + service.not_ready_message()

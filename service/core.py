@@ -265,7 +265,9 @@ class Den3dService:
             return rec_id
         except StorageError as exc:
             if not self.settings.serve_stale_on_db_error:
-                raise Unavailable(f"database unavailable: {exc}") from exc
+                log.warning("recognition refused (database: %s)", exc)
+                raise Unavailable("database unavailable: recognize is configured not to answer "
+                                  "without storing the recognition") from exc
             log.warning("recognition not stored (database: %s)", exc)
             return None
 

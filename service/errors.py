@@ -132,6 +132,11 @@ def install_handlers(app: FastAPI) -> None:
         if status >= 500 and not isinstance(exc, StorageUnavailableError | ServiceError):
             log.exception("unhandled error on %s", request.url.path, exc_info=exc)
             return problem(500, title, "internal error; see the server log", request)
+        if isinstance(exc, StorageUnavailableError):
+            # Its message names the database's host, port and user: for the log, not clients.
+            log.warning("database unavailable on %s: %s", request.url.path, exc)
+            detail = f"the database is unavailable; retry in {headers.get('Retry-After', 5)} s"
+            return problem(status, title, detail, request, headers)
         return problem(status, title, str(exc), request, headers)
 
     async def validation(request: Request, exc: Exception) -> JSONResponse:

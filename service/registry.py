@@ -104,6 +104,8 @@ class HeadRegistry:
             try:
                 with self._sessions() as session:
                     active = model_repository.get_active(session)
+                    if not self.db_ok and self.last_error is not None:
+                        log.info("database reachable again")
                     self.db_ok = True
                     if active is None:
                         if self._current is not None:
@@ -117,6 +119,8 @@ class HeadRegistry:
                     row = model_repository.get_version(session, version)
                     blob, digest = bytes(row.head), row.head_sha256
             except StorageError as exc:
+                if self.db_ok:
+                    log.warning("database unavailable (%s); keeping the loaded head", exc)
                 self.db_ok = False
                 self.last_error = str(exc)
                 return False
