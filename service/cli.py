@@ -101,24 +101,23 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
-    from models.backbone import build_backbone, identity_equivalent_runtime
+    import torch
+
+    from models.backbone import backbone_identity
     from service.worker import LearningWorker
 
     settings = _settings()
     _logging(settings.log_level)
     if settings.worker_nice and hasattr(os, "nice"):
         os.nice(settings.worker_nice)  # recognize first on shared cores (issue 7)
+    torch.set_num_threads(1)  # leave the other cores to the API process
     sessions = _sessions(settings)
-    bb = build_backbone(
-        settings.backbone,
-        image_size=settings.image_size,
-        num_threads=1,
-        runtime=identity_equivalent_runtime(settings.backbone_runtime),
+    # The worker learns on stored features and never embeds: it needs the backbone's identity,
+    # not the network (building it costs seconds at start-up and ~50 MB RSS).
+    identity, dim = backbone_identity(
+        settings.backbone, image_size=settings.image_size, runtime=settings.backbone_runtime
     )
-    worker = LearningWorker(
-        settings, sessions, feature_identity=bb.identity, feature_dim=bb.feature_dim
-    )
-    del bb  # the worker learns on stored features; it never embeds
+    worker = LearningWorker(settings, sessions, feature_identity=identity, feature_dim=dim)
     worker.install_signal_handlers()
     if args.once:
         worker.run_once()

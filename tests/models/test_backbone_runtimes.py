@@ -13,6 +13,7 @@ from models.backbone import (
     DEFAULT_RUNTIME,
     RUNTIMES,
     Backbone,
+    backbone_identity,
     build_backbone,
     identity_equivalent_runtime,
 )
@@ -87,3 +88,17 @@ def test_missing_onnxruntime_says_what_to_install(monkeypatch: pytest.MonkeyPatc
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import now raises ImportError
     with pytest.raises(BackboneUnavailableError, match="pip install onnxruntime onnx"):
         build_backbone(preprocessing=PREPROCESSING, runtime="onnxruntime")
+
+
+def test_backbone_identity_matches_a_built_backbone_without_building_one(eager: Backbone) -> None:
+    assert backbone_identity(preprocessing=PREPROCESSING) == (eager.identity, 1280)
+    assert backbone_identity(preprocessing=PREPROCESSING, runtime="onnxruntime") == (
+        eager.identity, 1280)
+    int8, _ = backbone_identity(preprocessing=PREPROCESSING, runtime="onnxruntime-int8-static")
+    assert int8 == f"{eager.identity}:runtime=onnxruntime-int8-static"
+    default, _ = backbone_identity()  # views' preprocessing identity, as build_backbone
+    assert default == build_backbone(runtime="eager").identity
+    with pytest.raises(BackboneUnavailableError, match="unknown backbone runtime"):
+        backbone_identity(runtime="tensorrt")
+    with pytest.raises(BackboneUnavailableError, match="unknown backbone"):
+        backbone_identity("resnet50")
