@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -199,3 +200,43 @@ def test_service_recognize_answers_the_same_batched_and_unbatched(
         assert alone.timings_ms["batch_size"] == 1
         sizes.append(result.timings_ms["batch_size"])
     assert max(sizes) > 1
+
+
+def test_decode_and_embed_run_off_the_event_loop(
+    make_client: Callable[..., TestClient], coil20: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    client = make_client()
+    for obj in (1, 2):
+        r = client.post("/v1/teach", data={"label": f"obj{obj}"},
+                        files=multipart(coil20_triplet(coil20, obj, 0)), headers=TEACH)
+        assert r.status_code == 202, r.text
+    run_worker(client)
+    svc = service_of(client)
+    on_loop: list[bool] = []
+
+    def running_loop() -> bool:
+        try:
+            asyncio.get_running_loop()
+        except RuntimeError:
+            return False
+        return True
+
+    decode, embed = svc.triplet_from_images, svc.batcher.embed
+
+    def checked_decode(images: list[bytes]) -> ViewTriplet:
+        on_loop.append(running_loop())
+        return decode(images)
+
+    def checked_embed(views: torch.Tensor) -> Any:
+        on_loop.append(running_loop())
+        return embed(views)
+
+    monkeypatch.setattr(svc, "triplet_from_images", checked_decode)
+    monkeypatch.setattr(svc.batcher, "embed", checked_embed)
+    backbone_before = svc.backbone
+    for start in (12, 13):
+        r = client.post("/v1/recognize", files=multipart(coil20_triplet(coil20, 1, start)),
+                        headers=TEACH)
+        assert r.status_code == 200, r.text
+    assert on_loop == [False] * 4  # decode + embed per request, both in the threadpool
+    assert svc.backbone is backbone_before  # loaded once, never per request
