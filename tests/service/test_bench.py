@@ -148,3 +148,16 @@ def test_bench_args_namespace_is_plain() -> None:
                  "real_server", "BenchServer", "latency_summary"):
         assert hasattr(bench, name), name
     assert isinstance(build_parser().parse_args(["bench", "service"]), argparse.Namespace)
+
+
+def test_settings_offer_exactly_the_backbone_runtimes() -> None:
+    from typing import get_args
+
+    from models.backbone import RUNTIMES
+    from service.settings import Settings
+
+    annotation = Settings.model_fields["backbone_runtime"].annotation
+    assert set(get_args(annotation)) == set(RUNTIMES)
+    assert Settings().backbone_runtime == "onnxruntime"
+    with pytest.raises(ValueError, match="backbone_runtime"):
+        Settings(backbone_runtime="tensorrt")
