@@ -19,6 +19,7 @@ from sqlalchemy.engine import make_url
 from models.backbone import Backbone
 from tests.faults.conftest import Fleet, Seeder, db_state
 from tests.faults.processes import (
+    Den3dProcess,
     SqliteLockHolder,
     TcpProxy,
     multipart,
@@ -65,9 +66,21 @@ def test_database_outage_readyz_503_recognize_serves_teach_503_then_recovers(
     seeder.teach(1)
     v1 = seeder.learn()
     with outage_switch(fleet.database_url) as (url, down):
-        api = fleet.api(database_url=url)
+        # Two replicas started together: the default one serves stale heads, the strict one
+        # (DEN3D_SERVE_STALE_ON_DB_ERROR=false) refuses to recognize without its database.
+        api = fleet.api(database_url=url, start=False)
+        strict = fleet.api(
+            "api-strict",
+            database_url=url,
+            start=False,
+            env={"DEN3D_SERVE_STALE_ON_DB_ERROR": "false"},
+        )
+        for proc in (api, strict):
+            Den3dProcess.start(proc)
+        for proc in (api, strict):
+            proc.wait_healthy()
         worker = fleet.worker(database_url=url)
-        client = api.client()
+        client, strict_client = api.client(), strict.client()
         views = multipart(synthetic_triplet(0, 4))
         assert client.get("/readyz").status_code == 200
         ok = client.post("/v1/recognize", files=views, headers=READ)
@@ -84,6 +97,8 @@ def test_database_outage_readyz_503_recognize_serves_teach_503_then_recovers(
             assert r.status_code == 200, r.text
             assert r.json()["model_version"] == v1 and r.json()["label"] == "cat0"
         assert r.json()["recognition_id"] is None  # nothing could be kept for `correct`
+        refused = strict_client.post("/v1/recognize", files=views, headers=READ)
+        assert refused.status_code == 503 and int(refused.headers["Retry-After"]) > 0
         taught = client.post(
             "/v1/teach",
             data={"label": "cat2"},
@@ -124,7 +139,10 @@ def test_database_outage_readyz_503_recognize_serves_teach_503_then_recovers(
         )
         rec = client.post("/v1/recognize", files=multipart(synthetic_triplet(2, 3)), headers=READ)
         assert rec.status_code == 200 and rec.json()["recognition_id"] is not None
+        wait_until(lambda: strict_client.get("/readyz").status_code == 200, 30, "strict ready")
+        assert strict_client.post("/v1/recognize", files=views, headers=READ).status_code == 200
         client.close()
-        assert api.alive() and worker.alive()
+        strict_client.close()
+        assert api.alive() and strict.alive() and worker.alive()
     state = db_state(seeder.sessions(), backbone.identity)
     assert state.stored["cat2"] == 1 and state.pending == 0

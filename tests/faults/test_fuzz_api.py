@@ -1,4 +1,4 @@
-"""schemathesis against ``openapi.yaml`` on a real ``den3d serve``: no 5xx, answers match the schema.
+"""schemathesis against ``openapi.yaml`` on a real ``den3d serve``: no 5xx, answers match it.
 
 Every operation gets ``DEN3D_FUZZ_EXAMPLES`` generated requests (default 12: a bounded run
 inside ``make test``, derandomised so it is repeatable). The server is a real process on
