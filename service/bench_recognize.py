@@ -28,6 +28,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -204,11 +205,13 @@ def closed_loop(make_client: Any, requests: list[Request], clients: int,
 
 
 def teach_categories(client: httpx.Client, root: Path, objs: range,
-                     examples: int = 4) -> int | None:
-    """Teach COIL-20 objects (training starts 0, 3, 6, 9), one JSON request each, waiting."""
+                     examples: int = 4, offset: int = 0) -> int | None:
+    """Teach COIL-20 objects (training starts offset + 0, 3, 6, 9), one JSON request each,
+    waiting for the learning job."""
     version = None
     for obj in objs:
-        triplets = [coil20_views(root, obj, start) for start in range(0, 12, 3)][:examples]
+        triplets = [coil20_views(root, obj, (offset + start) % 12)
+                    for start in range(0, 12, 3)][:examples]
         r = client.post("/v1/teach?wait=true",
                         json={"label": f"obj{obj}", "examples": json_examples(triplets)})
         r.raise_for_status()
@@ -218,27 +221,64 @@ def teach_categories(client: httpx.Client, root: Path, objs: range,
 
 def during_learning(client: httpx.Client, make_client: Any, root: Path, requests: list[Request],
                     n: int, first_new: int) -> dict[str, Any]:
-    """1-client recognize latency while another client keeps teaching new categories."""
+    """1-client recognize latency while another client keeps teaching (so the worker learns).
+
+    New COIL-20 categories first, then more examples of known ones (each teach is a learning
+    job either way). Reports the share of the phase during which a job was running.
+    """
     stop = threading.Event()
     taught: list[int] = []
 
     def teacher() -> None:
         with make_client() as teach_client:
-            obj = first_new
-            while not stop.is_set() and obj <= 20:
-                teach_categories(teach_client, root, range(obj, obj + 1))
+            step = 0
+            while not stop.is_set():
+                obj = first_new + step if first_new + step <= 20 else 1 + step % 20
+                teach_categories(teach_client, root, range(obj, obj + 1), offset=1 + step)
                 taught.append(obj)
-                obj += 1
+                step += 1
 
     thread = threading.Thread(target=teacher, daemon=True)
     thread.start()
     time.sleep(0.3)  # let the first job start
+    started = datetime.now(UTC)
     samples = sequential(client, requests, n)
+    ended = datetime.now(UTC)
     stop.set()
     thread.join(timeout=300)
     out = samples.summary()
-    out["categories_taught_meanwhile"] = len(taught)
+    out["teach_jobs_meanwhile"] = len(taught)
+    out["learning_busy_fraction"] = busy_fraction(client.get("/v1/jobs?limit=500").json(),
+                                                  started, ended)
     return out
+
+
+def busy_fraction(jobs: Any, start: datetime, end: datetime) -> float:
+    """Share of [start, end] during which at least one learning job was running."""
+    items = jobs.get("jobs", jobs) if isinstance(jobs, dict) else jobs
+    spans = []
+    for job in items:
+        if not job.get("started_at"):
+            continue
+        s = _utc(job["started_at"])
+        e = _utc(job["finished_at"]) if job.get("finished_at") else end
+        s, e = max(s, start), min(e, end)
+        if e > s:
+            spans.append((s, e))
+    covered = 0.0
+    cursor = start
+    for s, e in sorted(spans):
+        s = max(s, cursor)
+        if e > s:
+            covered += (e - s).total_seconds()
+            cursor = e
+    total = (end - start).total_seconds()
+    return round(covered / total, 2) if total > 0 else 0.0
+
+
+def _utc(value: str) -> datetime:
+    parsed = datetime.fromisoformat(value.replace("Z", "+00:00"))
+    return parsed if parsed.tzinfo else parsed.replace(tzinfo=UTC)
 
 
 def bench_one(root: Path, args: argparse.Namespace, env: dict[str, str]) -> dict[str, Any]:
@@ -287,7 +327,8 @@ def print_results(name: str, res: dict[str, Any]) -> None:
     learning = res.get("png_1_client_while_learning")
     if learning and "p99_vs_idle" in learning:
         print(f"\np99 while learning / idle p99: {learning['p99_vs_idle']} "
-              f"({learning['categories_taught_meanwhile']} categories learned meanwhile)")
+              f"({learning['teach_jobs_meanwhile']} teach jobs meanwhile; a job was running "
+              f"{100 * learning['learning_busy_fraction']:.0f} % of the phase)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -161,3 +161,20 @@ def test_settings_offer_exactly_the_backbone_runtimes() -> None:
     assert Settings().backbone_runtime == "onnxruntime"
     with pytest.raises(ValueError, match="backbone_runtime"):
         Settings(backbone_runtime="tensorrt")
+
+
+def test_busy_fraction_merges_overlapping_jobs_and_clips_to_the_phase() -> None:
+    from datetime import UTC, datetime, timedelta
+
+    t0 = datetime(2026, 1, 1, tzinfo=UTC)
+
+    def at(s: float) -> str:
+        return (t0 + timedelta(seconds=s)).isoformat()
+
+    jobs = {"jobs": [
+        {"started_at": at(-1), "finished_at": at(2)},  # clipped to 0..2
+        {"started_at": at(1), "finished_at": at(3)},  # overlaps: 0..3 covered
+        {"started_at": at(6), "finished_at": None},  # still running: 6..10
+        {"started_at": None, "finished_at": None},  # queued
+    ]}
+    assert bench_recognize.busy_fraction(jobs, t0, t0 + timedelta(seconds=10)) == 0.7
