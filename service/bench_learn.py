@@ -148,6 +148,9 @@ def teach_one(client: httpx.Client, server: Any, source: Source, category: int,
     r.raise_for_status()
     answered = time.perf_counter()
     job = r.json().get("job") or {}
+    if job.get("status") in ("queued", "running"):
+        raise SystemExit(f"category {category}: the learning job is still {job['status']} after "
+                         "the server's DEN3D_TEACH_WAIT_TIMEOUT_S; is the worker running?")
     if job.get("status") != "succeeded":
         raise SystemExit(f"category {category}: learning job ended {job.get('status')!r}: "
                          f"{job.get('error') or job.get('message')}")
