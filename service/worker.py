@@ -97,6 +97,15 @@ class LearningWorker:
         except LeaseLostError:
             log.warning("lost the lease on job %s; another worker will finish it", job_id)
             return True
+        except _ActiveMoved as moved:
+            # Someone activated another version while we learned on the old one: learning the
+            # same examples again on the version now active keeps that choice (a rollback
+            # stays rolled back) instead of overwriting it with a child of the old one.
+            log.warning("job %s: %s; re-queued to learn on the new active version", job_id, moved)
+            beat.stop()
+            with self.sessions.begin() as session:
+                job_repository.requeue(session, job_id, self.worker_id)
+            return True
         except Exception as exc:
             log.exception("job %s failed", job_id)
             beat.stop()
@@ -130,6 +139,7 @@ class LearningWorker:
         with self.sessions() as session:
             active = model_repository.get_active(session)
             base_version = active.version if active else None
+            started_on = base_version
             head: DenHead | None = None
             if base_version is not None:
                 row = model_repository.get_version(session, base_version)
@@ -172,6 +182,12 @@ class LearningWorker:
             job_repository.heartbeat(
                 session, job_id, self.worker_id, lease_seconds=self.settings.job_lease_s
             )
+            now_active = model_repository.get_active(session, lock=True)
+            if (now_active.version if now_active else None) != started_on:
+                raise _ActiveMoved(
+                    f"the active version moved from {started_on} to "
+                    f"{now_active.version if now_active else None} during the job"
+                )
             version = model_repository.add_version(
                 session,
                 head=blob,
@@ -205,6 +221,10 @@ class LearningWorker:
             job_repository.finish_job(
                 session, job_id, self.worker_id, status=status, message=message
             )
+
+
+class _ActiveMoved(Exception):
+    """The active version changed (an admin activation) while a job learned on the old one."""
 
 
 class _Heartbeat:

@@ -110,13 +110,19 @@ def latest_version(session: Session) -> int | None:
     return session.scalar(select(func.max(ModelVersion.version)))
 
 
-def get_active(session: Session) -> ActivePointer | None:
-    """The active version pointer, or ``None`` if no version was ever activated."""
-    row = session.execute(
-        select(ActiveVersion.version, ActiveVersion.updated_at, ActiveVersion.updated_by).where(
-            ActiveVersion.id == ACTIVE_ROW_ID
-        )
-    ).one_or_none()
+def get_active(session: Session, *, lock: bool = False) -> ActivePointer | None:
+    """The active version pointer, or ``None`` if no version was ever activated.
+
+    ``lock=True`` holds the pointer's row until the transaction ends (``FOR UPDATE`` on
+    PostgreSQL; SQLite's write transaction already excludes other writers), for a caller that
+    moves the pointer only if it still points where it did.
+    """
+    query = select(ActiveVersion.version, ActiveVersion.updated_at, ActiveVersion.updated_by).where(
+        ActiveVersion.id == ACTIVE_ROW_ID
+    )
+    if lock:
+        query = query.with_for_update()
+    row = session.execute(query).one_or_none()
     if row is None:
         return None
     return ActivePointer(version=row.version, updated_at=row.updated_at, updated_by=row.updated_by)

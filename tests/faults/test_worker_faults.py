@@ -16,6 +16,7 @@ from service.faults import FAULTS_ENV
 from service.registry import load_head
 from tests.faults.conftest import DbState, Fleet, Seeder, db_state, head_blob
 from tests.faults.processes import wait_until
+from tests.service.conftest import ADMIN
 
 pytestmark = [pytest.mark.faults, pytest.mark.timeout(240)]
 
@@ -148,3 +149,26 @@ def test_three_workers_claim_each_job_once_and_learn_one_version_at_a_time(
     assert state.learned == state.stored
     owners = {str(j.worker_id).rsplit(":", 1)[-1] for j in learn_jobs}
     assert owners <= {str(w.pid) for w in workers}
+
+
+def test_a_rollback_during_a_job_is_kept_and_the_job_relearns_on_it(
+    fleet: Fleet, seeder: Seeder, backbone: Backbone
+) -> None:
+    seeder.teach(0)
+    seeder.teach(1)
+    v1 = seeder.learn()
+    seeder.teach(2)
+    v2 = seeder.learn()
+    job_id = seeder.teach(3)
+    worker = fleet.worker(env={FAULTS_ENV: "worker.learned=sleep:2"})
+    worker.wait_log("TEST FAULT worker.learned reached")  # learning on v2...
+    r = seeder.client.post(f"/v1/models/{v1}/activate", headers=ADMIN)  # ...an admin rolls back
+    assert r.status_code == 200, r.text
+    state = settled(seeder, backbone.identity, job_id)
+    job = state.job(job_id)
+    assert job.status == "succeeded" and job.attempts == 1, job.error  # re-queue refunds it
+    assert "re-queued to learn on the new active version" in worker.log()
+    (made,) = [v for v in state.versions if v.job_id == job_id]
+    assert made.parent_version == v1 and made.version > v2
+    assert sorted(made.categories) == ["cat0", "cat1", "cat3"]  # cat2 stays rolled back
+    assert state.active == made.version and state.pending == 0
