@@ -143,14 +143,16 @@ class DenHyperParams:
     def fast(cls, **overrides: Any) -> DenHyperParams:
         """Service/evaluation defaults: the same method, with a bounded cost per task.
 
-        Measured on COIL-100 / synthetic-40 (docs/evaluation): a cap on the steps of a phase
-        bounds a task's cost however many categories are known (early stopping still ends
-        small tasks sooner; ``steps_per_phase`` makes it exactly flat but measured ~2.5 GCA
-        points lower on COIL-100, one trial); the rehearsal cap bounds
-        the replayed set; normalised inputs make one learning rate fit every backbone; a cosine
-        output layer with imprinted new weights removes the bias towards the newest category
-        (the main source of forgetting of the linear head); hidden 256/128 starts at 384 units
-        instead of 1,280, enough for 1,280-d ImageNet features and 4x cheaper per step.
+        Measured on COIL-100 cached features (1 order, 100 categories; docs/evaluation):
+        ``steps_per_phase=100`` makes a task's cost flat (task 99 / task 10 = 1.12x, 1.4 s
+        each on this 2-core machine) where the epoch budget grew with the rehearsed set; the
+        reference drift coefficient (0.7 on a sum of squares over every selected weight) froze
+        the sub-network: on 40 categories it cost 10 points (85.6 % vs 95.4 % with ``lam=0``,
+        90.2 % with 0.01), so it is off here and kept in :meth:`paper`; the rehearsal cap
+        bounds the replayed set; normalised inputs make one learning rate fit every backbone;
+        a cosine output layer with imprinted new weights removes the bias towards the newest
+        category; hidden 256/128 starts at 384 units instead of 1,280 (512/256 measured no
+        better and 2.5x slower per step).
         """
         base: dict[str, Any] = {
             "hidden": (256, 128),
@@ -159,6 +161,8 @@ class DenHyperParams:
             "perfect_epochs_to_stop": 3,
             "val_patience": 5,
             "max_steps": 150,
+            "steps_per_phase": 100,
+            "lam": 0.0,
             "rehearsal_cap": 30,
             "rho": 10,
             "input_norm": "l2",
@@ -420,7 +424,7 @@ class DenHead:
         self.categories.extend(new_names)
         self._grow_outputs(len(new_names), gen)
         data = self._split(new, replay, gen)
-        if hp.cosine_scale is not None and not initial and new_names:
+        if hp.cosine_scale is not None and new_names:
             self._imprint(data, [self.categories.index(n) for n in new_names])
         report = LearningReport(
             kind=kind,
@@ -647,7 +651,7 @@ class DenHead:
             forward,
             [(params[n], fmask[n]) for n in ("w1", "w2", "wo")],
             gen,
-            extra_penalty=drift_penalty if drift else None,
+            extra_penalty=drift_penalty if drift and hp.lam > 0 else None,
             grad_hook=grad_hook,
             after_step=after_step,
         )
@@ -860,7 +864,9 @@ class DenHead:
             with torch.no_grad():
                 val_acc = float((forward(None, True).argmax(dim=1) == data.y_val).float().mean())
             if hp.val_patience > 0:
-                if val_acc > best_val:
+                # Ties keep the later, longer-trained weights: a tiny validation split is at
+                # 100 % after one step, and restoring that step left the head untrained.
+                if val_acc >= best_val:
                     best_val, since_best = val_acc, 0
                     best_state = [p.detach().clone() for p in params]
                 else:

@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 from typing import Any
 
 from pydantic import ValidationError
@@ -69,7 +70,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     _logging(settings.log_level)
     worker: subprocess.Popen[bytes] | None = None
     if settings.start_worker and not args.no_worker:
-        env = dict(os.environ, DEN3D_DATABASE_URL=settings.database_url)
+        env = dict(
+            os.environ,
+            DEN3D_DATABASE_URL=settings.database_url,
+            DEN3D_WORKER_PARENT_PID=str(os.getpid()),
+        )
         worker = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=env)
         log.info("started learning worker pid %s", worker.pid)
     # uvicorn shuts down gracefully on SIGTERM/SIGINT, then re-raises the signal under the
@@ -100,6 +105,26 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stop_with_parent(stop: threading.Event) -> None:
+    """A worker started by ``den3d serve`` stops (after its job) when that process is gone.
+
+    ``serve`` stops its worker on SIGTERM/SIGINT, but a ``kill -9`` of ``serve`` cannot, and an
+    orphaned worker would keep learning against the database with nobody to stop it.
+    """
+    raw = os.environ.get("DEN3D_WORKER_PARENT_PID", "")
+    if not raw.isdigit():
+        return
+    parent = int(raw)
+
+    def watch() -> None:
+        while not stop.wait(1.0):
+            if os.getppid() != parent:
+                log.warning("den3d serve (pid %s) is gone; stopping after the current job", parent)
+                stop.set()
+
+    threading.Thread(target=watch, name="den3d-parent-watch", daemon=True).start()
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     import torch
 
@@ -119,6 +144,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     )
     worker = LearningWorker(settings, sessions, feature_identity=identity, feature_dim=dim)
     worker.install_signal_handlers()
+    _stop_with_parent(worker.stop_event)
     if args.once:
         worker.run_once()
     else:

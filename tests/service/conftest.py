@@ -73,7 +73,7 @@ def service_of(client: TestClient) -> Den3dService:
     return svc
 
 
-def run_worker(client: TestClient) -> int:
+def run_worker(client: TestClient, *, refresh: bool = True) -> int:
     """Run queued jobs in-process until none is left; refresh the app's head. Returns jobs run."""
     svc = service_of(client)
     worker = LearningWorker(
@@ -86,7 +86,8 @@ def run_worker(client: TestClient) -> int:
     n = 0
     while worker.run_once():
         n += 1
-    svc.registry.refresh()
+    if refresh:
+        svc.registry.refresh()
     return n
 
 

@@ -106,7 +106,7 @@ def test_teach_wait_returns_the_new_version(
 
         deadline = time.monotonic() + 60
         while not done.is_set() and time.monotonic() < deadline:
-            run_worker(client)
+            run_worker(client, refresh=False)  # the waiting request must swap the head itself
             time.sleep(0.1)
 
     t = threading.Thread(target=work, daemon=True)
@@ -123,7 +123,12 @@ def test_teach_wait_returns_the_new_version(
     assert r.status_code == 200, r.text
     assert r.json()["job"]["status"] == "succeeded"
     assert r.json()["job"]["result_version"] == 1
-    assert svc.registry.current is not None
+    # The answer means "served now": the very next recognize uses the new version.
+    assert svc.registry.current is not None and svc.registry.current.version == 1
+    rec = client.post(
+        "/v1/recognize", json={"views": b64(coil20_triplet(coil20, 5, 1))}, headers=READ
+    )
+    assert rec.status_code == 200 and rec.json()["model_version"] == 1, rec.text
 
 
 def test_correct_by_recognition_id(client: TestClient, coil20: Path) -> None:

@@ -1,0 +1,56 @@
+"""``den3d evaluate`` argument handling and the README section it writes."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from service import evaluate_command
+
+
+def test_update_readme_replaces_only_the_marked_section(tmp_path: Path) -> None:
+    out = tmp_path / "docs" / "evaluation" / "coil100"
+    out.mkdir(parents=True)
+    (out / "accuracy.png").write_bytes(b"png")
+    readme = tmp_path / "README.md"
+    readme.write_text(
+        "# top\n<!-- den3d-evaluate:coil100 -->\nold table\n<!-- /den3d-evaluate:coil100 -->\n"
+        "## after\n",
+        encoding="utf-8",
+    )
+    evaluate_command.update_readme(readme, out, "| a | b |\n| 1 | 2 |\n", "den3d evaluate x")
+    text = readme.read_text(encoding="utf-8")
+    assert "old table" not in text
+    assert "| a | b |\n| 1 | 2 |" in text
+    assert "![accuracy.png](docs/evaluation/coil100/accuracy.png)" in text
+    assert "seconds.png" not in text  # only plots that exist are linked
+    assert text.startswith("# top\n") and text.endswith("## after\n")
+    # Idempotent: a second run leaves one section.
+    evaluate_command.update_readme(readme, out, "| c |\n", "den3d evaluate y")
+    text = readme.read_text(encoding="utf-8")
+    assert text.count("<!-- den3d-evaluate:coil100 -->") == 1 and "| c |" in text
+
+
+def test_update_readme_without_markers_is_an_error(tmp_path: Path) -> None:
+    readme = tmp_path / "README.md"
+    readme.write_text("# nothing marked\n", encoding="utf-8")
+    with pytest.raises(ValueError, match="den3d-evaluate:out"):
+        evaluate_command.update_readme(readme, tmp_path / "out", "| t |", "cmd")
+
+
+def _args(**kw: object) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    evaluate_command.add_arguments(p)
+    ns = p.parse_args(["--dataset", "synthetic"])
+    for k, v in kw.items():
+        setattr(ns, k, v)
+    return ns
+
+
+def test_bad_method_trials_and_unknown_methods_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert evaluate_command.run(_args(methods="den,nope")) == 2
+    assert "unknown method" in capsys.readouterr().err
+    assert evaluate_command.run(_args(methods="ncm", method_trials=["ncm=x"])) == 2
+    assert "METHOD=N" in capsys.readouterr().err
