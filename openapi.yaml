@@ -409,6 +409,25 @@ components:
       - timings_ms
       title: Recognition
       type: object
+    RecognizeIn:
+      additionalProperties: false
+      properties:
+        top_k:
+          default: 3
+          description: how many ranked labels to return
+          minimum: 1
+          title: Top K
+          type: integer
+        views:
+          description: 'base64 PNG/JPEG: view_0, view_1, view_2'
+          items:
+            type: string
+          title: Views
+          type: array
+      required:
+      - views
+      title: RecognizeIn
+      type: object
     ScoredLabel:
       properties:
         label:
@@ -443,6 +462,39 @@ components:
       - category
       - examples_stored
       title: TeachAccepted
+      type: object
+    TeachIn:
+      additionalProperties: false
+      properties:
+        examples:
+          items:
+            $ref: '#/components/schemas/ViewsIn'
+          minItems: 1
+          title: Examples
+          type: array
+        label:
+          maxLength: 64
+          minLength: 1
+          title: Label
+          type: string
+      required:
+      - label
+      - examples
+      title: TeachIn
+      type: object
+    ViewsIn:
+      additionalProperties: false
+      description: One object as three base64-encoded PNG/JPEG views, about 120 degrees apart.
+      properties:
+        views:
+          description: 'base64 PNG/JPEG: view_0, view_1, view_2'
+          items:
+            type: string
+          title: Views
+          type: array
+      required:
+      - views
+      title: ViewsIn
       type: object
 info:
   description: 'Open-ended 3D object recognition: recognize objects from three views, teach new categories

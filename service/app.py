@@ -127,6 +127,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.state.metrics = Metrics()
     install_handlers(app)
     document_problems(app)
+    objects.document_json_bodies(app)
     app.middleware("http")(metrics_middleware)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.include_router(objects.router)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from fastapi import APIRouter, Header, Query, Request
+from fastapi import APIRouter, FastAPI, Header, Query, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
@@ -74,6 +74,30 @@ def _with_json(openapi: dict[str, Any], schema_ref: str) -> dict[str, Any]:
         "schema": {"$ref": f"#/components/schemas/{schema_ref}"}
     }
     return openapi
+
+
+def document_json_bodies(app: FastAPI) -> None:
+    """Put the JSON request models that ``_with_json`` refers to into ``components``.
+
+    The routes read their bodies by hand (multipart or JSON), so FastAPI never sees these
+    models; without this the contract had dangling ``$ref``s to them.
+    """
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        for model in (RecognizeIn, TeachIn):
+            body = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in body.pop("$defs", {}).items():
+                components.setdefault(name, sub)
+            components[model.__name__] = body
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _recognition(r: RecognitionResult) -> Recognition:

@@ -30,3 +30,28 @@ def test_operation_ids_are_stable() -> None:
         "recognize", "teach", "correct", "getJob", "listJobs", "listModels", "getModel",
         "activateModel", "listCategories", "getRecognitionViews", "healthz", "readyz", "metrics",
     } <= ops
+
+
+def test_every_ref_resolves() -> None:
+    """A dangling ``$ref`` (a schema used by a route but missing from components) breaks
+    client generators and fuzzers; the JSON bodies of recognize/teach once had them."""
+    doc = openapi_document()
+    schemas = doc["components"]["schemas"]
+    refs: set[str] = set()
+
+    def walk(node: object) -> None:
+        if isinstance(node, dict):
+            ref = node.get("$ref")
+            if isinstance(ref, str):
+                refs.add(ref)
+            for value in node.values():
+                walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+
+    walk(doc)
+    assert refs, "expected some $refs"
+    missing = sorted(r for r in refs if r.removeprefix("#/components/schemas/") not in schemas)
+    assert not missing, missing
+    assert {"RecognizeIn", "TeachIn"} <= set(schemas)
