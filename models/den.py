@@ -111,6 +111,14 @@ class DenHyperParams:
     on one scale, so the head is not biased towards the category trained last, and the
     imprinted row is exactly zero on the units the new category does not use, which gives
     Algorithm 2 a real sub-network to select."""
+    input_skip: bool = False
+    """True: the output layer also reads the (normalised) input features directly,
+    ``s/2 * (cos(h2, w_c) + cos(x, v_c))`` in cosine mode (``+ x @ v_c`` when linear), with
+    ``v_c`` imprinted as the class mean of ``x``: a new category starts as a nearest-class-mean
+    classifier on the backbone features and the DEN hidden layers (selected, retrained,
+    expanded, pruned as before) add what the raw features miss. The hidden layers alone lose
+    information the 1,280-d features hold (COIL-100: 82 % after 99 tasks vs 92 % for NCM on the
+    same features). Not in the paper; the skip weights are not L1-penalised."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -284,6 +292,8 @@ class DenHead:
         self.b2 = torch.zeros(h2)
         self.wo = torch.zeros((0, h2))
         self.bo = torch.zeros(0)
+        # Skip weights output <- input (``input_skip``); zero columns when off.
+        self.wx = torch.zeros((0, feature_dim if self.hparams.input_skip else 0))
         # True where a W2 connection exists; False for new-h1 -> old-h2 pairs (Algorithm 3).
         self.w2_mask = torch.ones((h2, h1), dtype=torch.bool)
 
@@ -310,11 +320,15 @@ class DenHead:
             + self.b2.numel()
             + self.wo.numel()
             + self.bo.numel()
+            + self.wx.numel()
         )
 
     def nonzero_param_count(self) -> int:
         return int(
-            sum(int((t != 0).sum()) for t in (self.w1, self.b1, self.w2, self.b2, self.wo, self.bo))
+            sum(
+                int((t != 0).sum())
+                for t in (self.w1, self.b1, self.w2, self.b2, self.wo, self.bo, self.wx)
+            )
         )
 
     def clone(self) -> DenHead:
@@ -338,14 +352,28 @@ class DenHead:
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         h1 = torch.relu(x @ self.w1.T + self.b1)
         h2 = torch.relu(h1 @ self.w2.T + self.b2)
-        return self._outputs(h2, self.wo, self.bo)
+        return self._outputs(h2, self.wo, self.bo, x, self.wx)
 
-    def _outputs(self, h2: torch.Tensor, wo: torch.Tensor, bo: torch.Tensor) -> torch.Tensor:
-        """The output layer: linear (paper) or scaled cosine (``cosine_scale``)."""
+    def _outputs(
+        self,
+        h2: torch.Tensor,
+        wo: torch.Tensor,
+        bo: torch.Tensor,
+        x: torch.Tensor,
+        wx: torch.Tensor,
+    ) -> torch.Tensor:
+        """The output layer: linear (paper) or scaled cosine (``cosine_scale``), plus the
+        input skip term when ``input_skip`` (``wx`` has zero columns otherwise)."""
         scale = self.hparams.cosine_scale
+        skip = wx.shape[1] > 0
         if scale is None:
-            return h2 @ wo.T + bo
-        return scale * (F.normalize(h2, dim=1, eps=1e-8) @ F.normalize(wo, dim=1, eps=1e-8).T)
+            out = h2 @ wo.T + bo
+            return out + x @ wx.T if skip else out
+        cos = F.normalize(h2, dim=1, eps=1e-8) @ F.normalize(wo, dim=1, eps=1e-8).T
+        if not skip:
+            return scale * cos
+        cos_x = F.normalize(x, dim=1, eps=1e-8) @ F.normalize(wx, dim=1, eps=1e-8).T
+        return (scale / 2) * (cos + cos_x)
 
     def _imprint(self, data: _TaskData, labels: Sequence[int]) -> None:
         """Cosine mode: a new category's weights = mean h2 activation of its training rows."""
@@ -358,6 +386,12 @@ class DenHead:
                 rows = h2[data.y_train == label]
                 if len(rows):
                     self.wo[label] = F.normalize(rows.mean(0), dim=0, eps=1e-8) * norm
+            if self.wx.shape[1] > 0:
+                xn = F.normalize(data.x_train, dim=1, eps=1e-8)
+                for label in labels:
+                    rows = xn[data.y_train == label]
+                    if len(rows):
+                        self.wx[label] = F.normalize(rows.mean(0), dim=0, eps=1e-8)
 
     def logits(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
         """Raw output scores (n x categories)."""
@@ -534,6 +568,7 @@ class DenHead:
             return
         self.wo = torch.cat([self.wo, self._init((n, self.wo.shape[1]), gen)], dim=0)
         self.bo = torch.cat([self.bo, torch.zeros(n)])
+        self.wx = torch.cat([self.wx, torch.zeros((n, self.wx.shape[1]))], dim=0)
 
     # -- Algorithm 2 ---------------------------------------------------------------------
     def select_subnetwork(self, target_outputs: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -580,14 +615,22 @@ class DenHead:
             h2_va = torch.relu(h1v @ self.w2.T + self.b2)
         wo = self.wo.clone().requires_grad_(True)
         bo = self.bo.clone().requires_grad_(True)
+        wx = self.wx.clone().requires_grad_(True)
 
         def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
-            h = h2_va if val else (h2_tr if idx is None else h2_tr[idx])
-            return self._outputs(h, wo, bo)
+            if val:
+                h, x = h2_va, data.x_val
+            elif idx is None:
+                h, x = h2_tr, data.x_train
+            else:
+                h, x = h2_tr[idx], data.x_train[idx]
+            return self._outputs(h, wo, bo, x, wx)
 
-        rep = self._fit("output-layer", data, [wo, bo], forward, [(wo, None)], gen)
+        params = [wo, bo, wx] if wx.shape[1] > 0 else [wo, bo]
+        rep = self._fit("output-layer", data, params, forward, [(wo, None)], gen)
         self.wo = self._zero_small(wo.detach(), torch.ones_like(self.wo, dtype=torch.bool))
         self.bo = bo.detach()
+        self.wx = wx.detach()
         return rep
 
     def _train_all(self, data: _TaskData, gen: torch.Generator) -> PhaseReport:
@@ -613,6 +656,10 @@ class DenHead:
     ) -> PhaseReport:
         """Train the entries of the six tensors where ``masks`` is True; the rest stay bitwise."""
         names = ["w1", "b1", "w2", "b2", "wo", "bo"]
+        if self.wx.shape[1] > 0:
+            # The skip weights are part of the output layer: trained wherever outputs are.
+            names.append("wx")
+            masks = {**masks, "wx": torch.ones_like(self.wx, dtype=torch.bool)}
         old = {n: getattr(self, n).clone() for n in names}
         params = {n: old[n].clone().requires_grad_(True) for n in names}
         fmask = {n: masks[n].to(torch.float32) for n in names}
@@ -622,7 +669,7 @@ class DenHead:
             x = data.x_val if val else (data.x_train if idx is None else data.x_train[idx])
             h1 = torch.relu(x @ params["w1"].T + params["b1"])
             h2 = torch.relu(h1 @ params["w2"].T + params["b2"])
-            return self._outputs(h2, params["wo"], params["bo"])
+            return self._outputs(h2, params["wo"], params["bo"], x, params.get("wx", self.wx))
 
         def drift_penalty() -> torch.Tensor:
             total = torch.zeros(())
@@ -717,9 +764,15 @@ class DenHead:
             n1 = torch.relu(x @ w1n.T + b1n)
             n2 = torch.relu(torch.cat([a1, n1], dim=1) @ w2n.T + b2n)
             if self.hparams.cosine_scale is not None:
-                return self._outputs(torch.cat([base, n2], dim=1),
-                                     torch.cat([self.wo[:, :o2], won], dim=1), self.bo)
-            return base @ self.wo[:, :o2].T + self.bo + n2 @ won.T
+                return self._outputs(
+                    torch.cat([base, n2], dim=1),
+                    torch.cat([self.wo[:, :o2], won], dim=1),
+                    self.bo,
+                    x,
+                    self.wx,
+                )
+            out = base @ self.wo[:, :o2].T + self.bo + n2 @ won.T
+            return out + x @ self.wx.T if self.wx.shape[1] > 0 else out
 
         rep = self._fit(
             "dynamic-expansion",
@@ -908,6 +961,8 @@ class DenHead:
             "bo": self.bo.contiguous(),
             "w2_mask": self.w2_mask.to(torch.uint8).contiguous(),
         }
+        if self.wx.shape[1] > 0:
+            tensors["wx"] = self.wx.contiguous()
         # One metadata key: safetensors stores metadata in a hash map, so several keys would come
         # out in a random order and the same head would not always give the same bytes (sha256).
         return bytes(st_save(tensors, metadata={"den3d": json.dumps(meta, sort_keys=True)}))
@@ -934,6 +989,8 @@ class DenHead:
         except (KeyError, ValueError, TypeError) as exc:
             raise HeadFormatError(f"head metadata is incomplete or invalid: {exc}") from exc
         expected = {"w1", "b1", "w2", "b2", "wo", "bo", "w2_mask"}
+        if hparams.input_skip:
+            expected.add("wx")
         if set(tensors) != expected:
             raise HeadFormatError(f"head tensors {sorted(tensors)} != {sorted(expected)}")
         if not isinstance(categories, list) or not all(isinstance(c, str) for c in categories):
@@ -951,10 +1008,11 @@ class DenHead:
             and wo.shape == (c, h2)
             and bo.shape == (c,)
             and mask.shape == (h2, h1)
+            and (not hparams.input_skip or tensors["wx"].shape == (c, feature_dim))
         )
         if not shapes_ok:
             raise HeadFormatError("head tensor shapes are inconsistent with each other")
-        for n in ("w1", "b1", "w2", "b2", "wo", "bo"):
+        for n in sorted(expected - {"w2_mask"}):
             t = tensors[n]
             if t.dtype != torch.float32 or not torch.isfinite(t).all():
                 raise HeadFormatError(f"head tensor {n} is not finite float32")
@@ -966,6 +1024,7 @@ class DenHead:
         head.tasks_learned = tasks
         head.w1, head.b1, head.w2, head.b2, head.wo, head.bo = w1, b1, w2, b2, wo, bo
         head.w2_mask = mask.to(torch.bool)
+        head.wx = tensors["wx"] if hparams.input_skip else torch.zeros((c, 0))
         return head
 
     def describe(self) -> dict[str, Any]:
@@ -983,8 +1042,11 @@ class DenHead:
 
     def with_hparams(self, **changes: Any) -> DenHead:
         """A copy whose future tasks use changed hyper-parameters (weights unchanged)."""
+        new = replace(self.hparams, **changes)
+        if new.input_skip != self.hparams.input_skip:
+            raise ValueError("input_skip is part of the architecture; it cannot change later")
         head = self.clone()
-        head.hparams = replace(self.hparams, **changes)
+        head.hparams = new
         return head
 
 

@@ -284,3 +284,64 @@ def test_proximal_l1_produces_exact_zeros() -> None:
     for head in (dense, sparse):
         head.learn({"c0": train["c0"], "c1": train["c1"]})
     assert sparse.nonzero_param_count() < 0.8 * dense.nonzero_param_count()
+
+
+def _skip_params(**kw: object) -> DenHyperParams:
+    return DenHyperParams.fast(
+        hidden=(32, 16), steps_per_phase=40, input_skip=True, seed=3, **kw  # type: ignore[arg-type]
+    )
+
+
+def test_input_skip_imprints_class_means_and_round_trips() -> None:
+    train, test = clusters()
+    head = DenHead(DIM, _skip_params())
+    store = InMemoryRehearsal()
+    head.learn({"c0": train["c0"], "c1": train["c1"]}, store)
+    for c in ("c0", "c1"):
+        store.add(c, train[c])
+    assert head.wx.shape == (2, DIM)
+    before = head.wx.clone()
+    # A new category's skip row starts as its class mean direction (nearest class mean) and
+    # the old rows keep their trained values until the output phases train them.
+    data_mean = torch.nn.functional.normalize(torch.as_tensor(train["c2"]), dim=1).mean(0)
+    head.hparams = DenHyperParams.fast(
+        hidden=(32, 16), steps_per_phase=1, input_skip=True, seed=3, lr=1e-12
+    )
+    head.learn({"c2": train["c2"]}, store)
+    cos = torch.nn.functional.cosine_similarity(head.wx[2], data_mean, dim=0)
+    assert float(cos) > 0.99, float(cos)
+    assert torch.allclose(head.wx[:2], before, atol=1e-6)
+    assert head.param_count() == DenHead(DIM, _skip_params()).param_count() + 3 * (DIM + 16 + 1)
+    blob = head.to_bytes()
+    again = DenHead.from_bytes(blob)
+    assert torch.equal(again.wx, head.wx) and again.to_bytes() == blob
+    assert np.array_equal(again.logits(test["c0"]), head.logits(test["c0"]))
+    with pytest.raises(ValueError, match="input_skip"):
+        head.with_hparams(input_skip=False)
+
+
+def test_input_skip_head_learns_ten_categories() -> None:
+    train, test = clusters()
+    head = DenHead(DIM, _skip_params())
+    learn_sequence(head, train, rehearse=True)
+    assert accuracy(head, test, list(train)) > 0.9
+    assert accuracy(head, test, ["c0", "c1", "c2"]) > 0.85
+
+
+def test_a_head_without_skip_tensor_is_rejected_when_its_hparams_say_skip() -> None:
+    train, _ = clusters()
+    head = DenHead(DIM, _skip_params())
+    head.learn({"c0": train["c0"], "c1": train["c1"]})
+    plain = DenHead(DIM, small())
+    plain.learn({"c0": train["c0"], "c1": train["c1"]})
+    # Swap metadata: a skip head's hparams over a plain head's tensors must not load.
+    from safetensors.torch import load as st_load
+    from safetensors.torch import save as st_save
+
+    from models.den import _safetensors_metadata
+
+    meta = _safetensors_metadata(head.to_bytes())
+    tensors = st_load(plain.to_bytes())
+    forged = st_save(tensors, metadata=meta)
+    with pytest.raises(HeadFormatError):
+        DenHead.from_bytes(forged)
