@@ -68,7 +68,9 @@ def test_teach_two_then_recognize_held_out(client: TestClient, coil20: Path) -> 
         assert body["label"] == label and body["known"] is True
         assert body["top_k"][0]["label"] == label and len(body["top_k"]) == 2
         assert body["model_version"] == 1 and body["recognition_id"]
-        assert set(body["timings_ms"]) == {"decode", "embed", "head"}
+        timings = body["timings_ms"]
+        assert set(timings) == {"decode", "embed", "head", "batch_queue", "batch_size", "store"}
+        assert timings["batch_size"] >= 1 and all(v >= 0 for v in timings.values())
     cats = client.get("/v1/categories", headers=READ).json()["categories"]
     by_name = {c["name"]: c for c in cats}
     assert by_name["duck"]["example_count"] == 6 and by_name["car"]["example_count"] == 6
