@@ -92,6 +92,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--note", action="append", default=[], help="a line for report.md")
     parser.add_argument(
+        "--from-report",
+        action="store_true",
+        help="run nothing: print the table of the report already in --out (and --readme it)",
+    )
+    parser.add_argument(
         "--readme",
         type=Path,
         default=None,
@@ -109,6 +114,8 @@ def run(args: argparse.Namespace) -> int:
     from models.evaluation.methods import METHODS, MlpConfig
     from models.evaluation.runner import EvaluationConfig, markdown_table, run_evaluation
 
+    if args.from_report:
+        return _from_report(args)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
@@ -169,6 +176,28 @@ def run(args: argparse.Namespace) -> int:
         try:
             update_readme(args.readme, config.out, markdown_table(report), str(config.command))
         except ValueError as exc:
+            print(f"den3d evaluate: {exc}", file=sys.stderr)
+            return 2
+        print(f"updated {args.readme}")
+    return 0
+
+
+def _from_report(args: argparse.Namespace) -> int:
+    """Print (and with ``--readme`` write) the table of an existing ``--out`` report."""
+    from models.evaluation.runner import markdown_table
+
+    path = args.out / "report.json"
+    try:
+        report = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        print(f"den3d evaluate: cannot read {path}: {exc}", file=sys.stderr)
+        return 2
+    table = markdown_table(report)
+    print(table)
+    if args.readme is not None:
+        try:
+            update_readme(args.readme, args.out, table, str(report["meta"]["command"]))
+        except (ValueError, KeyError) as exc:
             print(f"den3d evaluate: {exc}", file=sys.stderr)
             return 2
         print(f"updated {args.readme}")

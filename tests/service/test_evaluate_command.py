@@ -54,3 +54,25 @@ def test_bad_method_trials_and_unknown_methods_exit_2(capsys: pytest.CaptureFixt
     assert "unknown method" in capsys.readouterr().err
     assert evaluate_command.run(_args(methods="ncm", method_trials=["ncm=x"])) == 2
     assert "METHOD=N" in capsys.readouterr().err
+
+
+def test_from_report_rewrites_the_readme_from_report_json(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "coil100"
+    out.mkdir()
+    (out / "report.json").write_text("{not json", encoding="utf-8")
+    assert evaluate_command.run(_args(from_report=True, out=out)) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_from_report_with_the_checked_in_coil100_report(tmp_path: Path) -> None:
+    src = Path(__file__).resolve().parents[2] / "docs" / "evaluation" / "coil100" / "report.json"
+    out = tmp_path / "coil100"
+    out.mkdir()
+    (out / "report.json").write_bytes(src.read_bytes())
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- den3d-evaluate:coil100 -->\n<!-- /den3d-evaluate:coil100 -->\n")
+    assert evaluate_command.run(_args(from_report=True, out=out, readme=readme)) == 0
+    text = readme.read_text(encoding="utf-8")
+    assert "| den |" in text and "| orthographicnet |" in text and "--trials 3" in text
