@@ -155,8 +155,11 @@ class DenHyperParams:
         ``steps_per_phase=100`` makes a task's cost flat (task 99 / task 10 = 1.12x, 1.4 s
         each on this 2-core machine) where the epoch budget grew with the rehearsed set; the
         reference drift coefficient (0.7 on a sum of squares over every selected weight) froze
-        the sub-network: on 40 categories it cost 10 points (85.6 % vs 95.4 % with ``lam=0``,
-        90.2 % with 0.01), so it is off here and kept in :meth:`paper`; the rehearsal cap
+        the sub-network: on 40 categories it cost 10 points (85.6 % vs 95.4 % with ``lam=0``),
+        so it is 0.01 here (100 categories: 80.0 % vs 82.2 % at 0, one order, within noise)
+        and 0.7 in :meth:`paper`; without any drift, 100 steps on a three-category task of
+        12 triplets each overfit (held-out accuracy of the new category 50 %, 100 % at 0.01);
+        the rehearsal cap
         bounds the replayed set; normalised inputs make one learning rate fit every backbone;
         a cosine output layer with imprinted new weights removes the bias towards the newest
         category; hidden 256/128 starts at 384 units instead of 1,280 (512/256 measured no
@@ -170,7 +173,7 @@ class DenHyperParams:
             "val_patience": 5,
             "max_steps": 150,
             "steps_per_phase": 100,
-            "lam": 0.0,
+            "lam": 0.01,
             "rehearsal_cap": 30,
             "rho": 10,
             "input_norm": "l2",
