@@ -143,7 +143,11 @@ def test_three_workers_claim_each_job_once_and_learn_one_version_at_a_time(
     chain = [v for v in state.versions if v.version != v1]
     assert [v.parent_version for v in chain] == [v1, *[v.version for v in chain[:-1]]]
     assert len({v.job_id for v in chain}) == len(chain)  # one version per job
-    assert {j.result_version for j in learn_jobs} == {v.version for v in chain}
+    # A job claimed just after another worker read the pending examples finds its examples
+    # already learned (coalesced into that job) and succeeds with no version: nothing is lost
+    # (state.learned == state.stored below), and every version comes from some job.
+    produced = {j.result_version for j in learn_jobs if j.result_version is not None}
+    assert produced == {v.version for v in chain} and produced
     assert state.active == chain[-1].version
     assert sorted(chain[-1].categories) == [f"cat{i}" for i in range(6)]
     assert state.learned == state.stored
