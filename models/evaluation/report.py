@@ -241,7 +241,8 @@ def write_plots(report: dict[str, Any], out: Path) -> list[str]:
 def write_report(report: dict[str, Any], out: Path) -> list[Path]:
     """report.json, report.md and the PNGs under ``out``; returns the paths."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "report.json").write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+    text = json.dumps(report, separators=(",", ":"), allow_nan=False)  # compact: < 2 MB
+    (out / "report.json").write_text(text + "\n")
     plots = write_plots(report, out)
     write_markdown(report, out / "report.md", plots)
     return [out / "report.json", out / "report.md", *(out / p for p in plots)]
