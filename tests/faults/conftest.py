@@ -182,7 +182,16 @@ class DbState:
 
 
 def db_state(sessions: sessionmaker[Session], identity: str) -> DbState:
+    """One consistent snapshot of the database, even while workers commit.
+
+    PostgreSQL's default READ COMMITTED gives every statement its own snapshot: a worker
+    committing between two of these reads once showed a succeeded job without its version.
+    REPEATABLE READ takes one snapshot for the whole transaction; SQLite's read transaction
+    already keeps one snapshot from its first read.
+    """
     with sessions() as s:
+        if s.get_bind().dialect.name == "postgresql":
+            s.connection(execution_options={"isolation_level": "REPEATABLE READ"})
         active = model_repository.get_active(s)
         return DbState(
             active=active.version if active else None,
