@@ -17,7 +17,7 @@ from models.backbone import Backbone, build_backbone
 from service.auth import KeyRing
 from service.core import Den3dService
 from service.errors import document_problems, install_handlers, problem
-from service.metrics import JOB_WINDOW, Metrics, job_duration_stats, metrics_middleware
+from service.metrics import JOB_WINDOW, Metrics, MetricsMiddleware, job_duration_stats
 from service.registry import HeadRegistry
 from service.routers import cloud, objects, ops, ui
 from service.schemas import Health, Ready
@@ -105,6 +105,8 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
         registry.start()
         app.state.engine = engine
         app.state.service = Den3dService(settings, bb, sessions, registry)
+        if app.state.service.recognition_log is not None:
+            app.state.service.recognition_log.on_drop = app.state.metrics.recognitions_dropped.inc
         try:
             yield
         finally:
@@ -128,7 +130,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     install_handlers(app)
     document_problems(app)
     objects.document_json_bodies(app)
-    app.middleware("http")(metrics_middleware)
+    app.add_middleware(MetricsMiddleware)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.include_router(objects.router)
     app.include_router(ops.router)

@@ -28,6 +28,7 @@ from models.views import ViewTriplet, stack_tensors
 from service.batching import MicroBatcher
 from service.errors import Conflict, NotFound, NotReadyError, Unavailable, Unprocessable
 from service.faults import fault_point
+from service.recognition_log import RecognitionLog
 from service.registry import HeadRegistry, load_head
 from service.settings import Settings
 from storage import (
@@ -141,6 +142,15 @@ class Den3dService:
         self.sessions = session_factory
         self.registry = registry
         self._recognitions_since_prune = 0
+        # Recognitions are stored after the answer (service/recognition_log.py) unless the
+        # settings say recognize must not answer without storing.
+        self.recognition_log: RecognitionLog | None = None
+        if settings.recognition_write_behind and settings.serve_stale_on_db_error:
+            self.recognition_log = RecognitionLog(
+                session_factory,
+                ttl_s=settings.recognition_ttl_s,
+                keep=settings.recognition_keep,
+            )
         # Concurrent recognize requests share backbone calls (service/batching.py).
         self.batcher = MicroBatcher(
             backbone.embed,
@@ -149,8 +159,15 @@ class Den3dService:
         )
 
     def close(self) -> None:
-        """Finish queued recognize work and stop the micro-batching thread."""
+        """Finish queued recognize work and stop the micro-batching and recognition threads."""
         self.batcher.close()
+        if self.recognition_log is not None:
+            self.recognition_log.close()
+
+    def _flush_recognitions(self) -> None:
+        """Recognitions this process answered are stored before one is looked up by id."""
+        if self.recognition_log is not None:
+            self.recognition_log.flush()
 
     @property
     def feature_identity(self) -> str:
@@ -240,6 +257,15 @@ class Den3dService:
             # The registry's last poll found the database down: answer now rather than wait
             # for a connect/lock timeout on every request (it polls again every version_poll_s).
             return None
+        if self.recognition_log is not None:
+            return self.recognition_log.submit(
+                features,
+                triplet,
+                label=label,
+                confidence=conf,
+                model_version=version,
+                feature_identity=self.feature_identity,
+            )
         try:
             with self.sessions.begin() as session:
                 rec = recognition_repository.add(
@@ -374,6 +400,7 @@ class Den3dService:
     ) -> TeachResult:
         """Store a kept recognition's features as a corrected example of ``label``."""
         validate_label(label)
+        self._flush_recognitions()
         with self.sessions() as session:
             try:
                 rec = recognition_repository.get(session, recognition_id, with_views=True)
@@ -478,6 +505,7 @@ class Den3dService:
             ]
 
     def recognition_png(self, recognition_id: str) -> bytes:
+        self._flush_recognitions()
         with self.sessions() as session:
             try:
                 rec = recognition_repository.get(session, recognition_id, with_views=True)

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Awaitable, Callable, Sequence
-from typing import Any
+from collections.abc import Sequence
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from starlette.requests import Request
-from starlette.responses import Response
 from starlette.routing import Match
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 #: How many recent succeeded learning jobs ``den3d_learning_job_seconds`` summarises.
 JOB_WINDOW = 100
@@ -47,6 +46,12 @@ class Metrics:
             f"table (last {JOB_WINDOW}): stat = last | p50 | p90 | max",
             ["stat"], registry=self.registry,
         )
+        self.recognitions_dropped = Counter(
+            "den3d_recognitions_not_stored_total",
+            "Recognitions answered but not kept for correct (write-behind queue full or the "
+            "database failing; service/recognition_log.py)",
+            registry=self.registry,
+        )
         self.jobs = Gauge(
             "den3d_learning_jobs", "Learning jobs by status", ["status"], registry=self.registry
         )
@@ -64,20 +69,39 @@ def route_template(request: Request) -> str:
     return "unmatched"
 
 
-async def metrics_middleware(
-    request: Request, call_next: Callable[[Request], Awaitable[Response]]
-) -> Any:
-    metrics: Metrics = request.app.state.metrics
-    t0 = time.perf_counter()
-    status = 500
-    try:
-        response = await call_next(request)
-        status = response.status_code
-        return response
-    finally:
-        route = route_template(request)
-        metrics.requests.labels(route, request.method, str(status)).inc()
-        metrics.latency.labels(route, request.method).observe(time.perf_counter() - t0)
+class MetricsMiddleware:
+    """Counts and times every HTTP request by route template, method and status.
+
+    A plain ASGI middleware: Starlette's ``BaseHTTPMiddleware`` (``@app.middleware("http")``)
+    runs the rest of the app in a separate task with memory streams between them, which cost
+    ~1.5 ms of a 2-core machine's CPU on every recognize request.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status = 500
+
+        async def send_status(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            request = Request(scope)
+            metrics: Metrics = request.app.state.metrics
+            route = route_template(request)
+            method = str(scope["method"])
+            metrics.requests.labels(route, method, str(status)).inc()
+            metrics.latency.labels(route, method).observe(time.perf_counter() - t0)
 
 
 def job_duration_stats(newest_first: Sequence[float]) -> dict[str, float]:

@@ -94,6 +94,11 @@ class Settings(BaseSettings):
     requests get the CPU first and learning uses what is left (0: same priority)."""
     serve_stale_on_db_error: bool = True
     """Keep answering recognize from the loaded head while the database is unreachable."""
+    recognition_write_behind: bool = True
+    """Store recognitions on a background thread after answering (service/recognition_log.py;
+    ~3 ms off every recognize). A crash then loses at most the last few milliseconds of
+    recognitions, whose ids ``correct`` answers with 404 (resend the views). False, or
+    ``serve_stale_on_db_error`` false: stored before the answer."""
     log_level: str = "info"
     """Log level of den3d and uvicorn."""
 

@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session, undefer
 
 from storage.errors import IntegrityViolation, NotFoundError
 from storage.features import check_feature_blob
-from storage.tables import Recognition, utcnow
+from storage.tables import Recognition, new_id, utcnow
 
 
 def add(
@@ -24,10 +24,12 @@ def add(
     model_version: int | None,
     views_png: bytes | None = None,
     created_at: datetime | None = None,
+    recognition_id: str | None = None,
 ) -> Recognition:
-    """Store one recognition (flushed; ``.id`` is a fresh UUID4 string)."""
+    """Store one recognition (flushed; ``.id`` is ``recognition_id`` or a fresh UUID4 string)."""
     check_feature_blob(features, feature_dim)
     recognition = Recognition(
+        id=recognition_id or new_id(),
         features=features,
         feature_dim=feature_dim,
         feature_identity=feature_identity,

@@ -96,7 +96,16 @@ def test_database_outage_readyz_503_recognize_serves_teach_503_then_recovers(
             r = client.post("/v1/recognize", files=views, headers=READ)
             assert r.status_code == 200, r.text
             assert r.json()["model_version"] == v1 and r.json()["label"] == "cat0"
-        assert r.json()["recognition_id"] is None  # nothing could be kept for `correct`
+        # Nothing can be kept for `correct`: once the registry's poll or the write-behind
+        # store (service/recognition_log.py) has seen the outage, answers carry no id.
+        wait_until(
+            lambda: client.post("/v1/recognize", files=views, headers=READ).json()[
+                "recognition_id"
+            ]
+            is None,
+            10,
+            "recognize to stop promising ids it cannot keep",
+        )
         refused = strict_client.post("/v1/recognize", files=views, headers=READ)
         assert refused.status_code == 503 and int(refused.headers["Retry-After"]) > 0
         taught = client.post(
