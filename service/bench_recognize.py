@@ -46,12 +46,13 @@ from service.bench import (
 )
 
 PARTS = ("decode", "embed", "batch_queue", "head", "store")
-COMPARE = (
-    ("torch channels-last, no batching", {"DEN3D_BACKBONE_RUNTIME": "channels-last",
-                                          "DEN3D_BATCH_MAX_SIZE": "0"}),
-    ("onnxruntime, no batching", {"DEN3D_BACKBONE_RUNTIME": "onnxruntime",
-                                  "DEN3D_BATCH_MAX_SIZE": "0"}),
-    ("onnxruntime + micro-batching", {"DEN3D_BACKBONE_RUNTIME": "onnxruntime"}),
+COMPARE: tuple[tuple[str, dict[str, str]], ...] = (
+    # The session-2 default: recognitions stored before answering, pure-Python HTTP and loop.
+    ("store before answering, h11 + asyncio", {"DEN3D_RECOGNITION_WRITE_BEHIND": "false",
+                                               "DEN3D_HTTP_IMPL": "h11",
+                                               "DEN3D_EVENT_LOOP": "asyncio"}),
+    ("store before answering, httptools + uvloop", {"DEN3D_RECOGNITION_WRITE_BEHIND": "false"}),
+    ("write-behind store, httptools + uvloop (default)", {}),
 )
 CLOUD_FAMILIES = ("mug", "bottle", "chair", "table", "teapot", "torus")
 
@@ -388,7 +389,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--learning-requests", type=int, default=200,
                    help="requests measured while learning runs (0: skip that phase)")
     p.add_argument("--compare", action="store_true",
-                   help="run torch/no batching, onnxruntime/no batching, onnxruntime+batching")
+                   help="run the recognition store and HTTP stack variants side by side (COMPARE)")
     p.add_argument("--runtime", default=None, help="DEN3D_BACKBONE_RUNTIME for the server")
     p.add_argument("--batch-max-size", type=int, default=None)
     p.add_argument("--batch-max-wait-ms", type=float, default=None)

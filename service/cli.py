@@ -91,6 +91,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             host=settings.host,
             port=settings.port,
             log_level=settings.log_level,
+            http=settings.http_impl,
+            loop=settings.event_loop,
             timeout_graceful_shutdown=10,
         )
     except _Stopped as stop:

@@ -94,6 +94,10 @@ class Settings(BaseSettings):
     requests get the CPU first and learning uses what is left (0: same priority)."""
     serve_stale_on_db_error: bool = True
     """Keep answering recognize from the loaded head while the database is unreachable."""
+    http_impl: Literal["auto", "httptools", "h11"] = "auto"
+    """uvicorn's HTTP parser (auto: httptools, installed with den3d; h11 is pure Python)."""
+    event_loop: Literal["auto", "uvloop", "asyncio"] = "auto"
+    """uvicorn's event loop (auto: uvloop where installed)."""
     recognition_write_behind: bool = True
     """Store recognitions on a background thread after answering (service/recognition_log.py;
     ~3 ms off every recognize). A crash then loses at most the last few milliseconds of
