@@ -151,19 +151,32 @@ class DenHyperParams:
     def fast(cls, **overrides: Any) -> DenHyperParams:
         """Service/evaluation defaults: the same method, with a bounded cost per task.
 
-        Measured on COIL-100 cached features (1 order, 100 categories; docs/evaluation):
-        ``steps_per_phase=100`` makes a task's cost flat (task 99 / task 10 = 1.12x, 1.4 s
-        each on this 2-core machine) where the epoch budget grew with the rehearsed set; the
-        reference drift coefficient (0.7 on a sum of squares over every selected weight) froze
-        the sub-network: on 40 categories it cost 10 points (85.6 % vs 95.4 % with ``lam=0``),
-        so it is 0.01 here (100 categories: 80.0 % vs 82.2 % at 0, one order, within noise)
-        and 0.7 in :meth:`paper`; without any drift, 100 steps on a three-category task of
-        12 triplets each overfit (held-out accuracy of the new category 50 %, 100 % at 0.01);
-        the rehearsal cap
-        bounds the replayed set; normalised inputs make one learning rate fit every backbone;
-        a cosine output layer with imprinted new weights removes the bias towards the newest
-        category; hidden 256/128 starts at 384 units instead of 1,280 (512/256 measured no
-        better and 2.5x slower per step).
+        Every choice was measured on cached COIL-100 features, 3 category orders, 99 tasks
+        (docs/evaluation/ablation.md has each run and its command):
+
+        * ``mu=0`` (no L1): with Adam, ``mu * |w|`` moves every weight whose data gradient is
+          small by a full learning-rate step towards zero, whatever ``mu`` is (Adam normalises
+          the step). Over 99 tasks of ~200 steps that erased what old categories relied on:
+          81.3 % GCA, 16 % forgetting with ``mu=1e-3``; 91.7 %, 6 % with ``mu=0``. Proximal L1
+          strong enough to make selection sparse (``mu=0.2``) cost 6.6 points on synthetic40.
+          Without L1 the sub-network selection of Algorithm 2 covers (nearly) every unit, so
+          selective retraining retrains the whole head under the drift penalty; ``den-paper``
+          (:meth:`paper`) keeps the reference L1.
+        * ``input_skip`` (+0.8) and ``cosine_scale=24`` (+1.0 over 16; 32 was better on
+          COIL-100 but 1.1 worse on synthetic40): 93.5 % on COIL-100, above SLDA (92.9) and
+          the joint upper bound (92.8); 77.0 % on synthetic40 (joint 78.5).
+        * ``val_fraction=0.1``: with 12 triplets per category, 20 % held out is 2-3 fewer
+          training examples per category (same GCA, APA 95.6 vs 95.3 %).
+        * ``steps_per_phase=100`` makes a task's cost flat (task 99 / task 10 = 1.1-1.2x, about
+          1 s each on this 2-core machine) where the epoch budget grew with the rehearsed set;
+          200 steps cost twice as much for no gain.
+        * ``lam=0.01``: the reference drift coefficient (0.7 on a sum of squares over every
+          selected weight) froze the sub-network (10 points lost on 40 categories); without any
+          drift, 100 steps on a three-category task of 12 triplets each overfit.
+        * hidden 256/128 starts at 384 units instead of 1,280 (512/256: 92.8 %, 1.8x slower);
+          the rehearsal cap bounds the replayed set; normalised inputs make one learning rate
+          fit every backbone; cosine outputs with imprinted new weights remove the bias
+          towards the newest category.
         """
         base: dict[str, Any] = {
             "hidden": (256, 128),
@@ -173,11 +186,14 @@ class DenHyperParams:
             "val_patience": 5,
             "max_steps": 150,
             "steps_per_phase": 100,
+            "mu": 0.0,
             "lam": 0.01,
             "rehearsal_cap": 30,
             "rho": 10,
+            "val_fraction": 0.1,
             "input_norm": "l2",
-            "cosine_scale": 16.0,
+            "cosine_scale": 24.0,
+            "input_skip": True,
         }
         base.update(overrides)
         return cls(**base)
