@@ -118,7 +118,9 @@ class DenHyperParams:
     classifier on the backbone features and the DEN hidden layers (selected, retrained,
     expanded, pruned as before) add what the raw features miss. The hidden layers alone lose
     information the 1,280-d features hold (COIL-100: 82 % after 99 tasks vs 92 % for NCM on the
-    same features). Not in the paper; the skip weights are not L1-penalised."""
+    same features). Not in the paper; the skip weights are not L1-penalised; selective
+    retraining trains only the task's own rows of them (every row trains in the output-layer
+    phase)."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -497,7 +499,7 @@ class DenHead:
             report.phases.append(self._train_output_layer(data, gen))
             s1, s2 = self.select_subnetwork(targets)
             report.selected_units = [int(s1.sum()), int(s2.sum())]
-            report.phases.append(self.selective_retrain(data, s1, s2, gen))
+            report.phases.append(self.selective_retrain(data, s1, s2, gen, targets))
             acc = self._accuracy(data.x_val, data.y_val)
             report.val_accuracy_before = acc
             report.val_accuracy = acc
@@ -601,9 +603,17 @@ class DenHead:
         return s1, s2
 
     def selective_retrain(
-        self, data: _TaskData, s1: torch.Tensor, s2: torch.Tensor, gen: torch.Generator
+        self,
+        data: _TaskData,
+        s1: torch.Tensor,
+        s2: torch.Tensor,
+        gen: torch.Generator,
+        targets: Sequence[int] | None = None,
     ) -> PhaseReport:
-        """Retrain only the selected sub-network (Eq. 3) with L1 and a drift penalty."""
+        """Retrain only the selected sub-network (Eq. 3) with L1 and a drift penalty.
+
+        ``targets`` (the task's output units): with ``input_skip``, only their skip rows train
+        here; the output-layer phase before trains every row."""
         m1 = s1[:, None].expand_as(self.w1)
         mb1 = s1.clone()
         m2 = (s2[:, None] & s1[None, :]) & self.w2_mask
@@ -623,6 +633,7 @@ class DenHead:
             },
             gen,
             drift=True,
+            skip_rows=targets,
         )
 
     def _train_output_layer(self, data: _TaskData, gen: torch.Generator) -> PhaseReport:
@@ -672,23 +683,47 @@ class DenHead:
         gen: torch.Generator,
         *,
         drift: bool,
+        skip_rows: Sequence[int] | None = None,
     ) -> PhaseReport:
-        """Train the entries of the six tensors where ``masks`` is True; the rest stay bitwise."""
+        """Train the entries of the six tensors where ``masks`` is True; the rest stay bitwise.
+
+        ``skip_rows``: in cosine mode with ``input_skip``, only these rows of the skip weights
+        train (the rest stay bitwise); None trains them all."""
         names = ["w1", "b1", "w2", "b2", "wo", "bo"]
-        if self.wx.shape[1] > 0:
+        hp = self.hparams
+        skip = self.wx.shape[1] > 0
+        # Selective retraining in cosine mode trains only the target categories' skip rows: the
+        # other rows' cosine terms are fixed, computed once per phase. All categories x 1,280
+        # skip weights trained at every step made a task's cost grow with every category
+        # (0.61 -> 0.88 s between tasks 10 and 98); freezing all of them cost 1.4 points.
+        partial = skip and skip_rows is not None and hp.cosine_scale is not None
+        if skip and not partial:
             # The skip weights are part of the output layer: trained wherever outputs are.
             names.append("wx")
             masks = {**masks, "wx": torch.ones_like(self.wx, dtype=torch.bool)}
         old = {n: getattr(self, n).clone() for n in names}
         params = {n: old[n].clone().requires_grad_(True) for n in names}
         fmask = {n: masks[n].to(torch.float32) for n in names}
-        hp = self.hparams
+        rows = torch.as_tensor(list(skip_rows or []), dtype=torch.long)
+        wx_rows = self.wx[rows].clone().requires_grad_(True)
+        fixed_tr = fixed_va = torch.zeros(0)
+        if partial:
+            with torch.no_grad():
+                wxn = F.normalize(self.wx, dim=1, eps=1e-8)
+                fixed_tr = F.normalize(data.x_train, dim=1, eps=1e-8) @ wxn.T
+                fixed_va = F.normalize(data.x_val, dim=1, eps=1e-8) @ wxn.T
 
         def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
             x = data.x_val if val else (data.x_train if idx is None else data.x_train[idx])
             h1 = torch.relu(x @ params["w1"].T + params["b1"])
             h2 = torch.relu(h1 @ params["w2"].T + params["b2"])
-            return self._outputs(h2, params["wo"], params["bo"], x, params.get("wx", self.wx))
+            if not partial:
+                return self._outputs(h2, params["wo"], params["bo"], x, params.get("wx", self.wx))
+            fixed = fixed_va if val else (fixed_tr if idx is None else fixed_tr[idx])
+            trained = F.normalize(x, dim=1, eps=1e-8) @ F.normalize(wx_rows, dim=1, eps=1e-8).T
+            cos_x = fixed.index_copy(1, rows, trained)
+            cos = F.normalize(h2, dim=1, eps=1e-8) @ F.normalize(params["wo"], dim=1, eps=1e-8).T
+            return (float(hp.cosine_scale or 1.0) / 2) * (cos + cos_x)
 
         def drift_penalty() -> torch.Tensor:
             total = torch.zeros(())
@@ -713,7 +748,7 @@ class DenHead:
         rep = self._fit(
             name,
             data,
-            list(params.values()),
+            list(params.values()) + ([wx_rows] if partial else []),
             forward,
             [(params[n], fmask[n]) for n in ("w1", "w2", "wo")],
             gen,
@@ -726,6 +761,10 @@ class DenHead:
             if n.startswith("w"):
                 value = self._zero_small(value, masks[n])
             setattr(self, n, value)
+        if partial:
+            wx = self.wx.clone()
+            wx[rows] = wx_rows.detach()
+            self.wx = wx
         return rep
 
     # -- Algorithm 3 ---------------------------------------------------------------------
@@ -853,7 +892,7 @@ class DenHead:
 
         def penalty() -> torch.Tensor:
             total = torch.zeros(())
-            if not proximal:
+            if not proximal and hp.mu > 0:  # mu = 0 (fast preset): nothing to add or backprop
                 for w, m in l1_terms:
                     total = total + hp.mu * (w.abs() if m is None else (w * m).abs()).sum()
             if extra_penalty is not None:
@@ -887,7 +926,7 @@ class DenHead:
             if grad_hook is not None:
                 grad_hook()
             opt.step()
-            if proximal:
+            if proximal and hp.mu > 0:
                 shrink()
             if after_step is not None:
                 after_step()
