@@ -345,3 +345,26 @@ def test_a_head_without_skip_tensor_is_rejected_when_its_hparams_say_skip() -> N
     forged = st_save(tensors, metadata=meta)
     with pytest.raises(HeadFormatError):
         DenHead.from_bytes(forged)
+
+
+def test_selective_retraining_trains_only_the_task_skip_rows() -> None:
+    train, _ = clusters()
+    head = DenHead(DIM, _skip_params())
+    store = InMemoryRehearsal()
+    head.learn({"c0": train["c0"], "c1": train["c1"]}, store)
+    for c in ("c0", "c1"):
+        store.add(c, train[c])
+    head.learn({"c2": train["c2"]}, store)
+    store.add("c2", train["c2"])
+    gen = torch.Generator().manual_seed(0)
+    replay = {c: train[c] for c in ("c0", "c2")}
+    data = head._split({"c1": train["c1"]}, replay, gen)
+    s1, s2 = head.select_subnetwork([1])
+    before = head.wx.clone()
+    head.selective_retrain(data, s1, s2, gen, [1])
+    assert torch.equal(head.wx[[0, 2]], before[[0, 2]]), "other categories' skip rows are fixed"
+    assert not torch.equal(head.wx[1], before[1]), "the task's own skip row trains"
+    # Without targets (or in linear mode) every row trains, as in the output-layer phase.
+    before = head.wx.clone()
+    head.selective_retrain(data, s1, s2, gen)
+    assert not torch.equal(head.wx[0], before[0])
