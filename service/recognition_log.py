@@ -8,9 +8,9 @@ writer thread stores whatever is queued in one transaction: under load many rows
 
 What this changes for clients, and why it is safe:
 
-* ``correct`` / ``GET /v1/recognitions/{id}/views.png`` in the same process first wait for the queue to
-  drain (:meth:`RecognitionLog.flush`), so recognize-then-correct always finds the row;
-  another API process sees it a few milliseconds later.
+* ``correct`` / ``GET /v1/recognitions/{id}/views.png`` in the same process first wait for
+  the queue to drain (:meth:`RecognitionLog.flush`), so recognize-then-correct always finds
+  the row; another API process sees it a few milliseconds later.
 * A crash loses at most the queued rows (milliseconds of recognitions); ``correct`` by such an
   id answers 404 "unknown or expired; send the views instead", as for an expired one.
 * A full queue (database far slower than the request rate) or a database error drops the row
