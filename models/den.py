@@ -382,9 +382,11 @@ class DenHead:
         bo: torch.Tensor,
         x: torch.Tensor,
         wx: torch.Tensor,
+        cos_x: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The output layer: linear (paper) or scaled cosine (``cosine_scale``), plus the
-        input skip term when ``input_skip`` (``wx`` has zero columns otherwise)."""
+        input skip term when ``input_skip`` (``wx`` has zero columns otherwise). ``cos_x``:
+        the skip term's cosines, when the caller has them (selective retraining)."""
         scale = self.hparams.cosine_scale
         skip = wx.shape[1] > 0
         if scale is None:
@@ -393,7 +395,8 @@ class DenHead:
         cos = F.normalize(h2, dim=1, eps=1e-8) @ F.normalize(wo, dim=1, eps=1e-8).T
         if not skip:
             return scale * cos
-        cos_x = F.normalize(x, dim=1, eps=1e-8) @ F.normalize(wx, dim=1, eps=1e-8).T
+        if cos_x is None:
+            cos_x = F.normalize(x, dim=1, eps=1e-8) @ F.normalize(wx, dim=1, eps=1e-8).T
         return (scale / 2) * (cos + cos_x)
 
     def _imprint(self, data: _TaskData, labels: Sequence[int]) -> None:
@@ -695,7 +698,7 @@ class DenHead:
         # Selective retraining in cosine mode trains only the target categories' skip rows: the
         # other rows' cosine terms are fixed, computed once per phase. All categories x 1,280
         # skip weights trained at every step made a task's cost grow with every category
-        # (0.61 -> 0.88 s between tasks 10 and 98); freezing all of them cost 1.4 points.
+        # (0.61 -> 0.88 s between tasks 10 and 98); freezing all of them cost 1.2-1.4 points.
         partial = skip and skip_rows is not None and hp.cosine_scale is not None
         if skip and not partial:
             # The skip weights are part of the output layer: trained wherever outputs are.
@@ -717,13 +720,13 @@ class DenHead:
             x = data.x_val if val else (data.x_train if idx is None else data.x_train[idx])
             h1 = torch.relu(x @ params["w1"].T + params["b1"])
             h2 = torch.relu(h1 @ params["w2"].T + params["b2"])
-            if not partial:
-                return self._outputs(h2, params["wo"], params["bo"], x, params.get("wx", self.wx))
-            fixed = fixed_va if val else (fixed_tr if idx is None else fixed_tr[idx])
-            trained = F.normalize(x, dim=1, eps=1e-8) @ F.normalize(wx_rows, dim=1, eps=1e-8).T
-            cos_x = fixed.index_copy(1, rows, trained)
-            cos = F.normalize(h2, dim=1, eps=1e-8) @ F.normalize(params["wo"], dim=1, eps=1e-8).T
-            return (float(hp.cosine_scale or 1.0) / 2) * (cos + cos_x)
+            cos_x = None
+            if partial:
+                fixed = fixed_va if val else (fixed_tr if idx is None else fixed_tr[idx])
+                own = F.normalize(x, dim=1, eps=1e-8) @ F.normalize(wx_rows, dim=1, eps=1e-8).T
+                cos_x = fixed.index_copy(1, rows, own)
+            wx = params.get("wx", self.wx)
+            return self._outputs(h2, params["wo"], params["bo"], x, wx, cos_x)
 
         def drift_penalty() -> torch.Tensor:
             total = torch.zeros(())

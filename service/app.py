@@ -105,8 +105,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
         registry.start()
         app.state.engine = engine
         app.state.service = Den3dService(settings, bb, sessions, registry)
-        if app.state.service.recognition_log is not None:
-            app.state.service.recognition_log.on_drop = app.state.metrics.recognitions_dropped.inc
+        app.state.service.recognition_log.on_drop = app.state.metrics.recognitions_dropped.inc
         try:
             yield
         finally:

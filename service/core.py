@@ -14,7 +14,6 @@ import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import timedelta
 from typing import Any
 
 import numpy as np
@@ -141,16 +140,14 @@ class Den3dService:
         self.backbone = backbone
         self.sessions = session_factory
         self.registry = registry
-        self._recognitions_since_prune = 0
         # Recognitions are stored after the answer (service/recognition_log.py) unless the
         # settings say recognize must not answer without storing.
-        self.recognition_log: RecognitionLog | None = None
-        if settings.recognition_write_behind and settings.serve_stale_on_db_error:
-            self.recognition_log = RecognitionLog(
-                session_factory,
-                ttl_s=settings.recognition_ttl_s,
-                keep=settings.recognition_keep,
-            )
+        self.recognition_log = RecognitionLog(
+            session_factory,
+            ttl_s=settings.recognition_ttl_s,
+            keep=settings.recognition_keep,
+            write_behind=settings.recognition_write_behind and settings.serve_stale_on_db_error,
+        )
         # Concurrent recognize requests share backbone calls (service/batching.py).
         self.batcher = MicroBatcher(
             backbone.embed,
@@ -161,13 +158,7 @@ class Den3dService:
     def close(self) -> None:
         """Finish queued recognize work and stop the micro-batching and recognition threads."""
         self.batcher.close()
-        if self.recognition_log is not None:
-            self.recognition_log.close()
-
-    def _flush_recognitions(self) -> None:
-        """Recognitions this process answered are stored before one is looked up by id."""
-        if self.recognition_log is not None:
-            self.recognition_log.flush()
+        self.recognition_log.close()
 
     @property
     def feature_identity(self) -> str:
@@ -257,45 +248,20 @@ class Den3dService:
             # The registry's last poll found the database down: answer now rather than wait
             # for a connect/lock timeout on every request (it polls again every version_poll_s).
             return None
-        if self.recognition_log is not None:
-            return self.recognition_log.submit(
-                features,
-                triplet,
-                label=label,
-                confidence=conf,
-                model_version=version,
-                feature_identity=self.feature_identity,
+        rec_id = self.recognition_log.submit(
+            features,
+            triplet,
+            label=label,
+            confidence=conf,
+            model_version=version,
+            feature_identity=self.feature_identity,
+        )
+        if rec_id is None and not self.settings.serve_stale_on_db_error:
+            raise Unavailable(
+                "database unavailable: recognize is configured not to answer without storing "
+                "the recognition"
             )
-        try:
-            with self.sessions.begin() as session:
-                rec = recognition_repository.add(
-                    session,
-                    features=encode_features(features),
-                    feature_dim=int(features.shape[0]),
-                    feature_identity=self.feature_identity,
-                    views_png=triplet.to_png(),
-                    label=label,
-                    confidence=conf,
-                    model_version=version,
-                )
-                rec_id = str(rec.id)
-            self._recognitions_since_prune += 1
-            if self._recognitions_since_prune >= 500:
-                self._recognitions_since_prune = 0
-                with self.sessions.begin() as session:
-                    recognition_repository.prune(
-                        session,
-                        older_than=timedelta(seconds=self.settings.recognition_ttl_s),
-                        keep_last=self.settings.recognition_keep,
-                    )
-            return rec_id
-        except StorageError as exc:
-            if not self.settings.serve_stale_on_db_error:
-                log.warning("recognition refused (database: %s)", exc)
-                raise Unavailable("database unavailable: recognize is configured not to answer "
-                                  "without storing the recognition") from exc
-            log.warning("recognition not stored (database: %s)", exc)
-            return None
+        return rec_id
 
     # ------------------------------------------------------------------ teach
     def teach(
@@ -400,7 +366,7 @@ class Den3dService:
     ) -> TeachResult:
         """Store a kept recognition's features as a corrected example of ``label``."""
         validate_label(label)
-        self._flush_recognitions()
+        self.recognition_log.flush()  # what this process answered is stored before lookup
         with self.sessions() as session:
             try:
                 rec = recognition_repository.get(session, recognition_id, with_views=True)
@@ -505,7 +471,7 @@ class Den3dService:
             ]
 
     def recognition_png(self, recognition_id: str) -> bytes:
-        self._flush_recognitions()
+        self.recognition_log.flush()  # what this process answered is stored before lookup
         with self.sessions() as session:
             try:
                 rec = recognition_repository.get(session, recognition_id, with_views=True)

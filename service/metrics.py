@@ -48,8 +48,9 @@ class Metrics:
         )
         self.recognitions_dropped = Counter(
             "den3d_recognitions_not_stored_total",
-            "Recognitions answered but not kept for correct (write-behind queue full or the "
-            "database failing; service/recognition_log.py)",
+            "Recognitions not kept for correct: write-behind queue full or the database "
+            "failing (service/recognition_log.py); with serve_stale_on_db_error false those "
+            "requests were answered 503",
             registry=self.registry,
         )
         self.jobs = Gauge(

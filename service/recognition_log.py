@@ -59,7 +59,11 @@ class PendingRecognition:
 
 
 class RecognitionLog:
-    """Stores recognitions on one background thread; :meth:`flush` waits for it."""
+    """Stores recognitions on one background thread; :meth:`flush` waits for it.
+
+    ``write_behind=False`` stores every recognition synchronously in :meth:`submit` (the
+    service's mode when recognize must not answer without storing): one code path for both.
+    """
 
     def __init__(
         self,
@@ -70,8 +74,10 @@ class RecognitionLog:
         max_queue: int = 2048,
         prune_every: int = 500,
         on_drop: Callable[[], None] | None = None,
+        write_behind: bool = True,
     ) -> None:
         self.sessions = sessions
+        self.write_behind = write_behind
         self.ttl_s = ttl_s
         self.keep = keep
         self.prune_every = prune_every
@@ -84,7 +90,8 @@ class RecognitionLog:
         stored synchronously (as without write-behind), so an answer carries an id only if its
         row was kept."""
         self._thread = threading.Thread(target=self._run, name="den3d-recognitions", daemon=True)
-        self._thread.start()
+        if write_behind:
+            self._thread.start()
 
     # ------------------------------------------------------------------ request side
     def submit(
@@ -97,13 +104,14 @@ class RecognitionLog:
         model_version: int,
         feature_identity: str,
     ) -> str | None:
-        """Queue one recognition; its id, or None when it cannot be kept (queue full/closed)."""
+        """Queue (or store) one recognition; its id, or None when it is not kept (queue full,
+        closed, or a synchronous store failed)."""
         if self._closed:
             return None
         rec = PendingRecognition(
             new_id(), features, triplet, label, confidence, model_version, feature_identity
         )
-        if not self.healthy:
+        if not self.write_behind or not self.healthy:
             return rec.recognition_id if self._write([rec]) else None
         try:
             self._queue.put_nowait(rec)
@@ -132,6 +140,8 @@ class RecognitionLog:
         if self._closed:
             return
         self._closed = True
+        if not self.write_behind:
+            return
         self.flush(timeout_s)
         self._queue.put(None)
         self._thread.join(timeout_s)

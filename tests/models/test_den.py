@@ -292,13 +292,19 @@ def _skip_params(**kw: object) -> DenHyperParams:
     )
 
 
-def test_input_skip_imprints_class_means_and_round_trips() -> None:
-    train, test = clusters()
+def _skip_head_on_two(train: dict[str, np.ndarray]) -> tuple[DenHead, InMemoryRehearsal]:
+    """An ``input_skip`` head after its first task (c0, c1), and a store holding both."""
     head = DenHead(DIM, _skip_params())
     store = InMemoryRehearsal()
     head.learn({"c0": train["c0"], "c1": train["c1"]}, store)
     for c in ("c0", "c1"):
         store.add(c, train[c])
+    return head, store
+
+
+def test_input_skip_imprints_class_means_and_round_trips() -> None:
+    train, test = clusters()
+    head, store = _skip_head_on_two(train)
     assert head.wx.shape == (2, DIM)
     before = head.wx.clone()
     # A new category's skip row starts as its class mean direction (nearest class mean) and
@@ -349,11 +355,7 @@ def test_a_head_without_skip_tensor_is_rejected_when_its_hparams_say_skip() -> N
 
 def test_selective_retraining_trains_only_the_task_skip_rows() -> None:
     train, _ = clusters()
-    head = DenHead(DIM, _skip_params())
-    store = InMemoryRehearsal()
-    head.learn({"c0": train["c0"], "c1": train["c1"]}, store)
-    for c in ("c0", "c1"):
-        store.add(c, train[c])
+    head, store = _skip_head_on_two(train)
     head.learn({"c2": train["c2"]}, store)
     store.add("c2", train["c2"])
     gen = torch.Generator().manual_seed(0)

@@ -149,3 +149,26 @@ def test_database_errors_drop_the_batch_and_the_writer_keeps_going(
     finally:
         event.remove(engine, "before_cursor_execute", fail)
         log.close()
+
+
+def test_without_write_behind_each_row_is_stored_before_submit_returns(
+    engine: Engine, sessions: sessionmaker[Session], version: int
+) -> None:
+    log = RecognitionLog(sessions, ttl_s=3600, keep=1000, write_behind=False)
+    try:
+        rid = submit(log, 1, version)
+        assert rid is not None and log.pending == 0
+        with sessions() as s:
+            recognition_repository.get(s, rid)  # no flush needed
+
+        @event.listens_for(engine, "before_cursor_execute")
+        def fail(_conn: object, _cursor: object, statement: str, *_args: object) -> None:
+            if statement.lstrip().upper().startswith("INSERT"):
+                raise RuntimeError("disk on fire")
+
+        try:
+            assert submit(log, 2, version) is None  # not kept: no id (the caller may refuse)
+        finally:
+            event.remove(engine, "before_cursor_execute", fail)
+    finally:
+        log.close()
