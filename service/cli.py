@@ -62,8 +62,7 @@ class _Stopped(Exception):
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
+    from service import http_server
     from service.app import create_app
 
     settings = _settings(host=args.host, port=args.port)
@@ -86,15 +85,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, stopped)
     try:
-        uvicorn.run(
-            create_app(settings),
-            host=settings.host,
-            port=settings.port,
-            log_level=settings.log_level,
-            http=settings.http_impl,
-            loop=settings.event_loop,
-            timeout_graceful_shutdown=10,
-        )
+        # uvicorn with header/body timeouts, header and connection limits, TLS, proxies.
+        http_server.run(create_app(settings), settings)
     except _Stopped as stop:
         log.info("stopped by signal %s", stop.signum)
     finally:

@@ -98,6 +98,28 @@ class Settings(BaseSettings):
     """uvicorn's HTTP parser (auto: httptools, installed with den3d; h11 is pure Python)."""
     event_loop: Literal["auto", "uvloop", "asyncio"] = "auto"
     """uvicorn's event loop (auto: uvloop where installed)."""
+    max_header_bytes: int = Field(32 * 1024, ge=1024, le=1024 * 1024)
+    """Largest request line + headers, in bytes, under either parser (431 and close above)."""
+    header_timeout_s: float = Field(10.0, gt=0.0, le=300.0)
+    """Longest a connection may take, from its accept or a request's first byte, to send the
+    complete request headers (408 and close after; a connection that sent nothing is closed)."""
+    body_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
+    """Longest a request body may take, from the end of its headers to its last byte (408 and
+    close after): a whole-body deadline, so a trickled body is cut too. 25 MB in 60 s needs
+    ~3.4 Mbit/s; raise it for slow uplinks."""
+    keep_alive_timeout_s: int = Field(5, ge=1, le=300)
+    """An idle kept-alive connection is closed after this many seconds without a new request."""
+    max_connections: int = Field(1024, ge=1, le=1_000_000)
+    """Most open client connections per API process; the next is answered 503 and closed at
+    once. Start-up raises the open-files soft limit to the hard one and lowers this (with a
+    warning) when the descriptor table could not hold it."""
+    trusted_proxies: str = ""
+    """Comma-separated addresses or networks (``10.0.0.5,10.1.0.0/16``) whose
+    ``X-Forwarded-For`` / ``X-Forwarded-Proto`` are believed; empty: proxy headers ignored."""
+    tls_certfile: str | None = None
+    """PEM certificate chain: ``den3d serve`` terminates TLS itself (set with ``tls_keyfile``)."""
+    tls_keyfile: str | None = None
+    """PEM private key of ``tls_certfile`` (unencrypted; keep it readable by den3d only)."""
     recognition_write_behind: bool = True
     """Store recognitions on a background thread after answering (service/recognition_log.py;
     ~3 ms off every recognize). A crash then loses at most the last few milliseconds of
@@ -136,6 +158,28 @@ class Settings(BaseSettings):
         if self.min_cloud_points > self.max_cloud_points:
             raise ValueError("min_cloud_points must not exceed max_cloud_points")
         return self
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> Settings:
+        if bool(self.tls_certfile) != bool(self.tls_keyfile):
+            raise ValueError(
+                "DEN3D_TLS_CERTFILE and DEN3D_TLS_KEYFILE go together: set both (TLS) or neither"
+            )
+        return self
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _proxies(cls, v: str) -> str:
+        for item in (p.strip() for p in v.split(",")):
+            if not item:
+                continue
+            try:
+                ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                raise ValueError(
+                    f"trusted_proxies entries are IP addresses or networks, not {item!r}"
+                ) from None
+        return v
 
     @cached_property
     def keys(self) -> dict[str, str]:
