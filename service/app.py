@@ -4,12 +4,9 @@ from __future__ import annotations
 
 import logging
 from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager, suppress
-from typing import Any
+from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse, Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -17,14 +14,13 @@ from models.backbone import Backbone, build_backbone
 from service.auth import KeyRing
 from service.core import Den3dService
 from service.errors import document_problems, install_handlers, problem
-from service.metrics import JOB_WINDOW, Metrics, MetricsMiddleware, job_duration_stats
+from service.learning_monitor import LearningMonitor
+from service.metrics import Metrics, MetricsMiddleware
 from service.registry import HeadRegistry
-from service.routers import cloud, objects, ops, ui
-from service.schemas import Health, Ready
+from service.routers import cloud, health, objects, ops, ui
+from service.routers.health import ConnectivityCheck
 from service.settings import Settings, is_loopback
-from storage import category_repository, job_repository
-from storage.db import check_connection, make_engine, make_session_factory, run_migrations
-from storage.errors import StorageError
+from storage.db import make_engine, make_session_factory, run_migrations
 
 log = logging.getLogger("den3d.app")
 API_VERSION = "1.0.0"
@@ -106,9 +102,23 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
         app.state.engine = engine
         app.state.service = Den3dService(settings, bb, sessions, registry)
         app.state.service.recognition_log.on_drop = app.state.metrics.recognitions_dropped.inc
+        # /metrics and /readyz read the learning side from this cache, never the database.
+        monitor = LearningMonitor(
+            make_session_factory(engine, read_only=True),
+            app.state.metrics,
+            interval_s=settings.learning_refresh_s,
+            stale_after_s=settings.worker_stale_s,
+        )
+        app.state.metrics.registry.register(monitor.collector)
+        await run_in_threadpool(monitor.refresh)
+        monitor.start()
+        app.state.learning_monitor = monitor
+        app.state.db_check = ConnectivityCheck(engine)
         try:
             yield
         finally:
+            monitor.stop()
+            app.state.metrics.registry.unregister(monitor.collector)
             app.state.service.close()
             registry.stop()
             engine.dispose()
@@ -136,72 +146,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.include_router(cloud.router)
     app.include_router(ui.router)
 
-    @app.get("/healthz", operation_id="healthz", response_model=Health, tags=["health"])
-    async def healthz() -> Health:
-        """The process is alive."""
-        return Health(status="ok")
-
-    @app.get(
-        "/readyz",
-        operation_id="readyz",
-        response_model=Ready,
-        tags=["health"],
-        responses={503: {"model": Ready, "description": "not ready"}},
-    )
-    async def readyz(request: Request) -> Any:
-        """Database reachable, backbone and an active head loaded."""
-        service: Den3dService = request.app.state.service
-        db_ok = True
-        detail = None
-        try:
-            await run_in_threadpool(check_connection, request.app.state.engine)
-        except StorageError as exc:
-            # Unauthenticated endpoint: say what is wrong, not where the database lives.
-            db_ok, detail = False, "database unavailable (the server log says why)"
-            log.debug("readyz: %s", exc)
-        loaded = service.registry.current
-        if loaded is None and detail is None:
-            detail = "no active model yet: " + service.not_ready_message()
-        ok = db_ok and loaded is not None
-        body = Ready(
-            status="ready" if ok else "not ready",
-            database=db_ok,
-            backbone=service.backbone.identity,
-            active_version=loaded.version if loaded else None,
-            detail=detail,
-        )
-        return JSONResponse(body.model_dump(mode="json"), status_code=200 if ok else 503)
-
-    @app.get("/metrics", operation_id="metrics", tags=["health"], response_class=Response)
-    async def metrics(request: Request) -> Response:
-        """Prometheus metrics."""
-        m: Metrics = request.app.state.metrics
-        service: Den3dService = request.app.state.service
-        loaded = service.registry.current
-        m.active_version.set(loaded.version if loaded else 0)
-        m.categories.set(loaded.head.num_categories if loaded else 0)
-
-        def db_gauges() -> None:
-            with service.sessions() as session:
-                cats = category_repository.list_with_counts(session)
-                m.rehearsal_size.set(sum(c.example_count for c in cats))
-                counts: dict[str, int] = {}
-                durations: list[float] = []  # newest first
-                for job in job_repository.list_jobs(session, 1000, None):
-                    counts[job.status] = counts.get(job.status, 0) + 1
-                    if (
-                        job.status == "succeeded" and job.kind == "learn"
-                        and job.started_at and job.finished_at and len(durations) < JOB_WINDOW
-                    ):
-                        durations.append((job.finished_at - job.started_at).total_seconds())
-                for status in ("queued", "running", "succeeded", "failed"):
-                    m.jobs.labels(status).set(counts.get(status, 0))
-                for stat, seconds in job_duration_stats(durations).items():
-                    m.job_seconds.labels(stat).set(seconds)
-
-        with suppress(StorageError):
-            await run_in_threadpool(db_gauges)
-        return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
+    app.include_router(health.router)  # /healthz, /readyz, /metrics
 
     return app
 

@@ -9,7 +9,6 @@ import json
 import logging
 import os
 import signal
-import subprocess
 import sys
 import threading
 from typing import Any
@@ -17,6 +16,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from service.settings import Settings
+from service.supervisor import WorkerSupervisor, restart_policy
 
 log = logging.getLogger("den3d.cli")
 
@@ -67,15 +67,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     settings = _settings(host=args.host, port=args.port)
     _logging(settings.log_level)
-    worker: subprocess.Popen[bytes] | None = None
+    worker: WorkerSupervisor | None = None
     if settings.start_worker and not args.no_worker:
         env = dict(
             os.environ,
             DEN3D_DATABASE_URL=settings.database_url,
             DEN3D_WORKER_PARENT_PID=str(os.getpid()),
         )
-        worker = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=env)
-        log.info("started learning worker pid %s", worker.pid)
+        worker = WorkerSupervisor.for_command(
+            [sys.executable, "-m", "service.cli", "worker"], env, restart_policy(settings)
+        )
+        worker.start()  # restarts it with backoff whenever it dies (service/supervisor.py)
     # uvicorn shuts down gracefully on SIGTERM/SIGINT, then re-raises the signal under the
     # handler that was installed before it: this one, so the `finally` below still stops the
     # worker (the default handler would kill this process and orphan it) and we exit 0.
@@ -90,12 +92,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except _Stopped as stop:
         log.info("stopped by signal %s", stop.signum)
     finally:
-        if worker is not None and worker.poll() is None:
-            worker.send_signal(signal.SIGTERM)
-            try:
-                worker.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                worker.kill()
+        if worker is not None:
+            worker.stop()  # SIGTERM (finishes its job), SIGKILL after 60 s
     return 0
 
 

@@ -3,22 +3,34 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    PlatformCollector,
+    ProcessCollector,
+)
 from starlette.requests import Request
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-#: How many recent succeeded learning jobs ``den3d_learning_job_seconds`` summarises.
-JOB_WINDOW = 100
-
 LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+#: Learning jobs take ~1-3 s with the fast preset on 2 cores and minutes with the paper one.
+JOB_BUCKETS = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0)
 
 
 class Metrics:
+    """The app's registry. The database-derived series (workers, jobs, rehearsal size) come
+    from :class:`service.learning_monitor.LearningCollector`, registered in the lifespan."""
+
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
+        # process_* (CPU, memory, fds, start time) and python_info, as the default registry has.
+        ProcessCollector(registry=self.registry)
+        PlatformCollector(registry=self.registry)
         self.requests = Counter(
             "den3d_http_requests_total", "HTTP requests", ["route", "method", "status"],
             registry=self.registry,
@@ -34,17 +46,19 @@ class Metrics:
         self.categories = Gauge(
             "den3d_categories", "Categories in the served head", registry=self.registry
         )
-        self.rehearsal_size = Gauge(
-            "den3d_rehearsal_examples", "Stored examples (rehearsal store size)",
-            registry=self.registry,
-        )
-        # Set at scrape time from the jobs table (see job_duration_stats): learning runs in the
-        # worker process, so a histogram observed there would never reach this registry.
-        self.job_seconds = Gauge(
+        # Observed by the learning monitor for each newly finished job in the jobs table:
+        # learning runs in worker processes, which export nothing themselves. Fleet-wide, so
+        # every replica reports the same counts (aggregate with max, not sum).
+        self.job_seconds = Histogram(
             "den3d_learning_job_seconds",
-            "Wall time of the last attempt of recent succeeded learning jobs, from the jobs "
-            f"table (last {JOB_WINDOW}): stat = last | p50 | p90 | max",
-            ["stat"], registry=self.registry,
+            "Wall time of the last attempt of succeeded learn jobs (all workers, from the jobs "
+            "table; the same on every API replica)",
+            buckets=JOB_BUCKETS, registry=self.registry,
+        )
+        self.learning_refresh_errors = Counter(
+            "den3d_learning_stats_refresh_errors_total",
+            "Failed reads of the learning-side numbers (database unavailable)",
+            registry=self.registry,
         )
         self.recognitions_dropped = Counter(
             "den3d_recognitions_not_stored_total",
@@ -52,9 +66,6 @@ class Metrics:
             "failing (service/recognition_log.py); with serve_stale_on_db_error false those "
             "requests were answered 503",
             registry=self.registry,
-        )
-        self.jobs = Gauge(
-            "den3d_learning_jobs", "Learning jobs by status", ["status"], registry=self.registry
         )
 
 
@@ -104,14 +115,3 @@ class MetricsMiddleware:
             metrics.requests.labels(route, method, str(status)).inc()
             metrics.latency.labels(route, method).observe(time.perf_counter() - t0)
 
-
-def job_duration_stats(newest_first: Sequence[float]) -> dict[str, float]:
-    """last / p50 / p90 / max of job durations in seconds (newest first); {} when none."""
-    if not newest_first:
-        return {}
-    ordered = sorted(newest_first)
-
-    def q(p: float) -> float:
-        return ordered[min(len(ordered) - 1, round(p * (len(ordered) - 1)))]
-
-    return {"last": newest_first[0], "p50": q(0.5), "p90": q(0.9), "max": ordered[-1]}

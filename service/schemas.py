@@ -77,6 +77,7 @@ class Recognition(BaseModel):
 
 
 JobStatus = Literal["queued", "running", "succeeded", "failed"]
+JobOutcome = Literal["learned", "waiting_for_second_category", "nothing_to_learn"]
 
 
 class Job(BaseModel):
@@ -85,6 +86,14 @@ class Job(BaseModel):
     status: JobStatus
     base_version: int | None
     result_version: int | None
+    outcome: JobOutcome | None = Field(
+        None,
+        description=(
+            "set when a learn job succeeded: learned (result_version is the new model), "
+            "waiting_for_second_category (stored, nothing learned yet: a model needs two "
+            "categories), nothing_to_learn (its examples were learned by an earlier job)"
+        ),
+    )
     attempts: int
     error: str | None
     message: str | None
@@ -144,9 +153,34 @@ class Health(BaseModel):
     status: str
 
 
+class Learning(BaseModel):
+    """The learning side of readiness; it never makes ``/readyz`` fail (recognize still works)."""
+
+    status: Literal["ok", "degraded", "unknown"] = Field(
+        ...,
+        description=(
+            "degraded: no learning worker alive (teaches queue, nothing is learned) or den3d "
+            "serve gave up restarting its worker; unknown: not read from the database yet"
+        ),
+    )
+    workers_alive: int | None = Field(None, description="workers with a recent heartbeat")
+    workers_busy: int | None = None
+    jobs_queued: int | None = None
+    oldest_queued_job_age_s: float | None = Field(None, description="null when none waits")
+    supervisor: Literal["running", "restarting", "given_up", "stopped"] | None = Field(
+        None, description="this process's supervised worker (den3d serve); null in a fleet API"
+    )
+    worker_restarts: int | None = None
+    detail: str | None = None
+    read_age_s: float | None = Field(
+        None, description="age of these numbers (one background read every learning_refresh_s)"
+    )
+
+
 class Ready(BaseModel):
     status: Literal["ready", "not ready"]
     database: bool
     backbone: str
     active_version: int | None
     detail: str | None = None
+    learning: Learning | None = None

@@ -88,7 +88,27 @@ class Settings(BaseSettings):
     teach_wait_timeout_s: float = Field(120.0, gt=0.0)
     """Longest ``?wait=true`` blocks before answering 202 with the job still running."""
     start_worker: bool = True
-    """``den3d serve`` also starts one learning worker process."""
+    """``den3d serve`` also starts one learning worker process (and restarts it when it dies)."""
+    worker_restart_backoff_s: float = Field(1.0, gt=0.0, le=60.0)
+    """First delay before ``den3d serve`` restarts a worker that exited; it doubles with each
+    crash inside ``worker_restart_window_s`` (a worker that cannot start does not spin)."""
+    worker_restart_backoff_max_s: float = Field(30.0, gt=0.0, le=600.0)
+    """Longest delay between two restarts of the supervised worker."""
+    worker_restart_max_crashes: int = Field(5, ge=1, le=100)
+    """Crashes within ``worker_restart_window_s`` after which ``den3d serve`` gives up restarting
+    its worker: logged as an error and shown in ``/readyz`` (learning degraded) and
+    ``/metrics``; recognize keeps working, queued jobs wait for a worker."""
+    worker_restart_window_s: float = Field(300.0, gt=0.0)
+    """The window ``worker_restart_max_crashes`` counts crashes in."""
+    worker_heartbeat_s: float = Field(5.0, gt=0.0, le=60.0)
+    """How often every learning worker, idle or busy, records in the database that it is alive."""
+    worker_stale_s: float = Field(20.0, gt=0.0, le=3600.0)
+    """A worker whose last heartbeat is older than this no longer counts as alive (``/readyz``
+    ``learning.workers_alive``, ``den3d_learning_workers_alive``); keep it a few heartbeats."""
+    learning_refresh_s: float = Field(5.0, gt=0.0, le=300.0)
+    """How often one background thread per API process reads the learning-side numbers
+    (workers alive, queued jobs, job durations, rehearsal size) from the database for
+    ``/metrics`` and ``/readyz``; a scrape or probe only reads that cache, never the database."""
     worker_nice: int = Field(10, ge=0, le=19)
     """Scheduling niceness the learning worker adds to itself, so that on few cores recognize
     requests get the CPU first and learning uses what is left (0: same priority)."""
@@ -157,6 +177,15 @@ class Settings(BaseSettings):
     def _cloud_limits(self) -> Settings:
         if self.min_cloud_points > self.max_cloud_points:
             raise ValueError("min_cloud_points must not exceed max_cloud_points")
+        return self
+
+    @model_validator(mode="after")
+    def _worker_liveness(self) -> Settings:
+        if self.worker_stale_s < 2 * self.worker_heartbeat_s:
+            # One late beat (a busy database, a loaded machine) must not read as a dead worker.
+            raise ValueError("worker_stale_s must be at least twice worker_heartbeat_s")
+        if self.worker_restart_backoff_max_s < self.worker_restart_backoff_s:
+            raise ValueError("worker_restart_backoff_max_s must not be below the first backoff")
         return self
 
     @model_validator(mode="after")

@@ -24,11 +24,15 @@ from models.errors import HeadFormatError
 from service.faults import fault_point
 from service.registry import check_digest
 from service.settings import Settings
-from storage import example_repository, job_repository, model_repository
+from storage import example_repository, job_repository, model_repository, worker_repository
 from storage.errors import LeaseLostError, StorageError
 from storage.rehearsal import DatabaseRehearsal
+from storage.tables import JobOutcome, WorkerState
 
 log = logging.getLogger("den3d.worker")
+
+#: Heartbeat rows of workers not seen for this long are deleted by the next worker's prune.
+PRUNE_DEAD_WORKERS_AFTER_S = 24 * 3600.0
 
 
 def hyper_parameters(settings: Settings) -> DenHyperParams:
@@ -56,20 +60,56 @@ class LearningWorker:
         self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}"
         self.stop_event = threading.Event()
         self.jobs_done = 0
+        self.current_job: str | None = None
+        self._pruned = False
 
     # ------------------------------------------------------------------ loop
     def run_forever(self) -> None:
+        presence = _Heartbeat(self._presence_beat, self.settings.worker_heartbeat_s)
+        self._presence_beat()  # visible before the first poll, not a heartbeat later
+        presence.start()
         log.info("worker %s started", self.worker_id)
-        while not self.stop_event.is_set():
-            try:
-                worked = self.run_once()
-            except StorageError as exc:
-                log.warning("database unavailable (%s); retrying", exc)
-                worked = False
-                self.stop_event.wait(2.0)
-            if not worked:
-                self.stop_event.wait(self.settings.worker_poll_s)
+        try:
+            while not self.stop_event.is_set():
+                try:
+                    worked = self.run_once()
+                except StorageError as exc:
+                    log.warning("database unavailable (%s); retrying", exc)
+                    worked = False
+                    self.stop_event.wait(2.0)
+                if not worked:
+                    self.stop_event.wait(self.settings.worker_poll_s)
+        finally:
+            presence.stop()
+            self._leave()
         log.info("worker %s stopped", self.worker_id)
+
+    def _presence_beat(self) -> None:
+        """Tell the fleet this worker is alive, and whether it is learning (never raises)."""
+        job_id = self.current_job
+        try:
+            with self.sessions.begin() as session:
+                worker_repository.beat(
+                    session,
+                    self.worker_id,
+                    host=socket.gethostname(),
+                    pid=os.getpid(),
+                    state=WorkerState.BUSY.value if job_id else WorkerState.IDLE.value,
+                    job_id=job_id,
+                )
+                if not self._pruned:
+                    worker_repository.prune(session, PRUNE_DEAD_WORKERS_AFTER_S)
+                    self._pruned = True
+        except Exception as exc:  # the database may be down; the loop reports that itself
+            log.debug("worker heartbeat not recorded: %s", exc)
+
+    def _leave(self) -> None:
+        """A clean stop removes this worker's heartbeat, so it stops counting at once."""
+        try:
+            with self.sessions.begin() as session:
+                worker_repository.remove(session, self.worker_id)
+        except Exception as exc:
+            log.warning("could not remove the heartbeat of worker %s: %s", self.worker_id, exc)
 
     def install_signal_handlers(self) -> None:
         def stop(signum: int, _frame: Any) -> None:
@@ -90,6 +130,7 @@ class LearningWorker:
                 return False
             job_id, kind = str(job.id), str(job.kind)
         log.info("claimed job %s (%s)", job_id, kind)
+        self.current_job = job_id
         beat = _Heartbeat(self._heartbeat(job_id), self.settings.job_lease_s / 3)
         beat.start()
         try:
@@ -120,6 +161,7 @@ class LearningWorker:
             return True
         finally:
             beat.stop()
+            self.current_job = None
         log.info("job %s done: %s", job_id, outcome)
         self.jobs_done += 1
         return True
@@ -157,7 +199,10 @@ class LearningWorker:
                 self.dim, hyper_parameters(self.settings), backbone_identity=self.identity
             )
         if not pending.ids:
-            self._finish(job_id, "succeeded", message="nothing new to learn")
+            self._finish(
+                job_id, "succeeded", message="nothing new to learn",
+                outcome=JobOutcome.NOTHING_TO_LEARN,
+            )
             return "nothing to learn"
         known = set(head.categories) | set(pending.ids)
         if not head.is_trained and len(known) < 2:
@@ -166,7 +211,9 @@ class LearningWorker:
                 f"a model needs two categories; only {only!r} has been taught so far. "
                 "Teach a second category and the first model will be learned."
             )
-            self._finish(job_id, "succeeded", message=msg)
+            self._finish(
+                job_id, "succeeded", message=msg, outcome=JobOutcome.WAITING_FOR_SECOND_CATEGORY
+            )
             return msg
         rehearsal = DatabaseRehearsal(self.sessions, self.identity)
         report = head.learn(
@@ -211,15 +258,23 @@ class LearningWorker:
                 status="succeeded",
                 result_version=version.version,
                 report=report_dict,
+                outcome=JobOutcome.LEARNED.value,
             )
             new_version = version.version
             fault_point("worker.writing")  # everything above commits together, or not at all
         return f"version {new_version} ({', '.join(report.phase_names)})"
 
-    def _finish(self, job_id: str, status: str, *, message: str) -> None:
+    def _finish(
+        self, job_id: str, status: str, *, message: str, outcome: JobOutcome | None = None
+    ) -> None:
         with self.sessions.begin() as session:
             job_repository.finish_job(
-                session, job_id, self.worker_id, status=status, message=message
+                session,
+                job_id,
+                self.worker_id,
+                status=status,
+                message=message,
+                outcome=outcome.value if outcome else None,
             )
 
 
@@ -228,7 +283,7 @@ class _ActiveMoved(Exception):
 
 
 class _Heartbeat:
-    """Extends the job lease in the background while a long task runs."""
+    """Calls ``beat`` every ``every_s`` on a background thread: a job's lease, the presence row."""
 
     def __init__(self, beat: Callable[[], None], every_s: float) -> None:
         self._beat = beat

@@ -22,14 +22,14 @@ hosts with synchronised clocks.
 from __future__ import annotations
 
 from collections.abc import Collection
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from typing import Any, cast
 
 from sqlalchemy import ColumnElement, CursorResult, and_, case, exists, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from storage.errors import IntegrityViolation, LeaseLostError, NotFoundError
-from storage.tables import Job, JobKind, JobStatus, ModelVersion, utcnow
+from storage.tables import Job, JobKind, JobOutcome, JobStatus, ModelVersion, utcnow
 
 #: Default number of claims a job gets before an expired lease fails it.
 DEFAULT_MAX_ATTEMPTS = 3
@@ -245,15 +245,21 @@ def finish_job(
     report: dict[str, Any] | None = None,
     error: str | None = None,
     message: str | None = None,
+    outcome: str | None = None,
     now: datetime | None = None,
 ) -> Job:
     """Record the outcome (``succeeded`` or ``failed``) of a job ``worker_id`` holds.
 
-    ``message`` is for the client ("need a second category"), ``error`` for operators.
+    ``message`` is for the client ("need a second category"), ``error`` for operators;
+    ``outcome`` (a :class:`JobOutcome`, succeeded jobs only) says whether anything was learned.
     Raises :class:`LeaseLostError` / :class:`NotFoundError` as :func:`heartbeat` does.
     """
     if status not in _FINAL_STATUSES:
         raise IntegrityViolation(f"a job finishes as one of {_FINAL_STATUSES}, not {status!r}")
+    if outcome is not None and (
+        status != JobStatus.SUCCEEDED.value or outcome not in {o.value for o in JobOutcome}
+    ):
+        raise IntegrityViolation(f"outcome {outcome!r} is for succeeded jobs, one of JobOutcome")
     result = session.execute(
         update(Job)
         .where(_held_by(job_id, worker_id))
@@ -263,6 +269,7 @@ def finish_job(
             report=report,
             error=error,
             message=message,
+            outcome=outcome,
             lease_expires_at=None,
             finished_at=now or utcnow(),
         )
@@ -317,3 +324,48 @@ def list_jobs(
     if kind is not None:
         query = query.where(Job.kind == kind)
     return list(session.scalars(query))
+
+
+def count_by_status(session: Session, *, kind: str | None = None) -> dict[str, int]:
+    """How many jobs (of ``kind``, or all) are in each status; every status is a key."""
+    query = select(Job.status, func.count()).group_by(Job.status)
+    if kind is not None:
+        query = query.where(Job.kind == kind)
+    counts = {status.value: 0 for status in JobStatus}
+    for status, n in session.execute(query).all():
+        counts[str(status)] = int(n)
+    return counts
+
+
+def oldest_queued_at(session: Session, *, kind: str | None = None) -> datetime | None:
+    """``created_at`` of the oldest queued job (of ``kind``, or any), ``None`` if none waits."""
+    query = select(func.min(Job.created_at)).where(Job.status == JobStatus.QUEUED.value)
+    if kind is not None:
+        query = query.where(Job.kind == kind)
+    value = session.execute(query).scalar_one_or_none()
+    if value is None:
+        return None
+    # func.min() bypasses the column type on SQLite: re-attach UTC as UTCDateTime would.
+    if isinstance(value, str):
+        value = datetime.fromisoformat(value)
+    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
+
+
+def finished_learn_jobs_since(
+    session: Session, since: datetime | None, *, limit: int = 1000
+) -> list[tuple[str, datetime, datetime]]:
+    """``(id, started_at, finished_at)`` of succeeded learn jobs finished at or after ``since``.
+
+    Oldest first, at most ``limit``; for turning job durations into a histogram incrementally
+    (the caller skips ids it has already seen in the overlap at ``since``).
+    """
+    query = select(Job.id, Job.started_at, Job.finished_at).where(
+        Job.kind == JobKind.LEARN.value,
+        Job.status == JobStatus.SUCCEEDED.value,
+        Job.started_at.is_not(None),
+        Job.finished_at.is_not(None),
+    )
+    if since is not None:
+        query = query.where(Job.finished_at >= since)
+    rows = session.execute(query.order_by(Job.finished_at, Job.id).limit(limit)).all()
+    return [(str(r.id), r.started_at, r.finished_at) for r in rows]

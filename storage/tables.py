@@ -1,7 +1,7 @@
 """SQLAlchemy 2.0 typed ORM tables of den3d.
 
-The schema here and ``migrations/versions/0001_initial.py`` must stay identical; a test compares
-the migrated database with this metadata on SQLite and PostgreSQL.
+The schema here and ``migrations/versions/`` (0001 and the revisions after it) must stay
+identical; a test compares the migrated database with this metadata on SQLite and PostgreSQL.
 
 Enumerations are plain strings guarded by CHECK constraints rather than native enums so that
 adding a value is a one-line migration on both engines.
@@ -77,6 +77,21 @@ class JobStatus(StrEnum):
     FAILED = "failed"
 
 
+class JobOutcome(StrEnum):
+    """What a succeeded learn job did; a client can tell "learned" from "nothing learned yet"."""
+
+    LEARNED = "learned"
+    WAITING_FOR_SECOND_CATEGORY = "waiting_for_second_category"
+    NOTHING_TO_LEARN = "nothing_to_learn"
+
+
+class WorkerState(StrEnum):
+    """What a learning worker was doing at its last heartbeat."""
+
+    IDLE = "idle"
+    BUSY = "busy"
+
+
 def utcnow() -> datetime:
     """The current time as a timezone-aware UTC datetime."""
     return datetime.now(UTC)
@@ -145,6 +160,7 @@ class Job(Base):
     __table_args__ = (
         CheckConstraint(_in_check("kind", JobKind), name="kind"),
         CheckConstraint(_in_check("status", JobStatus), name="status"),
+        CheckConstraint(_in_check("outcome", JobOutcome), name="outcome"),
         # The claim query filters on status and orders by created_at.
         Index("ix_jobs_status_created_at", "status", "created_at"),
     )
@@ -163,6 +179,8 @@ class Job(Base):
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     report: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     message: Mapped[str | None] = mapped_column(Text, nullable=True)
+    #: Set when a learn job succeeds (revision 0002): learned, or why nothing was learned.
+    outcome: Mapped[str | None] = mapped_column(String(32), nullable=True)
     worker_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
     lease_expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
@@ -286,3 +304,26 @@ class Recognition(Base):
         ForeignKey("model_versions.version"), nullable=True
     )
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
+class WorkerHeartbeat(Base):
+    """One row per running learning worker, refreshed every ``worker_heartbeat_s``.
+
+    A worker deletes its row on a clean stop; a killed one leaves it behind, and its
+    ``last_beat_at`` going stale is how the API side sees that no worker is alive. No foreign
+    key to ``jobs``: the row is presence, not history, and must never block a job's fate.
+    """
+
+    __tablename__ = "worker_heartbeats"
+    __table_args__ = (
+        CheckConstraint(_in_check("state", WorkerState), name="state"),
+        Index("ix_worker_heartbeats_last_beat_at", "last_beat_at"),
+    )
+
+    worker_id: Mapped[str] = mapped_column(String(200), primary_key=True)
+    host: Mapped[str] = mapped_column(String(255))
+    pid: Mapped[int] = mapped_column(Integer)
+    state: Mapped[str] = mapped_column(String(16), default=WorkerState.IDLE.value)
+    job_id: Mapped[str | None] = mapped_column(String(36), nullable=True)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    last_beat_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)

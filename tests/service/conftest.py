@@ -88,6 +88,8 @@ def run_worker(client: TestClient, *, refresh: bool = True) -> int:
         n += 1
     if refresh:
         svc.registry.refresh()
+        # /metrics and /readyz read the learning side from a cache refreshed every few seconds.
+        client.app.state.learning_monitor.refresh()  # type: ignore[attr-defined]
     return n
 
 

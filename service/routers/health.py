@@ -1,0 +1,135 @@
+"""``/healthz``, ``/readyz``, ``/metrics``: probes and scrapers, no key (see the security review).
+
+None of them may cost the serving path anything measurable, however often they are called
+(issue 17): ``/metrics`` renders the app's registry, whose database-derived series are cached
+by :class:`service.learning_monitor.LearningMonitor`; ``/readyz`` reads the same cache for its
+``learning`` field, and its database round trip is shared: at most one is in flight per process
+and its answer is reused for :data:`DB_CHECK_REUSE_S`. Nothing here waits on the thread pool
+that recognize and teach use, except that one shared connectivity check.
+
+Readiness (HTTP 200 vs 503) is the database, the backbone and an active head: what recognize
+needs. The learning side (workers alive, queued jobs, a supervisor that gave up) is reported in
+``learning`` but never fails readiness, in the single-process or the fleet case: taking a
+replica out of the load balancer because no worker runs would stop recognize as well and
+cure nothing, since no API replica can start a worker elsewhere. Alert on
+``learning.status == "degraded"`` or on ``den3d_learning_workers_alive == 0`` instead.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from sqlalchemy import Engine
+from starlette.concurrency import run_in_threadpool
+
+from service.core import Den3dService
+from service.learning_monitor import LearningHealth, LearningMonitor
+from service.metrics import Metrics
+from service.schemas import Health, Learning, Ready
+from storage.db import check_connection
+from storage.errors import StorageError
+from storage.tables import JobStatus, utcnow
+
+log = logging.getLogger("den3d.app")
+
+router = APIRouter(tags=["health"])
+
+#: How long one database connectivity answer serves every ``/readyz`` that asks.
+DB_CHECK_REUSE_S = 1.0
+
+
+class ConnectivityCheck:
+    """``SELECT 1`` shared by concurrent probes: one in flight, its answer reused ~1 s."""
+
+    def __init__(self, engine: Engine, reuse_s: float = DB_CHECK_REUSE_S) -> None:
+        self._engine = engine
+        self._reuse_s = reuse_s
+        self._lock = asyncio.Lock()
+        self._at = float("-inf")
+        self._ok = False
+        self.checks = 0  # round trips actually made (tests)
+
+    async def ok(self) -> bool:
+        if time.monotonic() - self._at < self._reuse_s:
+            return self._ok
+        async with self._lock:  # the others wait here as coroutines, not as pool threads
+            if time.monotonic() - self._at < self._reuse_s:
+                return self._ok
+            self.checks += 1
+            try:
+                await run_in_threadpool(check_connection, self._engine)
+                self._ok = True
+            except StorageError as exc:
+                self._ok = False
+                log.debug("readyz: %s", exc)
+            self._at = time.monotonic()
+            return self._ok
+
+
+def learning_body(health: LearningHealth) -> Learning:
+    snap, sup = health.snapshot, health.supervisor
+    return Learning(
+        status=health.status,
+        workers_alive=snap.workers_alive if snap else None,
+        workers_busy=snap.workers_busy if snap else None,
+        jobs_queued=snap.jobs.get(JobStatus.QUEUED.value, 0) if snap else None,
+        oldest_queued_job_age_s=snap.oldest_queued_age_s() if snap else None,
+        supervisor=sup.state.value if sup else None,
+        worker_restarts=sup.restarts if sup else None,
+        detail=health.detail,
+        read_age_s=(utcnow() - snap.read_at).total_seconds() if snap else None,
+    )
+
+
+@router.get("/healthz", operation_id="healthz", response_model=Health)
+async def healthz() -> Health:
+    """The process is alive."""
+    return Health(status="ok")
+
+
+@router.get(
+    "/readyz",
+    operation_id="readyz",
+    response_model=Ready,
+    responses={503: {"model": Ready, "description": "not ready"}},
+)
+async def readyz(request: Request) -> Any:
+    """Database reachable, backbone and an active head loaded; ``learning`` reports workers
+    and queued jobs without affecting readiness (degraded learning still answers 200)."""
+    service: Den3dService = request.app.state.service
+    check: ConnectivityCheck = request.app.state.db_check
+    monitor: LearningMonitor = request.app.state.learning_monitor
+    db_ok = await check.ok()
+    # Unauthenticated endpoint: say what is wrong, not where the database lives.
+    detail = None if db_ok else "database unavailable (the server log says why)"
+    loaded = service.registry.current
+    if loaded is None and detail is None:
+        detail = "no active model yet: " + service.not_ready_message()
+    ok = db_ok and loaded is not None
+    body = Ready(
+        status="ready" if ok else "not ready",
+        database=db_ok,
+        backbone=service.backbone.identity,
+        active_version=loaded.version if loaded else None,
+        detail=detail,
+        learning=learning_body(monitor.health()),
+    )
+    return JSONResponse(body.model_dump(mode="json"), status_code=200 if ok else 503)
+
+
+@router.get("/metrics", operation_id="metrics", response_class=Response)
+async def metrics(request: Request) -> Response:
+    """Prometheus metrics (rendered from memory; database-derived series are refreshed by one
+    background thread every ``learning_refresh_s``)."""
+    m: Metrics = request.app.state.metrics
+    service: Den3dService = request.app.state.service
+    loaded = service.registry.current
+    m.active_version.set(loaded.version if loaded else 0)
+    m.categories.set(loaded.head.num_categories if loaded else 0)
+    return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
