@@ -31,6 +31,12 @@ x-den3d-api: &den3d-api
       condition: service_healthy
   # uvicorn finishes in-flight requests within 10 s of SIGTERM.
   stop_grace_period: 20s
+  # den3d serve raises its open-files soft limit to this hard limit at start, so
+  # DEN3D_MAX_CONNECTIONS (1024 by default), not the descriptor table, bounds connections.
+  ulimits:
+    nofile:
+      soft: 4096
+      hard: 4096
   restart: unless-stopped
 
 services:

@@ -234,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data-dir", default="../shared/datasets/coil-20")
-    p.add_argument("--categories", type=int, default=5)
-    p.add_argument("--requests", type=int, default=200)
+    p.add_argument("--data-dir", default="../shared/datasets/coil-20", help="COIL-20 folder")
+    p.add_argument("--categories", type=int, default=5, help="COIL-20 objects taught first")
+    p.add_argument("--requests", type=int, default=200, help="sequential recognize requests")
     p.add_argument("--out", default=None, help="also write the JSON here")

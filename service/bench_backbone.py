@@ -165,10 +165,10 @@ def _runtimes(value: str) -> list[str]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data-dir", default="../shared/datasets/coil-20")
+    p.add_argument("--data-dir", default="../shared/datasets/coil-20", help="COIL-20 folder")
     p.add_argument("--runtimes", type=_runtimes, default=list(DEFAULT_RUNTIMES),
                    help="comma-separated (default: all but compile), or 'all'")
     p.add_argument("--objects", type=int, default=20, help="COIL-20 objects (12+12 triplets each)")
     p.add_argument("--threads", type=int, default=2, help="torch / ONNX Runtime threads")
-    p.add_argument("--repeats", type=int, default=30)
-    p.add_argument("--out", default="docs/bench/backbone.json")
+    p.add_argument("--repeats", type=int, default=30, help="timed calls per runtime and batch")
+    p.add_argument("--out", default="docs/bench/backbone.json", help="JSON results file")

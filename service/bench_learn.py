@@ -265,7 +265,7 @@ def _milestones(value: str) -> list[int]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data-dir", default="../shared/datasets/coil-100")
+    p.add_argument("--data-dir", default="../shared/datasets/coil-100", help="COIL-100 folder")
     p.add_argument("--dataset", choices=["auto", "coil-100", "synthetic"], default="auto",
                    help="auto: COIL-100 when --data-dir has it, else synthetic (40 categories)")
     p.add_argument("--milestones", type=_milestones, default=[2, 10, 50, 100],
@@ -277,4 +277,4 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="held-out triplets per category for top-1 at milestones (0: skip)")
     p.add_argument("--runtime", default=None, help="DEN3D_BACKBONE_RUNTIME for the server")
     p.add_argument("--timeout-s", type=float, default=300.0, help="per request")
-    p.add_argument("--out", default="docs/bench/learn.json")
+    p.add_argument("--out", default="docs/bench/learn.json", help="JSON results file")

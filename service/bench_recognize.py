@@ -378,19 +378,21 @@ def _clients(value: str) -> list[int]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data-dir", default="../shared/datasets/coil-20")
+    p.add_argument("--data-dir", default="../shared/datasets/coil-20", help="COIL-20 folder")
     p.add_argument("--categories", type=int, default=5, help="COIL-20 objects taught first")
     p.add_argument("--requests", type=int, default=300, help="sequential requests per phase")
-    p.add_argument("--warmup", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=20, help="unmeasured requests first")
     p.add_argument("--clients", type=_clients, default=[1, 4, 8],
                    help="concurrent client counts for throughput (default 1,4,8)")
     p.add_argument("--duration-s", type=float, default=10.0, help="seconds per client count")
-    p.add_argument("--cloud-points", type=int, default=4096)
+    p.add_argument("--cloud-points", type=int, default=4096, help="points per test cloud")
     p.add_argument("--learning-requests", type=int, default=200,
                    help="requests measured while learning runs (0: skip that phase)")
     p.add_argument("--compare", action="store_true",
                    help="run the recognition store and HTTP stack variants side by side (COMPARE)")
     p.add_argument("--runtime", default=None, help="DEN3D_BACKBONE_RUNTIME for the server")
-    p.add_argument("--batch-max-size", type=int, default=None)
-    p.add_argument("--batch-max-wait-ms", type=float, default=None)
-    p.add_argument("--out", default="docs/bench/recognize.json")
+    p.add_argument("--batch-max-size", type=int, default=None,
+                   help="DEN3D_BATCH_MAX_SIZE for the server")
+    p.add_argument("--batch-max-wait-ms", type=float, default=None,
+                   help="DEN3D_BATCH_MAX_WAIT_MS for the server")
+    p.add_argument("--out", default="docs/bench/recognize.json", help="JSON results file")

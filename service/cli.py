@@ -42,6 +42,28 @@ def _sessions(settings: Settings) -> Any:
     return make_session_factory(engine)
 
 
+def _existing_sessions(settings: Settings) -> Any:
+    """Sessions on the configured database, which must already exist.
+
+    The commands that read or change a database (models, jobs, reembed) never create one: run
+    in the wrong directory, they would otherwise make an empty ``./var/den3d.db`` and print
+    nothing. Exits non-zero naming the URL (password masked); an existing database is brought
+    to the current schema as ``serve`` would.
+    """
+    from storage.db import make_session_factory, open_existing_database, run_migrations
+    from storage.errors import StorageError
+
+    try:
+        engine = open_existing_database(settings.database_url)
+        run_migrations(engine)
+    except StorageError as exc:
+        raise SystemExit(
+            f"den3d: {exc}\n(set DEN3D_DATABASE_URL to the service's database; only "
+            "`den3d serve`, `den3d worker` and migrations create one)"
+        ) from exc
+    return make_session_factory(engine)
+
+
 def _print(data: Any, as_json: bool) -> None:
     if as_json:
         print(json.dumps(data, indent=2, default=str))
@@ -145,12 +167,14 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_models(args: argparse.Namespace) -> int:
-    from service.core import version_to_dict
+    from service.records import version_to_dict
     from storage import model_repository
     from storage.errors import NotFoundError
 
     settings = _settings()
-    sessions = _sessions(settings)
+    if args.action != "list" and args.version is None:
+        raise SystemExit(f"den3d models {args.action} needs a VERSION")
+    sessions = _existing_sessions(settings)
     if args.action == "list":
         with sessions() as s:
             active = model_repository.get_active(s)
@@ -159,6 +183,8 @@ def cmd_models(args: argparse.Namespace) -> int:
             r["active"] = bool(active and active.version == r["version"])
         if args.json:
             _print(rows, True)
+        elif not rows:
+            print("no model versions yet (a version is learned once two categories are taught)")
         else:
             for r in rows:
                 mark = "*" if r["active"] else " "
@@ -169,8 +195,6 @@ def cmd_models(args: argparse.Namespace) -> int:
                     f"created={r['created_at']}"
                 )
         return 0
-    if args.version is None:
-        raise SystemExit("den3d models show|activate needs a VERSION")
     if args.action == "show":
         with sessions() as s:
             try:
@@ -181,39 +205,29 @@ def cmd_models(args: argparse.Namespace) -> int:
             out["report"] = row.report
         _print(out, args.json)
         return 0
-    # activate: validate with the configured backbone identity first.
-    from models.backbone import build_backbone, identity_equivalent_runtime
-    from service.registry import load_head
+    # activate: the API's own check (service.core.activate_version), against the identity of
+    # the configured backbone; computing that identity builds no network (as the worker does).
+    from models.backbone import backbone_identity
+    from service.core import activate_version
+    from service.errors import ServiceError
 
-    bb = build_backbone(
-        settings.backbone,
-        image_size=settings.image_size,
-        runtime=identity_equivalent_runtime(settings.backbone_runtime),
+    identity, dim = backbone_identity(
+        settings.backbone, image_size=settings.image_size, runtime=settings.backbone_runtime
     )
     with sessions.begin() as s:
         try:
-            row = model_repository.get_version(s, args.version)
-        except NotFoundError as exc:
-            raise SystemExit(str(exc)) from exc
-        try:
-            load_head(
-                bytes(row.head),
-                feature_identity=bb.identity,
-                feature_dim=bb.feature_dim,
-                sha256=row.head_sha256,
-            )
-        except Exception as exc:
-            raise SystemExit(f"version {args.version} cannot be activated: {exc}") from exc
-        model_repository.set_active(s, args.version, "cli")
+            activate_version(s, args.version, "cli", feature_identity=identity, feature_dim=dim)
+        except ServiceError as exc:
+            raise SystemExit(f"den3d: {exc.detail}") from exc
     print(f"active version is now {args.version}")
     return 0
 
 
 def cmd_jobs(args: argparse.Namespace) -> int:
-    from service.core import job_to_dict
+    from service.records import job_to_dict
     from storage import job_repository
 
-    sessions = _sessions(_settings())
+    sessions = _existing_sessions(_settings())
     with sessions() as s:
         rows = [job_to_dict(j) for j in job_repository.list_jobs(s, args.limit, args.status)]
     if args.json:
@@ -222,10 +236,15 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         for r in rows:
             note = (r["message"] or r["error"] or "").strip().splitlines()
             print(
-                f"{r['id']}  {r['status']:<9} result=v{r['result_version']} "
+                f"{r['id']}  {r['status']:<9} {_job_result(r['result_version'])} "
                 f"attempts={r['attempts']} created={r['created_at']} {note[0] if note else ''}"
             )
     return 0
+
+
+def _job_result(version: int | None) -> str:
+    """The version a job produced, or a dash: queued, running, failed or nothing learned."""
+    return f"result=v{version}" if version is not None else "result=-"
 
 
 def cmd_reembed(args: argparse.Namespace) -> int:
@@ -233,7 +252,8 @@ def cmd_reembed(args: argparse.Namespace) -> int:
 
     settings = _settings()
     _logging(settings.log_level)
-    n = reembed_all(settings, batch_size=args.batch_size)
+    sessions = _existing_sessions(settings)
+    n = reembed_all(settings, sessions, batch_size=args.batch_size)
     print(f"re-embedded {n} examples; a learning job rebuilds the head on the new features")
     return 0
 
@@ -365,10 +385,21 @@ def _add_bench(sub: Any) -> None:
         t.set_defaults(func=bench.run)
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("den3d")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="den3d", description="Open-ended 3D object recognition service (3D_DEN)."
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}",
+                   help="print the installed den3d version and exit")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("serve", help="run the HTTP API (and one learning worker)")
@@ -382,31 +413,34 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_worker)
 
     m = sub.add_parser("models", help="list, show or activate model versions")
-    m.add_argument("action", choices=["list", "show", "activate"])
-    m.add_argument("version", nargs="?", type=int)
-    m.add_argument("--json", action="store_true")
+    m.add_argument("action", choices=["list", "show", "activate"],
+                   help="list versions, show VERSION, or activate VERSION (roll back/forward)")
+    m.add_argument("version", nargs="?", type=int, help="model version (show, activate)")
+    m.add_argument("--json", action="store_true", help="print JSON instead of text")
     m.set_defaults(func=cmd_models)
 
     j = sub.add_parser("jobs", help="list learning jobs")
-    j.add_argument("action", choices=["list"])
-    j.add_argument("--limit", type=int, default=20)
-    j.add_argument("--status", choices=["queued", "running", "succeeded", "failed"])
-    j.add_argument("--json", action="store_true")
+    j.add_argument("action", choices=["list"], help="list the most recent jobs, newest first")
+    j.add_argument("--limit", type=int, default=20, help="most jobs to list (default 20)")
+    j.add_argument("--status", choices=["queued", "running", "succeeded", "failed"],
+                   help="only jobs in this status")
+    j.add_argument("--json", action="store_true", help="print JSON instead of text")
     j.set_defaults(func=cmd_jobs)
 
     r = sub.add_parser("reembed", help="re-embed stored originals with the configured backbone")
-    r.add_argument("--batch-size", type=int, default=64)
+    r.add_argument("--batch-size", type=int, default=64,
+                   help="examples embedded per backbone call (default 64)")
     r.set_defaults(func=cmd_reembed)
 
     rc = sub.add_parser("recognize", help="recognize an object (3 view images or --cloud)")
     rc.add_argument("views", nargs="*", help="view_0 view_1 view_2 (PNG/JPEG)")
     rc.add_argument("--cloud", help="a point cloud: .npy (N x 3) or raw little-endian float32")
-    rc.add_argument("--top-k", type=int, default=3)
+    rc.add_argument("--top-k", type=int, default=3, help="ranked labels to return (default 3)")
     _add_client_arguments(rc)
     rc.set_defaults(func=cmd_recognize)
 
     t = sub.add_parser("teach", help="teach a label (view images, 3 per example, or --cloud)")
-    t.add_argument("label")
+    t.add_argument("label", help="category name to teach")
     t.add_argument("views", nargs="*", help="view images, three per example")
     t.add_argument("--cloud", help="a point cloud: .npy (N x 3) or raw little-endian float32")
     t.add_argument("--wait", action="store_true", help="block until the learning job ends")

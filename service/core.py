@@ -28,6 +28,7 @@ from service.batching import MicroBatcher
 from service.errors import Conflict, NotFound, NotReadyError, Unavailable, Unprocessable
 from service.faults import fault_point
 from service.recognition_log import RecognitionLog
+from service.records import job_to_dict, version_to_dict
 from service.registry import HeadRegistry, load_head
 from service.settings import Settings
 from storage import (
@@ -438,20 +439,13 @@ class Den3dService:
     def activate(self, version: int, by: str) -> dict[str, Any]:
         """Point the fleet at ``version``, after proving the head loads for this backbone."""
         with self.sessions.begin() as session:
-            try:
-                row = model_repository.get_version(session, version)
-            except NotFoundError as exc:
-                raise NotFound(f"model version {version} not found") from exc
-            try:
-                load_head(
-                    bytes(row.head),
-                    feature_identity=self.feature_identity,
-                    feature_dim=self.backbone.feature_dim,
-                    sha256=row.head_sha256,
-                )
-            except Exception as exc:
-                raise Conflict(f"version {version} cannot be activated: {exc}") from exc
-            model_repository.set_active(session, version, by)
+            activate_version(
+                session,
+                version,
+                by,
+                feature_identity=self.feature_identity,
+                feature_dim=self.backbone.feature_dim,
+            )
         self.registry.refresh()
         return self.model(version)
 
@@ -491,36 +485,28 @@ def _teach_fields(exc: DuplicateRequestError) -> dict[str, Any]:
     }
 
 
-def job_to_dict(job: Any) -> dict[str, Any]:
-    return {
-        "id": job.id,
-        "kind": job.kind,
-        "status": job.status,
-        "base_version": job.base_version,
-        "result_version": job.result_version,
-        "attempts": job.attempts,
-        "error": job.error,
-        "message": job.message,
-        "report": job.report,
-        "created_at": job.created_at,
-        "started_at": job.started_at,
-        "finished_at": job.finished_at,
-    }
+def activate_version(
+    session: Session, version: int, by: str, *, feature_identity: str, feature_dim: int
+) -> None:
+    """Point the active-version pointer at ``version`` if its head loads for this backbone.
 
-
-def version_to_dict(row: Any) -> dict[str, Any]:
-    return {
-        "version": row.version,
-        "parent_version": row.parent_version,
-        "categories": list(row.categories),
-        "hidden_sizes": list(row.hidden_sizes),
-        "params": row.params,
-        "validation_accuracy": row.validation_accuracy,
-        "backbone_identity": row.backbone_identity,
-        "head_sha256": row.head_sha256,
-        "job_id": row.job_id,
-        "created_at": row.created_at,
-    }
+    The one check the API and ``den3d models activate`` share: NotFound for an unknown
+    version, Conflict for a head that is corrupt, foreign or untrained (the pointer stays).
+    """
+    try:
+        row = model_repository.get_version(session, version)
+    except NotFoundError as exc:
+        raise NotFound(f"model version {version} not found") from exc
+    try:
+        load_head(
+            bytes(row.head),
+            feature_identity=feature_identity,
+            feature_dim=feature_dim,
+            sha256=row.head_sha256,
+        )
+    except Exception as exc:
+        raise Conflict(f"version {version} cannot be activated: {exc}") from exc
+    model_repository.set_active(session, version, by)
 
 
 def request_digest(*parts: bytes | str) -> str:
@@ -542,5 +528,6 @@ __all__ = [
     "ImageDecodeError",
     "RecognitionResult",
     "TeachResult",
+    "activate_version",
     "request_digest",
 ]

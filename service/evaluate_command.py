@@ -48,8 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"comma-separated, in table order (default: {DEFAULT_METHODS})",
     )
     parser.add_argument("--trials", type=int, default=3, help="random category orders")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("reports/evaluation"))
+    parser.add_argument("--seed", type=int, default=0, help="random seed (category orders)")
+    parser.add_argument(
+        "--out", type=Path, default=Path("reports/evaluation"), help="report folder"
+    )
     parser.add_argument(
         "--cache-dir",
         type=Path,
@@ -58,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-cache", action="store_true", help="embed again, store nothing")
     parser.add_argument("--backbone", default="efficientnet-lite0", help="backbone spec")
-    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--image-size", type=int, default=128, help="stacked-view side (px)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument(
         "--max-categories", type=int, default=None, help="use only the first N categories"

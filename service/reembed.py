@@ -4,28 +4,29 @@ from __future__ import annotations
 
 import logging
 
+from sqlalchemy.orm import Session, sessionmaker
+
 from models.backbone import build_backbone
 from models.errors import InvalidInputError
 from models.views import ViewTriplet, stack_tensors
 from service.core import unpack_views
 from service.settings import Settings
 from storage import example_repository, job_repository, model_repository
-from storage.db import make_engine, make_session_factory, run_migrations
 from storage.features import encode_features
 
 log = logging.getLogger("den3d.reembed")
 
 
-def reembed_all(settings: Settings, *, batch_size: int = 64) -> int:
+def reembed_all(
+    settings: Settings, sessions: sessionmaker[Session], *, batch_size: int = 64
+) -> int:
     """Embed stored originals whose features are of another identity; queue a rebuild.
 
+    ``sessions`` are bound to the service's (existing) database; the caller owns the engine.
     The re-embedded examples are marked not learned, so the next learn job (queued here) builds
     a fresh head on the new features; the old versions stay listed for the record but cannot be
     activated with this backbone.
     """
-    engine = make_engine(settings.database_url)
-    run_migrations(engine)
-    sessions = make_session_factory(engine)
     backbone = build_backbone(
         settings.backbone,
         image_size=settings.image_size,
@@ -70,5 +71,4 @@ def reembed_all(settings: Settings, *, batch_size: int = 64) -> int:
         with sessions.begin() as session:
             active = model_repository.get_active(session)
             job_repository.enqueue_learn_job(session, active.version if active else None)
-    engine.dispose()
     return done

@@ -26,12 +26,12 @@ from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Connection, Engine, create_engine, event, text
+from sqlalchemy import Connection, Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import URL, ExceptionContext, make_url
 from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from storage.errors import StorageUnavailableError
+from storage.errors import DatabaseMissingError, StorageUnavailableError
 
 #: Execution option read by the SQLite ``begin`` hook: "IMMEDIATE" or "DEFERRED".
 SQLITE_BEGIN_OPTION = "den3d_sqlite_begin"
@@ -233,3 +233,50 @@ def check_connection(engine: Engine) -> None:
     except SQLAlchemyError as exc:
         url = engine.url.render_as_string(hide_password=True)
         raise StorageUnavailableError(f"database {url} is unavailable: {exc}") from exc
+
+
+#: The table Alembic keeps the schema revision in: present in every database den3d created.
+ALEMBIC_VERSION_TABLE = "alembic_version"
+
+
+def _sqlite_file(url: URL) -> Path | None:
+    """The file a SQLite URL names (``None`` for in-memory databases)."""
+    if _is_sqlite_memory(url):
+        return None
+    database = url.database or ""
+    if database.startswith("file:"):  # URI filename: file:path?mode=...
+        database = database[len("file:") :].split("?", 1)[0]
+    return Path(database).expanduser()
+
+
+def open_existing_database(url: str | URL) -> Engine:
+    """An engine for a den3d database that already exists; never creates one.
+
+    For commands that only read or change an existing database. SQLite: the file must exist
+    (connecting would create it) and hold the schema; in-memory databases never exist.
+    PostgreSQL: it must answer and hold the schema. Raises :class:`DatabaseMissingError` or
+    :class:`StorageUnavailableError`; both name the URL with its password masked.
+    """
+    parsed = normalise_url(url)
+    shown = parsed.render_as_string(hide_password=True)
+    if parsed.get_backend_name() == "sqlite":
+        path = _sqlite_file(parsed)
+        if path is None:
+            raise DatabaseMissingError(f"{shown} is an in-memory database: nothing is stored")
+        if not path.is_file():
+            raise DatabaseMissingError(f"no database at {shown}: {path} does not exist")
+    engine = make_engine(parsed)
+    try:
+        # DEFERRED: on SQLite, looking at the schema must not take the write lock.
+        with _connect(engine.execution_options(**DEFERRED_BEGIN)) as connection:
+            migrated = inspect(connection).has_table(ALEMBIC_VERSION_TABLE)
+    except BaseException:
+        engine.dispose()
+        raise
+    if not migrated:
+        engine.dispose()
+        raise DatabaseMissingError(
+            f"{shown} holds no den3d schema (no {ALEMBIC_VERSION_TABLE} table): it was "
+            "never migrated"
+        )
+    return engine

@@ -17,6 +17,14 @@ class StorageUnavailableError(StorageError):
     """The database cannot be reached (refused connection, bad host, timeout, locked too long)."""
 
 
+class DatabaseMissingError(StorageError):
+    """The configured database was never created (no SQLite file, or no den3d schema in it).
+
+    Only ``den3d serve``, ``den3d worker`` and migrations create a database; commands that read
+    one (``den3d models``, ``jobs``, ``reembed``) refuse instead of creating an empty one.
+    """
+
+
 class NotFoundError(StorageError, LookupError):
     """A row the caller named (job id, model version, recognition id...) does not exist."""
 

@@ -115,10 +115,9 @@ def test_learn_source_falls_back_to_synthetic(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.dataset("coil-20", "coil-100")
 def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) -> None:
     coil20, coil100 = SHARED / "coil-20", SHARED / "coil-100"
-    if not (coil20 / "obj1__0.png").exists() or not (coil100 / "obj1__0.png").exists():
-        pytest.skip("COIL-20/COIL-100 not found")
     parser = build_parser()
     out = tmp_path / "recognize.json"
     args = parser.parse_args([

@@ -52,11 +52,9 @@ def test_tiny_run_writes_the_report(tmp_path: Path, fake_backbone: FakeBackbone)
     assert fake_backbone.calls == calls
 
 
-@pytest.mark.dataset
+@pytest.mark.dataset("coil-20")
 def test_cli_on_a_few_coil20_objects(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     coil = SHARED_DATASETS / "coil-20"
-    if not coil.is_dir():
-        pytest.skip("shared/datasets/coil-20 is not available")
     from service.evaluate_command import main
 
     rc = main([
