@@ -53,8 +53,13 @@ components:
           type: string
         recognition_id:
           anyOf:
-          - type: string
+          - maxLength: 64
+            minLength: 1
+            pattern: ^[A-Za-z0-9-]{1,64}$
+            type: string
           - type: 'null'
+          default: null
+          description: from /v1/recognize
           title: Recognition Id
         views:
           anyOf:
@@ -62,6 +67,7 @@ components:
               type: string
             type: array
           - type: 'null'
+          default: null
           title: Views
       required:
       - label
@@ -112,6 +118,18 @@ components:
           - type: string
           - type: 'null'
           title: Message
+        outcome:
+          anyOf:
+          - enum:
+            - learned
+            - waiting_for_second_category
+            - nothing_to_learn
+            type: string
+          - type: 'null'
+          description: 'set when a learn job succeeded: learned (result_version is the new model), waiting_for_second_category
+            (stored, nothing learned yet: a model needs two categories), nothing_to_learn (its examples
+            were learned by an earlier job)'
+          title: Outcome
         report:
           anyOf:
           - additionalProperties: true
@@ -162,6 +180,71 @@ components:
       required:
       - jobs
       title: JobList
+      type: object
+    Learning:
+      description: The learning side of readiness; it never makes ``/readyz`` fail (recognize still works).
+      properties:
+        detail:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Detail
+        jobs_queued:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Jobs Queued
+        oldest_queued_job_age_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: null when none waits
+          title: Oldest Queued Job Age S
+        read_age_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: age of these numbers (one background read every learning_refresh_s)
+          title: Read Age S
+        status:
+          description: 'degraded: no learning worker alive (teaches queue, nothing is learned) or den3d
+            serve gave up restarting its worker; unknown: not read from the database yet'
+          enum:
+          - ok
+          - degraded
+          - unknown
+          title: Status
+          type: string
+        supervisor:
+          anyOf:
+          - enum:
+            - running
+            - restarting
+            - given_up
+            - stopped
+            type: string
+          - type: 'null'
+          description: this process's supervised worker (den3d serve); null in a fleet API
+          title: Supervisor
+        worker_restarts:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Worker Restarts
+        workers_alive:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          description: workers with a recent heartbeat
+          title: Workers Alive
+        workers_busy:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Workers Busy
+      required:
+      - status
+      title: Learning
       type: object
     ModelList:
       properties:
@@ -356,6 +439,10 @@ components:
           - type: string
           - type: 'null'
           title: Detail
+        learning:
+          anyOf:
+          - $ref: '#/components/schemas/Learning'
+          - type: 'null'
         status:
           enum:
           - ready
@@ -496,6 +583,11 @@ components:
       - views
       title: ViewsIn
       type: object
+  securitySchemes:
+    HTTPBearer:
+      description: 'Authorization: Bearer <key>'
+      scheme: bearer
+      type: http
 info:
   description: 'Open-ended 3D object recognition: recognize objects from three views, teach new categories
     while running (3D_DEN: a dynamically expandable network head on frozen ImageNet features). Errors
@@ -520,7 +612,10 @@ paths:
       - health
   /metrics:
     get:
-      description: Prometheus metrics.
+      description: 'Prometheus metrics (rendered from memory; database-derived series are refreshed by
+        one
+
+        background thread every ``learning_refresh_s``).'
       operationId: metrics
       responses:
         '200':
@@ -530,7 +625,9 @@ paths:
       - health
   /readyz:
     get:
-      description: Database reachable, backbone and an active head loaded.
+      description: 'Database reachable, backbone and an active head loaded; ``learning`` reports workers
+
+        and queued jobs without affecting readiness (degraded learning still answers 200).'
       operationId: readyz
       responses:
         '200':
@@ -600,12 +697,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: List Categories
       tags:
       - ops
@@ -622,14 +727,18 @@ paths:
           description: block until the learning job has finished
           title: Wait
           type: boolean
-      - in: header
+      - description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
+        in: header
         name: Idempotency-Key
         required: false
         schema:
           anyOf:
           - maxLength: 200
+            minLength: 1
+            pattern: ^[\x21-\x7e]+$
             type: string
           - type: 'null'
+          description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
           title: Idempotency-Key
       requestBody:
         content:
@@ -692,12 +801,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: Correct a recognition (by id, or by resending the views) with the right label
       tags:
       - objects
@@ -776,12 +893,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: List Jobs
       tags:
       - ops
@@ -794,6 +919,7 @@ paths:
         required: true
         schema:
           maxLength: 64
+          pattern: ^[A-Za-z0-9-]{1,64}$
           title: Job Id
           type: string
       responses:
@@ -851,12 +977,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: Get Job
       tags:
       - ops
@@ -931,12 +1065,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: List Models
       tags:
       - ops
@@ -944,12 +1086,14 @@ paths:
     get:
       operationId: getModel
       parameters:
-      - in: path
+      - description: model version (a canonical decimal integer)
+        in: path
         name: version
         required: true
         schema:
-          maximum: 2147483647
-          minimum: 1
+          description: model version (a canonical decimal integer)
+          ge: 1
+          le: 2147483647
           title: Version
           type: integer
       responses:
@@ -1007,12 +1151,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: Get Model
       tags:
       - ops
@@ -1020,12 +1172,14 @@ paths:
     post:
       operationId: activateModel
       parameters:
-      - in: path
+      - description: model version (a canonical decimal integer)
+        in: path
         name: version
         required: true
         schema:
-          maximum: 2147483647
-          minimum: 1
+          description: model version (a canonical decimal integer)
+          ge: 1
+          le: 2147483647
           title: Version
           type: integer
       responses:
@@ -1083,12 +1237,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: Roll back or forward to a version (admin)
       tags:
       - ops
@@ -1101,6 +1263,7 @@ paths:
         required: true
         schema:
           maxLength: 64
+          pattern: ^[A-Za-z0-9-]{1,64}$
           title: Recognition Id
           type: string
       responses:
@@ -1156,12 +1319,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: Recognition Views
       tags:
       - ops
@@ -1255,12 +1426,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: Recognize one object from a view triplet
       tags:
       - objects
@@ -1364,12 +1543,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: Recognize one object from its segmented point cloud
       tags:
       - objects
@@ -1386,14 +1573,18 @@ paths:
           description: block until the learning job has finished
           title: Wait
           type: boolean
-      - in: header
+      - description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
+        in: header
         name: Idempotency-Key
         required: false
         schema:
           anyOf:
           - maxLength: 200
+            minLength: 1
+            pattern: ^[\x21-\x7e]+$
             type: string
           - type: 'null'
+          description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
           title: Idempotency-Key
       requestBody:
         content:
@@ -1476,12 +1667,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: Teach a label with one or more view triplets
       tags:
       - objects
@@ -1510,14 +1709,18 @@ paths:
           description: block until the learning job has finished
           title: Wait
           type: boolean
-      - in: header
+      - description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
+        in: header
         name: Idempotency-Key
         required: false
         schema:
           anyOf:
           - maxLength: 200
+            minLength: 1
+            pattern: ^[\x21-\x7e]+$
             type: string
           - type: 'null'
+          description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
           title: Idempotency-Key
       requestBody:
         content:
@@ -1611,12 +1814,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
         '503':
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: database unavailable (Retry-After)
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
       summary: Teach a label with one object's segmented point cloud
       tags:
       - objects

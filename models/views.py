@@ -167,6 +167,20 @@ def decode_image(
     )
 
 
+def _check_view_shape(grey: NDArray[np.uint8], min_side: int, max_aspect: float) -> None:
+    height, width = grey.shape[:2]
+    if min(height, width) < min_side:
+        raise ImageDecodeError(
+            f"the image is {width}x{height} px; a view must be at least {min_side} px on each "
+            "side to show an object"
+        )
+    if max(height, width) > max_aspect * min(height, width):
+        raise ImageDecodeError(
+            f"the image is {width}x{height} px; its sides may differ at most {max_aspect:g}x "
+            "(crop the view around the object)"
+        )
+
+
 def _decode_bytes(
     data: bytes | bytearray | memoryview, *, max_pixels: int, max_bytes: int
 ) -> NDArray[np.uint8]:
@@ -411,8 +425,15 @@ class ViewTriplet:
         image_size: int = DEFAULT_IMAGE_SIZE,
         max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS,
         max_bytes: int = DEFAULT_MAX_IMAGE_BYTES,
+        min_side: int = 1,
+        max_aspect: float = float("inf"),
     ) -> ViewTriplet:
         """Decode and fit exactly three views, in the order ``view_0, view_1, view_2``.
+
+        A view whose width or height is under ``min_side`` pixels, or whose long side is more
+        than ``max_aspect`` times its short side, raises :class:`ImageDecodeError` naming it
+        (no limit by default; the service sets both, ``DEN3D_MIN_VIEW_SIDE`` and
+        ``DEN3D_MAX_VIEW_ASPECT``: a 1x1 view carries nothing and would be scaled up 128x).
 
         Raises :class:`ViewCountError` unless there are exactly three, and otherwise the error of
         the first bad view with its name prefixed (``"view_1: unsupported image format GIF..."``).
@@ -437,6 +458,7 @@ class ViewTriplet:
         for index, item in enumerate(images):
             try:
                 grey = decode_image(item, max_pixels=max_pixels, max_bytes=max_bytes)
+                _check_view_shape(grey, min_side, max_aspect)
                 views[index] = to_model_input(grey, size)
             except InvalidInputError as exc:
                 raise type(exc)(f"view_{index}: {exc}") from exc

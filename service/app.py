@@ -6,73 +6,31 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from models.backbone import Backbone, build_backbone
+from service import logs
 from service.auth import KeyRing
 from service.core import Den3dService
-from service.errors import document_problems, install_handlers, problem
+from service.errors import document_problems, install_handlers
+from service.guards import BodyLimit, LoopbackGuard
 from service.learning_monitor import LearningMonitor
 from service.metrics import Metrics, MetricsMiddleware
 from service.registry import HeadRegistry
 from service.routers import cloud, health, objects, ops, ui
 from service.routers.health import ConnectivityCheck
-from service.settings import Settings, is_loopback
+from service.settings import Settings
 from storage.db import make_engine, make_session_factory, run_migrations
 
 log = logging.getLogger("den3d.app")
 API_VERSION = "1.0.0"
 
 
-class BodyLimit:
-    """Refuse bodies over ``limit`` bytes with 413, by Content-Length and while streaming."""
-
-    def __init__(self, app: ASGIApp, limit: int) -> None:
-        self.app = app
-        self.limit = limit
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        headers = dict(scope.get("headers") or [])
-        length = headers.get(b"content-length")
-        if length is not None and length.isdigit() and int(length) > self.limit:
-            await self._reject(scope, receive, send)
-            return
-        seen = 0
-
-        async def limited() -> Message:
-            nonlocal seen
-            message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge
-            return message
-
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
-            await self._reject(scope, receive, send)
-
-    async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
-        request = Request(scope, receive)
-        response = problem(
-            413, "Payload too large", f"request body exceeds {self.limit} bytes", request
-        )
-        await response(scope, receive, send)
-
-
-class _TooLarge(Exception):
-    pass
-
-
 def create_app(settings: Settings | None = None, *, backbone: Backbone | None = None) -> FastAPI:
     """Build the app; the database, backbone and head are set up in the lifespan."""
     settings = settings or Settings()
+    logs.install()  # paths and headers reach log lines: escape control characters
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -141,6 +99,8 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     objects.document_json_bodies(app)
     app.add_middleware(MetricsMiddleware)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    if settings.open_access:
+        app.add_middleware(LoopbackGuard)  # outermost: before any other work
     app.include_router(objects.router)
     app.include_router(ops.router)
     app.include_router(cloud.router)
@@ -149,9 +109,3 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.include_router(health.router)  # /healthz, /readyz, /metrics
 
     return app
-
-
-def check_bind(settings: Settings) -> None:
-    """Refuse an open service on a non-loopback address (Settings validates it too)."""
-    if settings.open_access and not is_loopback(settings.host):
-        raise SystemExit(f"refusing to serve without API keys on {settings.host}")

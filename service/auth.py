@@ -1,17 +1,29 @@
-"""API keys with roles. Keys are kept only as SHA-256 digests and compared in constant time."""
+"""API keys with roles. Keys are kept only as SHA-256 digests and compared in constant time.
+
+The check is an ``async`` dependency: it runs on the event loop before the route reads a byte of
+the body (no route declares a FastAPI body parameter; ``tests/security`` asserts it), and never
+waits for a thread-pool slot behind slow work, so a 401 costs the same under load as idle.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import hmac
+import threading
+import time
 from typing import Annotated
 
 from fastapi import Depends, Request
+from fastapi.security import HTTPBearer
 
-from service.errors import AuthError, ForbiddenError
+from service.errors import AuthError, ForbiddenError, TooManyRequests
 from service.settings import ROLES, Settings
 
 _RANK = {role: i for i, role in enumerate(ROLES)}
+
+#: Declares the Bearer scheme on every operation that checks a key, so ``/docs`` has an
+#: Authorize button and generated clients send the header. It never raises by itself.
+BEARER = HTTPBearer(auto_error=False, description="Authorization: Bearer <key>")
 
 
 class KeyRing:
@@ -20,6 +32,7 @@ class KeyRing:
     def __init__(self, settings: Settings) -> None:
         self.open = settings.open_access
         self._digests = [(_digest(key), role) for key, role in settings.keys.items()]
+        self.failures = FailureLimiter(settings.auth_failures_per_minute)
 
     def role_of(self, key: str) -> str | None:
         """The role of ``key``, checking every entry so timing does not reveal which matched."""
@@ -31,6 +44,44 @@ class KeyRing:
         return found
 
 
+class FailureLimiter:
+    """At most ``per_minute`` failed key checks per client address in a fixed one-minute window.
+
+    In memory and per process: it slows online guessing against one replica; a fleet behind a
+    proxy should rate-limit there too (README, Security review). The table is bounded: windows
+    that ended are dropped whenever it grows past ``max_clients``.
+    """
+
+    WINDOW_S = 60.0
+
+    def __init__(self, per_minute: int, max_clients: int = 10_000) -> None:
+        self.per_minute = per_minute
+        self.max_clients = max_clients
+        self._lock = threading.Lock()
+        self._windows: dict[str, tuple[float, int]] = {}  # client -> (window start, failures)
+
+    def blocked_for(self, client: str, now: float | None = None) -> float:
+        """Seconds until ``client`` may try again (0: it may try now)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            start, count = self._windows.get(client, (now, 0))
+            if now - start >= self.WINDOW_S or count < self.per_minute:
+                return 0.0
+            return self.WINDOW_S - (now - start)
+
+    def record_failure(self, client: str, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            start, count = self._windows.get(client, (now, 0))
+            if now - start >= self.WINDOW_S:
+                start, count = now, 0
+            self._windows[client] = (start, count + 1)
+            if len(self._windows) > self.max_clients:
+                self._windows = {
+                    c: w for c, w in self._windows.items() if now - w[0] < self.WINDOW_S
+                }
+
+
 def _digest(key: str) -> bytes:
     return hashlib.sha256(key.encode("utf-8")).digest()
 
@@ -38,16 +89,26 @@ def _digest(key: str) -> bytes:
 def require(role: str):  # type: ignore[no-untyped-def]
     """A dependency that admits a bearer key whose role is at least ``role``."""
 
-    def check(request: Request) -> str:
+    async def check(request: Request, _scheme: object = Depends(BEARER)) -> str:
         ring: KeyRing = request.app.state.keyring
         if ring.open:
             return "admin"
+        client = request.client.host if request.client else "?"
+        wait = ring.failures.blocked_for(client)
+        if wait > 0:
+            raise TooManyRequests(
+                "too many requests with a missing or unknown API key from this address; "
+                f"retry in {int(wait) + 1} s",
+                retry_after=int(wait) + 1,
+            )
         header = request.headers.get("authorization", "")
         scheme, _, key = header.partition(" ")
         if scheme.lower() != "bearer" or not key.strip():
+            ring.failures.record_failure(client)
             raise AuthError("missing API key: send 'Authorization: Bearer <key>'")
         have = ring.role_of(key.strip())
         if have is None:
+            ring.failures.record_failure(client)
             raise AuthError("unknown API key")
         if _RANK[have] < _RANK[role]:
             raise ForbiddenError(f"this operation needs the '{role}' role; the key has '{have}'")

@@ -32,7 +32,7 @@ from typing import Any
 
 import httpx
 
-KEY = "bench-admin-key-0001"
+KEY = "bench-admin-key-0000-0001"
 STARTUP_TIMEOUT_S = 300.0
 """A cold start builds the backbone (an ONNX export for the default runtime): slow on busy cores."""
 

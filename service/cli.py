@@ -29,6 +29,9 @@ def _settings(**overrides: Any) -> Settings:
 
 
 def _logging(level: str) -> None:
+    from service import logs
+
+    logs.install()
     logging.basicConfig(
         level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )

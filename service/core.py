@@ -27,6 +27,8 @@ from models.views import ViewTriplet, stack_tensors
 from service.batching import MicroBatcher
 from service.errors import Conflict, NotFound, NotReadyError, Unavailable, Unprocessable
 from service.faults import fault_point
+from service.labels import find_lookalike
+from service.labels import normalise as normalise_label
 from service.recognition_log import RecognitionLog
 from service.records import job_to_dict, version_to_dict
 from service.registry import HeadRegistry, load_head
@@ -51,7 +53,11 @@ LABEL_RE = re.compile(r"^[\w][\w .,'()+/-]*$", re.UNICODE)
 
 
 def validate_label(label: str) -> str:
-    """Labels: 1-64 printable characters, letters/digits first, no leading/trailing space."""
+    """Labels: 1-64 printable characters, letters/digits first, no leading/trailing space.
+
+    Returns the label NFC-normalised: the form it is stored and compared in.
+    """
+    label = normalise_label(label)
     try:
         validate_category_name(label)
     except LearningError as exc:
@@ -62,6 +68,23 @@ def validate_label(label: str) -> str:
             f"or digit); got {label!r}"
         )
     return label
+
+
+def _refuse_lookalike(session: Session, label: str) -> None:
+    """409 for a new label that only looks different from an existing category (labels.py).
+
+    Checked in the teach transaction; on SQLite that transaction holds the write lock, so two
+    racing look-alikes cannot both pass.
+    """
+    if category_repository.get_by_name(session, label) is not None:
+        return
+    clash = find_lookalike(label, category_repository.list_names(session))
+    if clash is not None:
+        raise Conflict(
+            f"label {label!r} looks like the existing category {clash!r} (same letters up to "
+            f"case, width or look-alike characters): teach {clash!r}, or pick a clearly "
+            "different name"
+        )
 
 
 def pack_views(originals: Sequence[bytes]) -> bytes:
@@ -173,6 +196,8 @@ class Den3dService:
             image_size=self.settings.image_size,
             max_pixels=self.settings.max_image_pixels,
             max_bytes=self.settings.max_image_bytes,
+            min_side=self.settings.min_view_side,
+            max_aspect=self.settings.max_view_aspect,
         )
 
     def triplet_from_points(self, points: np.ndarray) -> ViewTriplet:
@@ -278,7 +303,7 @@ class Den3dService:
         features: np.ndarray | None = None,
     ) -> TeachResult:
         """Store examples durably and queue learning; replay a stored answer for a retried key."""
-        validate_label(label)
+        label = validate_label(label)
         if not examples and features is None:
             raise Unprocessable("teach needs at least one example")
         n = len(examples) if features is None else len(features)
@@ -295,6 +320,7 @@ class Den3dService:
             packed_views = [pack_views(o) if o is not None else None for _, o in examples]
         try:
             with self.sessions.begin() as session:
+                _refuse_lookalike(session, label)
                 category = category_repository.get_or_create(session, label)
                 active = model_repository.get_active(session)
                 job = job_repository.enqueue_learn_job(
@@ -366,7 +392,7 @@ class Den3dService:
         request_digest: str | None = None,
     ) -> TeachResult:
         """Store a kept recognition's features as a corrected example of ``label``."""
-        validate_label(label)
+        label = validate_label(label)
         self.recognition_log.flush()  # what this process answered is stored before lookup
         with self.sessions() as session:
             try:

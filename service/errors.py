@@ -22,6 +22,7 @@ from models.errors import (
 from storage.errors import (
     ConflictError,
     NotFoundError,
+    StorageBusyError,
     StorageError,
     StorageUnavailableError,
 )
@@ -87,6 +88,19 @@ class Unprocessable(ServiceError):
     title = "Unprocessable input"
 
 
+class HeaderTooLarge(ServiceError):
+    status = 431
+    title = "Request header fields too large"
+
+
+class TooManyRequests(ServiceError):
+    status = 429
+    title = "Too many requests"
+
+    def __init__(self, detail: str, retry_after: int = 60) -> None:
+        super().__init__(detail, headers={"Retry-After": str(retry_after)})
+
+
 class Unavailable(ServiceError):
     status = 503
     title = "Service unavailable"
@@ -109,6 +123,8 @@ def _classify(exc: Exception) -> tuple[int, str, dict[str, str]]:
         return exc.status, exc.title, exc.headers
     if isinstance(exc, ImageTooLargeError | InvalidInputError | LearningError):
         return 422, "Unprocessable input", {}
+    if isinstance(exc, StorageBusyError):
+        return 503, "Database busy", {"Retry-After": "1"}
     if isinstance(exc, StorageUnavailableError):
         return 503, "Database unavailable", {"Retry-After": "5"}
     if isinstance(exc, NotFoundError):
@@ -132,6 +148,13 @@ def install_handlers(app: FastAPI) -> None:
         if status >= 500 and not isinstance(exc, StorageUnavailableError | ServiceError):
             log.exception("unhandled error on %s", request.url.path, exc_info=exc)
             return problem(500, title, "internal error; see the server log", request)
+        if isinstance(exc, StorageBusyError):
+            # A lock wait that ran out is contention, not an outage: no warning, short retry.
+            log.info("database busy on %s: %s", request.url.path, exc)
+            return problem(
+                status, title, "the database is busy with other writes; retry in 1 s", request,
+                headers,
+            )
         if isinstance(exc, StorageUnavailableError):
             # Its message names the database's host, port and user: for the log, not clients.
             log.warning("database unavailable on %s: %s", request.url.path, exc)

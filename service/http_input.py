@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import base64
 import binascii
-import json
 from dataclasses import dataclass
-from typing import Any
+from typing import TypeVar
 
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
-from service.errors import PayloadTooLarge, Unprocessable, UnsupportedMediaType
+from service.errors import PayloadTooLarge, ServiceError, Unprocessable, UnsupportedMediaType
+
+M = TypeVar("M", bound=BaseModel)
 
 VIEW_FIELDS = ("view_0", "view_1", "view_2")
 
@@ -21,25 +23,37 @@ VIEW_FIELDS = ("view_0", "view_1", "view_2")
 class ParsedBody:
     fields: dict[str, str]
     examples: list[list[bytes]]  # each: three encoded views
-    json: dict[str, Any] | None
 
 
 def media_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
-async def read_json(request: Request, model: type[BaseModel]) -> Any:
+async def read_json(request: Request, model: type[M]) -> M:
+    """Read (size-limited by ``BodyLimit`` while it streams) and validate a JSON body.
+
+    Parsing runs on a worker thread, so a large body never freezes the event loop, and through
+    pydantic-core's parser, which is several times faster than ``json`` and refuses absurd
+    nesting (a 100,000-deep array) with an error instead of a ``RecursionError``.
+    """
     raw = await request.body()
+    if not raw.strip():
+        raise Unprocessable("body is empty: send a JSON object")
+    return await run_in_threadpool(parse_json, raw, model)
+
+
+def parse_json(raw: bytes, model: type[M]) -> M:
+    """Validate ``raw`` JSON as ``model``; every failure is a 422 naming the first problem."""
     try:
-        data = json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise Unprocessable(f"body is not valid JSON: {exc}") from exc
-    try:
-        return model.model_validate(data)
+        return model.model_validate_json(raw)
     except ValidationError as exc:
-        first = exc.errors()[0]
+        first = exc.errors(include_input=False)[0]
+        if first["type"] == "json_invalid":
+            raise Unprocessable(f"body is not valid JSON: {first['msg']}") from None
         where = ".".join(str(p) for p in first["loc"]) or "body"
-        raise Unprocessable(f"{where}: {first['msg']}") from exc
+        raise Unprocessable(f"{where}: {first['msg']}") from None
+    except RecursionError:  # defensive: pydantic-core has its own limit, far below Python's
+        raise Unprocessable("body is not valid JSON: nested too deeply") from None
 
 
 def decode_b64_views(views: list[str], max_bytes: int, where: str = "views") -> list[bytes]:
@@ -61,6 +75,8 @@ async def read_multipart(request: Request, max_bytes: int) -> ParsedBody:
     """Multipart with files view_0..view_2 (one example) and plain text fields."""
     try:
         form = await request.form(max_files=8, max_fields=16)
+    except ServiceError:
+        raise  # 413 from BodyLimit while the parser streamed the body
     except Exception as exc:  # the parser raises several types on malformed bodies
         raise Unprocessable(f"malformed multipart body: {exc}") from exc
     fields: dict[str, str] = {}
@@ -85,7 +101,7 @@ async def read_multipart(request: Request, max_bytes: int) -> ParsedBody:
         raise Unprocessable(
             f"expected exactly 3 views as files {', '.join(VIEW_FIELDS)}; missing {missing}"
         )
-    return ParsedBody(fields=fields, examples=[[files[f] for f in VIEW_FIELDS]], json=None)
+    return ParsedBody(fields=fields, examples=[[files[f] for f in VIEW_FIELDS]])
 
 
 def require_media(request: Request, allowed: tuple[str, ...]) -> str:

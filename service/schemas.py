@@ -7,6 +7,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+#: Job and recognition ids: what the service hands out (UUIDs), bounded; anything else, a NUL or
+#: a control character included, is refused before it reaches a database or a log line.
+ID_PATTERN = r"^[A-Za-z0-9-]{1,64}$"
+
 
 class Problem(BaseModel):
     """RFC 9457 problem details; every error response has this shape."""
@@ -41,7 +45,9 @@ class CorrectIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     label: str = Field(..., min_length=1, max_length=64)
-    recognition_id: str | None = None
+    recognition_id: str | None = Field(
+        None, min_length=1, max_length=64, pattern=ID_PATTERN, description="from /v1/recognize"
+    )
     views: list[str] | None = None
 
 

@@ -6,21 +6,30 @@ import ipaddress
 from functools import cached_property
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ROLES = ("read", "teach", "admin")
+#: A key must resist guessing: 16 characters from 8 or more distinct symbols is >= 48 bits even
+#: for the smallest alphabet allowed, and token_urlsafe(24) gives 192.
+MIN_KEY_LENGTH = 16
+MIN_KEY_DISTINCT = 8
 
 
 class Settings(BaseSettings):
     """Validated at start-up; a bad value stops the process with a message naming the field."""
 
-    model_config = SettingsConfigDict(env_prefix="DEN3D_", extra="ignore", frozen=True)
+    # hide_input_in_errors: a bad value is named by its field, never echoed (it may be a key or
+    # a database URL with a password in it).
+    model_config = SettingsConfigDict(
+        env_prefix="DEN3D_", extra="ignore", frozen=True, hide_input_in_errors=True
+    )
 
     database_url: str = "sqlite:///./var/den3d.db"
     """SQLAlchemy URL: SQLite (default, one machine) or postgresql+psycopg://... (a fleet)."""
-    api_keys: str = ""
-    """Comma-separated ``role:key`` pairs; roles read < teach < admin (``read:K1,admin:K3``)."""
+    api_keys: SecretStr = SecretStr("")
+    """Comma-separated ``role:key`` pairs; roles read < teach < admin (``read:K1,admin:K3``).
+    Each key: at least 16 characters, 8 of them distinct (``secrets.token_urlsafe(24)``)."""
     auth_disabled: bool = False
     """Run without any key check. Only for local development; refused off loopback."""
     host: str = "127.0.0.1"
@@ -64,6 +73,15 @@ class Settings(BaseSettings):
     """Largest single encoded image accepted."""
     max_image_pixels: int = Field(16_000_000, ge=1024)
     """Largest decoded image (width x height): decompression-bomb guard (422 above)."""
+    min_view_side: int = Field(16, ge=1, le=1024)
+    """Smallest width or height of a view in pixels (422 below): a 1x1 view carries nothing and
+    would be scaled up 128 times."""
+    max_view_aspect: float = Field(8.0, ge=1.0)
+    """Largest width/height (or height/width) ratio of a view (422 above): a 4000x16 strip
+    fitted into a square leaves the object a line a pixel high."""
+    auth_failures_per_minute: int = Field(30, ge=1)
+    """Failed key checks one client address may make in a minute before it gets 429 for the rest
+    of that minute (guessing keys online)."""
     max_examples_per_request: int = Field(64, ge=1)
     """Most view triplets one teach request may carry."""
     max_top_k: int = Field(20, ge=1)
@@ -157,8 +175,11 @@ class Settings(BaseSettings):
 
     @field_validator("api_keys")
     @classmethod
-    def _keys(cls, v: str) -> str:
-        parse_api_keys(v)
+    def _keys(cls, v: SecretStr) -> SecretStr:
+        spec = v.get_secret_value()
+        if spec and not parse_api_keys(spec):
+            # ",", " , " or ",,,": someone meant to configure keys; never read that as "open".
+            raise ValueError("DEN3D_API_KEYS is set but holds no 'role:key' entry")
         return v
 
     @model_validator(mode="after")
@@ -167,7 +188,8 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"DEN3D_AUTH_DISABLED=true is only allowed on a loopback host, not {self.host!r}"
             )
-        if not self.api_keys and not self.auth_disabled and not is_loopback(self.host):
+        # Decided on the parsed key set, never on the raw string.
+        if not self.keys and not self.auth_disabled and not is_loopback(self.host):
             raise ValueError(
                 f"no DEN3D_API_KEYS configured: refusing to serve on non-loopback {self.host!r}"
             )
@@ -177,15 +199,6 @@ class Settings(BaseSettings):
     def _cloud_limits(self) -> Settings:
         if self.min_cloud_points > self.max_cloud_points:
             raise ValueError("min_cloud_points must not exceed max_cloud_points")
-        return self
-
-    @model_validator(mode="after")
-    def _worker_liveness(self) -> Settings:
-        if self.worker_stale_s < 2 * self.worker_heartbeat_s:
-            # One late beat (a busy database, a loaded machine) must not read as a dead worker.
-            raise ValueError("worker_stale_s must be at least twice worker_heartbeat_s")
-        if self.worker_restart_backoff_max_s < self.worker_restart_backoff_s:
-            raise ValueError("worker_restart_backoff_max_s must not be below the first backoff")
         return self
 
     @model_validator(mode="after")
@@ -210,10 +223,19 @@ class Settings(BaseSettings):
                 ) from None
         return v
 
+    @model_validator(mode="after")
+    def _worker_liveness(self) -> Settings:
+        if self.worker_stale_s < 2 * self.worker_heartbeat_s:
+            # One late beat (a busy database, a loaded machine) must not read as a dead worker.
+            raise ValueError("worker_stale_s must be at least twice worker_heartbeat_s")
+        if self.worker_restart_backoff_max_s < self.worker_restart_backoff_s:
+            raise ValueError("worker_restart_backoff_max_s must not be below the first backoff")
+        return self
+
     @cached_property
     def keys(self) -> dict[str, str]:
         """key -> role."""
-        return parse_api_keys(self.api_keys)
+        return parse_api_keys(self.api_keys.get_secret_value())
 
     @property
     def open_access(self) -> bool:
@@ -233,8 +255,12 @@ def parse_api_keys(spec: str) -> dict[str, str]:
         key = key.strip()
         if not sep or role not in ROLES:
             raise ValueError(f"API key entries look like 'role:key' with role in {ROLES}")
-        if len(key) < 8:
-            raise ValueError(f"API keys must be at least 8 characters (role {role})")
+        if len(key) < MIN_KEY_LENGTH or len(set(key)) < MIN_KEY_DISTINCT:
+            raise ValueError(
+                f"API keys must be at least {MIN_KEY_LENGTH} characters with at least "
+                f"{MIN_KEY_DISTINCT} distinct ones (role {role}); generate one with "
+                "python -c 'import secrets; print(secrets.token_urlsafe(24))'"
+            )
         if key in keys:
             raise ValueError(f"the same API key is listed twice (role {role})")
         keys[key] = role

@@ -36,6 +36,11 @@ def get_by_name(session: Session, name: str) -> Category | None:
     return session.scalars(select(Category).where(Category.name == name)).one_or_none()
 
 
+def list_names(session: Session) -> list[str]:
+    """Every category's name, in creation order."""
+    return list(session.scalars(select(Category.name).order_by(Category.id)))
+
+
 def get_or_create(session: Session, name: str) -> Category:
     """The category called ``name``, created (and flushed) if it does not exist yet.
 

@@ -31,7 +31,7 @@ from sqlalchemy.engine import URL, ExceptionContext, make_url
 from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from storage.errors import DatabaseMissingError, StorageUnavailableError
+from storage.errors import DatabaseMissingError, StorageBusyError, StorageUnavailableError
 
 #: Execution option read by the SQLite ``begin`` hook: "IMMEDIATE" or "DEFERRED".
 SQLITE_BEGIN_OPTION = "den3d_sqlite_begin"
@@ -122,7 +122,9 @@ def _translate_unavailable(context: ExceptionContext) -> BaseException | None:
     if not unavailable:
         return None
     url = context.engine.url.render_as_string(hide_password=True) if context.engine else "?"
-    error = StorageUnavailableError(f"database {url} is unavailable: {original}")
+    busy = "database is locked" in str(original).lower()
+    cls = StorageBusyError if busy else StorageUnavailableError
+    error = cls(f"database {url} is {'busy' if busy else 'unavailable'}: {original}")
     error.__cause__ = context.sqlalchemy_exception or original
     return error
 

@@ -17,6 +17,14 @@ class StorageUnavailableError(StorageError):
     """The database cannot be reached (refused connection, bad host, timeout, locked too long)."""
 
 
+class StorageBusyError(StorageUnavailableError):
+    """A SQLite write lock was not obtained within the busy timeout: contention, not an outage.
+
+    A subclass so that every "retry later" path still treats it as one; the service answers it
+    with its own 503 title and a short Retry-After.
+    """
+
+
 class DatabaseMissingError(StorageError):
     """The configured database was never created (no SQLite file, or no den3d schema in it).
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from fastapi import APIRouter, Header, Query, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
@@ -22,8 +22,15 @@ from service.auth import ReadRole, TeachRole
 from service.core import MONTAGE_MEDIA_TYPE, RecognitionResult, TeachResult, request_digest
 from service.deps import ServiceDep
 from service.errors import PayloadTooLarge, Unprocessable
-from service.http_input import read_json, require_media
-from service.routers.objects import ERRORS, JSON, _accepted, _recognition
+from service.http_input import parse_json, require_media
+from service.routers.common import (
+    ERRORS,
+    JSON,
+    IdempotencyKey,
+    Wait,
+    answer_teach,
+    recognition_body,
+)
 from service.schemas import CloudIn, Recognition, TeachAccepted, TeachCloudIn
 from service.settings import Settings
 
@@ -134,7 +141,12 @@ def points_from_json(rows: list[list[float]], settings: Settings) -> np.ndarray:
 async def read_cloud(request: Request, settings: Settings, model: type[Any]) -> CloudBody:
     mt = require_media(request, CLOUD_MEDIA)
     if mt == JSON:
-        body = await read_json(request, model)
+        raw = await request.body()
+        # Each point is one "[": a cheap upper bound that refuses a 3M-point body at once
+        # instead of after seconds of parsing (the exact count is checked after parsing).
+        if raw.count(b"[") - 1 > settings.max_cloud_points:
+            _check_count(raw.count(b"[") - 1, settings)
+        body = await run_in_threadpool(parse_json, raw, model)
         points = await run_in_threadpool(points_from_json, body.points, settings)
         return CloudBody(points, getattr(body, "label", None), getattr(body, "top_k", None))
     raw = await request.body()
@@ -165,7 +177,7 @@ async def recognize_cloud(
         decode_ms = (time.perf_counter() - t0) * 1000  # parsing + projection
         return service.recognize(triplet, top_k=k, decode_ms=decode_ms)
 
-    return _recognition(await run_in_threadpool(work))
+    return recognition_body(await run_in_threadpool(work))
 
 
 @router.post(
@@ -182,8 +194,8 @@ async def teach_cloud(
     service: ServiceDep,
     _role: TeachRole,
     label: str | None = Query(None, min_length=1, max_length=64, description="or JSON 'label'"),
-    wait: bool = Query(False, description="block until the learning job has finished"),
-    idempotency_key: str | None = Header(None, alias="Idempotency-Key", max_length=200),
+    wait: Wait = False,
+    idempotency_key: IdempotencyKey = None,
 ) -> Response:
     cloud = await read_cloud(request, service.settings, TeachCloudIn)
     if label is not None and cloud.label is not None and label != cloud.label:
@@ -206,10 +218,4 @@ async def teach_cloud(
             packed_views=[triplet.to_png()],
         )
 
-    result = await run_in_threadpool(work)
-    job = None
-    if wait:
-        job = await run_in_threadpool(
-            service.wait_for_job, result.job_id, service.settings.teach_wait_timeout_s
-        )
-    return _accepted(result, job)
+    return await answer_teach(service, await run_in_threadpool(work), wait)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from fastapi import APIRouter, FastAPI, Header, Query, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi import APIRouter, FastAPI, Query, Request
+from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from service.auth import ReadRole, TeachRole
@@ -16,38 +16,30 @@ from service.errors import Unprocessable
 from service.http_input import (
     decode_b64_views,
     int_field,
+    parse_json,
     read_json,
     read_multipart,
     require_media,
+)
+from service.routers.common import (
+    ERRORS,
+    JSON,
+    MULTIPART,
+    IdempotencyKey,
+    Wait,
+    answer_teach,
+    recognition_body,
 )
 from service.schemas import (
     CorrectIn,
     Problem,
     Recognition,
     RecognizeIn,
-    ScoredLabel,
     TeachAccepted,
     TeachIn,
 )
 
 router = APIRouter(prefix="/v1", tags=["objects"])
-
-ERRORS: dict[int | str, dict[str, Any]] = {
-    code: {"model": Problem, "description": why}
-    for code, why in {
-        400: "malformed body (cannot be parsed as its Content-Type)",
-        401: "missing or unknown API key",
-        403: "the key's role is too low",
-        409: "no model yet / conflict",
-        413: "body or image too large",
-        415: "unsupported Content-Type",
-        422: "invalid input (with the reason)",
-        503: "database unavailable (Retry-After)",
-    }.items()
-}
-
-MULTIPART = "multipart/form-data"
-JSON = "application/json"
 
 
 def _views_body(extra: dict[str, Any], required: list[str]) -> dict[str, Any]:
@@ -89,7 +81,7 @@ def document_json_bodies(app: FastAPI) -> None:
             return app.openapi_schema
         schema = build()
         components = schema.setdefault("components", {}).setdefault("schemas", {})
-        for model in (RecognizeIn, TeachIn):
+        for model in (RecognizeIn, TeachIn, CorrectIn):
             body = model.model_json_schema(ref_template="#/components/schemas/{model}")
             for name, sub in body.pop("$defs", {}).items():
                 components.setdefault(name, sub)
@@ -98,18 +90,6 @@ def document_json_bodies(app: FastAPI) -> None:
         return schema
 
     app.openapi = openapi  # type: ignore[method-assign]
-
-
-def _recognition(r: RecognitionResult) -> Recognition:
-    return Recognition(
-        label=r.label,
-        confidence=r.confidence,
-        known=r.known,
-        top_k=[ScoredLabel(label=s.label, score=s.score) for s in r.top_k],
-        model_version=r.model_version,
-        recognition_id=r.recognition_id,
-        timings_ms=r.timings_ms,
-    )
 
 
 @router.post(
@@ -149,22 +129,7 @@ async def recognize(
         decode_ms = (time.perf_counter() - t0) * 1000
         return service.recognize(triplet, top_k=k, decode_ms=decode_ms)
 
-    return _recognition(await run_in_threadpool(work))
-
-
-def _accepted(result: TeachResult, job: dict[str, Any] | None = None) -> JSONResponse:
-    body = result.body()
-    if job is not None:
-        body["job"] = job
-    status = 200 if job is not None and job["status"] in ("succeeded", "failed") else 202
-    if result.replayed:
-        status = result.status_code if job is None else status
-    headers = {"Location": f"/v1/jobs/{result.job_id}"}
-    if result.replayed:
-        headers["Idempotent-Replayed"] = "true"
-    return JSONResponse(
-        TeachAccepted.model_validate(body).model_dump(mode="json"), status, headers=headers
-    )
+    return recognition_body(await run_in_threadpool(work))
 
 
 @router.post(
@@ -180,17 +145,21 @@ async def teach(
     request: Request,
     service: ServiceDep,
     _role: TeachRole,
-    wait: bool = Query(False, description="block until the learning job has finished"),
-    idempotency_key: str | None = Header(None, alias="Idempotency-Key", max_length=200),
+    wait: Wait = False,
+    idempotency_key: IdempotencyKey = None,
 ) -> Response:
     mt = require_media(request, (MULTIPART, JSON))
     max_bytes = service.settings.max_image_bytes
     if mt == JSON:
-        body: TeachIn = await read_json(request, TeachIn)
-        if len(body.examples) > service.settings.max_examples_per_request:
-            raise Unprocessable(
-                f"at most {service.settings.max_examples_per_request} examples per request"
-            )
+        limit = service.settings.max_examples_per_request
+        raw = await request.body()
+        # A cheap upper bound first (base64 and labels hold no quotes), so a body of a million
+        # examples is refused at once rather than after seconds of validation.
+        if raw.count(b'"views"') > limit:
+            raise Unprocessable(f"examples: at most {limit} examples per request")
+        body = await run_in_threadpool(parse_json, raw, TeachIn)
+        if len(body.examples) > limit:
+            raise Unprocessable(f"examples: at most {limit} examples per request")
         label = body.label
         examples = [
             decode_b64_views(e.views, max_bytes, f"examples[{i}].views")
@@ -210,13 +179,7 @@ async def teach(
             label, triplets, idempotency_key=idempotency_key, request_digest=digest
         )
 
-    result = await run_in_threadpool(work)
-    job = None
-    if wait:
-        job = await run_in_threadpool(
-            service.wait_for_job, result.job_id, service.settings.teach_wait_timeout_s
-        )
-    return _accepted(result, job)
+    return await answer_teach(service, await run_in_threadpool(work), wait)
 
 
 @router.post(
@@ -225,15 +188,24 @@ async def teach(
     status_code=202,
     response_model=TeachAccepted,
     responses={**ERRORS, 404: {"model": Problem, "description": "recognition unknown/expired"}},
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {JSON: {"schema": {"$ref": "#/components/schemas/CorrectIn"}}},
+        }
+    },
     summary="Correct a recognition (by id, or by resending the views) with the right label",
 )
 async def correct(
-    body: CorrectIn,
+    request: Request,
     service: ServiceDep,
     _role: TeachRole,
-    wait: bool = Query(False, description="block until the learning job has finished"),
-    idempotency_key: str | None = Header(None, alias="Idempotency-Key", max_length=200),
+    wait: Wait = False,
+    idempotency_key: IdempotencyKey = None,
 ) -> Response:
+    # Read by hand, after the key check: a FastAPI body parameter would be parsed first.
+    require_media(request, (JSON,))
+    body: CorrectIn = await read_json(request, CorrectIn)
     if (body.recognition_id is None) == (body.views is None):
         raise Unprocessable("send exactly one of recognition_id or views")
     if body.recognition_id is not None:
@@ -260,9 +232,4 @@ async def correct(
             )
 
         result = await run_in_threadpool(work)
-    job = None
-    if wait:
-        job = await run_in_threadpool(
-            service.wait_for_job, result.job_id, service.settings.teach_wait_timeout_s
-        )
-    return _accepted(result, job)
+    return await answer_teach(service, result, wait)

@@ -2,37 +2,68 @@
 
 from __future__ import annotations
 
-from typing import Literal
+import re
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Path, Query
 from fastapi.responses import Response
+from pydantic import BeforeValidator
 from starlette.concurrency import run_in_threadpool
 
 from service.auth import AdminRole, ReadRole
 from service.deps import ServiceDep
-from service.routers.objects import ERRORS
-from service.schemas import CategoryList, Job, JobList, ModelList, ModelVersionDetail, Problem
+from service.routers.common import ERRORS
+from service.schemas import (
+    ID_PATTERN,
+    CategoryList,
+    Job,
+    JobList,
+    ModelList,
+    ModelVersionDetail,
+    Problem,
+)
+
+
+def _canonical_int(value: Any) -> Any:
+    if isinstance(value, str) and not re.fullmatch(r"[1-9][0-9]{0,9}", value):
+        raise ValueError("must be a positive integer written in plain digits, e.g. 3")
+    return value
+
 
 router = APIRouter(prefix="/v1", tags=["ops"])
+
+#: Canonical decimal integers only: "1.0", "+1", " 1", "01" and "1_0" (which int() reads as 10)
+#: are refused, not resolved to a version the client did not name.
+VersionPath = Annotated[
+    int,
+    BeforeValidator(_canonical_int),
+    Path(ge=1, le=2**31 - 1, description="model version (a canonical decimal integer)"),
+]
+IdPath = Annotated[str, Path(max_length=64, pattern=ID_PATTERN)]
 NOT_FOUND = {**ERRORS, 404: {"model": Problem, "description": "not found"}}
 
 
+def _shown_to(job: dict[str, Any], role: str) -> Job:
+    """A failed job's traceback is for admins (and the server log); others get its first line."""
+    if role != "admin" and job.get("error"):
+        job = {**job, "error": str(job["error"]).split("\n", 1)[0]}
+    return Job.model_validate(job)
+
+
 @router.get("/jobs/{job_id}", operation_id="getJob", response_model=Job, responses=NOT_FOUND)
-async def get_job(
-    service: ServiceDep, _role: ReadRole, job_id: str = Path(..., max_length=64)
-) -> Job:
-    return Job.model_validate(await run_in_threadpool(service.job, job_id))
+async def get_job(service: ServiceDep, role: ReadRole, job_id: IdPath) -> Job:
+    return _shown_to(await run_in_threadpool(service.job, job_id), role)
 
 
 @router.get("/jobs", operation_id="listJobs", response_model=JobList, responses=ERRORS)
 async def list_jobs(
     service: ServiceDep,
-    _role: ReadRole,
+    role: ReadRole,
     limit: int = Query(50, ge=1, le=500),
     status: Literal["queued", "running", "succeeded", "failed"] | None = None,
 ) -> JobList:
     jobs = await run_in_threadpool(service.jobs, limit, status)
-    return JobList(jobs=[Job.model_validate(j) for j in jobs])
+    return JobList(jobs=[_shown_to(j, role) for j in jobs])
 
 
 @router.get("/models", operation_id="listModels", response_model=ModelList, responses=ERRORS)
@@ -52,7 +83,7 @@ async def list_models(
     responses=NOT_FOUND,
 )
 async def get_model(
-    service: ServiceDep, _role: ReadRole, version: int = Path(..., ge=1, le=2**31 - 1)
+    service: ServiceDep, _role: ReadRole, version: VersionPath
 ) -> ModelVersionDetail:
     return ModelVersionDetail.model_validate(await run_in_threadpool(service.model, version))
 
@@ -65,7 +96,7 @@ async def get_model(
     summary="Roll back or forward to a version (admin)",
 )
 async def activate_model(
-    service: ServiceDep, role: AdminRole, version: int = Path(..., ge=1, le=2**31 - 1)
+    service: ServiceDep, role: AdminRole, version: VersionPath
 ) -> ModelVersionDetail:
     detail = await run_in_threadpool(service.activate, version, f"api:{role}")
     return ModelVersionDetail.model_validate(detail)
@@ -85,7 +116,7 @@ async def list_categories(service: ServiceDep, _role: ReadRole) -> CategoryList:
     response_class=Response,
 )
 async def recognition_views(
-    service: ServiceDep, _role: ReadRole, recognition_id: str = Path(..., max_length=64)
+    service: ServiceDep, _role: ReadRole, recognition_id: IdPath
 ) -> Response:
     png = await run_in_threadpool(service.recognition_png, recognition_id)
     return Response(png, media_type="image/png")

@@ -21,7 +21,7 @@ from tests.conftest import coil20_triplet
 from tests.service.test_e2e import READ, Server
 
 ROOT = Path(__file__).resolve().parents[2]
-TEACH_KEY, READ_KEY = "e2e-teach-key", "e2e-read-key"
+TEACH_KEY, READ_KEY = "e2e-teach-key-00001", "e2e-read-key-00001"
 FAMILIES = ["chair", "torus", "mug"]
 
 

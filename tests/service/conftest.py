@@ -24,10 +24,10 @@ from tests.db_helpers import (
     temporary_database_url,
 )
 
-KEYS = "read:read-key-0001,teach:teach-key-0001,admin:admin-key-0001"
-READ = {"Authorization": "Bearer read-key-0001"}
-TEACH = {"Authorization": "Bearer teach-key-0001"}
-ADMIN = {"Authorization": "Bearer admin-key-0001"}
+KEYS = "read:read-key-0000-0001,teach:teach-key-0000-0001,admin:admin-key-0000-0001"
+READ = {"Authorization": "Bearer read-key-0000-0001"}
+TEACH = {"Authorization": "Bearer teach-key-0000-0001"}
+ADMIN = {"Authorization": "Bearer admin-key-0000-0001"}
 
 
 @pytest.fixture(params=BACKENDS)
@@ -52,7 +52,8 @@ def make_client(
         values: dict[str, Any] = {"database_url": database_url, "api_keys": KEYS}
         values.update(overrides)
         app = create_app(Settings(**values), backbone=backbone)
-        client = TestClient(app)
+        # A loopback Host: open mode (no keys) answers only requests addressed to localhost.
+        client = TestClient(app, base_url="http://localhost")
         client.__enter__()
         clients.append(client)
         return client

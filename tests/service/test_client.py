@@ -28,7 +28,7 @@ from service.schemas import ModelVersionDetail, Recognition, TeachAccepted
 from tests.conftest import coil20_triplet
 from tests.service.conftest import run_worker
 
-TEACH_KEY, ADMIN_KEY, READ_KEY = "teach-key-0001", "admin-key-0001", "read-key-0001"
+TEACH_KEY, ADMIN_KEY, READ_KEY = "teach-key-0000-0001", "admin-key-0000-0001", "read-key-0000-0001"
 
 
 def test_every_method_returns_the_server_models(client: TestClient, coil20: Path,

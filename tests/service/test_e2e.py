@@ -16,10 +16,10 @@ import pytest
 
 from tests.conftest import coil20_triplet
 
-KEYS = "read:e2e-read-key,teach:e2e-teach-key,admin:e2e-admin-key"
-TEACH = {"Authorization": "Bearer e2e-teach-key"}
-READ = {"Authorization": "Bearer e2e-read-key"}
-ADMIN = {"Authorization": "Bearer e2e-admin-key"}
+KEYS = "read:e2e-read-key-00001,teach:e2e-teach-key-00001,admin:e2e-admin-key-00001"
+TEACH = {"Authorization": "Bearer e2e-teach-key-00001"}
+READ = {"Authorization": "Bearer e2e-read-key-00001"}
+ADMIN = {"Authorization": "Bearer e2e-admin-key-00001"}
 OBJECTS = {"duck": 1, "block": 2, "car": 3, "cat": 4, "cup": 5}
 
 

@@ -109,5 +109,5 @@ def test_open_mode_on_loopback_only(make_client: Callable[..., TestClient]) -> N
     with pytest.raises(ValidationError, match="refusing"):
         Settings(api_keys="", host="0.0.0.0")
     with pytest.raises(ValidationError, match="loopback"):
-        Settings(auth_disabled=True, host="10.1.2.3", api_keys="read:abcdefgh1")
-    Settings(api_keys="read:abcdefgh1", host="0.0.0.0")
+        Settings(auth_disabled=True, host="10.1.2.3", api_keys="read:abcdefgh-12345678")
+    Settings(api_keys="read:abcdefgh-12345678", host="0.0.0.0")

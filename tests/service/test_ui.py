@@ -29,7 +29,7 @@ CHROMIUM_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
     "--disable-component-update", "--disable-sync", "--no-first-run",
 ]
-READ_KEY, TEACH_KEY, ADMIN_KEY = "e2e-read-key", "e2e-teach-key", "e2e-admin-key"
+READ_KEY, TEACH_KEY, ADMIN_KEY = "e2e-read-key-00001", "e2e-teach-key-00001", "e2e-admin-key-00001"
 TAUGHT = {"duck": 1, "block": 2, "car": 3}
 
 

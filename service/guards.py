@@ -1,0 +1,149 @@
+"""ASGI guards that run before routing: the body-size limit and the open-mode loopback guard.
+
+Both are plain ASGI (not ``BaseHTTPMiddleware``), answer with the same problem bodies as every
+other error, and cost a dict lookup on the request path.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from urllib.parse import urlsplit
+
+from fastapi import Request
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.errors import PayloadTooLarge, problem
+
+#: Methods a browser may send cross-site; everything else changes state.
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+class BodyLimit:
+    """Refuse bodies over ``limit`` bytes with 413, by Content-Length and while streaming.
+
+    A chunked body that grows past the limit raises :class:`PayloadTooLarge` from ``receive``;
+    the route's error handler answers it (413 with the reason), or this guard does when it
+    escapes before a response started.
+    """
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        length = _header(scope, b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            await self._reject(scope, receive, send)
+            return
+        seen = 0
+        started = False
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise PayloadTooLarge(self._reason())
+            return message
+
+        async def tracked(message: Message) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, limited, tracked)
+        except PayloadTooLarge:
+            if started:
+                raise
+            await self._reject(scope, receive, send)
+
+    def _reason(self) -> str:
+        return f"request body exceeds {self.limit} bytes (DEN3D_MAX_BODY_BYTES)"
+
+    async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
+        response = problem(413, "Payload too large", self._reason(), Request(scope, receive))
+        # The rest of the body is not read: close rather than leave it in the connection.
+        response.headers["Connection"] = "close"
+        await response(scope, receive, send)
+
+
+class LoopbackGuard:
+    """With no API keys (open mode), answer only requests a local client meant for us.
+
+    * The ``Host`` must be a loopback name (``localhost``, ``*.localhost``, ``127.0.0.0/8``,
+      ``[::1]``): a DNS-rebinding page reaches 127.0.0.1 under its own name and is refused.
+    * A state-changing request (anything but GET/HEAD/OPTIONS) with a foreign ``Origin`` or with
+      ``Sec-Fetch-Site: cross-site`` is refused: a multipart or body-less POST is a "simple"
+      request that any web page can make a browser send without a CORS preflight.
+
+    Off in keyed mode: there a request needs ``Authorization``, which no page can add to a
+    cross-site request without a preflight, and den3d answers no preflight.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        reason = refusal(scope)
+        if reason is None:
+            await self.app(scope, receive, send)
+            return
+        response = problem(403, "Forbidden", reason, Request(scope, receive))
+        await response(scope, receive, send)
+
+
+def refusal(scope: Scope) -> str | None:
+    """Why open mode refuses this request, or None."""
+    host = _header(scope, b"host")
+    if host is not None and not is_loopback_name(_hostname(host.decode("latin-1"))):
+        return (
+            "this den3d runs without API keys and only answers requests addressed to localhost "
+            "or a loopback address (DNS-rebinding guard); configure DEN3D_API_KEYS to serve "
+            "other names"
+        )
+    if scope["method"] in SAFE_METHODS:
+        return None
+    origin = _header(scope, b"origin")
+    if origin is not None:
+        name = urlsplit(origin.decode("latin-1")).hostname if origin != b"null" else None
+        if name is None or not is_loopback_name(name):
+            return (
+                "cross-site request refused: this den3d runs without API keys, so it accepts "
+                "state-changing requests only from local pages and non-browser clients"
+            )
+    if _header(scope, b"sec-fetch-site") == b"cross-site":
+        return "cross-site request refused (Sec-Fetch-Site: cross-site) in open mode"
+    return None
+
+
+def is_loopback_name(name: str) -> bool:
+    """``localhost``, a ``.localhost`` name (RFC 6761: never resolved by DNS), or a loopback IP."""
+    name = name.strip().rstrip(".").lower()
+    if name == "localhost" or name.endswith(".localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(name.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def _hostname(host: str) -> str:
+    """The name part of a Host header: ``[::1]:8000`` -> ``::1``, ``a:80`` -> ``a``."""
+    if host.startswith("["):
+        return host[1:].split("]", 1)[0]
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+def _header(scope: Scope, name: bytes) -> bytes | None:
+    for key, value in scope.get("headers") or ():
+        if key == name:
+            return bytes(value)
+    return None

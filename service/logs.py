@@ -1,0 +1,51 @@
+"""Log lines that a client cannot forge or use to drive the operator's terminal.
+
+Request paths, headers and labels end up in log messages (uvicorn's access log, error logs).
+A decoded path can hold a NUL, an ANSI escape (``\\x1b[2J``) or a newline that starts a fake
+log line. :func:`install` makes every log record escape control characters in its message and
+string arguments, for every logger of the process (den3d's and uvicorn's alike), before any
+handler formats it. Tracebacks (``exc_info``) are left as they are: their newlines are real.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from typing import Any
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+_installed = False
+
+
+def escape_controls(text: str) -> str:
+    """``text`` with every C0/C1 control character written as ``\\xNN``."""
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", text)
+
+
+def _clean(value: Any) -> Any:
+    if isinstance(value, str):
+        return escape_controls(value)
+    if isinstance(value, bytes):
+        return escape_controls(value.decode("latin-1"))
+    return value
+
+
+def install() -> None:
+    """Escape control characters in every log record created from now on (idempotent)."""
+    global _installed
+    if _installed:
+        return
+    make_record = logging.getLogRecordFactory()
+
+    def factory(*args: Any, **kwargs: Any) -> logging.LogRecord:
+        record = make_record(*args, **kwargs)
+        if isinstance(record.msg, str):
+            record.msg = escape_controls(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(_clean(a) for a in record.args)
+        elif isinstance(record.args, dict):
+            record.args = {k: _clean(v) for k, v in record.args.items()}
+        return record
+
+    logging.setLogRecordFactory(factory)
+    _installed = True

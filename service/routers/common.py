@@ -1,0 +1,98 @@
+"""What the object routers share: the error table, headers, the 202/200/replay answer, ``?wait``."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Annotated, Any
+
+from fastapi import Header, Query
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from service.core import Den3dService, RecognitionResult, TeachResult
+from service.schemas import Problem, Recognition, ScoredLabel, TeachAccepted
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": Problem, "description": why}
+    for code, why in {
+        400: "malformed body (cannot be parsed as its Content-Type)",
+        401: "missing or unknown API key",
+        403: "the key's role is too low",
+        409: "no model yet / conflict",
+        413: "body or image too large",
+        415: "unsupported Content-Type",
+        422: "invalid input (with the reason)",
+        429: "too many failed key checks from this address (Retry-After)",
+        503: "database unavailable or busy (Retry-After)",
+    }.items()
+}
+
+MULTIPART = "multipart/form-data"
+JSON = "application/json"
+
+#: Printable ASCII, 1-200 characters: an empty or control-character key is refused (422), never
+#: used as a real key that unrelated requests would then collide on.
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        alias="Idempotency-Key",
+        min_length=1,
+        max_length=200,
+        pattern=r"^[\x21-\x7e]+$",
+        description="retry-safe key (printable ASCII, no spaces): a retry replays the answer",
+    ),
+]
+Wait = Annotated[bool, Query(description="block until the learning job has finished")]
+
+#: First and longest pause between two looks at a job that ``?wait=true`` waits for.
+_WAIT_FIRST_S, _WAIT_MAX_S = 0.05, 0.5
+
+
+def recognition_body(r: RecognitionResult) -> Recognition:
+    return Recognition(
+        label=r.label,
+        confidence=r.confidence,
+        known=r.known,
+        top_k=[ScoredLabel(label=s.label, score=s.score) for s in r.top_k],
+        model_version=r.model_version,
+        recognition_id=r.recognition_id,
+        timings_ms=r.timings_ms,
+    )
+
+
+async def await_job(service: Den3dService, job_id: str, timeout_s: float) -> dict[str, Any]:
+    """Wait for a job on the event loop: no thread is held while waiting (a thread only for
+    each short look), so a thousand waiting teaches cannot starve recognize or the key check."""
+    deadline = time.monotonic() + timeout_s
+    pause = _WAIT_FIRST_S
+    while True:
+        job = await run_in_threadpool(service.job, job_id)
+        done = job["status"] in ("succeeded", "failed")
+        if done or time.monotonic() >= deadline:
+            if job["status"] == "succeeded" and job.get("result_version") is not None:
+                # Swap now rather than at the next poll: a client that waited for its
+                # version must be able to recognize with it on the very next request.
+                await run_in_threadpool(service.registry.refresh)
+            return job
+        await asyncio.sleep(min(pause, max(0.0, deadline - time.monotonic())))
+        pause = min(pause * 1.5, _WAIT_MAX_S)
+
+
+async def answer_teach(service: Den3dService, result: TeachResult, wait: bool) -> JSONResponse:
+    """202 with the job (200 once it has ended, under ``?wait=true``); a replay says so."""
+    job = None
+    if wait:
+        job = await await_job(service, result.job_id, service.settings.teach_wait_timeout_s)
+    body = result.body()
+    if job is not None:
+        body["job"] = job
+    status = 200 if job is not None and job["status"] in ("succeeded", "failed") else 202
+    if result.replayed:
+        status = result.status_code if job is None else status
+    headers = {"Location": f"/v1/jobs/{result.job_id}"}
+    if result.replayed:
+        headers["Idempotent-Replayed"] = "true"
+    return JSONResponse(
+        TeachAccepted.model_validate(body).model_dump(mode="json"), status, headers=headers
+    )
