@@ -25,17 +25,7 @@ from service.logs import escape_controls
 from service.settings import Settings
 from storage import job_repository
 from tests.faults.processes import synthetic_triplet
-from tests.service.conftest import (  # noqa: F401  (fixtures)
-    ADMIN,
-    KEYS,
-    READ,
-    TEACH,
-    b64,
-    database_url,
-    make_client,
-    multipart,
-    service_of,
-)
+from tests.service.conftest import ADMIN, KEYS, READ, TEACH, b64, multipart, service_of
 
 LOOKALIKES = ["Cup", "CUP", "\u0441up", "\uff43\uff55\uff50"]  # Cyrillic es; fullwidth
 
@@ -357,5 +347,6 @@ def test_a_million_example_teach_is_refused_at_once(
 ) -> None:
     client = make_client()
     body = json.dumps({"label": "cup", "examples": [{"views": []}] * 200_000}).encode()
-    r = client.post("/v1/teach", content=body, headers={**TEACH, "Content-Type": "application/json"})
+    headers = {**TEACH, "Content-Type": "application/json"}
+    r = client.post("/v1/teach", content=body, headers=headers)
     assert r.status_code == 422 and "at most 64 examples" in r.json()["detail"]
