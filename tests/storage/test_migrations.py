@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import threading
+from datetime import UTC, datetime
 
+import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
@@ -88,3 +90,55 @@ def test_concurrent_start_ups_migrate_once(database_url: str) -> None:
         assert _schema_diffs(engine) == []
     finally:
         engine.dispose()
+
+
+def test_a_0001_database_upgrades_in_place_keeping_every_row(database_url: str) -> None:
+    # A database made by the previous release (revision 0001) with a version, examples-free
+    # jobs of every kind of ending; upgrading must keep them all and fill jobs.outcome in.
+    engine = make_engine(database_url)
+    try:
+        config = alembic_config()
+        with engine.begin() as connection:
+            config.attributes["connection"] = connection
+            command.upgrade(config, "0001")
+        assert "worker_heartbeats" not in inspect(engine).get_table_names()
+        with engine.begin() as c:
+            c.execute(text(
+                "INSERT INTO model_versions (version, head, head_sha256, backbone_identity, "
+                "categories, hidden_sizes, params, report, created_at) VALUES (1, :h, 'x', 'bb', "
+                "'[\"a\", \"b\"]', '[4]', 10, '{}', :t)"
+            ), {"h": b"head", "t": _t()})
+            rows = [
+                ("j1", "succeeded", 1, None),
+                ("j2", "succeeded", None, "a model needs two categories; only 'a' ..."),
+                ("j3", "succeeded", None, "nothing new to learn"),
+                ("j4", "failed", None, None),
+                ("j5", "queued", None, None),
+            ]
+            for job_id, status, version, message in rows:
+                c.execute(text(
+                    "INSERT INTO jobs (id, kind, status, result_version, attempts, max_attempts, "
+                    "message, created_at) VALUES (:id, 'learn', :s, :v, 1, 3, :m, :t)"
+                ), {"id": job_id, "s": status, "v": version, "m": message, "t": _t()})
+        run_migrations(engine)
+        assert _schema_diffs(engine) == []
+        with engine.connect() as c:
+            got = dict(c.execute(text("SELECT id, outcome FROM jobs")).all())
+            assert c.execute(text("SELECT count(*) FROM model_versions")).scalar_one() == 1
+        assert got == {
+            "j1": "learned",
+            "j2": "waiting_for_second_category",
+            "j3": "nothing_to_learn",
+            "j4": None,
+            "j5": None,
+        }
+        # The new CHECK constraint holds on both engines.
+        with pytest.raises(Exception, match=r"(?i)check"), engine.begin() as c:
+            c.execute(text("UPDATE jobs SET outcome = 'bogus' WHERE id = 'j1'"))
+    finally:
+        engine.dispose()
+
+
+def _t() -> datetime:
+    # What UTCDateTime binds on SQLite (naive UTC); PostgreSQL reads it as UTC too.
+    return datetime.now(UTC).replace(tzinfo=None)
