@@ -1,5 +1,8 @@
 """What a client sends becomes a tensor: three grey views of one object, ``(3, S, S)`` in [-1, 1].
 
+A triplet may also keep the views' colour (``ViewTriplet.colour``, ``(3, S, S, 3)`` RGB), for the
+per-view colour fusions of :mod:`models.fusion`; the grey views are always there.
+
 Two sources produce a :class:`ViewTriplet`:
 
 * **Images** (:meth:`ViewTriplet.from_images`): three PNG/JPEG files, arrays or Pillow images,
@@ -46,10 +49,13 @@ __all__ = [
     "DEFAULT_MAX_POINTS",
     "DEFAULT_MIN_POINTS",
     "PREPROCESSING_VERSION",
+    "VIEW_FUSIONS",
     "ImageSource",
     "ViewTriplet",
     "check_image_size",
+    "check_view_fusion",
     "decode_image",
+    "decode_image_rgb",
     "orthographic_views",
     "preprocessing_identity",
     "stack_tensors",
@@ -65,10 +71,25 @@ DEFAULT_MAX_IMAGE_BYTES = 20 * 1024 * 1024
 PREPROCESSING_VERSION = "v1"
 """Bump whenever any preprocessing detail changes: cached features keyed by the old one go stale."""
 
+VIEW_FUSIONS = (
+    "stacked",
+    "per-view-mean",
+    "per-view-max",
+    "per-view-mean-colour",
+    "per-view-max-colour",
+)
+"""How the three views reach the backbone (:class:`models.fusion.ViewFusion`): ``stacked`` is the
+paper's (three grey views as the channels of one image, one pass); ``per-view-POOL[-colour]``
+embeds each view on its own (grey copied to three channels, or its colour) and pools the three
+features element-wise (mean or max)."""
+
 DEFAULT_MIN_POINTS = 32
 """Fewer points than this give a meaningless principal frame and mostly empty views."""
 DEFAULT_MAX_POINTS = 500_000
 """Bounds the work per request; a segmented object from a depth camera has far fewer points."""
+MIN_VIEW_PIXELS = 9
+"""Fewest distinct pixels (a 3x3 patch) each depth view of a cloud must cover, before splatting:
+a cloud that projects to a dot in some view (a line seen end-on, two clusters) shows no shape."""
 
 # Backbones downsample by 32, so view sides are multiples of it; 1024 bounds memory per batch.
 _IMAGE_SIZE_STEP = 32
@@ -94,18 +115,34 @@ ImageSource: TypeAlias = bytes | bytearray | memoryview | np.ndarray | Image.Ima
 _BYTES_TYPES = (bytes, bytearray, memoryview)
 
 
-def preprocessing_identity(image_size: int = DEFAULT_IMAGE_SIZE) -> str:
+def preprocessing_identity(image_size: int = DEFAULT_IMAGE_SIZE, fusion: str = "stacked") -> str:
     """Name every preprocessing detail that changes the tensor, for storage next to cached features.
 
     Two triplets whose identities are equal went through the same pipeline; any change to it must
-    change :data:`PREPROCESSING_VERSION` (and so this string).
+    change :data:`PREPROCESSING_VERSION` (and so this string). ``fusion`` (one of
+    :data:`VIEW_FUSIONS`) is part of it: ``stacked`` gives the string every store written before
+    fusions existed holds (``order=v0,v1,v2``: the views are the channels in that order); a
+    per-view fusion names itself instead of the order, which its symmetric pooling ignores, and
+    a colour one says ``colour=rgb`` instead of ``grey=bt601`` (point-cloud depth views stay grey,
+    copied to the three channels). The string stays under the 256 characters storage keeps even
+    with an int8 runtime suffix.
     """
     size = check_image_size(image_size)
+    mode = check_view_fusion(fusion)
+    pixels = "colour=rgb" if mode.endswith("-colour") else "grey=bt601"
+    views = "order=v0,v1,v2" if mode == "stacked" else f"fusion={mode}"
     return (
-        f"views-{PREPROCESSING_VERSION}:grey=bt601;alpha=black;exif=transpose;"
-        f"fit=pad-square-center0;resize=bilinear-aa;size={size};range=[-1,1];order=v0,v1,v2;"
+        f"views-{PREPROCESSING_VERSION}:{pixels};alpha=black;exif=transpose;"
+        f"fit=pad-square-center0;resize=bilinear-aa;size={size};range=[-1,1];{views};"
         "points=pca-skew-rh-zbuf-near255"
     )
+
+
+def check_view_fusion(fusion: str) -> str:
+    """Return ``fusion`` if it is one of :data:`VIEW_FUSIONS`, else raise ``ValueError``."""
+    if fusion not in VIEW_FUSIONS:
+        raise ValueError(f"unknown view fusion {fusion!r}; known: {', '.join(VIEW_FUSIONS)}")
+    return fusion
 
 
 def check_image_size(image_size: int) -> int:
@@ -167,6 +204,31 @@ def decode_image(
     )
 
 
+def decode_image_rgb(
+    data: ImageSource,
+    *,
+    max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS,
+    max_bytes: int = DEFAULT_MAX_IMAGE_BYTES,
+) -> NDArray[np.uint8]:
+    """Decode one view to ``uint8`` RGB ``(H, W, 3)`` (a fresh copy), for the colour fusions.
+
+    Accepts and refuses exactly what :func:`decode_image` does, with the same limits and errors.
+    Grey sources come out with R = G = B; alpha is composited onto black per channel; 16-bit,
+    integer and float samples are scaled as there. The luma of the result is the grey
+    :func:`decode_image` gives, up to one level of rounding where alpha is composited.
+    """
+    if isinstance(data, _BYTES_TYPES):
+        return _decode_bytes(data, max_pixels=max_pixels, max_bytes=max_bytes, colour=True)
+    if isinstance(data, Image.Image):
+        return _pil_to_pixels(data, max_pixels=max_pixels, owned=False, colour=True)
+    if isinstance(data, np.ndarray):
+        return _array_to_rgb(data, max_pixels=max_pixels)
+    raise ImageDecodeError(
+        f"unsupported image type {type(data).__name__}; send PNG/JPEG bytes, an array or a "
+        "Pillow image"
+    )
+
+
 def _check_view_shape(grey: NDArray[np.uint8], min_side: int, max_aspect: float) -> None:
     height, width = grey.shape[:2]
     if min(height, width) < min_side:
@@ -182,7 +244,7 @@ def _check_view_shape(grey: NDArray[np.uint8], min_side: int, max_aspect: float)
 
 
 def _decode_bytes(
-    data: bytes | bytearray | memoryview, *, max_pixels: int, max_bytes: int
+    data: bytes | bytearray | memoryview, *, max_pixels: int, max_bytes: int, colour: bool = False
 ) -> NDArray[np.uint8]:
     size = memoryview(data).nbytes
     if size == 0:
@@ -204,7 +266,7 @@ def _decode_bytes(
     with image:
         if image.format not in _ACCEPTED_FORMATS:  # defensive: formats= already restricts this
             raise ImageDecodeError(f"unsupported image format {image.format}; send PNG or JPEG")
-        return _pil_to_grey(image, max_pixels=max_pixels, owned=True)
+        return _pil_to_pixels(image, max_pixels=max_pixels, owned=True, colour=colour)
 
 
 def _unsupported_format_message(data: bytes | bytearray | memoryview) -> str:
@@ -221,7 +283,16 @@ def _unsupported_format_message(data: bytes | bytearray | memoryview) -> str:
 
 
 def _pil_to_grey(image: Image.Image, *, max_pixels: int, owned: bool) -> NDArray[np.uint8]:
-    """Check the (lazily known) size, then decode and convert; ``owned`` images may be mutated."""
+    return _pil_to_pixels(image, max_pixels=max_pixels, owned=owned, colour=False)
+
+
+def _pil_to_pixels(
+    image: Image.Image, *, max_pixels: int, owned: bool, colour: bool
+) -> NDArray[np.uint8]:
+    """Check the (lazily known) size, then decode and convert; ``owned`` images may be mutated.
+
+    Grey ``(H, W)``, or RGB ``(H, W, 3)`` when ``colour``.
+    """
     width, height = image.size
     _check_pixel_count(width, height, max_pixels)
     try:
@@ -230,15 +301,39 @@ def _pil_to_grey(image: Image.Image, *, max_pixels: int, owned: bool) -> NDArray
             upright = image
         else:
             upright = ImageOps.exif_transpose(image)
-        grey, alpha = _pil_grey_and_alpha(upright)
+        if colour:
+            rgb, alpha = _pil_rgb_and_alpha(upright)
+        else:
+            grey, alpha = _pil_grey_and_alpha(upright)
     except InvalidInputError:
         raise
     except Exception as exc:
         # Truncated or corrupt pixel data surfaces here, when Pillow actually decodes.
         raise ImageDecodeError(f"cannot decode image: {exc}") from exc
+    if colour:
+        if alpha is not None:
+            rgb = _composite_on_black(rgb, alpha[..., None])
+        return np.array(rgb, dtype=np.uint8, order="C", copy=True)
     if alpha is not None:
         grey = _composite_on_black(grey, alpha)
     return np.array(grey, dtype=np.uint8, order="C", copy=True)
+
+
+def _pil_rgb_and_alpha(image: Image.Image) -> tuple[NDArray[np.uint8], NDArray[np.uint8] | None]:
+    """Decode ``image`` to 8-bit RGB, plus its alpha channel when it has one."""
+    mode = image.mode
+    if mode.startswith("I;16") or mode in ("I", "F"):
+        grey, _ = _pil_grey_and_alpha(image)
+        return np.repeat(grey[..., None], 3, axis=2), None
+    has_alpha = mode in ("LA", "La", "PA", "RGBA", "RGBa")
+    if image.info.get("transparency") is not None:
+        has_alpha = True
+    if not has_alpha:
+        return np.asarray(image if mode == "RGB" else image.convert("RGB")), None
+    if mode == "La":
+        image = image.convert("LA")
+    rgba = np.asarray(image.convert("RGBA"))
+    return rgba[..., :3], rgba[..., 3]
 
 
 def _pil_grey_and_alpha(image: Image.Image) -> tuple[NDArray[np.uint8], NDArray[np.uint8] | None]:
@@ -309,6 +404,20 @@ def _array_to_grey(array: np.ndarray, *, max_pixels: int) -> NDArray[np.uint8]:
     return np.array(grey, dtype=np.uint8, order="C", copy=True)
 
 
+def _array_to_rgb(array: np.ndarray, *, max_pixels: int) -> NDArray[np.uint8]:
+    """:func:`_array_to_grey`'s shapes and dtypes -> a fresh RGB ``uint8`` ``(H, W, 3)``."""
+    if array.ndim == 3 and array.shape[2] in (3, 4):
+        height, width = array.shape[:2]
+        _check_pixel_count(width, height, max_pixels)
+        pixels = _to_uint8(array)
+        rgb = pixels[..., :3]
+        if array.shape[2] == 4:
+            rgb = _composite_on_black(rgb, pixels[..., 3:4])
+        return np.array(rgb, dtype=np.uint8, order="C", copy=True)
+    grey = _array_to_grey(array, max_pixels=max_pixels)  # validates every other shape
+    return np.repeat(grey[..., None], 3, axis=2)
+
+
 def _to_uint8(array: np.ndarray) -> NDArray[np.uint8]:
     kind = array.dtype.kind
     if array.dtype == np.uint8:
@@ -362,14 +471,22 @@ def to_model_input(grey: np.ndarray, image_size: int) -> NDArray[np.uint8]:
     a black canvas: the same picture as pad-then-resize up to the half-pixel blend at the border,
     without allocating a ``max(H, W)``-squared canvas (a 25 MP one-pixel-high image would need
     petabytes). When the padding is odd, its extra pixel goes to the bottom/right.
+
+    An RGB ``uint8`` ``(H, W, 3)`` image is fitted the same way (each channel as a grey image
+    would be) and comes back ``(S, S, 3)``.
     """
     size = check_image_size(image_size)
-    if not isinstance(grey, np.ndarray) or grey.dtype != np.uint8 or grey.ndim != 2:
+    rgb = isinstance(grey, np.ndarray) and grey.ndim == 3 and grey.shape[2] == 3
+    if (
+        not isinstance(grey, np.ndarray)
+        or grey.dtype != np.uint8
+        or not (grey.ndim == 2 or rgb)
+    ):
         raise ImageDecodeError(
-            "to_model_input expects a grey uint8 (H, W) array, got "
+            "to_model_input expects a grey uint8 (H, W) array (or RGB (H, W, 3)), got "
             f"{type(grey).__name__} {getattr(grey, 'dtype', '')} {getattr(grey, 'shape', '')}"
         )
-    height, width = grey.shape
+    height, width = grey.shape[:2]
     if height == 0 or width == 0:
         raise ImageDecodeError(f"image has zero size ({width}x{height})")
     if height == width == size:
@@ -382,7 +499,7 @@ def to_model_input(grey: np.ndarray, image_size: int) -> NDArray[np.uint8]:
     if (fit_width, fit_height) != (width, height):
         # Pillow's BILINEAR widens its support when downscaling, i.e. it is antialiased.
         source = source.resize((fit_width, fit_height), Image.Resampling.BILINEAR)
-    canvas = np.zeros((size, size), dtype=np.uint8)
+    canvas = np.zeros((size, size, 3) if rgb else (size, size), dtype=np.uint8)
     top = (size - fit_height) // 2
     left = (size - fit_width) // 2
     canvas[top : top + fit_height, left : left + fit_width] = np.asarray(source)
@@ -399,11 +516,15 @@ class ViewTriplet:
     """The three grey views of one object that the backbone sees, ``view_0, view_1, view_2``.
 
     ``views`` is a read-only ``uint8`` array ``(3, S, S)`` with ``S == image_size``; construction
-    copies it, so a triplet never changes after it is made.
+    copies it, so a triplet never changes after it is made. ``colour``, when the triplet was
+    decoded with ``colour=True``, holds the same views in RGB, ``uint8`` ``(3, S, S, 3)``
+    (read-only too); the colour fusions of :mod:`models.fusion` read it, and fall back to the
+    grey views copied to three channels when it is None (point clouds, grey-only callers).
     """
 
     views: NDArray[np.uint8]
     image_size: int
+    colour: NDArray[np.uint8] | None = None
 
     def __post_init__(self) -> None:
         size = check_image_size(self.image_size)
@@ -416,6 +537,19 @@ class ViewTriplet:
         frozen.setflags(write=False)
         object.__setattr__(self, "views", frozen)
         object.__setattr__(self, "image_size", size)
+        if self.colour is not None:
+            colour = self.colour
+            if not isinstance(colour, np.ndarray) or colour.dtype != np.uint8:
+                raise ValueError(
+                    f"colour must be a uint8 array, got {getattr(colour, 'dtype', colour)!r}"
+                )
+            if colour.shape != (3, size, size, 3):
+                raise ValueError(
+                    f"colour must have shape (3, {size}, {size}, 3), got {colour.shape}"
+                )
+            frozen_colour = np.array(colour, order="C", copy=True)
+            frozen_colour.setflags(write=False)
+            object.__setattr__(self, "colour", frozen_colour)
 
     @classmethod
     def from_images(
@@ -427,8 +561,13 @@ class ViewTriplet:
         max_bytes: int = DEFAULT_MAX_IMAGE_BYTES,
         min_side: int = 1,
         max_aspect: float = float("inf"),
+        colour: bool = False,
     ) -> ViewTriplet:
         """Decode and fit exactly three views, in the order ``view_0, view_1, view_2``.
+
+        With ``colour`` each view is decoded once to RGB (:func:`decode_image_rgb`) and kept as
+        :attr:`colour`; the grey views are then the BT.601 luma of the fitted colour (equal to
+        the grey path's up to resampling and alpha rounding).
 
         A view whose width or height is under ``min_side`` pixels, or whose long side is more
         than ``max_aspect`` times its short side, raises :class:`ImageDecodeError` naming it
@@ -455,14 +594,21 @@ class ViewTriplet:
         if count != 3:
             raise ViewCountError(f"expected exactly 3 views (view_0, view_1, view_2), got {count}")
         views = np.empty((3, size, size), dtype=np.uint8)
+        rgb_views = np.empty((3, size, size, 3), dtype=np.uint8) if colour else None
         for index, item in enumerate(images):
             try:
-                grey = decode_image(item, max_pixels=max_pixels, max_bytes=max_bytes)
-                _check_view_shape(grey, min_side, max_aspect)
-                views[index] = to_model_input(grey, size)
+                if rgb_views is None:
+                    grey = decode_image(item, max_pixels=max_pixels, max_bytes=max_bytes)
+                    _check_view_shape(grey, min_side, max_aspect)
+                    views[index] = to_model_input(grey, size)
+                else:
+                    rgb = decode_image_rgb(item, max_pixels=max_pixels, max_bytes=max_bytes)
+                    _check_view_shape(rgb, min_side, max_aspect)
+                    rgb_views[index] = fitted = to_model_input(rgb, size)
+                    views[index] = _bt601_luma(fitted)
             except InvalidInputError as exc:
                 raise type(exc)(f"view_{index}: {exc}") from exc
-        return cls(views=views, image_size=size)
+        return cls(views=views, image_size=size, colour=rgb_views)
 
     @classmethod
     def from_points(
@@ -507,14 +653,23 @@ class ViewTriplet:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ViewTriplet):
             return NotImplemented
-        return self.image_size == other.image_size and np.array_equal(self.views, other.views)
+        if (self.colour is None) != (other.colour is None):
+            return False
+        same_colour = self.colour is None or np.array_equal(self.colour, other.colour)
+        return (
+            self.image_size == other.image_size
+            and np.array_equal(self.views, other.views)
+            and same_colour
+        )
 
     def __hash__(self) -> int:
-        # views is read-only, so hashing its bytes is stable.
-        return hash((self.image_size, self.views.tobytes()))
+        # views (and colour) are read-only, so hashing their bytes is stable.
+        colour = b"" if self.colour is None else self.colour.tobytes()
+        return hash((self.image_size, self.views.tobytes(), colour))
 
     def __repr__(self) -> str:
-        return f"ViewTriplet(image_size={self.image_size}, views=uint8{self.views.shape})"
+        extra = "" if self.colour is None else f", colour=uint8{self.colour.shape}"
+        return f"ViewTriplet(image_size={self.image_size}, views=uint8{self.views.shape}{extra})"
 
 
 def stack_tensors(triplets: Sequence[ViewTriplet]) -> torch.Tensor:
@@ -735,6 +890,14 @@ def _render_depth_views(
         pixel += cells[column_axis]
         np.maximum.at(views[view], pixel, depth)  # z-buffer: the nearest (brightest) point wins
     images = views.reshape(3, size, size)
+    lit = np.count_nonzero(views, axis=1)
+    for view, pixels in enumerate(lit):
+        if pixels < MIN_VIEW_PIXELS:
+            raise PointCloudError(
+                f"view_{view} of the cloud covers {int(pixels)} pixel(s) (at least "
+                f"{MIN_VIEW_PIXELS} needed): the points are (nearly) collinear or clustered at "
+                "a few spots; send the segmented object's surface points"
+            )
     if splat:
         images = _max_filter(images, splat)
     return images

@@ -961,10 +961,22 @@ def test_small_but_resolvable_cloud_far_away_is_fine() -> None:
 def test_flat_and_thin_clouds_are_fine() -> None:
     rng = np.random.default_rng(12)
     flat = np.column_stack([rng.normal(size=(500, 2)) * [2.0, 1.0], np.zeros(500)])
-    line = np.outer(rng.normal(size=500), [1.0, 2.0, 3.0])
-    for points in (flat, line):
+    rod = np.outer(rng.normal(size=500), [1.0, 2.0, 3.0]) + rng.normal(size=(500, 3)) * 0.5
+    for points in (flat, rod):
         views = orthographic_views(points)
         assert all(view.max() == 255 for view in views)
+
+
+@pytest.mark.parametrize(
+    "points",
+    [
+        np.outer(np.linspace(-1, 1, 500), [1.0, 2.0, 3.0]),  # a perfect line: a dot end-on
+        np.repeat([[0.0, 0.0, 0.0], [1.0, 2.0, 0.5]], 50, axis=0),  # two spots
+    ],
+)
+def test_clouds_that_project_to_a_dot_are_refused(points: np.ndarray) -> None:
+    with pytest.raises(PointCloudError, match=r"view_\d of the cloud covers \d pixel"):
+        orthographic_views(points)
 
 
 @pytest.mark.parametrize(

@@ -304,3 +304,37 @@ def test_nearly_degenerate_clouds_at_any_scale(cloud: np.ndarray) -> None:
     event("rendered")
     assert views.shape == (3, 32, 32) and views.dtype == np.uint8
     assert all(view.max() == 255 for view in views)  # the nearest point is always drawn
+
+
+# --------------------------------------------------------------------------------------------
+# View shape limits (issue 16: a 1x1 view was accepted and scaled up 128x)
+# --------------------------------------------------------------------------------------------
+
+
+@PROPERTY
+@given(
+    width=st.integers(1, 300),
+    height=st.integers(1, 300),
+    min_side=st.integers(1, 64),
+    max_aspect=st.floats(1.0, 20.0),
+)
+def test_views_outside_the_shape_limits_are_refused_naming_the_view(
+    width: int, height: int, min_side: int, max_aspect: float
+) -> None:
+    buf = io.BytesIO()
+    Image.new("L", (width, height), 128).save(buf, format="PNG")
+    ok = io.BytesIO()
+    Image.new("L", (64, 64), 128).save(ok, format="PNG")
+    views = [ok.getvalue(), buf.getvalue(), ok.getvalue()]
+    allowed = min(width, height) >= min_side and max(width, height) <= max_aspect * min(
+        width, height
+    )
+    allowed_ok = min_side <= 64  # the two 64x64 views
+    try:
+        ViewTriplet.from_images(views, image_size=32, min_side=min_side, max_aspect=max_aspect)
+    except ImageDecodeError as exc:
+        assert not (allowed and allowed_ok)
+        assert str(exc).startswith("view_0" if not allowed_ok else "view_1")
+        assert "px" in str(exc)
+    else:
+        assert allowed and allowed_ok
