@@ -1,0 +1,79 @@
+"""/readyz's learning field and its shared database check (service/routers/health.py)."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.routers import health
+from storage import worker_repository
+from tests.faults.processes import multipart, synthetic_triplet
+from tests.service.conftest import TEACH, run_worker, service_of
+
+
+def _teach(client: TestClient, category: int) -> None:
+    r = client.post(
+        "/v1/teach",
+        data={"label": f"cat{category}"},
+        files=multipart(synthetic_triplet(category)),
+        headers=TEACH,
+    )
+    assert r.status_code == 202, r.text
+
+
+def test_no_live_worker_degrades_learning_but_not_readiness(
+    make_client: Callable[..., TestClient],
+) -> None:
+    client = make_client()  # a fleet API replica: no worker of its own, none running
+    learning = client.get("/readyz").json()["learning"]
+    assert learning["status"] == "degraded" and learning["workers_alive"] == 0
+    assert learning["supervisor"] is None and "start a den3d worker" in learning["detail"]
+    for category in (0, 1):
+        _teach(client, category)
+    run_worker(client)  # in-process: learns, but is not a heart-beating worker
+    _teach(client, 2)
+    client.app.state.learning_monitor.refresh()  # type: ignore[attr-defined]
+    r = client.get("/readyz")
+    assert r.status_code == 200 and r.json()["status"] == "ready"  # recognize works
+    learning = r.json()["learning"]
+    assert learning["status"] == "degraded" and learning["jobs_queued"] == 1
+    assert learning["oldest_queued_job_age_s"] >= 0
+    assert "1 job(s) queued" in learning["detail"]
+    # A worker's heartbeat anywhere in the fleet makes learning ok.
+    with service_of(client).sessions.begin() as s:
+        worker_repository.beat(s, "elsewhere:1", host="elsewhere", pid=1, state="idle")
+    client.app.state.learning_monitor.refresh()  # type: ignore[attr-defined]
+    learning = client.get("/readyz").json()["learning"]
+    assert (learning["status"], learning["workers_alive"], learning["detail"]) == ("ok", 1, None)
+    assert 0 <= learning["read_age_s"] < 60
+
+
+def test_concurrent_probes_share_one_database_check(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[float] = []
+    lock = threading.Lock()
+
+    def slow_check(engine: Any) -> None:
+        with lock:
+            calls.append(time.monotonic())
+        time.sleep(0.3)
+
+    monkeypatch.setattr(health, "check_connection", slow_check)
+    check = health.ConnectivityCheck(engine=None, reuse_s=1.0)  # type: ignore[arg-type]
+
+    async def scenario() -> None:
+        async def probes(n: int) -> list[bool]:
+            return list(await asyncio.gather(*(check.ok() for _ in range(n))))
+
+        assert await probes(100) == [True] * 100
+        assert len(calls) == 1, "100 concurrent probes made one round trip, not 100"
+        assert await probes(10) == [True] * 10 and len(calls) == 1  # the answer is reused
+        await asyncio.sleep(1.05)
+        assert await probes(10) == [True] * 10 and len(calls) == 2  # then checked again
+
+    asyncio.run(scenario())
