@@ -15,9 +15,13 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
+from project_env import use_project_environment
 
-from models.evaluation.synthetic import FAMILIES, instance_points
+use_project_environment("numpy", "models.evaluation.synthetic")  # else re-runs in .venv
+
+import numpy as np  # noqa: E402
+
+from models.evaluation.synthetic import FAMILIES, instance_points  # noqa: E402
 
 
 def make_clouds(folder: Path, families: list[str], instances: int, seed: int = 0) -> list[Path]:

@@ -32,10 +32,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-import numpy as np
+from project_env import use_project_environment
 
-from service.client import Den3dAPIError, Den3dClient, Den3dClientError
-from service.schemas import Recognition, TeachAccepted
+use_project_environment("numpy", "service.client")  # else re-runs in .venv
+
+import numpy as np  # noqa: E402
+
+from service.client import Den3dAPIError, Den3dClient, Den3dClientError  # noqa: E402
+from service.schemas import Recognition, TeachAccepted  # noqa: E402
 
 Teacher = Callable[[Path, Recognition | None], str | None]
 
