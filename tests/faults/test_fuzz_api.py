@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 import schemathesis
+import yaml
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import (
     content_type_conformance,
@@ -51,7 +52,21 @@ CHECKS = [
     negative_data_rejection,
 ]
 
-schema = schemathesis.openapi.from_path(OPENAPI)
+
+
+def _without_security(document: dict) -> dict:  # type: ignore[type-arg]
+    """The contract minus its Bearer declarations: every call carries the admin key, and
+    schemathesis would otherwise count "key header removed, then re-added by us" as accepted
+    negative data. Authentication itself is tested by tests/security."""
+    for operations in document.get("paths", {}).values():
+        for operation in operations.values():
+            operation.pop("security", None)
+    return document
+
+
+schema = schemathesis.openapi.from_dict(
+    _without_security(yaml.safe_load(OPENAPI.read_text(encoding="utf-8")))
+)
 
 
 @pytest.fixture(scope="module")
