@@ -612,10 +612,9 @@ paths:
       - health
   /metrics:
     get:
-      description: 'Prometheus metrics (rendered from memory; database-derived series are refreshed by
-        one
+      description: 'Prometheus metrics (rendered from memory at most once a second; database-derived series
 
-        background thread every ``learning_refresh_s``).'
+        are refreshed by one background thread every ``learning_refresh_s``).'
       operationId: metrics
       responses:
         '200':

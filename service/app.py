@@ -19,7 +19,7 @@ from service.learning_monitor import LearningMonitor
 from service.metrics import Metrics, MetricsMiddleware
 from service.registry import HeadRegistry
 from service.routers import cloud, health, objects, ops, ui
-from service.routers.health import ConnectivityCheck
+from service.routers.health import ConnectivityCheck, MetricsPage
 from service.settings import Settings
 from storage.db import make_engine, make_session_factory, run_migrations
 
@@ -72,6 +72,8 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
         monitor.start()
         app.state.learning_monitor = monitor
         app.state.db_check = ConnectivityCheck(engine)
+        app.state.metrics_page = MetricsPage(app.state.metrics)
+        monitor.on_refresh = app.state.metrics_page.invalidate
         try:
             yield
         finally:

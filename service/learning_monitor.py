@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 
@@ -125,6 +125,8 @@ class LearningMonitor:
         self._lock = threading.Lock()  # refresh() from tests and the thread never overlap
         self.collector = LearningCollector(self)
         self.refreshes = 0
+        #: Called after each successful read (the app drops its rendered /metrics page).
+        self.on_refresh: Callable[[], None] | None = None
 
     @property
     def snapshot(self) -> LearningSnapshot | None:
@@ -167,7 +169,9 @@ class LearningMonitor:
                 return False
             self.last_error = None
             self.refreshes += 1
-            return True
+        if self.on_refresh is not None:
+            self.on_refresh()
+        return True
 
     def _read(self) -> LearningSnapshot:
         now = utcnow()

@@ -43,6 +43,34 @@ router = APIRouter(tags=["health"])
 #: How long one database connectivity answer serves every ``/readyz`` that asks.
 DB_CHECK_REUSE_S = 1.0
 
+#: How long one rendering of the registry serves every ``/metrics`` that asks. A render costs
+#: ~3 ms of event-loop CPU (process_* reads /proc); scrapers poll every 5-60 s, so reuse within
+#: a second is invisible to them and caps what looping scrapers can take from recognize.
+METRICS_REUSE_S = 1.0
+
+
+class MetricsPage:
+    """The rendered registry, reused for :data:`METRICS_REUSE_S` (or until :meth:`invalidate`)."""
+
+    def __init__(self, metrics: Metrics, reuse_s: float = METRICS_REUSE_S) -> None:
+        self._metrics = metrics
+        self._reuse_s = reuse_s
+        self._at = float("-inf")
+        self._body = b""
+
+    def invalidate(self) -> None:
+        """Render afresh on the next scrape (new learning numbers were read)."""
+        self._at = float("-inf")
+
+    def body(self, service: Den3dService) -> bytes:
+        now = time.monotonic()
+        if now - self._at >= self._reuse_s:
+            loaded = service.registry.current
+            self._metrics.active_version.set(loaded.version if loaded else 0)
+            self._metrics.categories.set(loaded.head.num_categories if loaded else 0)
+            self._body, self._at = generate_latest(self._metrics.registry), now
+        return self._body
+
 
 class ConnectivityCheck:
     """``SELECT 1`` shared by concurrent probes: one in flight, its answer reused ~1 s."""
@@ -125,11 +153,7 @@ async def readyz(request: Request) -> Any:
 
 @router.get("/metrics", operation_id="metrics", response_class=Response)
 async def metrics(request: Request) -> Response:
-    """Prometheus metrics (rendered from memory; database-derived series are refreshed by one
-    background thread every ``learning_refresh_s``)."""
-    m: Metrics = request.app.state.metrics
-    service: Den3dService = request.app.state.service
-    loaded = service.registry.current
-    m.active_version.set(loaded.version if loaded else 0)
-    m.categories.set(loaded.head.num_categories if loaded else 0)
-    return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
+    """Prometheus metrics (rendered from memory at most once a second; database-derived series
+    are refreshed by one background thread every ``learning_refresh_s``)."""
+    page: MetricsPage = request.app.state.metrics_page
+    return Response(page.body(request.app.state.service), media_type=CONTENT_TYPE_LATEST)

@@ -175,3 +175,31 @@ def test_chromium_is_where_ci_puts_it() -> None:
     if os.environ.get("DEN3D_TEST_REQUIRE_BROWSER") != "1" and not CHROMIUM.exists():
         pytest.skip(f"BROWSER TEST SKIPPED: {CHROMIUM} is missing (.ci/run installs it)")
     assert CHROMIUM.exists() and shutil.which(str(CHROMIUM)) is not None
+
+
+def test_dashboard_warns_when_jobs_queue_with_no_live_worker(
+    chromium: Any, tmp_path: Path, coil20: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from playwright.sync_api import expect
+
+    # A fleet API replica whose workers are all gone: teaches are stored and queue up.
+    monkeypatch.setenv("DEN3D_START_WORKER", "false")
+    monkeypatch.setenv("DEN3D_LEARNING_REFRESH_S", "0.5")
+    srv = Server(tmp_path / "den3d.db", tmp_path / "server.log")
+    srv.start()
+    try:
+        with Den3dClient(srv.url, TEACH_KEY) as teacher:
+            teacher.teach("duck", examples=[coil20_triplet(coil20, 1, 0)])
+        page = chromium.new_page()
+        problems: list[str] = []
+        page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+        page.on("console", lambda m: problems.append(m.text) if m.type == "error"
+                and "Failed to load resource" not in m.text else None)
+        page.goto(f"{srv.url}/ui")  # /readyz is public: the warning needs no key
+        warning = page.locator("#learning-warning")
+        expect(warning).to_be_visible(timeout=20_000)
+        expect(warning).to_contain_text("Learning stalled: no learning worker alive; 1 job(s)")
+        assert not problems, problems
+        page.close()
+    finally:
+        srv.stop()
