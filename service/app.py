@@ -18,7 +18,7 @@ from service.guards import BodyLimit, LoopbackGuard
 from service.learning_monitor import LearningMonitor
 from service.metrics import Metrics, MetricsMiddleware
 from service.registry import HeadRegistry
-from service.routers import cloud, health, objects, ops, ui
+from service.routers import cloud, docs, health, objects, ops, ui
 from service.routers.health import ConnectivityCheck, MetricsPage
 from service.settings import Settings
 from storage.db import make_engine, make_session_factory, run_migrations
@@ -92,6 +92,8 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
             "ImageNet features). Errors are RFC 9457 problem details."
         ),
         lifespan=lifespan,
+        docs_url=None,  # service/routers/docs.py serves /docs without a CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.keyring = KeyRing(settings)
@@ -107,6 +109,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.include_router(ops.router)
     app.include_router(cloud.router)
     app.include_router(ui.router)
+    app.include_router(docs.router)  # /docs, /docs/assets
 
     app.include_router(health.router)  # /healthz, /readyz, /metrics
 

@@ -20,16 +20,20 @@ from fastapi.responses import HTMLResponse
 router = APIRouter(tags=["ui"])
 
 
-def _sha256(text: str) -> str:
-    return "'sha256-" + base64.b64encode(hashlib.sha256(text.encode()).digest()).decode() + "'"
+def inline_hashes(html: str, tag: str) -> list[str]:
+    """CSP sources (``'sha256-...'``) pinning each inline ``<tag>`` block of ``html``."""
+    return [
+        "'sha256-" + base64.b64encode(hashlib.sha256(block.encode()).digest()).decode() + "'"
+        for block in re.findall(rf"<{tag}>(.*?)</{tag}>", html, re.S)
+    ]
 
 
 @lru_cache(maxsize=1)
 def dashboard() -> tuple[str, dict[str, str]]:
     """The page and its security headers (the CSP names the hashes of its inline blocks)."""
     html = files("service").joinpath("static/dashboard.html").read_text(encoding="utf-8")
-    scripts = [_sha256(s) for s in re.findall(r"<script>(.*?)</script>", html, re.S)]
-    styles = [_sha256(s) for s in re.findall(r"<style>(.*?)</style>", html, re.S)]
+    scripts = inline_hashes(html, "script")
+    styles = inline_hashes(html, "style")
     csp = (
         "default-src 'none'; "
         f"script-src {' '.join(scripts)}; style-src {' '.join(styles)}; "

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.faults.processes import ApiProcess
+from tests.faults.processes import ApiProcess, serving
 
 ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
@@ -94,12 +94,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ApiProcess]:
     tmp = tmp_path_factory.mktemp("readme")
     api = ApiProcess("readme-serve", database_url=f"sqlite:///{tmp / 'den3d.db'}", log_dir=tmp,
                      env={"DEN3D_START_WORKER": "true", "DEN3D_API_KEYS": ""})
-    try:
-        yield api.start()
-    finally:
-        if api.alive():
-            api.terminate()
-        api.cleanup()
+    with serving(api):
+        yield api
 
 
 def block_env(server: ApiProcess) -> dict[str, str]:

@@ -17,7 +17,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import TypeVar
 
@@ -192,6 +192,17 @@ class ApiProcess(Den3dProcess):
 
     def client(self, **kw: object) -> httpx.Client:
         return httpx.Client(base_url=self.url, timeout=60, **kw)  # type: ignore[arg-type]
+
+
+@contextlib.contextmanager
+def serving(api: ApiProcess) -> Iterator[ApiProcess]:
+    """``api`` started (healthy) for the ``with`` block; SIGTERM'd, and killed if need be, after."""
+    try:
+        yield api.start()
+    finally:
+        if api.alive():
+            api.terminate()
+        api.cleanup()
 
 
 class WorkerProcess(Den3dProcess):
