@@ -10,6 +10,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from models.errors import (
     BackboneUnavailableError,
@@ -178,6 +179,13 @@ def install_handlers(app: FastAPI) -> None:
         return problem(exc.status_code, str(exc.detail), str(exc.detail), request,
                        dict(exc.headers or {}))
 
+    async def disconnected(request: Request, exc: Exception) -> JSONResponse:
+        # The client went away mid-body (or the body deadline cut it off): nobody will read an
+        # answer, and it is not a server error worth a traceback.
+        log.info("client disconnected before sending the whole body of %s", request.url.path)
+        return problem(400, "Client disconnected", "the request body was not completed", request)
+
+    app.add_exception_handler(ClientDisconnect, disconnected)
     app.add_exception_handler(RequestValidationError, validation)
     app.add_exception_handler(StarletteHTTPException, http)
     app.add_exception_handler(ServiceError, domain)
