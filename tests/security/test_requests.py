@@ -10,6 +10,9 @@ from __future__ import annotations
 import io
 import json
 import logging
+import os
+import subprocess
+import sys
 import unicodedata
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -350,3 +353,28 @@ def test_a_million_example_teach_is_refused_at_once(
     headers = {**TEACH, "Content-Type": "application/json"}
     r = client.post("/v1/teach", content=body, headers=headers)
     assert r.status_code == 422 and "at most 64 examples" in r.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    "env",
+    [
+        {"DEN3D_API_KEYS": "admin:SuperSecretAdminKey123,teach:short"},
+        {"DEN3D_API_KEYS": "admin:SuperSecretAdminKey123", "DEN3D_PORT": "0"},
+        {"DEN3D_DATABASE_URL": "postgresql://den3d:SuperSecretAdminKey123@127.0.0.1:1/x",
+         "DEN3D_IMAGE_SIZE": "33"},
+    ],
+)
+def test_a_refused_start_prints_no_secret(env: dict[str, str]) -> None:
+    """What an operator sees when ``den3d serve`` refuses its settings: the field, never a key."""
+    base = {k: v for k, v in os.environ.items() if not k.startswith("DEN3D_")}
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.cli", "serve"],
+        env={**base, **env},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode != 0
+    output = proc.stdout + proc.stderr
+    assert "invalid settings" in output
+    assert "SuperSecretAdminKey123" not in output and ":short" not in output
