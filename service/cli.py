@@ -59,7 +59,7 @@ def _existing_sessions(settings: Settings) -> Any:
     try:
         engine = open_existing_database(settings.database_url)
         run_migrations(engine)
-    except StorageError as exc:
+    except (StorageError, ValueError) as exc:  # ValueError: not a SQLite/PostgreSQL URL
         raise SystemExit(
             f"den3d: {exc}\n(set DEN3D_DATABASE_URL to the service's database; only "
             "`den3d serve`, `den3d worker` and migrations create one)"

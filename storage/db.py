@@ -28,7 +28,7 @@ from alembic import command
 from alembic.config import Config
 from sqlalchemy import Connection, Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import URL, ExceptionContext, make_url
-from sqlalchemy.exc import OperationalError, SQLAlchemyError
+from sqlalchemy.exc import ArgumentError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from storage.errors import DatabaseMissingError, StorageBusyError, StorageUnavailableError
@@ -257,9 +257,15 @@ def open_existing_database(url: str | URL) -> Engine:
     For commands that only read or change an existing database. SQLite: the file must exist
     (connecting would create it) and hold the schema; in-memory databases never exist.
     PostgreSQL: it must answer and hold the schema. Raises :class:`DatabaseMissingError` or
-    :class:`StorageUnavailableError`; both name the URL with its password masked.
+    :class:`StorageUnavailableError`; both name the URL with its password masked. A string that
+    is no URL at all is a ValueError (which never repeats the string: it may hold a password).
     """
-    parsed = normalise_url(url)
+    try:
+        parsed = normalise_url(url)
+    except ArgumentError as exc:
+        raise ValueError(
+            "the database URL is not a URL (sqlite:///PATH or postgresql+psycopg://...)"
+        ) from exc
     shown = parsed.render_as_string(hide_password=True)
     if parsed.get_backend_name() == "sqlite":
         path = _sqlite_file(parsed)

@@ -92,6 +92,16 @@ def test_an_unreachable_database_is_named_with_its_password_masked(
     assert "Sup3rSecretPassw0rd" not in message
 
 
+@pytest.mark.parametrize("url", ["mysql://den3d:Sup3rSecretPassw0rd@db/den3d",
+                                 "postgresql+psycopg//den3d:Sup3rSecretPassw0rd@db/den3d"])
+def test_a_url_den3d_cannot_use_is_refused_without_repeating_it(
+    url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    code, message = run_cli(["models", "list"], monkeypatch, url)
+    assert code == 1 and "URL" in message
+    assert "Sup3rSecretPassw0rd" not in message
+
+
 def test_the_default_url_in_another_directory_creates_nothing(tmp_path: Path) -> None:
     """As an operator runs it: the real command line, the default URL, a stray directory."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("DEN3D_")}
