@@ -22,6 +22,11 @@ Runtime session exported at build time from the loaded torch module (no files do
 shipped), in float32 or int8. ``den3d bench backbone`` compares them (latency and top-1 agreement
 with eager); the table is in the README. Float runtimes agree with eager to ~1e-5 and keep the
 identity; int8 runtimes compute different features, so their name goes into the identity.
+
+View fusion (:mod:`models.fusion`): a backbone is built for one fusion, named in its identity.
+:meth:`Backbone.embed` is the raw network on (N, 3, S, S) inputs; :meth:`Backbone.embed_fused`
+takes the fusion's (B, V, 3, S, S) batch, runs all B * V inputs through one call (the three views
+of a per-view fusion are batched, in every runtime, ONNX included) and pools them to (B, D).
 """
 
 from __future__ import annotations
@@ -30,19 +35,23 @@ import hashlib
 import io
 import tempfile
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final, cast
+from typing import TYPE_CHECKING, Any, Final, cast
 
 import numpy as np
 import torch
 from torch import nn
 
 from models.errors import BackboneUnavailableError, InvalidInputError
+from models.fusion import DEFAULT_VIEW_FUSION, ViewFusion
 from models.nets import VGG16, MobileNetV2
 from models.nets import vgg16 as vgg16_net
 from models.nets.mobilenet_v2 import LAST_CHANNELS as MOBILENET_V2_FEATURE_DIM
+
+if TYPE_CHECKING:
+    from models.views import ViewTriplet
 
 DEFAULT_BACKBONE: Final = "efficientnet-lite0"
 
@@ -300,8 +309,12 @@ class Backbone:
         channels_last: bool = False,
         runtime: str | None = None,
         calibration: torch.Tensor | None = None,
+        fusion: ViewFusion | None = None,
     ) -> None:
         """Wrap ``network`` (input in [-1, 1] -> (B, feature_dim)), freeze it and warm it up.
+
+        ``fusion`` (default ``stacked``) is how :meth:`embed_fused` turns triplets into
+        features; ``identity`` must already name it (:func:`build_backbone` sees to that).
 
         ``runtime`` (see :data:`RUNTIMES`) defaults to "channels-last" when ``channels_last``
         else "eager". A feature-changing runtime appends ``:runtime=NAME`` to ``identity``.
@@ -322,6 +335,7 @@ class Backbone:
         self.identity = identity + (f":runtime={runtime}" if RUNTIMES[runtime].changes_features
                                     else "")
         self.batch_size = batch_size
+        self.fusion = fusion or ViewFusion(DEFAULT_VIEW_FUSION)
         self.channels_last = runtime in ("channels-last", "torchscript", "compile")
         self.network = network.eval().requires_grad_(False)
         if self.channels_last:
@@ -347,6 +361,30 @@ class Backbone:
                 out[start : start + chunk.shape[0]] = self._forward(chunk)
         return out
 
+    def embed_fused(self, batch: torch.Tensor) -> np.ndarray:
+        """Features (B, feature_dim) of a :meth:`ViewFusion.batch` of B triplets.
+
+        ``batch`` is (B, V, 3, S, S) in [-1, 1] with V = ``fusion.views_per_triplet``; the B * V
+        inputs go through :meth:`embed` together and are pooled per triplet. Raises
+        :class:`InvalidInputError` on any other shape.
+        """
+        views = self.fusion.views_per_triplet
+        side = self.image_size
+        if not isinstance(batch, torch.Tensor) or batch.ndim != 5 or batch.shape[1:] != (
+            views, 3, side, side
+        ):
+            raise InvalidInputError(
+                f"expected a {self.fusion.name} batch of shape (B, {views}, 3, {side}, {side}), "
+                f"got {_describe(batch)}"
+            )
+        count = int(batch.shape[0])
+        flat = self.embed(batch.reshape(count * views, 3, side, side))
+        return self.fusion.pool(flat, count)
+
+    def embed_triplets(self, triplets: Sequence[ViewTriplet]) -> np.ndarray:
+        """Features (B, feature_dim) of view triplets, through this backbone's fusion."""
+        return self.embed_fused(self.fusion.batch(triplets))
+
     def embed_one(self, views: torch.Tensor) -> np.ndarray:
         """Features (feature_dim,) of one view triplet (3, S, S) in [-1, 1]."""
         if not isinstance(views, torch.Tensor) or views.ndim != 3:
@@ -359,7 +397,8 @@ class Backbone:
     def __repr__(self) -> str:
         return (
             f"Backbone(identity={self.identity!r}, feature_dim={self.feature_dim}, "
-            f"batch_size={self.batch_size}, runtime={self.runtime!r})"
+            f"batch_size={self.batch_size}, runtime={self.runtime!r}, "
+            f"fusion={self.fusion.name!r})"
         )
 
     def _check_batch(self, batch: torch.Tensor) -> None:
@@ -569,8 +608,13 @@ def build_backbone(
     channels_last: bool = True,
     runtime: str | None = None,
     calibration: torch.Tensor | None = None,
+    fusion: str = DEFAULT_VIEW_FUSION,
 ) -> Backbone:
     """Load the backbone ``spec`` names (see :data:`BACKBONE_SPECS`), frozen and warmed up.
+
+    ``fusion`` (one of :data:`models.views.VIEW_FUSIONS`) is how triplets reach the network
+    (:meth:`Backbone.embed_fused`); it goes into the default ``preprocessing`` and so into the
+    identity. The default ``stacked`` keeps the identity every existing store was written with.
 
     ``image_size`` is the side S of the square views (a multiple of 32); ``batch_size`` bounds
     how many items one forward pass holds; ``num_threads``, when given, is passed to
@@ -593,13 +637,14 @@ def build_backbone(
         raise BackboneUnavailableError(
             f"unknown backbone runtime {runtime!r}; known: {', '.join(RUNTIMES)}"
         )
+    view_fusion = _fusion(fusion)
     name, path = parse_backbone_spec(spec)
     arch = ARCHITECTURES[name]
     net, digest = _load_classifier(name, path, image_size)
     if preprocessing is None:
         from models.views import preprocessing_identity  # lazy: views is the heavier module
 
-        preprocessing = preprocessing_identity(image_size)
+        preprocessing = preprocessing_identity(image_size, view_fusion.name)
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     network = nn.Sequential(arch.input_scaling(), arch.feature_extractor(net))
@@ -613,7 +658,15 @@ def build_backbone(
         channels_last=channels_last,
         runtime=runtime,
         calibration=calibration,
+        fusion=view_fusion,
     )
+
+
+def _fusion(name: str) -> ViewFusion:
+    try:
+        return ViewFusion(name)
+    except ValueError as exc:
+        raise BackboneUnavailableError(str(exc)) from exc
 
 
 def load_imagenet_classifier(spec: str = DEFAULT_BACKBONE, *, image_size: int = 224) -> nn.Module:
@@ -647,6 +700,7 @@ def backbone_identity(
     image_size: int = 128,
     runtime: str | None = None,
     preprocessing: str | None = None,
+    fusion: str = DEFAULT_VIEW_FUSION,
 ) -> tuple[str, int]:
     """``(identity, feature_dim)`` that :func:`build_backbone` would give, without building it.
 
@@ -661,12 +715,13 @@ def backbone_identity(
         raise BackboneUnavailableError(
             f"unknown backbone runtime {runtime!r}; known: {', '.join(RUNTIMES)}"
         )
+    view_fusion = _fusion(fusion)
     name, path = parse_backbone_spec(spec)
     _, digest, _ = _read_checked_weights(name, path)
     if preprocessing is None:
         from models.views import preprocessing_identity
 
-        preprocessing = preprocessing_identity(image_size)
+        preprocessing = preprocessing_identity(image_size, view_fusion.name)
     arch = ARCHITECTURES[name]
     identity = _base_identity(name, digest, preprocessing)
     if runtime is not None and RUNTIMES[runtime].changes_features:

@@ -52,6 +52,7 @@ __all__ = [
     "VIEW_FUSIONS",
     "ImageSource",
     "ViewTriplet",
+    "check_batchable",
     "check_image_size",
     "check_view_fusion",
     "decode_image",
@@ -122,15 +123,17 @@ def preprocessing_identity(image_size: int = DEFAULT_IMAGE_SIZE, fusion: str = "
     change :data:`PREPROCESSING_VERSION` (and so this string). ``fusion`` (one of
     :data:`VIEW_FUSIONS`) is part of it: ``stacked`` gives the string every store written before
     fusions existed holds (``order=v0,v1,v2``: the views are the channels in that order); a
-    per-view fusion names itself instead of the order, which its symmetric pooling ignores, and
-    a colour one says ``colour=rgb`` instead of ``grey=bt601`` (point-cloud depth views stay grey,
-    copied to the three channels). The string stays under the 256 characters storage keeps even
-    with an int8 runtime suffix.
+    per-view fusion says ``fuse=view-max`` / ``fuse=view-mean`` instead of the order, which its
+    symmetric pooling ignores, and a colour one ``rgb=as-is`` instead of ``grey=bt601``
+    (point-cloud depth views stay grey, copied to the three channels). The tokens are as long as
+    the ones they replace, so a backbone identity with an int8 runtime suffix stays under the
+    256 characters storage keeps.
     """
     size = check_image_size(image_size)
     mode = check_view_fusion(fusion)
-    pixels = "colour=rgb" if mode.endswith("-colour") else "grey=bt601"
-    views = "order=v0,v1,v2" if mode == "stacked" else f"fusion={mode}"
+    pixels = "rgb=as-is" if mode.endswith("-colour") else "grey=bt601"
+    pooling = "max" if mode.startswith("per-view-max") else "mean"
+    views = "order=v0,v1,v2" if mode == "stacked" else f"fuse=view-{pooling}"
     return (
         f"views-{PREPROCESSING_VERSION}:{pixels};alpha=black;exif=transpose;"
         f"fit=pad-square-center0;resize=bilinear-aa;size={size};range=[-1,1];{views};"
@@ -653,9 +656,10 @@ class ViewTriplet:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ViewTriplet):
             return NotImplemented
-        if (self.colour is None) != (other.colour is None):
-            return False
-        same_colour = self.colour is None or np.array_equal(self.colour, other.colour)
+        if self.colour is None or other.colour is None:
+            same_colour = self.colour is None and other.colour is None
+        else:
+            same_colour = np.array_equal(self.colour, other.colour)
         return (
             self.image_size == other.image_size
             and np.array_equal(self.views, other.views)
@@ -672,8 +676,8 @@ class ViewTriplet:
         return f"ViewTriplet(image_size={self.image_size}, views=uint8{self.views.shape}{extra})"
 
 
-def stack_tensors(triplets: Sequence[ViewTriplet]) -> torch.Tensor:
-    """A batch ``float32`` ``(B, 3, S, S)`` in [-1, 1]; all triplets must share one image size."""
+def check_batchable(triplets: Sequence[ViewTriplet]) -> None:
+    """``ValueError`` unless ``triplets`` is non-empty and of one image size (one batch)."""
     if len(triplets) == 0:
         raise ValueError("cannot stack an empty batch of view triplets")
     sizes = {triplet.image_size for triplet in triplets}
@@ -681,6 +685,11 @@ def stack_tensors(triplets: Sequence[ViewTriplet]) -> torch.Tensor:
         raise ValueError(
             f"view triplets of different image sizes cannot be stacked: {sorted(sizes)}"
         )
+
+
+def stack_tensors(triplets: Sequence[ViewTriplet]) -> torch.Tensor:
+    """A batch ``float32`` ``(B, 3, S, S)`` in [-1, 1]; all triplets must share one image size."""
+    check_batchable(triplets)
     return torch.from_numpy(_to_unit_range(np.stack([triplet.views for triplet in triplets])))
 
 

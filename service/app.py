@@ -47,6 +47,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
                 image_size=settings.image_size,
                 num_threads=settings.torch_threads,
                 runtime=settings.backbone_runtime,
+                fusion=settings.view_fusion,
             )
         )
         registry = HeadRegistry(

@@ -157,7 +157,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
     # The worker learns on stored features and never embeds: it needs the backbone's identity,
     # not the network (building it costs seconds at start-up and ~50 MB RSS).
     identity, dim = backbone_identity(
-        settings.backbone, image_size=settings.image_size, runtime=settings.backbone_runtime
+        settings.backbone,
+        image_size=settings.image_size,
+        runtime=settings.backbone_runtime,
+        fusion=settings.view_fusion,
     )
     worker = LearningWorker(settings, sessions, feature_identity=identity, feature_dim=dim)
     worker.install_signal_handlers()
@@ -215,7 +218,10 @@ def cmd_models(args: argparse.Namespace) -> int:
     from service.errors import ServiceError
 
     identity, dim = backbone_identity(
-        settings.backbone, image_size=settings.image_size, runtime=settings.backbone_runtime
+        settings.backbone,
+        image_size=settings.image_size,
+        runtime=settings.backbone_runtime,
+        fusion=settings.view_fusion,
     )
     with sessions.begin() as s:
         try:

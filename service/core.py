@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from models.backbone import Backbone
 from models.den import validate_category_name
 from models.errors import ImageDecodeError, LearningError
-from models.views import ViewTriplet, stack_tensors
+from models.views import ViewTriplet
 from service.batching import MicroBatcher
 from service.errors import Conflict, NotFound, NotReadyError, Unavailable, Unprocessable
 from service.faults import fault_point
@@ -172,9 +172,10 @@ class Den3dService:
             keep=settings.recognition_keep,
             write_behind=settings.recognition_write_behind and settings.serve_stale_on_db_error,
         )
-        # Concurrent recognize requests share backbone calls (service/batching.py).
+        # Concurrent recognize requests share backbone calls (service/batching.py); a batch is
+        # the fusion's (n, V, 3, S, S) views, so a per-view fusion's 3n views go in one call.
         self.batcher = MicroBatcher(
-            backbone.embed,
+            backbone.embed_fused,
             max_size=settings.batch_max_size,
             max_wait_ms=settings.batch_max_wait_ms,
         )
@@ -190,9 +191,11 @@ class Den3dService:
 
     # ------------------------------------------------------------------ input
     def triplet_from_images(self, images: Sequence[bytes]) -> ViewTriplet:
-        """Decode three encoded views (domain errors name the bad view)."""
+        """Decode three encoded views (domain errors name the bad view); their colour is kept
+        when the backbone's view fusion reads it."""
         return ViewTriplet.from_images(
             list(images),
+            colour=self.backbone.fusion.colour,
             image_size=self.settings.image_size,
             max_pixels=self.settings.max_image_pixels,
             max_bytes=self.settings.max_image_bytes,
@@ -210,7 +213,7 @@ class Den3dService:
         )
 
     def embed(self, triplets: Sequence[ViewTriplet]) -> np.ndarray:
-        return self.backbone.embed(stack_tensors(list(triplets)))
+        return self.backbone.embed_triplets(list(triplets))
 
     # ------------------------------------------------------------------ recognize
     def recognize(
@@ -221,7 +224,7 @@ class Den3dService:
         loaded = self.registry.current
         if loaded is None:
             raise NotReadyError(self.not_ready_message())
-        features, batch = self.batcher.embed(stack_tensors([triplet]))
+        features, batch = self.batcher.embed(self.backbone.fusion.batch([triplet]))
         t1 = time.perf_counter()
         probs = loaded.head.predict(features)[0]
         t2 = time.perf_counter()

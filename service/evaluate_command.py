@@ -3,7 +3,11 @@
 Example::
 
     den3d evaluate --dataset coil-100 --data-dir ../shared/datasets/coil-100 \\
-        --methods den,ncm,slda,joint --trials 3 --seed 0 --out reports/coil100
+        --methods den,joint-lr,ncm,slda,knn --seed 0 --out reports/coil100
+
+    # tuning: held-back training angles only, the test split is never read
+    den3d evaluate --dataset coil-100 --data-dir ../shared/datasets/coil-100 --validation \\
+        --methods joint-lr --lr-option weight_decay=1e-3 --out /tmp/val-lr
 
 Only argument parsing lives here; the work is :func:`models.evaluation.runner.run_evaluation`.
 Heavy imports (torch, matplotlib) happen inside :func:`run`, so building the CLI stays cheap.
@@ -15,10 +19,15 @@ import argparse
 import json
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-DEFAULT_METHODS = "den,den-paper,replay-mlp,finetune,joint,ncm,slda,knn,orthographicnet"
+DEFAULT_METHODS = (
+    "den,den-paper,replay-mlp,finetune,joint,joint-lr,ncm,slda,knn,orthographicnet"
+)
+DEFAULT_TRIALS = 10
+"""The paper's count of category orders."""
 
 
 def _key_values(items: list[str], what: str) -> dict[str, Any]:
@@ -47,7 +56,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_METHODS,
         help=f"comma-separated, in table order (default: {DEFAULT_METHODS})",
     )
-    parser.add_argument("--trials", type=int, default=3, help="random category orders")
+    parser.add_argument(
+        "--trials",
+        type=int,
+        default=DEFAULT_TRIALS,
+        help=f"random category orders, shared by every method (default {DEFAULT_TRIALS})",
+    )
+    parser.add_argument(
+        "--fusion",
+        default=None,
+        help="view fusion every method reads: stacked, per-view-mean, per-view-max, "
+        "per-view-mean-colour, per-view-max-colour (default: the service's DEN3D_VIEW_FUSION "
+        "default); orthographicnet always reads its own per-view grey max input",
+    )
+    parser.add_argument(
+        "--validation",
+        action="store_true",
+        help="tuning run: measure on the last --validation-fraction of each category's "
+        "training rows (COIL: held-back training angles) and never read the test split",
+    )
+    parser.add_argument(
+        "--validation-fraction",
+        type=float,
+        default=0.25,
+        help="share of each category's training rows held back by --validation (default 0.25)",
+    )
+    parser.add_argument(
+        "--train-triplets",
+        type=int,
+        default=None,
+        metavar="N",
+        help="few-shot teaching: N training triplets per category, spread over its training "
+        "rows (e.g. 1, 2, 4)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed (category orders)")
     parser.add_argument(
         "--out", type=Path, default=Path("reports/evaluation"), help="report folder"
@@ -92,6 +133,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override an MlpConfig field of `joint` (e.g. optimizer=sgd, hidden=[2048,512])",
     )
+    parser.add_argument(
+        "--lr-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a LogisticConfig field of `joint-lr` (e.g. weight_decay=1e-3)",
+    )
     parser.add_argument("--note", action="append", default=[], help="a line for report.md")
     parser.add_argument(
         "--from-report",
@@ -113,8 +161,9 @@ def run(args: argparse.Namespace) -> int:
     from models.backbone import build_backbone
     from models.errors import Den3dError
     from models.evaluation.datasets import load_dataset
-    from models.evaluation.methods import METHODS, MlpConfig
+    from models.evaluation.methods import JOINT_CONFIG, METHODS, LogisticConfig
     from models.evaluation.runner import EvaluationConfig, markdown_table, run_evaluation
+    from models.views import VIEW_FUSIONS
 
     if args.from_report:
         return _from_report(args)
@@ -138,6 +187,17 @@ def run(args: argparse.Namespace) -> int:
     joint_over = _key_values(args.joint_option, "--joint-option")
     if "hidden" in joint_over:
         joint_over["hidden"] = tuple(joint_over["hidden"])
+    lr_over = _key_values(args.lr_option, "--lr-option")
+    fusion = args.fusion or _service_default_fusion()
+    if fusion not in VIEW_FUSIONS:
+        print(
+            f"den3d evaluate: unknown --fusion {fusion!r}; known: {', '.join(VIEW_FUSIONS)}",
+            file=sys.stderr,
+        )
+        return 2
+    if args.train_triplets is not None and args.train_triplets < 1:
+        print("den3d evaluate: --train-triplets must be >= 1", file=sys.stderr)
+        return 2
     try:
         dataset = load_dataset(
             args.dataset,
@@ -164,7 +224,12 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         trials_for=trials_for,
         den_overrides=den_over,
-        joint_config=MlpConfig(**joint_over) if joint_over else None,
+        joint_config=replace(JOINT_CONFIG, **joint_over) if joint_over else None,
+        logistic_config=LogisticConfig(**lr_over) if lr_over else None,
+        fusion=fusion,
+        validation=args.validation,
+        validation_fraction=args.validation_fraction,
+        train_triplets=args.train_triplets,
         command="den3d evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
         if len(sys.argv) > 2 and sys.argv[1] == "evaluate"
         else "python -m service.evaluate_command " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
@@ -174,6 +239,10 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(markdown_table(report))
     print(f"wrote {config.out / 'report.json'}, report.md and plots")
+    if args.readme is not None and args.validation:
+        print("den3d evaluate: a --validation run is tuning, not a reported table; --readme "
+              "refused", file=sys.stderr)
+        return 2
     if args.readme is not None:
         try:
             update_readme(args.readme, config.out, markdown_table(report), str(config.command))
@@ -182,6 +251,12 @@ def run(args: argparse.Namespace) -> int:
             return 2
         print(f"updated {args.readme}")
     return 0
+
+
+def _service_default_fusion() -> str:
+    from service.settings import Settings
+
+    return str(Settings.model_fields["view_fusion"].default)
 
 
 def _from_report(args: argparse.Namespace) -> int:

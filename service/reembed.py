@@ -1,4 +1,5 @@
-"""Re-embed every stored original with the configured backbone (after a backbone change)."""
+"""Re-embed every stored original with the configured backbone and view fusion (after either
+changes: ``DEN3D_BACKBONE``, an int8 ``DEN3D_BACKBONE_RUNTIME``, ``DEN3D_VIEW_FUSION``)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.backbone import build_backbone
 from models.errors import InvalidInputError
-from models.views import ViewTriplet, stack_tensors
+from models.views import ViewTriplet
 from service.core import unpack_views
 from service.settings import Settings
 from storage import example_repository, job_repository, model_repository
@@ -32,6 +33,7 @@ def reembed_all(
         image_size=settings.image_size,
         num_threads=settings.torch_threads,
         runtime=settings.backbone_runtime,
+        fusion=settings.view_fusion,
     )
     done = 0
     after: str | None = None
@@ -48,13 +50,20 @@ def reembed_all(
             try:
                 views = unpack_views(item.views, item.views_media_type)
                 triplets.append(
-                    (item.id, ViewTriplet.from_images(views, image_size=settings.image_size))
+                    (
+                        item.id,
+                        ViewTriplet.from_images(
+                            views,
+                            image_size=settings.image_size,
+                            colour=backbone.fusion.colour,
+                        ),
+                    )
                 )
             except (InvalidInputError, ValueError, OSError) as exc:
                 log.error("example %s: stored views unusable (%s); skipped", item.id, exc)
         if not triplets:
             continue
-        feats = backbone.embed(stack_tensors([t for _, t in triplets]))
+        feats = backbone.embed_triplets([t for _, t in triplets])
         with sessions.begin() as session:
             for (example_id, _), f in zip(triplets, feats, strict=True):
                 example_repository.update_features(

@@ -55,6 +55,17 @@ class Settings(BaseSettings):
     """How the backbone runs on CPU (``den3d bench backbone`` compares them; README table).
     onnxruntime: same features as torch to ~1e-5, several times faster; int8 ones change the
     feature identity (heads must be re-learned after ``den3d reembed``)."""
+    view_fusion: Literal[
+        "stacked",
+        "per-view-mean",
+        "per-view-max",
+        "per-view-mean-colour",
+        "per-view-max-colour",
+    ] = "stacked"
+    """How the three views reach the backbone (models/fusion.py): ``stacked`` is the paper's
+    (three grey views as one image, one pass); ``per-view-*`` embeds each view (grey, or its
+    colour) in one batched call of three and pools the features (mean or max). Part of the
+    feature identity: examples stored under another fusion need ``den3d reembed``."""
     batch_max_size: int = Field(8, ge=0, le=256)
     """Most concurrent recognize triplets embedded in one backbone call (0 or 1: no batching)."""
     batch_max_wait_ms: float = Field(5.0, ge=0.0, le=1000.0)

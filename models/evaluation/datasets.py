@@ -52,6 +52,11 @@ class ViewSample:
     """Stable id within the dataset (file names or generator coordinates)."""
     render: Callable[[int], NDArray[np.uint8]] = field(compare=False, repr=False)
     """image_size -> the three grey views, ``uint8`` ``(3, S, S)``."""
+    render_colour: Callable[[int], NDArray[np.uint8]] | None = field(
+        default=None, compare=False, repr=False
+    )
+    """image_size -> the same views in RGB, ``uint8`` ``(3, S, S, 3)``; None when the source has
+    no colour (rendered depth views): the colour fusions then use the grey views."""
 
 
 @dataclass
@@ -107,6 +112,14 @@ def _file_key(root: Path, paths: Sequence[Path]) -> str:
 def _render_files(paths: tuple[Path, Path, Path], image_size: int) -> NDArray[np.uint8]:
     triplet = ViewTriplet.from_images([p.read_bytes() for p in paths], image_size=image_size)
     return np.asarray(triplet.views)
+
+
+def _render_files_colour(paths: tuple[Path, Path, Path], image_size: int) -> NDArray[np.uint8]:
+    triplet = ViewTriplet.from_images(
+        [p.read_bytes() for p in paths], image_size=image_size, colour=True
+    )
+    assert triplet.colour is not None
+    return np.asarray(triplet.colour)
 
 
 def triplet_indices(n_views: int) -> list[tuple[int, int, int]]:
@@ -202,6 +215,7 @@ def _file_sample(
         split=split,
         key=_file_key(root, paths),
         render=partial(_render_files, paths),
+        render_colour=partial(_render_files_colour, paths),
     )
 
 

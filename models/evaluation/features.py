@@ -1,10 +1,14 @@
 """Backbone features of a dataset, computed once per (dataset, backbone identity) and cached.
 
-Two kinds of feature per sample:
+One kind of feature per view fusion (:mod:`models.fusion`, :data:`models.views.VIEW_FUSIONS`):
 
 * ``stacked``: the 3D_DEN input, the three grey views stacked as the three channels;
-* ``per-view-max``: OrthographicNet's, each grey view copied to three channels and embedded on
-  its own, then the three features max-pooled element-wise.
+* ``per-view-max`` / ``per-view-mean``: each grey view copied to three channels and embedded on
+  its own, then the three features pooled element-wise (``per-view-max`` is OrthographicNet's);
+* ``per-view-max-colour`` / ``per-view-mean-colour``: the same on each view's colour (samples
+  without colour, e.g. rendered depth views, use their grey views).
+
+The three views of every triplet of a chunk go through one backbone call, as in the service.
 
 The cache key is a hash of the dataset's fingerprint (name, parameters, file names and sizes),
 the backbone identity (architecture, weights hash, preprocessing), the image size and the kind,
@@ -20,7 +24,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -28,9 +32,12 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from models.evaluation.datasets import Split, ViewDataset, ViewSample
+from models.fusion import ViewFusion, to_unit_range
+from models.views import VIEW_FUSIONS
 
-FeatureKind = Literal["stacked", "per-view-max"]
-FEATURE_KINDS: tuple[FeatureKind, ...] = ("stacked", "per-view-max")
+FeatureKind = str
+"""A view fusion name (one of :data:`FEATURE_KINDS`)."""
+FEATURE_KINDS: tuple[str, ...] = VIEW_FUSIONS
 CACHE_ENV = "DEN3D_CACHE_DIR"
 CACHE_FORMAT = "den3d-features-v1"
 
@@ -85,14 +92,6 @@ def cache_key(dataset: ViewDataset, identity: str, image_size: int, kind: Featur
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 
-def _grey_copies(views: NDArray[np.uint8]) -> list[NDArray[np.uint8]]:
-    return [np.repeat(views[v][None], 3, axis=0) for v in range(3)]
-
-
-def _to_unit(batch: NDArray[np.uint8]) -> torch.Tensor:
-    return torch.from_numpy(batch.astype(np.float32) / np.float32(127.5) - np.float32(1.0))
-
-
 def _embed_samples(
     samples: Sequence[ViewSample],
     backbone: Embedder,
@@ -103,6 +102,7 @@ def _embed_samples(
 ) -> NDArray[np.float32]:
     out = np.empty((len(samples), backbone.feature_dim), dtype=np.float32)
     size = backbone.image_size
+    fusion = ViewFusion(kind)
     bar = tqdm(
         total=len(samples),
         desc=f"embed {label} [{kind}]",
@@ -112,13 +112,14 @@ def _embed_samples(
     )
     for start in range(0, len(samples), batch_size):
         chunk = samples[start : start + batch_size]
-        views = [s.render(size) for s in chunk]
-        if kind == "stacked":
-            out[start : start + len(chunk)] = backbone.embed(_to_unit(np.stack(views)))
-        else:
-            singles = np.stack([g for v in views for g in _grey_copies(v)])
-            feats = backbone.embed(_to_unit(singles)).reshape(len(chunk), 3, -1)
-            out[start : start + len(chunk)] = feats.max(axis=1)
+        grey = np.stack([s.render(size) for s in chunk])
+        colour = None
+        if fusion.colour and all(s.render_colour is not None for s in chunk):
+            colour = np.stack([s.render_colour(size) for s in chunk if s.render_colour])
+        inputs = fusion.arrays(grey, colour)
+        flat = inputs.reshape(-1, *inputs.shape[2:])
+        feats = backbone.embed(to_unit_range(flat))
+        out[start : start + len(chunk)] = fusion.pool(feats, len(chunk))
         bar.update(len(chunk))
     bar.close()
     return out

@@ -10,11 +10,17 @@ to learn from.
 * ``den-paper``: :class:`DenHead` with the reference hyper-parameters (batch 5, 50 epochs);
 * ``replay-mlp``: the same rehearsal quota, a fixed-size MLP trained whole, no DEN mechanics;
 * ``finetune``: that MLP on the new data only (the lower bound);
-* ``joint``: offline, a fresh MLP trained on all training data seen so far (the upper bound);
+* ``joint``: offline, a fresh MLP trained on all training data seen so far, for a fixed number
+  of epochs with weight decay (both chosen on validation runs, ``docs/evaluation/ablation.md``);
+* ``joint-lr``: offline multinomial logistic regression on all training data seen so far
+  (L-BFGS to convergence, weight decay chosen on validation runs): the bound quoted;
 * ``ncm``: nearest class mean (cosine); ``slda``: streaming LDA (Hayes & Kanan 2020);
 * ``knn``: 1-nearest neighbour (cosine) over every stored training triplet;
-* ``orthographicnet``: the same instance-based 1-NN over per-view features max-pooled
-  (OrthographicNet, Kasaei 2019), i.e. the ``per-view-max`` feature kind.
+* ``orthographicnet``: the same instance-based 1-NN on OrthographicNet's own input (Kasaei
+  2019): per-view grey features max-pooled (``per-view-max``), whatever the run's fusion.
+
+Every other method runs on the run's features (its view fusion), so rows compare learners, not
+inputs; :func:`feature_kind_of` says which features a method reads.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ METHODS = (
     "replay-mlp",
     "finetune",
     "joint",
+    "joint-lr",
     "ncm",
     "slda",
     "knn",
@@ -127,8 +134,17 @@ class MlpConfig:
     max_epochs: int = 40
     val_patience: int = 5
     val_fraction: float = 0.2
+    """Share of each category's rows held out to pick the epoch; 0 trains ``max_epochs`` on
+    all rows and keeps the last epoch (how ``joint`` runs once its epochs were chosen)."""
     rho: int = 10
     rehearsal_cap: int | None = 30
+    weight_decay: float = 0.0
+    """Decoupled (AdamW) weight decay; 0 is plain Adam."""
+
+
+JOINT_CONFIG = MlpConfig(val_fraction=0.0, max_epochs=10, weight_decay=1e-4)
+"""``joint`` as reported: every training row, a fixed budget. Chosen on validation runs
+(held-back training angles), ``docs/evaluation/ablation.md``."""
 
 
 class _Mlp:
@@ -181,10 +197,13 @@ class _Mlp:
             y_tr += [label] * (n - n_val)
         xt, yt = self.prepare(np.concatenate(x_tr)), torch.tensor(y_tr)
         xv, yv = (self.prepare(np.concatenate(x_va)), torch.tensor(y_va)) if y_va else (xt, yt)
+        select = bool(y_va)  # without held-out rows, train the full budget and keep the last
         p = [t.clone().requires_grad_(True) for t in self.params()]
         opt: torch.optim.Optimizer
         if cfg.optimizer == "sgd":
-            opt = torch.optim.SGD(p, lr=cfg.lr, momentum=0.9)
+            opt = torch.optim.SGD(p, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+        elif cfg.weight_decay:
+            opt = torch.optim.AdamW(p, lr=cfg.lr, weight_decay=cfg.weight_decay)
         else:
             opt = torch.optim.Adam(p, lr=cfg.lr)
         best, best_p, since = -1.0, [t.detach().clone() for t in p], 0
@@ -197,7 +216,9 @@ class _Mlp:
                 opt.step()
             with torch.no_grad():
                 acc = float((self.forward(xv, p).argmax(1) == yv).float().mean())
-            if acc > best:
+            # >=: of equally good epochs keep the latest (validation saturates at 100 % early;
+            # a strict > froze the first such epoch), as DenHead's selection does.
+            if acc >= best or not select:
                 best, best_p, since = acc, [t.detach().clone() for t in p], 0
             else:
                 since += 1
@@ -267,6 +288,85 @@ class MlpMethod:
 
     def param_count(self) -> int:
         return self.net.count()
+
+
+# ----------------------------------------------------------------------------- logistic regression
+@dataclass(frozen=True)
+class LogisticConfig:
+    """``joint-lr``: multinomial logistic regression on L2-normalised features."""
+
+    weight_decay: float = 1e-4
+    """Coefficient of ``0.5 * ||W||^2`` (mean cross-entropy + this); chosen on validation runs."""
+    scale: float = 16.0
+    """Features are L2-normalised and multiplied by this, so weight decay is not fighting a
+    tiny input norm."""
+    max_iter: int = 300
+    tolerance: float = 1e-6
+
+
+class LogisticMethod:
+    """Offline: after every task, logistic regression refitted on every training row seen.
+
+    The objective is strictly convex, so L-BFGS reaches the same optimum from any start; it is
+    warm-started from the previous task's weights (new classes at zero) only to save time.
+    """
+
+    def __init__(self, name: str, dim: int, cfg: LogisticConfig, feature_kind: str) -> None:
+        self.name = name
+        self.dim = dim
+        self.cfg = cfg
+        self.feature_kind = feature_kind
+        self.categories: list[str] = []
+        self.rows: dict[str, np.ndarray] = {}
+        self.w = torch.zeros((0, dim), dtype=torch.float64)
+        self.b = torch.zeros(0, dtype=torch.float64)
+
+    def _prepare(self, x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(_l2(np.asarray(x, np.float32)).astype(np.float64) * self.cfg.scale)
+
+    def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
+        for c, r in new.items():
+            rows = np.asarray(r, np.float32)
+            self.rows[c] = np.concatenate([self.rows[c], rows]) if c in self.rows else rows
+            if c not in self.categories:
+                self.categories.append(c)
+        n_new = len(self.categories) - self.w.shape[0]
+        w = torch.cat([self.w, torch.zeros((n_new, self.dim), dtype=torch.float64)])
+        b = torch.cat([self.b, torch.zeros(n_new, dtype=torch.float64)])
+        x = self._prepare(np.concatenate([self.rows[c] for c in self.categories]))
+        y = torch.tensor([i for i, c in enumerate(self.categories) for _ in self.rows[c]])
+        w.requires_grad_(True)
+        b.requires_grad_(True)
+        opt = torch.optim.LBFGS(
+            [w, b],
+            lr=1.0,
+            max_iter=self.cfg.max_iter,
+            tolerance_grad=self.cfg.tolerance,
+            tolerance_change=1e-10,
+            history_size=20,
+            line_search_fn="strong_wolfe",
+        )
+        decay = self.cfg.weight_decay
+
+        def closure() -> torch.Tensor:
+            opt.zero_grad(set_to_none=True)
+            loss = F.cross_entropy(x @ w.T + b, y) + 0.5 * decay * (w * w).sum()
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+        self.w, self.b = w.detach(), b.detach()
+        return TaskInfo()
+
+    def predict(self, x: np.ndarray) -> list[str]:
+        scores = self._prepare(x) @ self.w.T + self.b
+        return [self.categories[i] for i in scores.argmax(1).tolist()]
+
+    def hidden_units(self) -> list[int] | None:
+        return None
+
+    def param_count(self) -> int:
+        return int(self.w.numel() + self.b.numel())
 
 
 # ----------------------------------------------------------------------------- prototypes
@@ -394,8 +494,27 @@ def method_factory(
     *,
     den_overrides: Mapping[str, Any] | None = None,
     joint_config: MlpConfig | None = None,
+    logistic_config: LogisticConfig | None = None,
+    fusion: FeatureKind = "stacked",
 ) -> MethodFactory:
-    """A factory for the method ``name`` (one of :data:`METHODS`)."""
+    """A factory for the method ``name`` (one of :data:`METHODS`) on ``fusion``'s features."""
+    factory = _factory(name, den_overrides, joint_config, logistic_config)
+    kind = feature_kind_of(name, fusion)
+
+    def make(dim: int, seed: int) -> ContinualMethod:
+        method = factory(dim, seed)
+        method.feature_kind = kind
+        return method
+
+    return make
+
+
+def _factory(
+    name: str,
+    den_overrides: Mapping[str, Any] | None,
+    joint_config: MlpConfig | None,
+    logistic_config: LogisticConfig | None,
+) -> MethodFactory:
     over = dict(den_overrides or {})
     if name == "den":
         return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **over))
@@ -406,8 +525,11 @@ def method_factory(
     if name == "finetune":
         return lambda dim, seed: MlpMethod(name, dim, MlpConfig(), seed, replay="none")
     if name == "joint":
-        cfg = joint_config or MlpConfig()
+        cfg = joint_config or JOINT_CONFIG
         return lambda dim, seed: MlpMethod(name, dim, cfg, seed, replay="all")
+    if name == "joint-lr":
+        lcfg = logistic_config or LogisticConfig()
+        return lambda dim, seed: LogisticMethod(name, dim, lcfg, "stacked")
     if name == "ncm":
         return lambda dim, seed: NcmMethod(name)
     if name == "slda":
@@ -419,5 +541,10 @@ def method_factory(
     raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
 
 
-def feature_kind_of(name: str) -> FeatureKind:
-    return "per-view-max" if name == "orthographicnet" else "stacked"
+ORTHOGRAPHICNET_INPUT: FeatureKind = "per-view-max"
+"""OrthographicNet's own input: each grey (depth) view embedded alone, features max-pooled."""
+
+
+def feature_kind_of(name: str, fusion: FeatureKind = "stacked") -> FeatureKind:
+    """The features ``name`` reads in a run on ``fusion``: the run's, but OrthographicNet's own."""
+    return ORTHOGRAPHICNET_INPUT if name == "orthographicnet" else fusion

@@ -105,12 +105,43 @@ def trial_metrics(
     )
 
 
-def mean_std(values: Sequence[float]) -> tuple[float, float]:
-    """Mean and population std, ignoring NaN (NaN, NaN when nothing is finite)."""
-    finite = [float(v) for v in values if v is not None and not math.isnan(float(v))]
+def _finite(values: Sequence[float | None]) -> list[float]:
+    return [float(v) for v in values if v is not None and not math.isnan(float(v))]
+
+
+def mean_std(values: Sequence[float | None]) -> tuple[float, float]:
+    """Mean and *sample* std (ddof=1), ignoring NaN; the std is NaN for fewer than two values
+    (one order says nothing about the spread over orders), both NaN when nothing is finite."""
+    finite = _finite(values)
     if not finite:
         return float("nan"), float("nan")
-    return float(np.mean(finite)), float(np.std(finite))
+    std = float(np.std(finite, ddof=1)) if len(finite) > 1 else float("nan")
+    return float(np.mean(finite)), std
+
+
+# Two-sided 95 % quantiles of Student's t, t_{0.975, df}, df = 1..30 (standard tables).
+_T975 = (
+    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+)
+
+
+def t_quantile_975(df: int) -> float:
+    """t_{0.975, df}; beyond 30 degrees of freedom 2.0 (the exact value is 1.96-2.04)."""
+    if df < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, got {df}")
+    return _T975[df - 1] if df <= len(_T975) else 2.0
+
+
+def t_interval(values: Sequence[float | None]) -> tuple[float, float]:
+    """95 % t-interval of the mean, ``mean +- t_{0.975, n-1} * s / sqrt(n)``; NaN for n < 2."""
+    finite = _finite(values)
+    if len(finite) < 2:
+        return float("nan"), float("nan")
+    mean, std = mean_std(finite)
+    half = t_quantile_975(len(finite) - 1) * std / math.sqrt(len(finite))
+    return mean - half, mean + half
 
 
 def mean_curve(curves: Sequence[Sequence[float]]) -> list[float]:

@@ -5,6 +5,9 @@
 ``old_accuracy``/``new_accuracy``, ``seconds_per_task`` (list, mean over trials),
 ``hidden_units`` (list of [h1, h2] per task, mean over trials, or null), ``params``,
 ``peak_memory_mb``, and the raw per-trial ``accuracy`` lists, accuracy matrices and orders.
+Std is the sample std over orders (ddof=1); ``gca_ci95`` / ``apa_ci95`` are 95 % t-intervals of
+the mean; ``gca_minus_den`` holds the per-order paired differences against ``den`` (same orders,
+same seeds) with their mean, std and 95 % t-interval.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from models.evaluation.metrics import mean_curve, mean_std
+from models.evaluation.metrics import mean_curve, mean_std, t_interval
 from models.evaluation.protocol import MethodResult
 
 REPORT_KEYS = (
@@ -55,6 +58,8 @@ def summarise(result: MethodResult) -> dict[str, Any]:
     ms = [t.metrics for t in trials if t.metrics is not None]
     gca, gca_std = mean_std([m.gca for m in ms])
     apa, apa_std = mean_std([m.apa for m in ms])
+    gca_ci = list(t_interval([m.gca for m in ms]))
+    apa_ci = list(t_interval([m.apa for m in ms]))
     apa_p, apa_p_std = mean_std([m.apa_paper for m in ms])
     fgt, fgt_std = mean_std([m.forgetting for m in ms])
     bwt, bwt_std = mean_std([m.bwt for m in ms])
@@ -73,8 +78,11 @@ def summarise(result: MethodResult) -> dict[str, Any]:
             "trials": len(trials),
             "gca": gca,
             "gca_std": gca_std,
+            "gca_ci95": gca_ci,
+            "gca_per_order": [m.gca for m in ms],
             "apa": apa,
             "apa_std": apa_std,
+            "apa_ci95": apa_ci,
             "apa_paper": apa_p,
             "apa_paper_std": apa_p_std,
             "apa_paper_note": "paper variant: sum of T per-task accuracies / (T + 1); not a mean",
@@ -103,8 +111,33 @@ def summarise(result: MethodResult) -> dict[str, Any]:
     )
 
 
+def paired_against(result: MethodResult, reference: MethodResult) -> dict[str, Any]:
+    """GCA of ``result`` minus ``reference``'s, order by order (the orders both ran)."""
+    pairs = [
+        (t.metrics.gca, r.metrics.gca)
+        for t, r in zip(result.trials, reference.trials, strict=False)
+        if t.metrics is not None and r.metrics is not None and t.order == r.order
+    ]
+    diffs = [a - b for a, b in pairs]
+    mean, std = mean_std(diffs)
+    return {
+        "reference": reference.name,
+        "orders": len(diffs),
+        "mean": mean,
+        "std": std,
+        "ci95": list(t_interval(diffs)),
+        "per_order": diffs,
+    }
+
+
 def build_report(results: Sequence[MethodResult], meta: dict[str, Any]) -> dict[str, Any]:
-    return _clean({"meta": meta, "methods": {r.name: summarise(r) for r in results}})
+    methods = {r.name: summarise(r) for r in results}
+    den = next((r for r in results if r.name == "den"), None)
+    if den is not None:
+        for r in results:
+            if r is not den:
+                methods[r.name]["gca_minus_den"] = paired_against(r, den)
+    return _clean({"meta": meta, "methods": methods})
 
 
 def _pct(v: float | None) -> str:
@@ -117,18 +150,42 @@ def _at(curve: Sequence[float | None] | None, task: int) -> float | None:
     return curve[min(task, len(curve)) - 1]
 
 
+def _interval(ci: Sequence[float | None] | None) -> str:
+    if not ci or ci[0] is None or ci[1] is None:
+        return "-"
+    return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+
+
+def _paired(m: dict[str, Any]) -> str:
+    d = m.get("gca_minus_den")
+    if not d or d.get("mean") is None:
+        return "-" if "gca_minus_den" in m or "gca_ci95" in m else ""
+    return f"{100 * d['mean']:+.1f} {_interval(d.get('ci95'))}"
+
+
+FEATURE_LABELS = {
+    "stacked": "stacked grey",
+    "per-view-mean": "per-view grey, mean",
+    "per-view-max": "per-view grey, max",
+    "per-view-mean-colour": "per-view colour, mean",
+    "per-view-max-colour": "per-view colour, max",
+}
+
+
 def markdown_table(report: dict[str, Any]) -> str:
-    """The results table (percentages; std over trials after ±)."""
+    """The results table: percentages; mean ± sample std over orders, 95 % t-interval of the
+    mean, and the paired per-order difference to ``den`` with its 95 % t-interval."""
     methods = report["methods"]
     n_tasks = max((len(m["seconds_per_task"]) for m in methods.values()), default=0)
     late = n_tasks
     early = min(10, n_tasks)
     head = (
-        f"| method | trials | GCA % | APA % | APA % (paper variant) | ALC | forgetting % | BWT % "
+        f"| method | features | orders | GCA % | GCA 95 % CI | GCA - den (95 % CI) | APA % "
+        f"| APA % (paper variant) | forgetting % | BWT % "
         f"| old / new acc % | s/task median | s task {early} | s task {late} "
         f"| hidden units after task {late} | params | peak MB |\n"
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- "
-        "| --- |\n"
+        "| --- | --- | --- |\n"
     )
     rows = []
     for name, m in methods.items():
@@ -138,10 +195,13 @@ def markdown_table(report: dict[str, Any]) -> str:
             if not hidden
             else "+".join(f"{v:.0f}" for v in hidden[-1]) + (f" = {sum(hidden[-1]):.0f}")
         )
+        kind = m.get("feature_kind", "stacked")
         rows.append(
-            f"| {name} | {m['trials']} | {_pct(m['gca'])} ± {_pct(m['gca_std'])} "
+            f"| {name} | {FEATURE_LABELS.get(kind, kind)} | {m['trials']} "
+            f"| {_pct(m['gca'])} ± {_pct(m['gca_std'])} | {_interval(m.get('gca_ci95'))} "
+            f"| {_paired(m)} "
             f"| {_pct(m['apa'])} ± {_pct(m['apa_std'])} | {_pct(m['apa_paper'])} "
-            f"| {m['alc']:.0f} | {_pct(m['forgetting'])} | {_pct(m['bwt'])} "
+            f"| {_pct(m['forgetting'])} | {_pct(m['bwt'])} "
             f"| {_pct(m['old_accuracy_mean'])} / {_pct(m['new_accuracy_mean'])} "
             f"| {m['seconds_median']:.3f} | {_fmt_s(_at(m['seconds_per_task'], early))} "
             f"| {_fmt_s(_at(m['seconds_per_task'], late))} | {h} | {m['params'] / 1e6:.2f} M "
@@ -165,6 +225,9 @@ def write_markdown(report: dict[str, Any], path: Path, plots: Sequence[str]) -> 
         f"- backbone: `{meta.get('backbone', '?')}`",
         f"- trials: {meta.get('trials')} (seed {meta.get('seed')}); every method saw the same "
         "category orders; task 1 = two categories, then one per task",
+        f"- features: {meta.get('fusion', 'stacked')} (orthographicnet: its own per-view grey "
+        "max input)",
+        f"- split: {_split_line(meta)}",
         f"- machine: {meta.get('machine', '?')}",
         "",
         "GCA = accuracy on all categories after the last task; APA = mean over tasks of the "
@@ -172,7 +235,8 @@ def write_markdown(report: dict[str, Any], path: Path, plots: Sequence[str]) -> 
         "of the T per-task accuracies by T + 1, as the published numbers do. Forgetting "
         "(Chaudhry 2018) and BWT (Lopez-Paz 2017) over the categories learned before the last "
         "task. Seconds are the learning time of a task alone (no feature extraction, no "
-        "testing). Std over trials after ±.",
+        "testing). After ±: sample std over orders (ddof=1); CI: 95 % t-interval of the mean; "
+        "GCA - den: mean of the per-order paired differences, with its 95 % t-interval.",
         "",
         markdown_table(report),
     ]
@@ -182,6 +246,17 @@ def write_markdown(report: dict[str, Any], path: Path, plots: Sequence[str]) -> 
     for p in plots:
         lines += ["", f"![{p}]({p})"]
     path.write_text("\n".join(lines) + "\n")
+
+
+def _split_line(meta: dict[str, Any]) -> str:
+    shots = meta.get("train_triplets")
+    few = f"; {shots} training triplet(s) per category" if shots else ""
+    if meta.get("split") == "validation":
+        return (
+            f"VALIDATION (tuning only): the last {meta.get('validation_fraction')} of each "
+            f"category's training rows measured, the test split not read{few}"
+        )
+    return f"test (reported){few}"
 
 
 def write_plots(report: dict[str, Any], out: Path) -> list[str]:

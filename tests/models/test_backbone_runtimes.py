@@ -17,7 +17,8 @@ from models.backbone import (
     build_backbone,
     identity_equivalent_runtime,
 )
-from models.errors import BackboneUnavailableError
+from models.errors import BackboneUnavailableError, InvalidInputError
+from models.views import ViewTriplet, stack_tensors
 
 PREPROCESSING = "test-views-v1:size=128"
 
@@ -102,3 +103,48 @@ def test_backbone_identity_matches_a_built_backbone_without_building_one(eager: 
         backbone_identity(runtime="tensorrt")
     with pytest.raises(BackboneUnavailableError, match="unknown backbone"):
         backbone_identity("resnet50")
+
+
+def per_view_triplets(n: int, seed: int) -> list[ViewTriplet]:
+    rng = np.random.default_rng(seed)
+    return [
+        ViewTriplet(
+            views=rng.integers(0, 256, (3, 128, 128), dtype=np.uint8),
+            image_size=128,
+            colour=rng.integers(0, 256, (3, 128, 128, 3), dtype=np.uint8),
+        )
+        for _ in range(n)
+    ]
+
+
+@pytest.mark.parametrize("runtime", ["eager", "onnxruntime"])
+def test_per_view_fusion_embeds_3n_views_in_one_call_and_pools_them(
+    eager: Backbone, runtime: str
+) -> None:
+    """5 triplets = 15 views through one embed call (chunks of 4: 4, 4, 4, 3 on ONNX's dynamic
+    batch axis), max-pooled per triplet, equal to embedding each view alone."""
+    bb = build_backbone(runtime=runtime, batch_size=4, fusion="per-view-max-colour")
+    triplets = per_view_triplets(5, seed=6)
+    out = bb.embed_triplets(triplets)
+    assert out.shape == (5, 1280) and out.dtype == np.float32
+    for t, row in zip(triplets, out, strict=True):
+        assert t.colour is not None
+        singles = torch.from_numpy(np.moveaxis(t.colour, -1, 1).astype(np.float32) / 127.5 - 1)
+        np.testing.assert_allclose(row, eager.embed(singles).max(axis=0), rtol=1e-4, atol=1e-4)
+    assert "fuse=view-max" in bb.identity and "rgb=as-is" in bb.identity
+    assert backbone_identity(runtime=runtime, fusion="per-view-max-colour")[0] == bb.identity
+    with pytest.raises(InvalidInputError, match=r"\(B, 3, 3, 128, 128\)"):
+        bb.embed_fused(torch.zeros(2, 1, 3, 128, 128))
+
+
+def test_stacked_is_the_default_fusion_and_keeps_the_old_identity(eager: Backbone) -> None:
+    stacked = build_backbone(runtime="eager")
+    assert stacked.fusion.name == "stacked"
+    assert backbone_identity(fusion="stacked") == backbone_identity()
+    assert "order=v0,v1,v2" in stacked.identity and "fuse=" not in stacked.identity
+    triplets = per_view_triplets(2, seed=7)
+    np.testing.assert_allclose(
+        stacked.embed_triplets(triplets), stacked.embed(stack_tensors(triplets)), atol=1e-6
+    )
+    with pytest.raises(BackboneUnavailableError, match="unknown view fusion"):
+        build_backbone(fusion="per-view-median")

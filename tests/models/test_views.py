@@ -1134,3 +1134,78 @@ def test_fuzz_orthographic_views(data: st.DataObject) -> None:
     assert views.shape == (3, 32, 32)
     assert views.dtype == np.uint8
     assert all(view.max() == 255 for view in views)
+
+
+# --------------------------------------------------------------------------------------------
+# Colour (for the per-view colour fusions) and the fusion in the identity
+# --------------------------------------------------------------------------------------------
+
+
+def test_decode_image_rgb_keeps_colour_and_its_luma_is_the_grey_path() -> None:
+    rng = np.random.default_rng(0)
+    pixels = rng.integers(0, 256, size=(20, 24, 3), dtype=np.uint8)
+    data = encode(Image.fromarray(pixels), "PNG")
+    rgb = views_module.decode_image_rgb(data)
+    assert rgb.shape == (20, 24, 3) and rgb.dtype == np.uint8
+    np.testing.assert_array_equal(rgb, pixels)
+    np.testing.assert_array_equal(views_module.decode_image_rgb(pixels), pixels)
+    # No alpha: the luma of the colour is exactly what the grey path decodes.
+    np.testing.assert_array_equal(views_module._bt601_luma(rgb), decode_image(data))
+
+
+def test_decode_image_rgb_grey_sources_and_alpha_on_black() -> None:
+    grey = views_module.decode_image_rgb(grey_png(90, (8, 6)))
+    assert grey.shape == (6, 8, 3) and (grey == 90).all()
+    rgba = np.zeros((4, 4, 4), np.uint8)
+    rgba[..., 0], rgba[..., 1], rgba[..., 2], rgba[..., 3] = 200, 100, 50, 128
+    out = views_module.decode_image_rgb(encode(Image.fromarray(rgba), "PNG"))
+    np.testing.assert_array_equal(out[0, 0], [(200 * 128 + 127) // 255, (100 * 128 + 127) // 255,
+                                              (50 * 128 + 127) // 255])
+    with pytest.raises(ImageDecodeError, match="GIF"):
+        views_module.decode_image_rgb(encode(Image.new("RGB", (4, 4)), "GIF"))
+
+
+def test_to_model_input_fits_colour_like_grey() -> None:
+    rgb = np.zeros((10, 20, 3), np.uint8)
+    rgb[..., 1] = 255
+    fitted = to_model_input(rgb, 32)
+    assert fitted.shape == (32, 32, 3)
+    grey_fit = to_model_input(np.full((10, 20), 255, np.uint8), 32)
+    np.testing.assert_array_equal(fitted[..., 1], grey_fit)
+    assert not fitted[..., 0].any()
+
+
+def test_from_images_with_colour_keeps_rgb_views_and_grey_stays_the_grey_path() -> None:
+    rng = np.random.default_rng(1)
+    images = [rng.integers(0, 256, size=(32, 32, 3), dtype=np.uint8) for _ in range(3)]
+    pngs = [encode(Image.fromarray(i), "PNG") for i in images]
+    plain = ViewTriplet.from_images(pngs, image_size=32)
+    coloured = ViewTriplet.from_images(pngs, image_size=32, colour=True)
+    assert plain.colour is None
+    assert coloured.colour is not None and coloured.colour.shape == (3, 32, 32, 3)
+    assert not coloured.colour.flags.writeable
+    np.testing.assert_array_equal(coloured.colour, np.stack(images))
+    np.testing.assert_array_equal(coloured.views, plain.views)  # native size, no alpha
+    assert coloured != plain and coloured == ViewTriplet.from_images(pngs, image_size=32,
+                                                                     colour=True)
+    assert "colour=uint8(3, 32, 32, 3)" in repr(coloured)
+    with pytest.raises(ValueError, match="colour must have shape"):
+        ViewTriplet(views=plain.views, image_size=32, colour=np.zeros((3, 32, 32), np.uint8))
+
+
+def test_preprocessing_identity_names_the_fusion_and_stacked_is_unchanged() -> None:
+    stacked = preprocessing_identity(128)
+    assert stacked == preprocessing_identity(128, "stacked")
+    # The string every store written before fusions existed holds.
+    assert "grey=bt601" in stacked and "order=v0,v1,v2" in stacked and "fusion" not in stacked
+    names = {preprocessing_identity(128, f) for f in views_module.VIEW_FUSIONS}
+    assert len(names) == len(views_module.VIEW_FUSIONS)
+    colour = preprocessing_identity(128, "per-view-max-colour")
+    assert "fuse=view-max" in colour and "rgb=as-is" in colour and "grey" not in colour
+    assert "fuse=view-mean" in preprocessing_identity(128, "per-view-mean")
+    # Storage keeps 256 characters: backbone name + weights hash + input note (<= 64) and an
+    # int8 runtime suffix must fit around the longest preprocessing string.
+    longest = max(len(preprocessing_identity(1024, f)) for f in views_module.VIEW_FUSIONS)
+    assert longest + len(":runtime=onnxruntime-int8-dynamic") + 64 <= 256
+    with pytest.raises(ValueError, match="unknown view fusion"):
+        preprocessing_identity(128, "per-view-median")

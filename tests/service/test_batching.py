@@ -15,7 +15,7 @@ import pytest
 import torch
 from fastapi.testclient import TestClient
 
-from models.backbone import Backbone
+from models.backbone import Backbone, build_backbone
 from models.views import ViewTriplet, stack_tensors
 from service.batching import MicroBatcher
 from service.core import RecognitionResult
@@ -109,6 +109,31 @@ def test_real_backbone_gives_the_same_features_batched_and_alone(
         np.testing.assert_allclose(result[0], ref, rtol=1e-4, atol=1e-5)
         sizes.append(result[1].batch_size)
     assert max(sizes) > 1  # they really were embedded together
+
+
+def test_per_view_fusion_batches_three_views_per_triplet(
+    coil20: Path, batcher_factory: Callable[..., MicroBatcher]
+) -> None:
+    """A per-view fusion's (n, 3, 3, S, S) requests share one backbone call of 3 x (triplets)
+    views and each caller gets its own pooled rows, equal to embedding it alone."""
+    bb = build_backbone(image_size=128, num_threads=1, fusion="per-view-max-colour")
+    fusion = bb.fusion
+    triplets = [ViewTriplet.from_images(coil20_triplet(coil20, obj, 12), colour=True)
+                for obj in range(1, 7)]
+    alone = [bb.embed_triplets([t]) for t in triplets]
+    calls: list[int] = []
+
+    def counting(batch: torch.Tensor) -> np.ndarray:
+        calls.append(int(batch.shape[0]) * int(batch.shape[1]))  # backbone inputs this call
+        return bb.embed_fused(batch)
+
+    batcher = batcher_factory(counting, max_size=8, max_wait_ms=200)
+    results = concurrently(lambda i: batcher.embed(fusion.batch([triplets[i]])), 6)
+    for ref, result in zip(alone, results, strict=True):
+        assert isinstance(result, tuple), result
+        assert result[0].shape == (1, 1280)
+        np.testing.assert_allclose(result[0], ref, rtol=1e-4, atol=1e-5)
+    assert sum(calls) == 6 * 3 and max(calls) > 3  # several triplets' views in one call
 
 
 def test_one_bad_request_fails_alone(batcher_factory: Callable[..., MicroBatcher]) -> None:

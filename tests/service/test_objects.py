@@ -9,9 +9,24 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
+from sqlalchemy import select
 
+from models.backbone import Backbone, build_backbone
+from service.app import create_app
+from service.reembed import reembed_all
+from service.settings import Settings
+from storage.tables import Example
 from tests.conftest import coil20_triplet
-from tests.service.conftest import ADMIN, READ, TEACH, b64, multipart, run_worker, service_of
+from tests.service.conftest import (
+    ADMIN,
+    KEYS,
+    READ,
+    TEACH,
+    b64,
+    multipart,
+    run_worker,
+    service_of,
+)
 
 
 def teach_json(client: TestClient, label: str, triplets: list[list[bytes]], **kw: object):  # type: ignore[no-untyped-def]
@@ -235,3 +250,54 @@ def test_roles(client: TestClient) -> None:
     assert r.status_code == 403 and "teach" in r.json()["detail"]
     assert client.post("/v1/models/1/activate", headers=TEACH).status_code == 403
     assert client.post("/v1/models/1/activate", headers=ADMIN).status_code == 404
+
+
+@pytest.fixture(scope="module")
+def per_view_backbone() -> Backbone:
+    return build_backbone(image_size=128, num_threads=2, fusion="per-view-max-colour")
+
+
+def test_a_store_never_mixes_fusions_and_reembed_migrates_it(
+    make_client: Callable[..., TestClient],
+    database_url: str,
+    per_view_backbone: Backbone,
+    coil20: Path,
+) -> None:
+    """A stacked store read by a per-view service: its head is refused (another identity), the
+    examples keep their identity, ``den3d reembed`` re-embeds them and the next head serves."""
+    stacked = make_client()
+    for obj, label in ((1, "duck"), (3, "car")):
+        r = teach_json(stacked, label, [coil20_triplet(coil20, obj, i) for i in range(0, 12, 3)])
+        assert r.status_code == 202, r.text
+    run_worker(stacked)
+    old_identity = service_of(stacked).feature_identity
+    assert "order=v0,v1,v2" in old_identity
+
+    settings = Settings(database_url=database_url, api_keys=KEYS,
+                        view_fusion="per-view-max-colour")
+    per_view = TestClient(create_app(settings, backbone=per_view_backbone),
+                          base_url="http://localhost")
+    with per_view:
+        svc = service_of(per_view)
+        assert "fuse=view-max" in svc.feature_identity
+        assert svc.registry.current is None  # the stacked head is of another identity
+        r = per_view.post("/v1/recognize", json={"views": b64(coil20_triplet(coil20, 1, 14))},
+                          headers=READ)
+        assert r.status_code == 409, r.text
+        with svc.sessions() as session:
+            identities = set(session.scalars(select(Example.feature_identity)))
+        assert identities == {old_identity}  # stored examples keep what they were made with
+
+        assert reembed_all(settings, svc.sessions) == 8
+        with svc.sessions() as session:
+            identities = set(session.scalars(select(Example.feature_identity)))
+        assert identities == {svc.feature_identity}
+        run_worker(per_view)
+        assert svc.registry.current is not None
+        for obj, label in ((1, "duck"), (3, "car")):
+            r = per_view.post(
+                "/v1/recognize", json={"views": b64(coil20_triplet(coil20, obj, 14))},
+                headers=READ,
+            )
+            assert r.status_code == 200, r.text
+            assert r.json()["label"] == label

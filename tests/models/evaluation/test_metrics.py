@@ -15,6 +15,8 @@ from models.evaluation.metrics import (
     mean_curve,
     mean_std,
     old_new_accuracy,
+    t_interval,
+    t_quantile_975,
     trial_metrics,
 )
 
@@ -72,6 +74,18 @@ def test_single_task_has_no_forgetting() -> None:
 
 
 def test_mean_std_and_curves_ignore_nan() -> None:
-    assert mean_std([0.5, 0.7, NAN]) == pytest.approx((0.6, 0.1))
+    # Sample std (ddof=1): the spread over orders is estimated, not known.
+    assert mean_std([0.5, 0.7, NAN]) == pytest.approx((0.6, 0.1 * math.sqrt(2)))
     assert all(math.isnan(v) for v in mean_std([NAN]))
+    mean, std = mean_std([0.9])
+    assert mean == 0.9 and math.isnan(std)  # one order: no spread to report, not "± 0.0"
+
+
+def test_t_interval_is_the_95_percent_student_interval() -> None:
+    values = [0.90, 0.92, 0.94, 0.96, 0.98]
+    low, high = t_interval(values)
+    half = 2.776 * float(np.std(values, ddof=1)) / math.sqrt(5)  # t_{0.975, 4}
+    assert (low, high) == pytest.approx((0.94 - half, 0.94 + half))
+    assert all(math.isnan(v) for v in t_interval([0.9]))
+    assert t_quantile_975(9) == pytest.approx(2.262) and t_quantile_975(100) == 2.0
     assert mean_curve([[1.0, NAN], [0.0, 2.0]]) == pytest.approx([0.5, 2.0])
