@@ -1,0 +1,242 @@
+"""Novelty: does a recognition show an object the head was never taught? (issue 11)
+
+The head's softmax cannot say so: over the taught categories its probabilities sum to one, so
+with two or three categories an unseen object still gets a confident label. Distances in the
+backbone's feature space can. A :class:`NoveltyModel` keeps, per category, a bounded bank of
+L2-normalised rehearsal features and scores a feature vector by how far it is from what was
+taught:
+
+* ``knn``: 1 - the largest cosine to any banked example (the default: an unseen *view* of a
+  taught object is close to some taught view of it, even when the class mean is not);
+* ``ncm``: 1 - the largest cosine to a class mean (cheaper, slightly weaker).
+
+Higher means more novel. The threshold is **calibrated per version** on scores the model did
+not fit: each banked example is scored leave-one-out (against the bank without itself, or the
+class means without it), which is exactly "a new example of a known category". The threshold
+is the conformal ``(1 - rate)`` quantile of those scores, so about ``rate`` of new examples of
+known categories are called unknown. Categories with a single example give no such score; if
+fewer than :data:`MIN_CALIBRATION_ROWS` scores exist the model is uncalibrated and uses
+``fallback_threshold`` (reported as such).
+
+Serialised as safetensors + JSON metadata (no pickle), stored with the model version.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+
+from models.errors import HeadFormatError, LearningError
+
+Kind = Literal["knn", "ncm"]
+FORMAT = "den3d-novelty-1"
+#: Fewest leave-one-out scores a threshold is computed from; below it the fallback is used.
+MIN_CALIBRATION_ROWS = 5
+
+
+@dataclass(frozen=True)
+class NoveltyParams:
+    """How a version's novelty model is built (settings pass these in)."""
+
+    kind: Kind = "knn"
+    target_rate: float = 0.05
+    """Share of new examples of known categories to be called unknown (the false-unknown rate)."""
+    bank_per_category: int = 32
+    """Most examples banked per category: bounds memory and the per-recognition cost."""
+    fallback_threshold: float = 0.5
+    """Threshold used while too few examples exist to calibrate one."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.target_rate < 1.0:
+            raise ValueError(f"target_rate must lie in (0, 1), got {self.target_rate}")
+        if self.bank_per_category < 1:
+            raise ValueError("bank_per_category must be at least 1")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    threshold: float
+    target_rate: float
+    achieved_rate: float | None  # on the leave-one-out scores; None when uncalibrated
+    rows: int  # leave-one-out scores the threshold came from
+    calibrated: bool
+
+
+class NoveltyModel:
+    """Scores feature vectors against the taught categories; see the module docstring."""
+
+    def __init__(
+        self,
+        kind: Kind,
+        categories: list[str],
+        bank: NDArray[np.float32],
+        bank_labels: NDArray[np.int32],
+        calibration: Calibration,
+    ) -> None:
+        self.kind = kind
+        self.categories = categories
+        self.bank = bank
+        self.bank_labels = bank_labels
+        self.calibration = calibration
+        counts = np.bincount(bank_labels, minlength=len(categories)).astype(np.float32)
+        sums = np.zeros((len(categories), bank.shape[1]), dtype=np.float32)
+        np.add.at(sums, bank_labels, bank)
+        self.means = _normalise(sums / np.maximum(counts, 1.0)[:, None])
+
+    @property
+    def threshold(self) -> float:
+        return self.calibration.threshold
+
+    @property
+    def feature_dim(self) -> int:
+        return int(self.bank.shape[1])
+
+    # ------------------------------------------------------------------ fitting
+    @classmethod
+    def fit(
+        cls,
+        features: Mapping[str, NDArray[np.floating]],
+        params: NoveltyParams | None = None,
+        *,
+        seed: int = 0,
+    ) -> NoveltyModel:
+        """Bank up to ``bank_per_category`` rows per category and calibrate the threshold."""
+        params = params or NoveltyParams()
+        if not features:
+            raise LearningError("a novelty model needs at least one category")
+        rng = np.random.default_rng(seed)
+        categories = list(features)
+        banks, labels = [], []
+        for index, name in enumerate(categories):
+            rows = np.asarray(features[name], dtype=np.float32)
+            if rows.ndim != 2 or len(rows) == 0:
+                raise LearningError(f"category {name!r}: expected a non-empty (N, D) array")
+            if len(rows) > params.bank_per_category:
+                keep = np.sort(rng.choice(len(rows), params.bank_per_category, replace=False))
+                rows = rows[keep]
+            banks.append(_normalise(rows))
+            labels.append(np.full(len(rows), index, dtype=np.int32))
+        bank = np.concatenate(banks)
+        bank_labels = np.concatenate(labels)
+        if not np.isfinite(bank).all():
+            raise LearningError("novelty features must be finite")
+        scores = _leave_one_out_scores(params.kind, bank, bank_labels, len(categories))
+        return cls(params.kind, categories, bank, bank_labels, _calibrate(scores, params))
+
+    # ------------------------------------------------------------------ scoring
+    def score(self, x: NDArray[np.floating]) -> NDArray[np.float32]:
+        """Novelty of each row of ``x`` (N, D): 1 - the largest cosine (knn: to a banked
+        example, ncm: to a class mean). In [0, 2]; higher = more novel."""
+        rows = _normalise(np.atleast_2d(np.asarray(x, dtype=np.float32)))
+        if rows.shape[1] != self.feature_dim:
+            raise LearningError(
+                f"features have {rows.shape[1]} dimensions, the novelty model {self.feature_dim}"
+            )
+        reference = self.bank if self.kind == "knn" else self.means
+        return (1.0 - (rows @ reference.T).max(axis=1)).astype(np.float32)
+
+    def is_known(self, x: NDArray[np.floating]) -> NDArray[np.bool_]:
+        return self.score(x) <= self.threshold
+
+    # ------------------------------------------------------------------ persistence
+    def describe(self) -> dict[str, object]:
+        c = self.calibration
+        return {
+            "kind": self.kind,
+            "threshold": c.threshold,
+            "target_false_unknown_rate": c.target_rate,
+            "achieved_false_unknown_rate": c.achieved_rate,
+            "calibration_rows": c.rows,
+            "calibrated": c.calibrated,
+            "banked_examples": len(self.bank),
+        }
+
+    def to_bytes(self) -> bytes:
+        meta = {"format": FORMAT, "categories": self.categories, **self.describe()}
+        tensors = {"bank": self.bank, "bank_labels": self.bank_labels}
+        return bytes(st_save(tensors, metadata={"den3d": json.dumps(meta, sort_keys=True)}))
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> NoveltyModel:
+        try:
+            tensors = st_load(blob)
+            header_len = int.from_bytes(blob[:8], "little")
+            header = json.loads(blob[8 : 8 + header_len])
+            meta = json.loads(header["__metadata__"]["den3d"])
+            if meta.get("format") != FORMAT:
+                raise HeadFormatError(f"unknown novelty format {meta.get('format')!r}")
+            bank = np.asarray(tensors["bank"], dtype=np.float32)
+            labels = np.asarray(tensors["bank_labels"], dtype=np.int32)
+            categories = [str(c) for c in meta["categories"]]
+            achieved = meta["achieved_false_unknown_rate"]
+            calibration = Calibration(
+                threshold=float(meta["threshold"]),
+                target_rate=float(meta["target_false_unknown_rate"]),
+                achieved_rate=None if achieved is None else float(achieved),
+                rows=int(meta["calibration_rows"]),
+                calibrated=bool(meta["calibrated"]),
+            )
+            kind = meta["kind"]
+        except HeadFormatError:
+            raise
+        except Exception as exc:  # safetensors and json raise several types on garbage
+            raise HeadFormatError(f"novelty blob is not valid: {exc}") from exc
+        if kind not in ("knn", "ncm") or bank.ndim != 2 or len(labels) != len(bank):
+            raise HeadFormatError("novelty blob has inconsistent shapes or kind")
+        if len(labels) and (labels.min() < 0 or labels.max() >= len(categories)):
+            raise HeadFormatError("novelty blob labels name no category")
+        if not (np.isfinite(bank).all() and math.isfinite(calibration.threshold)):
+            raise HeadFormatError("novelty blob holds non-finite numbers")
+        return cls(kind, categories, bank, labels, calibration)
+
+
+def _normalise(rows: NDArray[np.floating]) -> NDArray[np.float32]:
+    rows = np.asarray(rows, dtype=np.float32)
+    norms = np.linalg.norm(rows, axis=1, keepdims=True)
+    return rows / np.maximum(norms, 1e-12)
+
+
+def _leave_one_out_scores(
+    kind: Kind, bank: NDArray[np.float32], labels: NDArray[np.int32], n_categories: int
+) -> NDArray[np.float32]:
+    """Each banked row's score against the model without that row; only rows whose category
+    keeps at least one other row (a singleton's left-out score says nothing about its class)."""
+    counts = np.bincount(labels, minlength=n_categories)
+    usable = counts[labels] >= 2
+    if not usable.any():
+        return np.empty(0, dtype=np.float32)
+    if kind == "knn":
+        best = np.empty(len(bank), dtype=np.float32)
+        for start in range(0, len(bank), 1024):  # bounded memory: 1024 x M cosines at a time
+            block = bank[start : start + 1024] @ bank.T
+            np.fill_diagonal(block[:, start : start + 1024], -np.inf)
+            best[start : start + len(block)] = block.max(axis=1)
+        return (1.0 - best[usable]).astype(np.float32)
+    sums = np.zeros((n_categories, bank.shape[1]), dtype=np.float32)
+    np.add.at(sums, labels, bank)
+    means = _normalise(sums / np.maximum(counts, 1)[:, None])
+    cos = bank @ means.T  # (M, C)
+    own = sums[labels] - bank  # the row's class sum without the row
+    own_mean = _normalise(own / np.maximum(counts[labels] - 1, 1)[:, None])
+    cos[np.arange(len(bank)), labels] = np.einsum("ij,ij->i", bank, own_mean)
+    return (1.0 - cos.max(axis=1))[usable].astype(np.float32)
+
+
+def _calibrate(scores: NDArray[np.float32], params: NoveltyParams) -> Calibration:
+    n = len(scores)
+    if n < MIN_CALIBRATION_ROWS:
+        return Calibration(params.fallback_threshold, params.target_rate, None, n, False)
+    # Conformal quantile: with n exchangeable scores, a new one exceeds the ceil((n+1)(1-a))-th
+    # smallest with probability at most a.
+    rank = min(n, math.ceil((n + 1) * (1.0 - params.target_rate)))
+    threshold = float(np.sort(scores)[rank - 1])
+    achieved = float((scores > threshold).mean())
+    return Calibration(threshold, params.target_rate, achieved, n, True)

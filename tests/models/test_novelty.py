@@ -1,0 +1,110 @@
+"""models/novelty.py: calibrated "I don't know" on synthetic feature clusters."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from models.errors import HeadFormatError, LearningError
+from models.novelty import MIN_CALIBRATION_ROWS, NoveltyModel, NoveltyParams
+
+DIM = 64
+
+
+def clusters(n_classes: int, per_class: int, seed: int, spread: float = 0.35) -> dict:
+    """Unit-norm-ish class centres in DIM-d plus isotropic noise: one dict per call."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(n_classes, DIM))
+    return {
+        f"c{i}": centres[i] + spread * rng.normal(size=(per_class, DIM)) * np.linalg.norm(
+            centres[i]
+        ) / np.sqrt(DIM)
+        for i in range(n_classes)
+    }
+
+
+def split(data: dict, held: int) -> tuple[dict, dict]:
+    return {k: v[held:] for k, v in data.items()}, {k: v[:held] for k, v in data.items()}
+
+
+@pytest.mark.parametrize("kind", ["knn", "ncm"])
+def test_calibration_holds_on_examples_it_never_saw(kind: str) -> None:
+    data = clusters(10, 60, seed=1)
+    taught, held = split(data, 30)
+    model = NoveltyModel.fit(taught, NoveltyParams(kind=kind, target_rate=0.1))  # type: ignore[arg-type]
+    assert model.calibration.calibrated and model.calibration.rows == 300
+    unseen_known = np.concatenate(list(held.values()))
+    false_unknown = 1.0 - model.is_known(unseen_known).mean()
+    assert abs(false_unknown - 0.1) < 0.06, false_unknown
+    assert abs((model.calibration.achieved_rate or 0) - 0.1) < 0.02
+
+
+@pytest.mark.parametrize("kind", ["knn", "ncm"])
+def test_never_taught_categories_are_flagged_from_two_categories(kind: str) -> None:
+    data = clusters(6, 40, seed=2)
+    taught = {k: data[k] for k in ("c0", "c1")}
+    model = NoveltyModel.fit(taught, NoveltyParams(kind=kind))  # type: ignore[arg-type]
+    novel = np.concatenate([data[k] for k in ("c2", "c3", "c4", "c5")])
+    assert (~model.is_known(novel)).mean() > 0.95
+    scores_known = model.score(np.concatenate(list(clusters(6, 40, seed=2).values())[:2]))
+    assert scores_known.max() < 2.0 and scores_known.min() >= -1e-6
+
+
+def test_knn_leave_one_out_is_the_brute_force_one() -> None:
+    data = clusters(3, 7, seed=3)
+    model = NoveltyModel.fit(data, NoveltyParams(kind="knn", target_rate=0.2))
+    bank = model.bank
+    brute = []
+    for i in range(len(bank)):
+        others = np.delete(bank, i, axis=0)
+        brute.append(1.0 - float((others @ bank[i]).max()))
+    rank = int(np.ceil((len(bank) + 1) * 0.8))
+    assert model.threshold == pytest.approx(sorted(brute)[rank - 1], abs=1e-6)
+
+
+def test_ncm_leave_one_out_is_the_brute_force_one() -> None:
+    data = clusters(3, 6, seed=4)
+    model = NoveltyModel.fit(data, NoveltyParams(kind="ncm", target_rate=0.25))
+    brute = []
+    for i, row in enumerate(model.bank):
+        label = model.bank_labels[i]
+        cos = []
+        for c in range(3):
+            members = model.bank[(model.bank_labels == c) & (np.arange(len(model.bank)) != i)]
+            mean = members.mean(axis=0)
+            cos.append(float(row @ (mean / np.linalg.norm(mean))))
+        assert label in range(3)
+        brute.append(1.0 - max(cos))
+    rank = int(np.ceil((len(brute) + 1) * 0.75))
+    assert model.threshold == pytest.approx(sorted(brute)[rank - 1], abs=1e-5)
+
+
+def test_singletons_only_are_uncalibrated_and_use_the_fallback() -> None:
+    data = {f"c{i}": np.random.default_rng(i).normal(size=(1, DIM)) for i in range(8)}
+    model = NoveltyModel.fit(data, NoveltyParams(fallback_threshold=0.4))
+    assert not model.calibration.calibrated and model.calibration.rows == 0
+    assert model.threshold == 0.4 and model.calibration.achieved_rate is None
+    assert MIN_CALIBRATION_ROWS > 0
+
+
+def test_the_bank_is_bounded_per_category() -> None:
+    data = clusters(4, 100, seed=5)
+    model = NoveltyModel.fit(data, NoveltyParams(bank_per_category=16))
+    assert len(model.bank) == 64 and np.bincount(model.bank_labels).tolist() == [16] * 4
+
+
+def test_round_trip_and_refusals() -> None:
+    model = NoveltyModel.fit(clusters(3, 10, seed=6))
+    again = NoveltyModel.from_bytes(model.to_bytes())
+    x = np.random.default_rng(0).normal(size=(5, DIM))
+    np.testing.assert_array_equal(again.score(x), model.score(x))
+    assert again.describe() == model.describe() and again.categories == model.categories
+    for bad in (b"", b"garbage", model.to_bytes()[:-10]):
+        with pytest.raises(HeadFormatError):
+            NoveltyModel.from_bytes(bad)
+    with pytest.raises(LearningError, match="dimensions"):
+        model.score(np.zeros((1, DIM + 1)))
+    with pytest.raises(LearningError):
+        NoveltyModel.fit({})
+    with pytest.raises(ValueError):
+        NoveltyParams(target_rate=0.0)
