@@ -9,6 +9,8 @@ One kind of feature per view fusion (:mod:`models.fusion`, :data:`models.views.V
   without colour, e.g. rendered depth views, use their grey views).
 
 The three views of every triplet of a chunk go through one backbone call, as in the service.
+Max and mean pooling of the same per-view features are cached together (one embedding, two
+entries), since they differ only after the backbone.
 
 The cache key is a hash of the dataset's fingerprint (name, parameters, file names and sizes),
 the backbone identity (architecture, weights hash, preprocessing), the image size and the kind,
@@ -92,6 +94,15 @@ def cache_key(dataset: ViewDataset, identity: str, image_size: int, kind: Featur
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 
+def pooling_sibling(kind: FeatureKind) -> FeatureKind | None:
+    """The per-view kind with the other pooling over the same views (None for ``stacked``)."""
+    if kind == "stacked":
+        return None
+    if kind.startswith("per-view-max"):
+        return kind.replace("per-view-max", "per-view-mean", 1)
+    return kind.replace("per-view-mean", "per-view-max", 1)
+
+
 def _embed_samples(
     samples: Sequence[ViewSample],
     backbone: Embedder,
@@ -99,8 +110,10 @@ def _embed_samples(
     batch_size: int,
     progress: bool,
     label: str,
-) -> NDArray[np.float32]:
-    out = np.empty((len(samples), backbone.feature_dim), dtype=np.float32)
+) -> dict[FeatureKind, NDArray[np.float32]]:
+    """Features of ``kind``, and of its pooling sibling when it has one (same backbone work)."""
+    kinds = [kind] + [k for k in (pooling_sibling(kind),) if k is not None]
+    outs = {k: np.empty((len(samples), backbone.feature_dim), dtype=np.float32) for k in kinds}
     size = backbone.image_size
     fusion = ViewFusion(kind)
     bar = tqdm(
@@ -119,10 +132,11 @@ def _embed_samples(
         inputs = fusion.arrays(grey, colour)
         flat = inputs.reshape(-1, *inputs.shape[2:])
         feats = backbone.embed(to_unit_range(flat))
-        out[start : start + len(chunk)] = fusion.pool(feats, len(chunk))
+        for k, out in outs.items():
+            out[start : start + len(chunk)] = ViewFusion(k).pool(feats, len(chunk))
         bar.update(len(chunk))
     bar.close()
-    return out
+    return outs
 
 
 def dataset_features(
@@ -140,31 +154,37 @@ def dataset_features(
         raise ValueError(f"unknown feature kind {kind!r}; known: {FEATURE_KINDS}")
     cats = [s.category for s in dataset.samples]
     splits: list[Split] = [s.split for s in dataset.samples]
-    key = cache_key(dataset, backbone.identity, backbone.image_size, kind)
     folder = cache_dir or default_cache_dir()
-    path = folder / f"{dataset.name}-{kind}-{key}.npz"
+    path = _cache_path(folder, dataset, backbone, kind)
     if use_cache and path.exists():
         with np.load(path, allow_pickle=False) as z:
             feats = np.asarray(z["features"], dtype=np.float32)
             keys_hash = str(z["keys_hash"])
         if feats.shape == (len(cats), backbone.feature_dim) and keys_hash == _keys_hash(dataset):
             return FeatureSet(kind, feats, cats, splits, cache_hit=True)
-    feats = _embed_samples(dataset.samples, backbone, kind, batch_size, progress, dataset.name)
+    embedded = _embed_samples(dataset.samples, backbone, kind, batch_size, progress, dataset.name)
     if use_cache:
         folder.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp-{os.getpid()}.npz")
-        np.savez(
-            tmp,
-            features=feats,
-            keys_hash=np.array(_keys_hash(dataset)),
-            meta=np.array(
-                json.dumps(
-                    {"dataset": dataset.summary(), "backbone": backbone.identity, "kind": kind}
-                )
-            ),
-        )
-        tmp.replace(path)
-    return FeatureSet(kind, feats, cats, splits, cache_hit=False)
+        for k, feats in embedded.items():
+            target = _cache_path(folder, dataset, backbone, k)
+            tmp = target.with_suffix(f".tmp-{os.getpid()}.npz")
+            np.savez(
+                tmp,
+                features=feats,
+                keys_hash=np.array(_keys_hash(dataset)),
+                meta=np.array(
+                    json.dumps(
+                        {"dataset": dataset.summary(), "backbone": backbone.identity, "kind": k}
+                    )
+                ),
+            )
+            tmp.replace(target)
+    return FeatureSet(kind, embedded[kind], cats, splits, cache_hit=False)
+
+
+def _cache_path(folder: Path, dataset: ViewDataset, backbone: Embedder, kind: FeatureKind) -> Path:
+    key = cache_key(dataset, backbone.identity, backbone.image_size, kind)
+    return folder / f"{dataset.name}-{kind}-{key}.npz"
 
 
 def _keys_hash(dataset: ViewDataset) -> str:

@@ -7,6 +7,8 @@ SLDA, the instances of the nearest-neighbour methods); the protocol never hands 
 to learn from.
 
 * ``den``: :class:`models.den.DenHead` with :meth:`DenHyperParams.fast` (ours, as served);
+* ``den-no-skip``: ``den`` without the input skip term (the DEN hidden layers alone), so the
+  table shows what the skip's cosine class-mean term carries;
 * ``den-paper``: :class:`DenHead` with the reference hyper-parameters (batch 5, 50 epochs);
 * ``replay-mlp``: the same rehearsal quota, a fixed-size MLP trained whole, no DEN mechanics;
 * ``finetune``: that MLP on the new data only (the lower bound);
@@ -40,6 +42,7 @@ from models.rehearsal import InMemoryRehearsal, rehearsal_quota
 
 METHODS = (
     "den",
+    "den-no-skip",
     "den-paper",
     "replay-mlp",
     "finetune",
@@ -60,6 +63,8 @@ class TaskInfo:
     units_added: list[int] | None = None
     units_pruned: list[int] | None = None
     val_accuracy: float | None = None
+    selected_units: list[int] | None = None
+    """Hidden units per layer Algorithm 2 selected for retraining (None: no selection)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -109,6 +114,7 @@ class DenMethod:
             units_added=list(rep.units_added),
             units_pruned=list(rep.units_pruned),
             val_accuracy=rep.val_accuracy,
+            selected_units=list(rep.selected_units) or None,
             extra={"phases": rep.phase_names, "epochs": [p.epochs for p in rep.phases]},
         )
 
@@ -518,6 +524,9 @@ def _factory(
     over = dict(den_overrides or {})
     if name == "den":
         return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **over))
+    if name == "den-no-skip":
+        no_skip = {**over, "input_skip": False}
+        return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **no_skip))
     if name == "den-paper":
         return lambda dim, seed: DenMethod(name, dim, DenHyperParams.paper(seed=seed))
     if name == "replay-mlp":

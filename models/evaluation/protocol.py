@@ -115,6 +115,8 @@ class TrialResult:
     peak_memory_mb: float
     test_counts: list[int]
     metrics: TrialMetrics | None = None
+    selected_units: list[list[int] | None] = field(default_factory=list)
+    """Per task, the hidden units per layer selective retraining trained (None: none)."""
 
 
 @dataclass
@@ -153,6 +155,7 @@ def run_trial(
     params: list[int] = []
     expanded: list[bool | None] = []
     val_acc: list[float | None] = []
+    selected: list[list[int] | None] = []
     has_hidden = True
     with PeakRss() as mem:
         method = factory(dim, seed)
@@ -182,6 +185,7 @@ def run_trial(
             params.append(method.param_count())
             expanded.append(info.expanded)
             val_acc.append(info.val_accuracy)
+            selected.append(info.selected_units)
             bar.set_postfix(acc=f"{accuracy[-1]:.3f}")
         bar.close()
     result = TrialResult(
@@ -194,6 +198,7 @@ def run_trial(
         params=params,
         expanded=expanded,
         val_accuracy=val_acc,
+        selected_units=selected,
         peak_memory_mb=mem.peak_above_start_mb,
         test_counts=test_counts,
     )

@@ -104,6 +104,7 @@ def summarise(result: MethodResult) -> dict[str, Any]:
             "params_per_task": mean_curve([[float(p) for p in t.params] for t in trials]),
             "peak_memory_mb": float(np.max([t.peak_memory_mb for t in trials])),
             "expansions": [int(sum(bool(e) for e in t.expanded)) for t in trials],
+            "selected_units": _selected_curve(trials),
             "accuracy": [t.accuracy for t in trials],
             "accuracy_matrix": [t.matrix for t in trials],
             "orders": [t.order for t in trials],
@@ -128,6 +129,47 @@ def paired_against(result: MethodResult, reference: MethodResult) -> dict[str, A
         "ci95": list(t_interval(diffs)),
         "per_order": diffs,
     }
+
+
+def _selected_curve(trials: Sequence[Any]) -> list[list[float] | None] | None:
+    """Per task, mean over trials of the units per layer selective retraining trained."""
+    if not trials or not any(any(s for s in t.selected_units) for t in trials):
+        return None
+    out: list[list[float] | None] = []
+    for i in range(max(len(t.selected_units) for t in trials)):
+        rows = [t.selected_units[i] for t in trials if i < len(t.selected_units)]
+        rows = [r for r in rows if r]
+        out.append([float(v) for v in np.mean(np.asarray(rows, float), axis=0)] if rows else None)
+    return out
+
+
+def _selected_at(sel: Sequence[Any], hidden: Sequence[Any], task: int) -> str:
+    task = min(task, len(hidden))
+    if not sel or task - 1 >= len(sel) or sel[task - 1] is None:
+        return "-"
+    pairs = zip(sel[task - 1], hidden[task - 1], strict=False)
+    return " + ".join(f"{s:.0f}/{u:.0f}" for s, u in pairs)
+
+
+def mechanics_table(report: dict[str, Any]) -> str:
+    """What the DEN steps did, per method with hidden layers: expansions and selection."""
+    lines = [
+        "| method | expansions per order (mean, range) | tasks that expanded % "
+        "| units selected / hidden, task 10 | units selected / hidden, last task |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, m in report["methods"].items():
+        hidden = m.get("hidden_units")
+        if not hidden:
+            continue
+        exp = m.get("expansions") or []
+        tasks = len(m.get("seconds_per_task") or []) or 1
+        sel = m.get("selected_units") or []
+        rate = 100 * float(np.mean(exp)) / tasks if exp else 0.0
+        spread = f"{np.mean(exp):.1f} ({min(exp)}-{max(exp)})" if exp else "-"
+        lines.append(f"| {name} | {spread} | {rate:.1f} | {_selected_at(sel, hidden, 10)} "
+                     f"| {_selected_at(sel, hidden, tasks)} |")
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
 def build_report(results: Sequence[MethodResult], meta: dict[str, Any]) -> dict[str, Any]:
@@ -240,6 +282,10 @@ def write_markdown(report: dict[str, Any], path: Path, plots: Sequence[str]) -> 
         "",
         markdown_table(report),
     ]
+    mechanics = mechanics_table(report)
+    if mechanics:
+        lines += ["", "DEN mechanics (selective retraining's selection, Algorithm 2; expansion, "
+                  "Algorithm 3):", "", mechanics]
     notes = meta.get("notes")
     if notes:
         lines += ["", *[f"- {n}" for n in notes]]

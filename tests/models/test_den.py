@@ -370,3 +370,52 @@ def test_selective_retraining_trains_only_the_task_skip_rows() -> None:
     before = head.wx.clone()
     head.selective_retrain(data, s1, s2, gen)
     assert not torch.equal(head.wx[0], before[0])
+
+
+def test_expansion_trains_the_new_units_and_keeps_what_it_trained() -> None:
+    """A mutant that throws away the dynamic-expansion phase's training (new units left at their
+    random initial weights) must fail: every new unit's weights moved from where expand put
+    them, and the head keeps those trained values."""
+    train, _ = clusters(seed=4)
+    head = DenHead(DIM, small(tau=1.01, prune_eps=0.0))  # tau > 1 forces expansion
+    head.learn({"c0": train["c0"], "c1": train["c1"]})
+    initial: dict[str, torch.Tensor] = {}
+    expand = head.expand
+
+    def recording_expand(k: int, gen: torch.Generator | None = None) -> tuple[int, int]:
+        added = expand(k, gen)
+        initial["w1"] = head.w1[-k:].clone()
+        initial["w2"] = head.w2[-k:].clone()
+        initial["wo"] = head.wo[:, -k:].clone()
+        return added
+
+    head.expand = recording_expand  # type: ignore[method-assign]
+    store = InMemoryRehearsal({"c0": train["c0"], "c1": train["c1"]})
+    report = head.learn({"c2": train["c2"]}, store)
+    assert report.expanded and report.units_pruned == [0, 0]
+    k = report.units_added[0]
+    for name, now in (("w1", head.w1[-k:]), ("w2", head.w2[-k:]), ("wo", head.wo[:, -k:])):
+        moved = (now - initial[name]).abs().amax(dim=-1 if name != "wo" else 0)
+        assert (moved > 1e-4).all(), (name, moved)  # every new unit trained
+
+
+def test_expansion_helps_where_capacity_runs_out() -> None:
+    """A head of 2 + 2 hidden units cannot separate six categories: validation accuracy after
+    selective retraining falls below tau, expansion fires, and the trained new units raise it."""
+    train, _ = clusters(seed=5, n=30, spread=0.5)
+    hp = small(hidden=(2, 2), k=16, tau=0.85, prune_eps=0.0, max_epochs=60, lam=0.0)
+    head = DenHead(DIM, hp)
+    store = InMemoryRehearsal()
+    head.learn({"c0": train["c0"], "c1": train["c1"]}, store)
+    store.add("c0", train["c0"])
+    store.add("c1", train["c1"])
+    gains = []
+    for c in range(2, 6):
+        report = head.learn({f"c{c}": train[f"c{c}"]}, store)
+        store.add(f"c{c}", train[f"c{c}"])
+        if report.expanded:
+            assert report.val_accuracy_before is not None and report.val_accuracy is not None
+            assert report.val_accuracy_before < hp.tau
+            gains.append(report.val_accuracy - report.val_accuracy_before)
+    assert gains, "expansion never fired on a head too small for six categories"
+    assert min(gains) >= 0.0 and max(gains) >= 0.1, gains

@@ -109,6 +109,11 @@ def test_report_has_sample_std_intervals_and_paired_differences_to_den(
     assert "| ncm | per-view grey, mean | 3 |" in table
     assert "| orthographicnet | per-view grey, max | 3 |" in table
     assert json.loads((tmp_path / "r" / "report.json").read_text()) == report
+    # What the DEN steps did: selection per task, expansions per order.
+    assert len(den["selected_units"]) == 2 and den["selected_units"][0] is None  # task 1: none
+    assert len(den["selected_units"][1]) == 2
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert "DEN mechanics" in md and "| den | " in md.split("DEN mechanics")[1]
 
 
 def test_one_order_prints_no_spread(tmp_path: Path, fake_backbone: FakeBackbone) -> None:
