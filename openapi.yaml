@@ -349,6 +349,11 @@ components:
           - type: string
           - type: 'null'
           title: Job Id
+        novelty:
+          anyOf:
+          - $ref: '#/components/schemas/NoveltySummary'
+          - type: 'null'
+          description: null for versions learned before novelty models existed
         params:
           title: Params
           type: integer
@@ -385,6 +390,43 @@ components:
       - active
       - report
       title: ModelVersionDetail
+      type: object
+    NoveltySummary:
+      description: How a version says "I don't know" (models/novelty.py).
+      properties:
+        achieved_false_unknown_rate:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: on held-out halves of taught categories; null when uncalibrated
+          title: Achieved False Unknown Rate
+        banked_examples:
+          title: Banked Examples
+          type: integer
+        calibrated:
+          description: 'false: too few examples, a fallback threshold'
+          title: Calibrated
+          type: boolean
+        calibration_rows:
+          title: Calibration Rows
+          type: integer
+        kind:
+          title: Kind
+          type: string
+        target_false_unknown_rate:
+          title: Target False Unknown Rate
+          type: number
+        threshold:
+          title: Threshold
+          type: number
+      required:
+      - kind
+      - threshold
+      - target_false_unknown_rate
+      - calibration_rows
+      - calibrated
+      - banked_examples
+      title: NoveltySummary
       type: object
     Problem:
       description: RFC 9457 problem details; every error response has this shape.
@@ -462,7 +504,8 @@ components:
           title: Confidence
           type: number
         known:
-          description: 'false below the rejection threshold: ask to be taught'
+          description: 'false when the object looks like no taught category (novelty above the version''s
+            calibrated threshold): ask to be taught; top_k is still given'
           title: Known
           type: boolean
         label:
@@ -471,6 +514,19 @@ components:
         model_version:
           title: Model Version
           type: integer
+        novelty:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: 1 - the largest cosine to a taught example (higher = more novel); null for versions
+            learned before novelty models existed (they use the softmax threshold)
+          title: Novelty
+        novelty_threshold:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: 'the version''s calibrated threshold: known = novelty <= threshold'
+          title: Novelty Threshold
         recognition_id:
           anyOf:
           - type: string

@@ -11,12 +11,15 @@ taught:
 * ``ncm``: 1 - the largest cosine to a class mean (cheaper, slightly weaker).
 
 Higher means more novel. The threshold is **calibrated per version** on scores the model did
-not fit: each banked example is scored leave-one-out (against the bank without itself, or the
-class means without it), which is exactly "a new example of a known category". The threshold
-is the conformal ``(1 - rate)`` quantile of those scores, so about ``rate`` of new examples of
-known categories are called unknown. Categories with a single example give no such score; if
-fewer than :data:`MIN_CALIBRATION_ROWS` scores exist the model is uncalibrated and uses
-``fallback_threshold`` (reported as such).
+not fit: each category is split in two by similarity and each half is scored against a model
+without it (:func:`_held_out_scores`): "a new view of a known object", from a viewpoint region
+the model has not seen. The threshold is the conformal ``(1 - rate)`` quantile of those scores,
+so about ``rate`` of new examples of known categories are called unknown (fewer when new views
+are closer to taught ones than the halves are to each other). Categories with a single example
+give no such score; if fewer than :data:`MIN_CALIBRATION_ROWS` scores exist (one-shot
+teaching) the model is uncalibrated (reported as such) and uses the 10th percentile of
+*between-category* scores (each category against the others: what an object the model does
+not know looks like), capped at ``fallback_threshold``.
 
 Serialised as safetensors + JSON metadata (no pickle), stored with the model version.
 """
@@ -65,8 +68,8 @@ class NoveltyParams:
 class Calibration:
     threshold: float
     target_rate: float
-    achieved_rate: float | None  # on the leave-one-out scores; None when uncalibrated
-    rows: int  # leave-one-out scores the threshold came from
+    achieved_rate: float | None  # on the held-out scores; None when uncalibrated
+    rows: int  # held-out scores the threshold came from
     calibrated: bool
 
 
@@ -86,10 +89,7 @@ class NoveltyModel:
         self.bank = bank
         self.bank_labels = bank_labels
         self.calibration = calibration
-        counts = np.bincount(bank_labels, minlength=len(categories)).astype(np.float32)
-        sums = np.zeros((len(categories), bank.shape[1]), dtype=np.float32)
-        np.add.at(sums, bank_labels, bank)
-        self.means = _normalise(sums / np.maximum(counts, 1.0)[:, None])
+        self.means = _class_means(bank, bank_labels, len(categories))
 
     @property
     def threshold(self) -> float:
@@ -128,8 +128,15 @@ class NoveltyModel:
         bank_labels = np.concatenate(labels)
         if not np.isfinite(bank).all():
             raise LearningError("novelty features must be finite")
-        scores = _leave_one_out_scores(params.kind, bank, bank_labels, len(categories))
-        return cls(params.kind, categories, bank, bank_labels, _calibrate(scores, params))
+        scores = _held_out_scores(params.kind, bank, bank_labels, len(categories))
+        calibration = _calibrate(scores, params)
+        if not calibration.calibrated and len(categories) >= 2:
+            # Too few examples per category (one-shot teaching): no within-category evidence,
+            # but the categories themselves show how different an *other* object looks.
+            between = _between_category_scores(params.kind, bank, bank_labels, len(categories))
+            fallback = min(params.fallback_threshold, float(np.quantile(between, 0.1)))
+            calibration = Calibration(fallback, params.target_rate, None, calibration.rows, False)
+        return cls(params.kind, categories, bank, bank_labels, calibration)
 
     # ------------------------------------------------------------------ scoring
     def score(self, x: NDArray[np.floating]) -> NDArray[np.float32]:
@@ -204,30 +211,81 @@ def _normalise(rows: NDArray[np.floating]) -> NDArray[np.float32]:
     return rows / np.maximum(norms, 1e-12)
 
 
-def _leave_one_out_scores(
+def _held_out_scores(
     kind: Kind, bank: NDArray[np.float32], labels: NDArray[np.int32], n_categories: int
 ) -> NDArray[np.float32]:
-    """Each banked row's score against the model without that row; only rows whose category
-    keeps at least one other row (a singleton's left-out score says nothing about its class)."""
-    counts = np.bincount(labels, minlength=n_categories)
-    usable = counts[labels] >= 2
-    if not usable.any():
-        return np.empty(0, dtype=np.float32)
-    if kind == "knn":
-        best = np.empty(len(bank), dtype=np.float32)
-        for start in range(0, len(bank), 1024):  # bounded memory: 1024 x M cosines at a time
-            block = bank[start : start + 1024] @ bank.T
-            np.fill_diagonal(block[:, start : start + 1024], -np.inf)
-            best[start : start + len(block)] = block.max(axis=1)
-        return (1.0 - best[usable]).astype(np.float32)
+    """Scores of banked rows against a model that never saw the half of their category they
+    are in: each category (of 2+ rows) is split in two by feature similarity (a 2-means split
+    seeded by its two least similar rows), and each half is scored against the other half plus
+    every other category.
+
+    Leave-one-out would keep the row's nearest neighbours, which for views taught a few degrees
+    apart is far closer than a *new* view is: calibrated that way, COIL-20 objects at untaught
+    angles came back unknown 58 % of the time at a 5 % target. Splitting the category by
+    similarity holds out a whole region of it, as a new viewpoint does.
+    """
+    groups = np.full(len(bank), -1, dtype=np.int64)  # -1: a singleton's row, not scored
+    for c in range(n_categories):
+        members = np.flatnonzero(labels == c)
+        if len(members) >= 2:
+            groups[members] = c * 2 + _two_means(bank[members])
+    scored = groups >= 0
+    scores = np.empty(int(scored.sum()), dtype=np.float32)
+    out = 0
+    for group in np.unique(groups[scored]):
+        rows = groups == group
+        keep = ~rows  # the rest of the bank: the other half and every other category
+        if kind == "knn":
+            best = (bank[rows] @ bank[keep].T).max(axis=1)
+        else:
+            means = _class_means(bank[keep], labels[keep], n_categories)
+            present = np.bincount(labels[keep], minlength=n_categories) > 0
+            best = (bank[rows] @ means[present].T).max(axis=1)
+        scores[out : out + len(best)] = 1.0 - best
+        out += len(best)
+    return scores
+
+
+def _between_category_scores(
+    kind: Kind, bank: NDArray[np.float32], labels: NDArray[np.int32], n_categories: int
+) -> NDArray[np.float32]:
+    """Each row scored against the model without its whole category: what novel looks like."""
+    out = []
+    for c in range(n_categories):
+        rows, keep = labels == c, labels != c
+        if kind == "knn":
+            best = (bank[rows] @ bank[keep].T).max(axis=1)
+        else:
+            means = _class_means(bank[keep], labels[keep], n_categories)
+            present = np.bincount(labels[keep], minlength=n_categories) > 0
+            best = (bank[rows] @ means[present].T).max(axis=1)
+        out.append(1.0 - best)
+    return np.concatenate(out).astype(np.float32)
+
+
+def _two_means(rows: NDArray[np.float32], iterations: int = 10) -> NDArray[np.int64]:
+    """0/1 per row: a cosine 2-means split seeded by the least similar pair (deterministic)."""
+    sim = rows @ rows.T
+    i, j = np.unravel_index(int(np.argmin(sim)), sim.shape)
+    centres = rows[[i, j]]
+    assign = np.zeros(len(rows), dtype=np.int64)
+    for _ in range(iterations):
+        new = np.argmax(rows @ centres.T, axis=1)
+        new[i], new[j] = 0, 1  # both halves stay non-empty
+        if np.array_equal(new, assign):
+            break
+        assign = new
+        centres = _normalise(np.stack([rows[assign == g].mean(axis=0) for g in (0, 1)]))
+    return assign
+
+
+def _class_means(
+    bank: NDArray[np.float32], labels: NDArray[np.int32], n_categories: int
+) -> NDArray[np.float32]:
+    counts = np.bincount(labels, minlength=n_categories).astype(np.float32)
     sums = np.zeros((n_categories, bank.shape[1]), dtype=np.float32)
     np.add.at(sums, labels, bank)
-    means = _normalise(sums / np.maximum(counts, 1)[:, None])
-    cos = bank @ means.T  # (M, C)
-    own = sums[labels] - bank  # the row's class sum without the row
-    own_mean = _normalise(own / np.maximum(counts[labels] - 1, 1)[:, None])
-    cos[np.arange(len(bank)), labels] = np.einsum("ij,ij->i", bank, own_mean)
-    return (1.0 - cos.max(axis=1))[usable].astype(np.float32)
+    return _normalise(sums / np.maximum(counts, 1.0)[:, None])
 
 
 def _calibrate(scores: NDArray[np.float32], params: NoveltyParams) -> Calibration:

@@ -31,7 +31,7 @@ from service.labels import find_lookalike
 from service.labels import normalise as normalise_label
 from service.recognition_log import RecognitionLog
 from service.records import job_to_dict, version_to_dict
-from service.registry import HeadRegistry, load_head
+from service.registry import HeadRegistry, load_head, load_novelty
 from service.settings import Settings
 from storage import (
     category_repository,
@@ -123,6 +123,8 @@ class RecognitionResult:
     label: str
     confidence: float
     known: bool
+    novelty: float | None
+    novelty_threshold: float | None
     top_k: list[Scored]
     model_version: int
     recognition_id: str | None
@@ -232,12 +234,23 @@ class Den3dService:
         cats = loaded.head.categories
         best = int(order[0])
         confidence = float(probs[best])
+        novelty: float | None = None
+        if loaded.novelty is not None:
+            novelty = float(loaded.novelty.score(features)[0])
+            known = novelty <= loaded.novelty.threshold
+            threshold = loaded.novelty.threshold
+        else:  # a version learned before novelty models existed
+            known = confidence >= self.settings.rejection_threshold
+            threshold = None
+        t_novelty = time.perf_counter()
         rec_id = self._remember(features[0], triplet, cats[best], confidence, loaded.version)
         t3 = time.perf_counter()
         return RecognitionResult(
             label=cats[best],
             confidence=confidence,
-            known=confidence >= self.settings.rejection_threshold,
+            known=known,
+            novelty=novelty,
+            novelty_threshold=threshold,
             top_k=[Scored(cats[int(i)], float(probs[int(i)])) for i in order[:top_k]],
             model_version=loaded.version,
             recognition_id=rec_id,
@@ -249,7 +262,8 @@ class Den3dService:
                 "batch_queue": round(batch.queue_ms, 3),
                 "batch_size": batch.batch_size,
                 "head": round((t2 - t1) * 1000, 3),
-                "store": round((t3 - t2) * 1000, 3),
+                "novelty": round((t_novelty - t2) * 1000, 3),
+                "store": round((t3 - t_novelty) * 1000, 3),
             },
         )
 
@@ -463,6 +477,7 @@ class Den3dService:
             out = version_to_dict(row)
             out["active"] = bool(active and active.version == version)
             out["report"] = row.report
+            out["novelty"] = row.novelty_summary
             return out
 
     def activate(self, version: int, by: str) -> dict[str, Any]:
@@ -527,12 +542,14 @@ def activate_version(
     except NotFoundError as exc:
         raise NotFound(f"model version {version} not found") from exc
     try:
-        load_head(
+        head = load_head(
             bytes(row.head),
             feature_identity=feature_identity,
             feature_dim=feature_dim,
             sha256=row.head_sha256,
         )
+        if row.novelty is not None:
+            load_novelty(bytes(row.novelty), row.novelty_sha256, head)
     except Exception as exc:
         raise Conflict(f"version {version} cannot be activated: {exc}") from exc
     model_repository.set_active(session, version, by)

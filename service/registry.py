@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.den import DenHead
 from models.errors import HeadFormatError
+from models.novelty import NoveltyModel
 from storage import model_repository
 from storage.errors import StorageError
 
@@ -27,6 +28,16 @@ log = logging.getLogger("den3d.registry")
 class LoadedHead:
     version: int
     head: DenHead
+    novelty: NoveltyModel | None = None  # None: a version learned before novelty existed
+
+
+def load_novelty(blob: bytes, sha256: str | None, head: DenHead) -> NoveltyModel:
+    """Decode a version's novelty model and check it belongs to ``head``; HeadFormatError if not."""
+    check_digest(blob, sha256)
+    novelty = NoveltyModel.from_bytes(blob)
+    if novelty.feature_dim != head.feature_dim or novelty.categories != list(head.categories):
+        raise HeadFormatError("the novelty model does not match the head's categories/features")
+    return novelty
 
 
 def check_digest(blob: bytes, sha256: str | None) -> None:
@@ -118,6 +129,8 @@ class HeadRegistry:
                         return False
                     row = model_repository.get_version(session, version)
                     blob, digest = bytes(row.head), row.head_sha256
+                    novelty_blob = None if row.novelty is None else bytes(row.novelty)
+                    novelty_digest = row.novelty_sha256
             except StorageError as exc:
                 if self.db_ok:
                     log.warning("database unavailable (%s); keeping the loaded head", exc)
@@ -128,13 +141,18 @@ class HeadRegistry:
                 head = load_head(
                     blob, feature_identity=self._identity, feature_dim=self._dim, sha256=digest
                 )
+                novelty = (
+                    None
+                    if novelty_blob is None
+                    else load_novelty(novelty_blob, novelty_digest, head)
+                )
             except HeadFormatError as exc:
                 self._rejected.add(version)
                 self.last_error = f"version {version} rejected: {exc}"
                 log.error("not activating version %s: %s", version, exc)
                 return False
             old = self._current.version if self._current else None
-            self._current = LoadedHead(version, head)
+            self._current = LoadedHead(version, head, novelty)
             self.last_error = None
             log.info("active head %s -> %s (%d categories)", old, version, head.num_categories)
             return True

@@ -73,7 +73,19 @@ class ScoredLabel(BaseModel):
 class Recognition(BaseModel):
     label: str
     confidence: float
-    known: bool = Field(..., description="false below the rejection threshold: ask to be taught")
+    known: bool = Field(
+        ...,
+        description="false when the object looks like no taught category (novelty above the "
+        "version's calibrated threshold): ask to be taught; top_k is still given",
+    )
+    novelty: float | None = Field(
+        None,
+        description="1 - the largest cosine to a taught example (higher = more novel); null for "
+        "versions learned before novelty models existed (they use the softmax threshold)",
+    )
+    novelty_threshold: float | None = Field(
+        None, description="the version's calibrated threshold: known = novelty <= threshold"
+    )
     top_k: list[ScoredLabel]
     model_version: int
     recognition_id: str | None = Field(
@@ -129,9 +141,26 @@ class ModelVersion(BaseModel):
     created_at: datetime
 
 
+class NoveltySummary(BaseModel):
+    """How a version says "I don't know" (models/novelty.py)."""
+
+    kind: str
+    threshold: float
+    target_false_unknown_rate: float
+    achieved_false_unknown_rate: float | None = Field(
+        None, description="on held-out halves of taught categories; null when uncalibrated"
+    )
+    calibration_rows: int
+    calibrated: bool = Field(..., description="false: too few examples, a fallback threshold")
+    banked_examples: int
+
+
 class ModelVersionDetail(ModelVersion):
     active: bool
     report: dict[str, Any] | None
+    novelty: NoveltySummary | None = Field(
+        None, description="null for versions learned before novelty models existed"
+    )
 
 
 class ModelList(BaseModel):

@@ -77,7 +77,15 @@ class Settings(BaseSettings):
     """Seed of head initialisation and of rehearsal sampling (plus the task number)."""
 
     rejection_threshold: float = Field(0.5, ge=0.0, le=1.0)
-    """Recognitions with confidence below this answer ``known: false`` (ask to be taught)."""
+    """For versions without a novelty model (learned before it existed): confidence below this
+    answers ``known: false``."""
+    novelty_target_rate: float = Field(0.05, gt=0.0, lt=0.5)
+    """False-unknown rate each version's novelty threshold is calibrated to: the share of new
+    views of taught categories that recognize calls unknown (models/novelty.py)."""
+    novelty_kind: Literal["knn", "ncm"] = "knn"
+    """Novelty score: 1 - the largest cosine to a banked example (knn) or to a class mean (ncm)."""
+    novelty_bank_per_category: int = Field(32, ge=1, le=1024)
+    """Examples per category a version's novelty model keeps (memory and recognize cost)."""
     max_body_bytes: int = Field(25 * 1024 * 1024, ge=1024)
     """Largest request body accepted (413 above)."""
     max_image_bytes: int = Field(10 * 1024 * 1024, ge=1024)

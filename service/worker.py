@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.den import DenHead, DenHyperParams
 from models.errors import HeadFormatError
+from models.novelty import NoveltyModel, NoveltyParams
 from service.faults import fault_point
 from service.registry import check_digest
 from service.settings import Settings
@@ -220,6 +221,7 @@ class LearningWorker:
             pending.features, rehearsal, seed=self.settings.learn_seed + head.tasks_learned
         )
         fault_point("worker.learned")  # test-only (service/faults.py); a no-op in service
+        novelty = self._fit_novelty(head)
         blob = head.to_bytes()
         meta = head.describe()
         report_dict = report.to_dict()
@@ -246,6 +248,8 @@ class LearningWorker:
                 validation_accuracy=report.val_accuracy,
                 report=report_dict,
                 job_id=job_id,
+                novelty=novelty.to_bytes(),
+                novelty_summary=novelty.describe(),
             )
             example_repository.mark_learned(
                 session, pending.all_ids, version.version, job_id=job_id
@@ -263,6 +267,22 @@ class LearningWorker:
             new_version = version.version
             fault_point("worker.writing")  # everything above commits together, or not at all
         return f"version {new_version} ({', '.join(report.phase_names)})"
+
+    def _fit_novelty(self, head: DenHead) -> NoveltyModel:
+        """The new version's "I don't know": a bank of every category's stored examples (this
+        task's too), threshold calibrated on them leave-one-out (models/novelty.py)."""
+        params = NoveltyParams(
+            kind=self.settings.novelty_kind,
+            target_rate=self.settings.novelty_target_rate,
+            bank_per_category=self.settings.novelty_bank_per_category,
+        )
+        store = DatabaseRehearsal(self.sessions, self.identity, exclude_pending=False)
+        quota = dict.fromkeys(head.categories, params.bank_per_category)
+        rows = store.sample(quota, seed=self.settings.learn_seed + head.tasks_learned)
+        missing = [c for c in head.categories if c not in rows]
+        if missing:
+            raise RuntimeError(f"no stored examples for categories {missing}")
+        return NoveltyModel.fit({c: rows[c] for c in head.categories}, params)
 
     def _finish(
         self, job_id: str, status: str, *, message: str, outcome: JobOutcome | None = None

@@ -41,6 +41,8 @@ def add_version(
     validation_accuracy: float | None = None,
     report: dict[str, Any] | None = None,
     job_id: str | None = None,
+    novelty: bytes | None = None,
+    novelty_summary: dict[str, Any] | None = None,
 ) -> ModelVersion:
     """Store a new head and its metadata; flushes so ``.version`` is assigned.
 
@@ -61,6 +63,9 @@ def add_version(
         report=dict(report or {}),
         job_id=job_id,
         created_at=utcnow(),
+        novelty=None if novelty is None else bytes(novelty),
+        novelty_sha256=None if novelty is None else hashlib.sha256(novelty).hexdigest(),
+        novelty_summary=None if novelty_summary is None else dict(novelty_summary),
     )
     session.add(model)
     session.flush()
@@ -78,9 +83,13 @@ def get_version(session: Session, version: int, *, with_head: bool = True) -> Mo
 
     Raises :class:`NotFoundError` if it does not exist.
     """
-    option = undefer(ModelVersion.head) if with_head else defer(ModelVersion.head, raiseload=True)
+    options = (
+        (undefer(ModelVersion.head), undefer(ModelVersion.novelty))
+        if with_head
+        else (defer(ModelVersion.head, raiseload=True), defer(ModelVersion.novelty, raiseload=True))
+    )
     model = session.scalars(
-        select(ModelVersion).where(ModelVersion.version == version).options(option)
+        select(ModelVersion).where(ModelVersion.version == version).options(*options)
     ).one_or_none()
     if model is None:
         raise NotFoundError(f"model version {version} not found")

@@ -213,6 +213,11 @@ class ModelVersion(Base):
     # ALTER TABLE, which SQLite cannot do. The job row is the authority on this link.
     job_id: Mapped[str | None] = mapped_column(String(36), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    # The head's calibrated novelty model (models/novelty.py); NULL for versions learned
+    # before revision 0003, which answer ``known`` by the softmax threshold.
+    novelty: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
+    novelty_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    novelty_summary: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
 
 @event.listens_for(ModelVersion, "before_update")
@@ -221,7 +226,7 @@ def _refuse_head_change(
 ) -> None:
     """Heads are content-addressed history; rewriting one would falsify a rollback target."""
     state = inspect(target)
-    for name in ("head", "head_sha256"):
+    for name in ("head", "head_sha256", "novelty", "novelty_sha256"):
         if state.attrs[name].history.has_changes():
             raise ImmutableFieldError(f"model version {target.version}: {name} is immutable")
 

@@ -54,6 +54,8 @@ def recognition_body(r: RecognitionResult) -> Recognition:
         label=r.label,
         confidence=r.confidence,
         known=r.known,
+        novelty=r.novelty,
+        novelty_threshold=r.novelty_threshold,
         top_k=[ScoredLabel(label=s.label, score=s.score) for s in r.top_k],
         model_version=r.model_version,
         recognition_id=r.recognition_id,

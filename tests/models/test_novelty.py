@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from models.errors import HeadFormatError, LearningError
-from models.novelty import MIN_CALIBRATION_ROWS, NoveltyModel, NoveltyParams
+from models.novelty import MIN_CALIBRATION_ROWS, NoveltyModel, NoveltyParams, _two_means
 
 DIM = 64
 
@@ -35,7 +35,9 @@ def test_calibration_holds_on_examples_it_never_saw(kind: str) -> None:
     assert model.calibration.calibrated and model.calibration.rows == 300
     unseen_known = np.concatenate(list(held.values()))
     false_unknown = 1.0 - model.is_known(unseen_known).mean()
-    assert abs(false_unknown - 0.1) < 0.06, false_unknown
+    # Split-half calibration holds out a whole region of each category, so on exchangeable
+    # data it is conservative: never more false unknowns than the target (plus noise).
+    assert false_unknown <= 0.1 + 0.03, false_unknown
     assert abs((model.calibration.achieved_rate or 0) - 0.1) < 0.02
 
 
@@ -50,40 +52,56 @@ def test_never_taught_categories_are_flagged_from_two_categories(kind: str) -> N
     assert scores_known.max() < 2.0 and scores_known.min() >= -1e-6
 
 
-def test_knn_leave_one_out_is_the_brute_force_one() -> None:
+@pytest.mark.parametrize("kind", ["knn", "ncm"])
+def test_held_out_scores_are_the_brute_force_ones(kind: str) -> None:
+    """Each half of a category is scored against the bank without that half."""
     data = clusters(3, 7, seed=3)
-    model = NoveltyModel.fit(data, NoveltyParams(kind="knn", target_rate=0.2))
-    bank = model.bank
+    model = NoveltyModel.fit(data, NoveltyParams(kind=kind, target_rate=0.2))  # type: ignore[arg-type]
+    bank, labels = model.bank, model.bank_labels
     brute = []
-    for i in range(len(bank)):
-        others = np.delete(bank, i, axis=0)
-        brute.append(1.0 - float((others @ bank[i]).max()))
-    rank = int(np.ceil((len(bank) + 1) * 0.8))
-    assert model.threshold == pytest.approx(sorted(brute)[rank - 1], abs=1e-6)
-
-
-def test_ncm_leave_one_out_is_the_brute_force_one() -> None:
-    data = clusters(3, 6, seed=4)
-    model = NoveltyModel.fit(data, NoveltyParams(kind="ncm", target_rate=0.25))
-    brute = []
-    for i, row in enumerate(model.bank):
-        label = model.bank_labels[i]
-        cos = []
-        for c in range(3):
-            members = model.bank[(model.bank_labels == c) & (np.arange(len(model.bank)) != i)]
-            mean = members.mean(axis=0)
-            cos.append(float(row @ (mean / np.linalg.norm(mean))))
-        assert label in range(3)
-        brute.append(1.0 - max(cos))
-    rank = int(np.ceil((len(brute) + 1) * 0.75))
+    for c in range(3):
+        members = np.flatnonzero(labels == c)
+        halves = _two_means(bank[members])
+        for h in (0, 1):
+            out = members[halves == h]
+            keep = np.setdiff1d(np.arange(len(bank)), out)
+            for i in out:
+                if kind == "knn":
+                    brute.append(1.0 - float((bank[keep] @ bank[i]).max()))
+                else:
+                    cos = []
+                    for k in range(3):
+                        rows = bank[keep][labels[keep] == k]
+                        mean = rows.mean(axis=0)
+                        cos.append(float(bank[i] @ (mean / np.linalg.norm(mean))))
+                    brute.append(1.0 - max(cos))
+    rank = int(np.ceil((len(brute) + 1) * 0.8))
+    assert model.calibration.rows == len(brute) == 21
     assert model.threshold == pytest.approx(sorted(brute)[rank - 1], abs=1e-5)
+
+
+def test_calibration_is_not_fooled_by_near_duplicate_views() -> None:
+    """Views taught a few degrees apart: leave-one-out would keep each one's twin and set the
+    threshold far below what a new viewpoint scores; the split-half one does not."""
+    rng = np.random.default_rng(7)
+    centres = rng.normal(size=(3, DIM))
+    taught, new_views = {}, []
+    for i, centre in enumerate(centres):
+        path = centre + np.cumsum(rng.normal(size=(12, DIM)) * 0.15, axis=0)  # a viewing arc
+        taught[f"c{i}"] = np.repeat(path[:8], 2, axis=0) + rng.normal(size=(16, DIM)) * 0.01
+        new_views.append(path[8:])  # further along the arc: never taught
+    model = NoveltyModel.fit(taught, NoveltyParams(target_rate=0.05))
+    assert model.is_known(np.concatenate(new_views)).mean() >= 0.5
 
 
 def test_singletons_only_are_uncalibrated_and_use_the_fallback() -> None:
     data = {f"c{i}": np.random.default_rng(i).normal(size=(1, DIM)) for i in range(8)}
     model = NoveltyModel.fit(data, NoveltyParams(fallback_threshold=0.4))
     assert not model.calibration.calibrated and model.calibration.rows == 0
-    assert model.threshold == 0.4 and model.calibration.achieved_rate is None
+    assert 0.0 < model.threshold <= 0.4 and model.calibration.achieved_rate is None
+    assert model.is_known(data["c0"]).all()  # a taught example is known
+    far = np.random.default_rng(99).normal(size=(20, DIM))
+    assert (~model.is_known(far)).mean() > 0.8
     assert MIN_CALIBRATION_ROWS > 0
 
 

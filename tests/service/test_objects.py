@@ -87,14 +87,16 @@ def test_teach_two_then_recognize_held_out(client: TestClient, coil20: Path) -> 
             assert r.status_code == 200, r.text
             body = r.json()
             assert body["top_k"][0]["label"] == body["label"] and len(body["top_k"]) == 2
-            assert body["known"] is (body["confidence"] >= 0.5)
+            # known comes from the version's calibrated novelty model (models/novelty.py);
+            # these angles lie 10-35 degrees from every taught one, so some may ask.
+            assert body["known"] is (body["novelty"] <= body["novelty_threshold"])
             assert body["model_version"] == 1 and body["recognition_id"]
             timings = body["timings_ms"]
             assert set(timings) == {
-                "decode", "embed", "head", "batch_queue", "batch_size", "store"
+                "decode", "embed", "head", "novelty", "batch_queue", "batch_size", "store"
             }
             assert timings["batch_size"] >= 1 and all(v >= 0 for v in timings.values())
-            right += body["label"] == label and body["known"]
+            right += body["label"] == label
         assert right >= 5, (label, right)
     cats = client.get("/v1/categories", headers=READ).json()["categories"]
     by_name = {c["name"]: c for c in cats}
