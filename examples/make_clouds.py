@@ -15,7 +15,10 @@ import json
 import sys
 from pathlib import Path
 
-from project_env import use_project_environment
+try:  # imported as examples.<name> (tests) or run as a script (examples/ is on sys.path)
+    from examples.project_env import use_project_environment
+except ModuleNotFoundError:
+    from project_env import use_project_environment  # type: ignore[no-redef]
 
 use_project_environment("numpy", "models.evaluation.synthetic")  # else re-runs in .venv
 

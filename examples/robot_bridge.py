@@ -32,7 +32,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from project_env import use_project_environment
+try:  # imported as examples.<name> (tests) or run as a script (examples/ is on sys.path)
+    from examples.project_env import use_project_environment
+except ModuleNotFoundError:
+    from project_env import use_project_environment  # type: ignore[no-redef]
 
 use_project_environment("numpy", "service.client")  # else re-runs in .venv
 
