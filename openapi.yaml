@@ -127,8 +127,8 @@ components:
             type: string
           - type: 'null'
           description: 'set when a learn job succeeded: learned (result_version is the new model), waiting_for_second_category
-            (stored, nothing learned yet: a model needs two categories), nothing_to_learn (its examples
-            were learned by an earlier job)'
+            (stored, nothing learned yet: a model needs two categories), nothing_to_learn (an earlier
+            job learned its examples; result_version is the version that did)'
           title: Outcome
         report:
           anyOf:

@@ -109,7 +109,8 @@ class Job(BaseModel):
         description=(
             "set when a learn job succeeded: learned (result_version is the new model), "
             "waiting_for_second_category (stored, nothing learned yet: a model needs two "
-            "categories), nothing_to_learn (its examples were learned by an earlier job)"
+            "categories), nothing_to_learn (an earlier job learned its examples; "
+            "result_version is the version that did)"
         ),
     )
     attempts: int

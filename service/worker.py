@@ -200,9 +200,15 @@ class LearningWorker:
                 self.dim, hyper_parameters(self.settings), backbone_identity=self.identity
             )
         if not pending.ids:
+            # Its examples were pending when an earlier job started, and that job (claims are
+            # serial) learned them into the version active now: name it, so a ?wait=true teach
+            # can tell which version serves what it taught.
             self._finish(
-                job_id, "succeeded", message="nothing new to learn",
+                job_id, "succeeded",
+                message=f"nothing new to learn: an earlier job learned these examples into "
+                f"version {started_on}",
                 outcome=JobOutcome.NOTHING_TO_LEARN,
+                result_version=started_on,
             )
             return "nothing to learn"
         known = set(head.categories) | set(pending.ids)
@@ -285,7 +291,13 @@ class LearningWorker:
         return NoveltyModel.fit({c: rows[c] for c in head.categories}, params)
 
     def _finish(
-        self, job_id: str, status: str, *, message: str, outcome: JobOutcome | None = None
+        self,
+        job_id: str,
+        status: str,
+        *,
+        message: str,
+        outcome: JobOutcome | None = None,
+        result_version: int | None = None,
     ) -> None:
         with self.sessions.begin() as session:
             job_repository.finish_job(
@@ -295,6 +307,7 @@ class LearningWorker:
                 status=status,
                 message=message,
                 outcome=outcome.value if outcome else None,
+                result_version=result_version,
             )
 
 

@@ -143,9 +143,9 @@ def test_three_workers_claim_each_job_once_and_learn_one_version_at_a_time(
     chain = [v for v in state.versions if v.version != v1]
     assert [v.parent_version for v in chain] == [v1, *[v.version for v in chain[:-1]]]
     assert len({v.job_id for v in chain}) == len(chain)  # one version per job
-    # A job claimed just after another worker read the pending examples finds its examples
-    # already learned (coalesced into that job) and succeeds with no version: nothing is lost
-    # (state.learned == state.stored below), and every version comes from some job.
+    # A job whose examples an earlier job already learned (coalesced into it) succeeds
+    # naming that earlier job's version: nothing is lost (state.learned == state.stored
+    # below), every version comes from some job, and no job names a version outside the chain.
     produced = {j.result_version for j in learn_jobs if j.result_version is not None}
     assert produced == {v.version for v in chain} and produced
     assert state.active == chain[-1].version
