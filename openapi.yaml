@@ -485,6 +485,17 @@ components:
           anyOf:
           - $ref: '#/components/schemas/Learning'
           - type: 'null'
+        recent_recognitions:
+          default: 0
+          description: recognitions in this process's window (the last 500 at most)
+          title: Recent Recognitions
+          type: integer
+        recent_unknown_rate:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: 'share of them answered known: false (the robot''s ask rate)'
+          title: Recent Unknown Rate
         status:
           enum:
           - ready

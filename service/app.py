@@ -61,6 +61,10 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
         app.state.engine = engine
         app.state.service = Den3dService(settings, bb, sessions, registry)
         app.state.service.recognition_log.on_drop = app.state.metrics.recognitions_dropped.inc
+        counted = app.state.metrics.recognitions
+        app.state.service.answers.on_answer = lambda known: counted.labels(
+            "true" if known else "false"
+        ).inc()
         # /metrics and /readyz read the learning side from this cache, never the database.
         monitor = LearningMonitor(
             make_session_factory(engine, read_only=True),

@@ -10,9 +10,11 @@ import hashlib
 import io
 import logging
 import re
+import threading
 import time
 import uuid
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -152,6 +154,29 @@ class TeachResult:
         return out
 
 
+class AnswerWindow:
+    """How often this process answered ``known: false`` over its last ``size`` recognitions:
+    the "ask rate" the dashboard and ``/readyz`` show (per process, in memory)."""
+
+    def __init__(self, size: int = 500) -> None:
+        self._answers: deque[bool] = deque(maxlen=size)
+        self._lock = threading.Lock()
+        self.on_answer: Callable[[bool], None] | None = None  # a metrics counter, by the app
+
+    def record(self, known: bool) -> None:
+        with self._lock:
+            self._answers.append(known)
+        if self.on_answer is not None:
+            self.on_answer(known)
+
+    def unknown_rate(self) -> tuple[int, float | None]:
+        """(recognitions in the window, share of them answered unknown; None when empty)."""
+        with self._lock:
+            n = len(self._answers)
+            unknown = n - sum(self._answers)
+        return n, (unknown / n if n else None)
+
+
 class Den3dService:
     """One API process's view of den3d: a backbone, the active head and the database."""
 
@@ -168,6 +193,7 @@ class Den3dService:
         self.registry = registry
         # Recognitions are stored after the answer (service/recognition_log.py) unless the
         # settings say recognize must not answer without storing.
+        self.answers = AnswerWindow()
         self.recognition_log = RecognitionLog(
             session_factory,
             ttl_s=settings.recognition_ttl_s,
@@ -243,6 +269,7 @@ class Den3dService:
             known = confidence >= self.settings.rejection_threshold
             threshold = None
         t_novelty = time.perf_counter()
+        self.answers.record(known)
         rec_id = self._remember(features[0], triplet, cats[best], confidence, loaded.version)
         t3 = time.perf_counter()
         return RecognitionResult(

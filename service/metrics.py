@@ -60,6 +60,12 @@ class Metrics:
             "Failed reads of the learning-side numbers (database unavailable)",
             registry=self.registry,
         )
+        self.recognitions = Counter(
+            "den3d_recognitions_total",
+            "Recognitions answered, by whether the object was known (known=false: the service "
+            "asked to be taught)",
+            ["known"], registry=self.registry,
+        )
         self.recognitions_dropped = Counter(
             "den3d_recognitions_not_stored_total",
             "Recognitions not kept for correct: write-behind queue full or the database "

@@ -220,3 +220,9 @@ class Ready(BaseModel):
     active_version: int | None
     detail: str | None = None
     learning: Learning | None = None
+    recent_recognitions: int = Field(
+        0, description="recognitions in this process's window (the last 500 at most)"
+    )
+    recent_unknown_rate: float | None = Field(
+        None, description="share of them answered known: false (the robot's ask rate)"
+    )

@@ -147,6 +147,8 @@ async def readyz(request: Request) -> Any:
         active_version=loaded.version if loaded else None,
         detail=detail,
         learning=learning_body(monitor.health()),
+        recent_recognitions=service.answers.unknown_rate()[0],
+        recent_unknown_rate=service.answers.unknown_rate()[1],
     )
     return JSONResponse(body.model_dump(mode="json"), status_code=200 if ok else 503)
 

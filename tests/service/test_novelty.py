@@ -68,3 +68,16 @@ def test_never_taught_objects_are_unknown_taught_ones_known(
         client.post("/v1/recognize", files=multipart(coil20_triplet(coil20, 1, 13)),
                     headers=READ).json()["novelty_threshold"]
     )
+
+
+def test_the_ask_rate_is_reported(make_client: Callable[..., TestClient], coil20: Path) -> None:
+    client = make_client()
+    for label in ("duck", "block"):
+        _teach(client, coil20, label, TAUGHT[label])
+    run_worker(client)
+    answers = _known(client, coil20, 1, UNSEEN_STARTS) + _known(client, coil20, 9, range(0, 24, 6))
+    ready = client.get("/readyz").json()
+    assert ready["recent_recognitions"] == len(answers)
+    assert ready["recent_unknown_rate"] == pytest.approx(1 - sum(answers) / len(answers))
+    text = client.get("/metrics").text
+    assert f'den3d_recognitions_total{{known="false"}} {float(len(answers) - sum(answers))}' in text
