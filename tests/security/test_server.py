@@ -105,6 +105,10 @@ def test_waiting_teaches_do_not_starve_auth_readiness_or_reads(server: ApiProces
 
     codes, timings = asyncio.run(scenario())
     assert all(code in (200, 202) for code in codes)  # none finished: they were cancelled
+    print(  # shown with pytest -s: the figures quoted in issue 17's closing note
+        f"{WAITERS} waiting teaches; medians (s): "
+        + ", ".join(f"{n} {statistics.median(v):.4f}" for n, v in timings.items())
+    )
     for name, values in timings.items():
         assert statistics.median(values) < 0.5, (name, values)
 
