@@ -61,7 +61,7 @@ class Settings(BaseSettings):
         "per-view-max",
         "per-view-mean-colour",
         "per-view-max-colour",
-    ] = "stacked"
+    ] = "per-view-max-colour"
     """How the three views reach the backbone (models/fusion.py): ``stacked`` is the paper's
     (three grey views as one image, one pass); ``per-view-*`` embeds each view (grey, or its
     colour) in one batched call of three and pools the features (mean or max). Part of the

@@ -58,8 +58,13 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 
 @pytest.fixture(scope="session")
 def backbone() -> Backbone:
-    """EfficientNet-Lite0 with the packaged ImageNet weights (the service's default)."""
-    return build_backbone("efficientnet-lite0", image_size=128, num_threads=2)
+    """EfficientNet-Lite0 with the packaged ImageNet weights and the service's default view
+    fusion, so in-process services, workers and subprocesses started with default settings
+    all compute the same feature identity."""
+    from service.settings import Settings
+
+    fusion = str(Settings.model_fields["view_fusion"].default)
+    return build_backbone("efficientnet-lite0", image_size=128, num_threads=2, fusion=fusion)
 
 
 @pytest.fixture(scope="session")

@@ -13,7 +13,7 @@ to learn from.
 * ``replay-mlp``: the same rehearsal quota, a fixed-size MLP trained whole, no DEN mechanics;
 * ``finetune``: that MLP on the new data only (the lower bound);
 * ``joint``: offline, a fresh MLP trained on all training data seen so far, for a fixed number
-  of epochs with weight decay (both chosen on validation runs, ``docs/evaluation/ablation.md``);
+  of epochs with weight decay (not yet tuned: see :data:`JOINT_CONFIG`);
 * ``joint-lr``: offline multinomial logistic regression on all training data seen so far
   (L-BFGS to convergence, weight decay chosen on validation runs): the bound quoted;
 * ``ncm``: nearest class mean (cosine); ``slda``: streaming LDA (Hayes & Kanan 2020);
@@ -149,8 +149,10 @@ class MlpConfig:
 
 
 JOINT_CONFIG = MlpConfig(val_fraction=0.0, max_epochs=10, weight_decay=1e-4)
-"""``joint`` as reported: every training row, a fixed budget. Chosen on validation runs
-(held-back training angles), ``docs/evaluation/ablation.md``."""
+"""``joint``: every training row, a fixed budget of epochs with weight decay, the last epoch kept.
+NOT yet chosen on validation (docs/evaluation/ablation.md says so): per-view features saturate
+the validation split, and ``joint-lr`` is the bound quoted; tune with
+``den3d evaluate --validation --methods joint --joint-option max_epochs=N ...``."""
 
 
 class _Mlp:
@@ -301,8 +303,10 @@ class MlpMethod:
 class LogisticConfig:
     """``joint-lr``: multinomial logistic regression on L2-normalised features."""
 
-    weight_decay: float = 1e-4
-    """Coefficient of ``0.5 * ||W||^2`` (mean cross-entropy + this); chosen on validation runs."""
+    weight_decay: float = 1e-2
+    """Coefficient of ``0.5 * ||W||^2`` (mean cross-entropy + this). Chosen on validation rows
+    only (docs/evaluation/ablation.md): 1e-5..1e-2 tie on every split tried, 1e-1 loses 0.3
+    points on one-triplet grey features; the largest tie is kept (better conditioned, faster)."""
     scale: float = 16.0
     """Features are L2-normalised and multiplied by this, so weight decay is not fighting a
     tiny input norm."""

@@ -255,30 +255,34 @@ def test_roles(client: TestClient) -> None:
 
 
 @pytest.fixture(scope="module")
-def per_view_backbone() -> Backbone:
-    return build_backbone(image_size=128, num_threads=2, fusion="per-view-max-colour")
+def stacked_backbone() -> Backbone:
+    return build_backbone(image_size=128, num_threads=2, fusion="stacked")
 
 
 def test_a_store_never_mixes_fusions_and_reembed_migrates_it(
-    make_client: Callable[..., TestClient],
     database_url: str,
-    per_view_backbone: Backbone,
+    backbone: Backbone,
+    stacked_backbone: Backbone,
     coil20: Path,
 ) -> None:
-    """A stacked store read by a per-view service: its head is refused (another identity), the
+    """A store written by the paper's stacked fusion (every database from before fusions
+    existed) read by the default per-view service: its head is refused (another identity), the
     examples keep their identity, ``den3d reembed`` re-embeds them and the next head serves."""
-    stacked = make_client()
-    for obj, label in ((1, "duck"), (3, "car")):
-        r = teach_json(stacked, label, [coil20_triplet(coil20, obj, i) for i in range(0, 12, 3)])
-        assert r.status_code == 202, r.text
-    run_worker(stacked)
-    old_identity = service_of(stacked).feature_identity
+    assert backbone.fusion.name == "per-view-max-colour"  # the service default
+    old = Settings(database_url=database_url, api_keys=KEYS, view_fusion="stacked")
+    with TestClient(create_app(old, backbone=stacked_backbone),
+                    base_url="http://localhost") as stacked:
+        for obj, label in ((1, "duck"), (3, "car")):
+            r = teach_json(stacked, label,
+                           [coil20_triplet(coil20, obj, i) for i in range(0, 12, 3)])
+            assert r.status_code == 202, r.text
+        run_worker(stacked)
+        old_identity = service_of(stacked).feature_identity
+        assert service_of(stacked).registry.current is not None
     assert "order=v0,v1,v2" in old_identity
 
-    settings = Settings(database_url=database_url, api_keys=KEYS,
-                        view_fusion="per-view-max-colour")
-    per_view = TestClient(create_app(settings, backbone=per_view_backbone),
-                          base_url="http://localhost")
+    settings = Settings(database_url=database_url, api_keys=KEYS)
+    per_view = TestClient(create_app(settings, backbone=backbone), base_url="http://localhost")
     with per_view:
         svc = service_of(per_view)
         assert "fuse=view-max" in svc.feature_identity
