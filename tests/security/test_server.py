@@ -19,7 +19,7 @@ import pytest
 from tests.faults.processes import ApiProcess, SqliteLockHolder, multipart, synthetic_triplet
 from tests.service.conftest import READ, TEACH
 
-WAITERS = 60  # more than anyio's 40 threads: the old ?wait=true held one thread each
+WAITERS = 100  # past anyio's 40 threads: the old ?wait=true held one each (60 did not stall it yet)
 
 
 @pytest.fixture(scope="module")
