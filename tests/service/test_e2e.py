@@ -97,6 +97,19 @@ def recognize_all(client: httpx.Client, coil20: Path, labels: list[str]) -> dict
     return out
 
 
+NEVER_TAUGHT = [11, 12, 13, 14, 15, 16]
+
+
+def _known(client: httpx.Client, coil20: Path, obj: int) -> list[bool]:
+    out = []
+    for start in (13, 16, 19, 22):
+        r = client.post("/v1/recognize", files=files(coil20_triplet(coil20, obj, start)),
+                        headers=READ)
+        assert r.status_code == 200, r.text
+        out.append(bool(r.json()["known"]))
+    return out
+
+
 def test_teach_recognize_restart_rollback(server: Server, coil20: Path) -> None:
     with httpx.Client(base_url=server.url, timeout=120) as client:
         versions = []
@@ -128,6 +141,16 @@ def test_teach_recognize_restart_rollback(server: Server, coil20: Path) -> None:
         before = recognize_all(client, coil20, list(OBJECTS))
         correct = sum(p == label for label, preds in before.items() for p in preds)
         assert correct >= 18, before  # 20 held-out triplets
+        # Novelty (issue 11): objects never taught come back known: false; the taught ones at
+        # their untaught angles mostly do not.
+        known = {label: _known(client, coil20, obj) for label, obj in OBJECTS.items()}
+        never = [_known(client, coil20, obj) for obj in NEVER_TAUGHT]
+        known_rate = sum(map(sum, known.values())) / sum(map(len, known.values()))
+        flagged = 1 - sum(map(sum, never)) / sum(map(len, never))
+        print(f"novelty: taught objects at untaught angles known {known_rate:.2f}, "
+              f"never-taught objects flagged {flagged:.2f}")
+        assert flagged >= 0.8, never
+        assert known_rate >= 0.5, known
         models = client.get("/v1/models", headers=READ).json()
         assert models["active_version"] == versions[-1]
         assert sorted(models["versions"][0]["categories"]) == sorted(OBJECTS)
