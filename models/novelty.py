@@ -52,7 +52,7 @@ class NoveltyParams:
     kind: Kind = "knn"
     target_rate: float = 0.05
     """Share of new examples of known categories to be called unknown (the false-unknown rate)."""
-    bank_per_category: int = 32
+    bank_per_category: int = 16
     """Most examples banked per category: bounds memory and the per-recognition cost."""
     fallback_threshold: float = 0.5
     """Threshold used while too few examples exist to calibrate one."""
@@ -229,18 +229,30 @@ def _held_out_scores(
         members = np.flatnonzero(labels == c)
         if len(members) >= 2:
             groups[members] = c * 2 + _two_means(bank[members])
-    scored = groups >= 0
-    scores = np.empty(int(scored.sum()), dtype=np.float32)
+    scored = np.flatnonzero(groups >= 0)
+    if kind == "knn":
+        # One pass over the bank in row blocks (bounded memory): cosines to every banked row,
+        # with the row's own half masked out.
+        best = np.empty(len(scored), dtype=np.float32)
+        for start in range(0, len(scored), 1024):
+            rows = scored[start : start + 1024]
+            block = bank[rows] @ bank.T
+            block[groups[rows][:, None] == groups[None, :]] = -np.inf
+            best[start : start + len(rows)] = block.max(axis=1)
+        return (1.0 - best).astype(np.float32)
+    # ncm: each half against the class means with that half's rows taken out of its class.
+    counts = np.bincount(labels, minlength=n_categories).astype(np.float32)
+    sums = np.zeros((n_categories, bank.shape[1]), dtype=np.float32)
+    np.add.at(sums, labels, bank)
+    scores = np.empty(len(scored), dtype=np.float32)
     out = 0
     for group in np.unique(groups[scored]):
-        rows = groups == group
-        keep = ~rows  # the rest of the bank: the other half and every other category
-        if kind == "knn":
-            best = (bank[rows] @ bank[keep].T).max(axis=1)
-        else:
-            means = _class_means(bank[keep], labels[keep], n_categories)
-            present = np.bincount(labels[keep], minlength=n_categories) > 0
-            best = (bank[rows] @ means[present].T).max(axis=1)
+        rows = np.flatnonzero(groups == group)
+        c = int(labels[rows[0]])
+        own_sum = sums[c] - bank[rows].sum(axis=0)
+        means = _normalise(sums / np.maximum(counts, 1.0)[:, None])
+        means[c] = _normalise((own_sum / max(counts[c] - len(rows), 1.0))[None, :])[0]
+        best = (bank[rows] @ means.T).max(axis=1)
         scores[out : out + len(best)] = 1.0 - best
         out += len(best)
     return scores

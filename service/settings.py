@@ -84,8 +84,10 @@ class Settings(BaseSettings):
     views of taught categories that recognize calls unknown (models/novelty.py)."""
     novelty_kind: Literal["knn", "ncm"] = "knn"
     """Novelty score: 1 - the largest cosine to a banked example (knn) or to a class mean (ncm)."""
-    novelty_bank_per_category: int = Field(32, ge=1, le=1024)
-    """Examples per category a version's novelty model keeps (memory and recognize cost)."""
+    novelty_bank_per_category: int = Field(16, ge=1, le=1024)
+    """Examples per category a version's novelty model keeps. Its calibration costs
+    (categories x this)^2 x 1280 multiply-adds per learned version: 16 at 100 categories is
+    ~0.1 s of the worker and 0.3 ms per recognize (32: 0.46 s and 0.6 ms)."""
     max_body_bytes: int = Field(25 * 1024 * 1024, ge=1024)
     """Largest request body accepted (413 above)."""
     max_image_bytes: int = Field(10 * 1024 * 1024, ge=1024)
