@@ -31,7 +31,8 @@ def split(data: dict, held: int) -> tuple[dict, dict]:
 def test_calibration_holds_on_examples_it_never_saw(kind: str) -> None:
     data = clusters(10, 60, seed=1)
     taught, held = split(data, 30)
-    model = NoveltyModel.fit(taught, NoveltyParams(kind=kind, target_rate=0.1))  # type: ignore[arg-type]
+    params = NoveltyParams(kind=kind, target_rate=0.1, bank_per_category=32)  # type: ignore[arg-type]
+    model = NoveltyModel.fit(taught, params)
     assert model.calibration.calibrated and model.calibration.rows == 300
     unseen_known = np.concatenate(list(held.values()))
     false_unknown = 1.0 - model.is_known(unseen_known).mean()
