@@ -89,11 +89,6 @@ class Unprocessable(ServiceError):
     title = "Unprocessable input"
 
 
-class HeaderTooLarge(ServiceError):
-    status = 431
-    title = "Request header fields too large"
-
-
 class TooManyRequests(ServiceError):
     status = 429
     title = "Too many requests"
