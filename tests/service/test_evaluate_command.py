@@ -75,4 +75,5 @@ def test_from_report_with_the_checked_in_coil100_report(tmp_path: Path) -> None:
     readme.write_text("<!-- den3d-evaluate:coil100 -->\n<!-- /den3d-evaluate:coil100 -->\n")
     assert evaluate_command.run(_args(from_report=True, out=out, readme=readme)) == 0
     text = readme.read_text(encoding="utf-8")
-    assert "| den |" in text and "| orthographicnet |" in text and "--trials 3" in text
+    assert "| den |" in text and "| orthographicnet |" in text and "| joint-lr |" in text
+    assert "--fusion per-view-max-colour" in text and "GCA - den (95 % CI)" in text
