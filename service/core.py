@@ -75,11 +75,12 @@ def validate_label(label: str) -> str:
 def _refuse_lookalike(session: Session, label: str) -> None:
     """409 for a new label that only looks different from an existing category (labels.py).
 
-    Checked in the teach transaction; on SQLite that transaction holds the write lock, so two
-    racing look-alikes cannot both pass.
+    Checked in the teach transaction under a lock that serialises new names (the SQLite write
+    lock; an advisory lock on PostgreSQL), so two racing look-alikes cannot both pass.
     """
     if category_repository.get_by_name(session, label) is not None:
         return
+    category_repository.lock_new_names(session)  # no concurrent look-alike can slip past
     clash = find_lookalike(label, category_repository.list_names(session))
     if clash is not None:
         raise Conflict(

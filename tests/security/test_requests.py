@@ -378,3 +378,41 @@ def test_a_refused_start_prints_no_secret(env: dict[str, str]) -> None:
     output = proc.stdout + proc.stderr
     assert "invalid settings" in output
     assert "SuperSecretAdminKey123" not in output and ":short" not in output
+
+
+def test_racing_lookalikes_cannot_both_become_categories(
+    make_client: Callable[..., TestClient],
+) -> None:
+    """Two teaches of look-alike new labels at once: one wins, the other gets 409 (the check
+    runs under a lock that serialises new names: SQLite's write lock, a PostgreSQL advisory
+    lock)."""
+    import threading
+
+    from service.errors import Conflict
+
+    svc = service_of(make_client())
+    views = synthetic_triplet(2)
+    triplet = svc.triplet_from_images(views)
+    for round_ in range(6):
+        labels = [f"mug{round_}", f"MUG{round_}", f"Mug{round_}"]
+        barrier = threading.Barrier(len(labels))
+        outcomes: list[str] = []
+
+        def teach(label: str, barrier: threading.Barrier, outcomes: list[str]) -> None:
+            barrier.wait()
+            try:
+                svc.teach(label, [(triplet, views)])
+                outcomes.append("taught")
+            except Conflict:
+                outcomes.append("409")
+
+        threads = [
+            threading.Thread(target=teach, args=(label, barrier, outcomes)) for label in labels
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=60)
+        assert sorted(outcomes) == ["409", "409", "taught"], outcomes
+    names = [c["name"] for c in svc.categories()]
+    assert len(names) == 6, names
