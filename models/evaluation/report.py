@@ -4,7 +4,8 @@
 (the published off-by-one variant, labelled), ``alc``, ``forgetting``, ``bwt``,
 ``old_accuracy``/``new_accuracy``, ``seconds_per_task`` (list, mean over trials),
 ``hidden_units`` (list of [h1, h2] per task, mean over trials, or null), ``params``,
-``peak_memory_mb``, and the raw per-trial ``accuracy`` lists, accuracy matrices and orders.
+``peak_memory_mb``, the raw per-trial ``accuracy`` lists and orders, and the accuracy matrix
+averaged over orders (``accuracy_matrix_mean``).
 Std is the sample std over orders (ddof=1); ``gca_ci95`` / ``apa_ci95`` are 95 % t-intervals of
 the mean; ``gca_minus_den`` holds the per-order paired differences against ``den`` (same orders,
 same seeds) with their mean, std and 95 % t-interval.
@@ -106,7 +107,10 @@ def summarise(result: MethodResult) -> dict[str, Any]:
             "expansions": [int(sum(bool(e) for e in t.expanded)) for t in trials],
             "selected_units": _selected_curve(trials),
             "accuracy": [t.accuracy for t in trials],
-            "accuracy_matrix": [t.matrix for t in trials],
+            # Mean over orders (columns are positions in each order, so this is "the k-th
+            # category taught, after task i"); the per-order matrices made a COIL-100 report
+            # 2.8 MB and nothing reads them.
+            "accuracy_matrix_mean": mean_matrix([t.matrix for t in trials]),
             "orders": [t.order for t in trials],
         }
     )
@@ -357,6 +361,17 @@ def write_plots(report: dict[str, Any], out: Path) -> list[str]:
     plt.close(fig)
     written.append("hidden_units.png")
     return written
+
+
+def mean_matrix(matrices: list[list[list[float]]]) -> list[list[float]]:
+    """Element-wise mean of per-order accuracy matrices; NaN (not yet taught) stays NaN."""
+    stacked = np.asarray(matrices, dtype=np.float64)
+    taught = ~np.isnan(stacked)
+    counts = taught.sum(axis=0)
+    sums = np.where(taught, stacked, 0.0).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+    return [[round(float(v), 4) for v in row] for row in mean]
 
 
 def write_report(report: dict[str, Any], out: Path) -> list[Path]:
