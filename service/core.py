@@ -461,19 +461,6 @@ class Den3dService:
             features=feats,
         )
 
-    # ------------------------------------------------------------------ wait
-    def wait_for_job(self, job_id: str, timeout_s: float) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            job = self.job(job_id)
-            if job["status"] in ("succeeded", "failed") or time.monotonic() >= deadline:
-                if job["status"] == "succeeded" and job.get("result_version") is not None:
-                    # Swap now rather than at the next poll: a client that waited for its
-                    # version must be able to recognize with it on the very next request.
-                    self.registry.refresh()
-                return job
-            time.sleep(0.1)
-
     # ------------------------------------------------------------------ read side
     def job(self, job_id: str) -> dict[str, Any]:
         with self.sessions() as session:
