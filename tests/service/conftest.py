@@ -100,3 +100,16 @@ def b64(views: list[bytes]) -> list[str]:
 
 def multipart(views: list[bytes]) -> dict[str, tuple[str, bytes, str]]:
     return {f"view_{i}": (f"view_{i}.png", v, "image/png") for i, v in enumerate(views)}
+
+
+def teach_synthetic(client: TestClient, category: int) -> None:
+    """Teach ``cat<category>`` one synthetic triplet (no dataset needed); asserts the 202."""
+    from tests.faults.processes import synthetic_triplet
+
+    r = client.post(
+        "/v1/teach",
+        data={"label": f"cat{category}"},
+        files=multipart(synthetic_triplet(category)),
+        headers=TEACH,
+    )
+    assert r.status_code == 202, r.text

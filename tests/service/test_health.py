@@ -13,18 +13,7 @@ from fastapi.testclient import TestClient
 
 from service.routers import health
 from storage import worker_repository
-from tests.faults.processes import multipart, synthetic_triplet
-from tests.service.conftest import TEACH, run_worker, service_of
-
-
-def _teach(client: TestClient, category: int) -> None:
-    r = client.post(
-        "/v1/teach",
-        data={"label": f"cat{category}"},
-        files=multipart(synthetic_triplet(category)),
-        headers=TEACH,
-    )
-    assert r.status_code == 202, r.text
+from tests.service.conftest import run_worker, service_of, teach_synthetic
 
 
 def test_no_live_worker_degrades_learning_but_not_readiness(
@@ -35,9 +24,9 @@ def test_no_live_worker_degrades_learning_but_not_readiness(
     assert learning["status"] == "degraded" and learning["workers_alive"] == 0
     assert learning["supervisor"] is None and "start a den3d worker" in learning["detail"]
     for category in (0, 1):
-        _teach(client, category)
+        teach_synthetic(client, category)
     run_worker(client)  # in-process: learns, but is not a heart-beating worker
-    _teach(client, 2)
+    teach_synthetic(client, 2)
     client.app.state.learning_monitor.refresh()  # type: ignore[attr-defined]
     r = client.get("/readyz")
     assert r.status_code == 200 and r.json()["status"] == "ready"  # recognize works

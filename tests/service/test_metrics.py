@@ -11,18 +11,7 @@ from fastapi.testclient import TestClient
 
 from service.learning_monitor import LearningMonitor
 from storage import job_repository
-from tests.faults.processes import multipart, synthetic_triplet
-from tests.service.conftest import TEACH, run_worker, service_of
-
-
-def _teach(client: TestClient, category: int) -> None:
-    r = client.post(
-        "/v1/teach",
-        data={"label": f"cat{category}"},
-        files=multipart(synthetic_triplet(category)),
-        headers=TEACH,
-    )
-    assert r.status_code == 202, r.text
+from tests.service.conftest import run_worker, service_of, teach_synthetic
 
 
 def _monitor(client: TestClient) -> LearningMonitor:
@@ -45,7 +34,7 @@ def test_learning_job_seconds_is_a_histogram_fed_from_the_jobs_table(
     assert "# TYPE den3d_learning_job_seconds histogram" in text
     assert "den3d_learning_job_seconds_count 0.0" in text
     for category in (0, 1):
-        _teach(client, category)
+        teach_synthetic(client, category)
     assert run_worker(client) == 1  # refreshes the learning monitor too
     with service_of(client).sessions() as session:
         (job,) = job_repository.list_jobs(session, 10, "succeeded")
@@ -66,7 +55,7 @@ def test_learning_job_seconds_is_a_histogram_fed_from_the_jobs_table(
 
 def test_a_scrape_never_touches_the_database(make_client: Callable[..., TestClient]) -> None:
     client = make_client(learning_refresh_s=300)  # only the start-up read
-    _teach(client, 0)  # one queued job, which the cache has not seen yet
+    teach_synthetic(client, 0)  # one queued job, which the cache has not seen yet
     engine = client.app.state.engine  # type: ignore[attr-defined]
     statements: list[str] = []
     lock = threading.Lock()
@@ -93,7 +82,7 @@ def test_a_scrape_never_touches_the_database(make_client: Callable[..., TestClie
 
 def test_the_background_refresh_runs_on_its_own(make_client: Callable[..., TestClient]) -> None:
     client = make_client(learning_refresh_s=0.2)
-    _teach(client, 0)
+    teach_synthetic(client, 0)
     deadline = time.monotonic() + 20
     while 'den3d_learning_jobs{status="queued"} 1.0' not in client.get("/metrics").text:
         assert time.monotonic() < deadline, "the learning monitor never refreshed"
