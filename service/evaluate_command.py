@@ -89,6 +89,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="few-shot teaching: N training triplets per category, spread over its training "
         "rows (e.g. 1, 2, 4)",
     )
+    parser.add_argument(
+        "--open-set",
+        action="store_true",
+        help="also measure novelty after every task: the untaught categories of the order are "
+        "the unknowns; AUROC, FPR at 95 %% TPR, realised false-unknown and ask rates of the "
+        "served score and of the baselines (models/evaluation/open_set.py)",
+    )
+    parser.add_argument(
+        "--novelty-target-rate",
+        type=float,
+        default=None,
+        help="with --open-set: the false-unknown rate the served threshold is calibrated to "
+        "(default: the service's DEN3D_NOVELTY_TARGET_RATE default)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed (category orders)")
     parser.add_argument(
         "--out", type=Path, default=Path("reports/evaluation"), help="report folder"
@@ -195,6 +209,11 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    try:
+        novelty = _service_novelty(args.novelty_target_rate)
+    except ValueError as exc:
+        print(f"den3d evaluate: {exc}", file=sys.stderr)
+        return 2
     if args.train_triplets is not None and args.train_triplets < 1:
         print("den3d evaluate: --train-triplets must be >= 1", file=sys.stderr)
         return 2
@@ -230,6 +249,8 @@ def run(args: argparse.Namespace) -> int:
         validation=args.validation,
         validation_fraction=args.validation_fraction,
         train_triplets=args.train_triplets,
+        open_set=args.open_set,
+        novelty=novelty,
         command="den3d evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
         if len(sys.argv) > 2 and sys.argv[1] == "evaluate"
         else "python -m service.evaluate_command " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
@@ -257,6 +278,21 @@ def _service_default_fusion() -> str:
     from service.settings import Settings
 
     return str(Settings.model_fields["view_fusion"].default)
+
+
+def _service_novelty(target_rate: float | None) -> Any:
+    """The novelty parameters a service on its defaults would fit (service/worker.py)."""
+    from models.novelty import NoveltyParams
+    from service.settings import Settings
+
+    fields = Settings.model_fields
+    return NoveltyParams(
+        kind=fields["novelty_kind"].default,
+        target_rate=(
+            fields["novelty_target_rate"].default if target_rate is None else target_rate
+        ),
+        bank_per_category=fields["novelty_bank_per_category"].default,
+    )
 
 
 def _from_report(args: argparse.Namespace) -> int:
@@ -295,7 +331,9 @@ def update_readme(readme: Path, out: Path, table: str, command: str) -> None:
         rel = out.resolve()
     plots = " ".join(
         f"![{p}]({rel.as_posix()}/{p})"
-        for p in ("accuracy.png", "seconds.png", "hidden_units.png")
+        for p in (
+            "accuracy.png", "seconds.png", "hidden_units.png", "open_set_auroc.png", "ask_rate.png"
+        )
         if (out / p).exists()
     )
     body = (

@@ -121,6 +121,10 @@ class DenMethod:
     def predict(self, x: np.ndarray) -> list[str]:
         return self.head.predict_labels(x)
 
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        """The served head's raw scores (the open-set probe's msp / energy)."""
+        return self.head.logits(x)
+
     def hidden_units(self) -> list[int] | None:
         return self.head.hidden_sizes
 
@@ -291,6 +295,9 @@ class MlpMethod:
     def predict(self, x: np.ndarray) -> list[str]:
         return [self.categories[i] for i in self.net.logits(x).argmax(1)]
 
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        return self.net.logits(x)
+
     def hidden_units(self) -> list[int] | None:
         return list(self.cfg.hidden)
 
@@ -369,8 +376,10 @@ class LogisticMethod:
         return TaskInfo()
 
     def predict(self, x: np.ndarray) -> list[str]:
-        scores = self._prepare(x) @ self.w.T + self.b
-        return [self.categories[i] for i in scores.argmax(1).tolist()]
+        return [self.categories[i] for i in self.logits(x).argmax(1).tolist()]
+
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        return (self._prepare(x) @ self.w.T + self.b).numpy()
 
     def hidden_units(self) -> list[int] | None:
         return None

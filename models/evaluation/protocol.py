@@ -16,9 +16,10 @@ from __future__ import annotations
 import random
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -28,6 +29,10 @@ from models.evaluation.methods import MethodFactory
 from models.evaluation.metrics import TrialMetrics, trial_metrics
 
 Rows = Mapping[str, np.ndarray]
+Probe = Callable[[Rows, Rows, Rows, Any], Any]
+"""Called after each task that leaves categories untaught, outside the timed ``learn``:
+``probe(taught training rows, taught test rows, untaught test rows, method)``; its results are
+kept in :attr:`TrialResult.open_set` (``--open-set``, :mod:`models.evaluation.open_set`)."""
 
 
 def category_orders(categories: Sequence[str], trials: int, seed: int) -> list[list[str]]:
@@ -117,6 +122,8 @@ class TrialResult:
     metrics: TrialMetrics | None = None
     selected_units: list[list[int] | None] = field(default_factory=list)
     """Per task, the hidden units per layer selective retraining trained (None: none)."""
+    open_set: list[Any] | None = None
+    """Per task with untaught categories left, what the probe measured (None: no probe)."""
 
 
 @dataclass
@@ -135,6 +142,7 @@ def run_trial(
     *,
     progress: bool = False,
     label: str = "",
+    probe: Probe | None = None,
 ) -> TrialResult:
     """Teach ``order`` task by task and measure on the test rows after each task."""
     missing = [c for c in order if c not in train or c not in test]
@@ -156,6 +164,7 @@ def run_trial(
     expanded: list[bool | None] = []
     val_acc: list[float | None] = []
     selected: list[list[int] | None] = []
+    open_set: list[Any] = []
     has_hidden = True
     with PeakRss() as mem:
         method = factory(dim, seed)
@@ -186,6 +195,17 @@ def run_trial(
             expanded.append(info.expanded)
             val_acc.append(info.val_accuracy)
             selected.append(info.selected_units)
+            if probe is not None and len(seen) < len(order):
+                # After the timed learn and the closed-set test: the untaught categories of
+                # this order are the unknowns; only taught *training* rows fit the scores.
+                open_set.append(
+                    probe(
+                        {c: train[c] for c in seen},
+                        {c: test[c] for c in seen},
+                        {c: test[c] for c in order if c not in seen},
+                        method,
+                    )
+                )
             bar.set_postfix(acc=f"{accuracy[-1]:.3f}")
         bar.close()
     result = TrialResult(
@@ -201,6 +221,7 @@ def run_trial(
         selected_units=selected,
         peak_memory_mb=mem.peak_above_start_mb,
         test_counts=test_counts,
+        open_set=open_set if probe is not None else None,
     )
     result.metrics = trial_metrics(matrix, accuracy, task_of, test_counts)
     return result
@@ -216,6 +237,7 @@ def run_method(
     seed: int,
     *,
     progress: bool = True,
+    probe: Probe | None = None,
 ) -> MethodResult:
     """All trials of one method, on the shared orders (trial ``t`` uses seed ``seed + t``)."""
     result = MethodResult(name, feature_kind)
@@ -230,6 +252,7 @@ def run_method(
                 seed + t,
                 progress=progress,
                 label=label,
+                probe=probe,
             )
         )
     return result

@@ -253,7 +253,17 @@ def markdown_table(report: dict[str, Any]) -> str:
             f"| {_fmt_s(_at(m['seconds_per_task'], late))} | {h} | {m['params'] / 1e6:.2f} M "
             f"| {m['peak_memory_mb']:.0f} |"
         )
-    return head + "\n".join(rows) + "\n"
+    table = head + "\n".join(rows) + "\n"
+    from models.evaluation.open_set import open_set_at_sizes, open_set_table
+
+    open_set = open_set_table(report)
+    if open_set:
+        table += (
+            "\nOpen set (the untaught categories of each order are the unknowns; per order "
+            "averaged over its tasks, then mean ± sample std over orders):\n\n" + open_set
+            + "\n" + open_set_at_sizes(report)
+        )
+    return table
 
 
 def _fmt_s(v: float | None) -> str:
@@ -360,6 +370,9 @@ def write_plots(report: dict[str, Any], out: Path) -> list[str]:
     fig.savefig(out / "hidden_units.png", dpi=110)
     plt.close(fig)
     written.append("hidden_units.png")
+    from models.evaluation.open_set import write_open_set_plots
+
+    written += write_open_set_plots(report, out)
     return written
 
 

@@ -37,8 +37,10 @@ from models.evaluation.methods import (
     feature_kind_of,
     method_factory,
 )
+from models.evaluation.open_set import OpenSetProbe, summarise_open_set
 from models.evaluation.protocol import MethodResult, Rows, category_orders, run_method
-from models.evaluation.report import build_report, markdown_table, write_report
+from models.evaluation.report import _clean, build_report, markdown_table, write_report
+from models.novelty import NoveltyParams
 
 
 @dataclass
@@ -61,6 +63,10 @@ class EvaluationConfig:
     validation: bool = False
     validation_fraction: float = 0.25
     train_triplets: int | None = None
+    open_set: bool = False
+    """Also measure novelty after every task (:mod:`models.evaluation.open_set`)."""
+    novelty: NoveltyParams = field(default_factory=NoveltyParams)
+    """The served novelty model's parameters the open-set probe uses."""
     command: str = ""
     notes: list[str] = field(default_factory=list)
 
@@ -143,6 +149,7 @@ def run_evaluation(
                 orders[:n],
                 config.seed,
                 progress=config.progress,
+                probe=OpenSetProbe(config.novelty, config.seed) if config.open_set else None,
             )
         )
         r = results[-1]
@@ -168,6 +175,7 @@ def run_evaluation(
         "split": "validation" if config.validation else "test",
         "validation_fraction": config.validation_fraction if config.validation else None,
         "train_triplets": config.train_triplets,
+        "open_set": config.open_set,
         "train_rows": sum(len(v) for v in train[kinds[0]].values()),
         "measured_rows": sum(len(v) for v in test[kinds[0]].values()),
         "command": config.command or "den3d evaluate",
@@ -176,6 +184,12 @@ def run_evaluation(
         "notes": notes,
     }
     report = build_report(results, meta)
+    if config.open_set:
+        for r in results:
+            tasks = [t.open_set or [] for t in r.trials]
+            report["methods"][r.name]["open_set"] = _clean(
+                summarise_open_set(r.name, tasks, config.novelty)
+            )
     write_report(report, config.out)
     return report
 

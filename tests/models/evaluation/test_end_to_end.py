@@ -68,3 +68,37 @@ def test_cli_on_a_few_coil20_objects(tmp_path: Path, capsys: pytest.CaptureFixtu
     report = json.loads((tmp_path / "r" / "report.json").read_text())
     assert report["methods"]["ncm"]["gca"] > 0.6
     assert report["meta"]["dataset"]["categories"] == 3
+
+
+@pytest.mark.dataset("coil-20")
+def test_cli_open_set_on_a_few_coil20_objects(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--open-set through the CLI: the served score at the asked target, and the README
+    section written from the report."""
+    coil = SHARED_DATASETS / "coil-20"
+    from service.evaluate_command import main
+
+    out = tmp_path / "c20-open-set"
+    readme = tmp_path / "README.md"
+    readme.write_text(
+        "x\n<!-- den3d-evaluate:c20-open-set -->\n<!-- /den3d-evaluate:c20-open-set -->\n"
+    )
+    rc = main([
+        "--dataset", "coil-20", "--data-dir", str(coil), "--max-categories", "5",
+        "--methods", "den", "--trials", "2", "--open-set", "--novelty-target-rate", "0.1",
+        "--out", str(out), "--cache-dir", str(tmp_path / "c"), "--no-progress",
+        "--den-option", "steps_per_phase=20", "--den-option", "hidden=[64,32]",
+        "--readme", str(readme),
+    ])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "| served | 2 |" in printed and "| msp (den) | 2 |" in printed
+    block = json.loads((out / "report.json").read_text())["methods"]["den"]["open_set"]
+    assert block["params"]["target_rate"] == 0.1 and block["taught_per_task"] == [2, 3, 4]
+    # Distinct objects: the served score separates untaught from taught ones.
+    assert block["scores"]["served"]["auroc"]["mean"] > 0.9
+    text = readme.read_text()
+    assert "| served | 2 |" in text and "ask_rate.png" in text
+    assert main(["--dataset", "coil-20", "--open-set", "--novelty-target-rate", "1.5",
+                 "--out", str(tmp_path / "bad")]) == 2
