@@ -103,10 +103,13 @@ def _l2(x: NDArray[np.floating]) -> NDArray[np.float64]:
 
 def mahalanobis_scores(
     train: Mapping[str, NDArray[np.floating]], x: NDArray[np.floating]
-) -> NDArray[np.float64]:
+) -> NDArray[np.float64] | None:
     """Smallest squared Mahalanobis distance of each row of ``x`` to a class mean, under the
-    shared Ledoit-Wolf covariance of the class-centred L2-normalised training rows."""
+    shared Ledoit-Wolf covariance of the class-centred L2-normalised training rows; None when
+    no category has two rows (one-shot teaching: no within-category spread to estimate)."""
     rows = {c: _l2(r) for c, r in train.items()}
+    if all(len(r) < 2 for r in rows.values()):
+        return None
     means = np.stack([r.mean(axis=0) for r in rows.values()])
     centred = np.concatenate([r - m for r, m in zip(rows.values(), means, strict=True)])
     cov, _ = ledoit_wolf(centred)
@@ -189,10 +192,10 @@ class OpenSetProbe:
             Calibration(self.params.fallback_threshold, self.params.target_rate, None, 0, False),
         )  # threshold unused: knn-all is only ranked (AUROC, FPR)
         scores["knn-all"] = (everything.score(known), everything.score(unknown))
-        scores["mahalanobis"] = (
-            mahalanobis_scores(taught_train, known),
-            mahalanobis_scores(taught_train, unknown),
-        )
+        k_maha = mahalanobis_scores(taught_train, known)
+        u_maha = mahalanobis_scores(taught_train, unknown)
+        if k_maha is not None and u_maha is not None:
+            scores["mahalanobis"] = (k_maha, u_maha)
         logits = getattr(method, "logits", None)
         if callable(logits):
             k_head, u_head = head_scores(logits(known)), head_scores(logits(unknown))
@@ -230,7 +233,10 @@ def summarise_open_set(
     """The ``open_set`` block of one method in report.json."""
     if not trials or not trials[0]:
         return {}
-    names = list(trials[0][0].auroc)
+    names: list[str] = []
+    for tasks in trials:  # every score any task measured, in first-seen order
+        for t in tasks:
+            names += [n for n in t.auroc if n not in names]
     scores: dict[str, Any] = {}
     served_auroc = _per_order(trials, "auroc", "served")
     for name in names:
@@ -366,6 +372,10 @@ def open_set_at_sizes(report: Mapping[str, Any], sizes: Sequence[int] = (2, 5, 1
     return "\n".join(lines) + "\n"
 
 
+def _percent(curve: Sequence[float | None]) -> list[float]:
+    return [float("nan") if v is None else 100.0 * v for v in curve]
+
+
 def write_open_set_plots(report: Mapping[str, Any], out: Any) -> list[str]:
     """open_set_auroc.png (AUROC per task, every score) and ask_rate.png (served and ncm:
     false-unknown and flagged rates per task against the target)."""
@@ -380,7 +390,7 @@ def write_open_set_plots(report: Mapping[str, Any], out: Any) -> list[str]:
     taught = first["taught_per_task"]
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for name, s in scores.items():
-        ax.plot(taught, [100 * v for v in s["auroc_per_task"]], label=name, lw=1.3)
+        ax.plot(taught, _percent(s["auroc_per_task"]), label=name, lw=1.3)
     ax.set_xlabel("categories taught")
     ax.set_ylabel("AUROC, untaught vs taught (%)")
     ax.grid(alpha=0.3)
@@ -396,11 +406,11 @@ def write_open_set_plots(report: Mapping[str, Any], out: Any) -> list[str]:
         if not s:
             continue
         (line,) = ax.plot(
-            taught, [100 * v for v in s["false_unknown_per_task"]], lw=1.4,
+            taught, _percent(s["false_unknown_per_task"]), lw=1.4,
             label=f"{name}: taught objects called unknown",
         )
         ax.plot(
-            taught, [100 * v for v in s["flagged_per_task"]], lw=1.4, ls=":",
+            taught, _percent(s["flagged_per_task"]), lw=1.4, ls=":",
             color=line.get_color(), label=f"{name}: untaught objects flagged (ask)",
         )
     ax.set_xlabel("categories taught")

@@ -67,7 +67,11 @@ def test_mahalanobis_and_head_scores_rank_far_rows_as_more_novel() -> None:
     train = {c: rng.normal(size=(30, 8)) * 0.05 + np.eye(8)[i] for i, c in enumerate("abc")}
     near = np.eye(8)[:3] + 0.01
     far = np.eye(8)[5:8]
-    assert mahalanobis_scores(train, far).min() > mahalanobis_scores(train, near).max()
+    maha_near, maha_far = mahalanobis_scores(train, near), mahalanobis_scores(train, far)
+    assert maha_near is not None and maha_far is not None
+    assert maha_far.min() > maha_near.max()
+    # One example per category (one-shot teaching): no spread to estimate, no score.
+    assert mahalanobis_scores({c: v[:1] for c, v in train.items()}, near) is None
     scores = head_scores(np.array([[10.0, 0.0, 0.0], [0.1, 0.0, 0.0]]))
     assert scores["msp"][0] < scores["msp"][1]  # confident row = less novel
     assert scores["energy"][0] < scores["energy"][1]
@@ -141,6 +145,20 @@ def test_the_probe_fits_on_taught_training_rows_only_and_scores_the_untaught_as_
     assert 0.0 <= first.auroc["msp"] < first.auroc["served"]
     assert set(first.false_unknown) == {"served", "ncm"}
     assert first.flagged["served"] > 0.95
+
+
+def test_one_shot_teaching_measures_every_score_but_mahalanobis() -> None:
+    train = {c: v[:1] for c, v in _clusters(4, 12, 3).items()}
+    test = _clusters(4, 12, 3)
+    taught = {c: train[c] for c in ("c0", "c1")}
+    head = _Recorder()
+    head.learn(taught)
+    task = OpenSetProbe()(
+        taught, {c: test[c] for c in ("c0", "c1")}, {c: test[c] for c in ("c2", "c3")}, head
+    )
+    assert "mahalanobis" not in task.auroc
+    assert not task.calibrated["served"]  # one row per category: the fallback threshold
+    assert task.auroc["served"] > 0.9
 
 
 def test_an_open_set_run_writes_the_table_and_plots(tmp_path: Path) -> None:
