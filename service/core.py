@@ -12,10 +12,9 @@ import logging
 import re
 import threading
 import time
-import uuid
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -141,18 +140,13 @@ class TeachResult:
     examples_stored: int
     status_code: int = 202
     replayed: bool = False
-    job: dict[str, Any] | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def body(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
+        return {
             "job_id": self.job_id,
             "category": self.category,
             "examples_stored": self.examples_stored,
         }
-        if self.job is not None:
-            out["job"] = self.job
-        return out
 
 
 class AnswerWindow:
@@ -335,34 +329,123 @@ class Den3dService:
         return rec_id
 
     # ------------------------------------------------------------------ teach
-    def teach(
+    def teach_views(
         self,
         label: str,
-        examples: Sequence[tuple[ViewTriplet, Sequence[bytes] | None]],
+        examples: Sequence[Sequence[bytes]],
         *,
         idempotency_key: str | None = None,
         request_digest: str | None = None,
-        source: str = "teach",
-        views_media_type: str = VIEWS_MEDIA_TYPE,
-        packed_views: Sequence[bytes | None] | None = None,
-        features: np.ndarray | None = None,
     ) -> TeachResult:
-        """Store examples durably and queue learning; replay a stored answer for a retried key."""
+        """Teach ``label`` with view triplets (three encoded images each); their originals are
+        kept so a new backbone can re-embed them. Replays the stored answer for a retried key."""
+        triplets = [self.triplet_from_images(views) for views in examples]
+        return self._store(
+            validate_label(label),
+            lambda: self.embed(triplets),
+            [pack_views(views) for views in examples],
+            source="teach",
+            views_media_type=VIEWS_MEDIA_TYPE,
+            idempotency_key=idempotency_key,
+            request_digest=request_digest,
+        )
+
+    def teach_cloud(
+        self,
+        label: str,
+        points: np.ndarray,
+        *,
+        idempotency_key: str | None = None,
+        request_digest: str | None = None,
+    ) -> TeachResult:
+        """Teach ``label`` with one segmented object's N x 3 points; the three rendered depth
+        views are what is kept for re-embedding (as for ``correct``)."""
+        triplet = self.triplet_from_points(points)
+        return self._store(
+            validate_label(label),
+            lambda: self.embed([triplet]),
+            [triplet.to_png()],
+            source="teach",
+            views_media_type=MONTAGE_MEDIA_TYPE,
+            idempotency_key=idempotency_key,
+            request_digest=request_digest,
+        )
+
+    def correct(
+        self,
+        label: str,
+        *,
+        recognition_id: str | None = None,
+        views: Sequence[bytes] | None = None,
+        idempotency_key: str | None = None,
+        request_digest: str | None = None,
+    ) -> TeachResult:
+        """Store a corrected example of ``label``: a kept recognition's features (by id), or
+        the three encoded views sent again."""
+        if (recognition_id is None) == (views is None):
+            raise Unprocessable("send exactly one of recognition_id or views")
+        if views is not None:
+            triplet = self.triplet_from_images(views)
+            return self._store(
+                validate_label(label),
+                lambda: self.embed([triplet]),
+                [pack_views(views)],
+                source="correct",
+                views_media_type=VIEWS_MEDIA_TYPE,
+                idempotency_key=idempotency_key,
+                request_digest=request_digest,
+            )
+        assert recognition_id is not None
         label = validate_label(label)
-        if not examples and features is None:
+        self.recognition_log.flush()  # what this process answered is stored before lookup
+        with self.sessions() as session:
+            try:
+                rec = recognition_repository.get(session, recognition_id, with_views=True)
+            except NotFoundError as exc:
+                raise NotFound(
+                    f"recognition {recognition_id} is unknown or expired; send the views instead"
+                ) from exc
+            if rec.feature_identity != self.feature_identity:
+                raise Conflict("that recognition was made with another backbone; resend views")
+            feats = decode_features(rec.features, rec.feature_dim)[None, :]
+            png = rec.views_png
+        return self._store(
+            label,
+            lambda: feats,
+            [png],
+            source="correct",
+            views_media_type=MONTAGE_MEDIA_TYPE,
+            idempotency_key=idempotency_key,
+            request_digest=request_digest,
+        )
+
+    def _store(
+        self,
+        label: str,
+        features: Callable[[], np.ndarray],
+        views: Sequence[bytes | None],
+        *,
+        source: str,
+        views_media_type: str,
+        idempotency_key: str | None,
+        request_digest: str | None,
+    ) -> TeachResult:
+        """The one store step of every teach: a validated ``label``, one kept original per
+        example in ``views`` and their ``features`` (computed only when the request is not a
+        replay) become durable examples and a queued learn job, in one transaction."""
+        n = len(views)
+        if not n:
             raise Unprocessable("teach needs at least one example")
-        n = len(examples) if features is None else len(features)
         if n > self.settings.max_examples_per_request:
             raise Unprocessable(
                 f"at most {self.settings.max_examples_per_request} examples per request, got {n}"
             )
+        digest = request_digest or ""
         if idempotency_key is not None:
-            replay = self._replay(idempotency_key, source, request_digest or "")
+            replay = self._replay(idempotency_key, source, digest)
             if replay is not None:
                 return replay
-        feats = self.embed([t for t, _ in examples]) if features is None else features
-        if packed_views is None:
-            packed_views = [pack_views(o) if o is not None else None for _, o in examples]
+        feats = features()
         try:
             with self.sessions.begin() as session:
                 _refuse_lookalike(session, label)
@@ -381,7 +464,7 @@ class Den3dService:
                         views_media_type=views_media_type if v is not None else None,
                         idempotency_key=idempotency_key,
                     )
-                    for f, v in zip(feats, packed_views, strict=True)
+                    for f, v in zip(feats, views, strict=True)
                 ]
                 example_repository.add_examples(session, category, rows)
                 result = TeachResult(job_id=str(job.id), category=label, examples_stored=n)
@@ -390,19 +473,19 @@ class Den3dService:
                         session,
                         key=idempotency_key,
                         scope=source,
-                        request_sha256=request_digest or "",
+                        request_sha256=digest,
                         response=result.body(),
                         status_code=202,
                     )
         except IntegrityError:
             # A concurrent request with the same key won the race: answer what it answered.
             if idempotency_key is not None:
-                replay = self._replay(idempotency_key, source, request_digest or "")
+                replay = self._replay(idempotency_key, source, digest)
                 if replay is not None:
                     return replay
             raise
         except DuplicateRequestError as exc:
-            return TeachResult(replayed=True, status_code=exc.status_code, **_teach_fields(exc))
+            return _replayed(exc.response, exc.status_code)
         except ConflictError as exc:
             raise Conflict(str(exc)) from exc
         fault_point("teach.committed")  # test-only (service/faults.py); a no-op in service
@@ -418,48 +501,7 @@ class Den3dService:
                 ) from exc
             if record is None:
                 return None
-            body = dict(record.response)
-            return TeachResult(
-                job_id=body["job_id"],
-                category=body["category"],
-                examples_stored=int(body["examples_stored"]),
-                status_code=int(record.status_code),
-                replayed=True,
-            )
-
-    # ------------------------------------------------------------------ correct
-    def correct(
-        self,
-        recognition_id: str,
-        label: str,
-        *,
-        idempotency_key: str | None = None,
-        request_digest: str | None = None,
-    ) -> TeachResult:
-        """Store a kept recognition's features as a corrected example of ``label``."""
-        label = validate_label(label)
-        self.recognition_log.flush()  # what this process answered is stored before lookup
-        with self.sessions() as session:
-            try:
-                rec = recognition_repository.get(session, recognition_id, with_views=True)
-            except NotFoundError as exc:
-                raise NotFound(
-                    f"recognition {recognition_id} is unknown or expired; send the views instead"
-                ) from exc
-            if rec.feature_identity != self.feature_identity:
-                raise Conflict("that recognition was made with another backbone; resend views")
-            feats = decode_features(rec.features, rec.feature_dim)[None, :]
-            png = rec.views_png
-        return self.teach(
-            label,
-            [],
-            idempotency_key=idempotency_key,
-            request_digest=request_digest,
-            source="correct",
-            views_media_type=MONTAGE_MEDIA_TYPE,
-            packed_views=[png],
-            features=feats,
-        )
+            return _replayed(record.response, record.status_code)
 
     # ------------------------------------------------------------------ read side
     def job(self, job_id: str) -> dict[str, Any]:
@@ -535,13 +577,16 @@ class Den3dService:
             return bytes(rec.views_png)
 
 
-def _teach_fields(exc: DuplicateRequestError) -> dict[str, Any]:
-    body = dict(exc.response)
-    return {
-        "job_id": body["job_id"],
-        "category": body["category"],
-        "examples_stored": int(body["examples_stored"]),
-    }
+def _replayed(response: Any, status_code: int) -> TeachResult:
+    """The answer a stored (or concurrently committed) request gave, as a replay."""
+    body = dict(response)
+    return TeachResult(
+        job_id=body["job_id"],
+        category=body["category"],
+        examples_stored=int(body["examples_stored"]),
+        status_code=int(status_code),
+        replayed=True,
+    )
 
 
 def activate_version(
@@ -578,10 +623,6 @@ def request_digest(*parts: bytes | str) -> str:
         h.update(len(data).to_bytes(8, "little"))
         h.update(data)
     return h.hexdigest()
-
-
-def new_request_id() -> str:
-    return str(uuid.uuid4())
 
 
 __all__ = [

@@ -19,7 +19,7 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from service.auth import ReadRole, TeachRole
-from service.core import MONTAGE_MEDIA_TYPE, RecognitionResult, TeachResult, request_digest
+from service.core import RecognitionResult, request_digest
 from service.deps import ServiceDep
 from service.errors import PayloadTooLarge, Unprocessable
 from service.http_input import parse_json, require_media
@@ -206,16 +206,9 @@ async def teach_cloud(
     points = cloud.points
     digest = request_digest("cloud", name, np.ascontiguousarray(points, dtype="<f8").tobytes())
 
-    def work() -> TeachResult:
-        triplet = service.triplet_from_points(points)
-        # The rendered views are the originals kept for re-embedding (as for `correct`).
-        return service.teach(
-            name,
-            [(triplet, None)],
-            idempotency_key=idempotency_key,
-            request_digest=digest,
-            views_media_type=MONTAGE_MEDIA_TYPE,
-            packed_views=[triplet.to_png()],
+    result = await run_in_threadpool(
+        lambda: service.teach_cloud(
+            name, points, idempotency_key=idempotency_key, request_digest=digest
         )
-
-    return await answer_teach(service, await run_in_threadpool(work), wait)
+    )
+    return await answer_teach(service, result, wait)

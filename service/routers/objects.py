@@ -10,7 +10,7 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from service.auth import ReadRole, TeachRole
-from service.core import RecognitionResult, TeachResult, request_digest
+from service.core import RecognitionResult, request_digest
 from service.deps import ServiceDep
 from service.errors import Unprocessable
 from service.http_input import (
@@ -172,14 +172,12 @@ async def teach(
             raise Unprocessable("label: a text field 'label' is required")
         examples = parsed.examples
     digest = request_digest(label, *[v for ex in examples for v in ex])
-
-    def work() -> TeachResult:
-        triplets = [(service.triplet_from_images(ex), ex) for ex in examples]
-        return service.teach(
-            label, triplets, idempotency_key=idempotency_key, request_digest=digest
+    result = await run_in_threadpool(
+        lambda: service.teach_views(
+            label, examples, idempotency_key=idempotency_key, request_digest=digest
         )
-
-    return await answer_teach(service, await run_in_threadpool(work), wait)
+    )
+    return await answer_teach(service, result, wait)
 
 
 @router.post(
@@ -213,23 +211,19 @@ async def correct(
         digest = request_digest("correct", rec_id, body.label)
         result = await run_in_threadpool(
             lambda: service.correct(
-                rec_id, body.label, idempotency_key=idempotency_key, request_digest=digest
+                body.label,
+                recognition_id=rec_id,
+                idempotency_key=idempotency_key,
+                request_digest=digest,
             )
         )
     else:
         assert body.views is not None
         images = decode_b64_views(body.views, service.settings.max_image_bytes)
         digest = request_digest("correct", body.label, *images)
-
-        def work() -> TeachResult:
-            triplet = service.triplet_from_images(images)
-            return service.teach(
-                body.label,
-                [(triplet, images)],
-                idempotency_key=idempotency_key,
-                request_digest=digest,
-                source="correct",
+        result = await run_in_threadpool(
+            lambda: service.correct(
+                body.label, views=images, idempotency_key=idempotency_key, request_digest=digest
             )
-
-        result = await run_in_threadpool(work)
+        )
     return await answer_teach(service, result, wait)

@@ -392,7 +392,6 @@ def test_racing_lookalikes_cannot_both_become_categories(
 
     svc = service_of(make_client())
     views = synthetic_triplet(2)
-    triplet = svc.triplet_from_images(views)
     for round_ in range(6):
         labels = [f"mug{round_}", f"MUG{round_}", f"Mug{round_}"]
         barrier = threading.Barrier(len(labels))
@@ -401,7 +400,7 @@ def test_racing_lookalikes_cannot_both_become_categories(
         def teach(label: str, barrier: threading.Barrier, outcomes: list[str]) -> None:
             barrier.wait()
             try:
-                svc.teach(label, [(triplet, views)])
+                svc.teach_views(label, [views])
                 outcomes.append("taught")
             except Conflict:
                 outcomes.append("409")
