@@ -1,8 +1,12 @@
-"""What the object routers share: the error table, headers, the 202/200/replay answer, ``?wait``."""
+"""What the routers share: the error table, headers, the 202/200/replay answer, ``?wait``, and
+the CSP hashes of the HTML pages (``/ui``, ``/docs``). No router imports from another router."""
 
 from __future__ import annotations
 
 import asyncio
+import base64
+import hashlib
+import re
 import time
 from typing import Annotated, Any
 
@@ -98,3 +102,11 @@ async def answer_teach(service: Den3dService, result: TeachResult, wait: bool) -
     return JSONResponse(
         TeachAccepted.model_validate(body).model_dump(mode="json"), status, headers=headers
     )
+
+
+def inline_hashes(html: str, tag: str) -> list[str]:
+    """CSP sources (``'sha256-...'``) pinning each inline ``<tag>`` block of ``html``."""
+    return [
+        "'sha256-" + base64.b64encode(hashlib.sha256(block.encode()).digest()).decode() + "'"
+        for block in re.findall(rf"<{tag}>(.*?)</{tag}>", html, re.S)
+    ]

@@ -8,24 +8,15 @@ page that handles API keys, and it can talk only to this server.
 
 from __future__ import annotations
 
-import base64
-import hashlib
-import re
 from functools import lru_cache
 from importlib.resources import files
 
 from fastapi import APIRouter
 from fastapi.responses import HTMLResponse
 
+from service.routers.common import inline_hashes
+
 router = APIRouter(tags=["ui"])
-
-
-def inline_hashes(html: str, tag: str) -> list[str]:
-    """CSP sources (``'sha256-...'``) pinning each inline ``<tag>`` block of ``html``."""
-    return [
-        "'sha256-" + base64.b64encode(hashlib.sha256(block.encode()).digest()).decode() + "'"
-        for block in re.findall(rf"<{tag}>(.*?)</{tag}>", html, re.S)
-    ]
 
 
 @lru_cache(maxsize=1)
