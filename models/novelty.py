@@ -241,16 +241,15 @@ def _held_out_scores(
             best[start : start + len(rows)] = block.max(axis=1)
         return (1.0 - best).astype(np.float32)
     # ncm: each half against the class means with that half's rows taken out of its class.
-    counts = np.bincount(labels, minlength=n_categories).astype(np.float32)
-    sums = np.zeros((n_categories, bank.shape[1]), dtype=np.float32)
-    np.add.at(sums, labels, bank)
+    sums, counts = _class_sums(bank, labels, n_categories)
+    class_means = _means(sums, counts)
     scores = np.empty(len(scored), dtype=np.float32)
     out = 0
     for group in np.unique(groups[scored]):
         rows = np.flatnonzero(groups == group)
         c = int(labels[rows[0]])
         own_sum = sums[c] - bank[rows].sum(axis=0)
-        means = _normalise(sums / np.maximum(counts, 1.0)[:, None])
+        means = class_means.copy()
         means[c] = _normalise((own_sum / max(counts[c] - len(rows), 1.0))[None, :])[0]
         best = (bank[rows] @ means.T).max(axis=1)
         scores[out : out + len(best)] = 1.0 - best
@@ -291,13 +290,25 @@ def _two_means(rows: NDArray[np.float32], iterations: int = 10) -> NDArray[np.in
     return assign
 
 
-def _class_means(
+def _class_sums(
     bank: NDArray[np.float32], labels: NDArray[np.int32], n_categories: int
-) -> NDArray[np.float32]:
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Per category: the sum of its banked rows and how many there are."""
     counts = np.bincount(labels, minlength=n_categories).astype(np.float32)
     sums = np.zeros((n_categories, bank.shape[1]), dtype=np.float32)
     np.add.at(sums, labels, bank)
+    return sums, counts
+
+
+def _means(sums: NDArray[np.float32], counts: NDArray[np.float32]) -> NDArray[np.float32]:
+    """The ncm reference: unit-length class means (a category without rows gives zeros)."""
     return _normalise(sums / np.maximum(counts, 1.0)[:, None])
+
+
+def _class_means(
+    bank: NDArray[np.float32], labels: NDArray[np.int32], n_categories: int
+) -> NDArray[np.float32]:
+    return _means(*_class_sums(bank, labels, n_categories))
 
 
 def _calibrate(scores: NDArray[np.float32], params: NoveltyParams) -> Calibration:

@@ -54,7 +54,8 @@ LABEL_RE = re.compile(r"^[\w][\w .,'()+/-]*$", re.UNICODE)
 
 
 def validate_label(label: str) -> str:
-    """Labels: 1-64 printable characters, letters/digits first, no leading/trailing space.
+    """Labels: 1 to ``MAX_CATEGORY_NAME`` printable characters (``validate_category_name``),
+    letters/digits first, no leading/trailing space.
 
     Returns the label NFC-normalised: the form it is stored and compared in.
     """

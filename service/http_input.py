@@ -56,6 +56,12 @@ def parse_json(raw: bytes, model: type[M]) -> M:
         raise Unprocessable("body is not valid JSON: nested too deeply") from None
 
 
+def image_too_large(where: str, max_bytes: int) -> PayloadTooLarge:
+    """The 413 for one encoded view over ``max_bytes`` (``Settings.max_image_bytes``), checked
+    while the body is read, before any decoding."""
+    return PayloadTooLarge(f"{where}: image larger than {max_bytes} bytes")
+
+
 def decode_b64_views(views: list[str], max_bytes: int, where: str = "views") -> list[bytes]:
     if len(views) != 3:
         raise Unprocessable(f"{where}: expected exactly 3 views (view_0, view_1, view_2), "
@@ -63,7 +69,7 @@ def decode_b64_views(views: list[str], max_bytes: int, where: str = "views") -> 
     out = []
     for i, item in enumerate(views):
         if len(item) > (max_bytes * 4) // 3 + 8:
-            raise PayloadTooLarge(f"{where}[{i}]: image larger than {max_bytes} bytes")
+            raise image_too_large(f"{where}[{i}]", max_bytes)
         try:
             out.append(base64.b64decode(item, validate=True))
         except (binascii.Error, ValueError) as exc:
@@ -90,7 +96,7 @@ async def read_multipart(request: Request, max_bytes: int) -> ParsedBody:
                     raise Unprocessable(f"file field {name!r} sent twice")
                 data = await value.read(max_bytes + 1)
                 if len(data) > max_bytes:
-                    raise PayloadTooLarge(f"{name}: image larger than {max_bytes} bytes")
+                    raise image_too_large(name, max_bytes)
                 files[name] = data
             else:
                 fields[name] = str(value)

@@ -7,9 +7,15 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+#: Longest label (category name) a request may carry: ``models.den.MAX_CATEGORY_NAME``, which
+#: this module cannot import (it is the client library's, and ``models.den`` loads torch);
+#: tests/service/test_core_teach.py holds the two equal.
+MAX_LABEL_LENGTH = 64
+
 #: Job and recognition ids: what the service hands out (UUIDs), bounded; anything else, a NUL or
 #: a control character included, is refused before it reaches a database or a log line.
-ID_PATTERN = r"^[A-Za-z0-9-]{1,64}$"
+MAX_ID_LENGTH = 64
+ID_PATTERN = rf"^[A-Za-z0-9-]{{1,{MAX_ID_LENGTH}}}$"
 
 
 class Problem(BaseModel):
@@ -36,7 +42,7 @@ class RecognizeIn(ViewsIn):
 
 class TeachIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    label: str = Field(..., min_length=1, max_length=64)
+    label: str = Field(..., min_length=1, max_length=MAX_LABEL_LENGTH)
     examples: list[ViewsIn] = Field(..., min_length=1)
 
 
@@ -44,9 +50,13 @@ class CorrectIn(BaseModel):
     """Either a ``recognition_id`` the service kept, or the views themselves, plus the label."""
 
     model_config = ConfigDict(extra="forbid")
-    label: str = Field(..., min_length=1, max_length=64)
+    label: str = Field(..., min_length=1, max_length=MAX_LABEL_LENGTH)
     recognition_id: str | None = Field(
-        None, min_length=1, max_length=64, pattern=ID_PATTERN, description="from /v1/recognize"
+        None,
+        min_length=1,
+        max_length=MAX_ID_LENGTH,
+        pattern=ID_PATTERN,
+        description="from /v1/recognize",
     )
     views: list[str] | None = None
 
@@ -61,7 +71,9 @@ class CloudIn(BaseModel):
 
 class TeachCloudIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    label: str | None = Field(None, min_length=1, max_length=64, description="or ?label=")
+    label: str | None = Field(
+        None, min_length=1, max_length=MAX_LABEL_LENGTH, description="or ?label="
+    )
     points: list[list[float]] = Field(..., description="[[x, y, z], ...]")
 
 

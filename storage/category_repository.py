@@ -10,10 +10,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from storage.errors import IntegrityViolation
-from storage.tables import Category, Example
-
-#: Longest category name the schema accepts (``categories.name`` is VARCHAR(64)).
-MAX_NAME_LENGTH = 64
+from storage.tables import CATEGORY_NAME_LENGTH, Category, Example
 
 
 @dataclass(frozen=True, slots=True)
@@ -27,8 +24,10 @@ class CategorySummary:
 
 
 def _check_name(name: str) -> None:
-    if not name or len(name) > MAX_NAME_LENGTH:
-        raise IntegrityViolation(f"category name must be 1..{MAX_NAME_LENGTH} characters: {name!r}")
+    if not name or len(name) > CATEGORY_NAME_LENGTH:
+        raise IntegrityViolation(
+            f"category name must be 1..{CATEGORY_NAME_LENGTH} characters: {name!r}"
+        )
 
 
 def get_by_name(session: Session, name: str) -> Category | None:

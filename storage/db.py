@@ -22,11 +22,11 @@ queries, which is why they live here and not in a ``*_repository.py`` module.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Connection, Engine, create_engine, event, inspect, text
+from sqlalchemy import Connection, CursorResult, Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import URL, ExceptionContext, make_url
 from sqlalchemy.exc import ArgumentError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
@@ -174,6 +174,12 @@ def make_session_factory(engine: Engine, *, read_only: bool = False) -> sessionm
         elif engine.dialect.name == "postgresql":
             bind = engine.execution_options(postgresql_readonly=True)
     return sessionmaker(bind=bind, expire_on_commit=False)
+
+
+def rowcount(result: object) -> int:
+    """Rows an UPDATE or DELETE matched: ``Session.execute()`` is typed as ``Result``, but for
+    those statements it returns a ``CursorResult``."""
+    return cast(CursorResult[Any], result).rowcount
 
 
 def alembic_config(url: str | URL | None = None) -> Config:

@@ -9,13 +9,14 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Collection, Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, TypeVar, cast
+from typing import TypeVar
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import CursorResult, func, select, update
+from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
+from storage.db import rowcount
 from storage.errors import IntegrityViolation, NotFoundError
 from storage.features import check_feature_blob, stack_features
 from storage.tables import Category, Example, ExampleSource, Split, utcnow
@@ -246,7 +247,7 @@ def mark_learned(
             .where(Example.id.in_(chunk), Example.learned_version.is_(None))
             .values(**values)
         )
-        changed += _rowcount(result)
+        changed += rowcount(result)
     return changed
 
 
@@ -312,10 +313,6 @@ def update_features(
     if reset_learned:
         values["learned_version"] = None
     result = session.execute(update(Example).where(Example.id == example_id).values(**values))
-    if _rowcount(result) == 0:
+    if rowcount(result) == 0:
         raise NotFoundError(f"example {example_id} not found")
 
-
-def _rowcount(result: object) -> int:
-    # Session.execute() is typed as Result; for UPDATE/DELETE it is a CursorResult.
-    return cast(CursorResult[Any], result).rowcount

@@ -10,12 +10,13 @@ and replay it, so the work happens once.
 from __future__ import annotations
 
 from datetime import datetime, timedelta
-from typing import Any, cast
+from typing import Any
 
-from sqlalchemy import CursorResult, delete, select
+from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from storage.db import rowcount
 from storage.errors import ConflictError, DuplicateRequestError
 from storage.tables import IdempotencyRecord, utcnow
 
@@ -93,4 +94,4 @@ def prune(session: Session, older_than: timedelta, *, now: datetime | None = Non
         .where(IdempotencyRecord.created_at < cutoff)
         .execution_options(synchronize_session=False)
     )
-    return cast(CursorResult[Any], result).rowcount
+    return rowcount(result)

@@ -23,11 +23,12 @@ from __future__ import annotations
 
 from collections.abc import Collection
 from datetime import UTC, datetime, timedelta
-from typing import Any, cast
+from typing import Any
 
-from sqlalchemy import ColumnElement, CursorResult, and_, case, exists, func, or_, select, update
+from sqlalchemy import ColumnElement, and_, case, exists, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
+from storage.db import rowcount
 from storage.errors import IntegrityViolation, LeaseLostError, NotFoundError
 from storage.tables import Job, JobKind, JobOutcome, JobStatus, ModelVersion, utcnow
 
@@ -43,10 +44,6 @@ MAX_CLAIM_ROUNDS = 100
 
 _FINAL_STATUSES = (JobStatus.SUCCEEDED.value, JobStatus.FAILED.value)
 
-
-def _rowcount(result: object) -> int:
-    # Session.execute() is typed as Result; for UPDATE it is a CursorResult.
-    return cast(CursorResult[Any], result).rowcount
 
 
 def enqueue_learn_job(
@@ -194,7 +191,7 @@ def claim_next_job(
                 lease_expires_at=now + lease,
             )
         )
-        if _rowcount(claimed) == 1:
+        if rowcount(claimed) == 1:
             return session.get(Job, candidate.id, populate_existing=True)
     return None
 
@@ -230,7 +227,7 @@ def heartbeat(
     result = session.execute(
         update(Job).where(_held_by(job_id, worker_id)).values(lease_expires_at=expires)
     )
-    if _rowcount(result) == 0:
+    if rowcount(result) == 0:
         _raise_not_held(session, job_id, worker_id)
     return expires
 
@@ -274,7 +271,7 @@ def finish_job(
             finished_at=now or utcnow(),
         )
     )
-    if _rowcount(result) == 0:
+    if rowcount(result) == 0:
         _raise_not_held(session, job_id, worker_id)
     return get_job(session, job_id)
 
@@ -296,7 +293,7 @@ def requeue(session: Session, job_id: str, worker_id: str) -> Job:
             attempts=case((Job.attempts > 0, Job.attempts - 1), else_=0),
         )
     )
-    if _rowcount(result) == 0:
+    if rowcount(result) == 0:
         _raise_not_held(session, job_id, worker_id)
     return get_job(session, job_id)
 

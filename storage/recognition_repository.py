@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from datetime import datetime, timedelta
-from typing import Any, cast
 
-from sqlalchemy import CursorResult, delete, select
+from sqlalchemy import delete, select
 from sqlalchemy.orm import Session, undefer
 
+from storage.db import rowcount
 from storage.errors import IntegrityViolation, NotFoundError
 from storage.features import check_feature_blob
 from storage.tables import Recognition, new_id, utcnow
@@ -78,4 +78,4 @@ def prune(
         # Wrapped in a derived table: PostgreSQL and SQLite both accept LIMIT there.
         statement = statement.where(Recognition.id.not_in(select(newest.subquery().c.id)))
     result = session.execute(statement.execution_options(synchronize_session=False))
-    return cast(CursorResult[Any], result).rowcount
+    return rowcount(result)

@@ -35,6 +35,12 @@ from sqlalchemy.types import TypeDecorator
 
 from storage.errors import ImmutableFieldError, IntegrityViolation
 
+#: Width of ``categories.name`` and ``recognitions.label`` (migration 0001): the longest label,
+#: ``models.den.MAX_CATEGORY_NAME``. Not imported from there, because ``models.den`` loads torch
+#: and ``den3d models list`` / ``jobs list`` must not; tests/storage/test_migrations.py holds
+#: them equal.
+CATEGORY_NAME_LENGTH = 64
+
 # Deterministic constraint names: Alembic needs names to alter or drop constraints later, and
 # the same names on SQLite and PostgreSQL keep migrations engine-agnostic.
 NAMING_CONVENTION = {
@@ -148,7 +154,7 @@ class Category(Base):
     __tablename__ = "categories"
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    name: Mapped[str] = mapped_column(String(64), unique=True)
+    name: Mapped[str] = mapped_column(String(CATEGORY_NAME_LENGTH), unique=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     first_taught_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
 
@@ -303,7 +309,7 @@ class Recognition(Base):
     feature_dim: Mapped[int] = mapped_column(Integer)
     feature_identity: Mapped[str] = mapped_column(String(256))
     views_png: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
-    label: Mapped[str] = mapped_column(String(64))
+    label: Mapped[str] = mapped_column(String(CATEGORY_NAME_LENGTH))
     confidence: Mapped[float] = mapped_column(Double)
     model_version: Mapped[int | None] = mapped_column(
         ForeignKey("model_versions.version"), nullable=True

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any, cast
 
-from sqlalchemy import CursorResult, delete, func, select, update
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
+from storage.db import rowcount
 from storage.errors import IntegrityViolation
 from storage.tables import WorkerHeartbeat, WorkerState, utcnow
 
@@ -55,7 +55,7 @@ def beat(
         .where(WorkerHeartbeat.worker_id == worker_id)
         .values(state=state, job_id=job_id, last_beat_at=now)
     )
-    if cast(CursorResult[Any], result).rowcount == 0:
+    if rowcount(result) == 0:
         session.add(
             WorkerHeartbeat(
                 worker_id=worker_id,
@@ -73,7 +73,7 @@ def beat(
 def remove(session: Session, worker_id: str) -> bool:
     """Delete ``worker_id``'s row (a clean stop); whether there was one."""
     result = session.execute(delete(WorkerHeartbeat).where(WorkerHeartbeat.worker_id == worker_id))
-    return cast(CursorResult[Any], result).rowcount > 0
+    return rowcount(result) > 0
 
 
 def count_alive(
@@ -105,4 +105,4 @@ def prune(session: Session, older_than_s: float, *, now: datetime | None = None)
     """Delete rows whose last beat is older than ``older_than_s`` (dead workers); how many."""
     before = (now or utcnow()) - timedelta(seconds=older_than_s)
     result = session.execute(delete(WorkerHeartbeat).where(WorkerHeartbeat.last_beat_at < before))
-    return cast(CursorResult[Any], result).rowcount
+    return rowcount(result)

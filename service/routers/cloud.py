@@ -18,6 +18,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
+from models.den import MAX_CATEGORY_NAME
 from service.auth import ReadRole, TeachRole
 from service.core import RecognitionResult, request_digest
 from service.deps import ServiceDep
@@ -144,8 +145,9 @@ async def read_cloud(request: Request, settings: Settings, model: type[Any]) -> 
         raw = await request.body()
         # Each point is one "[": a cheap upper bound that refuses a 3M-point body at once
         # instead of after seconds of parsing (the exact count is checked after parsing).
-        if raw.count(b"[") - 1 > settings.max_cloud_points:
-            _check_count(raw.count(b"[") - 1, settings)
+        rough = raw.count(b"[") - 1
+        if rough > settings.max_cloud_points:
+            _check_count(rough, settings)
         body = await run_in_threadpool(parse_json, raw, model)
         points = await run_in_threadpool(points_from_json, body.points, settings)
         return CloudBody(points, getattr(body, "label", None), getattr(body, "top_k", None))
@@ -193,7 +195,9 @@ async def teach_cloud(
     request: Request,
     service: ServiceDep,
     _role: TeachRole,
-    label: str | None = Query(None, min_length=1, max_length=64, description="or JSON 'label'"),
+    label: str | None = Query(
+        None, min_length=1, max_length=MAX_CATEGORY_NAME, description="or JSON 'label'"
+    ),
     wait: Wait = False,
     idempotency_key: IdempotencyKey = None,
 ) -> Response:

@@ -15,6 +15,7 @@ from service.deps import ServiceDep
 from service.routers.common import ERRORS
 from service.schemas import (
     ID_PATTERN,
+    MAX_ID_LENGTH,
     CategoryList,
     Job,
     JobList,
@@ -39,7 +40,7 @@ VersionPath = Annotated[
     BeforeValidator(_canonical_int),
     Path(ge=1, le=2**31 - 1, description="model version (a canonical decimal integer)"),
 ]
-IdPath = Annotated[str, Path(max_length=64, pattern=ID_PATTERN)]
+IdPath = Annotated[str, Path(max_length=MAX_ID_LENGTH, pattern=ID_PATTERN)]
 NOT_FOUND = {**ERRORS, 404: {"model": Problem, "description": "not found"}}
 
 

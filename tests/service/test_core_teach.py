@@ -9,11 +9,19 @@ import pytest
 from sqlalchemy import select
 
 from models.backbone import Backbone
+from models.den import MAX_CATEGORY_NAME
 from models.errors import PointCloudError
 from models.evaluation.synthetic import instance_points
-from service.core import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, Den3dService, unpack_views
+from service.core import (
+    MONTAGE_MEDIA_TYPE,
+    VIEWS_MEDIA_TYPE,
+    Den3dService,
+    unpack_views,
+    validate_label,
+)
 from service.errors import Conflict, NotFound, Unprocessable
 from service.registry import HeadRegistry
+from service.schemas import MAX_LABEL_LENGTH
 from service.settings import Settings
 from service.worker import LearningWorker
 from storage.db import make_engine, make_session_factory, run_migrations
@@ -94,6 +102,14 @@ def test_teach_views_replays_a_retried_key_and_refuses_its_reuse(core: Den3dServ
     assert len(stored(core)) == 1  # nothing stored twice
     with pytest.raises(Conflict, match="must not be reused"):
         core.teach_views("ellipse", views, idempotency_key="k-1", request_digest="other")
+
+
+def test_the_api_label_limit_is_the_category_name_limit() -> None:
+    """``service.schemas`` (the client's) keeps its own copy: it must not load torch."""
+    assert MAX_LABEL_LENGTH == MAX_CATEGORY_NAME
+    with pytest.raises(Unprocessable, match="longer than"):
+        validate_label("x" * (MAX_CATEGORY_NAME + 1))
+    assert validate_label("x" * MAX_CATEGORY_NAME) == "x" * MAX_CATEGORY_NAME
 
 
 def test_teach_refuses_bad_requests_before_storing(core: Den3dService) -> None:

@@ -12,8 +12,9 @@ from alembic.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine, inspect, text
 
+from models.den import MAX_CATEGORY_NAME
 from storage.db import alembic_config, make_engine, run_migrations
-from storage.tables import Base
+from storage.tables import CATEGORY_NAME_LENGTH, Base
 
 
 def _schema_diffs(engine: Engine) -> list[object]:
@@ -33,6 +34,14 @@ def test_migrated_schema_matches_orm_metadata(engine: Engine) -> None:
     assert _schema_diffs(engine) == []
     head = ScriptDirectory.from_config(alembic_config()).get_current_head()
     assert _current_revision(engine) == head
+
+
+def test_label_columns_are_as_wide_as_the_longest_label(engine: Engine) -> None:
+    """``storage`` keeps its own copy of the label limit (it must not load torch)."""
+    assert CATEGORY_NAME_LENGTH == MAX_CATEGORY_NAME
+    for table, column in (("categories", "name"), ("recognitions", "label")):
+        types = {c["name"]: c["type"] for c in inspect(engine).get_columns(table)}
+        assert types[column].length == MAX_CATEGORY_NAME, (table, column)
 
 
 def test_run_migrations_twice_is_a_no_op(engine: Engine) -> None:
