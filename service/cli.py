@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import logging
 import os
@@ -460,12 +459,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     _add_loadtest(sub)
 
-    # Imported lazily: the evaluation harness pulls in plotting, which serving never needs.
-    if importlib.util.find_spec("service.evaluate_command") is not None:
-        evaluate_command = importlib.import_module("service.evaluate_command")
-        e = sub.add_parser("evaluate", help="open-ended evaluation on a dataset")
-        evaluate_command.add_arguments(e)
-        e.set_defaults(func=evaluate_command.run)
+    # Imported here, not at the top: its heavy imports (torch, plotting) wait inside its run().
+    from service import evaluate_command
+    e = sub.add_parser("evaluate", help="open-ended evaluation on a dataset")
+    evaluate_command.add_arguments(e)
+    e.set_defaults(func=evaluate_command.run)
     return p
 
 

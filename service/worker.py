@@ -28,7 +28,7 @@ from service.settings import Settings
 from storage import example_repository, job_repository, model_repository, worker_repository
 from storage.errors import LeaseLostError, StorageError
 from storage.rehearsal import DatabaseRehearsal
-from storage.tables import JobOutcome, WorkerState
+from storage.tables import JobKind, JobOutcome, WorkerState
 
 log = logging.getLogger("den3d.worker")
 
@@ -123,9 +123,16 @@ class LearningWorker:
     def run_once(self) -> bool:
         """Claim and run one job; False when there was none."""
         with self.sessions.begin() as session:
+            retired = job_repository.fail_retired_jobs(session)
+            if retired:
+                log.warning("failed %d queued job(s) of a kind no worker runs", retired)
             # serial: one learning job at a time across all workers (children of one version)
             job = job_repository.claim_next_job(
-                session, self.worker_id, lease_seconds=self.settings.job_lease_s, serial=True
+                session,
+                self.worker_id,
+                lease_seconds=self.settings.job_lease_s,
+                kinds=(JobKind.LEARN.value,),
+                serial=True,
             )
             if job is None:
                 return False

@@ -36,7 +36,8 @@ from storage.tables import Job, JobKind, JobOutcome, JobStatus, ModelVersion, ut
 DEFAULT_MAX_ATTEMPTS = 3
 
 #: First half of the PostgreSQL advisory lock key that serialises enqueues ("d3d3" in ASCII);
-#: the second half is the job kind's index, so learn and reembed enqueues do not wait on each other.
+#: the second half is the job kind's index, so enqueues of different kinds would not wait on
+#: each other.
 ENQUEUE_LOCK_KEY = 0x64336433
 
 #: How many compare-and-set misses a claim tolerates before reporting "nothing to claim".
@@ -56,13 +57,6 @@ def enqueue_learn_job(
     another job. An existing job keeps its own ``base_version``.
     """
     return _enqueue(session, JobKind.LEARN, base_version, max_attempts)
-
-
-def enqueue_reembed_job(
-    session: Session, base_version: int | None = None, *, max_attempts: int = DEFAULT_MAX_ATTEMPTS
-) -> Job:
-    """A queued re-embed job, coalesced like :func:`enqueue_learn_job`."""
-    return _enqueue(session, JobKind.REEMBED, base_version, max_attempts)
 
 
 def _enqueue(session: Session, kind: JobKind, base_version: int | None, max_attempts: int) -> Job:
@@ -194,6 +188,26 @@ def claim_next_job(
         if rowcount(claimed) == 1:
             return session.get(Job, candidate.id, populate_existing=True)
     return None
+
+
+def fail_retired_jobs(session: Session, *, now: datetime | None = None) -> int:
+    """Fail every claimable job of a kind no worker runs (:data:`RETIRED_JOB_KINDS`, rows the
+    schema still allows); returns how many. Such a row is never claimed, so without this it
+    would wait in the queue forever."""
+    now = now or utcnow()
+    result = session.execute(
+        update(Job)
+        .where(Job.kind.not_in([k.value for k in JobKind]), _claimable(now, serial=False))
+        .values(
+            status=JobStatus.FAILED.value,
+            error=(
+                "no worker runs jobs of this kind: re-embedding runs inline with `den3d reembed`"
+            ),
+            lease_expires_at=None,
+            finished_at=now,
+        )
+    )
+    return rowcount(result)
 
 
 def _held_by(job_id: str, worker_id: str) -> ColumnElement[bool]:

@@ -68,10 +68,14 @@ class Split(StrEnum):
 
 
 class JobKind(StrEnum):
-    """What a background job does."""
+    """What a background job does. Re-embedding is no job: ``den3d reembed`` runs it inline."""
 
     LEARN = "learn"
-    REEMBED = "reembed"
+
+
+#: Kinds the ``jobs.kind`` check of migration 0001 still allows, though nothing creates them:
+#: ``reembed`` was never run as its own job. The worker fails such a row, never runs it.
+RETIRED_JOB_KINDS = ("reembed",)
 
 
 class JobStatus(StrEnum):
@@ -108,8 +112,8 @@ def new_id() -> str:
     return str(uuid.uuid4())
 
 
-def _in_check(column: str, enum: type[StrEnum]) -> str:
-    values = ", ".join(f"'{member.value}'" for member in enum)
+def _in_check(column: str, enum: type[StrEnum], *retired: str) -> str:
+    values = ", ".join(f"'{value}'" for value in [*(member.value for member in enum), *retired])
     return f"{column} IN ({values})"
 
 
@@ -164,7 +168,7 @@ class Job(Base):
 
     __tablename__ = "jobs"
     __table_args__ = (
-        CheckConstraint(_in_check("kind", JobKind), name="kind"),
+        CheckConstraint(_in_check("kind", JobKind, *RETIRED_JOB_KINDS), name="kind"),
         CheckConstraint(_in_check("status", JobStatus), name="status"),
         CheckConstraint(_in_check("outcome", JobOutcome), name="outcome"),
         # The claim query filters on status and orders by created_at.

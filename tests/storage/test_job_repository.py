@@ -52,8 +52,6 @@ def test_enqueue_coalesces_while_a_job_is_queued(session_factory: sessionmaker[S
         first = job_repository.enqueue_learn_job(session, base_version=None)
         again = job_repository.enqueue_learn_job(session, base_version=None)
         assert again.id == first.id
-        reembed = job_repository.enqueue_reembed_job(session)
-        assert reembed.id != first.id  # coalescing is per kind
     with session_factory.begin() as session:
         assert job_repository.enqueue_learn_job(session, None).id == first.id
     assert claim(session_factory, "w1", T0 + timedelta(days=1)) is not None
@@ -277,6 +275,7 @@ def test_serial_claims_run_one_job_of_a_kind_at_a_time_in_order(
 ) -> None:
     ids = add_queued_jobs(session_factory, 3)
     with session_factory.begin() as session:
+        # A row of another kind (the retired "reembed", which the schema still allows).
         reembed = Job(kind="reembed", status="queued", created_at=T0 + timedelta(seconds=9))
         session.add(reembed)
         session.flush()
@@ -292,6 +291,35 @@ def test_serial_claims_run_one_job_of_a_kind_at_a_time_in_order(
         job_repository.finish_job(session, ids[0], "w1", "succeeded", now=now)
     second = serial_claim(session_factory, "w2", now)
     assert second is not None and second.id == ids[1]
+
+
+def test_jobs_of_a_retired_kind_are_failed_not_claimed_as_learn_jobs(
+    session_factory: sessionmaker[Session],
+) -> None:
+    ids = add_queued_jobs(session_factory, 1)
+    now = T0 + timedelta(minutes=1)
+    with session_factory.begin() as session:
+        queued = Job(kind="reembed", status="queued", created_at=T0 - timedelta(seconds=5))
+        held = Job(kind="reembed", status="running", attempts=1, created_at=T0,
+                   lease_expires_at=now + timedelta(seconds=LEASE), worker_id="old")
+        session.add_all([queued, held])
+        session.flush()
+        queued_id, held_id = queued.id, held.id
+    with session_factory.begin() as session:
+        claimed = job_repository.claim_next_job(session, "w1", LEASE, kinds=("learn",), now=now)
+        assert claimed is not None and claimed.id == ids[0]  # the older reembed row is skipped
+        assert job_repository.fail_retired_jobs(session, now=now) == 1
+        assert job_repository.fail_retired_jobs(session, now=now) == 0
+    with session_factory() as session:
+        failed = job_repository.get_job(session, queued_id)
+        assert failed.status == "failed" and failed.finished_at == now
+        assert "den3d reembed" in (failed.error or "")
+        # One whose lease still runs is left to its worker until the lease expires.
+        assert job_repository.get_job(session, held_id).status == "running"
+    with session_factory.begin() as session:
+        later = now + timedelta(seconds=2 * LEASE)
+        assert job_repository.fail_retired_jobs(session, now=later) == 1
+        assert job_repository.get_job(session, ids[0]).status == "running"  # learn: untouched
 
 
 def test_serial_claim_reclaims_an_expired_job_before_the_next(
