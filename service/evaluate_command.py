@@ -174,7 +174,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from models.backbone import build_backbone
     from models.errors import Den3dError
-    from models.evaluation.datasets import load_dataset
+    from models.evaluation.datasets import DataDirRequiredError, load_dataset
     from models.evaluation.methods import JOINT_CONFIG, METHODS, LogisticConfig
     from models.evaluation.runner import EvaluationConfig, markdown_table, run_evaluation
     from models.views import VIEW_FUSIONS
@@ -229,6 +229,9 @@ def run(args: argparse.Namespace) -> int:
         backbone = build_backbone(
             args.backbone, image_size=args.image_size, num_threads=args.threads
         )
+    except DataDirRequiredError as exc:
+        print(f"den3d evaluate: dataset {exc.dataset!r} needs --data-dir", file=sys.stderr)
+        return 2
     except Den3dError as exc:
         print(f"den3d evaluate: {exc}", file=sys.stderr)
         return 2

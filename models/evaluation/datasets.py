@@ -11,97 +11,46 @@ Layouts:
 * :func:`load_coil`: COIL-100 / COIL-20 turntable images (``obj{N}__{A}.png``), the triplet rule
   and the angle-block split of ``shared/datasets/README.md``;
 * :func:`load_modelnet_mvcnn`: ModelNet40 as MVCNN 12-view renders,
-  ``<category>/<train|test>/<name>_<NNN>.png``.
+  ``<category>/<train|test>/<name>_<NNN>.png``;
+* ``synthetic``: :func:`models.evaluation.synthetic.synthetic_dataset`, generated, no files.
+
+:func:`load_dataset` picks one by name. The sample and dataset types live in
+:mod:`models.evaluation.samples` (re-exported here), so the generator needs no loader.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import random
 import re
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from models.errors import InvalidInputError
+from models.evaluation.samples import DatasetError, Split, ViewDataset, ViewSample
+from models.evaluation.synthetic import synthetic_dataset
 from models.views import ViewTriplet
 
-Split = Literal["train", "test"]
+__all__ = [
+    "DATASETS",
+    "DataDirRequiredError",
+    "DatasetError",
+    "Split",
+    "ViewDataset",
+    "ViewSample",
+    "load_coil",
+    "load_dataset",
+    "load_folder",
+    "load_modelnet_mvcnn",
+    "parse_coil_name",
+    "triplet_indices",
+]
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 DATASETS = ("folder", "coil-100", "coil-20", "modelnet40", "synthetic")
-
-
-class DatasetError(InvalidInputError):
-    """A dataset folder that is missing, empty or not in the layout asked for."""
-
-
-@dataclass(frozen=True)
-class ViewSample:
-    """One object seen as three views, and what it is."""
-
-    category: str
-    instance: str
-    split: Split
-    key: str
-    """Stable id within the dataset (file names or generator coordinates)."""
-    render: Callable[[int], NDArray[np.uint8]] = field(compare=False, repr=False)
-    """image_size -> the three grey views, ``uint8`` ``(3, S, S)``."""
-    render_colour: Callable[[int], NDArray[np.uint8]] | None = field(
-        default=None, compare=False, repr=False
-    )
-    """image_size -> the same views in RGB, ``uint8`` ``(3, S, S, 3)``; None when the source has
-    no colour (rendered depth views): the colour fusions then use the grey views."""
-
-
-@dataclass
-class ViewDataset:
-    """A named list of samples; ``params`` are the choices that produced it (for the cache key)."""
-
-    name: str
-    params: dict[str, Any]
-    samples: list[ViewSample]
-    fingerprint: str = ""
-
-    def __post_init__(self) -> None:
-        if not self.samples:
-            raise DatasetError(f"dataset {self.name!r} has no samples")
-        if not self.fingerprint:
-            self.fingerprint = fingerprint_of(self.name, self.params, [s.key for s in self.samples])
-
-    @property
-    def categories(self) -> list[str]:
-        return sorted({s.category for s in self.samples})
-
-    def split(self, split: Split) -> list[ViewSample]:
-        return [s for s in self.samples if s.split == split]
-
-    def summary(self) -> dict[str, Any]:
-        train, test = self.split("train"), self.split("test")
-        return {
-            "name": self.name,
-            "params": self.params,
-            "categories": len(self.categories),
-            "train_triplets": len(train),
-            "test_triplets": len(test),
-            "train_instances": len({(s.category, s.instance) for s in train}),
-            "test_instances": len({(s.category, s.instance) for s in test}),
-            "fingerprint": self.fingerprint,
-        }
-
-
-def fingerprint_of(name: str, params: dict[str, Any], keys: Sequence[str]) -> str:
-    h = hashlib.sha256()
-    h.update(json.dumps({"name": name, "params": params}, sort_keys=True).encode())
-    for key in keys:
-        h.update(key.encode())
-        h.update(b"\0")
-    return h.hexdigest()[:24]
 
 
 def _file_key(root: Path, paths: Sequence[Path]) -> str:
@@ -351,6 +300,14 @@ def load_modelnet_mvcnn(
     return ViewDataset("modelnet40", params, samples)
 
 
+class DataDirRequiredError(DatasetError):
+    """A dataset that is read from files was asked for without the folder that holds it."""
+
+    def __init__(self, dataset: str) -> None:
+        super().__init__(f"dataset {dataset!r} is read from files: give the folder that holds it")
+        self.dataset = dataset
+
+
 def load_dataset(
     name: str,
     data_dir: Path | str | None = None,
@@ -362,8 +319,6 @@ def load_dataset(
 ) -> ViewDataset:
     """Build a dataset by name (see :data:`DATASETS`); ``data_dir`` for the file-based ones."""
     if name == "synthetic":
-        from models.evaluation.synthetic import synthetic_dataset
-
         n = (
             synthetic_categories
             if max_categories is None
@@ -371,7 +326,7 @@ def load_dataset(
         )
         return synthetic_dataset(n_categories=n, n_instances=synthetic_instances, seed=seed)
     if data_dir is None:
-        raise DatasetError(f"dataset {name!r} needs --data-dir")
+        raise DataDirRequiredError(name)
     if name in COIL_LAYOUTS:
         return load_coil(data_dir, name, max_categories=max_categories)
     if name == "modelnet40":

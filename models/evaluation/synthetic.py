@@ -25,7 +25,7 @@ from functools import partial
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.evaluation.datasets import Split, ViewDataset, ViewSample
+from models.evaluation.samples import Split, ViewDataset, ViewSample
 from models.views import orthographic_views
 
 GENERATOR_VERSION = "synthetic-v1"

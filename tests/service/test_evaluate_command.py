@@ -56,6 +56,13 @@ def test_bad_method_trials_and_unknown_methods_exit_2(capsys: pytest.CaptureFixt
     assert "METHOD=N" in capsys.readouterr().err
 
 
+def test_a_file_dataset_without_data_dir_exits_2_naming_the_flag(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert evaluate_command.run(_args(dataset="coil-20", data_dir=None)) == 2
+    assert "dataset 'coil-20' needs --data-dir" in capsys.readouterr().err
+
+
 def test_from_report_rewrites_the_readme_from_report_json(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from models.evaluation.datasets import (
+    DataDirRequiredError,
     DatasetError,
     load_coil,
+    load_dataset,
     load_folder,
     load_modelnet_mvcnn,
     parse_coil_name,
@@ -113,3 +115,10 @@ def test_missing_folder_is_a_dataset_error(tmp_path: Path) -> None:
         load_coil(tmp_path / "nope")
     with pytest.raises(DatasetError):
         load_folder(tmp_path)
+
+
+def test_a_file_dataset_without_its_folder_names_no_command_line_flag() -> None:
+    with pytest.raises(DataDirRequiredError) as caught:
+        load_dataset("coil-20")
+    assert caught.value.dataset == "coil-20" and isinstance(caught.value, DatasetError)
+    assert "--" not in str(caught.value)  # the flag is the CLI's wording (evaluate_command)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 
 from models.evaluation.synthetic import FAMILIES, instance_points, synthetic_dataset
@@ -35,3 +38,15 @@ def test_instances_vary_and_train_test_instances_are_disjoint() -> None:
     assert len(test) == 40 * 2
     cup0, cup1 = instance_points("cup", 0, 0), instance_points("cup", 1, 0)
     assert not np.allclose(np.ptp(cup0, 0), np.ptp(cup1, 0))
+
+
+def test_the_generator_does_not_import_the_loaders() -> None:
+    """datasets.py imports synthetic.py (load_dataset), never the other way round."""
+    probe = (
+        "import sys\n"
+        "import models.evaluation.synthetic\n"
+        "assert 'models.evaluation.datasets' not in sys.modules\n"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
