@@ -1,0 +1,290 @@
+"""The head itself: its tensors, inference, and :meth:`DenHead.learn`, the paper's Algorithm 4
+driving the steps in :mod:`models.den.phases`, :mod:`models.den.selection` and
+:mod:`models.den.expansion`."""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from models.den import expansion, phases, selection, serialization
+from models.den.network import accuracy, hidden, init_weights, outputs
+from models.den.params import DenHyperParams
+from models.den.reports import LearningReport
+from models.den.tasks import TaskData, check_examples, sample_replay, split_task
+from models.errors import LearningError
+from models.rehearsal import RehearsalSource
+
+
+class DenHead:
+    """A dynamically expandable classification head over frozen backbone features.
+
+    Categories are strings mapped to output units in the order they were learned; that order
+    never changes. ``learn`` mutates the head in place; ``clone`` first to keep the parent.
+    """
+
+    def __init__(
+        self,
+        feature_dim: int,
+        hparams: DenHyperParams | None = None,
+        *,
+        backbone_identity: str = "",
+    ) -> None:
+        if feature_dim < 1:
+            raise ValueError("feature_dim must be >= 1")
+        self.feature_dim = int(feature_dim)
+        self.hparams = hparams or DenHyperParams()
+        self.backbone_identity = backbone_identity
+        self.categories: list[str] = []
+        self.tasks_learned = 0
+        h1, h2 = self.hparams.hidden
+        gen = torch.Generator().manual_seed(self.hparams.seed)
+        self.w1 = self._init((h1, feature_dim), gen)
+        self.b1 = torch.zeros(h1)
+        self.w2 = self._init((h2, h1), gen)
+        self.b2 = torch.zeros(h2)
+        self.wo = torch.zeros((0, h2))
+        self.bo = torch.zeros(0)
+        # Skip weights output <- input (``input_skip``); zero columns when off.
+        self.wx = torch.zeros((0, feature_dim if self.hparams.input_skip else 0))
+        # True where a W2 connection exists; False for new-h1 -> old-h2 pairs (Algorithm 3).
+        self.w2_mask = torch.ones((h2, h1), dtype=torch.bool)
+
+    # ------------------------------------------------------------------ basic properties
+    @property
+    def hidden_sizes(self) -> list[int]:
+        return [int(self.w1.shape[0]), int(self.w2.shape[0])]
+
+    @property
+    def num_categories(self) -> int:
+        return len(self.categories)
+
+    @property
+    def is_trained(self) -> bool:
+        """A head can predict once it has learned its first (two-category) task."""
+        return self.num_categories >= 2
+
+    def param_count(self) -> int:
+        """Parameters that exist (masked-out W2 connections do not)."""
+        return int(
+            self.w1.numel()
+            + self.b1.numel()
+            + int(self.w2_mask.sum())
+            + self.b2.numel()
+            + self.wo.numel()
+            + self.bo.numel()
+            + self.wx.numel()
+        )
+
+    def nonzero_param_count(self) -> int:
+        tensors = (self.w1, self.b1, self.w2, self.b2, self.wo, self.bo, self.wx)
+        return sum(int((t != 0).sum()) for t in tensors)
+
+    def clone(self) -> DenHead:
+        return copy.deepcopy(self)
+
+    # ------------------------------------------------------------------ inference
+    def _prepare(self, features: np.ndarray | torch.Tensor) -> torch.Tensor:
+        x = torch.as_tensor(np.asarray(features, dtype=np.float32))
+        if x.ndim == 1:
+            x = x.unsqueeze(0)
+        if x.ndim != 2 or x.shape[1] != self.feature_dim:
+            raise ValueError(
+                f"features must have shape (n, {self.feature_dim}), got {tuple(x.shape)}"
+            )
+        if not torch.isfinite(x).all():
+            raise ValueError("features contain NaN or inf")
+        if self.hparams.input_norm == "l2":
+            x = F.normalize(x, dim=1) * math.sqrt(self.feature_dim)
+        return x
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        _, h2 = hidden(x, self.w1, self.b1, self.w2, self.b2)
+        return outputs(self.hparams.cosine_scale, h2, self.wo, self.bo, x, self.wx)
+
+    def logits(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
+        """Raw output scores (n x categories)."""
+        if not self.is_trained:
+            raise LearningError("the head has not learned two categories yet")
+        with torch.inference_mode():
+            return self._forward(self._prepare(features)).numpy()
+
+    def predict(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
+        """Class probabilities (n x categories, softmax), columns in ``self.categories`` order."""
+        if not self.is_trained:
+            raise LearningError("the head has not learned two categories yet")
+        with torch.inference_mode():
+            return torch.softmax(self._forward(self._prepare(features)), dim=1).numpy()
+
+    def predict_labels(self, features: np.ndarray | torch.Tensor) -> list[str]:
+        probs = self.predict(features)
+        return [self.categories[i] for i in probs.argmax(axis=1)]
+
+    # ------------------------------------------------------------------ learning
+    def learn(
+        self,
+        new_examples: Mapping[str, np.ndarray],
+        rehearsal: RehearsalSource | None = None,
+        *,
+        seed: int | None = None,
+    ) -> LearningReport:
+        """Learn one task: new categories and/or more examples of known ones.
+
+        ``new_examples`` maps a category name to its new feature rows (n x feature_dim). Names not
+        yet in the head become new output units (in sorted order, appended after the existing
+        ones); known names make it a "refine" task. ``rehearsal`` supplies stored examples of the
+        categories the head already knows (Algorithm 1); without it old categories get no
+        replay (the fine-tuning lower bound).
+        """
+        t0 = time.perf_counter()
+        seed = self.hparams.seed + self.tasks_learned if seed is None else seed
+        gen = torch.Generator().manual_seed(seed)
+        new = check_examples(new_examples, self.feature_dim)
+        new_names = sorted(n for n in new if n not in self.categories)
+        refined = sorted(n for n in new if n in self.categories)
+        initial = not self.is_trained
+        if initial and len(self.categories) + len(new_names) < 2:
+            raise LearningError(
+                "the first task needs examples of at least two categories; "
+                f"got {sorted(new) or 'none'}"
+            )
+        replay: dict[str, np.ndarray] = {}
+        if not initial and rehearsal is not None:
+            n_new = sum(len(v) for v in new.values())
+            replay = sample_replay(
+                rehearsal, n_new, self.categories, self.hparams, seed, self.feature_dim
+            )
+        kind = "initial" if initial else ("new-categories" if new_names else "refine")
+        self.categories.extend(new_names)
+        self._grow_outputs(len(new_names), gen)
+        data = self._split(new, replay, gen)
+        if self.hparams.cosine_scale is not None and new_names:
+            phases.imprint(self, data, [self.categories.index(n) for n in new_names])
+        report = LearningReport(
+            kind=kind,
+            new_categories=new_names,
+            refined_categories=refined,
+            n_train=len(data.y_train),
+            n_val=len(data.y_val),
+            validation_source="held-out" if data.held_out else "training",
+            rehearsal={k: len(v) for k, v in replay.items()},
+        )
+        if initial:
+            report.phases.append(phases.train_all(self, data, gen))
+            report.val_accuracy = self._accuracy(data.x_val, data.y_val)
+        else:
+            targets = [self.categories.index(n) for n in new_names + refined]
+            self._retrain_or_expand(report, data, targets, gen)
+        self.tasks_learned += 1
+        report.hidden_sizes = self.hidden_sizes
+        report.params = self.param_count()
+        report.nonzero_params = self.nonzero_param_count()
+        report.seconds = time.perf_counter() - t0
+        return report
+
+    def _retrain_or_expand(
+        self, report: LearningReport, data: TaskData, targets: list[int], gen: torch.Generator
+    ) -> None:
+        """A later task (Algorithm 4): output layer, selective retraining, and expansion with
+        pruning when validation accuracy stays below ``tau``."""
+        report.phases.append(phases.train_output_layer(self, data, gen))
+        s1, s2 = self.select_subnetwork(targets)
+        report.selected_units = [int(s1.sum()), int(s2.sum())]
+        report.phases.append(self.selective_retrain(data, s1, s2, gen, targets))
+        acc = self._accuracy(data.x_val, data.y_val)
+        report.val_accuracy_before = acc
+        report.val_accuracy = acc
+        if acc >= self.hparams.tau:
+            return
+        added = self.expand(self.hparams.k, gen)
+        report.expanded = True
+        report.units_added = list(added)
+        report.phases.append(self._train_new_units(data, added, gen))
+        report.units_pruned = list(self.prune_new_units(added, self.hparams.prune_eps))
+        report.val_accuracy = self._accuracy(data.x_val, data.y_val)
+
+    def _split(
+        self,
+        new: Mapping[str, np.ndarray],
+        replay: Mapping[str, np.ndarray],
+        gen: torch.Generator,
+    ) -> TaskData:
+        """Per category, hold out ``val_fraction`` (at least one row when it has >= 3)."""
+        frac = self.hparams.val_fraction
+        return split_task(self.categories, new, replay, frac, self._prepare, gen)
+
+    def _accuracy(self, x: torch.Tensor, y: torch.Tensor) -> float:
+        if len(y) == 0:
+            return 1.0
+        with torch.no_grad():
+            return accuracy(self._forward(x), y)
+
+    def _init(self, shape: tuple[int, int], gen: torch.Generator) -> torch.Tensor:
+        return init_weights(shape, gen, self.hparams.init_std)
+
+    def _grow_outputs(self, n: int, gen: torch.Generator) -> None:
+        if n == 0:
+            return
+        self.wo = torch.cat([self.wo, self._init((n, self.wo.shape[1]), gen)], dim=0)
+        self.bo = torch.cat([self.bo, torch.zeros(n)])
+        self.wx = torch.cat([self.wx, torch.zeros((n, self.wx.shape[1]))], dim=0)
+
+    # -- the DEN steps (Algorithms 2 and 3), the functions of selection and expansion -------
+    select_subnetwork = selection.select_subnetwork
+    selective_retrain = selection.selective_retrain
+    _train_new_units = expansion.train_new_units
+    prune_new_units = expansion.prune_new_units
+
+    def expand(self, k: int, gen: torch.Generator | None = None) -> tuple[int, int]:
+        """Add ``k`` units to each hidden layer (Algorithm 3). Old weights are untouched."""
+        gen = gen or torch.Generator().manual_seed(self.hparams.seed)
+        return expansion.expand(self, k, gen)
+
+    # ------------------------------------------------------------------ serialisation
+    def to_bytes(self) -> bytes:
+        """Safetensors bytes: six weight tensors, the W2 mask, and JSON metadata. No pickle."""
+        return serialization.encode(self)
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> DenHead:
+        """Load and validate a head written by :meth:`to_bytes`; raise HeadFormatError if bad."""
+        decoded = serialization.decode(blob)
+        head = cls.__new__(cls)
+        head.feature_dim = decoded.feature_dim
+        head.hparams = decoded.hparams
+        head.backbone_identity = decoded.backbone_identity
+        head.categories = decoded.categories
+        head.tasks_learned = decoded.tasks_learned
+        for name, tensor in decoded.tensors.items():
+            setattr(head, name, tensor)
+        return head
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-able summary for model-version metadata."""
+        return {
+            "categories": list(self.categories),
+            "hidden_sizes": self.hidden_sizes,
+            "params": self.param_count(),
+            "nonzero_params": self.nonzero_param_count(),
+            "feature_dim": self.feature_dim,
+            "backbone_identity": self.backbone_identity,
+            "tasks_learned": self.tasks_learned,
+            "hparams": self.hparams.to_json(),
+        }
+
+    def with_hparams(self, **changes: Any) -> DenHead:
+        """A copy whose future tasks use changed hyper-parameters (weights unchanged)."""
+        new = replace(self.hparams, **changes)
+        if new.input_skip != self.hparams.input_skip:
+            raise ValueError("input_skip is part of the architecture; it cannot change later")
+        head = self.clone()
+        head.hparams = new
+        return head

@@ -1,0 +1,188 @@
+"""The head's hyper-parameters (:class:`DenHyperParams`, with the ``paper`` and ``fast`` presets)
+and the rule every category name obeys."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
+
+from models.errors import LearningError
+
+MAX_CATEGORY_NAME = 64
+
+InputNorm = Literal["none", "l2"]
+L1Mode = Literal["penalty", "proximal"]
+
+
+@dataclass(frozen=True)
+class DenHyperParams:
+    """Every tuning knob of the head. Defaults are the reference code's values (method.md)."""
+
+    hidden: tuple[int, int] = (1024, 256)
+    """Hidden sizes at start: the reference code's 1280 -> 1024 -> 256 -> outputs."""
+    k: int = 5
+    """Units added to each hidden layer on expansion (reference code)."""
+    lr: float = 1e-3
+    """Adam learning rate (paper: Adam with defaults)."""
+    mu: float = 1e-3
+    """L1 coefficient on the trained weights (reference code); drives the sparsity Alg. 2 uses."""
+    lam: float = 0.7
+    """Drift coefficient on ``||W_S - W_S_old||^2`` (reference code uses L2, not the paper's L1)."""
+    zero_threshold: float = 1e-5
+    """Trained weights below this magnitude are set exactly to zero after each phase."""
+    rho: int = 20
+    """Minimum replayed examples per old category (Algorithm 1)."""
+    rehearsal_cap: int | None = None
+    """Optional upper bound on replayed examples per old category (None: Algorithm 1 as written)."""
+    batch_size: int = 5
+    """Mini-batch size (reference code)."""
+    max_epochs: int = 50
+    """Epoch budget per training phase (reference code)."""
+    perfect_epochs_to_stop: int = 10
+    """Stop a phase after this many epochs at 100 % training accuracy (reference code)."""
+    max_steps: int | None = None
+    """Optional cap on mini-batch steps per phase in the epoch mode (None: epochs only, as the
+    reference code): early stopping still ends small tasks sooner, the cap bounds large ones
+    (not in the paper)."""
+    steps_per_phase: int | None = None
+    """None: epochs and early stopping as the reference code. An int: every phase runs exactly
+    this many mini-batch steps (batches drawn across epochs), checks validation accuracy ten
+    times and keeps the best weights. With rehearsal the task data grows with every known
+    category, so an epoch budget makes a task's cost grow linearly with the categories; a step
+    budget makes it flat (not in the paper; docs/den.md)."""
+    val_patience: int = 0
+    """>0: also stop when validation accuracy has not improved for this many epochs and keep the
+    best epoch's weights (not in the reference code; 0 keeps it faithful)."""
+    tau: float = 0.85
+    """Expand when validation accuracy after selective retraining is below this (paper)."""
+    prune_eps: float = 1e-2
+    """A new unit whose outgoing |w| are all below this is removed (the paper sets it
+    empirically and the reference code gives no value; 1e-2 is ~10x Adam's step, the noise floor
+    an L1-pressed weight hovers in)."""
+    val_fraction: float = 0.2
+    """Share of each category's task data held out to decide expansion (never test data)."""
+    input_norm: InputNorm = "none"
+    """'l2': scale every feature vector to norm sqrt(dim) before the head (not in the paper)."""
+    init_std: float | None = None
+    """Std of the (2-sigma truncated) normal initial weights; None: He, sqrt(2 / fan_in), which
+    keeps ReLU activations alive under the L1 pressure (a fixed 0.01 left units dead)."""
+    l1_mode: L1Mode = "penalty"
+    """'penalty': ``mu * |W|`` in the loss, as the paper writes it (Adam then leaves weights
+    hovering near zero, so few are ever exactly zero); 'proximal': a soft-threshold step after
+    every update (ISTA), which produces the exact zeros Algorithm 2's selection relies on."""
+    cosine_scale: float | None = None
+    """None: a linear output layer (paper). A float ``s``: cosine outputs,
+    ``s * cos(h2, w_c)`` with no bias, and each new category's weights imprinted with the mean
+    of its training rows' h2 activations (not in the paper). Old and new categories then score
+    on one scale, so the head is not biased towards the category trained last, and the
+    imprinted row is exactly zero on the units the new category does not use, which gives
+    Algorithm 2 a real sub-network to select."""
+    input_skip: bool = False
+    """True: the output layer also reads the (normalised) input features directly,
+    ``s/2 * (cos(h2, w_c) + cos(x, v_c))`` in cosine mode (``+ x @ v_c`` when linear), with
+    ``v_c`` imprinted as the class mean of ``x``: a new category starts as a nearest-class-mean
+    classifier on the backbone features and the DEN hidden layers (selected, retrained,
+    expanded, pruned as before) add what the raw features miss. The hidden layers alone lose
+    information the backbone features hold (docs/den.md). Not in the paper; the skip weights
+    are not L1-penalised; selective retraining trains only the task's own rows of them (every
+    row trains in the output-layer phase)."""
+    seed: int = 0
+    """Seed of initialisation, shuffling, sampling and the validation split."""
+
+    def __post_init__(self) -> None:
+        if len(self.hidden) != 2 or min(self.hidden) < 1:
+            raise ValueError("hidden must be two positive sizes")
+        if self.k < 1 or self.batch_size < 1 or self.max_epochs < 1:
+            raise ValueError("k, batch_size and max_epochs must be >= 1")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError("max_steps must be >= 1 or None")
+        if self.steps_per_phase is not None and self.steps_per_phase < 1:
+            raise ValueError("steps_per_phase must be >= 1 or None")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError("val_fraction must be in [0, 1)")
+        if self.tau < 0.0:
+            raise ValueError("tau must be >= 0 (above 1 expands on every task)")
+        if self.input_norm not in ("none", "l2"):
+            raise ValueError("input_norm must be 'none' or 'l2'")
+        if self.l1_mode not in ("penalty", "proximal"):
+            raise ValueError("l1_mode must be 'penalty' or 'proximal'")
+        if self.cosine_scale is not None and self.cosine_scale <= 0:
+            raise ValueError("cosine_scale must be > 0 or None")
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> DenHyperParams:
+        """The faithful configuration (reference hyper-parameters)."""
+        return cls(**overrides)
+
+    @classmethod
+    def fast(cls, **overrides: Any) -> DenHyperParams:
+        """Service/evaluation defaults: the same method, with a bounded cost per task.
+
+        Why each value (the measurements behind them are in docs/den.md):
+
+        * ``mu=0`` (no L1): with Adam, ``mu * |w|`` moves every weight whose data gradient is
+          small by a full learning-rate step towards zero, whatever ``mu`` is (Adam normalises
+          the step); over many tasks that erases what old categories relied on. Without L1 the
+          sub-network selection of Algorithm 2 covers (nearly) every unit, so selective
+          retraining retrains the whole head under the drift penalty; ``den-paper``
+          (:meth:`paper`) keeps the reference L1.
+        * ``input_skip`` and ``cosine_scale=24``: the head starts every new category as a
+          nearest class mean on the backbone features, and old and new categories score on
+          one scale.
+        * ``val_fraction=0.1``: with a dozen triplets per category, 20 % held out is 2-3 fewer
+          training examples per category.
+        * ``steps_per_phase=100`` makes a task's cost flat where the epoch budget grew with the
+          rehearsed set.
+        * ``lam=0.01``: the reference drift coefficient (0.7 on a sum of squares over every
+          selected weight) froze the sub-network; without any drift, 100 steps on a small task
+          overfit.
+        * hidden 256/128 starts at 384 units instead of 1,280; the rehearsal cap bounds the
+          replayed set; normalised inputs make one learning rate fit every backbone; cosine
+          outputs with imprinted new weights remove the bias towards the newest category.
+        """
+        base: dict[str, Any] = {
+            "hidden": (256, 128),
+            "batch_size": 32,
+            "max_epochs": 40,
+            "perfect_epochs_to_stop": 3,
+            "val_patience": 5,
+            "max_steps": 150,
+            "steps_per_phase": 100,
+            "mu": 0.0,
+            "lam": 0.01,
+            "rehearsal_cap": 30,
+            "rho": 10,
+            "val_fraction": 0.1,
+            "input_norm": "l2",
+            "cosine_scale": 24.0,
+            "input_skip": True,
+        }
+        base.update(overrides)
+        return cls(**base)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> DenHyperParams:
+        known = {f.name for f in fields(cls)}
+        kwargs = {k: v for k, v in data.items() if k in known}
+        if "hidden" in kwargs:
+            kwargs["hidden"] = tuple(int(x) for x in kwargs["hidden"])
+        return cls(**kwargs)
+
+
+def validate_category_name(name: str) -> str:
+    """Category names are non-empty, trimmed, printable strings of at most 64 characters."""
+    if not isinstance(name, str):
+        raise LearningError(f"category name must be a string, got {type(name).__name__}")
+    if not name or name != name.strip():
+        raise LearningError(f"category name {name!r} is empty or has surrounding whitespace")
+    if len(name) > MAX_CATEGORY_NAME:
+        raise LearningError(f"category name is longer than {MAX_CATEGORY_NAME} characters")
+    if not name.isprintable():
+        raise LearningError(f"category name {name!r} contains control characters")
+    return name

@@ -1,0 +1,185 @@
+"""The training phases that update existing weights: the first task's whole network (Eq. 1),
+the output layer alone (Eq. 2), and the masked trainer behind both Eq. 1 and selective
+retraining (Eq. 3, :mod:`models.den.selection`); and the imprinting of new categories' output
+weights in cosine mode before them."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
+
+import torch
+import torch.nn.functional as F
+
+from models.den.network import cosines, hidden, outputs, zero_small
+from models.den.reports import PhaseReport
+from models.den.tasks import TaskData
+from models.den.training import Forward, Objective, fit
+
+if TYPE_CHECKING:
+    from models.den.head import DenHead
+
+LAYERS = ("w1", "b1", "w2", "b2", "wo", "bo")
+"""The six tensors every phase may train (``wx``, the skip weights, comes with the outputs)."""
+_PENALISED = ("w1", "w2", "wo")
+
+
+def imprint(head: DenHead, data: TaskData, labels: Sequence[int]) -> None:
+    """Cosine mode: a new category's weights = mean h2 activation of its training rows (and its
+    skip row the mean direction of its inputs); old rows keep their scale."""
+    with torch.no_grad():
+        _, h2 = hidden(data.x_train, head.w1, head.b1, head.w2, head.b2)
+        h2 = F.normalize(h2, dim=1, eps=1e-8)
+        old = [i for i in range(head.wo.shape[0]) if i not in set(labels)]
+        norm = float(head.wo[old].norm(dim=1).mean()) if old else 1.0
+        for label in labels:
+            rows = h2[data.y_train == label]
+            if len(rows):
+                head.wo[label] = F.normalize(rows.mean(0), dim=0, eps=1e-8) * norm
+        if head.wx.shape[1] > 0:
+            xn = F.normalize(data.x_train, dim=1, eps=1e-8)
+            for label in labels:
+                rows = xn[data.y_train == label]
+                if len(rows):
+                    head.wx[label] = F.normalize(rows.mean(0), dim=0, eps=1e-8)
+
+
+def train_all(head: DenHead, data: TaskData, gen: torch.Generator) -> PhaseReport:
+    """Eq. 1: the first task trains every weight."""
+    masks = {n: torch.ones_like(getattr(head, n), dtype=torch.bool) for n in LAYERS}
+    masks["w2"] = head.w2_mask.clone()
+    return train_masked(head, "initial", data, masks, gen, drift=False)
+
+
+def train_output_layer(head: DenHead, data: TaskData, gen: torch.Generator) -> PhaseReport:
+    """Eq. 2: all weights into the output layer, hidden layers frozen (features precomputed)."""
+    with torch.no_grad():
+        _, h2_tr = hidden(data.x_train, head.w1, head.b1, head.w2, head.b2)
+        _, h2_va = hidden(data.x_val, head.w1, head.b1, head.w2, head.b2)
+    wo = head.wo.clone().requires_grad_(True)
+    bo = head.bo.clone().requires_grad_(True)
+    wx = head.wx.clone().requires_grad_(True)
+    scale = head.hparams.cosine_scale
+
+    def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
+        if val:
+            h, x = h2_va, data.x_val
+        elif idx is None:
+            h, x = h2_tr, data.x_train
+        else:
+            h, x = h2_tr[idx], data.x_train[idx]
+        return outputs(scale, h, wo, bo, x, wx)
+
+    params = [wo, bo, wx] if wx.shape[1] > 0 else [wo, bo]
+    objective = Objective(params, forward, [(wo, None)])
+    rep = fit(head.hparams, "output-layer", data, objective, gen)
+    head.wo = zero_small(
+        wo.detach(), torch.ones_like(head.wo, dtype=torch.bool), head.hparams.zero_threshold
+    )
+    head.bo = bo.detach()
+    head.wx = wx.detach()
+    return rep
+
+
+def train_masked(
+    head: DenHead,
+    name: str,
+    data: TaskData,
+    masks: Mapping[str, torch.Tensor],
+    gen: torch.Generator,
+    *,
+    drift: bool,
+    skip_rows: Sequence[int] | None = None,
+) -> PhaseReport:
+    """Train the entries of the six tensors where ``masks`` is True; the rest stay bitwise.
+
+    ``drift``: add ``lam * ||W - W_old||^2`` over the trained entries (selective retraining).
+    ``skip_rows``: in cosine mode with ``input_skip``, only these rows of the skip weights
+    train (the rest stay bitwise); None trains them all."""
+    hp = head.hparams
+    skip = head.wx.shape[1] > 0
+    # Selective retraining in cosine mode trains only the target categories' skip rows: the
+    # other rows' cosine terms are fixed, computed once per phase. Training every category's
+    # skip row at every step made a task's cost grow with every category (docs/den.md).
+    partial = skip and skip_rows is not None and hp.cosine_scale is not None
+    names = list(LAYERS)
+    if skip and not partial:
+        # The skip weights are part of the output layer: trained wherever outputs are.
+        names.append("wx")
+        masks = {**masks, "wx": torch.ones_like(head.wx, dtype=torch.bool)}
+    old = {n: getattr(head, n).clone() for n in names}
+    params = {n: old[n].clone().requires_grad_(True) for n in names}
+    fmask = {n: masks[n].to(torch.float32) for n in names}
+    rows = torch.as_tensor(list(skip_rows or []), dtype=torch.long)
+    wx_rows = head.wx[rows].clone().requires_grad_(True)
+    forward = _masked_forward(head, data, params, (rows, wx_rows) if partial else None)
+
+    def drift_penalty() -> torch.Tensor:
+        total = torch.zeros(())
+        for n in _PENALISED:
+            total = total + hp.lam * (((params[n] - old[n]) * fmask[n]) ** 2).sum()
+        return total
+
+    def after_step() -> None:
+        # Masked gradients keep frozen entries fixed; re-asserting them guards against any
+        # optimizer state leaking into them.
+        with torch.no_grad():
+            for n in names:
+                p = params[n]
+                p.copy_(torch.where(masks[n], p, old[n]))
+
+    def grad_hook() -> None:
+        for n in names:
+            g = params[n].grad
+            if g is not None:
+                g.mul_(fmask[n])
+
+    objective = Objective(
+        list(params.values()) + ([wx_rows] if partial else []),
+        forward,
+        [(params[n], fmask[n]) for n in _PENALISED],
+        extra_penalty=drift_penalty if drift and hp.lam > 0 else None,
+        grad_hook=grad_hook,
+        after_step=after_step,
+    )
+    rep = fit(hp, name, data, objective, gen)
+    for n in names:
+        value = params[n].detach()
+        if n.startswith("w"):
+            value = zero_small(value, masks[n], hp.zero_threshold)
+        setattr(head, n, value)
+    if partial:
+        wx = head.wx.clone()
+        wx[rows] = wx_rows.detach()
+        head.wx = wx
+    return rep
+
+
+def _masked_forward(
+    head: DenHead,
+    data: TaskData,
+    params: Mapping[str, torch.Tensor],
+    partial: tuple[torch.Tensor, torch.Tensor] | None,
+) -> Forward:
+    """The forward pass over ``params``; ``partial`` (rows, their trainable skip weights): only
+    those skip rows train and the other rows' cosines are computed once, here."""
+    scale = head.hparams.cosine_scale
+    fixed_tr = fixed_va = torch.zeros(0)
+    if partial is not None:
+        with torch.no_grad():
+            fixed_tr = cosines(data.x_train, head.wx)
+            fixed_va = cosines(data.x_val, head.wx)
+    frozen_wx = head.wx
+
+    def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
+        x = data.x_val if val else (data.x_train if idx is None else data.x_train[idx])
+        _, h2 = hidden(x, params["w1"], params["b1"], params["w2"], params["b2"])
+        cos_x = None
+        if partial is not None:
+            rows, wx_rows = partial
+            fixed = fixed_va if val else (fixed_tr if idx is None else fixed_tr[idx])
+            cos_x = fixed.index_copy(1, rows, cosines(x, wx_rows))
+        wx = params.get("wx", frozen_wx)
+        return outputs(scale, h2, params["wo"], params["bo"], x, wx, cos_x)
+
+    return forward

@@ -1,0 +1,61 @@
+"""The phases that train existing weights and the imprinting of new categories
+(models/den/phases.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from models.den import DenHead, DenHyperParams
+from tests.models.den.helpers import DIM, clusters, skip_head_on_two, skip_params, small
+
+
+def test_proximal_l1_produces_exact_zeros() -> None:
+    train, _ = clusters(seed=6)
+    dense = DenHead(DIM, small())
+    sparse = DenHead(DIM, small(l1_mode="proximal", mu=5.0))
+    for head in (dense, sparse):
+        head.learn({"c0": train["c0"], "c1": train["c1"]})
+    assert sparse.nonzero_param_count() < 0.8 * dense.nonzero_param_count()
+
+
+def test_input_skip_imprints_class_means_and_round_trips() -> None:
+    train, test = clusters()
+    head, store = skip_head_on_two(train)
+    assert head.wx.shape == (2, DIM)
+    before = head.wx.clone()
+    # A new category's skip row starts as its class mean direction (nearest class mean) and
+    # the old rows keep their trained values until the output phases train them.
+    data_mean = torch.nn.functional.normalize(torch.as_tensor(train["c2"]), dim=1).mean(0)
+    head.hparams = DenHyperParams.fast(
+        hidden=(32, 16), steps_per_phase=1, input_skip=True, seed=3, lr=1e-12
+    )
+    head.learn({"c2": train["c2"]}, store)
+    cos = torch.nn.functional.cosine_similarity(head.wx[2], data_mean, dim=0)
+    assert float(cos) > 0.99, float(cos)
+    assert torch.allclose(head.wx[:2], before, atol=1e-6)
+    assert head.param_count() == DenHead(DIM, skip_params()).param_count() + 3 * (DIM + 16 + 1)
+    blob = head.to_bytes()
+    again = DenHead.from_bytes(blob)
+    assert torch.equal(again.wx, head.wx) and again.to_bytes() == blob
+    assert np.array_equal(again.logits(test["c0"]), head.logits(test["c0"]))
+    with pytest.raises(ValueError, match="input_skip"):
+        head.with_hparams(input_skip=False)
+
+
+def test_output_layer_phase_trains_only_the_output_layer() -> None:
+    from models.den.phases import train_output_layer
+
+    train, _ = clusters(seed=2)
+    head, _ = skip_head_on_two(train)
+    gen = torch.Generator().manual_seed(0)
+    data = head._split({"c0": train["c0"], "c1": train["c1"]}, {}, gen)
+    hidden_before = [t.clone() for t in (head.w1, head.b1, head.w2, head.b2)]
+    out_before = [t.clone() for t in (head.wo, head.wx)]
+    report = train_output_layer(head, data, gen)
+    assert report.name == "output-layer"
+    assert report.trained_params == head.wo.numel() + head.bo.numel() + head.wx.numel()
+    for old, now in zip(hidden_before, (head.w1, head.b1, head.w2, head.b2), strict=True):
+        assert torch.equal(old, now)
+    assert not torch.equal(out_before[0], head.wo) and not torch.equal(out_before[1], head.wx)
