@@ -40,6 +40,8 @@ from safetensors.numpy import save as st_save
 from models.errors import HeadFormatError, LearningError
 
 Kind = Literal["knn", "ncm"]
+CalibrationRule = Literal["split", "leave-one-out"]
+CALIBRATION_RULES: tuple[str, ...] = ("split", "leave-one-out")
 FORMAT = "den3d-novelty-1"
 #: Fewest leave-one-out scores a threshold is computed from; below it the fallback is used.
 MIN_CALIBRATION_ROWS = 5
@@ -56,12 +58,19 @@ class NoveltyParams:
     """Most examples banked per category: bounds memory and the per-recognition cost."""
     fallback_threshold: float = 0.5
     """Threshold used while too few examples exist to calibrate one."""
+    calibration: CalibrationRule = "split"
+    """How banked rows are held out to calibrate: ``split`` (each category split in two by
+    similarity: a new example is a new *viewpoint region* of a taught object, as for views of
+    one object on a turntable) or ``leave-one-out`` (each row against all others: a new example
+    is one more *instance* like the taught ones, e.g. many different mugs per category)."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.target_rate < 1.0:
             raise ValueError(f"target_rate must lie in (0, 1), got {self.target_rate}")
         if self.bank_per_category < 1:
             raise ValueError("bank_per_category must be at least 1")
+        if self.calibration not in CALIBRATION_RULES:
+            raise ValueError(f"calibration must be one of {CALIBRATION_RULES}")
 
 
 @dataclass(frozen=True)
@@ -71,6 +80,7 @@ class Calibration:
     achieved_rate: float | None  # on the held-out scores; None when uncalibrated
     rows: int  # held-out scores the threshold came from
     calibrated: bool
+    rule: CalibrationRule = "split"
 
 
 class NoveltyModel:
@@ -128,14 +138,18 @@ class NoveltyModel:
         bank_labels = np.concatenate(labels)
         if not np.isfinite(bank).all():
             raise LearningError("novelty features must be finite")
-        scores = _held_out_scores(params.kind, bank, bank_labels, len(categories))
+        scores = _held_out_scores(
+            params.kind, bank, bank_labels, len(categories), params.calibration
+        )
         calibration = _calibrate(scores, params)
         if not calibration.calibrated and len(categories) >= 2:
             # Too few examples per category (one-shot teaching): no within-category evidence,
             # but the categories themselves show how different an *other* object looks.
             between = _between_category_scores(params.kind, bank, bank_labels, len(categories))
             fallback = min(params.fallback_threshold, float(np.quantile(between, 0.1)))
-            calibration = Calibration(fallback, params.target_rate, None, calibration.rows, False)
+            calibration = Calibration(
+                fallback, params.target_rate, None, calibration.rows, False, params.calibration
+            )
         return cls(params.kind, categories, bank, bank_labels, calibration)
 
     # ------------------------------------------------------------------ scoring
@@ -163,6 +177,7 @@ class NoveltyModel:
             "achieved_false_unknown_rate": c.achieved_rate,
             "calibration_rows": c.rows,
             "calibrated": c.calibrated,
+            "calibration_rule": c.rule,
             "banked_examples": len(self.bank),
         }
 
@@ -190,12 +205,15 @@ class NoveltyModel:
                 achieved_rate=None if achieved is None else float(achieved),
                 rows=int(meta["calibration_rows"]),
                 calibrated=bool(meta["calibrated"]),
+                rule=meta.get("calibration_rule", "split"),  # blobs older than the rule: split
             )
             kind = meta["kind"]
         except HeadFormatError:
             raise
         except Exception as exc:  # safetensors and json raise several types on garbage
             raise HeadFormatError(f"novelty blob is not valid: {exc}") from exc
+        if calibration.rule not in CALIBRATION_RULES:
+            raise HeadFormatError(f"unknown calibration rule {calibration.rule!r}")
         if kind not in ("knn", "ncm") or bank.ndim != 2 or len(labels) != len(bank):
             raise HeadFormatError("novelty blob has inconsistent shapes or kind")
         if len(labels) and (labels.min() < 0 or labels.max() >= len(categories)):
@@ -212,7 +230,11 @@ def _normalise(rows: NDArray[np.floating]) -> NDArray[np.float32]:
 
 
 def _held_out_scores(
-    kind: Kind, bank: NDArray[np.float32], labels: NDArray[np.int32], n_categories: int
+    kind: Kind,
+    bank: NDArray[np.float32],
+    labels: NDArray[np.int32],
+    n_categories: int,
+    rule: CalibrationRule = "split",
 ) -> NDArray[np.float32]:
     """Scores of banked rows against a model that never saw the half of their category they
     are in: each category (of 2+ rows) is split in two by feature similarity (a 2-means split
@@ -222,12 +244,18 @@ def _held_out_scores(
     Leave-one-out would keep the row's nearest neighbours, which for views taught a few degrees
     apart is far closer than a *new* view is: calibrated that way, COIL-20 objects at untaught
     angles came back unknown 58 % of the time at a 5 % target. Splitting the category by
-    similarity holds out a whole region of it, as a new viewpoint does.
+    similarity holds out a whole region of it, as a new viewpoint does. ``leave-one-out`` (each
+    row its own group) is the rule for instance-level data, where a new example is another
+    instance rather than another viewpoint (``NoveltyParams.calibration``).
     """
     groups = np.full(len(bank), -1, dtype=np.int64)  # -1: a singleton's row, not scored
     for c in range(n_categories):
         members = np.flatnonzero(labels == c)
-        if len(members) >= 2:
+        if len(members) < 2:
+            continue
+        if rule == "leave-one-out":
+            groups[members] = 2 * len(bank) + members  # unique per row, apart from split ids
+        else:
             groups[members] = c * 2 + _two_means(bank[members])
     scored = np.flatnonzero(groups >= 0)
     if kind == "knn":
@@ -314,10 +342,12 @@ def _class_means(
 def _calibrate(scores: NDArray[np.float32], params: NoveltyParams) -> Calibration:
     n = len(scores)
     if n < MIN_CALIBRATION_ROWS:
-        return Calibration(params.fallback_threshold, params.target_rate, None, n, False)
+        return Calibration(
+            params.fallback_threshold, params.target_rate, None, n, False, params.calibration
+        )
     # Conformal quantile: with n exchangeable scores, a new one exceeds the ceil((n+1)(1-a))-th
     # smallest with probability at most a.
     rank = min(n, math.ceil((n + 1) * (1.0 - params.target_rate)))
     threshold = float(np.sort(scores)[rank - 1])
     achieved = float((scores > threshold).mean())
-    return Calibration(threshold, params.target_rate, achieved, n, True)
+    return Calibration(threshold, params.target_rate, achieved, n, True, params.calibration)

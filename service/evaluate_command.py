@@ -21,7 +21,7 @@ import shlex
 import sys
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 DEFAULT_METHODS = (
     "den,den-paper,replay-mlp,finetune,joint,joint-lr,ncm,slda,knn,orthographicnet"
@@ -102,6 +102,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="with --open-set: the false-unknown rate the served threshold is calibrated to "
         "(default: the service's DEN3D_NOVELTY_TARGET_RATE default)",
+    )
+    parser.add_argument(
+        "--novelty-calibration",
+        choices=("split", "leave-one-out"),
+        default=None,
+        help="with --open-set: how the served threshold is calibrated (default: the service's "
+        "DEN3D_NOVELTY_CALIBRATION default)",
     )
     parser.add_argument("--seed", type=int, default=0, help="random seed (category orders)")
     parser.add_argument(
@@ -210,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
     try:
-        novelty = _service_novelty(args.novelty_target_rate)
+        novelty = _service_novelty(args.novelty_target_rate, args.novelty_calibration)
     except ValueError as exc:
         print(f"den3d evaluate: {exc}", file=sys.stderr)
         return 2
@@ -269,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.readme is not None:
         try:
-            update_readme(args.readme, config.out, markdown_table(report), str(config.command))
+            update_readme(args.readme, config.out, readme_table(report), str(config.command))
         except ValueError as exc:
             print(f"den3d evaluate: {exc}", file=sys.stderr)
             return 2
@@ -283,9 +290,9 @@ def _service_default_fusion() -> str:
     return str(Settings.model_fields["view_fusion"].default)
 
 
-def _service_novelty(target_rate: float | None) -> Any:
+def _service_novelty(target_rate: float | None, calibration: str | None = None) -> Any:
     """The novelty parameters a service on its defaults would fit (service/worker.py)."""
-    from models.novelty import NoveltyParams
+    from models.novelty import CalibrationRule, NoveltyParams
     from service.settings import Settings
 
     fields = Settings.model_fields
@@ -295,6 +302,9 @@ def _service_novelty(target_rate: float | None) -> Any:
             fields["novelty_target_rate"].default if target_rate is None else target_rate
         ),
         bank_per_category=fields["novelty_bank_per_category"].default,
+        calibration=cast(
+            "CalibrationRule", calibration or fields["novelty_calibration"].default
+        ),
     )
 
 
@@ -308,11 +318,11 @@ def _from_report(args: argparse.Namespace) -> int:
     except (OSError, json.JSONDecodeError) as exc:
         print(f"den3d evaluate: cannot read {path}: {exc}", file=sys.stderr)
         return 2
-    table = markdown_table(report)
-    print(table)
+    print(markdown_table(report))
     if args.readme is not None:
         try:
-            update_readme(args.readme, args.out, table, str(report["meta"]["command"]))
+            command = str(report["meta"]["command"])
+            update_readme(args.readme, args.out, readme_table(report), command)
         except (ValueError, KeyError) as exc:
             print(f"den3d evaluate: {exc}", file=sys.stderr)
             return 2
@@ -320,8 +330,25 @@ def _from_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def readme_table(report: dict[str, Any]) -> str:
+    """What a README section shows: an --open-set run's open-set tables (its accuracy table is
+    in its report.md), otherwise the results table."""
+    from models.evaluation.open_set import open_set_at_sizes, open_set_table
+    from models.evaluation.runner import markdown_table
+
+    open_set = open_set_table(report)
+    if open_set:
+        return open_set + "\n" + open_set_at_sizes(report)
+    return markdown_table(report)
+
+
+OPEN_SET_PLOTS = ("open_set_auroc.png", "ask_rate.png")
+RESULT_PLOTS = ("accuracy.png", "seconds.png", "hidden_units.png")
+
+
 def update_readme(readme: Path, out: Path, table: str, command: str) -> None:
-    """Replace the marked section of ``readme`` with ``table`` and links to the plots."""
+    """Replace the marked section of ``readme`` with ``table`` and links to the plots (an
+    --open-set run's: its open-set plots)."""
     name = out.name
     start, end = f"<!-- den3d-evaluate:{name} -->", f"<!-- /den3d-evaluate:{name} -->"
     text = readme.read_text(encoding="utf-8")
@@ -332,12 +359,9 @@ def update_readme(readme: Path, out: Path, table: str, command: str) -> None:
         rel = out.resolve().relative_to(readme.resolve().parent)
     except ValueError:
         rel = out.resolve()
+    names = OPEN_SET_PLOTS if (out / OPEN_SET_PLOTS[0]).exists() else RESULT_PLOTS
     plots = " ".join(
-        f"![{p}]({rel.as_posix()}/{p})"
-        for p in (
-            "accuracy.png", "seconds.png", "hidden_units.png", "open_set_auroc.png", "ask_rate.png"
-        )
-        if (out / p).exists()
+        f"![{p}]({rel.as_posix()}/{p})" for p in names if (out / p).exists()
     )
     body = (
         f"{start}\n_Generated by `{command}`; full report: [{rel.as_posix()}/report.md]"

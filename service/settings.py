@@ -84,6 +84,11 @@ class Settings(BaseSettings):
     views of taught categories that recognize calls unknown (models/novelty.py)."""
     novelty_kind: Literal["knn", "ncm"] = "knn"
     """Novelty score: 1 - the largest cosine to a banked example (knn) or to a class mean (ncm)."""
+    novelty_calibration: Literal["split", "leave-one-out"] = "split"
+    """How a version's threshold is calibrated on its banked examples: ``split`` when a new
+    example of a taught category is mostly a new viewpoint of a taught object (a robot showing
+    the same objects from new sides), ``leave-one-out`` when it is mostly a new instance (many
+    different mugs per category). See README, Novelty."""
     novelty_bank_per_category: int = Field(16, ge=1, le=1024)
     """Examples per category a version's novelty model keeps. Its calibration costs
     (categories x this)^2 x 1280 multiply-adds per learned version: 16 at 100 categories is

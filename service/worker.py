@@ -288,6 +288,7 @@ class LearningWorker:
             kind=self.settings.novelty_kind,
             target_rate=self.settings.novelty_target_rate,
             bank_per_category=self.settings.novelty_bank_per_category,
+            calibration=self.settings.novelty_calibration,
         )
         store = DatabaseRehearsal(self.sessions, self.identity, exclude_pending=False)
         quota = dict.fromkeys(head.categories, params.bank_per_category)

@@ -174,6 +174,7 @@ class OpenSetProbe:
                 target_rate=self.params.target_rate,
                 bank_per_category=self.params.bank_per_category,
                 fallback_threshold=self.params.fallback_threshold,
+                calibration=self.params.calibration,
             )
             model = NoveltyModel.fit(taught_train, params, seed=self.seed)
             k, u = model.score(known), model.score(unknown)
@@ -269,6 +270,7 @@ def summarise_open_set(
             "kind": params.kind,
             "target_rate": params.target_rate,
             "bank_per_category": params.bank_per_category,
+            "calibration": params.calibration,
         },
         "orders": len(trials),
         "tasks_per_order": len(trials[0]),

@@ -127,3 +127,46 @@ def test_round_trip_and_refusals() -> None:
         NoveltyModel.fit({})
     with pytest.raises(ValueError):
         NoveltyParams(target_rate=0.0)
+
+
+@pytest.mark.parametrize("kind", ["knn", "ncm"])
+def test_leave_one_out_calibration_meets_the_target_on_instance_like_data(kind: str) -> None:
+    """Exchangeable examples (new instances like the taught ones): leave-one-out holds the
+    target, while split-half is conservative (fewer false unknowns, fewer flagged objects)."""
+    data = clusters(10, 60, seed=7)
+    taught, held = split(data, 30)
+    unseen_known = np.concatenate(list(held.values()))
+    rates = {}
+    for rule in ("split", "leave-one-out"):
+        params = NoveltyParams(
+            kind=kind, target_rate=0.1, bank_per_category=30, calibration=rule  # type: ignore[arg-type]
+        )
+        model = NoveltyModel.fit(taught, params)
+        assert model.describe()["calibration_rule"] == rule
+        rates[rule] = 1.0 - model.is_known(unseen_known).mean()
+    assert abs(rates["leave-one-out"] - 0.1) < 0.05, rates
+    assert rates["split"] < rates["leave-one-out"], rates
+
+
+def test_the_calibration_rule_round_trips_and_old_blobs_read_as_split() -> None:
+    import json as _json
+
+    model = NoveltyModel.fit(
+        clusters(3, 10, seed=8), NoveltyParams(calibration="leave-one-out")
+    )
+    assert NoveltyModel.from_bytes(model.to_bytes()).calibration.rule == "leave-one-out"
+    # A blob written before the rule existed has no calibration_rule: it was split-half.
+    blob = model.to_bytes()
+    n = int.from_bytes(blob[:8], "little")
+    header = _json.loads(blob[8 : 8 + n])
+    meta = _json.loads(header["__metadata__"]["den3d"])
+    del meta["calibration_rule"]
+    from safetensors.numpy import save
+
+    old = save(
+        {"bank": model.bank, "bank_labels": model.bank_labels},
+        metadata={"den3d": _json.dumps(meta, sort_keys=True)},
+    )
+    assert NoveltyModel.from_bytes(old).calibration.rule == "split"
+    with pytest.raises(ValueError, match="calibration"):
+        NoveltyParams(calibration="bogus")  # type: ignore[arg-type]
