@@ -14,7 +14,8 @@ $(VENV)/.installed: pyproject.toml
 	$(PIP) install --quiet --upgrade pip
 	# torch first and pinned: a CPU wheel sits on local disk; an unpinned torch pulls CUDA.
 	$(PIP) install --quiet torch==2.13.0
-	$(PIP) install --quiet -e '.[dev]'
+	# bench + eval: tooling/ (den3d bench|loadtest|evaluate) and its tests; the image has neither.
+	$(PIP) install --quiet -e '.[dev,bench,eval]'
 	touch $@
 
 venv: $(VENV)/.installed

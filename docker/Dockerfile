@@ -20,6 +20,7 @@ ARG TORCH_INDEX_URL=""
 RUN pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch==2.13.0
 
 # Dependencies before the code, so a code change does not reinstall them.
+# The runtime only: tooling/ (den3d bench|loadtest|evaluate) and its extras stay out.
 COPY pyproject.toml README.md ./
 COPY models/ models/
 COPY storage/ storage/

@@ -367,30 +367,42 @@ def cmd_teach(args: argparse.Namespace) -> int:
     return _run_client_command(args, call, show)
 
 
-def _add_loadtest(sub: Any) -> None:
-    """``den3d loadtest`` (service/loadtest.py): robots streaming recognize while it learns."""
-    from service import loadtest
+#: ``den3d bench|loadtest|evaluate`` live in tooling/ (a client of this package, installed with
+#: the bench / eval extras, not in the Docker image): command -> (module, extra, help line).
+#: The module is imported only when its command runs and parses the rest itself
+#: (``main(argv)``), so ``den3d --help`` and ``den3d serve`` import none of it.
+TOOLS: dict[str, tuple[str, str, str]] = {
+    "bench": ("tooling.bench", "bench",
+              "benchmarks: service|recognize|learn|backbone (real server on loopback, or the "
+              "backbone)"),
+    "loadtest": ("tooling.loadtest", "bench",
+                 "loopback load: 4 robots x 30 Hz recognize during learning"),
+    "evaluate": ("tooling.evaluate", "eval", "open-ended evaluation on a dataset"),
+}
 
-    t = sub.add_parser("loadtest", help="loopback load: 4 robots x 30 Hz recognize during learning",
-                       description=(loadtest.__doc__ or "").split("\n")[0])
-    loadtest.add_arguments(t)
-    t.set_defaults(func=loadtest.run)
+
+def _add_tools(sub: Any) -> None:
+    for name, (_module, _extra, text) in TOOLS.items():
+        # No options of its own (a NUL prefix never starts an argument): everything after the
+        # command, --help included, goes to the tool's own parser.
+        t = sub.add_parser(name, help=text, add_help=False, prefix_chars="\0")
+        t.add_argument("tool_argv", nargs=argparse.REMAINDER,
+                       help=f"the arguments of den3d {name} (den3d {name} --help lists them)")
+        t.set_defaults(func=_run_tool)
 
 
-def _add_bench(sub: Any) -> None:
-    """``den3d bench service|recognize|learn|backbone`` (service/bench*.py)."""
-    b = sub.add_parser("bench", help="benchmarks (real server on loopback, or the backbone)")
-    targets = b.add_subparsers(dest="target", required=True)
-    for name, module, text in (
-        ("service", "service.bench", "teach a few categories, then sequential recognize"),
-        ("recognize", "service.bench_recognize", "recognize latency, throughput, breakdown"),
-        ("learn", "service.bench_learn", "teach-to-active seconds and worker peak memory"),
-        ("backbone", "service.bench_backbone", "backbone runtimes: latency and agreement"),
-    ):
-        bench = importlib.import_module(module)
-        t = targets.add_parser(name, help=text, description=(bench.__doc__ or "").split("\n")[0])
-        bench.add_arguments(t)
-        t.set_defaults(func=bench.run)
+def _run_tool(args: argparse.Namespace) -> int:
+    module, extra, _text = TOOLS[args.command]
+    try:
+        tool = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("tooling", module):
+            raise
+        print(f"den3d {args.command}: the tooling package is not installed (the runtime image "
+              f"ships without it); from a den3d checkout: pip install -e '.[{extra}]'",
+              file=sys.stderr)
+        return 2
+    return int(tool.main(list(args.tool_argv)) or 0)
 
 
 def _version() -> str:
@@ -456,14 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_client_arguments(t)
     t.set_defaults(func=cmd_teach)
 
-    _add_bench(sub)
-    _add_loadtest(sub)
-
-    # Imported here, not at the top: its heavy imports (torch, plotting) wait inside its run().
-    from service import evaluate_command
-    e = sub.add_parser("evaluate", help="open-ended evaluation on a dataset")
-    evaluate_command.add_arguments(e)
-    e.set_defaults(func=evaluate_command.run)
+    _add_tools(sub)
     return p
 
 

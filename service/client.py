@@ -64,6 +64,8 @@ __all__ = [
     "Den3dClientError",
     "Den3dConnectionError",
     "RetryPolicy",
+    "json_examples",
+    "multipart_views",
 ]
 
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -180,12 +182,18 @@ def _views(views: Sequence[ViewSource]) -> list[bytes]:
     return [_read_bytes(v) for v in views]
 
 
-def _multipart(views: list[bytes]) -> dict[str, tuple[str, bytes, str]]:
-    return {f"view_{i}": (f"view_{i}", v, _image_type(v)) for i, v in enumerate(views)}
+def multipart_views(views: Sequence[ViewSource]) -> dict[str, tuple[str, bytes, str]]:
+    """A view triplet as the multipart files ``view_0..2`` of ``/v1/recognize`` and ``/v1/teach``.
+
+    The one encoder of a triplet: the clients, the benches (tooling/) and the tests use it.
+    """
+    return {f"view_{i}": (f"view_{i}", v, _image_type(v)) for i, v in enumerate(_views(views))}
 
 
-def _b64(views: list[bytes]) -> list[str]:
-    return [base64.b64encode(v).decode("ascii") for v in views]
+def json_examples(examples: Sequence[Sequence[ViewSource]]) -> list[dict[str, list[str]]]:
+    """Triplets as the ``examples`` of a JSON ``/v1/teach`` body (base64 views)."""
+    return [{"views": [base64.b64encode(v).decode("ascii") for v in _views(e)]}
+            for e in examples]
 
 
 def _cloud_body(cloud: CloudSource) -> tuple[bytes, str]:
@@ -211,7 +219,7 @@ def _recognize(views: Sequence[ViewSource] | None, cloud: CloudSource | None, to
                         headers={"Content-Type": media})
     assert views is not None
     return _Request("POST", "/v1/recognize", params={"top_k": top_k},
-                    files=_multipart(_views(views)))
+                    files=multipart_views(views))
 
 
 def _teach(
@@ -232,10 +240,10 @@ def _teach(
         return _Request("POST", "/v1/teach/cloud", params={**params, "label": label},
                         content=body, headers={**headers, "Content-Type": media}, waits=wait)
     if views is not None:
-        return _Request("POST", "/v1/teach", params=params, files=_multipart(_views(views)),
+        return _Request("POST", "/v1/teach", params=params, files=multipart_views(views),
                         data={"label": label}, headers=headers, waits=wait)
     assert examples is not None
-    body_json = {"label": label, "examples": [{"views": _b64(_views(e))} for e in examples]}
+    body_json = {"label": label, "examples": json_examples(examples)}
     return _Request("POST", "/v1/teach", params=params, json=body_json, headers=headers,
                     waits=wait)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import base64
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -13,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from models.backbone import Backbone
 from service.app import create_app
+from service.client import json_examples, multipart_views
 from service.core import Den3dService
 from service.settings import Settings
 from service.worker import LearningWorker
@@ -95,11 +95,13 @@ def run_worker(client: TestClient, *, refresh: bool = True) -> int:
 
 
 def b64(views: list[bytes]) -> list[str]:
-    return [base64.b64encode(v).decode() for v in views]
+    """A triplet's base64 views (a JSON body's ``views``), encoded by the client."""
+    return json_examples([views])[0]["views"]
 
 
 def multipart(views: list[bytes]) -> dict[str, tuple[str, bytes, str]]:
-    return {f"view_{i}": (f"view_{i}.png", v, "image/png") for i, v in enumerate(views)}
+    """A triplet as multipart ``view_0..2``: the client's encoder, the one the benches use."""
+    return multipart_views(views)
 
 
 def teach_synthetic(client: TestClient, category: int) -> None:

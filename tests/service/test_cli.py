@@ -51,7 +51,9 @@ def walk(parser: argparse.ArgumentParser, path: str) -> Iterator[tuple[str, argp
 
 def test_every_argument_of_every_command_has_help() -> None:
     arguments = list(walk(build_parser(), "den3d"))
-    assert len(arguments) > 50  # the walk really reached the subcommands
+    # The walk really reached the subcommands (bench/loadtest/evaluate parse their own
+    # arguments in tooling/: tests/tooling/test_commands.py walks those).
+    assert len(arguments) > 25
     missing = [f"{path} {'/'.join(a.option_strings) or a.dest}"
                for path, a in arguments if not (a.help or "").strip()]
     assert missing == []

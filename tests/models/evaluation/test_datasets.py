@@ -121,4 +121,4 @@ def test_a_file_dataset_without_its_folder_names_no_command_line_flag() -> None:
     with pytest.raises(DataDirRequiredError) as caught:
         load_dataset("coil-20")
     assert caught.value.dataset == "coil-20" and isinstance(caught.value, DatasetError)
-    assert "--" not in str(caught.value)  # the flag is the CLI's wording (evaluate_command)
+    assert "--" not in str(caught.value)  # the flag is the CLI's wording (tooling/evaluate.py)

@@ -55,7 +55,7 @@ def test_tiny_run_writes_the_report(tmp_path: Path, fake_backbone: FakeBackbone)
 @pytest.mark.dataset("coil-20")
 def test_cli_on_a_few_coil20_objects(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     coil = SHARED_DATASETS / "coil-20"
-    from service.evaluate_command import main
+    from tooling.evaluate import main
 
     rc = main([
         "--dataset", "coil-20", "--data-dir", str(coil), "--max-categories", "3",
@@ -77,7 +77,7 @@ def test_cli_open_set_on_a_few_coil20_objects(
     """--open-set through the CLI: the served score at the asked target, and the README
     section written from the report."""
     coil = SHARED_DATASETS / "coil-20"
-    from service.evaluate_command import main
+    from tooling.evaluate import main
 
     out = tmp_path / "c20-open-set"
     readme = tmp_path / "README.md"

@@ -2,7 +2,11 @@
 
 The helpers (:func:`real_server`, :class:`BenchServer`, :func:`latency_summary`, COIL-20
 triplets, tables, JSON) are the one place that starts a real server for a benchmark; the other
-commands (``bench recognize|learn|backbone``, in ``service/bench_*.py``) import them.
+commands (``bench recognize|learn|backbone``, in ``tooling/bench/``) and ``den3d loadtest``
+import them. Requests are encoded by the client's :func:`service.client.multipart_views` and
+:func:`service.client.json_examples`; they are sent with a plain ``httpx`` client, not
+:class:`service.client.Den3dClient`, whose retries of 429/503 would hide errors and stretch
+the latencies measured.
 
 ``den3d bench service``: latency of a real server on loopback (bounded, then it stops).
 
@@ -14,7 +18,6 @@ and prints p50/p90/p99/max. Only loopback traffic; the request loop is bounded i
 from __future__ import annotations
 
 import argparse
-import base64
 import json
 import os
 import signal
@@ -32,6 +35,8 @@ from typing import Any
 
 import httpx
 
+from service.client import multipart_views
+
 KEY = "bench-admin-key-0000-0001"
 STARTUP_TIMEOUT_S = 300.0
 """A cold start builds the backbone (an ONNX export for the default runtime): slow on busy cores."""
@@ -48,18 +53,8 @@ def coil20_views(root: Path, obj: int, start: int) -> list[bytes]:
     return [(root / f"obj{obj}__{start + 24 * k}.png").read_bytes() for k in range(3)]
 
 
-def multipart_views(views: list[bytes]) -> dict[str, tuple[str, bytes, str]]:
-    """Three PNG views as the multipart files ``view_0..2`` recognize and teach take."""
-    return {f"view_{k}": (f"v{k}.png", v, "image/png") for k, v in enumerate(views)}
-
-
 def _triplet(root: Path, obj: int, start: int) -> dict[str, tuple[str, bytes, str]]:
     return multipart_views(coil20_views(root, obj, start))
-
-
-def json_examples(triplets: list[list[bytes]]) -> list[dict[str, list[str]]]:
-    """Triplets as the JSON teach body's ``examples``."""
-    return [{"views": [base64.b64encode(v).decode() for v in t]} for t in triplets]
 
 
 def percentile(values: list[float], q: float) -> float:

@@ -1,7 +1,7 @@
 """``den3d loadtest``: a robot fleet's recognize stream while the service learns (loopback only).
 
 Starts ``den3d serve`` (API + its learning worker) on 127.0.0.1 with a temporary SQLite
-database (the shared :func:`service.bench.real_server`), teaches ``--categories`` COIL-20
+database (the shared :func:`tooling.bench.common.real_server`), teaches ``--categories`` COIL-20
 objects, then runs ``--robots`` simulated robots, each sending one recognize per camera frame
 at ``--hz`` (a robot waits for its answer; a frame whose slot has passed is counted as
 *missed*, not sent late, as a real camera pipeline drops frames). Phases:
@@ -30,11 +30,10 @@ from typing import Any
 
 import httpx
 
-from service.bench import (
+from service.client import json_examples, multipart_views
+from tooling.bench.common import (
     coil20_views,
-    json_examples,
     latency_summary,
-    multipart_views,
     print_table,
     real_server,
     write_json,
@@ -267,6 +266,14 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         print(f"wrote {args.out}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``den3d loadtest`` (service/cli.py hands it the arguments after ``loadtest``)."""
+    parser = argparse.ArgumentParser(prog="den3d loadtest",
+                                     description=(__doc__ or "").split("\n")[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -33,7 +33,8 @@ from typing import Any
 
 import httpx
 
-from service.bench import json_examples, print_table, real_server, write_json
+from service.client import json_examples, multipart_views
+from tooling.bench.common import print_table, real_server, write_json
 
 Triplet = list[bytes]
 COIL100_TRAIN_STARTS = tuple(range(0, 60, 5))
@@ -127,8 +128,6 @@ class MemoryWatch:
 
 def accuracy(client: httpx.Client, source: Source, categories: int, per_category: int) -> float:
     """Top-1 of the active model on held-out triplets of categories 1..categories."""
-    from service.bench import multipart_views
-
     right = total = 0
     for c in range(1, categories + 1):
         for views in source.triplets(c, "test", per_category):

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from service.bench import coil20_views, print_table, write_json
+from tooling.bench.common import coil20_views, print_table, write_json
 
 DEFAULT_RUNTIMES = ("eager", "channels-last", "torchscript", "onnxruntime",
                     "onnxruntime-int8-dynamic", "onnxruntime-int8-static")

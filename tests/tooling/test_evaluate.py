@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from service import evaluate_command
+from tooling import evaluate
 
 
 def test_update_readme_replaces_only_the_marked_section(tmp_path: Path) -> None:
@@ -20,7 +20,7 @@ def test_update_readme_replaces_only_the_marked_section(tmp_path: Path) -> None:
         "## after\n",
         encoding="utf-8",
     )
-    evaluate_command.update_readme(readme, out, "| a | b |\n| 1 | 2 |\n", "den3d evaluate x")
+    evaluate.update_readme(readme, out, "| a | b |\n| 1 | 2 |\n", "den3d evaluate x")
     text = readme.read_text(encoding="utf-8")
     assert "old table" not in text
     assert "| a | b |\n| 1 | 2 |" in text
@@ -28,7 +28,7 @@ def test_update_readme_replaces_only_the_marked_section(tmp_path: Path) -> None:
     assert "seconds.png" not in text  # only plots that exist are linked
     assert text.startswith("# top\n") and text.endswith("## after\n")
     # Idempotent: a second run leaves one section.
-    evaluate_command.update_readme(readme, out, "| c |\n", "den3d evaluate y")
+    evaluate.update_readme(readme, out, "| c |\n", "den3d evaluate y")
     text = readme.read_text(encoding="utf-8")
     assert text.count("<!-- den3d-evaluate:coil100 -->") == 1 and "| c |" in text
 
@@ -37,12 +37,12 @@ def test_update_readme_without_markers_is_an_error(tmp_path: Path) -> None:
     readme = tmp_path / "README.md"
     readme.write_text("# nothing marked\n", encoding="utf-8")
     with pytest.raises(ValueError, match="den3d-evaluate:out"):
-        evaluate_command.update_readme(readme, tmp_path / "out", "| t |", "cmd")
+        evaluate.update_readme(readme, tmp_path / "out", "| t |", "cmd")
 
 
 def _args(**kw: object) -> argparse.Namespace:
     p = argparse.ArgumentParser()
-    evaluate_command.add_arguments(p)
+    evaluate.add_arguments(p)
     ns = p.parse_args(["--dataset", "synthetic"])
     for k, v in kw.items():
         setattr(ns, k, v)
@@ -50,16 +50,16 @@ def _args(**kw: object) -> argparse.Namespace:
 
 
 def test_bad_method_trials_and_unknown_methods_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
-    assert evaluate_command.run(_args(methods="den,nope")) == 2
+    assert evaluate.run(_args(methods="den,nope")) == 2
     assert "unknown method" in capsys.readouterr().err
-    assert evaluate_command.run(_args(methods="ncm", method_trials=["ncm=x"])) == 2
+    assert evaluate.run(_args(methods="ncm", method_trials=["ncm=x"])) == 2
     assert "METHOD=N" in capsys.readouterr().err
 
 
 def test_a_file_dataset_without_data_dir_exits_2_naming_the_flag(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    assert evaluate_command.run(_args(dataset="coil-20", data_dir=None)) == 2
+    assert evaluate.run(_args(dataset="coil-20", data_dir=None)) == 2
     assert "dataset 'coil-20' needs --data-dir" in capsys.readouterr().err
 
 
@@ -69,7 +69,7 @@ def test_from_report_rewrites_the_readme_from_report_json(
     out = tmp_path / "coil100"
     out.mkdir()
     (out / "report.json").write_text("{not json", encoding="utf-8")
-    assert evaluate_command.run(_args(from_report=True, out=out)) == 2
+    assert evaluate.run(_args(from_report=True, out=out)) == 2
     assert "cannot read" in capsys.readouterr().err
 
 
@@ -80,7 +80,7 @@ def test_from_report_with_the_checked_in_coil100_report(tmp_path: Path) -> None:
     (out / "report.json").write_bytes(src.read_bytes())
     readme = tmp_path / "README.md"
     readme.write_text("<!-- den3d-evaluate:coil100 -->\n<!-- /den3d-evaluate:coil100 -->\n")
-    assert evaluate_command.run(_args(from_report=True, out=out, readme=readme)) == 0
+    assert evaluate.run(_args(from_report=True, out=out, readme=readme)) == 0
     text = readme.read_text(encoding="utf-8")
     assert "| den |" in text and "| orthographicnet |" in text and "| joint-lr |" in text
     assert "--fusion per-view-max-colour" in text and "GCA - den (95 % CI)" in text

@@ -9,8 +9,9 @@ Example::
     den3d evaluate --dataset coil-100 --data-dir ../shared/datasets/coil-100 --validation \\
         --methods joint-lr --lr-option weight_decay=1e-3 --out /tmp/val-lr
 
-Only argument parsing lives here; the work is :func:`models.evaluation.runner.run_evaluation`.
-Heavy imports (torch, matplotlib) happen inside :func:`run`, so building the CLI stays cheap.
+``python -m tooling.evaluate`` takes the same arguments. Only argument parsing lives here; the
+work is :func:`models.evaluation.runner.run_evaluation`. Heavy imports (torch, matplotlib)
+happen inside :func:`run`; the ``eval`` extra (``pip install 'den3d[eval]'``) brings them.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, cast
+
+from tooling import require_extra
 
 DEFAULT_METHODS = (
     "den,den-paper,replay-mlp,finetune,joint,joint-lr,ncm,slda,knn,orthographicnet"
@@ -178,7 +181,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, command: str | None = None) -> int:
+    """Run the evaluation ``args`` ask for; ``command`` is the command line reports record
+    (default: ``den3d evaluate`` and this process's arguments)."""
     from models.backbone import build_backbone
     from models.errors import Den3dError
     from models.evaluation.datasets import DataDirRequiredError, load_dataset
@@ -261,9 +266,8 @@ def run(args: argparse.Namespace) -> int:
         train_triplets=args.train_triplets,
         open_set=args.open_set,
         novelty=novelty,
-        command="den3d evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
-        if len(sys.argv) > 2 and sys.argv[1] == "evaluate"
-        else "python -m service.evaluate_command " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        command=command or command_line(sys.argv[2:] if sys.argv[1:2] == ["evaluate"]
+                                        else sys.argv[1:]),
         notes=list(args.note),
     )
     report = run_evaluation(dataset, backbone, config)
@@ -370,10 +374,22 @@ def update_readme(readme: Path, out: Path, table: str, command: str) -> None:
     readme.write_text(text[:i] + body + text[j + len(end) :], encoding="utf-8")
 
 
+def command_line(argv: list[str]) -> str:
+    """The ``den3d evaluate ...`` command a report records (also for ``python -m
+    tooling.evaluate``, which takes the same arguments)."""
+    return " ".join(["den3d evaluate", *(shlex.quote(a) for a in argv)])
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="den3d evaluate", description=__doc__)
+    """``den3d evaluate`` (service/cli.py hands it the arguments after ``evaluate``) and
+    ``python -m tooling.evaluate``."""
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="den3d evaluate", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    require_extra("den3d evaluate", "eval")
+    return run(args, command_line(argv))
 
 
 if __name__ == "__main__":

@@ -11,8 +11,11 @@ import httpx
 import numpy as np
 import pytest
 
-from service import bench, bench_backbone, bench_learn, bench_recognize
-from service.cli import build_parser
+from tooling.bench import backbone as bench_backbone
+from tooling.bench import build_parser
+from tooling.bench import common as bench
+from tooling.bench import learn as bench_learn
+from tooling.bench import recognize as bench_recognize
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
 
@@ -39,17 +42,17 @@ def test_write_json_creates_the_folder(tmp_path: Path) -> None:
     bench.write_json(None, {"a": 1})  # no-op
 
 
-def test_cli_has_every_bench_target() -> None:
+def test_bench_has_every_target() -> None:
     parser = build_parser()
     for target in ("service", "recognize", "learn", "backbone"):
-        args = parser.parse_args(["bench", target])
+        args = parser.parse_args([target])
         assert callable(args.func)
-    args = parser.parse_args(["bench", "recognize", "--clients", "1,4,8", "--compare"])
+    args = parser.parse_args(["recognize", "--clients", "1,4,8", "--compare"])
     assert args.clients == [1, 4, 8] and args.compare
-    args = parser.parse_args(["bench", "learn", "--milestones", "2,10"])
+    args = parser.parse_args(["learn", "--milestones", "2,10"])
     assert args.milestones == [2, 10] and args.out == "docs/bench/learn.json"
     with pytest.raises(SystemExit):
-        parser.parse_args(["bench", "recognize", "--clients", "0"])
+        parser.parse_args(["recognize", "--clients", "0"])
 
 
 def _response(status: int, timings: dict[str, float] | None = None) -> httpx.Response:
@@ -121,7 +124,7 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
     parser = build_parser()
     out = tmp_path / "recognize.json"
     args = parser.parse_args([
-        "bench", "recognize", "--data-dir", str(coil20), "--categories", "2", "--requests", "5",
+        "recognize", "--data-dir", str(coil20), "--categories", "2", "--requests", "5",
         "--warmup", "1", "--clients", "1,2", "--duration-s", "1", "--learning-requests", "0",
         "--out", str(out)])
     assert args.func(args) == 0
@@ -132,7 +135,7 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
     assert "cloud_1_client" in variant
     out = tmp_path / "learn.json"
     args = parser.parse_args([
-        "bench", "learn", "--data-dir", str(coil100), "--milestones", "2,3", "--examples", "1",
+        "learn", "--data-dir", str(coil100), "--milestones", "2,3", "--examples", "1",
         "--window", "1", "--test-per-category", "1", "--out", str(out)])
     assert args.func(args) == 0
     learn = json.loads(out.read_text())
@@ -146,7 +149,7 @@ def test_bench_args_namespace_is_plain() -> None:
     for name in ("KEY", "_free_port", "_triplet", "percentile", "run", "add_arguments",
                  "real_server", "BenchServer", "latency_summary"):
         assert hasattr(bench, name), name
-    assert isinstance(build_parser().parse_args(["bench", "service"]), argparse.Namespace)
+    assert isinstance(build_parser().parse_args(["service"]), argparse.Namespace)
 
 
 def test_settings_offer_exactly_the_backbone_runtimes() -> None:

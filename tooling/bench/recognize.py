@@ -35,11 +35,10 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.bench import (
+from service.client import json_examples, multipart_views
+from tooling.bench.common import (
     coil20_views,
-    json_examples,
     latency_summary,
-    multipart_views,
     print_table,
     real_server,
     write_json,
