@@ -53,13 +53,21 @@ def main(argv: list[str] | None = None) -> int:
             for family in ("chair", "torus"):
                 for instance in range(3):
                     raw = instance_points(family, instance, 0).astype("<f4").tobytes()
-                    r = client.post("/v1/teach/cloud", params={"label": family}, content=raw,
-                                    headers={"Content-Type": OCTET})
+                    r = client.post(
+                        "/v1/teach/cloud",
+                        params={"label": family},
+                        content=raw,
+                        headers={"Content-Type": OCTET},
+                    )
                     assert r.status_code == 202, r.text
             service = app.state.service
-            worker = LearningWorker(service.settings, service.sessions, worker_id="bench",
-                                    feature_identity=backbone.identity,
-                                    feature_dim=backbone.feature_dim)
+            worker = LearningWorker(
+                service.settings,
+                service.sessions,
+                worker_id="bench",
+                feature_identity=backbone.identity,
+                feature_dim=backbone.feature_dim,
+            )
             while worker.run_once():
                 pass
             service.registry.refresh()
@@ -71,16 +79,20 @@ def main(argv: list[str] | None = None) -> int:
                     decode, embed, wall = [], [], []
                     for _ in range(args.repeats):
                         t0 = time.perf_counter()
-                        r = client.post("/v1/recognize/cloud", content=body,
-                                        headers={"Content-Type": media})
+                        r = client.post(
+                            "/v1/recognize/cloud", content=body, headers={"Content-Type": media}
+                        )
                         wall.append((time.perf_counter() - t0) * 1000)
                         assert r.status_code == 200, r.text
                         decode.append(r.json()["timings_ms"]["decode"])
                         embed.append(r.json()["timings_ms"]["embed"])
-                    print(f"N={n:>7} {fmt:<5} body {len(body) / 1e6:5.2f} MB  "
-                          f"decode p50 {statistics.median(decode):7.1f} ms  "
-                          f"embed p50 {statistics.median(embed):6.1f} ms  "
-                          f"wall p50 {statistics.median(wall):7.1f} ms", flush=True)
+                    print(
+                        f"N={n:>7} {fmt:<5} body {len(body) / 1e6:5.2f} MB  "
+                        f"decode p50 {statistics.median(decode):7.1f} ms  "
+                        f"embed p50 {statistics.median(embed):6.1f} ms  "
+                        f"wall p50 {statistics.median(wall):7.1f} ms",
+                        flush=True,
+                    )
     return 0
 
 

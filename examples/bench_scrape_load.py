@@ -111,7 +111,10 @@ def run_tree(name: str, tree: Path, scrapers: int, seconds: float) -> dict[str, 
         log = open(Path(tmp) / "serve.log", "wb")  # noqa: SIM115 (closed below)
         proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
-            cwd=tree, env=env, stdout=log, stderr=subprocess.STDOUT,
+            cwd=tree,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
         )
         try:
             with httpx.Client(base_url=url, timeout=60) as client:
@@ -128,7 +131,8 @@ def run_tree(name: str, tree: Path, scrapers: int, seconds: float) -> dict[str, 
                 for shape in (0, 1):
                     for variant in range(3):
                         r = client.post(
-                            "/v1/teach?wait=true", data={"label": f"shape{shape}"},
+                            "/v1/teach?wait=true",
+                            data={"label": f"shape{shape}"},
                             files=triplet(shape, variant),
                         )
                         assert r.status_code in (200, 202), r.text
@@ -136,9 +140,16 @@ def run_tree(name: str, tree: Path, scrapers: int, seconds: float) -> dict[str, 
                     time.sleep(0.2)
                 quiet = timed(client, seconds)
                 scraper = subprocess.Popen(
-                    [sys.executable, "-c", _SCRAPER, f"{url}/metrics", str(scrapers),
-                     str(seconds + 2)],
-                    stdout=subprocess.PIPE, text=True,
+                    [
+                        sys.executable,
+                        "-c",
+                        _SCRAPER,
+                        f"{url}/metrics",
+                        str(scrapers),
+                        str(seconds + 2),
+                    ],
+                    stdout=subprocess.PIPE,
+                    text=True,
                 )
                 time.sleep(1.0)  # let the scrapers ramp up
                 loaded = timed(client, seconds)

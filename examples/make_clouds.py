@@ -49,8 +49,11 @@ def make_clouds(folder: Path, families: list[str], instances: int, seed: int = 0
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("folder", type=Path)
-    p.add_argument("--families", default="chair,torus,mug",
-                   help=f"comma-separated, from: {', '.join(sorted(FAMILIES))}")
+    p.add_argument(
+        "--families",
+        default="chair,torus,mug",
+        help=f"comma-separated, from: {', '.join(sorted(FAMILIES))}",
+    )
     p.add_argument("--instances", type=int, default=4, help="objects per family")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)

@@ -97,8 +97,9 @@ def mapping_teacher(mapping: dict[str, str]) -> Teacher:
 def prompt_teacher(stdin: TextIO, stdout: TextIO) -> Teacher:
     def ask(file: Path, seen: Recognition | None) -> str | None:
         guess = f" (best guess {seen.label!r} at {seen.confidence:.2f})" if seen else ""
-        stdout.write(f"I don't know the object in {file.name}{guess}. What is it? "
-                     "[label, or Enter to skip] ")
+        stdout.write(
+            f"I don't know the object in {file.name}{guess}. What is it? [label, or Enter to skip] "
+        )
         stdout.flush()
         line = stdin.readline()
         return line.strip() or None
@@ -127,8 +128,15 @@ def idempotency_key(points: np.ndarray, label: str) -> str:
 
 
 class Bridge:
-    def __init__(self, client: Den3dClient, teacher: Teacher | None, *, correct: bool,
-                 wait: bool, out: TextIO) -> None:
+    def __init__(
+        self,
+        client: Den3dClient,
+        teacher: Teacher | None,
+        *,
+        correct: bool,
+        wait: bool,
+        out: TextIO,
+    ) -> None:
         self.client = client
         self.teacher = teacher
         self.correct = correct
@@ -163,8 +171,12 @@ class Bridge:
         if seen is not None and seen.known:
             truth = self.teacher(file, seen) if self.correct and self.teacher else None
             if truth is not None and truth != seen.label and seen.recognition_id:
-                done = self.client.correct(seen.recognition_id, truth, wait=self.wait,
-                                           idempotency_key=idempotency_key(points, truth))
+                done = self.client.correct(
+                    seen.recognition_id,
+                    truth,
+                    wait=self.wait,
+                    idempotency_key=idempotency_key(points, truth),
+                )
                 event.action, event.taught, event.job_id = "corrected", truth, done.job_id
                 self._follow(done)
             return event
@@ -173,8 +185,9 @@ class Bridge:
             event.action = "unknown"
             event.detail = "no teacher" if self.teacher is None else "skipped"
             return event
-        done = self.client.teach(label, cloud=points, wait=self.wait,
-                                 idempotency_key=idempotency_key(points, label))
+        done = self.client.teach(
+            label, cloud=points, wait=self.wait, idempotency_key=idempotency_key(points, label)
+        )
         event.action, event.taught, event.job_id = "taught", label, done.job_id
         self._follow(done)
         return event
@@ -198,13 +211,21 @@ class Bridge:
     def record(self, event: Event) -> None:
         s = self.summary
         s.frames += 1
-        key = {"recognized": "recognized", "taught": "taught", "corrected": "corrected",
-               "unknown": "unknown", "error": "errors"}[event.action]
+        key = {
+            "recognized": "recognized",
+            "taught": "taught",
+            "corrected": "corrected",
+            "unknown": "unknown",
+            "error": "errors",
+        }[event.action]
         setattr(s, key, getattr(s, key) + 1)
         if event.taught:
             s.labels[event.taught] = s.labels.get(event.taught, 0) + 1
-        said = (f"{event.label} ({event.confidence:.2f}, v{event.model_version})"
-                if event.label is not None else "no model yet")
+        said = (
+            f"{event.label} ({event.confidence:.2f}, v{event.model_version})"
+            if event.label is not None
+            else "no model yet"
+        )
         if event.action == "recognized":
             text = f"-> {said}" if event.known else f"-> unknown, best guess {said}"
         elif event.action in ("taught", "corrected"):
@@ -223,8 +244,13 @@ def run(args: argparse.Namespace, stdin: TextIO = sys.stdin, out: TextIO = sys.s
     period = 1.0 / args.rate
     events = args.events.open("w", encoding="utf-8") if args.events else None
     with Den3dClient(args.url, args.key, timeout_s=args.timeout) as client:
-        bridge = Bridge(client, teacher, correct=args.labels is not None and not args.no_correct,
-                        wait=args.wait, out=out)
+        bridge = Bridge(
+            client,
+            teacher,
+            correct=args.labels is not None and not args.no_correct,
+            wait=args.wait,
+            out=out,
+        )
         next_tick = time.monotonic()
         try:
             for index, file in enumerate(frames(args.folder, args.watch, period)):
@@ -258,10 +284,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=2.0, help="frames per second (default 2)")
     p.add_argument("--labels", type=Path, help="JSON {file name|stem|glob: label}: no prompts")
     p.add_argument("--ask", action="store_true", help="prompt on stdin even if not a terminal")
-    p.add_argument("--no-correct", action="store_true",
-                   help="with --labels: only teach unknowns, never correct confident answers")
-    p.add_argument("--wait", action="store_true",
-                   help="wait for each learning job before the next frame")
+    p.add_argument(
+        "--no-correct",
+        action="store_true",
+        help="with --labels: only teach unknowns, never correct confident answers",
+    )
+    p.add_argument(
+        "--wait", action="store_true", help="wait for each learning job before the next frame"
+    )
     p.add_argument("--watch", action="store_true", help="keep polling the folder for new files")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--events", type=Path, help="write one JSON line per frame here")

@@ -332,8 +332,9 @@ class Backbone:
         self.feature_dim = feature_dim
         self.image_size = image_size
         self.runtime = runtime
-        self.identity = identity + (f":runtime={runtime}" if RUNTIMES[runtime].changes_features
-                                    else "")
+        self.identity = identity + (
+            f":runtime={runtime}" if RUNTIMES[runtime].changes_features else ""
+        )
         self.batch_size = batch_size
         self.fusion = fusion or ViewFusion(DEFAULT_VIEW_FUSION)
         self.channels_last = runtime in ("channels-last", "torchscript", "compile")
@@ -370,8 +371,10 @@ class Backbone:
         """
         views = self.fusion.views_per_triplet
         side = self.image_size
-        if not isinstance(batch, torch.Tensor) or batch.ndim != 5 or batch.shape[1:] != (
-            views, 3, side, side
+        if (
+            not isinstance(batch, torch.Tensor)
+            or batch.ndim != 5
+            or batch.shape[1:] != (views, 3, side, side)
         ):
             raise InvalidInputError(
                 f"expected a {self.fusion.name} batch of shape (B, {views}, 3, {side}, {side}), "
@@ -541,9 +544,9 @@ def _quantize_onnx(
         else:
             if calibration is None:
                 gen = torch.Generator().manual_seed(0)
-                calibration = torch.rand(
-                    _CALIBRATION_VIEWS, 3, image_size, image_size, generator=gen
-                ) * 2 - 1
+                calibration = (
+                    torch.rand(_CALIBRATION_VIEWS, 3, image_size, image_size, generator=gen) * 2 - 1
+                )
             views = calibration.detach().float().contiguous().numpy()
 
             class Views(oq.CalibrationDataReader):

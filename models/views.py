@@ -480,11 +480,7 @@ def to_model_input(grey: np.ndarray, image_size: int) -> NDArray[np.uint8]:
     """
     size = check_image_size(image_size)
     rgb = isinstance(grey, np.ndarray) and grey.ndim == 3 and grey.shape[2] == 3
-    if (
-        not isinstance(grey, np.ndarray)
-        or grey.dtype != np.uint8
-        or not (grey.ndim == 2 or rgb)
-    ):
+    if not isinstance(grey, np.ndarray) or grey.dtype != np.uint8 or not (grey.ndim == 2 or rgb):
         raise ImageDecodeError(
             "to_model_input expects a grey uint8 (H, W) array (or RGB (H, W, 3)), got "
             f"{type(grey).__name__} {getattr(grey, 'dtype', '')} {getattr(grey, 'shape', '')}"

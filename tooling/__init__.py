@@ -24,7 +24,9 @@ def require_extra(command: str, extra: str) -> None:
     """Exit 2 naming the extra to install when a module of ``extra`` is missing."""
     missing = missing_modules(extra)
     if missing:
-        print(f"{command}: needs the {extra} extra (missing: {', '.join(missing)}); install it "
-              f"with pip install 'den3d[{extra}]' (from a checkout: pip install -e '.[{extra}]')",
-              file=sys.stderr)
+        print(
+            f"{command}: needs the {extra} extra (missing: {', '.join(missing)}); install it "
+            f"with pip install 'den3d[{extra}]' (from a checkout: pip install -e '.[{extra}]')",
+            file=sys.stderr,
+        )
         raise SystemExit(2)

@@ -270,8 +270,9 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``den3d loadtest`` (service/cli.py hands it the arguments after ``loadtest``)."""
-    parser = argparse.ArgumentParser(prog="den3d loadtest",
-                                     description=(__doc__ or "").split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="den3d loadtest", description=(__doc__ or "").split("\n")[0]
+    )
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

@@ -52,8 +52,10 @@ def main(repeats: int) -> None:
         base = statistics.median(times[("stacked", "onnxruntime")])
         for (fusion, runtime), t in times.items():
             m = statistics.median(t)
-            print(f"batch {n}: {fusion:22s} {runtime:25s} {m:8.2f} ms/call "
-                  f"{m / n:7.2f} ms/triplet {m / base:5.2f}x stacked fp32")
+            print(
+                f"batch {n}: {fusion:22s} {runtime:25s} {m:8.2f} ms/call "
+                f"{m / n:7.2f} ms/triplet {m / base:5.2f}x stacked fp32"
+            )
 
 
 if __name__ == "__main__":

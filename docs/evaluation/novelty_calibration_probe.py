@@ -89,9 +89,7 @@ def main() -> None:
                 unknown = model.score(np.concatenate([held[c] for c in untaught]))
                 for rule in rules:
                     th = threshold(held_out(model.bank, rule_groups(rule, model, rng)))
-                    results[rule].append(
-                        (float((known > th).mean()), float((unknown > th).mean()))
-                    )
+                    results[rule].append((float((known > th).mean()), float((unknown > th).mean())))
         for rule, values in results.items():
             a = np.array(values)
             print(

@@ -249,9 +249,7 @@ def summarise_open_set(
             "fpr95_per_task": _curve(trials, "fpr95", name),
         }
         if name != "served":
-            block["served_minus"] = _stats(
-                [a - b for a, b in zip(served_auroc, auc, strict=True)]
-            )
+            block["served_minus"] = _stats([a - b for a, b in zip(served_auroc, auc, strict=True)])
         if name in CALIBRATED_SCORES:
             fu = _per_order(trials, "false_unknown", name)
             block["false_unknown"] = _stats(fu)
@@ -408,12 +406,18 @@ def write_open_set_plots(report: Mapping[str, Any], out: Any) -> list[str]:
         if not s:
             continue
         (line,) = ax.plot(
-            taught, _percent(s["false_unknown_per_task"]), lw=1.4,
+            taught,
+            _percent(s["false_unknown_per_task"]),
+            lw=1.4,
             label=f"{name}: taught objects called unknown",
         )
         ax.plot(
-            taught, _percent(s["flagged_per_task"]), lw=1.4, ls=":",
-            color=line.get_color(), label=f"{name}: untaught objects flagged (ask)",
+            taught,
+            _percent(s["flagged_per_task"]),
+            lw=1.4,
+            ls=":",
+            color=line.get_color(),
+            label=f"{name}: untaught objects flagged (ask)",
         )
     ax.set_xlabel("categories taught")
     ax.set_ylabel("ask rate (%)")

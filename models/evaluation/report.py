@@ -171,8 +171,10 @@ def mechanics_table(report: dict[str, Any]) -> str:
         sel = m.get("selected_units") or []
         rate = 100 * float(np.mean(exp)) / tasks if exp else 0.0
         spread = f"{np.mean(exp):.1f} ({min(exp)}-{max(exp)})" if exp else "-"
-        lines.append(f"| {name} | {spread} | {rate:.1f} | {_selected_at(sel, hidden, 10)} "
-                     f"| {_selected_at(sel, hidden, tasks)} |")
+        lines.append(
+            f"| {name} | {spread} | {rate:.1f} | {_selected_at(sel, hidden, 10)} "
+            f"| {_selected_at(sel, hidden, tasks)} |"
+        )
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
@@ -260,8 +262,10 @@ def markdown_table(report: dict[str, Any]) -> str:
     if open_set:
         table += (
             "\nOpen set (the untaught categories of each order are the unknowns; per order "
-            "averaged over its tasks, then mean ± sample std over orders):\n\n" + open_set
-            + "\n" + open_set_at_sizes(report)
+            "averaged over its tasks, then mean ± sample std over orders):\n\n"
+            + open_set
+            + "\n"
+            + open_set_at_sizes(report)
         )
     return table
 
@@ -298,8 +302,13 @@ def write_markdown(report: dict[str, Any], path: Path, plots: Sequence[str]) -> 
     ]
     mechanics = mechanics_table(report)
     if mechanics:
-        lines += ["", "DEN mechanics (selective retraining's selection, Algorithm 2; expansion, "
-                  "Algorithm 3):", "", mechanics]
+        lines += [
+            "",
+            "DEN mechanics (selective retraining's selection, Algorithm 2; expansion, "
+            "Algorithm 3):",
+            "",
+            mechanics,
+        ]
     notes = meta.get("notes")
     if notes:
         lines += ["", *[f"- {n}" for n in notes]]

@@ -61,11 +61,16 @@ def readme_blocks(text: str) -> list[Block]:
             continue
         start = i
         end = next(j for j in range(i + 1, len(lines)) if lines[j].startswith("```"))
-        before = next((lines[j].strip() for j in range(start - 1, -1, -1) if lines[j].strip()),
-                      "")
+        before = next((lines[j].strip() for j in range(start - 1, -1, -1) if lines[j].strip()), "")
         marker = SKIP_MARKER.match(before)
-        blocks.append(Block(start + 1, fence.group(1), "\n".join(lines[start + 1 : end]) + "\n",
-                            marker.group("why").strip() if marker else None))
+        blocks.append(
+            Block(
+                start + 1,
+                fence.group(1),
+                "\n".join(lines[start + 1 : end]) + "\n",
+                marker.group("why").strip() if marker else None,
+            )
+        )
         i = end + 1
     return blocks
 
@@ -82,9 +87,9 @@ def test_every_command_block_runs_or_says_why_not() -> None:
     # command blocks are marked (output blocks never run anyway).
     assert len(markers) == len(skipped)
     assert all(b.language in RUN_LANGUAGES and b.skip for b in skipped)
-    assert all(b.language in (*RUN_LANGUAGES, "text") for b in BLOCKS), (
-        [b.name for b in BLOCKS if b.language not in (*RUN_LANGUAGES, "text")]
-    )
+    assert all(b.language in (*RUN_LANGUAGES, "text") for b in BLOCKS), [
+        b.name for b in BLOCKS if b.language not in (*RUN_LANGUAGES, "text")
+    ]
     assert len(RUNNABLE) >= 6, [b.name for b in RUNNABLE]
 
 
@@ -92,8 +97,12 @@ def test_every_command_block_runs_or_says_why_not() -> None:
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ApiProcess]:
     """``make serve`` as a user gets it: own worker, no keys, a fresh SQLite database."""
     tmp = tmp_path_factory.mktemp("readme")
-    api = ApiProcess("readme-serve", database_url=f"sqlite:///{tmp / 'den3d.db'}", log_dir=tmp,
-                     env={"DEN3D_START_WORKER": "true", "DEN3D_API_KEYS": ""})
+    api = ApiProcess(
+        "readme-serve",
+        database_url=f"sqlite:///{tmp / 'den3d.db'}",
+        log_dir=tmp,
+        env={"DEN3D_START_WORKER": "true", "DEN3D_API_KEYS": ""},
+    )
     with serving(api):
         yield api
 
@@ -122,8 +131,14 @@ def test_readme_block(block: Block, server: ApiProcess) -> None:
     else:
         cmd = [str(VENV_BIN / "python"), "-c", code]
     top_level = sorted(p.name for p in ROOT.iterdir())
-    done = subprocess.run(cmd, cwd=ROOT, env=block_env(server), capture_output=True,
-                          text=True, timeout=BLOCK_TIMEOUT_S)
+    done = subprocess.run(
+        cmd,
+        cwd=ROOT,
+        env=block_env(server),
+        capture_output=True,
+        text=True,
+        timeout=BLOCK_TIMEOUT_S,
+    )
     assert done.returncode == 0, (
         f"{block.name} failed ({done.returncode}):\n{code}\n--- stdout ---\n{done.stdout[-3000:]}"
         f"\n--- stderr ---\n{done.stderr[-3000:]}\n{server.tail(3000)}"

@@ -26,10 +26,24 @@ def base_python() -> Path:
 def test_make_clouds_runs_with_the_base_python_from_another_directory(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     done = subprocess.run(
-        [str(base_python()), str(ROOT / "examples" / "make_clouds.py"), str(tmp_path / "topic"),
-         "--families", "chair,mug", "--instances", "1"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120,
+        [
+            str(base_python()),
+            str(ROOT / "examples" / "make_clouds.py"),
+            str(tmp_path / "topic"),
+            "--families",
+            "chair,mug",
+            "--instances",
+            "1",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert done.returncode == 0, done.stderr
     assert sorted(p.name for p in (tmp_path / "topic").iterdir()) == [
-        "000_chair_0.npy", "001_mug_0.npy", "labels.json"]
+        "000_chair_0.npy",
+        "001_mug_0.npy",
+        "labels.json",
+    ]

@@ -34,29 +34,67 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     srv.stop()
 
 
-def run(cmd: list[str], *, env: dict[str, str] | None = None, stdin: str | None = None,
-        timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, input=stdin,
-                          timeout=timeout, env={**os.environ, **(env or {})})
+def run(
+    cmd: list[str],
+    *,
+    env: dict[str, str] | None = None,
+    stdin: str | None = None,
+    timeout: float = 300,
+) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        cmd,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        input=stdin,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
 
 
 def test_bridge_teaches_what_it_does_not_know_and_then_recognizes_it(
     server: Server, tmp_path: Path
 ) -> None:
     topic = tmp_path / "topic"
-    made = run([sys.executable, "examples/make_clouds.py", str(topic), "--families",
-                ",".join(FAMILIES), "--instances", "3"])
+    made = run(
+        [
+            sys.executable,
+            "examples/make_clouds.py",
+            str(topic),
+            "--families",
+            ",".join(FAMILIES),
+            "--instances",
+            "3",
+        ]
+    )
     assert made.returncode == 0, made.stderr
     events_path = tmp_path / "events.jsonl"
-    bridge = run([sys.executable, "examples/robot_bridge.py", str(topic), "--url", server.url,
-                  "--key", TEACH_KEY, "--labels", str(topic / "labels.json"), "--wait",
-                  "--rate", "20", "--events", str(events_path)])
+    bridge = run(
+        [
+            sys.executable,
+            "examples/robot_bridge.py",
+            str(topic),
+            "--url",
+            server.url,
+            "--key",
+            TEACH_KEY,
+            "--labels",
+            str(topic / "labels.json"),
+            "--wait",
+            "--rate",
+            "20",
+            "--events",
+            str(events_path),
+        ]
+    )
     assert bridge.returncode == 0, bridge.stdout + bridge.stderr
     events = [json.loads(line) for line in events_path.read_text().splitlines()]
     assert len(events) == 9 and all(e["action"] != "error" for e in events), events
     # Cold start: no model, so the first two objects are taught (a head needs two categories).
     assert [(e["action"], e["taught"], e["label"]) for e in events[:2]] == [
-        ("taught", "chair", None), ("taught", "torus", None)]
+        ("taught", "chair", None),
+        ("taught", "torus", None),
+    ]
     # The mug is new: taught when unknown, or corrected when confidently mistaken.
     assert events[2]["action"] in ("taught", "corrected") and events[2]["taught"] == "mug"
     # The last round: unseen instances of the three families, recognized by the learned head.
@@ -97,8 +135,10 @@ def test_cli_recognize_and_teach_against_the_server(
     assert answer["category"] == "cone" and answer["job"]["status"] == "succeeded"
 
     # Flags win over the environment; the read key is enough to recognize.
-    out = run([*den3d, "recognize", *[str(p) for p in views], "--url", server.url,
-               "--key", READ_KEY], env={"DEN3D_URL": "http://127.0.0.1:9"})
+    out = run(
+        [*den3d, "recognize", *[str(p) for p in views], "--url", server.url, "--key", READ_KEY],
+        env={"DEN3D_URL": "http://127.0.0.1:9"},
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[0] in ("duck", "unknown") and "top 3:" in out.stdout
     assert "recognition " in out.stdout
@@ -107,8 +147,9 @@ def test_cli_recognize_and_teach_against_the_server(
     assert out.returncode == 0, out.stderr
     seen = json.loads(out.stdout)
     assert len(seen["top_k"]) == 2 and seen["recognition_id"]
-    r = httpx.get(f"{server.url}/v1/recognitions/{seen['recognition_id']}/views.png",
-                  headers=READ, timeout=10)
+    r = httpx.get(
+        f"{server.url}/v1/recognitions/{seen['recognition_id']}/views.png", headers=READ, timeout=10
+    )
     assert r.status_code == 200 and r.content[:8] == b"\x89PNG\r\n\x1a\n"
 
     out = run([*den3d, "teach", "duck", *six[:3]], env={**env, "DEN3D_API_KEY": READ_KEY})
@@ -134,10 +175,18 @@ def scripted_client(answers: list[httpx.Response]) -> tuple[Den3dClient, list[ht
 
 
 def recognition(label: str, confidence: float, known: bool) -> httpx.Response:
-    return httpx.Response(200, json={
-        "label": label, "confidence": confidence, "known": known, "model_version": 3,
-        "top_k": [{"label": label, "score": confidence}], "recognition_id": "rec-1",
-        "timings_ms": {}})
+    return httpx.Response(
+        200,
+        json={
+            "label": label,
+            "confidence": confidence,
+            "known": known,
+            "model_version": 3,
+            "top_k": [{"label": label, "score": confidence}],
+            "recognition_id": "rec-1",
+            "timings_ms": {},
+        },
+    )
 
 
 ACCEPTED = httpx.Response(202, json={"job_id": "j9", "category": "mug", "examples_stored": 1})
@@ -149,8 +198,9 @@ def test_interactive_bridge_prompts_for_unknowns_and_teaches_the_answer(tmp_path
     from examples.robot_bridge import prompt_teacher
 
     out = io.StringIO()
-    bridge = Bridge(client, prompt_teacher(io.StringIO("mug\n"), out), correct=False,
-                    wait=False, out=out)
+    bridge = Bridge(
+        client, prompt_teacher(io.StringIO("mug\n"), out), correct=False, wait=False, out=out
+    )
     event = bridge.handle(0, tmp_path / "a.npy")
     assert event.action == "taught" and event.taught == "mug" and event.job_id == "j9"
     assert "I don't know the object in a.npy (best guess 'cup' at 0.31)" in out.getvalue()
@@ -164,10 +214,16 @@ def test_teacher_file_corrects_confident_mistakes_and_skips_when_it_has_no_label
 ) -> None:
     np.save(tmp_path / "007_mug_1.npy", instance_points("mug", 1, 0))
     labels = {"*_mug_*.npy": "mug"}
-    client, seen = scripted_client([recognition("cup", 0.9, True), ACCEPTED,
-                                    recognition("cup", 0.2, False)])
-    bridge = Bridge(client, lambda f, _s: label_from_mapping(labels, f), correct=True,
-                    wait=True, out=io.StringIO())
+    client, seen = scripted_client(
+        [recognition("cup", 0.9, True), ACCEPTED, recognition("cup", 0.2, False)]
+    )
+    bridge = Bridge(
+        client,
+        lambda f, _s: label_from_mapping(labels, f),
+        correct=True,
+        wait=True,
+        out=io.StringIO(),
+    )
     event = bridge.handle(0, tmp_path / "007_mug_1.npy")
     assert event.action == "corrected" and event.taught == "mug"
     assert json.loads(seen[1].content) == {"recognition_id": "rec-1", "label": "mug"}

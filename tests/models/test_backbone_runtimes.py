@@ -72,8 +72,11 @@ def test_default_and_legacy_channels_last_flag() -> None:
 
 
 def test_unknown_runtime_is_explained() -> None:
-    with pytest.raises(BackboneUnavailableError, match=r"unknown backbone runtime 'tensorrt'.*"
-                       r"onnxruntime"):
+    with pytest.raises(
+        BackboneUnavailableError,
+        match=r"unknown backbone runtime 'tensorrt'.*"
+        r"onnxruntime",
+    ):
         build_backbone(preprocessing=PREPROCESSING, runtime="tensorrt")
     with pytest.raises(BackboneUnavailableError, match="unknown backbone runtime"):
         identity_equivalent_runtime("tensorrt")
@@ -94,7 +97,9 @@ def test_missing_onnxruntime_says_what_to_install(monkeypatch: pytest.MonkeyPatc
 def test_backbone_identity_matches_a_built_backbone_without_building_one(eager: Backbone) -> None:
     assert backbone_identity(preprocessing=PREPROCESSING) == (eager.identity, 1280)
     assert backbone_identity(preprocessing=PREPROCESSING, runtime="onnxruntime") == (
-        eager.identity, 1280)
+        eager.identity,
+        1280,
+    )
     int8, _ = backbone_identity(preprocessing=PREPROCESSING, runtime="onnxruntime-int8-static")
     assert int8 == f"{eager.identity}:runtime=onnxruntime-int8-static"
     default, _ = backbone_identity()  # views' preprocessing identity, as build_backbone

@@ -44,8 +44,9 @@ def test_per_view_colour_reads_the_colour_and_falls_back_to_grey() -> None:
     batch = ViewFusion("per-view-mean-colour").batch([t]).numpy()
     for v in range(3):
         for c in range(3):
-            np.testing.assert_allclose(batch[0, v, c], t.colour[v, :, :, c] / 127.5 - 1.0,
-                                       atol=1e-6)
+            np.testing.assert_allclose(
+                batch[0, v, c], t.colour[v, :, :, c] / 127.5 - 1.0, atol=1e-6
+            )
     # Without colour (a point cloud's depth views), the grey views copied: as grey decoded RGB.
     plain = triplet(0, colour=False)
     fusion = ViewFusion("per-view-max-colour")
@@ -60,10 +61,12 @@ def test_per_view_colour_reads_the_colour_and_falls_back_to_grey() -> None:
 def test_pool_max_mean_and_stacked() -> None:
     feats = np.arange(2 * 3 * 4, dtype=np.float32).reshape(6, 4)
     feats[1] = -feats[1]
-    np.testing.assert_array_equal(ViewFusion("per-view-max").pool(feats, 2),
-                                  feats.reshape(2, 3, 4).max(axis=1))
-    np.testing.assert_allclose(ViewFusion("per-view-mean-colour").pool(feats, 2),
-                               feats.reshape(2, 3, 4).mean(axis=1))
+    np.testing.assert_array_equal(
+        ViewFusion("per-view-max").pool(feats, 2), feats.reshape(2, 3, 4).max(axis=1)
+    )
+    np.testing.assert_allclose(
+        ViewFusion("per-view-mean-colour").pool(feats, 2), feats.reshape(2, 3, 4).mean(axis=1)
+    )
     np.testing.assert_array_equal(ViewFusion("stacked").pool(feats[:2], 2), feats[:2])
     with pytest.raises(ValueError, match="expected 6 feature rows"):
         ViewFusion("per-view-max").pool(feats[:5], 2)

@@ -16,9 +16,8 @@ def clusters(n_classes: int, per_class: int, seed: int, spread: float = 0.35) ->
     rng = np.random.default_rng(seed)
     centres = rng.normal(size=(n_classes, DIM))
     return {
-        f"c{i}": centres[i] + spread * rng.normal(size=(per_class, DIM)) * np.linalg.norm(
-            centres[i]
-        ) / np.sqrt(DIM)
+        f"c{i}": centres[i]
+        + spread * rng.normal(size=(per_class, DIM)) * np.linalg.norm(centres[i]) / np.sqrt(DIM)
         for i in range(n_classes)
     }
 
@@ -139,7 +138,10 @@ def test_leave_one_out_calibration_meets_the_target_on_instance_like_data(kind: 
     rates = {}
     for rule in ("split", "leave-one-out"):
         params = NoveltyParams(
-            kind=kind, target_rate=0.1, bank_per_category=30, calibration=rule  # type: ignore[arg-type]
+            kind=kind,  # type: ignore[arg-type]
+            target_rate=0.1,
+            bank_per_category=30,
+            calibration=rule,
         )
         model = NoveltyModel.fit(taught, params)
         assert model.describe()["calibration_rule"] == rule
@@ -151,9 +153,7 @@ def test_leave_one_out_calibration_meets_the_target_on_instance_like_data(kind: 
 def test_the_calibration_rule_round_trips_and_old_blobs_read_as_split() -> None:
     import json as _json
 
-    model = NoveltyModel.fit(
-        clusters(3, 10, seed=8), NoveltyParams(calibration="leave-one-out")
-    )
+    model = NoveltyModel.fit(clusters(3, 10, seed=8), NoveltyParams(calibration="leave-one-out"))
     assert NoveltyModel.from_bytes(model.to_bytes()).calibration.rule == "leave-one-out"
     # A blob written before the rule existed has no calibration_rule: it was split-half.
     blob = model.to_bytes()

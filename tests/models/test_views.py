@@ -1159,8 +1159,9 @@ def test_decode_image_rgb_grey_sources_and_alpha_on_black() -> None:
     rgba = np.zeros((4, 4, 4), np.uint8)
     rgba[..., 0], rgba[..., 1], rgba[..., 2], rgba[..., 3] = 200, 100, 50, 128
     out = views_module.decode_image_rgb(encode(Image.fromarray(rgba), "PNG"))
-    np.testing.assert_array_equal(out[0, 0], [(200 * 128 + 127) // 255, (100 * 128 + 127) // 255,
-                                              (50 * 128 + 127) // 255])
+    np.testing.assert_array_equal(
+        out[0, 0], [(200 * 128 + 127) // 255, (100 * 128 + 127) // 255, (50 * 128 + 127) // 255]
+    )
     with pytest.raises(ImageDecodeError, match="GIF"):
         views_module.decode_image_rgb(encode(Image.new("RGB", (4, 4)), "GIF"))
 
@@ -1186,8 +1187,9 @@ def test_from_images_with_colour_keeps_rgb_views_and_grey_stays_the_grey_path() 
     assert not coloured.colour.flags.writeable
     np.testing.assert_array_equal(coloured.colour, np.stack(images))
     np.testing.assert_array_equal(coloured.views, plain.views)  # native size, no alpha
-    assert coloured != plain and coloured == ViewTriplet.from_images(pngs, image_size=32,
-                                                                     colour=True)
+    assert coloured != plain and coloured == ViewTriplet.from_images(
+        pngs, image_size=32, colour=True
+    )
     assert "colour=uint8(3, 32, 32, 3)" in repr(coloured)
     with pytest.raises(ValueError, match="colour must have shape"):
         ViewTriplet(views=plain.views, image_size=32, colour=np.zeros((3, 32, 32), np.uint8))

@@ -23,8 +23,7 @@ SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
 def test_percentiles_and_summary() -> None:
     values = [float(v) for v in range(1, 101)]
     summary = bench.latency_summary(values)
-    assert summary == {"n": 100, "p50": 51.0, "p90": 90.0, "p99": 99.0, "max": 100.0,
-                       "mean": 50.5}
+    assert summary == {"n": 100, "p50": 51.0, "p90": 90.0, "p99": 99.0, "max": 100.0, "mean": 50.5}
     assert bench.percentile(values, 50) == 51.0  # the name bench service used stays
     assert bench.latency_summary([]) == {"n": 0}
 
@@ -62,8 +61,14 @@ def _response(status: int, timings: dict[str, float] | None = None) -> httpx.Res
 
 def test_samples_break_latency_down_and_count_errors() -> None:
     s = bench_recognize.Samples()
-    timings = {"decode": 1.0, "embed": 5.0, "batch_queue": 0.5, "head": 0.5, "store": 1.0,
-               "batch_size": 4}
+    timings = {
+        "decode": 1.0,
+        "embed": 5.0,
+        "batch_queue": 0.5,
+        "head": 0.5,
+        "store": 1.0,
+        "batch_size": 4,
+    }
     s.add(_response(200, timings), 10.0)
     s.add(_response(200, timings), 12.0)
     s.add(_response(503), 50.0)
@@ -89,8 +94,10 @@ def test_cloud_requests_are_raw_float32_triples() -> None:
 
 def test_milestone_medians_use_the_window_before_each_milestone() -> None:
     rows: list[dict[str, Any]] = [{"category": 1, "version": None}]
-    rows += [{"category": c, "version": c - 1, "teach_to_active_s": float(c),
-              "learn_s": c / 2} for c in range(2, 11)]
+    rows += [
+        {"category": c, "version": c - 1, "teach_to_active_s": float(c), "learn_s": c / 2}
+        for c in range(2, 11)
+    ]
     m = bench_learn.milestone_figures(rows, 10, window=3)
     assert m["teach_to_active_s"] == 10.0
     assert m["median_teach_to_active_s"] == 9.0 and m["window"] == [8, 10]
@@ -123,10 +130,27 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
     coil20, coil100 = SHARED / "coil-20", SHARED / "coil-100"
     parser = build_parser()
     out = tmp_path / "recognize.json"
-    args = parser.parse_args([
-        "recognize", "--data-dir", str(coil20), "--categories", "2", "--requests", "5",
-        "--warmup", "1", "--clients", "1,2", "--duration-s", "1", "--learning-requests", "0",
-        "--out", str(out)])
+    args = parser.parse_args(
+        [
+            "recognize",
+            "--data-dir",
+            str(coil20),
+            "--categories",
+            "2",
+            "--requests",
+            "5",
+            "--warmup",
+            "1",
+            "--clients",
+            "1,2",
+            "--duration-s",
+            "1",
+            "--learning-requests",
+            "0",
+            "--out",
+            str(out),
+        ]
+    )
     assert args.func(args) == 0
     report = json.loads(out.read_text())
     (variant,) = report["variants"].values()
@@ -134,9 +158,23 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
     assert [t["clients"] for t in variant["throughput"]] == [1, 2]
     assert "cloud_1_client" in variant
     out = tmp_path / "learn.json"
-    args = parser.parse_args([
-        "learn", "--data-dir", str(coil100), "--milestones", "2,3", "--examples", "1",
-        "--window", "1", "--test-per-category", "1", "--out", str(out)])
+    args = parser.parse_args(
+        [
+            "learn",
+            "--data-dir",
+            str(coil100),
+            "--milestones",
+            "2,3",
+            "--examples",
+            "1",
+            "--window",
+            "1",
+            "--test-per-category",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
     assert args.func(args) == 0
     learn = json.loads(out.read_text())
     assert [m["category"] for m in learn["milestones"]] == [2, 3]
@@ -146,8 +184,17 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
 
 def test_bench_args_namespace_is_plain() -> None:
     # The issue-5 load test imports these helpers; the names bench service had must stay.
-    for name in ("KEY", "_free_port", "_triplet", "percentile", "run", "add_arguments",
-                 "real_server", "BenchServer", "latency_summary"):
+    for name in (
+        "KEY",
+        "_free_port",
+        "_triplet",
+        "percentile",
+        "run",
+        "add_arguments",
+        "real_server",
+        "BenchServer",
+        "latency_summary",
+    ):
         assert hasattr(bench, name), name
     assert isinstance(build_parser().parse_args(["service"]), argparse.Namespace)
 
@@ -173,10 +220,12 @@ def test_busy_fraction_merges_overlapping_jobs_and_clips_to_the_phase() -> None:
     def at(s: float) -> str:
         return (t0 + timedelta(seconds=s)).isoformat()
 
-    jobs = {"jobs": [
-        {"started_at": at(-1), "finished_at": at(2)},  # clipped to 0..2
-        {"started_at": at(1), "finished_at": at(3)},  # overlaps: 0..3 covered
-        {"started_at": at(6), "finished_at": None},  # still running: 6..10
-        {"started_at": None, "finished_at": None},  # queued
-    ]}
+    jobs = {
+        "jobs": [
+            {"started_at": at(-1), "finished_at": at(2)},  # clipped to 0..2
+            {"started_at": at(1), "finished_at": at(3)},  # overlaps: 0..3 covered
+            {"started_at": at(6), "finished_at": None},  # still running: 6..10
+            {"started_at": None, "finished_at": None},  # queued
+        ]
+    }
     assert bench_recognize.busy_fraction(jobs, t0, t0 + timedelta(seconds=10)) == 0.7

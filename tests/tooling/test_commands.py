@@ -24,7 +24,11 @@ def _imported_top_level(code: str) -> set[str]:
     """Top-level packages a fresh interpreter has imported after running ``code``."""
     out = subprocess.run(
         [sys.executable, "-c", f"{code}\nimport sys\nprint(' '.join(sys.modules))"],
-        cwd=ROOT, capture_output=True, text=True, timeout=120, check=True,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
     ).stdout
     return {name.split(".")[0] for name in out.split()}
 
@@ -35,11 +39,19 @@ def test_building_the_cli_imports_no_tooling_and_no_plotting() -> None:
 
 
 def test_den3d_help_imports_no_tooling_module() -> None:
-    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "service.cli", "--help"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "service.cli", "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0 and "bench" in r.stdout and "evaluate" in r.stdout
-    names = {line.rsplit("|", 1)[-1].strip().split(".")[0]
-             for line in r.stderr.splitlines() if line.startswith("import time:")}
+    names = {
+        line.rsplit("|", 1)[-1].strip().split(".")[0]
+        for line in r.stderr.splitlines()
+        if line.startswith("import time:")
+    }
     assert "service" in names and names.isdisjoint(TOOLING_ONLY), names & set(TOOLING_ONLY)
 
 
@@ -64,7 +76,10 @@ def test_no_runtime_package_imports_tooling() -> None:
     ]
     assert offenders == []
     assert {module for module, _extra, _help in cli.TOOLS.values()} == {
-        "tooling.bench", "tooling.loadtest", "tooling.evaluate"}
+        "tooling.bench",
+        "tooling.loadtest",
+        "tooling.evaluate",
+    }
 
 
 @pytest.mark.parametrize(
@@ -98,7 +113,9 @@ def test_a_bad_tool_argument_is_a_usage_error(capsys: pytest.CaptureFixture[str]
     [(["bench", "service"], "bench"), (["evaluate", "--dataset", "synthetic"], "eval")],
 )
 def test_a_missing_extra_exits_2_naming_it(
-    argv: list[str], extra: str, monkeypatch: pytest.MonkeyPatch,
+    argv: list[str],
+    extra: str,
+    monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     monkeypatch.setitem(tooling.EXTRAS, extra, ("den3d_no_such_module",))
@@ -134,7 +151,8 @@ def test_every_tool_argument_has_help() -> None:
 
 def test_evaluate_records_the_den3d_command() -> None:
     assert evaluate.command_line(["--dataset", "coil-20", "--note", "a b"]) == (
-        "den3d evaluate --dataset coil-20 --note 'a b'")
+        "den3d evaluate --dataset coil-20 --note 'a b'"
+    )
 
 
 def test_tooling_dependencies_are_extras_not_runtime() -> None:
@@ -143,8 +161,10 @@ def test_tooling_dependencies_are_extras_not_runtime() -> None:
     extras = project["optional-dependencies"]
     for name in ("psutil", "matplotlib", "tqdm"):
         assert name not in runtime
-    declared = {extra: tuple(req.split(">")[0].split("=")[0] for req in extras[extra])
-                for extra in ("bench", "eval")}
+    declared = {
+        extra: tuple(req.split(">")[0].split("=")[0] for req in extras[extra])
+        for extra in ("bench", "eval")
+    }
     assert declared == tooling.EXTRAS
     assert "[dev,bench,eval]" in (ROOT / "Makefile").read_text()
 

@@ -30,8 +30,14 @@ import numpy as np
 
 from tooling.bench.common import coil20_views, print_table, write_json
 
-DEFAULT_RUNTIMES = ("eager", "channels-last", "torchscript", "onnxruntime",
-                    "onnxruntime-int8-dynamic", "onnxruntime-int8-static")
+DEFAULT_RUNTIMES = (
+    "eager",
+    "channels-last",
+    "torchscript",
+    "onnxruntime",
+    "onnxruntime-int8-dynamic",
+    "onnxruntime-int8-static",
+)
 
 
 def load_coil20(root: Path, objects: int) -> tuple[Any, np.ndarray, Any, np.ndarray]:
@@ -105,8 +111,7 @@ def run(args: argparse.Namespace) -> int:
     backbones: dict[str, Any] = {}
     for name in runtimes:
         t0 = time.perf_counter()
-        bb = backbones[name] = build_backbone(runtime=name, batch_size=32,
-                                              calibration=train[:32])
+        bb = backbones[name] = build_backbone(runtime=name, batch_size=32, calibration=train[:32])
         build_s = round(time.perf_counter() - t0, 1)
         f_train, f_test = bb.embed(train), bb.embed(test)
         row: dict[str, Any] = {
@@ -128,33 +133,65 @@ def run(args: argparse.Namespace) -> int:
             min_cosine=round(float(cos.min()), 6),
         )
         results[name] = row
-        print(f"{name}: built in {build_s} s, agreement {row['top1_agreement_percent']} %",
-              flush=True)
+        print(
+            f"{name}: built in {build_s} s, agreement {row['top1_agreement_percent']} %", flush=True
+        )
     one = interleaved_latency_ms(backbones, batch1, args.repeats)
     eight = interleaved_latency_ms(backbones, batch8, max(3, args.repeats // 4))
     for name, row in results.items():
-        row.update(batch1_ms=one[name], batch8_ms=eight[name],
-                   batch8_ms_per_triplet=round(eight[name] / 8, 2))
+        row.update(
+            batch1_ms=one[name],
+            batch8_ms=eight[name],
+            batch8_ms_per_triplet=round(eight[name] / 8, 2),
+        )
     eager_ms = results["eager"]["batch1_ms"]
     print()
     print_table(
-        ["runtime", "build s", "batch 1 ms", "batch 8 ms", "ms/triplet @8", "vs eager @1",
-         "agree %", "top-1 % (eager probe)", "top-1 % (own probe)", "max |diff|",
-         "new identity"],
-        [[n, r["build_s"], r["batch1_ms"], r["batch8_ms"], r["batch8_ms_per_triplet"],
-          f"{eager_ms / r['batch1_ms']:.2f}x", r["top1_agreement_percent"],
-          r["top1_eager_probe_percent"], r["top1_own_probe_percent"], f"{r['max_abs_diff']:.2g}",
-          "yes" if r["changes_identity"] else "no"] for n, r in results.items()],
+        [
+            "runtime",
+            "build s",
+            "batch 1 ms",
+            "batch 8 ms",
+            "ms/triplet @8",
+            "vs eager @1",
+            "agree %",
+            "top-1 % (eager probe)",
+            "top-1 % (own probe)",
+            "max |diff|",
+            "new identity",
+        ],
+        [
+            [
+                n,
+                r["build_s"],
+                r["batch1_ms"],
+                r["batch8_ms"],
+                r["batch8_ms_per_triplet"],
+                f"{eager_ms / r['batch1_ms']:.2f}x",
+                r["top1_agreement_percent"],
+                r["top1_eager_probe_percent"],
+                r["top1_own_probe_percent"],
+                f"{r['max_abs_diff']:.2g}",
+                "yes" if r["changes_identity"] else "no",
+            ]
+            for n, r in results.items()
+        ],
     )
     eligible = [n for n, r in results.items() if r["top1_agreement_percent"] > 99.5]
     best = min(eligible, key=lambda n: results[n]["batch1_ms"] + results[n]["batch8_ms"] / 8)
     print(f"\nfastest runtime changing < 0.5 points of top-1: {best}")
-    write_json(args.out, {
-        "command": " ".join(["den3d", *sys.argv[1:]]),
-        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "threads": args.threads, "objects": args.objects,
-        "test_triplets": len(test_y), "runtimes": results, "fastest_within_0_5_points": best,
-    })
+    write_json(
+        args.out,
+        {
+            "command": " ".join(["den3d", *sys.argv[1:]]),
+            "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "threads": args.threads,
+            "objects": args.objects,
+            "test_triplets": len(test_y),
+            "runtimes": results,
+            "fastest_within_0_5_points": best,
+        },
+    )
     if args.out:
         print(f"written to {args.out}")
     return 0
@@ -166,8 +203,12 @@ def _runtimes(value: str) -> list[str]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="../shared/datasets/coil-20", help="COIL-20 folder")
-    p.add_argument("--runtimes", type=_runtimes, default=list(DEFAULT_RUNTIMES),
-                   help="comma-separated (default: all but compile), or 'all'")
+    p.add_argument(
+        "--runtimes",
+        type=_runtimes,
+        default=list(DEFAULT_RUNTIMES),
+        help="comma-separated (default: all but compile), or 'all'",
+    )
     p.add_argument("--objects", type=int, default=20, help="COIL-20 objects (12+12 triplets each)")
     p.add_argument("--threads", type=int, default=2, help="torch / ONNX Runtime threads")
     p.add_argument("--repeats", type=int, default=30, help="timed calls per runtime and batch")

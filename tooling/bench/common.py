@@ -91,8 +91,12 @@ def print_table(header: list[str], rows: list[list[Any]]) -> None:
     cells = [header, *[[str(c) for c in r] for r in rows]]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
     for n, row in enumerate(cells):
-        print("  ".join(c.rjust(w) if n and i else c.ljust(w)
-                        for i, (c, w) in enumerate(zip(row, widths, strict=True))))
+        print(
+            "  ".join(
+                c.rjust(w) if n and i else c.ljust(w)
+                for i, (c, w) in enumerate(zip(row, widths, strict=True))
+            )
+        )
         if n == 0:
             print("  ".join("-" * w for w in widths))
 
@@ -143,17 +147,33 @@ def real_server(
     """
     tmp = Path(tempfile.mkdtemp(prefix="den3d-bench-"))
     port = _free_port()
-    full_env = dict(os.environ, DEN3D_DATABASE_URL=f"sqlite:///{tmp / 'bench.db'}",
-                    DEN3D_API_KEYS=f"admin:{KEY}", DEN3D_LOG_LEVEL="warning")
+    full_env = dict(
+        os.environ,
+        DEN3D_DATABASE_URL=f"sqlite:///{tmp / 'bench.db'}",
+        DEN3D_API_KEYS=f"admin:{KEY}",
+        DEN3D_LOG_LEVEL="warning",
+    )
     full_env.update(env or {})
     log_path = tmp / "server.log"
     with log_path.open("wb") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port",
-             str(port)], env=full_env, stdout=log, stderr=subprocess.STDOUT,
+            [
+                sys.executable,
+                "-m",
+                "service.cli",
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+            ],
+            env=full_env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
         )
-        server = BenchServer(f"http://127.0.0.1:{port}", {"Authorization": f"Bearer {KEY}"},
-                             proc, tmp, log_path)
+        server = BenchServer(
+            f"http://127.0.0.1:{port}", {"Authorization": f"Bearer {KEY}"}, proc, tmp, log_path
+        )
         try:
             deadline = time.monotonic() + startup_timeout_s
             while True:
@@ -184,11 +204,13 @@ def run(args: argparse.Namespace) -> int:
         teach_s = []
         for obj in range(1, args.categories + 1):
             for start in range(0, 12, 3):
-                client.post("/v1/teach", data={"label": f"obj{obj}"},
-                            files=_triplet(root, obj, start)).raise_for_status()
+                client.post(
+                    "/v1/teach", data={"label": f"obj{obj}"}, files=_triplet(root, obj, start)
+                ).raise_for_status()
             t0 = time.perf_counter()
-            r = client.post("/v1/teach?wait=true", data={"label": f"obj{obj}"},
-                            files=_triplet(root, obj, 11))
+            r = client.post(
+                "/v1/teach?wait=true", data={"label": f"obj{obj}"}, files=_triplet(root, obj, 11)
+            )
             r.raise_for_status()
             version = r.json()["job"]["result_version"]
             # "active" = the API answers with the new version.
@@ -198,8 +220,9 @@ def run(args: argparse.Namespace) -> int:
                     break
                 time.sleep(0.05)
             teach_s.append(time.perf_counter() - t0)
-        results["teach_to_active_s"] = {f"category_{i + 1}": round(s, 3)
-                                        for i, s in enumerate(teach_s)}
+        results["teach_to_active_s"] = {
+            f"category_{i + 1}": round(s, 3) for i, s in enumerate(teach_s)
+        }
         lat: list[float] = []
         parts: dict[str, list[float]] = {"decode": [], "embed": [], "head": []}
         errors = 0
@@ -215,9 +238,12 @@ def run(args: argparse.Namespace) -> int:
             for k in parts:
                 parts[k].append(r.json()["timings_ms"][k])
         results["recognize_ms"] = {
-            "requests": args.requests, "errors": errors,
-            "p50": round(percentile(lat, 50), 2), "p90": round(percentile(lat, 90), 2),
-            "p99": round(percentile(lat, 99), 2), "max": round(max(lat), 2),
+            "requests": args.requests,
+            "errors": errors,
+            "p50": round(percentile(lat, 50), 2),
+            "p90": round(percentile(lat, 90), 2),
+            "p99": round(percentile(lat, 99), 2),
+            "max": round(max(lat), 2),
             "median_decode": round(statistics.median(parts["decode"]), 2),
             "median_embed": round(statistics.median(parts["embed"]), 2),
             "median_head": round(statistics.median(parts["head"]), 2),

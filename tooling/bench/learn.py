@@ -66,8 +66,10 @@ class Source:
     def triplets(self, category: int, split: str, n: int) -> list[Triplet]:
         if self.kind == "coil-100":
             starts = COIL100_TRAIN_STARTS if split == "train" else COIL100_TEST_STARTS
-            return [[(self.root / f"obj{category}__{a + 120 * k}.png").read_bytes()
-                     for k in range(3)] for a in starts[:n]]
+            return [
+                [(self.root / f"obj{category}__{a + 120 * k}.png").read_bytes() for k in range(3)]
+                for a in starts[:n]
+            ]
         samples = [s for s in self._synthetic[self.label(category)] if s.split == split]
         return [_png_views(s.render(128)) for s in samples[:n]]
 
@@ -138,21 +140,28 @@ def accuracy(client: httpx.Client, source: Source, categories: int, per_category
     return round(100.0 * right / max(1, total), 1)
 
 
-def teach_one(client: httpx.Client, server: Any, source: Source, category: int,
-              examples: int) -> dict[str, Any]:
-    body = {"label": source.label(category),
-            "examples": json_examples(source.triplets(category, "train", examples))}
+def teach_one(
+    client: httpx.Client, server: Any, source: Source, category: int, examples: int
+) -> dict[str, Any]:
+    body = {
+        "label": source.label(category),
+        "examples": json_examples(source.triplets(category, "train", examples)),
+    }
     t0 = time.perf_counter()
     r = client.post("/v1/teach?wait=true", json=body)
     r.raise_for_status()
     answered = time.perf_counter()
     job = r.json().get("job") or {}
     if job.get("status") in ("queued", "running"):
-        raise SystemExit(f"category {category}: the learning job is still {job['status']} after "
-                         "the server's DEN3D_TEACH_WAIT_TIMEOUT_S; is the worker running?")
+        raise SystemExit(
+            f"category {category}: the learning job is still {job['status']} after "
+            "the server's DEN3D_TEACH_WAIT_TIMEOUT_S; is the worker running?"
+        )
     if job.get("status") != "succeeded":
-        raise SystemExit(f"category {category}: learning job ended {job.get('status')!r}: "
-                         f"{job.get('error') or job.get('message')}")
+        raise SystemExit(
+            f"category {category}: learning job ended {job.get('status')!r}: "
+            f"{job.get('error') or job.get('message')}"
+        )
     row: dict[str, Any] = {"category": category, "version": job.get("result_version")}
     if row["version"] is not None:
         server.wait_active(client, int(row["version"]))
@@ -167,11 +176,12 @@ def teach_one(client: httpx.Client, server: Any, source: Source, category: int,
 def milestone_figures(rows: list[dict[str, Any]], milestone: int, window: int) -> dict[str, Any]:
     """The milestone's own figures and the median over categories milestone-window+1..milestone."""
     own = rows[milestone - 1]
-    near = [r for r in rows[max(1, milestone - window):milestone] if "teach_to_active_s" in r]
+    near = [r for r in rows[max(1, milestone - window) : milestone] if "teach_to_active_s" in r]
     out = dict(own)
     if near:
         out["median_teach_to_active_s"] = round(
-            statistics.median(r["teach_to_active_s"] for r in near), 3)
+            statistics.median(r["teach_to_active_s"] for r in near), 3
+        )
         learn = [r["learn_s"] for r in near if "learn_s" in r]
         if learn:
             out["median_learn_s"] = round(statistics.median(learn), 3)
@@ -193,8 +203,10 @@ def run(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {
         "command": " ".join(["den3d", *sys.argv[1:]]),
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "dataset": source.kind, "examples_per_category": args.examples,
-        "window": args.window, "env": env,
+        "dataset": source.kind,
+        "examples_per_category": args.examples,
+        "window": args.window,
+        "env": env,
     }
     with real_server(env) as server, server.client(timeout_s=args.timeout_s) as client:
         pid = server.worker_pid()
@@ -210,8 +222,9 @@ def run(args: argparse.Namespace) -> int:
                     m = milestone_figures(rows, category, args.window)
                     m["worker_peak_rss_mb"] = watch.peak_mb()
                     if args.test_per_category:
-                        m["top1_percent"] = accuracy(client, source, category,
-                                                     args.test_per_category)
+                        m["top1_percent"] = accuracy(
+                            client, source, category, args.test_per_category
+                        )
                     milestones_out.append(m)
                     _progress(m)
         finally:
@@ -223,20 +236,40 @@ def run(args: argparse.Namespace) -> int:
     last, tenth = _by_category(milestones_out, milestones[-1]), _by_category(milestones_out, 10)
     if last and tenth and "median_teach_to_active_s" in tenth and last is not tenth:
         report["last_vs_10th"] = round(
-            last["median_teach_to_active_s"] / tenth["median_teach_to_active_s"], 2)
+            last["median_teach_to_active_s"] / tenth["median_teach_to_active_s"], 2
+        )
     print()
     print_table(
-        ["category", "teach-to-active s", f"median (last {args.window}) s", "learn s",
-         "median learn s", "top-1 %", "worker peak MB"],
-        [[m["category"], m.get("teach_to_active_s"), m.get("median_teach_to_active_s"),
-          m.get("learn_s"), m.get("median_learn_s"), m.get("top1_percent", "-"),
-          m["worker_peak_rss_mb"]] for m in milestones_out],
+        [
+            "category",
+            "teach-to-active s",
+            f"median (last {args.window}) s",
+            "learn s",
+            "median learn s",
+            "top-1 %",
+            "worker peak MB",
+        ],
+        [
+            [
+                m["category"],
+                m.get("teach_to_active_s"),
+                m.get("median_teach_to_active_s"),
+                m.get("learn_s"),
+                m.get("median_learn_s"),
+                m.get("top1_percent", "-"),
+                m["worker_peak_rss_mb"],
+            ]
+            for m in milestones_out
+        ],
     )
     if "last_vs_10th" in report:
-        print(f"\nmedian teach-to-active, category {milestones[-1]} vs 10: "
-              f"{report['last_vs_10th']}x")
-    print(f"worker peak RSS {report['worker_peak_rss_mb']} MB; total {report['total_s']} s "
-          f"({source.kind}, {args.examples} examples per category)")
+        print(
+            f"\nmedian teach-to-active, category {milestones[-1]} vs 10: {report['last_vs_10th']}x"
+        )
+    print(
+        f"worker peak RSS {report['worker_peak_rss_mb']} MB; total {report['total_s']} s "
+        f"({source.kind}, {args.examples} examples per category)"
+    )
     write_json(args.out, report)
     if args.out:
         print(f"written to {args.out}")
@@ -248,9 +281,12 @@ def _by_category(items: list[dict[str, Any]], category: int) -> dict[str, Any] |
 
 
 def _progress(m: dict[str, Any]) -> None:
-    print(f"category {m['category']}: teach-to-active {m.get('teach_to_active_s')} s "
-          f"(median {m.get('median_teach_to_active_s')} s), worker peak "
-          f"{m['worker_peak_rss_mb']} MB", flush=True)
+    print(
+        f"category {m['category']}: teach-to-active {m.get('teach_to_active_s')} s "
+        f"(median {m.get('median_teach_to_active_s')} s), worker peak "
+        f"{m['worker_peak_rss_mb']} MB",
+        flush=True,
+    )
 
 
 def _milestones(value: str) -> list[int]:
@@ -265,15 +301,31 @@ def _milestones(value: str) -> list[int]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="../shared/datasets/coil-100", help="COIL-100 folder")
-    p.add_argument("--dataset", choices=["auto", "coil-100", "synthetic"], default="auto",
-                   help="auto: COIL-100 when --data-dir has it, else synthetic (40 categories)")
-    p.add_argument("--milestones", type=_milestones, default=[2, 10, 50, 100],
-                   help="categories whose figures are reported (all before them are taught)")
+    p.add_argument(
+        "--dataset",
+        choices=["auto", "coil-100", "synthetic"],
+        default="auto",
+        help="auto: COIL-100 when --data-dir has it, else synthetic (40 categories)",
+    )
+    p.add_argument(
+        "--milestones",
+        type=_milestones,
+        default=[2, 10, 50, 100],
+        help="categories whose figures are reported (all before them are taught)",
+    )
     p.add_argument("--examples", type=int, default=5, help="training triplets per category")
-    p.add_argument("--window", type=int, default=5,
-                   help="median over this many categories up to each milestone")
-    p.add_argument("--test-per-category", type=int, default=2,
-                   help="held-out triplets per category for top-1 at milestones (0: skip)")
+    p.add_argument(
+        "--window",
+        type=int,
+        default=5,
+        help="median over this many categories up to each milestone",
+    )
+    p.add_argument(
+        "--test-per-category",
+        type=int,
+        default=2,
+        help="held-out triplets per category for top-1 at milestones (0: skip)",
+    )
     p.add_argument("--runtime", default=None, help="DEN3D_BACKBONE_RUNTIME for the server")
     p.add_argument("--timeout-s", type=float, default=300.0, help="per request")
     p.add_argument("--out", default="docs/bench/learn.json", help="JSON results file")

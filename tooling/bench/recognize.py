@@ -47,9 +47,14 @@ from tooling.bench.common import (
 PARTS = ("decode", "embed", "batch_queue", "head", "store")
 COMPARE: tuple[tuple[str, dict[str, str]], ...] = (
     # The session-2 default: recognitions stored before answering, pure-Python HTTP and loop.
-    ("store before answering, h11 + asyncio", {"DEN3D_RECOGNITION_WRITE_BEHIND": "false",
-                                               "DEN3D_HTTP_IMPL": "h11",
-                                               "DEN3D_EVENT_LOOP": "asyncio"}),
+    (
+        "store before answering, h11 + asyncio",
+        {
+            "DEN3D_RECOGNITION_WRITE_BEHIND": "false",
+            "DEN3D_HTTP_IMPL": "h11",
+            "DEN3D_EVENT_LOOP": "asyncio",
+        },
+    ),
     ("store before answering, httptools + uvloop", {"DEN3D_RECOGNITION_WRITE_BEHIND": "false"}),
     ("write-behind store, httptools + uvloop (default)", {}),
 )
@@ -91,8 +96,10 @@ class Samples:
             self.errors[k] = self.errors.get(k, 0) + v
 
     def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"latency_ms": latency_summary(self.latency_ms),
-                               "errors": sum(self.errors.values())}
+        out: dict[str, Any] = {
+            "latency_ms": latency_summary(self.latency_ms),
+            "errors": sum(self.errors.values()),
+        }
         if self.errors:
             out["errors_by_status"] = dict(self.errors)
         if self.latency_ms:
@@ -125,10 +132,18 @@ def png_requests(root: Path, categories: int) -> list[Request]:
     out = []
     for start in range(12, 24):
         for obj in range(1, categories + 1):
-            encoded = httpx.Request("POST", "http://x/v1/recognize",
-                                    files=multipart_views(coil20_views(root, obj, start)))
-            out.append(Request("/v1/recognize", content=encoded.read(),
-                               headers={"Content-Type": encoded.headers["Content-Type"]}))
+            encoded = httpx.Request(
+                "POST",
+                "http://x/v1/recognize",
+                files=multipart_views(coil20_views(root, obj, start)),
+            )
+            out.append(
+                Request(
+                    "/v1/recognize",
+                    content=encoded.read(),
+                    headers={"Content-Type": encoded.headers["Content-Type"]},
+                )
+            )
     return out
 
 
@@ -142,8 +157,13 @@ def cloud_requests(points: int) -> list[Request]:
         rng = np.random.default_rng(i)
         if len(cloud) > points:
             cloud = cloud[rng.choice(len(cloud), points, replace=False)]
-        out.append(Request("/v1/recognize/cloud", content=cloud.astype("<f4").tobytes(),
-                           headers={"Content-Type": "application/octet-stream"}))
+        out.append(
+            Request(
+                "/v1/recognize/cloud",
+                content=cloud.astype("<f4").tobytes(),
+                headers={"Content-Type": "application/octet-stream"},
+            )
+        )
     return out
 
 
@@ -152,8 +172,10 @@ def measure_cloud(client: httpx.Client, points: int, n: int, warmup: int) -> dic
     probe = cloud_requests(points)
     r, _ = probe[0].send(client)
     if r.status_code in (404, 405):
-        return {"skipped": f"POST /v1/recognize/cloud answered {r.status_code}: this server has "
-                           "no point-cloud route"}
+        return {
+            "skipped": f"POST /v1/recognize/cloud answered {r.status_code}: this server has "
+            "no point-cloud route"
+        }
     sequential(client, probe, warmup)
     out = sequential(client, probe, n).summary()
     out["points"] = points
@@ -168,8 +190,9 @@ def sequential(client: httpx.Client, requests: list[Request], n: int) -> Samples
     return samples
 
 
-def closed_loop(make_client: Any, requests: list[Request], clients: int,
-                duration_s: float) -> dict[str, Any]:
+def closed_loop(
+    make_client: Any, requests: list[Request], clients: int, duration_s: float
+) -> dict[str, Any]:
     """``clients`` threads, each sending back-to-back requests for ``duration_s``."""
     per_client = [Samples() for _ in range(clients)]
     barrier = threading.Barrier(clients + 1)
@@ -204,23 +227,32 @@ def closed_loop(make_client: Any, requests: list[Request], clients: int,
     return out
 
 
-def teach_categories(client: httpx.Client, root: Path, objs: range,
-                     examples: int = 4, offset: int = 0) -> int | None:
+def teach_categories(
+    client: httpx.Client, root: Path, objs: range, examples: int = 4, offset: int = 0
+) -> int | None:
     """Teach COIL-20 objects (training starts offset + 0, 3, 6, 9), one JSON request each,
     waiting for the learning job."""
     version = None
     for obj in objs:
-        triplets = [coil20_views(root, obj, (offset + start) % 12)
-                    for start in range(0, 12, 3)][:examples]
-        r = client.post("/v1/teach?wait=true",
-                        json={"label": f"obj{obj}", "examples": json_examples(triplets)})
+        triplets = [coil20_views(root, obj, (offset + start) % 12) for start in range(0, 12, 3)][
+            :examples
+        ]
+        r = client.post(
+            "/v1/teach?wait=true", json={"label": f"obj{obj}", "examples": json_examples(triplets)}
+        )
         r.raise_for_status()
         version = (r.json().get("job") or {}).get("result_version") or version
     return version
 
 
-def during_learning(client: httpx.Client, make_client: Any, root: Path, requests: list[Request],
-                    n: int, first_new: int) -> dict[str, Any]:
+def during_learning(
+    client: httpx.Client,
+    make_client: Any,
+    root: Path,
+    requests: list[Request],
+    n: int,
+    first_new: int,
+) -> dict[str, Any]:
     """1-client recognize latency while another client keeps teaching (so the worker learns).
 
     New COIL-20 categories first, then more examples of known ones (each teach is a learning
@@ -248,8 +280,9 @@ def during_learning(client: httpx.Client, make_client: Any, root: Path, requests
     thread.join(timeout=300)
     out = samples.summary()
     out["teach_jobs_meanwhile"] = len(taught)
-    out["learning_busy_fraction"] = busy_fraction(client.get("/v1/jobs?limit=500").json(),
-                                                  started, ended)
+    out["learning_busy_fraction"] = busy_fraction(
+        client.get("/v1/jobs?limit=500").json(), started, ended
+    )
     return out
 
 
@@ -291,13 +324,16 @@ def bench_one(root: Path, args: argparse.Namespace, env: dict[str, str]) -> dict
         pngs = png_requests(root, args.categories)
         sequential(client, pngs, args.warmup)
         result["png_1_client"] = sequential(client, pngs, args.requests).summary()
-        result["cloud_1_client"] = measure_cloud(client, args.cloud_points, args.requests,
-                                                 min(args.warmup, 5))
-        result["throughput"] = [closed_loop(server.client, pngs, c, args.duration_s)
-                                for c in args.clients]
+        result["cloud_1_client"] = measure_cloud(
+            client, args.cloud_points, args.requests, min(args.warmup, 5)
+        )
+        result["throughput"] = [
+            closed_loop(server.client, pngs, c, args.duration_s) for c in args.clients
+        ]
         if args.learning_requests > 0:
             result["png_1_client_while_learning"] = during_learning(
-                client, server.client, root, pngs, args.learning_requests, args.categories + 1)
+                client, server.client, root, pngs, args.learning_requests, args.categories + 1
+            )
             idle = result["png_1_client"]["latency_ms"].get("p99")
             busy = result["png_1_client_while_learning"]["latency_ms"].get("p99")
             if idle and busy:
@@ -316,19 +352,41 @@ def print_results(name: str, res: dict[str, Any]) -> None:
             print(f"{phase}: skipped - {r['skipped']}")
             continue
         lat, med = r["latency_ms"], r.get("median_ms", {})
-        rows.append([phase, lat.get("n", 0), lat.get("p50"), lat.get("p90"), lat.get("p99"),
-                     lat.get("max"), *[med.get(k) for k in (*PARTS, "framework")], r["errors"]])
+        rows.append(
+            [
+                phase,
+                lat.get("n", 0),
+                lat.get("p50"),
+                lat.get("p90"),
+                lat.get("p99"),
+                lat.get("max"),
+                *[med.get(k) for k in (*PARTS, "framework")],
+                r["errors"],
+            ]
+        )
     print_table(["phase", "n", "p50", "p90", "p99", "max", *PARTS, "framework", "errors"], rows)
     print()
-    print_table(["clients", "triplets/s", "p50 ms", "p99 ms", "mean batch", "errors"],
-                [[t["clients"], t["triplets_per_s"], t["latency_ms"].get("p50"),
-                  t["latency_ms"].get("p99"), t.get("mean_batch_size"), t["errors"]]
-                 for t in res["throughput"]])
+    print_table(
+        ["clients", "triplets/s", "p50 ms", "p99 ms", "mean batch", "errors"],
+        [
+            [
+                t["clients"],
+                t["triplets_per_s"],
+                t["latency_ms"].get("p50"),
+                t["latency_ms"].get("p99"),
+                t.get("mean_batch_size"),
+                t["errors"],
+            ]
+            for t in res["throughput"]
+        ],
+    )
     learning = res.get("png_1_client_while_learning")
     if learning and "p99_vs_idle" in learning:
-        print(f"\np99 while learning / idle p99: {learning['p99_vs_idle']} "
-              f"({learning['teach_jobs_meanwhile']} teach jobs meanwhile; a job was running "
-              f"{100 * learning['learning_busy_fraction']:.0f} % of the phase)")
+        print(
+            f"\np99 while learning / idle p99: {learning['p99_vs_idle']} "
+            f"({learning['teach_jobs_meanwhile']} teach jobs meanwhile; a job was running "
+            f"{100 * learning['learning_busy_fraction']:.0f} % of the phase)"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -351,9 +409,13 @@ def run(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {
         "command": " ".join(["den3d", *sys.argv[1:]]),
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "settings": {"categories": args.categories, "requests": args.requests,
-                     "clients": args.clients, "duration_s": args.duration_s,
-                     "cloud_points": args.cloud_points},
+        "settings": {
+            "categories": args.categories,
+            "requests": args.requests,
+            "clients": args.clients,
+            "duration_s": args.duration_s,
+            "cloud_points": args.cloud_points,
+        },
         "variants": {},
     }
     for name, env in variants:
@@ -381,17 +443,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--categories", type=int, default=5, help="COIL-20 objects taught first")
     p.add_argument("--requests", type=int, default=300, help="sequential requests per phase")
     p.add_argument("--warmup", type=int, default=20, help="unmeasured requests first")
-    p.add_argument("--clients", type=_clients, default=[1, 4, 8],
-                   help="concurrent client counts for throughput (default 1,4,8)")
+    p.add_argument(
+        "--clients",
+        type=_clients,
+        default=[1, 4, 8],
+        help="concurrent client counts for throughput (default 1,4,8)",
+    )
     p.add_argument("--duration-s", type=float, default=10.0, help="seconds per client count")
     p.add_argument("--cloud-points", type=int, default=4096, help="points per test cloud")
-    p.add_argument("--learning-requests", type=int, default=200,
-                   help="requests measured while learning runs (0: skip that phase)")
-    p.add_argument("--compare", action="store_true",
-                   help="run the recognition store and HTTP stack variants side by side (COMPARE)")
+    p.add_argument(
+        "--learning-requests",
+        type=int,
+        default=200,
+        help="requests measured while learning runs (0: skip that phase)",
+    )
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="run the recognition store and HTTP stack variants side by side (COMPARE)",
+    )
     p.add_argument("--runtime", default=None, help="DEN3D_BACKBONE_RUNTIME for the server")
-    p.add_argument("--batch-max-size", type=int, default=None,
-                   help="DEN3D_BATCH_MAX_SIZE for the server")
-    p.add_argument("--batch-max-wait-ms", type=float, default=None,
-                   help="DEN3D_BATCH_MAX_WAIT_MS for the server")
+    p.add_argument(
+        "--batch-max-size", type=int, default=None, help="DEN3D_BATCH_MAX_SIZE for the server"
+    )
+    p.add_argument(
+        "--batch-max-wait-ms",
+        type=float,
+        default=None,
+        help="DEN3D_BATCH_MAX_WAIT_MS for the server",
+    )
     p.add_argument("--out", default="docs/bench/recognize.json", help="JSON results file")

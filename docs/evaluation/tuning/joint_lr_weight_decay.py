@@ -34,10 +34,13 @@ for fusion in fusions:
     for shots in (None, 1):
         train = few_shot(seen, shots) if shots else seen
         for wd in (1e-5, 1e-4, 1e-3, 1e-2, 1e-1):
-            method = LogisticMethod("joint-lr", x_val.shape[1], LogisticConfig(weight_decay=wd),
-                                    fusion)
+            method = LogisticMethod(
+                "joint-lr", x_val.shape[1], LogisticConfig(weight_decay=wd), fusion
+            )
             method.learn(train)
             acc = float(np.mean(np.array(method.predict(x_val)) == np.array(y_val)))
             label = f"{shots} triplet(s)" if shots else "all 9 triplets"
-            print(f"{fusion:22s} {label:15s} weight_decay={wd:g}: validation {100 * acc:.2f} %",
-                  flush=True)
+            print(
+                f"{fusion:22s} {label:15s} weight_decay={wd:g}: validation {100 * acc:.2f} %",
+                flush=True,
+            )

@@ -22,8 +22,14 @@ def test_tiny_run_writes_the_report(tmp_path: Path, fake_backbone: FakeBackbone)
     ds = synthetic_dataset(n_categories=4, n_instances=4)
     methods = [m for m in METHODS if m != "den-paper"]
     config = EvaluationConfig(
-        methods=methods, trials=2, seed=3, out=tmp_path / "out", cache_dir=tmp_path / "cache",
-        progress=False, den_overrides=SMALL_DEN, trials_for={"joint": 1},
+        methods=methods,
+        trials=2,
+        seed=3,
+        out=tmp_path / "out",
+        cache_dir=tmp_path / "cache",
+        progress=False,
+        den_overrides=SMALL_DEN,
+        trials_for={"joint": 1},
     )
     report = run_evaluation(ds, fake_backbone, config)
     out = tmp_path / "out"
@@ -57,12 +63,29 @@ def test_cli_on_a_few_coil20_objects(tmp_path: Path, capsys: pytest.CaptureFixtu
     coil = SHARED_DATASETS / "coil-20"
     from tooling.evaluate import main
 
-    rc = main([
-        "--dataset", "coil-20", "--data-dir", str(coil), "--max-categories", "3",
-        "--methods", "den,ncm,orthographicnet", "--trials", "1", "--out", str(tmp_path / "r"),
-        "--cache-dir", str(tmp_path / "c"), "--no-progress", "--den-option", "steps_per_phase=20",
-        "--den-option", "hidden=[64,32]",
-    ])
+    rc = main(
+        [
+            "--dataset",
+            "coil-20",
+            "--data-dir",
+            str(coil),
+            "--max-categories",
+            "3",
+            "--methods",
+            "den,ncm,orthographicnet",
+            "--trials",
+            "1",
+            "--out",
+            str(tmp_path / "r"),
+            "--cache-dir",
+            str(tmp_path / "c"),
+            "--no-progress",
+            "--den-option",
+            "steps_per_phase=20",
+            "--den-option",
+            "hidden=[64,32]",
+        ]
+    )
     assert rc == 0
     assert "| ncm |" in capsys.readouterr().out
     report = json.loads((tmp_path / "r" / "report.json").read_text())
@@ -84,13 +107,34 @@ def test_cli_open_set_on_a_few_coil20_objects(
     readme.write_text(
         "x\n<!-- den3d-evaluate:c20-open-set -->\n<!-- /den3d-evaluate:c20-open-set -->\n"
     )
-    rc = main([
-        "--dataset", "coil-20", "--data-dir", str(coil), "--max-categories", "5",
-        "--methods", "den", "--trials", "2", "--open-set", "--novelty-target-rate", "0.1",
-        "--out", str(out), "--cache-dir", str(tmp_path / "c"), "--no-progress",
-        "--den-option", "steps_per_phase=20", "--den-option", "hidden=[64,32]",
-        "--readme", str(readme),
-    ])
+    rc = main(
+        [
+            "--dataset",
+            "coil-20",
+            "--data-dir",
+            str(coil),
+            "--max-categories",
+            "5",
+            "--methods",
+            "den",
+            "--trials",
+            "2",
+            "--open-set",
+            "--novelty-target-rate",
+            "0.1",
+            "--out",
+            str(out),
+            "--cache-dir",
+            str(tmp_path / "c"),
+            "--no-progress",
+            "--den-option",
+            "steps_per_phase=20",
+            "--den-option",
+            "hidden=[64,32]",
+            "--readme",
+            str(readme),
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert "| served | 2 |" in printed and "| msp (den) | 2 |" in printed
@@ -100,5 +144,17 @@ def test_cli_open_set_on_a_few_coil20_objects(
     assert block["scores"]["served"]["auroc"]["mean"] > 0.9
     text = readme.read_text()
     assert "| served | 2 |" in text and "ask_rate.png" in text
-    assert main(["--dataset", "coil-20", "--open-set", "--novelty-target-rate", "1.5",
-                 "--out", str(tmp_path / "bad")]) == 2
+    assert (
+        main(
+            [
+                "--dataset",
+                "coil-20",
+                "--open-set",
+                "--novelty-target-rate",
+                "1.5",
+                "--out",
+                str(tmp_path / "bad"),
+            ]
+        )
+        == 2
+    )

@@ -65,11 +65,9 @@ def test_max_and_mean_pooling_share_one_embedding(
     tmp_path: Path, fake_backbone: FakeBackbone
 ) -> None:
     ds = synthetic_dataset(2, 2)
-    maxed = dataset_features(ds, fake_backbone, "per-view-max", cache_dir=tmp_path,
-                             progress=False)
+    maxed = dataset_features(ds, fake_backbone, "per-view-max", cache_dir=tmp_path, progress=False)
     calls = fake_backbone.calls
-    mean = dataset_features(ds, fake_backbone, "per-view-mean", cache_dir=tmp_path,
-                            progress=False)
+    mean = dataset_features(ds, fake_backbone, "per-view-mean", cache_dir=tmp_path, progress=False)
     assert mean.cache_hit and fake_backbone.calls == calls
     assert not np.array_equal(mean.features, maxed.features)
     assert (maxed.features >= mean.features - 1e-6).all()

@@ -59,8 +59,13 @@ def test_a_validation_run_never_reads_the_test_split(
     monkeypatch.setattr(FeatureSet, "by_category", spy)
     ds = synthetic_dataset(n_categories=3, n_instances=6)
     config = EvaluationConfig(
-        methods=["ncm", "knn"], trials=2, out=tmp_path / "val", cache_dir=tmp_path / "c",
-        progress=False, validation=True, validation_fraction=0.25,
+        methods=["ncm", "knn"],
+        trials=2,
+        out=tmp_path / "val",
+        cache_dir=tmp_path / "c",
+        progress=False,
+        validation=True,
+        validation_fraction=0.25,
     )
     report = run_evaluation(ds, fake_backbone, config)
     assert set(asked) == {"train"}
@@ -85,17 +90,22 @@ def test_report_has_sample_std_intervals_and_paired_differences_to_den(
 ) -> None:
     ds = synthetic_dataset(n_categories=3, n_instances=4)
     config = EvaluationConfig(
-        methods=["den", "ncm", "joint-lr", "orthographicnet"], trials=3, seed=1,
-        out=tmp_path / "r", cache_dir=tmp_path / "c", progress=False, den_overrides=SMALL_DEN,
-        fusion="per-view-mean", train_triplets=2,
+        methods=["den", "ncm", "joint-lr", "orthographicnet"],
+        trials=3,
+        seed=1,
+        out=tmp_path / "r",
+        cache_dir=tmp_path / "c",
+        progress=False,
+        den_overrides=SMALL_DEN,
+        fusion="per-view-mean",
+        train_triplets=2,
     )
     report = run_evaluation(ds, fake_backbone, config)
     den, ncm = report["methods"]["den"], report["methods"]["ncm"]
     assert den["feature_kind"] == "per-view-mean"
     assert report["methods"]["orthographicnet"]["feature_kind"] == "per-view-max"
     assert report["meta"]["train_triplets"] == 2 and report["meta"]["train_rows"] == 3 * 2
-    assert ncm["gca_std"] == pytest.approx(float(np.std(ncm["gca_per_order"], ddof=1)),
-                                           nan_ok=True)
+    assert ncm["gca_std"] == pytest.approx(float(np.std(ncm["gca_per_order"], ddof=1)), nan_ok=True)
     low, high = ncm["gca_ci95"] if ncm["gca_ci95"][0] is not None else (ncm["gca"], ncm["gca"])
     assert low <= ncm["gca"] <= high
     paired = ncm["gca_minus_den"]
@@ -118,8 +128,9 @@ def test_report_has_sample_std_intervals_and_paired_differences_to_den(
 
 def test_one_order_prints_no_spread(tmp_path: Path, fake_backbone: FakeBackbone) -> None:
     ds = synthetic_dataset(n_categories=3, n_instances=4)
-    config = EvaluationConfig(methods=["ncm"], trials=1, out=tmp_path / "r",
-                              cache_dir=tmp_path / "c", progress=False)
+    config = EvaluationConfig(
+        methods=["ncm"], trials=1, out=tmp_path / "r", cache_dir=tmp_path / "c", progress=False
+    )
     report = run_evaluation(ds, fake_backbone, config)
     assert report["methods"]["ncm"]["gca_std"] is None  # NaN -> null, shown as "-"
     assert "± -" in markdown_table(report) and "± 0.0" not in markdown_table(report)
@@ -128,8 +139,10 @@ def test_one_order_prints_no_spread(tmp_path: Path, fake_backbone: FakeBackbone)
 def blobs(n_classes: int, per_class: int, dim: int, seed: int) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     centres = rng.normal(size=(n_classes, dim)) * 3
-    return {f"c{i}": (centres[i] + rng.normal(size=(per_class, dim))).astype(np.float32)
-            for i in range(n_classes)}
+    return {
+        f"c{i}": (centres[i] + rng.normal(size=(per_class, dim))).astype(np.float32)
+        for i in range(n_classes)
+    }
 
 
 def test_joint_lr_fits_all_rows_seen_and_warm_start_changes_nothing() -> None:
@@ -155,8 +168,9 @@ def test_joint_keeps_the_latest_of_equally_good_epochs() -> None:
     train = blobs(2, 100, 8, seed=1)
     kept = []
     for epochs in (3, 6):
-        cfg = MlpConfig(hidden=(16, 8), lr=1e-2, max_epochs=epochs, val_patience=10,
-                        val_fraction=0.2)
+        cfg = MlpConfig(
+            hidden=(16, 8), lr=1e-2, max_epochs=epochs, val_patience=10, val_fraction=0.2
+        )
         method = MlpMethod("joint", 8, cfg, seed=0, replay="all")
         assert method.learn(train).val_accuracy == 1.0
         kept.append(method.net.out_w.numpy())
@@ -165,10 +179,16 @@ def test_joint_keeps_the_latest_of_equally_good_epochs() -> None:
 
 def test_joint_without_held_out_rows_trains_the_whole_budget() -> None:
     train = blobs(3, 10, 8, seed=2)
-    short = MlpMethod("joint", 8, MlpConfig(hidden=(16, 8), max_epochs=1, val_fraction=0.0),
-                      seed=0, replay="all")
-    long = MlpMethod("joint", 8, MlpConfig(hidden=(16, 8), max_epochs=8, val_fraction=0.0,
-                                           weight_decay=1e-2), seed=0, replay="all")
+    short = MlpMethod(
+        "joint", 8, MlpConfig(hidden=(16, 8), max_epochs=1, val_fraction=0.0), seed=0, replay="all"
+    )
+    long = MlpMethod(
+        "joint",
+        8,
+        MlpConfig(hidden=(16, 8), max_epochs=8, val_fraction=0.0, weight_decay=1e-2),
+        seed=0,
+        replay="all",
+    )
     short.learn(train)
     long.learn(train)
     assert not np.allclose(short.net.out_w.numpy(), long.net.out_w.numpy())
@@ -178,8 +198,8 @@ def test_colour_features_fall_back_to_grey_for_depth_renders(
     tmp_path: Path, fake_backbone: FakeBackbone
 ) -> None:
     ds = synthetic_dataset(2, 2)  # rendered depth views: no colour
-    grey = dataset_features(ds, fake_backbone, "per-view-max", cache_dir=tmp_path,
-                            progress=False)
-    colour = dataset_features(ds, fake_backbone, "per-view-max-colour", cache_dir=tmp_path,
-                              progress=False)
+    grey = dataset_features(ds, fake_backbone, "per-view-max", cache_dir=tmp_path, progress=False)
+    colour = dataset_features(
+        ds, fake_backbone, "per-view-max-colour", cache_dir=tmp_path, progress=False
+    )
     np.testing.assert_array_equal(grey.features, colour.features)

@@ -164,8 +164,13 @@ def test_one_shot_teaching_measures_every_score_but_mahalanobis() -> None:
 def test_an_open_set_run_writes_the_table_and_plots(tmp_path: Path) -> None:
     ds = synthetic_dataset(n_categories=4, n_instances=4)
     config = EvaluationConfig(
-        methods=["ncm", "joint-lr"], trials=2, seed=1, out=tmp_path / "out",
-        cache_dir=tmp_path / "cache", progress=False, open_set=True,
+        methods=["ncm", "joint-lr"],
+        trials=2,
+        seed=1,
+        out=tmp_path / "out",
+        cache_dir=tmp_path / "cache",
+        progress=False,
+        open_set=True,
     )
     report = run_evaluation(ds, FakeBackbone(), config)
     on_disk = json.loads((tmp_path / "out" / "report.json").read_text())

@@ -47,6 +47,7 @@ def test_the_generator_does_not_import_the_loaders() -> None:
         "import models.evaluation.synthetic\n"
         "assert 'models.evaluation.datasets' not in sys.modules\n"
     )
-    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
-                          timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 0, done.stderr
