@@ -161,10 +161,15 @@ class NoveltySummary(BaseModel):
     threshold: float
     target_false_unknown_rate: float
     achieved_false_unknown_rate: float | None = Field(
-        None, description="on held-out halves of taught categories; null when uncalibrated"
+        None, description="on the held-out calibration scores; null when uncalibrated"
     )
     calibration_rows: int
     calibrated: bool = Field(..., description="false: too few examples, a fallback threshold")
+    calibration_rule: Literal["split", "leave-one-out"] = Field(
+        "split",
+        description="how banked examples were held out: split (each category split in two by "
+        "similarity: new viewpoints) or leave-one-out (new instances); DEN3D_NOVELTY_CALIBRATION",
+    )
     banked_examples: int
 
 

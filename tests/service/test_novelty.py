@@ -64,10 +64,24 @@ def test_never_taught_objects_are_unknown_taught_ones_known(
     assert version is not None
     detail = client.get(f"/v1/models/{version.version}", headers=ADMIN).json()["novelty"]
     assert detail["calibrated"] and detail["target_false_unknown_rate"] == 0.05
+    assert detail["calibration_rule"] == "split"
     assert detail["threshold"] == pytest.approx(
         client.post("/v1/recognize", files=multipart(coil20_triplet(coil20, 1, 13)),
                     headers=READ).json()["novelty_threshold"]
     )
+
+
+def test_the_calibration_rule_is_a_setting_shown_per_version(
+    make_client: Callable[..., TestClient], coil20: Path
+) -> None:
+    client = make_client(novelty_calibration="leave-one-out")
+    for label in list(TAUGHT)[:2]:
+        _teach(client, coil20, label, TAUGHT[label])
+    run_worker(client)
+    version = service_of(client).registry.current
+    assert version is not None
+    detail = client.get(f"/v1/models/{version.version}", headers=ADMIN).json()["novelty"]
+    assert detail["calibration_rule"] == "leave-one-out" and detail["calibrated"]
 
 
 def test_the_ask_rate_is_reported(make_client: Callable[..., TestClient], coil20: Path) -> None:
