@@ -398,7 +398,7 @@ components:
           anyOf:
           - type: number
           - type: 'null'
-          description: on held-out halves of taught categories; null when uncalibrated
+          description: on the held-out calibration scores; null when uncalibrated
           title: Achieved False Unknown Rate
         banked_examples:
           title: Banked Examples
@@ -410,6 +410,15 @@ components:
         calibration_rows:
           title: Calibration Rows
           type: integer
+        calibration_rule:
+          default: split
+          description: 'how banked examples were held out: split (each category split in two by similarity:
+            new viewpoints) or leave-one-out (new instances); DEN3D_NOVELTY_CALIBRATION'
+          enum:
+          - split
+          - leave-one-out
+          title: Calibration Rule
+          type: string
         kind:
           title: Kind
           type: string
