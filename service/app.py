@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
-from models.backbone import Backbone, build_backbone
-from service import logs
+from models.backbone import Backbone
+from service import bootstrap, logs
 from service.auth import KeyRing
+from service.catalog import Catalog
 from service.core import Den3dService
 from service.errors import document_problems, install_handlers
 from service.guards import BodyLimit, LoopbackGuard
@@ -21,7 +22,6 @@ from service.registry import HeadRegistry
 from service.routers import cloud, docs, health, objects, ops, ui
 from service.routers.health import ConnectivityCheck, MetricsPage
 from service.settings import Settings
-from storage.db import make_engine, make_session_factory, run_migrations
 
 log = logging.getLogger("den3d.app")
 API_VERSION = "1.0.0"
@@ -38,55 +38,11 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
             log.warning(
                 "den3d is running WITHOUT authentication on %s (no DEN3D_API_KEYS)", settings.host
             )
-        engine = make_engine(settings.database_url)
-        await run_in_threadpool(run_migrations, engine)
-        sessions = make_session_factory(engine)
-        bb = backbone if backbone is not None else await run_in_threadpool(
-            lambda: build_backbone(
-                settings.backbone,
-                image_size=settings.image_size,
-                num_threads=settings.torch_threads,
-                runtime=settings.backbone_runtime,
-                fusion=settings.view_fusion,
-            )
-        )
-        registry = HeadRegistry(
-            sessions,
-            feature_identity=bb.identity,
-            feature_dim=bb.feature_dim,
-            poll_s=settings.version_poll_s,
-        )
-        await run_in_threadpool(registry.refresh)
-        registry.start()
-        app.state.engine = engine
-        app.state.service = Den3dService(settings, bb, sessions, registry)
-        app.state.service.recognition_log.on_drop = app.state.metrics.recognitions_dropped.inc
-        counted = app.state.metrics.recognitions
-        app.state.service.answers.on_answer = lambda known: counted.labels(
-            "true" if known else "false"
-        ).inc()
-        # /metrics and /readyz read the learning side from this cache, never the database.
-        monitor = LearningMonitor(
-            make_session_factory(engine, read_only=True),
-            app.state.metrics,
-            interval_s=settings.learning_refresh_s,
-            stale_after_s=settings.worker_stale_s,
-        )
-        app.state.metrics.registry.register(monitor.collector)
-        await run_in_threadpool(monitor.refresh)
-        monitor.start()
-        app.state.learning_monitor = monitor
-        app.state.db_check = ConnectivityCheck(engine)
-        app.state.metrics_page = MetricsPage(app.state.metrics)
-        monitor.on_refresh = app.state.metrics_page.invalidate
+        stop = await _start(app, settings, backbone)
         try:
             yield
         finally:
-            monitor.stop()
-            app.state.metrics.registry.unregister(monitor.collector)
-            app.state.service.close()
-            registry.stop()
-            engine.dispose()
+            stop()
 
     app = FastAPI(
         title="den3d",
@@ -119,3 +75,55 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.include_router(health.router)  # /healthz, /readyz, /metrics
 
     return app
+
+
+async def _start(
+    app: FastAPI, settings: Settings, backbone: Backbone | None
+) -> Callable[[], None]:
+    """The lifespan's start: database (bootstrap), backbone, head registry, runtime, learning
+    monitor, in ``app.state``. Returns what stops them again, in reverse order."""
+    database = await run_in_threadpool(bootstrap.open_database, settings)
+    sessions = database.sessions
+    bb = backbone if backbone is not None else await run_in_threadpool(
+        bootstrap.build_backbone, settings
+    )
+    registry = HeadRegistry(
+        sessions,
+        feature_identity=bb.identity,
+        feature_dim=bb.feature_dim,
+        poll_s=settings.version_poll_s,
+    )
+    await run_in_threadpool(registry.refresh)
+    registry.start()
+    metrics: Metrics = app.state.metrics
+    catalog = Catalog(sessions, database.engine)
+    service = Den3dService(settings, bb, sessions, registry, catalog=catalog)
+    service.recognition_log.on_drop = metrics.recognitions_dropped.inc
+    service.answers.on_answer = lambda known: metrics.recognitions.labels(
+        "true" if known else "false"
+    ).inc()
+    app.state.database = database
+    app.state.service = service
+    # /metrics and /readyz read the learning side from this cache, never the database.
+    monitor = LearningMonitor(
+        Catalog(database.read_only_sessions()),
+        metrics,
+        interval_s=settings.learning_refresh_s,
+        stale_after_s=settings.worker_stale_s,
+    )
+    metrics.registry.register(monitor.collector)
+    await run_in_threadpool(monitor.refresh)
+    monitor.start()
+    app.state.learning_monitor = monitor
+    app.state.db_check = ConnectivityCheck(catalog.check_connection)
+    app.state.metrics_page = MetricsPage(metrics)
+    monitor.on_refresh = app.state.metrics_page.invalidate
+
+    def stop() -> None:
+        monitor.stop()
+        metrics.registry.unregister(monitor.collector)
+        service.close()
+        registry.stop()
+        database.dispose()
+
+    return stop

@@ -37,11 +37,9 @@ def _logging(level: str) -> None:
 
 
 def _sessions(settings: Settings) -> Any:
-    from storage.db import make_engine, make_session_factory, run_migrations
+    from service.bootstrap import open_database
 
-    engine = make_engine(settings.database_url)
-    run_migrations(engine)
-    return make_session_factory(engine)
+    return open_database(settings).sessions
 
 
 def _existing_sessions(settings: Settings) -> Any:
@@ -52,18 +50,23 @@ def _existing_sessions(settings: Settings) -> Any:
     nothing. Exits non-zero naming the URL (password masked); an existing database is brought
     to the current schema as ``serve`` would.
     """
-    from storage.db import make_session_factory, open_existing_database, run_migrations
+    from service.bootstrap import open_existing
     from storage.errors import StorageError
 
     try:
-        engine = open_existing_database(settings.database_url)
-        run_migrations(engine)
+        return open_existing(settings).sessions
     except (StorageError, ValueError) as exc:  # ValueError: not a SQLite/PostgreSQL URL
         raise SystemExit(
             f"den3d: {exc}\n(set DEN3D_DATABASE_URL to the service's database; only "
             "`den3d serve`, `den3d worker` and migrations create one)"
         ) from exc
-    return make_session_factory(engine)
+
+
+def _catalog(settings: Settings) -> Any:
+    """The database-only core (service/catalog.py) on the existing database: no torch."""
+    from service.catalog import Catalog
+
+    return Catalog(_existing_sessions(settings))
 
 
 def _print(data: Any, as_json: bool) -> None:
@@ -144,7 +147,7 @@ def _stop_with_parent(stop: threading.Event) -> None:
 def cmd_worker(args: argparse.Namespace) -> int:
     import torch
 
-    from models.backbone import backbone_identity
+    from service.bootstrap import backbone_identity
     from service.worker import LearningWorker
 
     settings = _settings()
@@ -155,12 +158,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     sessions = _sessions(settings)
     # The worker learns on stored features and never embeds: it needs the backbone's identity,
     # not the network (building it costs seconds at start-up and ~50 MB RSS).
-    identity, dim = backbone_identity(
-        settings.backbone,
-        image_size=settings.image_size,
-        runtime=settings.backbone_runtime,
-        fusion=settings.view_fusion,
-    )
+    identity, dim = backbone_identity(settings)
     worker = LearningWorker(settings, sessions, feature_identity=identity, feature_dim=dim)
     worker.install_signal_handlers()
     _stop_with_parent(worker.stop_event)
@@ -172,80 +170,65 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_models(args: argparse.Namespace) -> int:
-    from service.records import version_to_dict
-    from storage import model_repository
-    from storage.errors import NotFoundError
-
+    """list / show / activate through the catalog the API's routes use (service/catalog.py)."""
     settings = _settings()
     if args.action != "list" and args.version is None:
         raise SystemExit(f"den3d models {args.action} needs a VERSION")
-    sessions = _existing_sessions(settings)
+    catalog = _catalog(settings)
     if args.action == "list":
-        with sessions() as s:
-            active = model_repository.get_active(s)
-            rows = [version_to_dict(r) for r in model_repository.list_versions(s, limit=1000)]
-        for r in rows:
-            r["active"] = bool(active and active.version == r["version"])
-        if args.json:
-            _print(rows, True)
-        elif not rows:
-            print("no model versions yet (a version is learned once two categories are taught)")
-        else:
-            for r in rows:
-                mark = "*" if r["active"] else " "
-                print(
-                    f"{mark} v{r['version']:<4} parent={r['parent_version']} "
-                    f"categories={len(r['categories'])} hidden={r['hidden_sizes']} "
-                    f"params={r['params']} val_acc={r['validation_accuracy']} "
-                    f"created={r['created_at']}"
-                )
+        _print_versions(catalog.models(limit=1000), args.json)
         return 0
-    if args.action == "show":
-        with sessions() as s:
-            try:
-                row = model_repository.get_version(s, args.version)
-            except NotFoundError as exc:
-                raise SystemExit(str(exc)) from exc
-            out = version_to_dict(row)
-            out["report"] = row.report
-        _print(out, args.json)
-        return 0
-    # activate: the API's own check (service.core.activate_version), against the identity of
-    # the configured backbone; computing that identity builds no network (as the worker does).
-    from models.backbone import backbone_identity
-    from service.core import activate_version
     from service.errors import ServiceError
 
-    identity, dim = backbone_identity(
-        settings.backbone,
-        image_size=settings.image_size,
-        runtime=settings.backbone_runtime,
-        fusion=settings.view_fusion,
-    )
-    with sessions.begin() as s:
+    if args.action == "show":
         try:
-            activate_version(s, args.version, "cli", feature_identity=identity, feature_dim=dim)
+            detail = catalog.model(args.version)
         except ServiceError as exc:
-            raise SystemExit(f"den3d: {exc.detail}") from exc
+            raise SystemExit(exc.detail) from exc
+        _print(detail.model_dump(exclude={"active", "novelty"}), args.json)
+        return 0
+    # activate: the API's own check, against the identity of the configured backbone;
+    # computing that identity builds no network (as the worker does).
+    from service.bootstrap import backbone_identity
+
+    identity, dim = backbone_identity(settings)
+    try:
+        catalog.activate(args.version, "cli", feature_identity=identity, feature_dim=dim)
+    except ServiceError as exc:
+        raise SystemExit(f"den3d: {exc.detail}") from exc
     print(f"active version is now {args.version}")
     return 0
 
 
-def cmd_jobs(args: argparse.Namespace) -> int:
-    from service.records import job_to_dict
-    from storage import job_repository
-
-    sessions = _existing_sessions(_settings())
-    with sessions() as s:
-        rows = [job_to_dict(j) for j in job_repository.list_jobs(s, args.limit, args.status)]
-    if args.json:
+def _print_versions(listed: Any, as_json: bool) -> None:
+    rows = [
+        {**v.model_dump(), "active": v.version == listed.active_version} for v in listed.versions
+    ]
+    if as_json:
         _print(rows, True)
+    elif not rows:
+        print("no model versions yet (a version is learned once two categories are taught)")
     else:
         for r in rows:
-            note = (r["message"] or r["error"] or "").strip().splitlines()
+            mark = "*" if r["active"] else " "
             print(
-                f"{r['id']}  {r['status']:<9} {_job_result(r['result_version'])} "
-                f"attempts={r['attempts']} created={r['created_at']} {note[0] if note else ''}"
+                f"{mark} v{r['version']:<4} parent={r['parent_version']} "
+                f"categories={len(r['categories'])} hidden={r['hidden_sizes']} "
+                f"params={r['params']} val_acc={r['validation_accuracy']} "
+                f"created={r['created_at']}"
+            )
+
+
+def cmd_jobs(args: argparse.Namespace) -> int:
+    jobs = _catalog(_settings()).jobs(args.limit, args.status)
+    if args.json:
+        _print([j.model_dump() for j in jobs], True)
+    else:
+        for j in jobs:
+            note = (j.message or j.error or "").strip().splitlines()
+            print(
+                f"{j.id}  {j.status:<9} {_job_result(j.result_version)} "
+                f"attempts={j.attempts} created={j.created_at} {note[0] if note else ''}"
             )
     return 0
 

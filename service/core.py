@@ -1,7 +1,9 @@
-"""The transport-agnostic core: recognize / teach / correct, callable from REST, CLI and tests.
+"""The recognition runtime of the application core: recognize / teach / correct, callable from
+REST, CLI and tests.
 
-Routers parse HTTP into these calls; everything that decides something lives here, every SQL
-statement lives in ``storage``, every learning step in ``models``.
+Routers parse HTTP into these calls; everything that decides something lives here or in the
+database-only :mod:`service.catalog` (jobs, versions, categories) that this runtime holds,
+every SQL statement lives in ``storage``, every learning step in ``models``.
 """
 
 from __future__ import annotations
@@ -26,13 +28,14 @@ from models.den import validate_category_name
 from models.errors import ImageDecodeError, LearningError
 from models.views import ViewTriplet
 from service.batching import MicroBatcher
-from service.errors import Conflict, NotFound, NotReadyError, Unavailable, Unprocessable
+from service.catalog import Catalog, activate_version
+from service.errors import Conflict, NotReadyError, Unavailable, Unprocessable
 from service.faults import fault_point
 from service.labels import find_lookalike
 from service.labels import normalise as normalise_label
 from service.recognition_log import RecognitionLog
-from service.records import job_to_dict, version_to_dict
-from service.registry import HeadRegistry, load_head, load_novelty
+from service.registry import HeadRegistry
+from service.schemas import Category, ModelVersionDetail
 from service.settings import Settings
 from storage import (
     category_repository,
@@ -40,11 +43,10 @@ from storage import (
     idempotency_repository,
     job_repository,
     model_repository,
-    recognition_repository,
 )
-from storage.errors import ConflictError, DuplicateRequestError, NotFoundError, StorageError
+from storage.errors import ConflictError, DuplicateRequestError
 from storage.example_repository import NewExample
-from storage.features import decode_features, encode_features
+from storage.features import encode_features
 
 log = logging.getLogger("den3d.core")
 
@@ -174,7 +176,8 @@ class AnswerWindow:
 
 
 class Den3dService:
-    """One API process's view of den3d: a backbone, the active head and the database."""
+    """One API process's view of den3d: a backbone, the active head and the database (its
+    :attr:`catalog` answers everything that needs no backbone)."""
 
     def __init__(
         self,
@@ -182,11 +185,14 @@ class Den3dService:
         backbone: Backbone,
         session_factory: sessionmaker[Session],
         registry: HeadRegistry,
+        *,
+        catalog: Catalog | None = None,
     ) -> None:
         self.settings = settings
         self.backbone = backbone
         self.sessions = session_factory
         self.registry = registry
+        self.catalog = catalog if catalog is not None else Catalog(session_factory)
         # Recognitions are stored after the answer (service/recognition_log.py) unless the
         # settings say recognize must not answer without storing.
         self.answers = AnswerWindow()
@@ -291,20 +297,7 @@ class Den3dService:
         )
 
     def not_ready_message(self) -> str:
-        try:
-            with self.sessions() as session:
-                cats = category_repository.list_with_counts(session)
-        except StorageError:
-            return "no model is loaded yet and the database is unreachable"
-        taught = [c.name for c in cats if c.example_count > 0]
-        if not taught:
-            return "no categories learned yet: teach at least two categories (POST /v1/teach)"
-        if len(taught) == 1:
-            return (
-                f"only one category taught so far ({taught[0]!r}): teach a second category "
-                "so a model can be learned"
-            )
-        return "the first model is still being learned; retry shortly"
+        return self.catalog.not_ready_message()
 
     def _remember(
         self, features: np.ndarray, triplet: ViewTriplet, label: str, conf: float, version: int
@@ -399,21 +392,13 @@ class Den3dService:
         assert recognition_id is not None
         label = validate_label(label)
         self.recognition_log.flush()  # what this process answered is stored before lookup
-        with self.sessions() as session:
-            try:
-                rec = recognition_repository.get(session, recognition_id, with_views=True)
-            except NotFoundError as exc:
-                raise NotFound(
-                    f"recognition {recognition_id} is unknown or expired; send the views instead"
-                ) from exc
-            if rec.feature_identity != self.feature_identity:
-                raise Conflict("that recognition was made with another backbone; resend views")
-            feats = decode_features(rec.features, rec.feature_dim)[None, :]
-            png = rec.views_png
+        kept = self.catalog.kept_recognition(recognition_id)
+        if kept.feature_identity != self.feature_identity:
+            raise Conflict("that recognition was made with another backbone; resend views")
         return self._store(
             label,
-            lambda: feats,
-            [png],
+            lambda: kept.features,
+            [kept.views_png],
             source="correct",
             views_media_type=MONTAGE_MEDIA_TYPE,
             idempotency_key=idempotency_key,
@@ -505,77 +490,26 @@ class Den3dService:
             return _replayed(record.response, record.status_code)
 
     # ------------------------------------------------------------------ read side
-    def job(self, job_id: str) -> dict[str, Any]:
-        with self.sessions() as session:
-            try:
-                return job_to_dict(job_repository.get_job(session, job_id))
-            except NotFoundError as exc:
-                raise NotFound(f"job {job_id} not found") from exc
-
-    def jobs(self, limit: int = 50, status: str | None = None) -> list[dict[str, Any]]:
-        with self.sessions() as session:
-            return [job_to_dict(j) for j in job_repository.list_jobs(session, limit, status)]
-
-    def models(self, limit: int = 100, offset: int = 0) -> dict[str, Any]:
-        with self.sessions() as session:
-            active = model_repository.get_active(session)
-            rows = model_repository.list_versions(session, limit=limit, offset=offset)
-            return {
-                "active_version": active.version if active else None,
-                "versions": [version_to_dict(r) for r in rows],
-            }
-
-    def model(self, version: int) -> dict[str, Any]:
-        with self.sessions() as session:
-            try:
-                row = model_repository.get_version(session, version)
-            except NotFoundError as exc:
-                raise NotFound(f"model version {version} not found") from exc
-            active = model_repository.get_active(session)
-            out = version_to_dict(row)
-            out["active"] = bool(active and active.version == version)
-            out["report"] = row.report
-            out["novelty"] = row.novelty_summary
-            return out
-
-    def activate(self, version: int, by: str) -> dict[str, Any]:
+    def activate(self, version: int, by: str) -> ModelVersionDetail:
         """Point the fleet at ``version``, after proving the head loads for this backbone."""
-        with self.sessions.begin() as session:
-            activate_version(
-                session,
-                version,
-                by,
-                feature_identity=self.feature_identity,
-                feature_dim=self.backbone.feature_dim,
-            )
+        detail = self.catalog.activate(
+            version,
+            by,
+            feature_identity=self.feature_identity,
+            feature_dim=self.backbone.feature_dim,
+        )
         self.registry.refresh()
-        return self.model(version)
+        return detail
 
-    def categories(self) -> list[dict[str, Any]]:
+    def categories(self) -> list[Category]:
+        """The catalog's categories with their output units in the loaded head."""
         loaded = self.registry.current
         index = {c: i for i, c in enumerate(loaded.head.categories)} if loaded else {}
-        with self.sessions() as session:
-            return [
-                {
-                    "name": c.name,
-                    "example_count": c.example_count,
-                    "first_taught_at": c.first_taught_at,
-                    "created_at": c.created_at,
-                    "output_index": index.get(c.name),
-                }
-                for c in category_repository.list_with_counts(session)
-            ]
+        return self.catalog.categories(index)
 
     def recognition_png(self, recognition_id: str) -> bytes:
         self.recognition_log.flush()  # what this process answered is stored before lookup
-        with self.sessions() as session:
-            try:
-                rec = recognition_repository.get(session, recognition_id, with_views=True)
-            except NotFoundError as exc:
-                raise NotFound(f"recognition {recognition_id} not found") from exc
-            if rec.views_png is None:
-                raise NotFound("no views were kept for this recognition")
-            return bytes(rec.views_png)
+        return self.catalog.recognition_png(recognition_id)
 
 
 def _replayed(response: Any, status_code: int) -> TeachResult:
@@ -588,32 +522,6 @@ def _replayed(response: Any, status_code: int) -> TeachResult:
         status_code=int(status_code),
         replayed=True,
     )
-
-
-def activate_version(
-    session: Session, version: int, by: str, *, feature_identity: str, feature_dim: int
-) -> None:
-    """Point the active-version pointer at ``version`` if its head loads for this backbone.
-
-    The one check the API and ``den3d models activate`` share: NotFound for an unknown
-    version, Conflict for a head that is corrupt, foreign or untrained (the pointer stays).
-    """
-    try:
-        row = model_repository.get_version(session, version)
-    except NotFoundError as exc:
-        raise NotFound(f"model version {version} not found") from exc
-    try:
-        head = load_head(
-            bytes(row.head),
-            feature_identity=feature_identity,
-            feature_dim=feature_dim,
-            sha256=row.head_sha256,
-        )
-        if row.novelty is not None:
-            load_novelty(bytes(row.novelty), row.novelty_sha256, head)
-    except Exception as exc:
-        raise Conflict(f"version {version} cannot be activated: {exc}") from exc
-    model_repository.set_active(session, version, by)
 
 
 def request_digest(*parts: bytes | str) -> str:

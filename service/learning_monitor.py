@@ -3,7 +3,8 @@
 ``/metrics`` and ``/readyz`` must cost the serving path nothing measurable however often they
 are called (issue 17: 100 looping scrapers that each queried the database pushed recognize to a
 6.2 s median). So :class:`LearningMonitor` reads everything database-derived every
-``learning_refresh_s`` on its own thread, with a read-only session, and keeps the answer in
+``learning_refresh_s`` on its own thread, through a catalog on read-only sessions
+(:class:`service.catalog.Catalog`), and keeps the answer in
 memory: a scrape renders the cached registry, a probe reads the cached :class:`LearningSnapshot`.
 
 What it reads: workers alive and busy (their heartbeats, :mod:`storage.worker_repository`),
@@ -25,11 +26,10 @@ from datetime import datetime, timedelta
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
-from sqlalchemy.orm import Session, sessionmaker
 
+from service.catalog import Catalog
 from service.metrics import Metrics
 from service.supervisor import SupervisorState, SupervisorStatus, current_supervisor
-from storage import category_repository, job_repository, worker_repository
 from storage.tables import JobStatus, utcnow
 
 log = logging.getLogger("den3d.learning")
@@ -49,6 +49,14 @@ class LearningSnapshot:
     jobs: dict[str, int]
     oldest_queued_at: datetime | None
     rehearsal_examples: int
+
+    @property
+    def jobs_queued(self) -> int:
+        return self.jobs.get(JobStatus.QUEUED.value, 0)
+
+    def read_age_s(self, now: datetime | None = None) -> float:
+        """Seconds since these numbers were read, as of ``now``."""
+        return ((now or utcnow()) - self.read_at).total_seconds()
 
     def oldest_queued_age_s(self, now: datetime | None = None) -> float | None:
         """Seconds the oldest queued job has waited, as of ``now`` (not of the read)."""
@@ -106,13 +114,13 @@ class LearningMonitor:
 
     def __init__(
         self,
-        sessions: sessionmaker[Session],
+        catalog: Catalog,
         metrics: Metrics,
         *,
         interval_s: float,
         stale_after_s: float,
     ) -> None:
-        self._sessions = sessions
+        self._catalog = catalog
         self._metrics = metrics
         self._interval = interval_s
         self._stale_after = stale_after_s
@@ -175,18 +183,21 @@ class LearningMonitor:
 
     def _read(self) -> LearningSnapshot:
         now = utcnow()
-        with self._sessions() as session:
-            seen = worker_repository.count_alive(session, self._stale_after, now=now)
-            jobs = job_repository.count_by_status(session)
-            oldest = job_repository.oldest_queued_at(session)
-            examples = sum(c.example_count for c in category_repository.list_with_counts(session))
-            self._observe_finished(session)
-        return LearningSnapshot(now, seen.alive, seen.busy, jobs, oldest, examples)
+        counts = self._catalog.learning_counts(self._stale_after, now=now)
+        self._observe_finished()
+        return LearningSnapshot(
+            now,
+            counts.workers_alive,
+            counts.workers_busy,
+            counts.jobs,
+            counts.oldest_queued_at,
+            counts.examples,
+        )
 
-    def _observe_finished(self, session: Session) -> None:
+    def _observe_finished(self) -> None:
         while True:
             since = self._watermark - _OVERLAP if self._watermark is not None else None
-            rows = job_repository.finished_learn_jobs_since(session, since)
+            rows = self._catalog.finished_learn_jobs_since(since)
             fresh = [r for r in rows if r[0] not in self._seen]
             for job_id, started, finished in fresh:
                 seconds = (finished - started).total_seconds()

@@ -7,9 +7,9 @@ import logging
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.backbone import build_backbone
 from models.errors import InvalidInputError
 from models.views import ViewTriplet
+from service.bootstrap import build_backbone
 from service.core import unpack_views
 from service.settings import Settings
 from storage import example_repository, job_repository, model_repository
@@ -28,13 +28,7 @@ def reembed_all(
     a fresh head on the new features; the old versions stay listed for the record but cannot be
     activated with this backbone.
     """
-    backbone = build_backbone(
-        settings.backbone,
-        image_size=settings.image_size,
-        num_threads=settings.torch_threads,
-        runtime=settings.backbone_runtime,
-        fusion=settings.view_fusion,
-    )
+    backbone = build_backbone(settings)
     done = 0
     after: str | None = None
     while True:

@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from service.core import Den3dService, RecognitionResult, TeachResult
-from service.schemas import Problem, Recognition, ScoredLabel, TeachAccepted
+from service.schemas import Job, Problem, Recognition, ScoredLabel, TeachAccepted
 
 ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": Problem, "description": why}
@@ -67,16 +67,16 @@ def recognition_body(r: RecognitionResult) -> Recognition:
     )
 
 
-async def await_job(service: Den3dService, job_id: str, timeout_s: float) -> dict[str, Any]:
+async def await_job(service: Den3dService, job_id: str, timeout_s: float) -> Job:
     """Wait for a job on the event loop: no thread is held while waiting (a thread only for
     each short look), so a thousand waiting teaches cannot starve recognize or the key check."""
     deadline = time.monotonic() + timeout_s
     pause = _WAIT_FIRST_S
     while True:
-        job = await run_in_threadpool(service.job, job_id)
-        done = job["status"] in ("succeeded", "failed")
+        job = await run_in_threadpool(service.catalog.job, job_id)
+        done = job.status in ("succeeded", "failed")
         if done or time.monotonic() >= deadline:
-            if job["status"] == "succeeded" and job.get("result_version") is not None:
+            if job.status == "succeeded" and job.result_version is not None:
                 # Swap now rather than at the next poll: a client that waited for its
                 # version must be able to recognize with it on the very next request.
                 await run_in_threadpool(service.registry.refresh)
@@ -93,7 +93,7 @@ async def answer_teach(service: Den3dService, result: TeachResult, wait: bool) -
     body = result.body()
     if job is not None:
         body["job"] = job
-    status = 200 if job is not None and job["status"] in ("succeeded", "failed") else 202
+    status = 200 if job is not None and job.status in ("succeeded", "failed") else 202
     if result.replayed:
         status = result.status_code if job is None else status
     headers = {"Location": f"/v1/jobs/{result.job_id}"}

@@ -20,21 +20,19 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from sqlalchemy import Engine
 from starlette.concurrency import run_in_threadpool
 
 from service.core import Den3dService
+from service.errors import Unavailable
 from service.learning_monitor import LearningHealth, LearningMonitor
 from service.metrics import Metrics
 from service.schemas import Health, Learning, Ready
-from storage.db import check_connection
-from storage.errors import StorageError
-from storage.tables import JobStatus, utcnow
 
 log = logging.getLogger("den3d.app")
 
@@ -73,10 +71,13 @@ class MetricsPage:
 
 
 class ConnectivityCheck:
-    """``SELECT 1`` shared by concurrent probes: one in flight, its answer reused ~1 s."""
+    """``SELECT 1`` shared by concurrent probes: one in flight, its answer reused ~1 s.
 
-    def __init__(self, engine: Engine, reuse_s: float = DB_CHECK_REUSE_S) -> None:
-        self._engine = engine
+    ``check`` is the catalog's round trip (:meth:`service.catalog.Catalog.check_connection`).
+    """
+
+    def __init__(self, check: Callable[[], None], reuse_s: float = DB_CHECK_REUSE_S) -> None:
+        self._check = check
         self._reuse_s = reuse_s
         self._lock = asyncio.Lock()
         self._at = float("-inf")
@@ -91,9 +92,9 @@ class ConnectivityCheck:
                 return self._ok
             self.checks += 1
             try:
-                await run_in_threadpool(check_connection, self._engine)
+                await run_in_threadpool(self._check)
                 self._ok = True
-            except StorageError as exc:
+            except Unavailable as exc:
                 self._ok = False
                 log.debug("readyz: %s", exc)
             self._at = time.monotonic()
@@ -106,12 +107,12 @@ def learning_body(health: LearningHealth) -> Learning:
         status=health.status,
         workers_alive=snap.workers_alive if snap else None,
         workers_busy=snap.workers_busy if snap else None,
-        jobs_queued=snap.jobs.get(JobStatus.QUEUED.value, 0) if snap else None,
+        jobs_queued=snap.jobs_queued if snap else None,
         oldest_queued_job_age_s=snap.oldest_queued_age_s() if snap else None,
         supervisor=sup.state.value if sup else None,
         worker_restarts=sup.restarts if sup else None,
         detail=health.detail,
-        read_age_s=(utcnow() - snap.read_at).total_seconds() if snap else None,
+        read_age_s=snap.read_age_s() if snap else None,
     )
 
 

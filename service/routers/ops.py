@@ -44,16 +44,16 @@ IdPath = Annotated[str, Path(max_length=MAX_ID_LENGTH, pattern=ID_PATTERN)]
 NOT_FOUND = {**ERRORS, 404: {"model": Problem, "description": "not found"}}
 
 
-def _shown_to(job: dict[str, Any], role: str) -> Job:
+def _shown_to(job: Job, role: str) -> Job:
     """A failed job's traceback is for admins (and the server log); others get its first line."""
-    if role != "admin" and job.get("error"):
-        job = {**job, "error": str(job["error"]).split("\n", 1)[0]}
-    return Job.model_validate(job)
+    if role != "admin" and job.error:
+        return job.model_copy(update={"error": job.error.split("\n", 1)[0]})
+    return job
 
 
 @router.get("/jobs/{job_id}", operation_id="getJob", response_model=Job, responses=NOT_FOUND)
 async def get_job(service: ServiceDep, role: ReadRole, job_id: IdPath) -> Job:
-    return _shown_to(await run_in_threadpool(service.job, job_id), role)
+    return _shown_to(await run_in_threadpool(service.catalog.job, job_id), role)
 
 
 @router.get("/jobs", operation_id="listJobs", response_model=JobList, responses=ERRORS)
@@ -63,7 +63,7 @@ async def list_jobs(
     limit: int = Query(50, ge=1, le=500),
     status: Literal["queued", "running", "succeeded", "failed"] | None = None,
 ) -> JobList:
-    jobs = await run_in_threadpool(service.jobs, limit, status)
+    jobs = await run_in_threadpool(service.catalog.jobs, limit, status)
     return JobList(jobs=[_shown_to(j, role) for j in jobs])
 
 
@@ -74,7 +74,7 @@ async def list_models(
     limit: int = Query(100, ge=1, le=1000),
     offset: int = Query(0, ge=0, le=2**31 - 1),  # larger overflows SQLite's OFFSET
 ) -> ModelList:
-    return ModelList.model_validate(await run_in_threadpool(service.models, limit, offset))
+    return await run_in_threadpool(service.catalog.models, limit, offset)
 
 
 @router.get(
@@ -86,7 +86,7 @@ async def list_models(
 async def get_model(
     service: ServiceDep, _role: ReadRole, version: VersionPath
 ) -> ModelVersionDetail:
-    return ModelVersionDetail.model_validate(await run_in_threadpool(service.model, version))
+    return await run_in_threadpool(service.catalog.model, version)
 
 
 @router.post(
@@ -99,15 +99,14 @@ async def get_model(
 async def activate_model(
     service: ServiceDep, role: AdminRole, version: VersionPath
 ) -> ModelVersionDetail:
-    detail = await run_in_threadpool(service.activate, version, f"api:{role}")
-    return ModelVersionDetail.model_validate(detail)
+    return await run_in_threadpool(service.activate, version, f"api:{role}")
 
 
 @router.get(
     "/categories", operation_id="listCategories", response_model=CategoryList, responses=ERRORS
 )
 async def list_categories(service: ServiceDep, _role: ReadRole) -> CategoryList:
-    return CategoryList.model_validate({"categories": await run_in_threadpool(service.categories)})
+    return CategoryList(categories=await run_in_threadpool(service.categories))
 
 
 @router.get(

@@ -413,5 +413,5 @@ def test_racing_lookalikes_cannot_both_become_categories(
         for t in threads:
             t.join(timeout=60)
         assert sorted(outcomes) == ["409", "409", "taught"], outcomes
-    names = [c["name"] for c in svc.categories()]
+    names = [c.name for c in svc.categories()]
     assert len(names) == 6, names

@@ -166,7 +166,7 @@ def test_models_and_jobs_on_a_service_database(
     assert run_cli(["models", "show", "2"], monkeypatch, database_url) == (0, "")
     assert "categories: ['ellipse', 'rectangle', 'triangle']" in capsys.readouterr().out
 
-    # activate goes through the API's own check (service.core.activate_version).
+    # activate goes through the API's own check (service.catalog.Catalog.activate).
     code, message = run_cli(["models", "activate", "9"], monkeypatch, database_url)
     assert (code, message) == (1, "den3d: model version 9 not found")
     assert run_cli(["models", "activate", "1"], monkeypatch, database_url) == (0, "")

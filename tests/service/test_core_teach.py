@@ -87,7 +87,7 @@ def test_teach_views_stores_the_originals_and_queues_one_job(core: Den3dService)
         assert kept is not None
         assert unpack_views(kept, VIEWS_MEDIA_TYPE) in views  # the client's bytes, to re-embed
         assert [j.kind for j in session.scalars(select(Job))] == ["learn"]
-    assert {c["name"]: c["example_count"] for c in core.categories()} == {
+    assert {c.name: c.example_count for c in core.categories()} == {
         "ellipse": 2,
         "rectangle": 1,
     }

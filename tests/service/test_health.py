@@ -6,9 +6,7 @@ import asyncio
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
 
-import pytest
 from fastapi.testclient import TestClient
 
 from service.routers import health
@@ -43,17 +41,16 @@ def test_no_live_worker_degrades_learning_but_not_readiness(
     assert 0 <= learning["read_age_s"] < 60
 
 
-def test_concurrent_probes_share_one_database_check(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_concurrent_probes_share_one_database_check() -> None:
     calls: list[float] = []
     lock = threading.Lock()
 
-    def slow_check(engine: Any) -> None:
+    def slow_check() -> None:
         with lock:
             calls.append(time.monotonic())
         time.sleep(0.3)
 
-    monkeypatch.setattr(health, "check_connection", slow_check)
-    check = health.ConnectivityCheck(engine=None, reuse_s=1.0)  # type: ignore[arg-type]
+    check = health.ConnectivityCheck(slow_check, reuse_s=1.0)
 
     async def scenario() -> None:
         async def probes(n: int) -> list[bool]:

@@ -56,7 +56,7 @@ def test_learning_job_seconds_is_a_histogram_fed_from_the_jobs_table(
 def test_a_scrape_never_touches_the_database(make_client: Callable[..., TestClient]) -> None:
     client = make_client(learning_refresh_s=300)  # only the start-up read
     teach_synthetic(client, 0)  # one queued job, which the cache has not seen yet
-    engine = client.app.state.engine  # type: ignore[attr-defined]
+    engine = client.app.state.database.engine  # type: ignore[attr-defined]
     statements: list[str] = []
     lock = threading.Lock()
 

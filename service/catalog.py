@@ -1,0 +1,227 @@
+"""The database-only half of the application core: jobs, model versions and their activation,
+categories and kept recognitions.
+
+The routers (through :class:`service.core.Den3dService`, which holds one), the CLI and the
+worker's callers all ask this catalog; it needs no backbone, so importing it and listing rows
+loads neither torch nor the models package (``den3d models list`` stays fast). Every SQL
+statement is in ``storage``; this module turns rows into the API's schemas and storage errors
+into the service's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from datetime import datetime
+
+import numpy as np
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.errors import Conflict, NotFound, Unavailable
+from service.records import job_record, version_record
+from service.schemas import Category, Job, ModelList, ModelVersionDetail
+from storage import (
+    category_repository,
+    job_repository,
+    model_repository,
+    recognition_repository,
+    worker_repository,
+)
+from storage.db import check_connection
+from storage.errors import NotFoundError, StorageError
+from storage.features import decode_features
+
+
+@dataclass(frozen=True)
+class KeptRecognition:
+    """A stored recognition, as ``correct`` re-uses it: its features and kept views."""
+
+    feature_identity: str
+    features: np.ndarray  # (1, feature_dim)
+    views_png: bytes | None
+
+
+@dataclass(frozen=True)
+class LearningCounts:
+    """The learning side's numbers as read at one moment (see service/learning_monitor.py)."""
+
+    workers_alive: int
+    workers_busy: int
+    jobs: dict[str, int]  # by status
+    oldest_queued_at: datetime | None
+    examples: int  # stored examples: the rehearsal store's size
+
+
+class Catalog:
+    """Reads and changes the stored state of den3d on one database."""
+
+    def __init__(self, sessions: sessionmaker[Session], engine: Engine | None = None) -> None:
+        self.sessions = sessions
+        self._engine = engine
+
+    # ------------------------------------------------------------------ database
+    def check_connection(self) -> None:
+        """Round-trip ``SELECT 1``; :class:`service.errors.Unavailable` when that fails."""
+        engine = self._engine if self._engine is not None else self.sessions.kw["bind"]
+        try:
+            check_connection(engine)
+        except StorageError as exc:
+            raise Unavailable(str(exc)) from exc
+
+    # ------------------------------------------------------------------ jobs
+    def job(self, job_id: str) -> Job:
+        with self.sessions() as session:
+            try:
+                return job_record(job_repository.get_job(session, job_id))
+            except NotFoundError as exc:
+                raise NotFound(f"job {job_id} not found") from exc
+
+    def jobs(self, limit: int = 50, status: str | None = None) -> list[Job]:
+        with self.sessions() as session:
+            return [job_record(j) for j in job_repository.list_jobs(session, limit, status)]
+
+    def learning_counts(self, stale_after_s: float, *, now: datetime) -> LearningCounts:
+        """Workers with a heartbeat within ``stale_after_s`` of ``now``, jobs, examples."""
+        with self.sessions() as session:
+            seen = worker_repository.count_alive(session, stale_after_s, now=now)
+            categories = category_repository.list_with_counts(session)
+            return LearningCounts(
+                workers_alive=seen.alive,
+                workers_busy=seen.busy,
+                jobs=job_repository.count_by_status(session),
+                oldest_queued_at=job_repository.oldest_queued_at(session),
+                examples=sum(c.example_count for c in categories),
+            )
+
+    def finished_learn_jobs_since(
+        self, since: datetime | None
+    ) -> list[tuple[str, datetime, datetime]]:
+        """(id, started, finished) of succeeded learn jobs finished since ``since``, oldest
+        first, a thousand at most."""
+        with self.sessions() as session:
+            return job_repository.finished_learn_jobs_since(session, since)
+
+    # ------------------------------------------------------------------ model versions
+    def models(self, limit: int = 100, offset: int = 0) -> ModelList:
+        with self.sessions() as session:
+            active = model_repository.get_active(session)
+            rows = model_repository.list_versions(session, limit=limit, offset=offset)
+            return ModelList(
+                active_version=active.version if active else None,
+                versions=[version_record(r) for r in rows],
+            )
+
+    def model(self, version: int) -> ModelVersionDetail:
+        with self.sessions() as session:
+            try:
+                row = model_repository.get_version(session, version)
+            except NotFoundError as exc:
+                raise NotFound(f"model version {version} not found") from exc
+            active = model_repository.get_active(session)
+            return ModelVersionDetail.model_validate(
+                {
+                    **version_record(row).model_dump(),
+                    "active": bool(active and active.version == version),
+                    "report": row.report,
+                    "novelty": row.novelty_summary,
+                }
+            )
+
+    def activate(
+        self, version: int, by: str, *, feature_identity: str, feature_dim: int
+    ) -> ModelVersionDetail:
+        """Point the fleet at ``version`` if its head loads for this backbone's features.
+
+        The one check the API and ``den3d models activate`` share: NotFound for an unknown
+        version, Conflict for a head that is corrupt, foreign or untrained (the pointer stays).
+        """
+        with self.sessions.begin() as session:
+            activate_version(
+                session, version, by, feature_identity=feature_identity, feature_dim=feature_dim
+            )
+        return self.model(version)
+
+    # ------------------------------------------------------------------ categories
+    def categories(self, output_index: Mapping[str, int] | None = None) -> list[Category]:
+        """Every category with its example count; ``output_index``: the active head's units."""
+        index = output_index or {}
+        with self.sessions() as session:
+            return [
+                Category(
+                    name=c.name,
+                    example_count=c.example_count,
+                    first_taught_at=c.first_taught_at,
+                    created_at=c.created_at,
+                    output_index=index.get(c.name),
+                )
+                for c in category_repository.list_with_counts(session)
+            ]
+
+    def not_ready_message(self) -> str:
+        """Why no model is active yet, in the words a client can act on."""
+        try:
+            cats = self.categories()
+        except StorageError:
+            return "no model is loaded yet and the database is unreachable"
+        taught = [c.name for c in cats if c.example_count > 0]
+        if not taught:
+            return "no categories learned yet: teach at least two categories (POST /v1/teach)"
+        if len(taught) == 1:
+            return (
+                f"only one category taught so far ({taught[0]!r}): teach a second category "
+                "so a model can be learned"
+            )
+        return "the first model is still being learned; retry shortly"
+
+    # ------------------------------------------------------------------ recognitions
+    def recognition_png(self, recognition_id: str) -> bytes:
+        """The three views kept with a recognition, as one montage PNG."""
+        with self.sessions() as session:
+            try:
+                rec = recognition_repository.get(session, recognition_id, with_views=True)
+            except NotFoundError as exc:
+                raise NotFound(f"recognition {recognition_id} not found") from exc
+            if rec.views_png is None:
+                raise NotFound("no views were kept for this recognition")
+            return bytes(rec.views_png)
+
+    def kept_recognition(self, recognition_id: str) -> KeptRecognition:
+        """A recognition's features and views, for ``correct``; NotFound once it expired."""
+        with self.sessions() as session:
+            try:
+                rec = recognition_repository.get(session, recognition_id, with_views=True)
+            except NotFoundError as exc:
+                raise NotFound(
+                    f"recognition {recognition_id} is unknown or expired; send the views instead"
+                ) from exc
+            return KeptRecognition(
+                feature_identity=rec.feature_identity,
+                features=decode_features(rec.features, rec.feature_dim)[None, :],
+                views_png=rec.views_png,
+            )
+
+
+def activate_version(
+    session: Session, version: int, by: str, *, feature_identity: str, feature_dim: int
+) -> None:
+    """In ``session``: set the active-version pointer to ``version`` if its head (and novelty
+    model) load for features of ``feature_identity``; see :meth:`Catalog.activate`."""
+    from service.registry import load_head, load_novelty  # models.den: torch, when activating
+
+    try:
+        row = model_repository.get_version(session, version)
+    except NotFoundError as exc:
+        raise NotFound(f"model version {version} not found") from exc
+    try:
+        head = load_head(
+            bytes(row.head),
+            feature_identity=feature_identity,
+            feature_dim=feature_dim,
+            sha256=row.head_sha256,
+        )
+        if row.novelty is not None:
+            load_novelty(bytes(row.novelty), row.novelty_sha256, head)
+    except Exception as exc:
+        raise Conflict(f"version {version} cannot be activated: {exc}") from exc
+    model_repository.set_active(session, version, by)
