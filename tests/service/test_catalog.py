@@ -94,10 +94,14 @@ def test_versions_jobs_and_categories(core: Den3dService) -> None:
 
     # Without a head, no output units; the runtime adds the loaded head's.
     assert {c.name: (c.example_count, c.output_index) for c in catalog.categories()} == {
-        "ellipse": (2, None), "rectangle": (2, None), "triangle": (2, None),
+        "ellipse": (2, None),
+        "rectangle": (2, None),
+        "triangle": (2, None),
     }
     assert {c.name: c.output_index for c in core.categories()} == {
-        "ellipse": 0, "rectangle": 1, "triangle": 2,
+        "ellipse": 0,
+        "rectangle": 1,
+        "triangle": 2,
     }
 
 
