@@ -105,6 +105,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: the service's DEN3D_NOVELTY_TARGET_RATE default)",
     )
     parser.add_argument(
+        "--novelty-bank",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --open-set: examples banked per category by the served score (default: the "
+        "service's DEN3D_NOVELTY_BANK_PER_CATEGORY default)",
+    )
+    parser.add_argument(
         "--novelty-calibration",
         choices=("split", "leave-one-out"),
         default=None,
@@ -220,7 +228,9 @@ def run(args: argparse.Namespace, command: str | None = None) -> int:
         )
         return 2
     try:
-        novelty = _service_novelty(args.novelty_target_rate, args.novelty_calibration)
+        novelty = _service_novelty(
+            args.novelty_target_rate, args.novelty_calibration, args.novelty_bank
+        )
     except ValueError as exc:
         print(f"den3d evaluate: {exc}", file=sys.stderr)
         return 2
@@ -294,7 +304,9 @@ def _service_default_fusion() -> str:
     return str(Settings.model_fields["view_fusion"].default)
 
 
-def _service_novelty(target_rate: float | None, calibration: str | None = None) -> Any:
+def _service_novelty(
+    target_rate: float | None, calibration: str | None = None, bank: int | None = None
+) -> Any:
     """The novelty parameters a service on its defaults would fit (service/worker.py)."""
     from models.novelty import CalibrationRule, NoveltyParams
     from service.settings import Settings
@@ -303,7 +315,7 @@ def _service_novelty(target_rate: float | None, calibration: str | None = None) 
     return NoveltyParams(
         kind=fields["novelty_kind"].default,
         target_rate=(fields["novelty_target_rate"].default if target_rate is None else target_rate),
-        bank_per_category=fields["novelty_bank_per_category"].default,
+        bank_per_category=fields["novelty_bank_per_category"].default if bank is None else bank,
         calibration=cast("CalibrationRule", calibration or fields["novelty_calibration"].default),
     )
 
