@@ -77,15 +77,15 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     return app
 
 
-async def _start(
-    app: FastAPI, settings: Settings, backbone: Backbone | None
-) -> Callable[[], None]:
+async def _start(app: FastAPI, settings: Settings, backbone: Backbone | None) -> Callable[[], None]:
     """The lifespan's start: database (bootstrap), backbone, head registry, runtime, learning
     monitor, in ``app.state``. Returns what stops them again, in reverse order."""
     database = await run_in_threadpool(bootstrap.open_database, settings)
     sessions = database.sessions
-    bb = backbone if backbone is not None else await run_in_threadpool(
-        bootstrap.build_backbone, settings
+    bb = (
+        backbone
+        if backbone is not None
+        else await run_in_threadpool(bootstrap.build_backbone, settings)
     )
     registry = HeadRegistry(
         sessions,

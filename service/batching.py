@@ -197,7 +197,8 @@ class MicroBatcher:
         offset = 0
         for request in batch:
             n = int(request.views.shape[0])
-            stats = BatchStats(int(features.shape[0]), (started - request.submitted) * 1000,
-                               embed_ms)
+            stats = BatchStats(
+                int(features.shape[0]), (started - request.submitted) * 1000, embed_ms
+            )
             request.future.set_result((features[offset : offset + n], stats))
             offset += n

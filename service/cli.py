@@ -105,6 +105,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             [sys.executable, "-m", "service.cli", "worker"], env, restart_policy(settings)
         )
         worker.start()  # restarts it with backoff whenever it dies (service/supervisor.py)
+
     # uvicorn shuts down gracefully on SIGTERM/SIGINT, then re-raises the signal under the
     # handler that was installed before it: this one, so the `finally` below still stops the
     # worker (the default handler would kill this process and orphan it) and we exit 0.
@@ -257,8 +258,9 @@ EXIT_UNREACHABLE = 3
 
 
 def _add_client_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--url", default=None,
-                   help="server URL (DEN3D_URL, default http://127.0.0.1:8000)")
+    p.add_argument(
+        "--url", default=None, help="server URL (DEN3D_URL, default http://127.0.0.1:8000)"
+    )
     p.add_argument("--key", default=None, help="API key, sent as Bearer (DEN3D_API_KEY)")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds per request")
     p.add_argument("--json", action="store_true", help="print the API's JSON answer")
@@ -277,8 +279,11 @@ def _run_client_command(args: argparse.Namespace, call: Any, show: Any) -> int:
             print(f"den3d: {exc.status} {exc.problem.title}: {exc.detail}", file=sys.stderr)
         return EXIT_API_ERROR
     except Den3dConnectionError as exc:
-        print(f"den3d: cannot reach the server ({exc}); is `den3d serve` running? "
-              "(--url / DEN3D_URL)", file=sys.stderr)
+        print(
+            f"den3d: cannot reach the server ({exc}); is `den3d serve` running? "
+            "(--url / DEN3D_URL)",
+            file=sys.stderr,
+        )
         return EXIT_UNREACHABLE
     except (OSError, ValueError) as exc:  # unreadable files, wrong number of views
         print(f"den3d: {exc}", file=sys.stderr)
@@ -306,8 +311,10 @@ def cmd_recognize(args: argparse.Namespace) -> int:
         if r.known:
             print(f"{r.label}  (confidence {r.confidence:.2f}, model v{r.model_version})")
         else:
-            print(f"unknown object: best guess {r.label!r} at confidence {r.confidence:.2f} "
-                  f"(model v{r.model_version}); teach it with `den3d teach LABEL ...`")
+            print(
+                f"unknown object: best guess {r.label!r} at confidence {r.confidence:.2f} "
+                f"(model v{r.model_version}); teach it with `den3d teach LABEL ...`"
+            )
         print(f"  top {len(r.top_k)}: {ranked}")
         if r.recognition_id:
             print(f"  recognition {r.recognition_id}")
@@ -336,16 +343,22 @@ def cmd_teach(args: argparse.Namespace) -> int:
         stored = f"stored {r.examples_stored} example{'s' * (r.examples_stored != 1)}"
         job = r.job
         if job is None:
-            print(f"{stored} of {r.category!r}; learning job {r.job_id} queued "
-                  f"(den3d teach --wait blocks until it ends)")
+            print(
+                f"{stored} of {r.category!r}; learning job {r.job_id} queued "
+                f"(den3d teach --wait blocks until it ends)"
+            )
         elif job.status == "succeeded" and job.result_version is not None:
-            print(f"{stored} of {r.category!r}; job {job.id} succeeded: "
-                  f"model v{job.result_version} is active")
+            print(
+                f"{stored} of {r.category!r}; job {job.id} succeeded: "
+                f"model v{job.result_version} is active"
+            )
         elif job.status == "succeeded":
             print(f"{stored} of {r.category!r}; job {job.id} succeeded: {job.message or ''}")
         else:
-            print(f"{stored} of {r.category!r}; job {job.id} {job.status}: "
-                  f"{job.error or job.message or 'still running'}")
+            print(
+                f"{stored} of {r.category!r}; job {job.id} {job.status}: "
+                f"{job.error or job.message or 'still running'}"
+            )
 
     return _run_client_command(args, call, show)
 
@@ -355,11 +368,16 @@ def cmd_teach(args: argparse.Namespace) -> int:
 #: The module is imported only when its command runs and parses the rest itself
 #: (``main(argv)``), so ``den3d --help`` and ``den3d serve`` import none of it.
 TOOLS: dict[str, tuple[str, str, str]] = {
-    "bench": ("tooling.bench", "bench",
-              "benchmarks: service|recognize|learn|backbone (real server on loopback, or the "
-              "backbone)"),
-    "loadtest": ("tooling.loadtest", "bench",
-                 "loopback load: 4 robots x 30 Hz recognize during learning"),
+    "bench": (
+        "tooling.bench",
+        "bench",
+        "benchmarks: service|recognize|learn|backbone (real server on loopback, or the backbone)",
+    ),
+    "loadtest": (
+        "tooling.loadtest",
+        "bench",
+        "loopback load: 4 robots x 30 Hz recognize during learning",
+    ),
     "evaluate": ("tooling.evaluate", "eval", "open-ended evaluation on a dataset"),
 }
 
@@ -369,8 +387,11 @@ def _add_tools(sub: Any) -> None:
         # No options of its own (a NUL prefix never starts an argument): everything after the
         # command, --help included, goes to the tool's own parser.
         t = sub.add_parser(name, help=text, add_help=False, prefix_chars="\0")
-        t.add_argument("tool_argv", nargs=argparse.REMAINDER,
-                       help=f"the arguments of den3d {name} (den3d {name} --help lists them)")
+        t.add_argument(
+            "tool_argv",
+            nargs=argparse.REMAINDER,
+            help=f"the arguments of den3d {name} (den3d {name} --help lists them)",
+        )
         t.set_defaults(func=_run_tool)
 
 
@@ -381,9 +402,11 @@ def _run_tool(args: argparse.Namespace) -> int:
     except ModuleNotFoundError as exc:
         if exc.name not in ("tooling", module):
             raise
-        print(f"den3d {args.command}: the tooling package is not installed (the runtime image "
-              f"ships without it); from a den3d checkout: pip install -e '.[{extra}]'",
-              file=sys.stderr)
+        print(
+            f"den3d {args.command}: the tooling package is not installed (the runtime image "
+            f"ships without it); from a den3d checkout: pip install -e '.[{extra}]'",
+            file=sys.stderr,
+        )
         return 2
     return int(tool.main(list(args.tool_argv)) or 0)
 
@@ -401,8 +424,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="den3d", description="Open-ended 3D object recognition service (3D_DEN)."
     )
-    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}",
-                   help="print the installed den3d version and exit")
+    p.add_argument(
+        "--version",
+        action="version",
+        version=f"%(prog)s {_version()}",
+        help="print the installed den3d version and exit",
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("serve", help="run the HTTP API (and one learning worker)")
@@ -416,8 +443,11 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_worker)
 
     m = sub.add_parser("models", help="list, show or activate model versions")
-    m.add_argument("action", choices=["list", "show", "activate"],
-                   help="list versions, show VERSION, or activate VERSION (roll back/forward)")
+    m.add_argument(
+        "action",
+        choices=["list", "show", "activate"],
+        help="list versions, show VERSION, or activate VERSION (roll back/forward)",
+    )
     m.add_argument("version", nargs="?", type=int, help="model version (show, activate)")
     m.add_argument("--json", action="store_true", help="print JSON instead of text")
     m.set_defaults(func=cmd_models)
@@ -425,14 +455,21 @@ def build_parser() -> argparse.ArgumentParser:
     j = sub.add_parser("jobs", help="list learning jobs")
     j.add_argument("action", choices=["list"], help="list the most recent jobs, newest first")
     j.add_argument("--limit", type=int, default=20, help="most jobs to list (default 20)")
-    j.add_argument("--status", choices=["queued", "running", "succeeded", "failed"],
-                   help="only jobs in this status")
+    j.add_argument(
+        "--status",
+        choices=["queued", "running", "succeeded", "failed"],
+        help="only jobs in this status",
+    )
     j.add_argument("--json", action="store_true", help="print JSON instead of text")
     j.set_defaults(func=cmd_jobs)
 
     r = sub.add_parser("reembed", help="re-embed stored originals with the configured backbone")
-    r.add_argument("--batch-size", type=int, default=64,
-                   help="examples embedded per backbone call (default 64)")
+    r.add_argument(
+        "--batch-size",
+        type=int,
+        default=64,
+        help="examples embedded per backbone call (default 64)",
+    )
     r.set_defaults(func=cmd_reembed)
 
     rc = sub.add_parser("recognize", help="recognize an object (3 view images or --cloud)")

@@ -192,8 +192,7 @@ def multipart_views(views: Sequence[ViewSource]) -> dict[str, tuple[str, bytes, 
 
 def json_examples(examples: Sequence[Sequence[ViewSource]]) -> list[dict[str, list[str]]]:
     """Triplets as the ``examples`` of a JSON ``/v1/teach`` body (base64 views)."""
-    return [{"views": [base64.b64encode(v).decode("ascii") for v in _views(e)]}
-            for e in examples]
+    return [{"views": [base64.b64encode(v).decode("ascii") for v in _views(e)]} for e in examples]
 
 
 def _cloud_body(cloud: CloudSource) -> tuple[bytes, str]:
@@ -209,17 +208,22 @@ def _cloud_body(cloud: CloudSource) -> tuple[bytes, str]:
     return _read_bytes(cloud), "application/octet-stream"
 
 
-def _recognize(views: Sequence[ViewSource] | None, cloud: CloudSource | None, top_k: int
-               ) -> _Request:
+def _recognize(
+    views: Sequence[ViewSource] | None, cloud: CloudSource | None, top_k: int
+) -> _Request:
     if (views is None) == (cloud is None):
         raise ValueError("recognize needs exactly one of views=... or cloud=...")
     if cloud is not None:
         body, media = _cloud_body(cloud)
-        return _Request("POST", "/v1/recognize/cloud", params={"top_k": top_k}, content=body,
-                        headers={"Content-Type": media})
+        return _Request(
+            "POST",
+            "/v1/recognize/cloud",
+            params={"top_k": top_k},
+            content=body,
+            headers={"Content-Type": media},
+        )
     assert views is not None
-    return _Request("POST", "/v1/recognize", params={"top_k": top_k},
-                    files=multipart_views(views))
+    return _Request("POST", "/v1/recognize", params={"top_k": top_k}, files=multipart_views(views))
 
 
 def _teach(
@@ -237,20 +241,33 @@ def _teach(
     headers = {"Idempotency-Key": key or f"den3d-client-{uuid.uuid4()}"}
     if cloud is not None:
         body, media = _cloud_body(cloud)
-        return _Request("POST", "/v1/teach/cloud", params={**params, "label": label},
-                        content=body, headers={**headers, "Content-Type": media}, waits=wait)
+        return _Request(
+            "POST",
+            "/v1/teach/cloud",
+            params={**params, "label": label},
+            content=body,
+            headers={**headers, "Content-Type": media},
+            waits=wait,
+        )
     if views is not None:
-        return _Request("POST", "/v1/teach", params=params, files=multipart_views(views),
-                        data={"label": label}, headers=headers, waits=wait)
+        return _Request(
+            "POST",
+            "/v1/teach",
+            params=params,
+            files=multipart_views(views),
+            data={"label": label},
+            headers=headers,
+            waits=wait,
+        )
     assert examples is not None
     body_json = {"label": label, "examples": json_examples(examples)}
-    return _Request("POST", "/v1/teach", params=params, json=body_json, headers=headers,
-                    waits=wait)
+    return _Request("POST", "/v1/teach", params=params, json=body_json, headers=headers, waits=wait)
 
 
 def _correct(recognition_id: str, label: str, wait: bool, key: str | None) -> _Request:
     return _Request(
-        "POST", "/v1/correct",
+        "POST",
+        "/v1/correct",
         params={"wait": "true"} if wait else {},
         json={"recognition_id": recognition_id, "label": label},
         headers={"Idempotency-Key": key or f"den3d-client-{uuid.uuid4()}"},
@@ -263,8 +280,11 @@ def _problem(response: httpx.Response) -> Den3dAPIError:
         problem = Problem.model_validate(response.json())
     except (ValueError, ValidationError):
         # Not from den3d itself (a proxy, a crashed worker): keep what it said, briefly.
-        problem = Problem(title=response.reason_phrase or "HTTP error",
-                          status=response.status_code, detail=response.text[:500])
+        problem = Problem(
+            title=response.reason_phrase or "HTTP error",
+            status=response.status_code,
+            detail=response.text[:500],
+        )
     return Den3dAPIError(problem, response.headers)
 
 
@@ -396,11 +416,16 @@ class Den3dClient:
 
         ``wait=True`` blocks until the learning job ends (the answer then carries the job).
         """
-        return self._call(_teach(label, views, examples, cloud, wait, idempotency_key),
-                          TeachAccepted)
+        return self._call(
+            _teach(label, views, examples, cloud, wait, idempotency_key), TeachAccepted
+        )
 
     def correct(
-        self, recognition_id: str, label: str, *, wait: bool = False,
+        self,
+        recognition_id: str,
+        label: str,
+        *,
+        wait: bool = False,
         idempotency_key: str | None = None,
     ) -> TeachAccepted:
         """Tell the service a kept recognition really was ``label``."""
@@ -421,8 +446,9 @@ class Den3dClient:
 
     def activate(self, version: int) -> ModelVersionDetail:
         """Roll back or forward to ``version`` (needs an admin key)."""
-        return self._call(_Request("POST", f"/v1/models/{int(version)}/activate"),
-                          ModelVersionDetail)
+        return self._call(
+            _Request("POST", f"/v1/models/{int(version)}/activate"), ModelVersionDetail
+        )
 
     def job(self, job_id: str) -> Job:
         return self._call(_Request("GET", f"/v1/jobs/{job_id}"), Job)
@@ -535,15 +561,21 @@ class AsyncDen3dClient:
         wait: bool = False,
         idempotency_key: str | None = None,
     ) -> TeachAccepted:
-        return await self._call(_teach(label, views, examples, cloud, wait, idempotency_key),
-                                TeachAccepted)
+        return await self._call(
+            _teach(label, views, examples, cloud, wait, idempotency_key), TeachAccepted
+        )
 
     async def correct(
-        self, recognition_id: str, label: str, *, wait: bool = False,
+        self,
+        recognition_id: str,
+        label: str,
+        *,
+        wait: bool = False,
         idempotency_key: str | None = None,
     ) -> TeachAccepted:
-        return await self._call(_correct(recognition_id, label, wait, idempotency_key),
-                                TeachAccepted)
+        return await self._call(
+            _correct(recognition_id, label, wait, idempotency_key), TeachAccepted
+        )
 
     async def recognition_views(self, recognition_id: str) -> bytes:
         response = await self._send(_Request("GET", f"/v1/recognitions/{recognition_id}/views.png"))
@@ -558,8 +590,9 @@ class AsyncDen3dClient:
         return await self._call(_Request("GET", f"/v1/models/{int(version)}"), ModelVersionDetail)
 
     async def activate(self, version: int) -> ModelVersionDetail:
-        return await self._call(_Request("POST", f"/v1/models/{int(version)}/activate"),
-                                ModelVersionDetail)
+        return await self._call(
+            _Request("POST", f"/v1/models/{int(version)}/activate"), ModelVersionDetail
+        )
 
     async def job(self, job_id: str) -> Job:
         return await self._call(_Request("GET", f"/v1/jobs/{job_id}"), Job)

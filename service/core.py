@@ -437,9 +437,7 @@ class Den3dService:
                 _refuse_lookalike(session, label)
                 category = category_repository.get_or_create(session, label)
                 active = model_repository.get_active(session)
-                job = job_repository.enqueue_learn_job(
-                    session, active.version if active else None
-                )
+                job = job_repository.enqueue_learn_job(session, active.version if active else None)
                 rows = [
                     NewExample(
                         features=encode_features(f),

@@ -106,11 +106,21 @@ class Unavailable(ServiceError):
 
 
 def problem(
-    status: int, title: str, detail: str, request: Request, headers: dict[str, str] | None = None,
+    status: int,
+    title: str,
+    detail: str,
+    request: Request,
+    headers: dict[str, str] | None = None,
     **extra: Any,
 ) -> JSONResponse:
-    body = {"type": "about:blank", "title": title, "status": status, "detail": detail,
-            "instance": request.url.path, **extra}
+    body = {
+        "type": "about:blank",
+        "title": title,
+        "status": status,
+        "detail": detail,
+        "instance": request.url.path,
+        **extra,
+    }
     return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
 
 
@@ -148,7 +158,10 @@ def install_handlers(app: FastAPI) -> None:
             # A lock wait that ran out is contention, not an outage: no warning, short retry.
             log.info("database busy on %s: %s", request.url.path, exc)
             return problem(
-                status, title, "the database is busy with other writes; retry in 1 s", request,
+                status,
+                title,
+                "the database is busy with other writes; retry in 1 s",
+                request,
                 headers,
             )
         if isinstance(exc, StorageUnavailableError):
@@ -166,13 +179,13 @@ def install_handlers(app: FastAPI) -> None:
         ]
         first = errors[0] if errors else {"loc": [], "msg": "invalid request"}
         where = ".".join(str(p) for p in first["loc"])
-        return problem(422, "Invalid request", f"{where}: {first['msg']}", request,
-                       errors=errors)
+        return problem(422, "Invalid request", f"{where}: {first['msg']}", request, errors=errors)
 
     async def http(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, StarletteHTTPException)
-        return problem(exc.status_code, str(exc.detail), str(exc.detail), request,
-                       dict(exc.headers or {}))
+        return problem(
+            exc.status_code, str(exc.detail), str(exc.detail), request, dict(exc.headers or {})
+        )
 
     async def disconnected(request: Request, exc: Exception) -> JSONResponse:
         # The client went away mid-body (or the body deadline cut it off): nobody will read an
@@ -217,7 +230,7 @@ def document_problems(app: FastAPI) -> None:
         text = json.dumps(schema["paths"])
         components = schema.get("components", {}).get("schemas", {})
         for unused in ("HTTPValidationError", "ValidationError"):
-            if f"/{unused}\"" not in text:
+            if f'/{unused}"' not in text:
                 components.pop(unused, None)
         app.openapi_schema = schema
         return schema

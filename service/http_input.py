@@ -64,8 +64,9 @@ def image_too_large(where: str, max_bytes: int) -> PayloadTooLarge:
 
 def decode_b64_views(views: list[str], max_bytes: int, where: str = "views") -> list[bytes]:
     if len(views) != 3:
-        raise Unprocessable(f"{where}: expected exactly 3 views (view_0, view_1, view_2), "
-                            f"got {len(views)}")
+        raise Unprocessable(
+            f"{where}: expected exactly 3 views (view_0, view_1, view_2), got {len(views)}"
+        )
     out = []
     for i, item in enumerate(views):
         if len(item) > (max_bytes * 4) // 3 + 8:

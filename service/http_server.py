@@ -95,7 +95,9 @@ def _response(status: int, reason: str, detail: str, extra: bytes = b"") -> byte
     return (
         f"HTTP/1.1 {status} {reason}\r\n".encode("ascii")
         + b"content-type: text/plain; charset=utf-8\r\n"
-        + b"content-length: " + str(len(body)).encode("ascii") + b"\r\n"
+        + b"content-length: "
+        + str(len(body)).encode("ascii")
+        + b"\r\n"
         + extra
         + b"connection: close\r\n\r\n"
         + body
@@ -133,8 +135,12 @@ class _ConnectionGuard:
         if len(self.connections) > self.limits.max_connections:
             self._refuse(
                 "over max_connections",
-                _response(503, "Service Unavailable", "too many connections; retry shortly",
-                          b"retry-after: 1\r\n"),
+                _response(
+                    503,
+                    "Service Unavailable",
+                    "too many connections; retry shortly",
+                    b"retry-after: 1\r\n",
+                ),
             )
             return
         # A fresh connection that sends nothing is bounded by the header timeout too.
@@ -153,8 +159,11 @@ class _ConnectionGuard:
         if self._phase == _HEADERS and not self._headers_fit(data):
             self._refuse(
                 "header block over max_header_bytes",
-                _response(431, "Request Header Fields Too Large",
-                          f"request line and headers exceed {self.limits.max_header_bytes} bytes"),
+                _response(
+                    431,
+                    "Request Header Fields Too Large",
+                    f"request line and headers exceed {self.limits.max_header_bytes} bytes",
+                ),
             )
             return
         super().data_received(data)  # type: ignore[misc]
@@ -331,7 +340,10 @@ def fit_to_open_files(limits: ConnectionLimits, open_files: int) -> ConnectionLi
     fitted = max(1, open_files - FD_RESERVE)
     log.warning(
         "max_connections=%s does not fit the open-files limit %s (%s kept for files): using %s",
-        limits.max_connections, open_files, FD_RESERVE, fitted,
+        limits.max_connections,
+        open_files,
+        FD_RESERVE,
+        fitted,
     )
     return dataclasses.replace(limits, max_connections=fitted)
 

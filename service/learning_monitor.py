@@ -97,7 +97,8 @@ def assess(
         queued = snapshot.jobs.get(JobStatus.QUEUED.value, 0)
         age = snapshot.oldest_queued_age_s(now)
         waiting = (
-            f"; {queued} job(s) queued, the oldest for {age:.0f} s" if queued and age is not None
+            f"; {queued} job(s) queued, the oldest for {age:.0f} s"
+            if queued and age is not None
             else ""
         )
         if supervisor is not None and supervisor.state != SupervisorState.STOPPED:
@@ -242,7 +243,8 @@ class LearningCollector(Collector):
                 jobs.add_metric([job_status], n)
             yield jobs
             yield _gauge(
-                "den3d_rehearsal_examples", "Stored examples (rehearsal store size)",
+                "den3d_rehearsal_examples",
+                "Stored examples (rehearsal store size)",
                 snap.rehearsal_examples,
             )
             yield _gauge(

@@ -32,15 +32,21 @@ class Metrics:
         ProcessCollector(registry=self.registry)
         PlatformCollector(registry=self.registry)
         self.requests = Counter(
-            "den3d_http_requests_total", "HTTP requests", ["route", "method", "status"],
+            "den3d_http_requests_total",
+            "HTTP requests",
+            ["route", "method", "status"],
             registry=self.registry,
         )
         self.latency = Histogram(
-            "den3d_http_request_seconds", "HTTP request latency", ["route", "method"],
-            buckets=LATENCY_BUCKETS, registry=self.registry,
+            "den3d_http_request_seconds",
+            "HTTP request latency",
+            ["route", "method"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
         )
         self.active_version = Gauge(
-            "den3d_active_model_version", "Model version this process serves",
+            "den3d_active_model_version",
+            "Model version this process serves",
             registry=self.registry,
         )
         self.categories = Gauge(
@@ -53,7 +59,8 @@ class Metrics:
             "den3d_learning_job_seconds",
             "Wall time of the last attempt of succeeded learn jobs (all workers, from the jobs "
             "table; the same on every API replica)",
-            buckets=JOB_BUCKETS, registry=self.registry,
+            buckets=JOB_BUCKETS,
+            registry=self.registry,
         )
         self.learning_refresh_errors = Counter(
             "den3d_learning_stats_refresh_errors_total",
@@ -64,7 +71,8 @@ class Metrics:
             "den3d_recognitions_total",
             "Recognitions answered, by whether the object was known (known=false: the service "
             "asked to be taught)",
-            ["known"], registry=self.registry,
+            ["known"],
+            registry=self.registry,
         )
         self.recognitions_dropped = Counter(
             "den3d_recognitions_not_stored_total",
@@ -120,4 +128,3 @@ class MetricsMiddleware:
             method = str(scope["method"])
             metrics.requests.labels(route, method, str(status)).inc()
             metrics.latency.labels(route, method).observe(time.perf_counter() - t0)
-

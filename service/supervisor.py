@@ -182,9 +182,7 @@ class WorkerSupervisor:
     def status(self) -> SupervisorStatus:
         with self._lock:
             pid = self._proc.pid if self._proc is not None and self._proc.poll() is None else None
-            return SupervisorStatus(
-                self._state, pid, self._restarts, self._last_exit, self._detail
-            )
+            return SupervisorStatus(self._state, pid, self._restarts, self._last_exit, self._detail)
 
     def wait_for(self, state: SupervisorState, timeout: float) -> bool:
         """Block until the supervisor is in ``state`` (True) or ``timeout`` passes (False)."""
@@ -241,7 +239,12 @@ class WorkerSupervisor:
         log.warning(
             "learning worker pid %s %s; restarting it in %.1f s (%d crash(es) within %g s; "
             "gives up at %d)",
-            pid, how, delay, recent, policy.window_s, policy.max_crashes,
+            pid,
+            how,
+            delay,
+            recent,
+            policy.window_s,
+            policy.max_crashes,
         )
         if self._stopping.wait(delay):
             return False

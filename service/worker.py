@@ -211,7 +211,8 @@ class LearningWorker:
             # serial) learned them into the version active now: name it, so a ?wait=true teach
             # can tell which version serves what it taught.
             self._finish(
-                job_id, "succeeded",
+                job_id,
+                "succeeded",
                 message=f"nothing new to learn: an earlier job learned these examples into "
                 f"version {started_on}",
                 outcome=JobOutcome.NOTHING_TO_LEARN,

@@ -315,4 +315,3 @@ def update_features(
     result = session.execute(update(Example).where(Example.id == example_id).values(**values))
     if rowcount(result) == 0:
         raise NotFoundError(f"example {example_id} not found")
-

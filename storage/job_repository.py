@@ -46,7 +46,6 @@ MAX_CLAIM_ROUNDS = 100
 _FINAL_STATUSES = (JobStatus.SUCCEEDED.value, JobStatus.FAILED.value)
 
 
-
 def enqueue_learn_job(
     session: Session, base_version: int | None, *, max_attempts: int = DEFAULT_MAX_ATTEMPTS
 ) -> Job:

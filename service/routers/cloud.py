@@ -110,8 +110,10 @@ def points_from_npy(raw: bytes, settings: Settings) -> np.ndarray:
     names = dtype.names or ()
     if names:
         fields: dict[str, Any] = dict(dtype.fields or {})
-        if not {"x", "y", "z"} <= set(names) or len(shape) != 1 or any(
-            fields[n][0].shape != () or fields[n][0].kind not in "fiu" for n in "xyz"
+        if (
+            not {"x", "y", "z"} <= set(names)
+            or len(shape) != 1
+            or any(fields[n][0].shape != () or fields[n][0].kind not in "fiu" for n in "xyz")
         ):
             raise Unprocessable(
                 "a structured array needs numeric scalar fields x, y, z and shape (N,); got "

@@ -99,10 +99,10 @@ def test_database_outage_readyz_503_recognize_serves_teach_503_then_recovers(
         # Nothing can be kept for `correct`: once the registry's poll or the write-behind
         # store (service/recognition_log.py) has seen the outage, answers carry no id.
         wait_until(
-            lambda: client.post("/v1/recognize", files=views, headers=READ).json()[
-                "recognition_id"
-            ]
-            is None,
+            lambda: (
+                client.post("/v1/recognize", files=views, headers=READ).json()["recognition_id"]
+                is None
+            ),
             10,
             "recognize to stop promising ids it cannot keep",
         )

@@ -53,7 +53,6 @@ CHECKS = [
 ]
 
 
-
 def _without_security(document: dict) -> dict:  # type: ignore[type-arg]
     """The contract minus its Bearer declarations: every call carries the admin key, and
     schemathesis would otherwise count "key header removed, then re-added by us" as accepted

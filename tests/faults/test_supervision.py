@@ -129,7 +129,8 @@ def test_kill9_of_the_supervised_worker_mid_job_recovers_without_an_operator(
         assert nxt["result_version"] > v2
         wait_until(
             lambda: client.get("/readyz").json()["active_version"] == nxt["result_version"],
-            10, "the API to serve the new version",
+            10,
+            "the API to serve the new version",
         )
     finally:
         stop.set()
@@ -139,7 +140,9 @@ def test_kill9_of_the_supervised_worker_mid_job_recovers_without_an_operator(
     final = client.get("/readyz").json()
     learning = final["learning"]
     assert (learning["status"], learning["supervisor"], learning["worker_restarts"]) == (
-        "ok", "running", 1,
+        "ok",
+        "running",
+        1,
     )
     metrics = client.get("/metrics").text
     assert "den3d_worker_supervisor_restarts_total 1.0" in metrics

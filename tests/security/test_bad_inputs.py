@@ -86,21 +86,33 @@ def test_odd_images_get_an_answer_never_a_5xx(
 
 JSON_VALUES = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
-    lambda children: st.lists(children, max_size=5)
-    | st.dictionaries(
-        st.sampled_from(["views", "label", "examples", "points", "top_k", "recognition_id", "x"]),
-        children,
-        max_size=4,
+    lambda children: (
+        st.lists(children, max_size=5)
+        | st.dictionaries(
+            st.sampled_from(
+                ["views", "label", "examples", "points", "top_k", "recognition_id", "x"]
+            ),
+            children,
+            max_size=4,
+        )
     ),
     max_leaves=30,
 )
 
-JSON_ROUTES = ["/v1/recognize", "/v1/teach", "/v1/correct", "/v1/recognize/cloud",
-               "/v1/teach/cloud"]
+JSON_ROUTES = [
+    "/v1/recognize",
+    "/v1/teach",
+    "/v1/correct",
+    "/v1/recognize/cloud",
+    "/v1/teach/cloud",
+]
 
 
-@settings(max_examples=60, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(value=JSON_VALUES, route=st.sampled_from(JSON_ROUTES), depth=st.integers(0, 3000))
 def test_any_json_body_gets_a_4xx_with_a_reason(
     make_client: Callable[..., TestClient], value: Any, route: str, depth: int

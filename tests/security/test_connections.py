@@ -45,9 +45,9 @@ LIMITS_ENV = {
 
 
 @pytest.fixture(scope="module", params=["httptools", "h11"])
-def server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
-    ApiProcess
-]:
+def server(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[ApiProcess]:
     """One ``den3d serve`` per parser (no worker, fresh SQLite) for all tests of the module."""
     impl = request.param
     tmp = tmp_path_factory.mktemp(f"connections-{impl}")
@@ -140,7 +140,7 @@ def test_oversized_headers_get_431_fast_while_healthz_answers(server: ApiProcess
     latencies = [healthz_ok(server) for _ in range(5)]
     thread.join(timeout=30)
     assert not thread.is_alive()
-    (data, seconds), = answer
+    ((data, seconds),) = answer
     assert data.startswith(b"HTTP/1.1 431 "), data[:200]
     assert b"connection: close" in data.lower()
     assert seconds < 1.0 + SLACK_S

@@ -125,8 +125,11 @@ def open_client(make_client: Callable[..., TestClient]) -> TestClient:
         {"Origin": "https://evil.example", "Host": "localhost:8000"},
         {"Origin": "null"},
         {"Sec-Fetch-Site": "cross-site"},
-        {"Origin": "https://evil.example", "Host": "rebind.evil.example:8000",
-         "Content-Type": "text/plain"},
+        {
+            "Origin": "https://evil.example",
+            "Host": "rebind.evil.example:8000",
+            "Content-Type": "text/plain",
+        },
     ],
 )
 def test_open_mode_refuses_rebinding_and_cross_site_writes(
@@ -155,8 +158,9 @@ def test_open_mode_serves_local_clients(open_client: TestClient, headers: dict[s
 
 def test_open_mode_reads_from_a_foreign_host_are_refused_too(open_client: TestClient) -> None:
     assert open_client.get("/v1/models", headers={"Host": "evil.example"}).status_code == 403
-    assert open_client.get("/v1/models", headers={"Origin": "https://evil.example"}).status_code \
-        == 200  # a cross-origin read: the browser withholds the answer (no CORS headers)
+    assert (
+        open_client.get("/v1/models", headers={"Origin": "https://evil.example"}).status_code == 200
+    )  # a cross-origin read: the browser withholds the answer (no CORS headers)
 
 
 def test_keyed_mode_has_no_host_restriction(make_client: Callable[..., TestClient]) -> None:
@@ -211,8 +215,9 @@ def test_model_versions_are_canonical_integers(
     assert client.get("/v1/models/1", headers=READ).status_code == 404
 
 
-@pytest.mark.parametrize("path", ["/v1/jobs/%00abc", "/v1/jobs/a%1b%5b2Jb",
-                                  "/v1/recognitions/%00/views.png"])
+@pytest.mark.parametrize(
+    "path", ["/v1/jobs/%00abc", "/v1/jobs/a%1b%5b2Jb", "/v1/recognitions/%00/views.png"]
+)
 def test_control_characters_in_ids_are_422(
     make_client: Callable[..., TestClient], path: str
 ) -> None:
@@ -330,8 +335,9 @@ def test_tiny_or_sliver_views_are_422_naming_the_view(
         if r.status_code == 422:
             detail = r.json()["detail"]
             assert "view_1" in detail and f"{size[0]}x{size[1]}" in detail and why in detail
-    r = client.post("/v1/teach", json={"label": "cup", "examples": [{"views": b64(views)}]},
-                    headers=TEACH)
+    r = client.post(
+        "/v1/teach", json={"label": "cup", "examples": [{"views": b64(views)}]}, headers=TEACH
+    )
     assert r.status_code == 422 and "view_1" in r.json()["detail"]
 
 
@@ -340,8 +346,9 @@ def test_a_cloud_with_too_many_points_is_refused_before_parsing(
 ) -> None:
     client = make_client(max_cloud_points=1000)
     body = json.dumps({"points": [[0.1, 0.2, 0.3]] * 5000}).encode()
-    r = client.post("/v1/recognize/cloud", content=body,
-                    headers={**READ, "Content-Type": "application/json"})
+    r = client.post(
+        "/v1/recognize/cloud", content=body, headers={**READ, "Content-Type": "application/json"}
+    )
     assert r.status_code == 413 and "too many points" in r.json()["detail"]
 
 
@@ -360,8 +367,10 @@ def test_a_million_example_teach_is_refused_at_once(
     [
         {"DEN3D_API_KEYS": "admin:SuperSecretAdminKey123,teach:short"},
         {"DEN3D_API_KEYS": "admin:SuperSecretAdminKey123", "DEN3D_PORT": "0"},
-        {"DEN3D_DATABASE_URL": "postgresql://den3d:SuperSecretAdminKey123@127.0.0.1:1/x",
-         "DEN3D_IMAGE_SIZE": "33"},
+        {
+            "DEN3D_DATABASE_URL": "postgresql://den3d:SuperSecretAdminKey123@127.0.0.1:1/x",
+            "DEN3D_IMAGE_SIZE": "33",
+        },
     ],
 )
 def test_a_refused_start_prints_no_secret(env: dict[str, str]) -> None:

@@ -119,7 +119,9 @@ def test_a_lock_wait_that_runs_out_is_busy_not_an_outage(server: ApiProcess) -> 
     try:
         with server.client() as client:
             r = client.post(
-                "/v1/teach", data={"label": "locked"}, files=multipart(synthetic_triplet(2)),
+                "/v1/teach",
+                data={"label": "locked"},
+                files=multipart(synthetic_triplet(2)),
                 headers=TEACH,
             )
     finally:

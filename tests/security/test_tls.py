@@ -34,10 +34,27 @@ def certificate(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     tmp = tmp_path_factory.mktemp("tls")
     cert, key = tmp / "cert.pem", tmp / "key.pem"
     subprocess.run(
-        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
-         "-subj", "/CN=127.0.0.1", "-addext", "subjectAltName=IP:127.0.0.1",
-         "-keyout", str(key), "-out", str(cert)],
-        check=True, capture_output=True, timeout=60,
+        [
+            "openssl",
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-days",
+            "1",
+            "-subj",
+            "/CN=127.0.0.1",
+            "-addext",
+            "subjectAltName=IP:127.0.0.1",
+            "-keyout",
+            str(key),
+            "-out",
+            str(cert),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
     )
     return cert, key
 
@@ -132,8 +149,10 @@ def test_x_forwarded_for_is_believed_from_a_configured_proxy(tls_api: TlsApi) ->
     assert "203.0.113.7" in line
 
 
-@pytest.mark.parametrize("env", [{"DEN3D_TLS_CERTFILE": "/etc/den3d/cert.pem"},
-                                 {"DEN3D_TLS_KEYFILE": "/etc/den3d/key.pem"}])
+@pytest.mark.parametrize(
+    "env",
+    [{"DEN3D_TLS_CERTFILE": "/etc/den3d/cert.pem"}, {"DEN3D_TLS_KEYFILE": "/etc/den3d/key.pem"}],
+)
 def test_a_half_configured_pair_is_refused_at_start(
     env: dict[str, str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -144,7 +163,10 @@ def test_a_half_configured_pair_is_refused_at_start(
     started = time.monotonic()
     out = subprocess.run(
         [sys.executable, "-m", "service.cli", "serve", "--port", str(free_port())],
-        env={"PATH": "/usr/bin:/bin", **env}, capture_output=True, text=True, timeout=120,
+        env={"PATH": "/usr/bin:/bin", **env},
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert out.returncode != 0
     assert "go together" in out.stderr
@@ -155,10 +177,16 @@ def test_unreadable_tls_files_stop_serve_with_a_clear_message(tmp_path: Path) ->
     missing = tmp_path / "nope.pem"
     out = subprocess.run(
         [sys.executable, "-m", "service.cli", "serve", "--port", str(free_port())],
-        env={"PATH": "/usr/bin:/bin", "DEN3D_TLS_CERTFILE": str(missing),
-             "DEN3D_TLS_KEYFILE": str(missing), "DEN3D_START_WORKER": "false",
-             "DEN3D_DATABASE_URL": f"sqlite:///{tmp_path / 'den3d.db'}"},
-        capture_output=True, text=True, timeout=120,
+        env={
+            "PATH": "/usr/bin:/bin",
+            "DEN3D_TLS_CERTFILE": str(missing),
+            "DEN3D_TLS_KEYFILE": str(missing),
+            "DEN3D_START_WORKER": "false",
+            "DEN3D_DATABASE_URL": f"sqlite:///{tmp_path / 'den3d.db'}",
+        },
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert out.returncode != 0
     assert "does not exist or is not readable" in out.stderr

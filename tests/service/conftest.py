@@ -43,9 +43,7 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str
 
 
 @pytest.fixture
-def make_client(
-    database_url: str, backbone: Backbone
-) -> Iterator[Callable[..., TestClient]]:
+def make_client(database_url: str, backbone: Backbone) -> Iterator[Callable[..., TestClient]]:
     clients: list[TestClient] = []
 
     def make(**overrides: Any) -> TestClient:

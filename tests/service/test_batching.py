@@ -53,8 +53,9 @@ def batcher_factory() -> Iterator[Callable[..., MicroBatcher]]:
     made: list[MicroBatcher] = []
 
     def make(fn: Callable[[torch.Tensor], np.ndarray], **kw: float) -> MicroBatcher:
-        b = MicroBatcher(fn, max_size=int(kw.get("max_size", 8)),
-                         max_wait_ms=kw.get("max_wait_ms", 20.0))
+        b = MicroBatcher(
+            fn, max_size=int(kw.get("max_size", 8)), max_wait_ms=kw.get("max_wait_ms", 20.0)
+        )
         made.append(b)
         return b
 
@@ -98,8 +99,10 @@ def test_concurrent_calls_share_backbone_calls_and_get_their_own_rows(
 def test_real_backbone_gives_the_same_features_batched_and_alone(
     backbone: Backbone, coil20: Path, batcher_factory: Callable[..., MicroBatcher]
 ) -> None:
-    triplets = [stack_tensors([ViewTriplet.from_images(coil20_triplet(coil20, obj, 12))])
-                for obj in range(1, 9)]
+    triplets = [
+        stack_tensors([ViewTriplet.from_images(coil20_triplet(coil20, obj, 12))])
+        for obj in range(1, 9)
+    ]
     alone = [backbone.embed(t) for t in triplets]
     batcher = batcher_factory(backbone.embed, max_size=8, max_wait_ms=200)
     results = concurrently(lambda i: batcher.embed(triplets[i]), 8)
@@ -118,8 +121,9 @@ def test_per_view_fusion_batches_three_views_per_triplet(
     views and each caller gets its own pooled rows, equal to embedding it alone."""
     bb = build_backbone(image_size=128, num_threads=1, fusion="per-view-max-colour")
     fusion = bb.fusion
-    triplets = [ViewTriplet.from_images(coil20_triplet(coil20, obj, 12), colour=True)
-                for obj in range(1, 7)]
+    triplets = [
+        ViewTriplet.from_images(coil20_triplet(coil20, obj, 12), colour=True) for obj in range(1, 7)
+    ]
     alone = [bb.embed_triplets([t]) for t in triplets]
     calls: list[int] = []
 
@@ -204,16 +208,21 @@ def test_service_recognize_answers_the_same_batched_and_unbatched(
     batched = make_client(batch_max_size=8, batch_max_wait_ms=200)
     for obj in (1, 2, 3):
         for start in (0, 4, 8):
-            r = batched.post("/v1/teach", data={"label": f"obj{obj}"},
-                             files=multipart(coil20_triplet(coil20, obj, start)), headers=TEACH)
+            r = batched.post(
+                "/v1/teach",
+                data={"label": f"obj{obj}"},
+                files=multipart(coil20_triplet(coil20, obj, start)),
+                headers=TEACH,
+            )
             assert r.status_code == 202, r.text
     run_worker(batched)
     unbatched = make_client(batch_max_size=0)
     unbatched_svc = service_of(unbatched)
     unbatched_svc.registry.refresh()
     svc = service_of(batched)
-    triplets = [svc.triplet_from_images(coil20_triplet(coil20, 1 + i % 3, 12 + i))
-                for i in range(8)]
+    triplets = [
+        svc.triplet_from_images(coil20_triplet(coil20, 1 + i % 3, 12 + i)) for i in range(8)
+    ]
     results = concurrently(lambda i: svc.recognize(triplets[i], top_k=3), 8)
     sizes = []
     for triplet, result in zip(triplets, results, strict=True):
@@ -232,8 +241,12 @@ def test_decode_and_embed_run_off_the_event_loop(
 ) -> None:
     client = make_client()
     for obj in (1, 2):
-        r = client.post("/v1/teach", data={"label": f"obj{obj}"},
-                        files=multipart(coil20_triplet(coil20, obj, 0)), headers=TEACH)
+        r = client.post(
+            "/v1/teach",
+            data={"label": f"obj{obj}"},
+            files=multipart(coil20_triplet(coil20, obj, 0)),
+            headers=TEACH,
+        )
         assert r.status_code == 202, r.text
     run_worker(client)
     svc = service_of(client)
@@ -260,8 +273,9 @@ def test_decode_and_embed_run_off_the_event_loop(
     monkeypatch.setattr(svc.batcher, "embed", checked_embed)
     backbone_before = svc.backbone
     for start in (12, 13):
-        r = client.post("/v1/recognize", files=multipart(coil20_triplet(coil20, 1, start)),
-                        headers=TEACH)
+        r = client.post(
+            "/v1/recognize", files=multipart(coil20_triplet(coil20, 1, start)), headers=TEACH
+        )
         assert r.status_code == 200, r.text
     assert on_loop == [False] * 4  # decode + embed per request, both in the threadpool
     assert svc.backbone is backbone_before  # loaded once, never per request

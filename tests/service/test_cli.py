@@ -26,9 +26,7 @@ DB_COMMANDS = (
 )
 
 
-def run_cli(
-    args: list[str], monkeypatch: pytest.MonkeyPatch, database_url: str
-) -> tuple[int, str]:
+def run_cli(args: list[str], monkeypatch: pytest.MonkeyPatch, database_url: str) -> tuple[int, str]:
     """``den3d ARGS`` in this process against ``database_url``: (exit status, stdout+stderr)."""
     monkeypatch.setenv("DEN3D_DATABASE_URL", database_url)
     try:
@@ -54,8 +52,11 @@ def test_every_argument_of_every_command_has_help() -> None:
     # The walk really reached the subcommands (bench/loadtest/evaluate parse their own
     # arguments in tooling/: tests/tooling/test_commands.py walks those).
     assert len(arguments) > 25
-    missing = [f"{path} {'/'.join(a.option_strings) or a.dest}"
-               for path, a in arguments if not (a.help or "").strip()]
+    missing = [
+        f"{path} {'/'.join(a.option_strings) or a.dest}"
+        for path, a in arguments
+        if not (a.help or "").strip()
+    ]
     assert missing == []
 
 
@@ -94,8 +95,13 @@ def test_an_unreachable_database_is_named_with_its_password_masked(
     assert "Sup3rSecretPassw0rd" not in message
 
 
-@pytest.mark.parametrize("url", ["mysql://den3d:Sup3rSecretPassw0rd@db/den3d",
-                                 "postgresql+psycopg//den3d:Sup3rSecretPassw0rd@db/den3d"])
+@pytest.mark.parametrize(
+    "url",
+    [
+        "mysql://den3d:Sup3rSecretPassw0rd@db/den3d",
+        "postgresql+psycopg//den3d:Sup3rSecretPassw0rd@db/den3d",
+    ],
+)
 def test_a_url_den3d_cannot_use_is_refused_without_repeating_it(
     url: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -108,8 +114,14 @@ def test_the_default_url_in_another_directory_creates_nothing(tmp_path: Path) ->
     """As an operator runs it: the real command line, the default URL, a stray directory."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("DEN3D_")}
     for args in DB_COMMANDS:
-        done = subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=tmp_path,
-                              env=env, capture_output=True, text=True, timeout=120)
+        done = subprocess.run(
+            [sys.executable, "-m", "service.cli", *args],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert done.returncode != 0, args
         assert "no database at sqlite:///./var/den3d.db" in done.stderr, done.stderr
     assert list(tmp_path.iterdir()) == []
@@ -127,24 +139,31 @@ def test_listing_does_not_load_torch(tmp_path: Path) -> None:
         "main(['models', 'list']); main(['jobs', 'list'])\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
     )
-    env = {**{k: v for k, v in os.environ.items() if not k.startswith("DEN3D_")},
-           "DEN3D_DATABASE_URL": url}
-    done = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True,
-                          text=True, timeout=120)
+    env = {
+        **{k: v for k, v in os.environ.items() if not k.startswith("DEN3D_")},
+        "DEN3D_DATABASE_URL": url,
+    }
+    done = subprocess.run(
+        [sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 0, done.stderr
     assert "no model versions yet" in done.stdout
 
 
 def teach(client: TestClient, label: str, category: int) -> None:
-    body = {"label": label,
-            "examples": [{"views": b64(synthetic_triplet(category, v))} for v in range(3)]}
+    body = {
+        "label": label,
+        "examples": [{"views": b64(synthetic_triplet(category, v))} for v in range(3)],
+    }
     assert client.post("/v1/teach", json=body).status_code == 202
     run_worker(client)
 
 
 def test_models_and_jobs_on_a_service_database(
-    make_client: Callable[..., TestClient], database_url: str,
-    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+    make_client: Callable[..., TestClient],
+    database_url: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     client = make_client(api_keys="")  # open on loopback: this test is about the CLI
     teach(client, "ellipse", 0)  # the first category: the job succeeds, no version yet
@@ -159,9 +178,11 @@ def test_models_and_jobs_on_a_service_database(
     assert run_cli(["jobs", "list"], monkeypatch, database_url) == (0, "")
     jobs = capsys.readouterr().out
     assert "vNone" not in jobs
-    assert [("result=v2" in j, "result=v1" in j, "result=-" in j)
-            for j in jobs.splitlines()] == [(True, False, False), (False, True, False),
-                                            (False, False, True)]
+    assert [("result=v2" in j, "result=v1" in j, "result=-" in j) for j in jobs.splitlines()] == [
+        (True, False, False),
+        (False, True, False),
+        (False, False, True),
+    ]
 
     assert run_cli(["models", "show", "2"], monkeypatch, database_url) == (0, "")
     assert "categories: ['ellipse', 'rectangle', 'triangle']" in capsys.readouterr().out

@@ -31,8 +31,9 @@ from tests.service.conftest import run_worker
 TEACH_KEY, ADMIN_KEY, READ_KEY = "teach-key-0000-0001", "admin-key-0000-0001", "read-key-0000-0001"
 
 
-def test_every_method_returns_the_server_models(client: TestClient, coil20: Path,
-                                                tmp_path: Path) -> None:
+def test_every_method_returns_the_server_models(
+    client: TestClient, coil20: Path, tmp_path: Path
+) -> None:
     den3d = Den3dClient(api_key=ADMIN_KEY, http=client)
     with pytest.raises(Den3dAPIError) as caught:
         den3d.recognize(coil20_triplet(coil20, 1, 0))
@@ -108,14 +109,19 @@ def test_async_client_against_the_real_app(client: TestClient, coil20: Path) -> 
 
 
 # --------------------------------------------------------------------- retry rules (no server)
-PROBLEM = {"type": "about:blank", "title": "Service unavailable", "status": 503,
-           "detail": "database unavailable", "instance": "/v1/teach"}
+PROBLEM = {
+    "type": "about:blank",
+    "title": "Service unavailable",
+    "status": 503,
+    "detail": "database unavailable",
+    "instance": "/v1/teach",
+}
 ACCEPTED = {"job_id": "j1", "category": "mug", "examples_stored": 1}
 
 
-def scripted(answers: list[httpx.Response | Exception]) -> tuple[
-    httpx.MockTransport, list[httpx.Request]
-]:
+def scripted(
+    answers: list[httpx.Response | Exception],
+) -> tuple[httpx.MockTransport, list[httpx.Request]]:
     seen: list[httpx.Request] = []
 
     def handler(request: httpx.Request) -> httpx.Response:
@@ -128,9 +134,9 @@ def scripted(answers: list[httpx.Response | Exception]) -> tuple[
     return httpx.MockTransport(handler), seen
 
 
-def make(answers: list[httpx.Response | Exception], **kw: object) -> tuple[
-    Den3dClient, list[httpx.Request], list[float]
-]:
+def make(
+    answers: list[httpx.Response | Exception], **kw: object
+) -> tuple[Den3dClient, list[httpx.Request], list[float]]:
     transport, seen = scripted(answers)
     waits: list[float] = []
     http = httpx.Client(transport=transport, base_url="http://den3d")
@@ -144,8 +150,9 @@ def problem(status: int, retry_after: str | None = None) -> httpx.Response:
 
 
 def test_teach_retries_503_honouring_retry_after_with_one_idempotency_key() -> None:
-    client, seen, waits = make([problem(503, "2"), problem(429, "1"),
-                                httpx.Response(202, json=ACCEPTED)])
+    client, seen, waits = make(
+        [problem(503, "2"), problem(429, "1"), httpx.Response(202, json=ACCEPTED)]
+    )
     result = client.teach("mug", cloud=np.random.rand(50, 3))
     assert result.job_id == "j1" and waits == [2.0, 1.0]
     keys = {r.headers["Idempotency-Key"] for r in seen}
@@ -236,8 +243,10 @@ def test_url_and_key_default_to_the_environment(monkeypatch: pytest.MonkeyPatch)
 
 
 def test_async_retries_share_the_rules() -> None:
-    answers: list[httpx.Response | Exception] = [problem(503, "1"),
-                                                 httpx.Response(202, json=ACCEPTED)]
+    answers: list[httpx.Response | Exception] = [
+        problem(503, "1"),
+        httpx.Response(202, json=ACCEPTED),
+    ]
     transport, seen = scripted(answers)
     waits: list[float] = []
 

@@ -63,11 +63,16 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ApiProcess]:
 
 
 def test_swagger_ui_renders_every_operation_offline(
-    chromium: Any, server: ApiProcess  # noqa: F811
+    chromium: Any,  # noqa: F811 (the fixture imported above)
+    server: ApiProcess,
 ) -> None:
     spec = httpx.get(f"{server.url}/openapi.json", timeout=30).json()
-    operations = [(method, path) for path, item in spec["paths"].items()
-                  for method in item if method in HTTP_METHODS]
+    operations = [
+        (method, path)
+        for path, item in spec["paths"].items()
+        for method in item
+        if method in HTTP_METHODS
+    ]
     page = chromium.new_page()
     external: list[str] = []
     problems: list[str] = []

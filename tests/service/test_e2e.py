@@ -46,9 +46,19 @@ class Server:
         )
         with self.log.open("ab") as out:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
-                 "--port", str(self.port)],
-                env=env, stdout=out, stderr=subprocess.STDOUT,
+                [
+                    sys.executable,
+                    "-m",
+                    "service.cli",
+                    "serve",
+                    "--host",
+                    "127.0.0.1",
+                    "--port",
+                    str(self.port),
+                ],
+                env=env,
+                stdout=out,
+                stderr=subprocess.STDOUT,
             )
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
@@ -90,8 +100,9 @@ def recognize_all(client: httpx.Client, coil20: Path, labels: list[str]) -> dict
         obj = OBJECTS[label]
         out[label] = []
         for start in (12, 15, 18, 21):  # held-out triplets: view indices never taught
-            r = client.post("/v1/recognize", files=files(coil20_triplet(coil20, obj, start)),
-                            headers=READ)
+            r = client.post(
+                "/v1/recognize", files=files(coil20_triplet(coil20, obj, start)), headers=READ
+            )
             assert r.status_code == 200, r.text
             out[label].append(r.json()["label"])
     return out
@@ -103,8 +114,9 @@ NEVER_TAUGHT = [11, 12, 13, 14, 15, 16]
 def _known(client: httpx.Client, coil20: Path, obj: int) -> list[bool]:
     out = []
     for start in (13, 16, 19, 22):
-        r = client.post("/v1/recognize", files=files(coil20_triplet(coil20, obj, start)),
-                        headers=READ)
+        r = client.post(
+            "/v1/recognize", files=files(coil20_triplet(coil20, obj, start)), headers=READ
+        )
         assert r.status_code == 200, r.text
         out.append(bool(r.json()["known"]))
     return out
@@ -147,16 +159,16 @@ def test_teach_recognize_restart_rollback(server: Server, coil20: Path) -> None:
         never = [_known(client, coil20, obj) for obj in NEVER_TAUGHT]
         known_rate = sum(map(sum, known.values())) / sum(map(len, known.values()))
         flagged = 1 - sum(map(sum, never)) / sum(map(len, never))
-        print(f"novelty: taught objects at untaught angles known {known_rate:.2f}, "
-              f"never-taught objects flagged {flagged:.2f}")
+        print(
+            f"novelty: taught objects at untaught angles known {known_rate:.2f}, "
+            f"never-taught objects flagged {flagged:.2f}"
+        )
         assert flagged >= 0.8, never
         assert known_rate >= 0.5, known
         models = client.get("/v1/models", headers=READ).json()
         assert models["active_version"] == versions[-1]
         assert sorted(models["versions"][0]["categories"]) == sorted(OBJECTS)
-        without_cup = max(
-            v["version"] for v in models["versions"] if "cup" not in v["categories"]
-        )
+        without_cup = max(v["version"] for v in models["versions"] if "cup" not in v["categories"])
 
     server.stop()
     server.start()
@@ -170,6 +182,5 @@ def test_teach_recognize_restart_rollback(server: Server, coil20: Path) -> None:
         assert r.status_code == 200, r.text
         rolled = recognize_all(client, coil20, ["cup"])
         assert "cup" not in rolled["cup"]
-        r = client.post("/v1/recognize", files=files(coil20_triplet(coil20, 5, 12)),
-                        headers=READ)
+        r = client.post("/v1/recognize", files=files(coil20_triplet(coil20, 5, 12)), headers=READ)
         assert r.json()["model_version"] == without_cup

@@ -21,8 +21,12 @@ def _monitor(client: TestClient) -> LearningMonitor:
 
 def test_process_and_platform_series_are_exported(client: TestClient) -> None:
     text = client.get("/metrics").text
-    for name in ("process_resident_memory_bytes", "process_cpu_seconds_total",
-                 "process_open_fds", "python_info"):
+    for name in (
+        "process_resident_memory_bytes",
+        "process_cpu_seconds_total",
+        "process_open_fds",
+        "python_info",
+    ):
         assert f"\n{name}" in text, name
 
 
@@ -87,6 +91,7 @@ def test_the_background_refresh_runs_on_its_own(make_client: Callable[..., TestC
     while 'den3d_learning_jobs{status="queued"} 1.0' not in client.get("/metrics").text:
         assert time.monotonic() < deadline, "the learning monitor never refreshed"
         time.sleep(0.1)
-    age = re.search(r"den3d_learning_oldest_queued_job_age_seconds ([0-9.e+-]+)",
-                    client.get("/metrics").text)
+    age = re.search(
+        r"den3d_learning_oldest_queued_job_age_seconds ([0-9.e+-]+)", client.get("/metrics").text
+    )
     assert age is not None and float(age[1]) >= 0.0

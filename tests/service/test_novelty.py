@@ -24,16 +24,21 @@ UNSEEN_STARTS = range(2, 24, 4)  # the angles half-way between: never taught
 
 def _teach(client: TestClient, coil20: Path, label: str, obj: int) -> None:
     for start in TAUGHT_STARTS:
-        r = client.post("/v1/teach", data={"label": label},
-                        files=multipart(coil20_triplet(coil20, obj, start)), headers=TEACH)
+        r = client.post(
+            "/v1/teach",
+            data={"label": label},
+            files=multipart(coil20_triplet(coil20, obj, start)),
+            headers=TEACH,
+        )
         assert r.status_code == 202, r.text
 
 
 def _known(client: TestClient, coil20: Path, obj: int, starts: range) -> list[bool]:
     out = []
     for start in starts:
-        r = client.post("/v1/recognize", files=multipart(coil20_triplet(coil20, obj, start)),
-                        headers=READ)
+        r = client.post(
+            "/v1/recognize", files=multipart(coil20_triplet(coil20, obj, start)), headers=READ
+        )
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["novelty"] is not None and body["novelty_threshold"] is not None
@@ -66,8 +71,9 @@ def test_never_taught_objects_are_unknown_taught_ones_known(
     assert detail["calibrated"] and detail["target_false_unknown_rate"] == 0.05
     assert detail["calibration_rule"] == "split"
     assert detail["threshold"] == pytest.approx(
-        client.post("/v1/recognize", files=multipart(coil20_triplet(coil20, 1, 13)),
-                    headers=READ).json()["novelty_threshold"]
+        client.post(
+            "/v1/recognize", files=multipart(coil20_triplet(coil20, 1, 13)), headers=READ
+        ).json()["novelty_threshold"]
     )
 
 

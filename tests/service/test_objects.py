@@ -93,7 +93,13 @@ def test_teach_two_then_recognize_held_out(client: TestClient, coil20: Path) -> 
             assert body["model_version"] == 1 and body["recognition_id"]
             timings = body["timings_ms"]
             assert set(timings) == {
-                "decode", "embed", "head", "novelty", "batch_queue", "batch_size", "store"
+                "decode",
+                "embed",
+                "head",
+                "novelty",
+                "batch_queue",
+                "batch_size",
+                "store",
             }
             assert timings["batch_size"] >= 1 and all(v >= 0 for v in timings.values())
             right += body["label"] == label
@@ -214,9 +220,7 @@ def test_bad_recognize_input_is_a_clear_4xx(
     assert r.json()["status"] == status
 
 
-def test_decompression_bomb_and_oversized_bodies(
-    make_client: Callable[..., TestClient]
-) -> None:
+def test_decompression_bomb_and_oversized_bodies(make_client: Callable[..., TestClient]) -> None:
     client = make_client(max_image_pixels=10_000, max_body_bytes=200_000)
     big = png((200, 200))
     r = client.post("/v1/recognize", files=multipart([big, big, big]), headers=READ)
@@ -270,11 +274,13 @@ def test_a_store_never_mixes_fusions_and_reembed_migrates_it(
     examples keep their identity, ``den3d reembed`` re-embeds them and the next head serves."""
     assert backbone.fusion.name == "per-view-max-colour"  # the service default
     old = Settings(database_url=database_url, api_keys=KEYS, view_fusion="stacked")
-    with TestClient(create_app(old, backbone=stacked_backbone),
-                    base_url="http://localhost") as stacked:
+    with TestClient(
+        create_app(old, backbone=stacked_backbone), base_url="http://localhost"
+    ) as stacked:
         for obj, label in ((1, "duck"), (3, "car")):
-            r = teach_json(stacked, label,
-                           [coil20_triplet(coil20, obj, i) for i in range(0, 12, 3)])
+            r = teach_json(
+                stacked, label, [coil20_triplet(coil20, obj, i) for i in range(0, 12, 3)]
+            )
             assert r.status_code == 202, r.text
         run_worker(stacked)
         old_identity = service_of(stacked).feature_identity
@@ -287,8 +293,9 @@ def test_a_store_never_mixes_fusions_and_reembed_migrates_it(
         svc = service_of(per_view)
         assert "fuse=view-max" in svc.feature_identity
         assert svc.registry.current is None  # the stacked head is of another identity
-        r = per_view.post("/v1/recognize", json={"views": b64(coil20_triplet(coil20, 1, 14))},
-                          headers=READ)
+        r = per_view.post(
+            "/v1/recognize", json={"views": b64(coil20_triplet(coil20, 1, 14))}, headers=READ
+        )
         assert r.status_code == 409, r.text
         with svc.sessions() as session:
             identities = set(session.scalars(select(Example.feature_identity)))
@@ -302,7 +309,8 @@ def test_a_store_never_mixes_fusions_and_reembed_migrates_it(
         assert svc.registry.current is not None
         for obj, label in ((1, "duck"), (3, "car")):
             r = per_view.post(
-                "/v1/recognize", json={"views": b64(coil20_triplet(coil20, obj, 14))},
+                "/v1/recognize",
+                json={"views": b64(coil20_triplet(coil20, obj, 14))},
                 headers=READ,
             )
             assert r.status_code == 200, r.text

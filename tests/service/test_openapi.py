@@ -27,8 +27,19 @@ def test_operation_ids_are_stable() -> None:
         if isinstance(op, dict) and "operationId" in op
     }
     assert {
-        "recognize", "teach", "correct", "getJob", "listJobs", "listModels", "getModel",
-        "activateModel", "listCategories", "getRecognitionViews", "healthz", "readyz", "metrics",
+        "recognize",
+        "teach",
+        "correct",
+        "getJob",
+        "listJobs",
+        "listModels",
+        "getModel",
+        "activateModel",
+        "listCategories",
+        "getRecognitionViews",
+        "healthz",
+        "readyz",
+        "metrics",
     } <= ops
 
 

@@ -13,14 +13,15 @@ from tests.service.conftest import ADMIN, READ, TEACH, b64, multipart, run_worke
 
 
 def teach(client: TestClient, label: str, obj: int, coil20: Path, n: int = 6) -> None:
-    body = {"label": label, "examples": [{"views": b64(coil20_triplet(coil20, obj, i))}
-                                         for i in range(0, 2 * n, 2)]}
+    body = {
+        "label": label,
+        "examples": [{"views": b64(coil20_triplet(coil20, obj, i))} for i in range(0, 2 * n, 2)],
+    }
     assert client.post("/v1/teach", json=body, headers=TEACH).status_code == 202
 
 
 def recognize(client: TestClient, obj: int, coil20: Path) -> dict:
-    r = client.post("/v1/recognize", files=multipart(coil20_triplet(coil20, obj, 19)),
-                    headers=READ)
+    r = client.post("/v1/recognize", files=multipart(coil20_triplet(coil20, obj, 19)), headers=READ)
     assert r.status_code == 200, r.text
     return r.json()
 
@@ -54,17 +55,19 @@ def test_versions_rollback_and_roll_forward(client: TestClient, coil20: Path) ->
     assert client.get("/v1/models/99", headers=READ).status_code == 404
 
 
-def test_corrupt_or_incompatible_head_is_never_activated(
-    client: TestClient, coil20: Path
-) -> None:
+def test_corrupt_or_incompatible_head_is_never_activated(client: TestClient, coil20: Path) -> None:
     teach(client, "duck", 1, coil20)
     teach(client, "car", 3, coil20)
     run_worker(client)
     svc = service_of(client)
     with svc.sessions.begin() as s:
         bad = model_repository.add_version(
-            s, b"not a head", backbone_identity=svc.backbone.identity, categories=["x", "y"],
-            hidden_sizes=[1, 1], params=1,
+            s,
+            b"not a head",
+            backbone_identity=svc.backbone.identity,
+            categories=["x", "y"],
+            hidden_sizes=[1, 1],
+            params=1,
         ).version
     r = client.post(f"/v1/models/{bad}/activate", headers=ADMIN)
     assert r.status_code == 409 and "cannot be activated" in r.json()["detail"]

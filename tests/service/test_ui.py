@@ -26,8 +26,13 @@ from tests.service.test_e2e import Server
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-    "--disable-component-update", "--disable-sync", "--no-first-run",
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
 ]
 READ_KEY, TEACH_KEY, ADMIN_KEY = "e2e-read-key-00001", "e2e-teach-key-00001", "e2e-admin-key-00001"
 TAUGHT = {"duck": 1, "block": 2, "car": 3}
@@ -53,8 +58,9 @@ def chromium() -> Iterator[Any]:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True,
-                                    args=CHROMIUM_ARGS, timeout=60_000)
+        browser = p.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS, timeout=60_000
+        )
         yield browser
         browser.close()
 
@@ -100,8 +106,14 @@ def test_dashboard_shows_the_real_versions_and_activates_one(
     page = chromium.new_page(viewport={"width": 1280, "height": 900})
     problems: list[str] = []
     page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-    page.on("console", lambda m: problems.append(m.text) if m.type == "error"
-            and "Failed to load resource" not in m.text else None)
+    page.on(
+        "console",
+        lambda m: (
+            problems.append(m.text)
+            if m.type == "error" and "Failed to load resource" not in m.text
+            else None
+        ),
+    )
     page.set_default_timeout(20_000)
     page.goto(f"{taught_server.url}/ui")
 
@@ -142,8 +154,9 @@ def test_dashboard_shows_the_real_versions_and_activates_one(
 
     # A new category taught while the page is open appears on its own (auto refresh).
     with Den3dClient(taught_server.url, TEACH_KEY, wait_timeout_s=180) as teacher:
-        done = teacher.teach("cat", examples=[coil20_triplet(coil20, 4, s) for s in (0, 6)],
-                             wait=True)
+        done = teacher.teach(
+            "cat", examples=[coil20_triplet(coil20, 4, s) for s in (0, 6)], wait=True
+        )
     assert done.job is not None and done.job.result_version == 3
     page.wait_for_selector('#versions tr[data-version="3"]', timeout=30_000)
     # (expect() polls from the driver: the page's CSP rightly refuses wait_for_function's eval)
@@ -193,8 +206,14 @@ def test_dashboard_warns_when_jobs_queue_with_no_live_worker(
         page = chromium.new_page()
         problems: list[str] = []
         page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-        page.on("console", lambda m: problems.append(m.text) if m.type == "error"
-                and "Failed to load resource" not in m.text else None)
+        page.on(
+            "console",
+            lambda m: (
+                problems.append(m.text)
+                if m.type == "error" and "Failed to load resource" not in m.text
+                else None
+            ),
+        )
         page.goto(f"{srv.url}/ui")  # /readyz is public: the warning needs no key
         warning = page.locator("#learning-warning")
         expect(warning).to_be_visible(timeout=20_000)

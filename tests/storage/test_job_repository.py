@@ -300,8 +300,14 @@ def test_jobs_of_a_retired_kind_are_failed_not_claimed_as_learn_jobs(
     now = T0 + timedelta(minutes=1)
     with session_factory.begin() as session:
         queued = Job(kind="reembed", status="queued", created_at=T0 - timedelta(seconds=5))
-        held = Job(kind="reembed", status="running", attempts=1, created_at=T0,
-                   lease_expires_at=now + timedelta(seconds=LEASE), worker_id="old")
+        held = Job(
+            kind="reembed",
+            status="running",
+            attempts=1,
+            created_at=T0,
+            lease_expires_at=now + timedelta(seconds=LEASE),
+            worker_id="old",
+        )
         session.add_all([queued, held])
         session.flush()
         queued_id, held_id = queued.id, held.id

@@ -112,11 +112,14 @@ def test_a_0001_database_upgrades_in_place_keeping_every_row(database_url: str) 
             command.upgrade(config, "0001")
         assert "worker_heartbeats" not in inspect(engine).get_table_names()
         with engine.begin() as c:
-            c.execute(text(
-                "INSERT INTO model_versions (version, head, head_sha256, backbone_identity, "
-                "categories, hidden_sizes, params, report, created_at) VALUES (1, :h, 'x', 'bb', "
-                "'[\"a\", \"b\"]', '[4]', 10, '{}', :t)"
-            ), {"h": b"head", "t": _t()})
+            c.execute(
+                text(
+                    "INSERT INTO model_versions (version, head, head_sha256, backbone_identity, "
+                    "categories, hidden_sizes, params, report, created_at) "
+                    "VALUES (1, :h, 'x', 'bb', '[\"a\", \"b\"]', '[4]', 10, '{}', :t)"
+                ),
+                {"h": b"head", "t": _t()},
+            )
             rows = [
                 ("j1", "succeeded", 1, None),
                 ("j2", "succeeded", None, "a model needs two categories; only 'a' ..."),
@@ -125,10 +128,14 @@ def test_a_0001_database_upgrades_in_place_keeping_every_row(database_url: str) 
                 ("j5", "queued", None, None),
             ]
             for job_id, status, version, message in rows:
-                c.execute(text(
-                    "INSERT INTO jobs (id, kind, status, result_version, attempts, max_attempts, "
-                    "message, created_at) VALUES (:id, 'learn', :s, :v, 1, 3, :m, :t)"
-                ), {"id": job_id, "s": status, "v": version, "m": message, "t": _t()})
+                c.execute(
+                    text(
+                        "INSERT INTO jobs (id, kind, status, result_version, attempts, "
+                        "max_attempts, message, created_at) "
+                        "VALUES (:id, 'learn', :s, :v, 1, 3, :m, :t)"
+                    ),
+                    {"id": job_id, "s": status, "v": version, "m": message, "t": _t()},
+                )
         run_migrations(engine)
         assert _schema_diffs(engine) == []
         with engine.connect() as c:

@@ -56,7 +56,10 @@ def test_state_is_checked(session_factory: sessionmaker[Session]) -> None:
 def test_job_counts_and_oldest_queued(session_factory: sessionmaker[Session]) -> None:
     with session_factory() as s:
         assert job_repository.count_by_status(s) == {
-            "queued": 0, "running": 0, "succeeded": 0, "failed": 0,
+            "queued": 0,
+            "running": 0,
+            "succeeded": 0,
+            "failed": 0,
         }
         assert job_repository.oldest_queued_at(s) is None
     before = utcnow()

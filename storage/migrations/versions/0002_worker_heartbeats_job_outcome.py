@@ -40,9 +40,7 @@ def upgrade() -> None:
         sa.CheckConstraint("state IN ('idle', 'busy')", name="ck_worker_heartbeats_state"),
         sa.PrimaryKeyConstraint("worker_id", name="pk_worker_heartbeats"),
     )
-    op.create_index(
-        "ix_worker_heartbeats_last_beat_at", "worker_heartbeats", ["last_beat_at"]
-    )
+    op.create_index("ix_worker_heartbeats_last_beat_at", "worker_heartbeats", ["last_beat_at"])
     op.add_column(
         "jobs",
         sa.Column(
