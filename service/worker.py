@@ -15,11 +15,13 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.den import DenHead, DenHyperParams
+from models.den.reports import LearningReport
 from models.errors import HeadFormatError
 from models.novelty import NoveltyModel, NoveltyParams
 from service.faults import fault_point
@@ -27,6 +29,7 @@ from service.registry import check_digest
 from service.settings import Settings
 from storage import example_repository, job_repository, model_repository, worker_repository
 from storage.errors import LeaseLostError, StorageError
+from storage.example_repository import PendingExamples
 from storage.rehearsal import DatabaseRehearsal
 from storage.tables import JobKind, JobOutcome, WorkerState
 
@@ -186,6 +189,22 @@ class LearningWorker:
     # ------------------------------------------------------------------ one task
     def _learn(self, job_id: str) -> str:
         t0 = time.perf_counter()
+        task = self._load_task()
+        skipped = self._skip(job_id, task)
+        if skipped is not None:
+            return skipped
+        head = task.head
+        report = self._learn_head(head, task.pending)
+        novelty = self._fit_novelty(head)
+        blob, meta = head.to_bytes(), head.describe()
+        report_dict = report.to_dict()
+        report_dict["total_seconds"] = time.perf_counter() - t0
+        learned = _Learned(blob, meta, report, report_dict, novelty)
+        new_version = self._persist_version(job_id, task, learned)
+        return f"version {new_version} ({', '.join(report.phase_names)})"
+
+    def _load_task(self) -> _Task:
+        """The active version's head (a fresh one on a new backbone) and the pending examples."""
         with self.sessions() as session:
             active = model_repository.get_active(session)
             base_version = active.version if active else None
@@ -206,7 +225,11 @@ class LearningWorker:
             head = DenHead(
                 self.dim, hyper_parameters(self.settings), backbone_identity=self.identity
             )
-        if not pending.ids:
+        return _Task(head=head, base_version=base_version, started_on=started_on, pending=pending)
+
+    def _skip(self, job_id: str, task: _Task) -> str | None:
+        """Finish the job without learning when there is nothing (yet) to learn; its outcome."""
+        if not task.pending.ids:
             # Its examples were pending when an earlier job started, and that job (claims are
             # serial) learned them into the version active now: name it, so a ?wait=true teach
             # can tell which version serves what it taught.
@@ -214,13 +237,13 @@ class LearningWorker:
                 job_id,
                 "succeeded",
                 message=f"nothing new to learn: an earlier job learned these examples into "
-                f"version {started_on}",
+                f"version {task.started_on}",
                 outcome=JobOutcome.NOTHING_TO_LEARN,
-                result_version=started_on,
+                result_version=task.started_on,
             )
             return "nothing to learn"
-        known = set(head.categories) | set(pending.ids)
-        if not head.is_trained and len(known) < 2:
+        known = set(task.head.categories) | set(task.pending.ids)
+        if not task.head.is_trained and len(known) < 2:
             only = ", ".join(sorted(known))
             msg = (
                 f"a model needs two categories; only {only!r} has been taught so far. "
@@ -230,43 +253,47 @@ class LearningWorker:
                 job_id, "succeeded", message=msg, outcome=JobOutcome.WAITING_FOR_SECOND_CATEGORY
             )
             return msg
+        return None
+
+    def _learn_head(self, head: DenHead, pending: PendingExamples) -> LearningReport:
+        """One DEN task over the pending examples, rehearsing the stored ones (in place)."""
         rehearsal = DatabaseRehearsal(self.sessions, self.identity)
         report = head.learn(
             pending.features, rehearsal, seed=self.settings.learn_seed + head.tasks_learned
         )
         fault_point("worker.learned")  # test-only (service/faults.py); a no-op in service
-        novelty = self._fit_novelty(head)
-        blob = head.to_bytes()
-        meta = head.describe()
-        report_dict = report.to_dict()
-        report_dict["total_seconds"] = time.perf_counter() - t0
+        return report
+
+    def _persist_version(self, job_id: str, task: _Task, learned: _Learned) -> int:
+        """Write the new version, mark its examples, activate it, finish the job: one commit."""
         with self.sessions.begin() as session:
             # Fail before writing anything if another worker took the job over meanwhile.
             job_repository.heartbeat(
                 session, job_id, self.worker_id, lease_seconds=self.settings.job_lease_s
             )
             now_active = model_repository.get_active(session, lock=True)
-            if (now_active.version if now_active else None) != started_on:
+            if (now_active.version if now_active else None) != task.started_on:
                 raise _ActiveMoved(
-                    f"the active version moved from {started_on} to "
+                    f"the active version moved from {task.started_on} to "
                     f"{now_active.version if now_active else None} during the job"
                 )
+            meta, report_dict = learned.meta, learned.report_dict
             version = model_repository.add_version(
                 session,
-                head=blob,
-                parent_version=base_version,
+                head=learned.blob,
+                parent_version=task.base_version,
                 backbone_identity=self.identity,
                 categories=meta["categories"],
                 hidden_sizes=meta["hidden_sizes"],
                 params=meta["params"],
-                validation_accuracy=report.val_accuracy,
+                validation_accuracy=learned.report.val_accuracy,
                 report=report_dict,
                 job_id=job_id,
-                novelty=novelty.to_bytes(),
-                novelty_summary=novelty.describe(),
+                novelty=learned.novelty.to_bytes(),
+                novelty_summary=learned.novelty.describe(),
             )
             example_repository.mark_learned(
-                session, pending.all_ids, version.version, job_id=job_id
+                session, task.pending.all_ids, version.version, job_id=job_id
             )
             model_repository.set_active(session, version.version, f"job:{job_id}")
             job_repository.finish_job(
@@ -280,7 +307,7 @@ class LearningWorker:
             )
             new_version = version.version
             fault_point("worker.writing")  # everything above commits together, or not at all
-        return f"version {new_version} ({', '.join(report.phase_names)})"
+        return new_version
 
     def _fit_novelty(self, head: DenHead) -> NoveltyModel:
         """The new version's "I don't know": a bank of every category's stored examples (this
@@ -322,6 +349,27 @@ class LearningWorker:
 
 class _ActiveMoved(Exception):
     """The active version changed (an admin activation) while a job learned on the old one."""
+
+
+@dataclass(frozen=True, slots=True)
+class _Task:
+    """What one job learns: the head it grows and the examples it grows it with."""
+
+    head: DenHead
+    base_version: int | None  # the new version's parent; None for a fresh head
+    started_on: int | None  # the version active when the job started
+    pending: PendingExamples
+
+
+@dataclass(frozen=True, slots=True)
+class _Learned:
+    """A learned task, serialised and ready to be written as a version."""
+
+    blob: bytes
+    meta: dict[str, Any]
+    report: LearningReport
+    report_dict: dict[str, Any]  # the report as stored, with the job's total seconds
+    novelty: NoveltyModel
 
 
 class _Heartbeat:
