@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from models.evaluation.features import FeatureKind
-from models.evaluation.methods import MethodFactory
+from models.evaluation.methods import ContinualMethod, MethodFactory, TaskInfo
 from models.evaluation.metrics import TrialMetrics, trial_metrics
 
 Rows = Mapping[str, np.ndarray]
@@ -151,21 +151,8 @@ def run_trial(
     dim = int(next(iter(train.values())).shape[1])
     tasks = tasks_of(order)
     index = {c: j for j, c in enumerate(order)}
-    task_of = [0] * len(order)
-    for i, cats in enumerate(tasks):
-        for c in cats:
-            task_of[index[c]] = i
-    test_counts = [len(test[c]) for c in order]
     matrix = np.full((len(tasks), len(order)), np.nan)
-    accuracy: list[float] = []
-    seconds: list[float] = []
-    hidden: list[list[int]] = []
-    params: list[int] = []
-    expanded: list[bool | None] = []
-    val_acc: list[float | None] = []
-    selected: list[list[int] | None] = []
-    open_set: list[Any] = []
-    has_hidden = True
+    log = _TrialLog()
     with PeakRss() as mem:
         method = factory(dim, seed)
         seen: list[str] = []
@@ -175,56 +162,103 @@ def run_trial(
             new = {c: np.array(train[c], dtype=np.float32, copy=True) for c in cats}
             t0 = time.perf_counter()
             info = method.learn(new)
-            seconds.append(time.perf_counter() - t0)
+            log.seconds.append(time.perf_counter() - t0)
             seen += cats
-            x = np.concatenate([test[c] for c in seen])
-            truth = np.concatenate([[c] * len(test[c]) for c in seen])
-            correct = np.asarray(method.predict(x)) == truth
-            start = 0
-            for c in seen:
-                n = len(test[c])
-                matrix[i, index[c]] = float(correct[start : start + n].mean())
-                start += n
-            accuracy.append(float(correct.mean()))
-            units = method.hidden_units()
-            if units is None:
-                has_hidden = False
-            else:
-                hidden.append(list(units))
-            params.append(method.param_count())
-            expanded.append(info.expanded)
-            val_acc.append(info.val_accuracy)
-            selected.append(info.selected_units)
+            log.accuracy.append(_test_seen(method, test, seen, index, matrix[i]))
+            log.record(method, info)
             if probe is not None and len(seen) < len(order):
                 # After the timed learn and the closed-set test: the untaught categories of
                 # this order are the unknowns; only taught *training* rows fit the scores.
-                open_set.append(
-                    probe(
-                        {c: train[c] for c in seen},
-                        {c: test[c] for c in seen},
-                        {c: test[c] for c in order if c not in seen},
-                        method,
-                    )
+                open_set = probe(
+                    {c: train[c] for c in seen},
+                    {c: test[c] for c in seen},
+                    {c: test[c] for c in order if c not in seen},
+                    method,
                 )
-            bar.set_postfix(acc=f"{accuracy[-1]:.3f}")
+                log.open_set.append(open_set)
+            bar.set_postfix(acc=f"{log.accuracy[-1]:.3f}")
         bar.close()
-    result = TrialResult(
-        order=list(order),
-        task_of=task_of,
-        accuracy=accuracy,
-        matrix=matrix.tolist(),
-        seconds=seconds,
-        hidden_units=hidden if has_hidden else None,
-        params=params,
-        expanded=expanded,
-        val_accuracy=val_acc,
-        selected_units=selected,
-        peak_memory_mb=mem.peak_above_start_mb,
-        test_counts=test_counts,
-        open_set=open_set if probe is not None else None,
-    )
-    result.metrics = trial_metrics(matrix, accuracy, task_of, test_counts)
-    return result
+    return log.result(order, tasks, test, matrix, mem, probed=probe is not None)
+
+
+def _test_seen(
+    method: ContinualMethod,
+    test: Rows,
+    seen: Sequence[str],
+    index: Mapping[str, int],
+    row: np.ndarray,
+) -> float:
+    """Accuracy on the test rows of every category seen; per category into ``row``."""
+    x = np.concatenate([test[c] for c in seen])
+    truth = np.concatenate([[c] * len(test[c]) for c in seen])
+    correct = np.asarray(method.predict(x)) == truth
+    start = 0
+    for c in seen:
+        n = len(test[c])
+        row[index[c]] = float(correct[start : start + n].mean())
+        start += n
+    return float(correct.mean())
+
+
+@dataclass
+class _TrialLog:
+    """What :func:`run_trial` records after each task, until it becomes a :class:`TrialResult`."""
+
+    accuracy: list[float] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+    hidden: list[list[int]] = field(default_factory=list)
+    has_hidden: bool = True
+    params: list[int] = field(default_factory=list)
+    expanded: list[bool | None] = field(default_factory=list)
+    val_acc: list[float | None] = field(default_factory=list)
+    selected: list[list[int] | None] = field(default_factory=list)
+    open_set: list[Any] = field(default_factory=list)
+
+    def record(self, method: ContinualMethod, info: TaskInfo) -> None:
+        """The method's size and what it reported about the task just learned."""
+        units = method.hidden_units()
+        if units is None:
+            self.has_hidden = False
+        else:
+            self.hidden.append(list(units))
+        self.params.append(method.param_count())
+        self.expanded.append(info.expanded)
+        self.val_acc.append(info.val_accuracy)
+        self.selected.append(info.selected_units)
+
+    def result(
+        self,
+        order: Sequence[str],
+        tasks: Sequence[Sequence[str]],
+        test: Rows,
+        matrix: np.ndarray,
+        mem: PeakRss,
+        *,
+        probed: bool,
+    ) -> TrialResult:
+        index = {c: j for j, c in enumerate(order)}
+        task_of = [0] * len(order)
+        for i, cats in enumerate(tasks):
+            for c in cats:
+                task_of[index[c]] = i
+        test_counts = [len(test[c]) for c in order]
+        result = TrialResult(
+            order=list(order),
+            task_of=task_of,
+            accuracy=self.accuracy,
+            matrix=matrix.tolist(),
+            seconds=self.seconds,
+            hidden_units=self.hidden if self.has_hidden else None,
+            params=self.params,
+            expanded=self.expanded,
+            val_accuracy=self.val_acc,
+            selected_units=self.selected,
+            peak_memory_mb=mem.peak_above_start_mb,
+            test_counts=test_counts,
+            open_set=self.open_set if probed else None,
+        )
+        result.metrics = trial_metrics(matrix, self.accuracy, task_of, test_counts)
+        return result
 
 
 def run_method(

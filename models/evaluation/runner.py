@@ -107,6 +107,34 @@ def run_evaluation(
 ) -> dict[str, Any]:
     """Run every method on the same orders and write report.json / report.md / plots."""
     kinds: list[FeatureKind] = sorted({feature_kind_of(m, config.fusion) for m in config.methods})
+    train, test, embed_seconds = _features(dataset, backbone, config, kinds)
+    cats = sorted(set(train[kinds[0]]) & set(test[kinds[0]]))
+    orders = category_orders(cats, config.trials, config.seed)
+    results = [_run_one(name, config, train, test, orders) for name in config.methods]
+    meta = _report_meta(
+        dataset,
+        backbone,
+        config,
+        orders,
+        embed_seconds,
+        train_rows=sum(len(v) for v in train[kinds[0]].values()),
+        measured_rows=sum(len(v) for v in test[kinds[0]].values()),
+    )
+    report = build_report(results, meta)
+    if config.open_set:
+        for r in results:
+            tasks = [t.open_set or [] for t in r.trials]
+            report["methods"][r.name]["open_set"] = _clean(
+                summarise_open_set(r.name, tasks, config.novelty)
+            )
+    write_report(report, config.out)
+    return report
+
+
+def _features(
+    dataset: ViewDataset, backbone: Embedder, config: EvaluationConfig, kinds: Sequence[FeatureKind]
+) -> tuple[dict[FeatureKind, Rows], dict[FeatureKind, Rows], dict[str, float]]:
+    """(rows learners see, rows measured, embedding seconds), per feature kind."""
     train: dict[FeatureKind, Rows] = {}
     test: dict[FeatureKind, Rows] = {}
     embed_seconds: dict[str, float] = {}
@@ -127,40 +155,61 @@ def run_evaluation(
         else:
             test[kind] = fs.by_category("test")
         train[kind] = few_shot(rows, config.train_triplets) if config.train_triplets else rows
-    cats = sorted(set(train[kinds[0]]) & set(test[kinds[0]]))
-    orders = category_orders(cats, config.trials, config.seed)
-    results: list[MethodResult] = []
-    for name in config.methods:
-        n = min(config.trials, config.trials_for.get(name, config.trials))
-        factory = method_factory(
-            name,
-            den_overrides=config.den_overrides,
-            joint_config=config.joint_config,
-            logistic_config=config.logistic_config,
-            fusion=config.fusion,
-        )
-        results.append(
-            run_method(
-                name,
-                factory,
-                feature_kind_of(name, config.fusion),
-                train,
-                test,
-                orders[:n],
-                config.seed,
-                progress=config.progress,
-                probe=OpenSetProbe(config.novelty, config.seed) if config.open_set else None,
-            )
-        )
-        r = results[-1]
-        gca = sum(t.accuracy[-1] for t in r.trials) / len(r.trials)
-        print(f"  {name}: GCA {100 * gca:.1f} % over {len(r.trials)} trial(s)", flush=True)
+    return train, test, embed_seconds
+
+
+def _trials_of(name: str, config: EvaluationConfig) -> int:
+    return min(config.trials, config.trials_for.get(name, config.trials))
+
+
+def _run_one(
+    name: str,
+    config: EvaluationConfig,
+    train: Mapping[FeatureKind, Rows],
+    test: Mapping[FeatureKind, Rows],
+    orders: Sequence[Sequence[str]],
+) -> MethodResult:
+    """Every trial of one method (the first N shared orders), its GCA printed."""
+    factory = method_factory(
+        name,
+        den_overrides=config.den_overrides,
+        joint_config=config.joint_config,
+        logistic_config=config.logistic_config,
+        fusion=config.fusion,
+    )
+    r = run_method(
+        name,
+        factory,
+        feature_kind_of(name, config.fusion),
+        train,
+        test,
+        orders[: _trials_of(name, config)],
+        config.seed,
+        progress=config.progress,
+        probe=OpenSetProbe(config.novelty, config.seed) if config.open_set else None,
+    )
+    gca = sum(t.accuracy[-1] for t in r.trials) / len(r.trials)
+    print(f"  {name}: GCA {100 * gca:.1f} % over {len(r.trials)} trial(s)", flush=True)
+    return r
+
+
+def _report_meta(
+    dataset: ViewDataset,
+    backbone: Embedder,
+    config: EvaluationConfig,
+    orders: Sequence[Sequence[str]],
+    embed_seconds: Mapping[str, float],
+    *,
+    train_rows: int,
+    measured_rows: int,
+) -> dict[str, Any]:
+    """The report's description of the run: what ran, on what, how."""
     notes = list(config.notes)
     for name in config.methods:
-        n = min(config.trials, config.trials_for.get(name, config.trials))
+        n = _trials_of(name, config)
         if n < config.trials:
             notes.append(f"{name} ran {n} of {config.trials} trials (the first {n} orders)")
-    meta = {
+    return {
         "dataset": dataset.summary(),
         "backbone": backbone.identity,
         "trials": config.trials,
@@ -176,22 +225,13 @@ def run_evaluation(
         "validation_fraction": config.validation_fraction if config.validation else None,
         "train_triplets": config.train_triplets,
         "open_set": config.open_set,
-        "train_rows": sum(len(v) for v in train[kinds[0]].values()),
-        "measured_rows": sum(len(v) for v in test[kinds[0]].values()),
+        "train_rows": train_rows,
+        "measured_rows": measured_rows,
         "command": config.command or "den3d evaluate",
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch threads "
         f"{_torch_threads()}",
         "notes": notes,
     }
-    report = build_report(results, meta)
-    if config.open_set:
-        for r in results:
-            tasks = [t.open_set or [] for t in r.trials]
-            report["methods"][r.name]["open_set"] = _clean(
-                summarise_open_set(r.name, tasks, config.novelty)
-            )
-    write_report(report, config.out)
-    return report
 
 
 def _torch_threads() -> int:
