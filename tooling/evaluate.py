@@ -20,7 +20,7 @@ import argparse
 import json
 import shlex
 import sys
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -45,6 +45,16 @@ def _key_values(items: list[str], what: str) -> dict[str, Any]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    _add_dataset_arguments(parser)
+    _add_protocol_arguments(parser)
+    _add_open_set_arguments(parser)
+    _add_run_arguments(parser)
+    _add_method_options(parser)
+    _add_output_arguments(parser)
+
+
+def _add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
+    """What is evaluated: dataset, methods, trials, view fusion."""
     parser.add_argument(
         "--dataset",
         required=True,
@@ -70,6 +80,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "per-view-mean-colour, per-view-max-colour (default: the service's DEN3D_VIEW_FUSION "
         "default); orthographicnet always reads its own per-view grey max input",
     )
+
+
+def _add_protocol_arguments(parser: argparse.ArgumentParser) -> None:
+    """The split: validation (tuning) runs and few-shot teaching."""
     parser.add_argument(
         "--validation",
         action="store_true",
@@ -90,6 +104,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="few-shot teaching: N training triplets per category, spread over its training "
         "rows (e.g. 1, 2, 4)",
     )
+
+
+def _add_open_set_arguments(parser: argparse.ArgumentParser) -> None:
+    """--open-set and the served novelty score's parameters."""
     parser.add_argument(
         "--open-set",
         action="store_true",
@@ -119,6 +137,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --open-set: how the served threshold is calibrated (default: the service's "
         "DEN3D_NOVELTY_CALIBRATION default)",
     )
+
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Seed, report folder, feature cache, backbone and dataset size."""
     parser.add_argument("--seed", type=int, default=0, help="random seed (category orders)")
     parser.add_argument(
         "--out", type=Path, default=Path("reports/evaluation"), help="report folder"
@@ -142,6 +164,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--synthetic-instances", type=int, default=30, help="instances per synthetic family"
     )
+
+
+def _add_method_options(parser: argparse.ArgumentParser) -> None:
+    """Per-method trials and hyper-parameter overrides."""
     parser.add_argument(
         "--method-trials",
         action="append",
@@ -170,6 +196,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override a LogisticConfig field of `joint-lr` (e.g. weight_decay=1e-3)",
     )
+
+
+def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    """report.md notes, --from-report, --readme and progress bars."""
     parser.add_argument("--note", action="append", default=[], help="a line for report.md")
     parser.add_argument(
         "--from-report",
@@ -187,32 +217,60 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+class _Refused(Exception):
+    """A usage error: :func:`run` prints ``den3d evaluate: <message>`` and returns 2."""
+
+
+@dataclass
+class _Options:
+    """The validated method, fusion and novelty options of a run."""
+
+    methods: list[str]
+    trials_for: dict[str, int]
+    den_over: dict[str, Any]
+    joint_over: dict[str, Any]
+    lr_over: dict[str, Any]
+    fusion: str
+    novelty: Any
+
+
 def run(args: argparse.Namespace, command: str | None = None) -> int:
     """Run the evaluation ``args`` ask for; ``command`` is the command line reports record
     (default: ``den3d evaluate`` and this process's arguments)."""
-    from models.backbone import build_backbone
-    from models.errors import Den3dError
-    from models.evaluation.datasets import DataDirRequiredError, load_dataset
-    from models.evaluation.methods import JOINT_CONFIG, METHODS, LogisticConfig
-    from models.evaluation.runner import EvaluationConfig, markdown_table, run_evaluation
-    from models.views import VIEW_FUSIONS
+    from models.evaluation.runner import markdown_table, run_evaluation
 
     if args.from_report:
         return _from_report(args)
+    try:
+        options = _validated_options(args)
+        dataset, backbone = _load_inputs(args)
+        print(f"dataset {json.dumps(dataset.summary())}", flush=True)
+        config = _build_config(args, options, command)
+        report = run_evaluation(dataset, backbone, config)
+        print()
+        print(markdown_table(report))
+        print(f"wrote {config.out / 'report.json'}, report.md and plots")
+        _write_readme(args, config, report)
+    except _Refused as exc:
+        print(f"den3d evaluate: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _validated_options(args: argparse.Namespace) -> _Options:
+    """Check the method, override, fusion, novelty and few-shot arguments (:class:`_Refused`)."""
+    from models.evaluation.methods import METHODS
+    from models.views import VIEW_FUSIONS
+
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
-        print(
-            f"den3d evaluate: unknown method(s) {unknown}; known: {', '.join(METHODS)}",
-            file=sys.stderr,
-        )
-        return 2
+        raise _Refused(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
     items = [part for item in args.method_trials for part in item.split(",") if part]
     try:
         trials_for = {k: int(v) for k, v in _key_values(items, "--method-trials").items()}
     except (TypeError, ValueError):
-        print(f"den3d evaluate: --method-trials wants METHOD=N, got {items}", file=sys.stderr)
-        return 2
+        raise _Refused(f"--method-trials wants METHOD=N, got {items}") from None
     den_over = _key_values(args.den_option, "--den-option")
     if "hidden" in den_over:
         den_over["hidden"] = tuple(den_over["hidden"])
@@ -222,21 +280,24 @@ def run(args: argparse.Namespace, command: str | None = None) -> int:
     lr_over = _key_values(args.lr_option, "--lr-option")
     fusion = args.fusion or _service_default_fusion()
     if fusion not in VIEW_FUSIONS:
-        print(
-            f"den3d evaluate: unknown --fusion {fusion!r}; known: {', '.join(VIEW_FUSIONS)}",
-            file=sys.stderr,
-        )
-        return 2
+        raise _Refused(f"unknown --fusion {fusion!r}; known: {', '.join(VIEW_FUSIONS)}")
     try:
         novelty = _service_novelty(
             args.novelty_target_rate, args.novelty_calibration, args.novelty_bank
         )
     except ValueError as exc:
-        print(f"den3d evaluate: {exc}", file=sys.stderr)
-        return 2
+        raise _Refused(str(exc)) from exc
     if args.train_triplets is not None and args.train_triplets < 1:
-        print("den3d evaluate: --train-triplets must be >= 1", file=sys.stderr)
-        return 2
+        raise _Refused("--train-triplets must be >= 1")
+    return _Options(methods, trials_for, den_over, joint_over, lr_over, fusion, novelty)
+
+
+def _load_inputs(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The dataset and the backbone ``args`` name (:class:`_Refused` when they cannot load)."""
+    from models.backbone import build_backbone
+    from models.errors import Den3dError
+    from models.evaluation.datasets import DataDirRequiredError, load_dataset
+
     try:
         dataset = load_dataset(
             args.dataset,
@@ -250,52 +311,53 @@ def run(args: argparse.Namespace, command: str | None = None) -> int:
             args.backbone, image_size=args.image_size, num_threads=args.threads
         )
     except DataDirRequiredError as exc:
-        print(f"den3d evaluate: dataset {exc.dataset!r} needs --data-dir", file=sys.stderr)
-        return 2
+        raise _Refused(f"dataset {exc.dataset!r} needs --data-dir") from exc
     except Den3dError as exc:
-        print(f"den3d evaluate: {exc}", file=sys.stderr)
-        return 2
-    print(f"dataset {json.dumps(dataset.summary())}", flush=True)
-    config = EvaluationConfig(
-        methods=methods,
+        raise _Refused(str(exc)) from exc
+    return dataset, backbone
+
+
+def _build_config(args: argparse.Namespace, options: _Options, command: str | None) -> Any:
+    """The :class:`models.evaluation.runner.EvaluationConfig` of the run."""
+    from models.evaluation.methods import JOINT_CONFIG, LogisticConfig
+    from models.evaluation.runner import EvaluationConfig
+
+    joint_over, lr_over = options.joint_over, options.lr_over
+    return EvaluationConfig(
+        methods=options.methods,
         trials=args.trials,
         seed=args.seed,
         out=args.out,
         cache_dir=args.cache_dir,
         use_cache=not args.no_cache,
         progress=not args.no_progress,
-        trials_for=trials_for,
-        den_overrides=den_over,
+        trials_for=options.trials_for,
+        den_overrides=options.den_over,
         joint_config=replace(JOINT_CONFIG, **joint_over) if joint_over else None,
         logistic_config=LogisticConfig(**lr_over) if lr_over else None,
-        fusion=fusion,
+        fusion=options.fusion,
         validation=args.validation,
         validation_fraction=args.validation_fraction,
         train_triplets=args.train_triplets,
         open_set=args.open_set,
-        novelty=novelty,
+        novelty=options.novelty,
         command=command
         or command_line(sys.argv[2:] if sys.argv[1:2] == ["evaluate"] else sys.argv[1:]),
         notes=list(args.note),
     )
-    report = run_evaluation(dataset, backbone, config)
-    print()
-    print(markdown_table(report))
-    print(f"wrote {config.out / 'report.json'}, report.md and plots")
-    if args.readme is not None and args.validation:
-        print(
-            "den3d evaluate: a --validation run is tuning, not a reported table; --readme refused",
-            file=sys.stderr,
-        )
-        return 2
-    if args.readme is not None:
-        try:
-            update_readme(args.readme, config.out, readme_table(report), str(config.command))
-        except ValueError as exc:
-            print(f"den3d evaluate: {exc}", file=sys.stderr)
-            return 2
-        print(f"updated {args.readme}")
-    return 0
+
+
+def _write_readme(args: argparse.Namespace, config: Any, report: dict[str, Any]) -> None:
+    """With ``--readme``, write the run's table into it (refused for a --validation run)."""
+    if args.readme is None:
+        return
+    if args.validation:
+        raise _Refused("a --validation run is tuning, not a reported table; --readme refused")
+    try:
+        update_readme(args.readme, config.out, readme_table(report), str(config.command))
+    except ValueError as exc:
+        raise _Refused(str(exc)) from exc
+    print(f"updated {args.readme}")
 
 
 def _service_default_fusion() -> str:

@@ -32,6 +32,7 @@ import httpx
 
 from service.client import json_examples, multipart_views
 from tooling.bench.common import (
+    BenchServer,
     coil20_views,
     latency_summary,
     print_table,
@@ -149,6 +150,17 @@ def phase_stats(samples: list[Sample], missed: list[float], seconds: float) -> d
     return stats
 
 
+@dataclass
+class _Traffic:
+    """What the robots recorded, the cycles run and the phase clock (time.monotonic())."""
+
+    robots: list[Robot]
+    cycles: list[dict[str, Any]]
+    start: float
+    idle_end: float
+    end: float
+
+
 def run(args: argparse.Namespace) -> int:
     root = Path(args.data_dir)
     if not (root / "obj1__0.png").exists():
@@ -165,41 +177,64 @@ def run(args: argparse.Namespace) -> int:
         "machine": {"cpus": os.cpu_count(), "load_average_before": os.getloadavg()},
     }
     with real_server(env) as server, server.client() as client:
-        # Known categories first, so recognize has a head to answer with.
-        for obj in range(1, args.categories + 1):
-            body = {
-                "label": f"obj{obj}",
-                "examples": json_examples([coil20_views(root, obj, s) for s in range(4)]),
-            }
-            client.post("/v1/teach", json=body).raise_for_status()
-        last = teach_cycle(client, root, args.categories, 1, timeout_s=args.max_s)
-        server.wait_active(client, last["version"])
-        frames = [
-            multipart_views(coil20_views(root, 1 + i % args.categories, 12 + i % 12))
-            for i in range(24)
-        ]
-        stop = threading.Event()
-        robots = [
-            Robot(i, server.url, server.headers, frames[i:] + frames[:i], args.hz, stop)
-            for i in range(args.robots)
-        ]
-        threads = [threading.Thread(target=r.run, name=f"robot-{r.index}") for r in robots]
-        t_start = time.monotonic()
+        _teach_known(client, server, root, args.categories, args.max_s)
+        traffic = _stream(client, server, root, args)
+    ratio = _summarise(results, traffic)
+    _print_summary(args, results, ratio)
+    write_json(args.out, results)
+    if args.out:
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _teach_known(
+    client: httpx.Client, server: BenchServer, root: Path, categories: int, timeout_s: float
+) -> None:
+    """Known categories first, so recognize has a head to answer with."""
+    for obj in range(1, categories + 1):
+        body = {
+            "label": f"obj{obj}",
+            "examples": json_examples([coil20_views(root, obj, s) for s in range(4)]),
+        }
+        client.post("/v1/teach", json=body).raise_for_status()
+    last = teach_cycle(client, root, categories, 1, timeout_s=timeout_s)
+    server.wait_active(client, last["version"])
+
+
+def _stream(
+    client: httpx.Client, server: BenchServer, root: Path, args: argparse.Namespace
+) -> _Traffic:
+    """The robots' recognize stream: ``--idle-s`` idle, then the teach+learn cycles."""
+    frames = [
+        multipart_views(coil20_views(root, 1 + i % args.categories, 12 + i % 12)) for i in range(24)
+    ]
+    stop = threading.Event()
+    robots = [
+        Robot(i, server.url, server.headers, frames[i:] + frames[:i], args.hz, stop)
+        for i in range(args.robots)
+    ]
+    threads = [threading.Thread(target=r.run, name=f"robot-{r.index}") for r in robots]
+    t_start = time.monotonic()
+    for t in threads:
+        t.start()
+    cycles: list[dict[str, Any]] = []
+    try:
+        stop.wait(args.idle_s)
+        t_idle_end = time.monotonic()
+        for c in range(args.cycles):
+            obj = args.categories + 1 + c
+            cycles.append(teach_cycle(client, root, obj, args.examples, timeout_s=args.max_s))
+            stop.wait(1.0)  # a short breather between cycles (counted as idle)
+    finally:
+        stop.set()
         for t in threads:
-            t.start()
-        cycles: list[dict[str, Any]] = []
-        try:
-            stop.wait(args.idle_s)
-            t_idle_end = time.monotonic()
-            for c in range(args.cycles):
-                obj = args.categories + 1 + c
-                cycles.append(teach_cycle(client, root, obj, args.examples, timeout_s=args.max_s))
-                stop.wait(1.0)  # a short breather between cycles (counted as idle)
-        finally:
-            stop.set()
-            for t in threads:
-                t.join(timeout=60)
-        t_end = time.monotonic()
+            t.join(timeout=60)
+    return _Traffic(robots, cycles, t_start, t_idle_end, time.monotonic())
+
+
+def _summarise(results: dict[str, Any], traffic: _Traffic) -> float | None:
+    """Per-phase figures into ``results``; the p99 ratio learning / idle (None: no figure)."""
+    robots, cycles = traffic.robots, traffic.cycles
 
     def in_learning(when: float) -> bool:
         return any(c["start"] <= when <= c["end"] for c in cycles)
@@ -207,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
     samples = [s for r in robots for s in r.samples]
     missed = [m for r in robots for m in r.missed]
     learning_s = sum(c["end"] - c["start"] for c in cycles)
-    idle_s = (t_end - t_start) - learning_s
+    idle_s = (traffic.end - traffic.start) - learning_s
     idle = phase_stats(
         [s for s in samples if not in_learning(s.sent)],
         [m for m in missed if not in_learning(m)],
@@ -232,9 +267,14 @@ def run(args: argparse.Namespace) -> int:
             and learning["errors"] == 0
         ),
         cycles=[{k: v for k, v in c.items() if k not in ("start", "end")} for c in cycles],
-        first_idle_window_s=round(t_idle_end - t_start, 2),
+        first_idle_window_s=round(traffic.idle_end - traffic.start, 2),
         sample_errors=[e for r in robots for e in r.errors][:10],
     )
+    return ratio
+
+
+def _print_summary(args: argparse.Namespace, results: dict[str, Any], ratio: float | None) -> None:
+    """The phase table, each cycle's teach-to-active and the p99 ratio against the target."""
     rows = [
         [
             name,
@@ -246,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
             p["rate_hz"],
             p["missed_frames"],
         ]
-        for name, p in (("idle", idle), ("learning", learning))
+        for name, p in (("idle", results["idle"]), ("learning", results["learning"]))
     ]
     print(f"{args.robots} robots x {args.hz:g} Hz recognize, {args.cycles} teach+learn cycles")
     print_table(
@@ -262,10 +302,6 @@ def run(args: argparse.Namespace) -> int:
         f"p99 learning / idle = {shown} (target <= {P99_TARGET_RATIO:g}); "
         f"targets {'met' if results['meets_targets'] else 'NOT met'}"
     )
-    write_json(args.out, results)
-    if args.out:
-        print(f"wrote {args.out}")
-    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

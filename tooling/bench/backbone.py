@@ -92,20 +92,55 @@ def interleaved_latency_ms(backbones: dict[str, Any], batch: Any, repeats: int) 
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from models.backbone import RUNTIMES, build_backbone
-
     root = Path(args.data_dir)
     if not (root / "obj1__0.png").exists():
         raise SystemExit(f"COIL-20 images not found in {root}")
-    runtimes = list(RUNTIMES) if args.runtimes == ["all"] else args.runtimes
+    runtimes = _checked_runtimes(args.runtimes)
+    torch.set_num_threads(args.threads)
+    train, train_y, test, test_y = load_coil20(root, args.objects)
+    results, backbones = _build_and_compare(runtimes, train, train_y, test, test_y)
+    _add_latency(results, backbones, test, args.repeats)
+    print()
+    _print_results(results)
+    eligible = [n for n, r in results.items() if r["top1_agreement_percent"] > 99.5]
+    best = min(eligible, key=lambda n: results[n]["batch1_ms"] + results[n]["batch8_ms"] / 8)
+    print(f"\nfastest runtime changing < 0.5 points of top-1: {best}")
+    write_json(
+        args.out,
+        {
+            "command": " ".join(["den3d", *sys.argv[1:]]),
+            "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "threads": args.threads,
+            "objects": args.objects,
+            "test_triplets": len(test_y),
+            "runtimes": results,
+            "fastest_within_0_5_points": best,
+        },
+    )
+    if args.out:
+        print(f"written to {args.out}")
+    return 0
+
+
+def _checked_runtimes(requested: list[str]) -> list[str]:
+    """The runtimes to measure (``all`` expanded), eager, the reference, first if not asked."""
+    from models.backbone import RUNTIMES
+
+    runtimes = list(RUNTIMES) if requested == ["all"] else requested
     unknown = [r for r in runtimes if r not in RUNTIMES]
     if unknown:
         raise SystemExit(f"unknown runtimes {unknown}; known: {', '.join(RUNTIMES)}, or all")
     if "eager" not in runtimes:
         runtimes.insert(0, "eager")  # the reference
-    torch.set_num_threads(args.threads)
-    train, train_y, test, test_y = load_coil20(root, args.objects)
-    batch1, batch8 = test[:1], test[:8]
+    return runtimes
+
+
+def _build_and_compare(
+    runtimes: list[str], train: Any, train_y: np.ndarray, test: Any, test_y: np.ndarray
+) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """Build each runtime, embed train and test, compare with eager: (rows, backbones)."""
+    from models.backbone import RUNTIMES, build_backbone
+
     results: dict[str, dict[str, Any]] = {}
     reference: dict[str, Any] = {}
     backbones: dict[str, Any] = {}
@@ -136,16 +171,26 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{name}: built in {build_s} s, agreement {row['top1_agreement_percent']} %", flush=True
         )
-    one = interleaved_latency_ms(backbones, batch1, args.repeats)
-    eight = interleaved_latency_ms(backbones, batch8, max(3, args.repeats // 4))
+    return results, backbones
+
+
+def _add_latency(
+    results: dict[str, dict[str, Any]], backbones: dict[str, Any], test: Any, repeats: int
+) -> None:
+    """Batch-1 and batch-8 median latencies into each runtime's row."""
+    batch1, batch8 = test[:1], test[:8]
+    one = interleaved_latency_ms(backbones, batch1, repeats)
+    eight = interleaved_latency_ms(backbones, batch8, max(3, repeats // 4))
     for name, row in results.items():
         row.update(
             batch1_ms=one[name],
             batch8_ms=eight[name],
             batch8_ms_per_triplet=round(eight[name] / 8, 2),
         )
+
+
+def _print_results(results: dict[str, dict[str, Any]]) -> None:
     eager_ms = results["eager"]["batch1_ms"]
-    print()
     print_table(
         [
             "runtime",
@@ -177,24 +222,6 @@ def run(args: argparse.Namespace) -> int:
             for n, r in results.items()
         ],
     )
-    eligible = [n for n, r in results.items() if r["top1_agreement_percent"] > 99.5]
-    best = min(eligible, key=lambda n: results[n]["batch1_ms"] + results[n]["batch8_ms"] / 8)
-    print(f"\nfastest runtime changing < 0.5 points of top-1: {best}")
-    write_json(
-        args.out,
-        {
-            "command": " ".join(["den3d", *sys.argv[1:]]),
-            "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "threads": args.threads,
-            "objects": args.objects,
-            "test_triplets": len(test_y),
-            "runtimes": results,
-            "fastest_within_0_5_points": best,
-        },
-    )
-    if args.out:
-        print(f"written to {args.out}")
-    return 0
 
 
 def _runtimes(value: str) -> list[str]:

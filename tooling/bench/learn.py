@@ -199,7 +199,6 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.examples <= 12:
         raise SystemExit("--examples must be between 1 and 12 (training triplets per category)")
     env = {"DEN3D_BACKBONE_RUNTIME": args.runtime} if args.runtime else {}
-    rows: list[dict[str, Any]] = []
     report: dict[str, Any] = {
         "command": " ".join(["den3d", *sys.argv[1:]]),
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -208,6 +207,41 @@ def run(args: argparse.Namespace) -> int:
         "window": args.window,
         "env": env,
     }
+    rows, milestones_out = _teach_categories(args, source, milestones, env, report)
+    report["milestones"] = milestones_out
+    report["per_category"] = rows
+    last, tenth = _by_category(milestones_out, milestones[-1]), _by_category(milestones_out, 10)
+    if last and tenth and "median_teach_to_active_s" in tenth and last is not tenth:
+        report["last_vs_10th"] = round(
+            last["median_teach_to_active_s"] / tenth["median_teach_to_active_s"], 2
+        )
+    print()
+    _print_milestones(milestones_out, args.window)
+    if "last_vs_10th" in report:
+        print(
+            f"\nmedian teach-to-active, category {milestones[-1]} vs 10: {report['last_vs_10th']}x"
+        )
+    print(
+        f"worker peak RSS {report['worker_peak_rss_mb']} MB; total {report['total_s']} s "
+        f"({source.kind}, {args.examples} examples per category)"
+    )
+    write_json(args.out, report)
+    if args.out:
+        print(f"written to {args.out}")
+    return 0
+
+
+def _teach_categories(
+    args: argparse.Namespace,
+    source: Source,
+    milestones: list[int],
+    env: dict[str, str],
+    report: dict[str, Any],
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Teach categories 1..last milestone on a real server: (per-category rows, milestones).
+
+    Adds ``total_s`` and the worker's ``worker_peak_rss_mb`` to ``report``."""
+    rows: list[dict[str, Any]] = []
     with real_server(env) as server, server.client(timeout_s=args.timeout_s) as client:
         pid = server.worker_pid()
         if pid is None:
@@ -231,19 +265,15 @@ def run(args: argparse.Namespace) -> int:
             watch.stop()
         report["total_s"] = round(time.perf_counter() - t_all, 1)
         report["worker_peak_rss_mb"] = watch.peak_mb()
-    report["milestones"] = milestones_out
-    report["per_category"] = rows
-    last, tenth = _by_category(milestones_out, milestones[-1]), _by_category(milestones_out, 10)
-    if last and tenth and "median_teach_to_active_s" in tenth and last is not tenth:
-        report["last_vs_10th"] = round(
-            last["median_teach_to_active_s"] / tenth["median_teach_to_active_s"], 2
-        )
-    print()
+    return rows, milestones_out
+
+
+def _print_milestones(milestones_out: list[dict[str, Any]], window: int) -> None:
     print_table(
         [
             "category",
             "teach-to-active s",
-            f"median (last {args.window}) s",
+            f"median (last {window}) s",
             "learn s",
             "median learn s",
             "top-1 %",
@@ -262,18 +292,6 @@ def run(args: argparse.Namespace) -> int:
             for m in milestones_out
         ],
     )
-    if "last_vs_10th" in report:
-        print(
-            f"\nmedian teach-to-active, category {milestones[-1]} vs 10: {report['last_vs_10th']}x"
-        )
-    print(
-        f"worker peak RSS {report['worker_peak_rss_mb']} MB; total {report['total_s']} s "
-        f"({source.kind}, {args.examples} examples per category)"
-    )
-    write_json(args.out, report)
-    if args.out:
-        print(f"written to {args.out}")
-    return 0
 
 
 def _by_category(items: list[dict[str, Any]], category: int) -> dict[str, Any] | None:
