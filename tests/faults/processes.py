@@ -263,7 +263,10 @@ def synthetic_triplet(category: int, variant: int = 0, size: int = 96) -> list[b
 
 
 def multipart(views: Iterable[bytes]) -> dict[str, tuple[str, bytes, str]]:
-    return {f"view_{i}": (f"view_{i}.png", v, "image/png") for i, v in enumerate(views)}
+    """The client's one triplet encoder (service/client.py)."""
+    from service.client import multipart_views
+
+    return multipart_views(list(views))
 
 
 # ------------------------------------------------------------------ database outages
