@@ -41,6 +41,7 @@ from models.errors import (
     PointCloudError,
     ViewCountError,
 )
+from models.limits import DEFAULT_MAX_POINTS, DEFAULT_MIN_POINTS
 
 __all__ = [
     "DEFAULT_IMAGE_SIZE",
@@ -84,10 +85,6 @@ paper's (three grey views as the channels of one image, one pass); ``per-view-PO
 embeds each view on its own (grey copied to three channels, or its colour) and pools the three
 features element-wise (mean or max)."""
 
-DEFAULT_MIN_POINTS = 32
-"""Fewer points than this give a meaningless principal frame and mostly empty views."""
-DEFAULT_MAX_POINTS = 500_000
-"""Bounds the work per request; a segmented object from a depth camera has far fewer points."""
 MIN_VIEW_PIXELS = 9
 """Fewest distinct pixels (a 3x3 patch) each depth view of a cloud must cover, before splatting:
 a cloud that projects to a dot in some view (a line seen end-on, two clusters) shows no shape."""

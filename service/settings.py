@@ -9,6 +9,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from models.limits import DEFAULT_MAX_POINTS, DEFAULT_MIN_POINTS
+
 ROLES = ("read", "teach", "admin")
 #: A key must resist guessing: 16 characters from 8 or more distinct symbols is >= 48 bits even
 #: for the smallest alphabet allowed, and token_urlsafe(24) gives 192.
@@ -112,9 +114,9 @@ class Settings(BaseSettings):
     """Most view triplets one teach request may carry."""
     max_top_k: int = Field(20, ge=1)
     """Largest ``top_k`` a recognize may ask for."""
-    min_cloud_points: int = Field(32, ge=4)
+    min_cloud_points: int = Field(DEFAULT_MIN_POINTS, ge=4)
     """Fewest points a point-cloud request may carry (422 below): fewer give no stable frame."""
-    max_cloud_points: int = Field(500_000, ge=32)
+    max_cloud_points: int = Field(DEFAULT_MAX_POINTS, ge=32)
     """Most points a point-cloud request may carry (413 above); bounds projection work."""
 
     recognition_ttl_s: int = Field(24 * 3600, ge=60)
