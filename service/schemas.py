@@ -7,10 +7,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-#: Longest label (category name) a request may carry: ``models.den.MAX_CATEGORY_NAME``, which
-#: this module cannot import (it is the client library's, and ``models.den`` loads torch);
-#: tests/service/test_core_teach.py holds the two equal.
-MAX_LABEL_LENGTH = 64
+from models.limits import MAX_CATEGORY_NAME
+
+#: Longest label (category name) a request may carry (torch-free :mod:`models.limits`).
+MAX_LABEL_LENGTH = MAX_CATEGORY_NAME
 
 #: Job and recognition ids: what the service hands out (UUIDs), bounded; anything else, a NUL or
 #: a control character included, is refused before it reaches a database or a log line.

@@ -36,9 +36,8 @@ from sqlalchemy.types import TypeDecorator
 from storage.errors import ImmutableFieldError, IntegrityViolation
 
 #: Width of ``categories.name`` and ``recognitions.label`` (migration 0001): the longest label,
-#: ``models.den.MAX_CATEGORY_NAME``. Not imported from there, because ``models.den`` loads torch
-#: and ``den3d models list`` / ``jobs list`` must not; tests/storage/test_migrations.py holds
-#: them equal.
+#: ``models.limits.MAX_CATEGORY_NAME``. A copy, because storage never imports models (and the
+#: column is history: migration 0001 fixed it); tests/storage/test_migrations.py holds them equal.
 CATEGORY_NAME_LENGTH = 64
 
 # Deterministic constraint names: Alembic needs names to alter or drop constraints later, and

@@ -8,8 +8,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
 from models.errors import LearningError
-
-MAX_CATEGORY_NAME = 64
+from models.limits import MAX_CATEGORY_NAME
 
 InputNorm = Literal["none", "l2"]
 L1Mode = Literal["penalty", "proximal"]
