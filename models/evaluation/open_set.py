@@ -34,14 +34,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from models.evaluation.metrics import mean_curve, mean_std, t_interval
-from models.novelty import Calibration, NoveltyModel, NoveltyParams
+from models.novelty import NoveltyModel, NoveltyParams
 
 CALIBRATED_SCORES = ("served", "ncm")
 FEATURE_SCORES = ("served", "ncm", "knn-all", "mahalanobis")
@@ -183,15 +183,11 @@ class OpenSetProbe:
             task.flagged[name] = float((u > model.threshold).mean())
             task.threshold[name] = model.threshold
             task.calibrated[name] = model.calibration.calibrated
-        everything = NoveltyModel(
-            "knn",
-            list(taught_train),
-            np.concatenate([_l2(v).astype(np.float32) for v in taught_train.values()]),
-            np.concatenate(
-                [np.full(len(v), i, np.int32) for i, v in enumerate(taught_train.values())]
-            ),
-            Calibration(self.params.fallback_threshold, self.params.target_rate, None, 0, False),
-        )  # threshold unused: knn-all is only ranked (AUROC, FPR)
+        # The served mechanism with a bank that holds every training row (only ranked: AUROC, FPR).
+        largest = max(len(v) for v in taught_train.values())
+        everything = NoveltyModel.fit(
+            taught_train, replace(self.params, kind="knn", bank_per_category=largest)
+        )
         scores["knn-all"] = (everything.score(known), everything.score(unknown))
         k_maha = mahalanobis_scores(taught_train, known)
         u_maha = mahalanobis_scores(taught_train, unknown)
