@@ -7,7 +7,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -165,7 +165,7 @@ class DenHead:
         kind = "initial" if initial else ("new-categories" if new_names else "refine")
         self.categories.extend(new_names)
         self._grow_outputs(len(new_names), gen)
-        data = self._split(new, replay, gen)
+        data = self._split(new, replay, gen, first_seen=new_names)
         if self.hparams.cosine_scale is not None and new_names:
             phases.imprint(self, data, [self.categories.index(n) for n in new_names])
         report = LearningReport(
@@ -216,10 +216,21 @@ class DenHead:
         new: Mapping[str, np.ndarray],
         replay: Mapping[str, np.ndarray],
         gen: torch.Generator,
+        first_seen: Sequence[str] = (),
     ) -> TaskData:
-        """Per category, hold out ``val_fraction`` (at least one row when it has >= 3)."""
-        frac = self.hparams.val_fraction
-        return split_task(self.categories, new, replay, frac, self._prepare, gen)
+        """Per category, hold out its validation rows (``val_rows``: redrawn or fixed)."""
+        hp = self.hparams
+        return split_task(
+            self.categories,
+            new,
+            replay,
+            hp.val_fraction,
+            self._prepare,
+            gen,
+            rule=hp.val_rows,
+            seed=hp.seed,
+            first_seen=first_seen,
+        )
 
     def _accuracy(self, x: torch.Tensor, y: torch.Tensor) -> float:
         if len(y) == 0:

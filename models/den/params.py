@@ -12,6 +12,7 @@ from models.limits import MAX_CATEGORY_NAME
 
 InputNorm = Literal["none", "l2"]
 L1Mode = Literal["penalty", "proximal"]
+ValRows = Literal["redrawn", "fixed"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,20 @@ class DenHyperParams:
     an L1-pressed weight hovers in)."""
     val_fraction: float = 0.2
     """Share of each category's task data held out to decide expansion (never test data)."""
+    val_rows: ValRows = "redrawn"
+    """'redrawn' (reference code): every task draws its validation rows afresh from the task's
+    rows, replayed ones included, so rows an earlier task trained on validate later tasks and
+    the ``tau`` trigger is close to training accuracy. 'fixed': a row is a validation row for
+    the life of the head when a keyed hash of its bytes falls below ``val_fraction``
+    (:func:`models.den.tasks.split_task`), so it is never trained on and every task validates
+    each category on the same unseen rows (not in the paper)."""
+    select_mass: float | None = None
+    """None: Algorithm 2 as written, every unit reached over a non-zero weight is selected.
+    A float ``q`` in (0, 1]: breadth-first as before, but each layer keeps only the fewest
+    units that carry ``q`` of the absolute weight mass into the layer above (the task's output
+    rows for h2, the selected h2 rows for h1). Without L1 every weight is non-zero and
+    Algorithm 2 selects every unit; this is the magnitude form of its sparsity (not in the
+    paper)."""
     input_norm: InputNorm = "none"
     """'l2': scale every feature vector to norm sqrt(dim) before the head (not in the paper)."""
     init_std: float | None = None
@@ -108,6 +123,10 @@ class DenHyperParams:
             raise ValueError("l1_mode must be 'penalty' or 'proximal'")
         if self.cosine_scale is not None and self.cosine_scale <= 0:
             raise ValueError("cosine_scale must be > 0 or None")
+        if self.val_rows not in ("redrawn", "fixed"):
+            raise ValueError("val_rows must be 'redrawn' or 'fixed'")
+        if self.select_mass is not None and not 0.0 < self.select_mass <= 1.0:
+            raise ValueError("select_mass must be in (0, 1] or None")
 
     @classmethod
     def paper(cls, **overrides: Any) -> DenHyperParams:
@@ -161,8 +180,13 @@ class DenHyperParams:
         return cls(**base)
 
     def to_json(self) -> dict[str, Any]:
+        """Every field, except those added after the first head format while they hold their
+        default: a head that does not use them is written to the same bytes as before."""
         d = asdict(self)
         d["hidden"] = list(self.hidden)
+        for name, default in _LATER_FIELDS.items():
+            if d[name] == default:
+                del d[name]
         return d
 
     @classmethod
@@ -172,6 +196,10 @@ class DenHyperParams:
         if "hidden" in kwargs:
             kwargs["hidden"] = tuple(int(x) for x in kwargs["hidden"])
         return cls(**kwargs)
+
+
+_LATER_FIELDS: dict[str, Any] = {"val_rows": "redrawn", "select_mass": None}
+"""Fields added after head format v1 (issue 18), with the default an older head reads as."""
 
 
 def validate_category_name(name: str) -> str:

@@ -23,12 +23,36 @@ def select_subnetwork(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Breadth-first selection over non-zero weights, from the target outputs down.
 
+    With ``select_mass`` set, each layer keeps only the fewest of those units that carry that
+    share of the absolute weight mass from the layer above (:func:`_by_mass`).
     Returns boolean masks over h1 and h2 units.
     """
+    q = head.hparams.select_mass
     tgt = torch.as_tensor(list(target_outputs), dtype=torch.long)
-    s2 = (head.wo[tgt] != 0).any(dim=0)
-    s1 = ((head.w2[s2] != 0) & head.w2_mask[s2]).any(dim=0)
+    wo = head.wo[tgt].abs()
+    s2 = (wo != 0).any(dim=0)
+    if q is not None:
+        s2 = _by_mass(wo.sum(dim=0), q)
+    w2 = (head.w2[s2] * head.w2_mask[s2]).abs()
+    s1 = (w2 != 0).any(dim=0)
+    if q is not None:
+        s1 = _by_mass(w2.sum(dim=0), q)
     return s1, s2
+
+
+def _by_mass(mass: torch.Tensor, q: float) -> torch.Tensor:
+    """The fewest units whose ``mass`` adds up to at least ``q`` of the total (zero-mass units
+    never); ties broken by unit index, so the selection is deterministic."""
+    selected = torch.zeros(len(mass), dtype=torch.bool)
+    total = float(mass.sum())
+    if total <= 0:
+        return selected
+    order = torch.argsort(-mass, stable=True)
+    cumulative = torch.cumsum(mass[order], dim=0)
+    # The first index at which the running mass reaches q * total, inclusive.
+    n = int(torch.searchsorted(cumulative, torch.tensor(q * total * (1 - 1e-6)))) + 1
+    selected[order[: min(n, len(mass))]] = True
+    return selected & (mass > 0)
 
 
 def subnetwork_masks(head: DenHead, s1: torch.Tensor, s2: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -3,13 +3,14 @@ category's rows split into training rows and a held-out validation share (never 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+import hashlib
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from models.den.params import DenHyperParams, validate_category_name
+from models.den.params import DenHyperParams, ValRows, validate_category_name
 from models.errors import LearningError
 from models.rehearsal import RehearsalSource, rehearsal_quota
 
@@ -68,6 +69,46 @@ def sample_replay(
     return replay
 
 
+def row_keys(rows: np.ndarray, seed: int) -> np.ndarray:
+    """A number in [0, 1) per row from a keyed hash of its float32 bytes: the same row (a
+    replayed copy of a stored example included) gets the same key in every task."""
+    key = int(seed).to_bytes(8, "little", signed=True)
+    data = np.ascontiguousarray(rows, dtype="<f4")
+    digests = (hashlib.blake2b(r.tobytes(), digest_size=8, key=key).digest() for r in data)
+    return np.array([int.from_bytes(d, "little") / 2.0**64 for d in digests])
+
+
+def validation_rows(
+    rows: np.ndarray,
+    val_fraction: float,
+    rule: ValRows,
+    gen: torch.Generator,
+    *,
+    seed: int = 0,
+    first_seen: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The indices of a category's rows in this task that validate, and of those that train.
+
+    'redrawn': ``val_fraction`` of the rows at random (at least one when there are >= 3), the
+    training rows in the drawn order. 'fixed': the rows whose :func:`row_keys` fall below
+    ``val_fraction``, the same rows in every task, so none of them is ever trained on. Two
+    exceptions keep a category learnable: when every row of the task would validate, all
+    train; and a category seen for the first time with >= 3 rows and none below the threshold
+    validates on its lowest-keyed row in this task only (no task has trained on it yet)."""
+    n = len(rows)
+    if rule == "redrawn":
+        n_val = 0 if val_fraction == 0 or n < 3 else max(1, round(n * val_fraction))
+        perm = torch.randperm(n, generator=gen).numpy()
+        return perm[:n_val], perm[n_val:]
+    keys = row_keys(rows, seed)
+    val = keys < val_fraction
+    if val.all():
+        val[:] = False
+    elif first_seen and not val.any() and n >= 3 and val_fraction > 0:
+        val[int(np.argmin(keys))] = True
+    return np.flatnonzero(val), np.flatnonzero(~val)
+
+
 def split_task(
     categories: Sequence[str],
     new: Mapping[str, np.ndarray],
@@ -75,10 +116,15 @@ def split_task(
     val_fraction: float,
     prepare: Callable[[np.ndarray], torch.Tensor],
     gen: torch.Generator,
+    *,
+    rule: ValRows = "redrawn",
+    seed: int = 0,
+    first_seen: Collection[str] = (),
 ) -> TaskData:
-    """Per category, hold out ``val_fraction`` (at least one row when it has >= 3).
+    """Per category, hold out its validation rows (:func:`validation_rows`).
 
-    Labels are the categories' indices; ``prepare`` turns feature rows into the head's input."""
+    Labels are the categories' indices; ``prepare`` turns feature rows into the head's input;
+    ``first_seen``: the categories this task adds."""
     xs_tr: list[np.ndarray] = []
     ys_tr: list[np.ndarray] = []
     xs_va: list[np.ndarray] = []
@@ -88,13 +134,13 @@ def split_task(
         if not parts:
             continue
         rows = np.concatenate(parts, axis=0)
-        n = len(rows)
-        n_val = 0 if val_fraction == 0 or n < 3 else max(1, round(n * val_fraction))
-        perm = torch.randperm(n, generator=gen).numpy()
-        xs_va.append(rows[perm[:n_val]])
-        ys_va.append(np.full(n_val, label))
-        xs_tr.append(rows[perm[n_val:]])
-        ys_tr.append(np.full(n - n_val, label))
+        val, train = validation_rows(
+            rows, val_fraction, rule, gen, seed=seed, first_seen=name in first_seen
+        )
+        xs_va.append(rows[val])
+        ys_va.append(np.full(len(val), label))
+        xs_tr.append(rows[train])
+        ys_tr.append(np.full(len(train), label))
     x_tr = prepare(np.concatenate(xs_tr))
     y_tr = torch.as_tensor(np.concatenate(ys_tr), dtype=torch.long)
     y_va = torch.as_tensor(np.concatenate(ys_va), dtype=torch.long)

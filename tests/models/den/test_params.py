@@ -15,9 +15,28 @@ def test_presets_and_json_round_trip() -> None:
     assert DenHyperParams.from_json({**fast.to_json(), "unknown": 1}) == fast
 
 
+def test_fields_added_later_are_written_only_when_set() -> None:
+    """Heads that do not use val_rows / select_mass keep the bytes of the first format."""
+    plain = DenHyperParams.paper().to_json()
+    assert "val_rows" not in plain and "select_mass" not in plain
+    set_ = DenHyperParams.paper(val_rows="fixed", select_mass=0.5)
+    assert set_.to_json()["val_rows"] == "fixed" and set_.to_json()["select_mass"] == 0.5
+    assert DenHyperParams.from_json(set_.to_json()) == set_
+    assert DenHyperParams.from_json(plain).val_rows == "redrawn"
+
+
 @pytest.mark.parametrize(
     "bad",
-    [{"hidden": (3,)}, {"k": 0}, {"val_fraction": 1.0}, {"tau": -1}, {"cosine_scale": 0.0}],
+    [
+        {"hidden": (3,)},
+        {"k": 0},
+        {"val_fraction": 1.0},
+        {"tau": -1},
+        {"cosine_scale": 0.0},
+        {"val_rows": "sometimes"},
+        {"select_mass": 0.0},
+        {"select_mass": 1.5},
+    ],
 )
 def test_invalid_hyper_parameters_are_refused(bad: dict) -> None:
     with pytest.raises(ValueError):

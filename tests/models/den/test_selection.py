@@ -79,3 +79,22 @@ def test_selective_retraining_trains_only_the_task_skip_rows() -> None:
     before = head.wx.clone()
     head.selective_retrain(data, s1, s2, gen)
     assert not torch.equal(head.wx[0], before[0])
+
+
+def test_mass_selection_keeps_the_fewest_units_carrying_the_share() -> None:
+    head, _ = trained_head()
+    head.hparams = head.hparams.__class__(**{**head.hparams.__dict__, "select_mass": 0.5})
+    head.wo.zero_()
+    head.wo[1, :4] = torch.tensor([4.0, -3.0, 2.0, 1.0])  # total 10: units 0 and 1 carry 70 %
+    head.w2[:4].zero_()
+    head.w2[0, 5] = 1.0
+    head.w2[1, 6] = -1.0
+    head.w2[1, 7] = 0.5
+    s1, s2 = head.select_subnetwork([1])
+    assert s2.nonzero().flatten().tolist() == [0, 1]
+    # h1 mass from units 0 and 1: 5 -> 1.0, 6 -> 1.0, 7 -> 0.5; half of 2.5 needs two units.
+    assert s1.nonzero().flatten().tolist() == [5, 6]
+    full = head.with_hparams(select_mass=1.0)
+    f1, f2 = full.select_subnetwork([1])
+    assert f2.nonzero().flatten().tolist() == [0, 1, 2, 3]
+    assert f1.nonzero().flatten().tolist() == [5, 6, 7]

@@ -64,3 +64,58 @@ def test_split_validates_on_training_rows_when_too_few_to_hold_out() -> None:
         ["a", "b"], {n: np.tile(r, (5, 1)) for n, r in two.items()}, {}, 0.0, _prepare, gen
     )
     assert not none_held.held_out and len(none_held.y_train) == 20
+
+
+def test_fixed_validation_rows_are_the_same_in_every_task_and_never_trained() -> None:
+    rng = np.random.default_rng(0)
+    rows = {n: rng.normal(size=(20, 4)).astype(np.float32) for n in ("a", "b", "c")}
+
+    def split(new: dict, replay: dict, first_seen: tuple[str, ...]) -> tuple[set, set]:
+        gen = torch.Generator().manual_seed(len(replay))
+        data = split_task(
+            ["a", "b", "c"], new, replay, 0.2, _prepare, gen, rule="fixed", first_seen=first_seen
+        )
+        assert data.held_out
+        val = {r.tobytes() for r in data.x_val.numpy()}
+        return val, {r.tobytes() for r in data.x_train.numpy()}
+
+    val_1, train_1 = split({"a": rows["a"], "b": rows["b"]}, {}, ("a", "b"))
+    # Later tasks replay a shuffled subset of a and b: their validation rows are a subset of the
+    # first task's, and no row that validated ever trains.
+    val_2, train_2 = split(
+        {"c": rows["c"]}, {"a": rows["a"][::-1][:15], "b": rows["b"][5:]}, ("c",)
+    )
+    assert val_1 and (val_2 - {r.tobytes() for r in rows["c"]}) <= val_1
+    assert not (val_1 | val_2) & (train_1 | train_2)
+    # About val_fraction of all rows validate (the rule is a threshold on a uniform key).
+    assert 0.05 <= len(val_1) / 40 <= 0.4
+
+
+def test_fixed_validation_keeps_one_row_for_a_new_category_and_trains_a_lone_row() -> None:
+    gen = torch.Generator().manual_seed(0)
+    one = np.ones((1, 4), np.float32)
+    # A threshold of 0 puts no row below it... yet a first-seen category with >= 3 rows still
+    # validates on one row (never trained on yet), and a known one validates on none.
+    three = np.arange(12, dtype=np.float32).reshape(3, 4)
+    data = split_task(
+        ["a", "b"],
+        {"a": three},
+        {"b": three + 100},
+        1e-12,
+        _prepare,
+        gen,
+        rule="fixed",
+        first_seen=("a",),
+    )
+    assert data.y_val.tolist() == [0] and data.y_train.tolist() == [0, 0, 1, 1, 1]
+    # A category whose every row would validate trains on all of them.
+    lone = split_task(["a"], {"a": one}, {}, 0.999999, _prepare, gen, rule="fixed")
+    assert not lone.held_out and lone.y_train.tolist() == [0]
+
+
+def test_the_default_split_is_redrawn_as_before() -> None:
+    rows = {"a": np.arange(40, dtype=np.float32).reshape(10, 4)}
+    first = split_task(["a"], rows, {}, 0.2, _prepare, torch.Generator().manual_seed(1))
+    again = split_task(["a"], rows, {}, 0.2, _prepare, torch.Generator().manual_seed(2))
+    assert len(first.y_val) == len(again.y_val) == 2
+    assert not torch.equal(first.x_val, again.x_val)
