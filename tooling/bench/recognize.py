@@ -16,6 +16,16 @@ COIL-20 categories, and measures:
 * **while learning**: 1-client latency while another client keeps teaching new categories (so
   the worker is busy learning), against the idle p99.
 
+Every figure is also given as a ratio to a **yardstick measured in the same run** (issue 14):
+the backbone alone, one *stacked* image through ONNX Runtime fp32 with ``--yardstick-threads``
+(2) threads in this process (``den3d bench backbone --runtimes onnxruntime``), median batch-1
+latency and batch-8 triplets/s, measured before the server starts, while it idles between
+phases and after it stops (all pooled; each is printed, so drift on shared cores shows). p50 and
+p99 at one client are divided by the batch-1 latency, triplets/s at 8 clients by the batch-8
+throughput, and :data:`TARGETS` are printed met / missed. The CPU seconds the server (API
+process) and this client process used in each phase are recorded too: on 2 shared cores the
+client is part of the picture.
+
 Client threads run in this process and share the machine's cores with the server: on 2 cores
 the figures include the client's own cost. Only loopback traffic; every phase is bounded.
 """
@@ -23,6 +33,7 @@ the figures include the client's own cost. Only loopback traffic; every phase is
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import threading
@@ -59,6 +70,24 @@ COMPARE: tuple[tuple[str, dict[str, str]], ...] = (
     ("write-behind store, httptools + uvloop (default)", {}),
 )
 CLOUD_FAMILIES = ("mug", "bottle", "chair", "table", "teapot", "torus")
+
+#: Issue 14's targets, as ratios to the same run's yardstick: (name, figure, op, bound, stretch).
+#: ``figure`` is a key of :func:`ratios`; ``op`` "<=" or ">=".
+TARGETS: tuple[tuple[str, str, str, float, bool], ...] = (
+    ("PNG p50 at 1 client <= 2.5x yardstick batch-1 latency", "p50_x", "<=", 2.5, False),
+    ("PNG p99 at 1 client <= 5x yardstick batch-1 latency", "p99_x", "<=", 5.0, False),
+    (
+        "triplets/s at 8 clients >= 0.35x yardstick batch-8 throughput",
+        "throughput_x",
+        ">=",
+        0.35,
+        False,
+    ),
+    ("errors in every phase == 0", "errors", "<=", 0, False),
+    ("p99 while learning <= 2x idle p99", "learning_p99_vs_idle", "<=", 2.0, False),
+    ("stretch: PNG p50 at 1 client <= 2x yardstick", "p50_x", "<=", 2.0, True),
+    ("stretch: triplets/s at 8 clients >= 0.5x yardstick", "throughput_x", ">=", 0.5, True),
+)
 
 
 @dataclass
@@ -314,7 +343,149 @@ def _utc(value: str) -> datetime:
     return parsed if parsed.tzinfo else parsed.replace(tzinfo=UTC)
 
 
-def bench_one(root: Path, args: argparse.Namespace, env: dict[str, str]) -> dict[str, Any]:
+class Yardstick:
+    """The backbone alone, in this process: one stacked image per triplet through ONNX Runtime
+    fp32 (the service's default runtime, the paper's fusion), ``threads`` intra-op threads.
+
+    :meth:`measure` can be called several times (before and after the server runs); the
+    figures pool every call's samples, so load drift on shared cores is averaged, and each
+    call's own medians are kept to show that drift.
+    """
+
+    def __init__(self, root: Path, threads: int = 2, repeats: int = 40) -> None:
+        import torch
+
+        from models.backbone import build_backbone
+        from models.views import ViewTriplet, stack_tensors
+
+        torch.set_num_threads(threads)
+        self.threads = threads
+        self.repeats = repeats
+        t0 = time.perf_counter()
+        self.backbone = build_backbone(runtime="onnxruntime", fusion="stacked", num_threads=threads)
+        self.build_s = round(time.perf_counter() - t0, 1)
+        triplets = [ViewTriplet.from_images(coil20_views(root, obj, 12)) for obj in range(1, 9)]
+        self.batch8 = stack_tensors(triplets)
+        self.batch1 = self.batch8[:1]
+        self.b1_ms: list[float] = []
+        self.b8_ms: list[float] = []
+        self.runs: list[dict[str, Any]] = []
+
+    def measure(self, label: str) -> dict[str, Any]:
+        """``repeats`` batch-1 and ``repeats / 4`` batch-8 calls, taking turns (after a warm-up)."""
+        embed = self.backbone.embed
+        for batch in (self.batch1, self.batch8):
+            embed(batch)
+        b1: list[float] = []
+        b8: list[float] = []
+        for i in range(self.repeats):
+            t0 = time.perf_counter()
+            embed(self.batch1)
+            b1.append((time.perf_counter() - t0) * 1000)
+            if i % 4 == 0:
+                t0 = time.perf_counter()
+                embed(self.batch8)
+                b8.append((time.perf_counter() - t0) * 1000)
+        self.b1_ms += b1
+        self.b8_ms += b8
+        run = {
+            "when": label,
+            "load_average": [round(v, 2) for v in os.getloadavg()],
+            "batch1_ms": round(statistics.median(b1), 2),
+            "batch8_ms": round(statistics.median(b8), 2),
+        }
+        self.runs.append(run)
+        return run
+
+    def summary(self) -> dict[str, Any]:
+        b1 = statistics.median(self.b1_ms)
+        b8 = statistics.median(self.b8_ms)
+        return {
+            "what": "one stacked image per triplet, ONNX Runtime fp32, "
+            f"{self.threads} threads, in the bench process",
+            "build_s": self.build_s,
+            "batch1_ms": round(b1, 2),
+            "batch8_ms": round(b8, 2),
+            "batch8_triplets_per_s": round(8000 / b8, 1),
+            "calls": {"batch1": len(self.b1_ms), "batch8": len(self.b8_ms)},
+            "runs": self.runs,
+        }
+
+
+def ratios(res: dict[str, Any], yardstick: dict[str, Any]) -> dict[str, Any]:
+    """A variant's figures over the yardstick: p50_x, p99_x (1 client, PNG, vs batch-1
+    latency), throughput_x (8 clients or the most measured, vs batch-8 triplets/s), errors
+    (all phases) and learning_p99_vs_idle (None when not measured)."""
+    png = res["png_1_client"]["latency_ms"]
+    b1 = yardstick["batch1_ms"]
+    out: dict[str, Any] = {
+        "p50_x": round(png["p50"] / b1, 2) if png.get("p50") else None,
+        "p99_x": round(png["p99"] / b1, 2) if png.get("p99") else None,
+    }
+    throughput = res.get("throughput") or []
+    eight = [t for t in throughput if t["clients"] == 8] or throughput[-1:]
+    if eight:
+        out["throughput_clients"] = eight[0]["clients"]
+        out["throughput_x"] = round(
+            eight[0]["triplets_per_s"] / yardstick["batch8_triplets_per_s"], 3
+        )
+    else:
+        out["throughput_x"] = None
+    phases = [res.get(k) for k in ("png_1_client", "cloud_1_client", "png_1_client_while_learning")]
+    out["errors"] = sum(p.get("errors", 0) for p in phases if p) + sum(
+        t["errors"] for t in throughput
+    )
+    learning = res.get("png_1_client_while_learning") or {}
+    out["learning_p99_vs_idle"] = learning.get("p99_vs_idle")
+    return out
+
+
+def check_targets(figures: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each of :data:`TARGETS` with its figure and met (True / False; None: not measured)."""
+    out = []
+    for name, key, op, bound, stretch in TARGETS:
+        value = figures.get(key)
+        met = None if value is None else (value <= bound if op == "<=" else value >= bound)
+        out.append({"target": name, "value": value, "met": met, "stretch": stretch})
+    return out
+
+
+class CpuMeter:
+    """CPU seconds of the server's API process and of this (client) process over a phase."""
+
+    def __init__(self, server_pid: int) -> None:
+        import psutil
+
+        self._server = psutil.Process(server_pid)
+        self._me = psutil.Process()
+
+    def _now(self) -> tuple[float, float, float]:
+        s, c = self._server.cpu_times(), self._me.cpu_times()
+        return time.perf_counter(), s.user + s.system, c.user + c.system
+
+    def start(self) -> tuple[float, float, float]:
+        return self._now()
+
+    def stop(self, started: tuple[float, float, float], requests: int) -> dict[str, Any]:
+        wall, server, client = (b - a for a, b in zip(started, self._now(), strict=True))
+        return {
+            "wall_s": round(wall, 2),
+            "server_cpu_cores": round(server / wall, 2) if wall > 0 else None,
+            "client_cpu_cores": round(client / wall, 2) if wall > 0 else None,
+            "server_cpu_ms_per_request": round(1000 * server / requests, 2) if requests else None,
+            "client_cpu_ms_per_request": round(1000 * client / requests, 2) if requests else None,
+            "load_average_after": [round(v, 2) for v in os.getloadavg()],
+        }
+
+
+def bench_one(
+    root: Path,
+    args: argparse.Namespace,
+    env: dict[str, str],
+    yardstick: Yardstick | None = None,
+) -> dict[str, Any]:
+    """One server with ``env``; ``yardstick`` (when given) is measured again while that server
+    idles between the throughput and the learning phases."""
     result: dict[str, Any] = {"env": env}
     with real_server(env) as server, server.client() as client:
         version = teach_categories(client, root, range(1, args.categories + 1))
@@ -323,13 +494,21 @@ def bench_one(root: Path, args: argparse.Namespace, env: dict[str, str]) -> dict
         server.wait_active(client, version)
         pngs = png_requests(root, args.categories)
         sequential(client, pngs, args.warmup)
+        cpu = CpuMeter(server.proc.pid)
+        started = cpu.start()
         result["png_1_client"] = sequential(client, pngs, args.requests).summary()
+        result["png_1_client"]["cpu"] = cpu.stop(started, args.requests)
         result["cloud_1_client"] = measure_cloud(
             client, args.cloud_points, args.requests, min(args.warmup, 5)
         )
-        result["throughput"] = [
-            closed_loop(server.client, pngs, c, args.duration_s) for c in args.clients
-        ]
+        result["throughput"] = []
+        for c in args.clients:
+            started = cpu.start()
+            phase = closed_loop(server.client, pngs, c, args.duration_s)
+            phase["cpu"] = cpu.stop(started, phase["latency_ms"].get("n", 0))
+            result["throughput"].append(phase)
+        if yardstick is not None:
+            yardstick.measure("server idle, after throughput")
         if args.learning_requests > 0:
             result["png_1_client_while_learning"] = during_learning(
                 client, server.client, root, pngs, args.learning_requests, args.categories + 1
@@ -341,7 +520,12 @@ def bench_one(root: Path, args: argparse.Namespace, env: dict[str, str]) -> dict
     return result
 
 
-def print_results(name: str, res: dict[str, Any]) -> None:
+def _x(value: float | None, base: float) -> str:
+    return f"{value / base:.2f}x" if value else "-"
+
+
+def print_results(name: str, res: dict[str, Any], yardstick: dict[str, Any]) -> None:
+    b1, b8 = yardstick["batch1_ms"], yardstick["batch8_triplets_per_s"]
     print(f"\n== {name}")
     rows = []
     for phase in ("png_1_client", "cloud_1_client", "png_1_client_while_learning"):
@@ -356,37 +540,74 @@ def print_results(name: str, res: dict[str, Any]) -> None:
             [
                 phase,
                 lat.get("n", 0),
-                lat.get("p50"),
+                f"{lat.get('p50')} ({_x(lat.get('p50'), b1)})",
                 lat.get("p90"),
-                lat.get("p99"),
+                f"{lat.get('p99')} ({_x(lat.get('p99'), b1)})",
                 lat.get("max"),
                 *[med.get(k) for k in (*PARTS, "framework")],
                 r["errors"],
             ]
         )
-    print_table(["phase", "n", "p50", "p90", "p99", "max", *PARTS, "framework", "errors"], rows)
-    print()
+    print(f"latency ms (x yardstick batch-1 {b1} ms)")
     print_table(
-        ["clients", "triplets/s", "p50 ms", "p99 ms", "mean batch", "errors"],
+        ["phase", "n", "p50 (x)", "p90", "p99 (x)", "max", *PARTS, "framework", "errors"], rows
+    )
+    print()
+    print(f"throughput (x yardstick batch-8 {b8} triplets/s)")
+    print_table(
+        [
+            "clients",
+            "triplets/s (x)",
+            "p50 ms",
+            "p99 ms",
+            "mean batch",
+            "errors",
+            "server CPU cores",
+            "client CPU cores",
+        ],
         [
             [
                 t["clients"],
-                t["triplets_per_s"],
+                f"{t['triplets_per_s']} ({t['triplets_per_s'] / b8:.2f}x)",
                 t["latency_ms"].get("p50"),
                 t["latency_ms"].get("p99"),
                 t.get("mean_batch_size"),
                 t["errors"],
+                t.get("cpu", {}).get("server_cpu_cores"),
+                t.get("cpu", {}).get("client_cpu_cores"),
             ]
             for t in res["throughput"]
         ],
     )
+    cpu = res["png_1_client"].get("cpu")
+    if cpu:
+        print(
+            f"\n1 client: server {cpu['server_cpu_ms_per_request']} ms CPU per request "
+            f"({cpu['server_cpu_cores']} cores), client {cpu['client_cpu_ms_per_request']} ms "
+            f"({cpu['client_cpu_cores']} cores)"
+        )
     learning = res.get("png_1_client_while_learning")
     if learning and "p99_vs_idle" in learning:
         print(
-            f"\np99 while learning / idle p99: {learning['p99_vs_idle']} "
+            f"p99 while learning / idle p99: {learning['p99_vs_idle']} "
             f"({learning['teach_jobs_meanwhile']} teach jobs meanwhile; a job was running "
             f"{100 * learning['learning_busy_fraction']:.0f} % of the phase)"
         )
+    print("\ntargets (issue 14, ratios to this run's yardstick):")
+    for t in res["targets"]:
+        verdict = "not measured" if t["met"] is None else ("met" if t["met"] else "MISSED")
+        print(f"  {verdict:>12}  {t['target']}: {t['value']}")
+
+
+def print_yardstick(y: dict[str, Any]) -> None:
+    runs = "; ".join(
+        f"{r['when']}: {r['batch1_ms']} / {r['batch8_ms']} ms at load {r['load_average'][0]}"
+        for r in y["runs"]
+    )
+    print(
+        f"\nyardstick ({y['what']}): batch 1 {y['batch1_ms']} ms, batch 8 {y['batch8_ms']} ms "
+        f"= {y['batch8_triplets_per_s']} triplets/s (pooled; {runs})"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -409,6 +630,7 @@ def run(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {
         "command": " ".join(["den3d", *sys.argv[1:]]),
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": {"cpus": os.cpu_count(), "load_average_before": list(os.getloadavg())},
         "settings": {
             "categories": args.categories,
             "requests": args.requests,
@@ -418,10 +640,18 @@ def run(args: argparse.Namespace) -> int:
         },
         "variants": {},
     }
+    yardstick = Yardstick(root, threads=args.yardstick_threads, repeats=args.yardstick_repeats)
+    yardstick.measure("before")
     for name, env in variants:
-        res = bench_one(root, args, env)
-        report["variants"][name] = res
-        print_results(name, res)
+        report["variants"][name] = bench_one(root, args, env, yardstick)
+        yardstick.measure(f"after {name}")
+    report["yardstick"] = y = yardstick.summary()
+    report["machine"]["load_average_after"] = list(os.getloadavg())
+    print_yardstick(y)
+    for name, res in report["variants"].items():
+        res["ratios"] = figures = ratios(res, y)
+        res["targets"] = check_targets(figures)
+        print_results(name, res, y)
     write_json(args.out, report)
     if args.out:
         print(f"\nwritten to {args.out}")
@@ -471,5 +701,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="DEN3D_BATCH_MAX_WAIT_MS for the server",
+    )
+    p.add_argument(
+        "--yardstick-threads", type=int, default=2, help="ONNX Runtime threads of the yardstick"
+    )
+    p.add_argument(
+        "--yardstick-repeats",
+        type=int,
+        default=40,
+        help="batch-1 calls per yardstick measurement (a quarter as many batch-8 calls)",
     )
     p.add_argument("--out", default="docs/bench/recognize.json", help="JSON results file")
