@@ -13,9 +13,16 @@ at ``--hz`` (a robot waits for its answer; a frame whose slot has passed is coun
 
 Every request is classified by the phase it was *sent* in. The table and the JSON
 (``--out``, default ``docs/bench/loadtest.json``) give per phase: requests, errors (non-200 or
-transport), p50 / p99 / max latency, achieved rate and missed frames, plus each cycle's
-teach-to-active seconds and the p99 ratio learning/idle against the target (2x). Bounded:
-the request loop stops after the last cycle (or ``--max-s``), and only loopback is used.
+transport), p50 / p99 / max latency, achieved rate, missed frames and the share of offered
+frames served (a frame is offered when its slot comes, served when it was answered 200), plus
+each cycle's teach-to-active seconds. "targets met" is printed only when every target of
+:func:`check_targets` holds: at least :data:`SERVED_TARGET` of the offered frames served in
+each phase, no errors, and p99 while learning at most :data:`P99_TARGET_RATIO` x idle; each is
+printed met / missed. Bounded: the request loop stops after the last cycle (or ``--max-s``),
+and only loopback is used.
+
+The multipart bodies are encoded once, before the robots start: a robot is another machine,
+and these cores should not spend the load generator's time re-encoding the same bytes.
 """
 
 from __future__ import annotations
@@ -42,6 +49,8 @@ from tooling.bench.common import (
 
 #: What the issue sets as acceptable: p99 during learning within this factor of idle.
 P99_TARGET_RATIO = 2.0
+#: ... and at least this share of the offered frames served, idle and while learning (issue 14).
+SERVED_TARGET = 0.97
 DEFAULT_OUT = "docs/bench/loadtest.json"
 
 
@@ -53,6 +62,19 @@ class Sample:
     robot: int
 
 
+@dataclass(frozen=True)
+class Frame:
+    """One camera frame as a ready multipart body."""
+
+    content: bytes
+    content_type: str
+
+    @classmethod
+    def encode(cls, views: list[bytes]) -> Frame:
+        request = httpx.Request("POST", "http://x/v1/recognize", files=multipart_views(views))
+        return cls(request.read(), request.headers["Content-Type"])
+
+
 @dataclass
 class Robot:
     """One simulated robot: a camera at ``hz`` and a closed-loop client."""
@@ -60,7 +82,7 @@ class Robot:
     index: int
     url: str
     headers: dict[str, str]
-    frames: list[dict[str, tuple[str, bytes, str]]]
+    frames: list[Frame]
     hz: float
     stop: threading.Event
     samples: list[Sample] = field(default_factory=list)
@@ -81,12 +103,16 @@ class Robot:
                 while slot + period <= now:  # slots that passed while we waited: dropped
                     self.missed.append(slot)
                     slot += period
-                files = self.frames[frame % len(self.frames)]
+                body = self.frames[frame % len(self.frames)]
                 frame += 1
                 sent = time.monotonic()
                 ok = False
                 try:
-                    r = client.post("/v1/recognize", files=files)
+                    r = client.post(
+                        "/v1/recognize",
+                        content=body.content,
+                        headers={"Content-Type": body.content_type},
+                    )
                     ok = r.status_code == 200
                     if not ok:
                         self.errors.append(f"{r.status_code}: {r.text[:200]}")
@@ -137,17 +163,54 @@ def teach_cycle(
 
 
 def phase_stats(samples: list[Sample], missed: list[float], seconds: float) -> dict[str, Any]:
+    """Latency, rate and frame accounting of one phase: ``offered_frames`` = frames sent +
+    frames missed; ``served_fraction`` = frames answered 200 / offered (None: none offered)."""
     ms = [s.ms for s in samples if s.ok]
     stats: dict[str, Any] = dict(latency_summary(ms))
     stats.pop("n", None)
+    offered = len(samples) + len(missed)
     stats.update(
         requests=len(samples),
         errors=sum(not s.ok for s in samples),
         seconds=round(seconds, 2),
         rate_hz=round(len(samples) / seconds, 1) if seconds > 0 else 0.0,
         missed_frames=len(missed),
+        offered_frames=offered,
+        served_fraction=round(len(ms) / offered, 4) if offered else None,
     )
     return stats
+
+
+def check_targets(
+    idle: dict[str, Any], learning: dict[str, Any], ratio: float | None
+) -> list[dict[str, Any]]:
+    """Every target with its figure and ``met`` (False when the figure is missing: a phase
+    with no traffic has not shown that it meets anything)."""
+    out: list[dict[str, Any]] = []
+    for name, phase in (("idle", idle), ("learning", learning)):
+        served = phase.get("served_fraction")
+        out.append(
+            {
+                "target": f"{name}: >= {SERVED_TARGET:.0%} of offered frames served",
+                "value": served,
+                "met": served is not None and served >= SERVED_TARGET,
+            }
+        )
+        out.append(
+            {
+                "target": f"{name}: no errors",
+                "value": phase.get("errors"),
+                "met": phase.get("errors") == 0 and bool(phase.get("requests")),
+            }
+        )
+    out.append(
+        {
+            "target": f"p99 learning / idle <= {P99_TARGET_RATIO:g}",
+            "value": round(ratio, 2) if ratio is not None else None,
+            "met": ratio is not None and ratio <= P99_TARGET_RATIO,
+        }
+    )
+    return out
 
 
 @dataclass
@@ -206,7 +269,7 @@ def _stream(
 ) -> _Traffic:
     """The robots' recognize stream: ``--idle-s`` idle, then the teach+learn cycles."""
     frames = [
-        multipart_views(coil20_views(root, 1 + i % args.categories, 12 + i % 12)) for i in range(24)
+        Frame.encode(coil20_views(root, 1 + i % args.categories, 12 + i % 12)) for i in range(24)
     ]
     stop = threading.Event()
     robots = [
@@ -255,17 +318,15 @@ def _summarise(results: dict[str, Any], traffic: _Traffic) -> float | None:
     )
     ratio = (learning["p99"] / idle["p99"]) if idle.get("p99") and learning.get("p99") else None
     results["machine"]["load_average_after"] = os.getloadavg()
+    targets = check_targets(idle, learning, ratio)
     results.update(
         idle=idle,
         learning=learning,
         p99_ratio_learning_over_idle=round(ratio, 2) if ratio is not None else None,
         p99_target_ratio=P99_TARGET_RATIO,
-        meets_targets=bool(
-            ratio is not None
-            and ratio <= P99_TARGET_RATIO
-            and idle["errors"] == 0
-            and learning["errors"] == 0
-        ),
+        served_target=SERVED_TARGET,
+        targets=targets,
+        meets_targets=all(t["met"] for t in targets),
         cycles=[{k: v for k, v in c.items() if k not in ("start", "end")} for c in cycles],
         first_idle_window_s=round(traffic.idle_end - traffic.start, 2),
         sample_errors=[e for r in robots for e in r.errors][:10],
@@ -285,12 +346,24 @@ def _print_summary(args: argparse.Namespace, results: dict[str, Any], ratio: flo
             p.get("max", "-"),
             p["rate_hz"],
             p["missed_frames"],
+            "-" if p["served_fraction"] is None else f"{100 * p['served_fraction']:.1f} %",
         ]
         for name, p in (("idle", results["idle"]), ("learning", results["learning"]))
     ]
     print(f"{args.robots} robots x {args.hz:g} Hz recognize, {args.cycles} teach+learn cycles")
     print_table(
-        ["phase", "requests", "errors", "p50 ms", "p99 ms", "max ms", "req/s", "missed"], rows
+        [
+            "phase",
+            "requests",
+            "errors",
+            "p50 ms",
+            "p99 ms",
+            "max ms",
+            "req/s",
+            "missed",
+            "served",
+        ],
+        rows,
     )
     for c in results["cycles"]:
         print(
@@ -298,10 +371,10 @@ def _print_summary(args: argparse.Namespace, results: dict[str, Any], ratio: flo
             f"(worker {c['worker_learn_s']} s) -> v{c['version']}"
         )
     shown = "n/a" if ratio is None else f"{ratio:.2f}"
-    print(
-        f"p99 learning / idle = {shown} (target <= {P99_TARGET_RATIO:g}); "
-        f"targets {'met' if results['meets_targets'] else 'NOT met'}"
-    )
+    print(f"p99 learning / idle = {shown} (target <= {P99_TARGET_RATIO:g})")
+    for t in results["targets"]:
+        print(f"  {'met' if t['met'] else 'MISSED':>6}  {t['target']}: {t['value']}")
+    print(f"targets {'met' if results['meets_targets'] else 'NOT met'}")
 
 
 def main(argv: list[str] | None = None) -> int:
