@@ -138,12 +138,17 @@ class BenchServer:
 
 @contextmanager
 def real_server(
-    env: dict[str, str] | None = None, *, startup_timeout_s: float = STARTUP_TIMEOUT_S
+    env: dict[str, str] | None = None,
+    *,
+    startup_timeout_s: float = STARTUP_TIMEOUT_S,
+    cwd: str | Path | None = None,
 ) -> Iterator[BenchServer]:
     """Start ``den3d serve`` on 127.0.0.1 (free port, temp SQLite, one admin key); stop it after.
 
-    ``env`` adds or overrides ``DEN3D_*`` variables (runtime, batching...). Raises SystemExit
-    naming the server log when it does not come up.
+    ``env`` adds or overrides ``DEN3D_*`` variables (runtime, batching...). ``cwd``: run the
+    server from another checkout of den3d (``python -m service.cli`` imports the packages of
+    the folder it starts in), e.g. the commit before a change, for a before/after in one run.
+    Raises SystemExit naming the server log when it does not come up.
     """
     tmp = Path(tempfile.mkdtemp(prefix="den3d-bench-"))
     port = _free_port()
@@ -168,6 +173,7 @@ def real_server(
                 str(port),
             ],
             env=full_env,
+            cwd=cwd,
             stdout=log,
             stderr=subprocess.STDOUT,
         )

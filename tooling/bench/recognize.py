@@ -55,7 +55,7 @@ from tooling.bench.common import (
     write_json,
 )
 
-PARTS = ("decode", "embed", "batch_queue", "head", "store")
+PARTS = ("decode", "embed", "batch_queue", "head", "novelty", "store")
 COMPARE: tuple[tuple[str, dict[str, str]], ...] = (
     # The session-2 default: recognitions stored before answering, pure-Python HTTP and loop.
     (
@@ -483,11 +483,13 @@ def bench_one(
     args: argparse.Namespace,
     env: dict[str, str],
     yardstick: Yardstick | None = None,
+    cwd: str | None = None,
 ) -> dict[str, Any]:
-    """One server with ``env``; ``yardstick`` (when given) is measured again while that server
-    idles between the throughput and the learning phases."""
-    result: dict[str, Any] = {"env": env}
-    with real_server(env) as server, server.client() as client:
+    """One server with ``env`` (started in ``cwd``: another checkout); ``yardstick`` (when
+    given) is measured again while that server idles between the throughput and learning
+    phases."""
+    result: dict[str, Any] = {"env": env, **({"checkout": cwd} if cwd else {})}
+    with real_server(env, cwd=cwd) as server, server.client() as client:
         version = teach_categories(client, root, range(1, args.categories + 1))
         if version is None:
             raise SystemExit("no model version was learned; see " + str(server.log_path))
@@ -616,8 +618,9 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"COIL-20 images not found in {root}")
     if not 2 <= args.categories <= 19:
         raise SystemExit("--categories must be between 2 and 19 (COIL-20; one is left to learn)")
+    variants: list[tuple[str, dict[str, str], str | None]]
     if args.compare:
-        variants = [(name, dict(env)) for name, env in COMPARE]
+        variants = [(name, dict(env), None) for name, env in COMPARE]
     else:
         env = {}
         if args.runtime:
@@ -626,7 +629,16 @@ def run(args: argparse.Namespace) -> int:
             env["DEN3D_BATCH_MAX_SIZE"] = str(args.batch_max_size)
         if args.batch_max_wait_ms is not None:
             env["DEN3D_BATCH_MAX_WAIT_MS"] = str(args.batch_max_wait_ms)
-        variants = [("service settings" + (f" {env}" if env else ""), env)]
+        name = "service settings" + (f" {env}" if env else "")
+        variants = [(name, env, None)]
+    if args.baseline_checkout:
+        tree = Path(args.baseline_checkout)
+        if not (tree / "service" / "cli.py").exists():
+            raise SystemExit(f"--baseline-checkout: no den3d checkout at {tree}")
+        variants = [
+            (f"baseline checkout {tree}: {name}", env, str(tree.resolve()))
+            for name, env, _ in variants
+        ] + [(f"this checkout: {name}", env, None) for name, env, _ in variants]
     report: dict[str, Any] = {
         "command": " ".join(["den3d", *sys.argv[1:]]),
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -642,8 +654,8 @@ def run(args: argparse.Namespace) -> int:
     }
     yardstick = Yardstick(root, threads=args.yardstick_threads, repeats=args.yardstick_repeats)
     yardstick.measure("before")
-    for name, env in variants:
-        report["variants"][name] = bench_one(root, args, env, yardstick)
+    for name, env, cwd in variants:
+        report["variants"][name] = bench_one(root, args, env, yardstick, cwd)
         yardstick.measure(f"after {name}")
     report["yardstick"] = y = yardstick.summary()
     report["machine"]["load_average_after"] = list(os.getloadavg())
@@ -693,6 +705,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run the recognition store and HTTP stack variants side by side (COMPARE)",
     )
     p.add_argument("--runtime", default=None, help="DEN3D_BACKBONE_RUNTIME for the server")
+    p.add_argument(
+        "--baseline-checkout",
+        default=None,
+        help="also run each configuration with the server started from this other checkout "
+        "(e.g. `git archive` of the commit before a change), first, in the same run",
+    )
     p.add_argument(
         "--batch-max-size", type=int, default=None, help="DEN3D_BATCH_MAX_SIZE for the server"
     )
