@@ -13,6 +13,7 @@ from models.limits import MAX_CATEGORY_NAME
 InputNorm = Literal["none", "l2"]
 L1Mode = Literal["penalty", "proximal"]
 ValRows = Literal["redrawn", "fixed"]
+SkipRows = Literal["all", "task"]
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,11 @@ class DenHyperParams:
     information the backbone features hold (docs/den.md). Not in the paper; the skip weights
     are not L1-penalised; selective retraining trains only the task's own rows of them (every
     row trains in the output-layer phase)."""
+    skip_rows: SkipRows = "all"
+    """With ``input_skip`` in cosine mode: 'all', the output-layer phase trains every
+    category's skip row (selective retraining only the task's); 'task', both phases train
+    only the task's own rows, so an old category's class-mean direction changes only in a
+    task that teaches it (not in the paper)."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -125,6 +131,8 @@ class DenHyperParams:
             raise ValueError("cosine_scale must be > 0 or None")
         if self.val_rows not in ("redrawn", "fixed"):
             raise ValueError("val_rows must be 'redrawn' or 'fixed'")
+        if self.skip_rows not in ("all", "task"):
+            raise ValueError("skip_rows must be 'all' or 'task'")
         if self.select_mass is not None and not 0.0 < self.select_mass <= 1.0:
             raise ValueError("select_mass must be in (0, 1] or None")
 
@@ -198,7 +206,7 @@ class DenHyperParams:
         return cls(**kwargs)
 
 
-_LATER_FIELDS: dict[str, Any] = {"val_rows": "redrawn", "select_mass": None}
+_LATER_FIELDS: dict[str, Any] = {"val_rows": "redrawn", "select_mass": None, "skip_rows": "all"}
 """Fields added after head format v1 (issue 18), with the default an older head reads as."""
 
 
