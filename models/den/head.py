@@ -108,7 +108,10 @@ class DenHead:
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         _, h2 = hidden(x, self.w1, self.b1, self.w2, self.b2)
-        return outputs(self.hparams.cosine_scale, h2, self.wo, self.bo, x, self.wx)
+        hp = self.hparams
+        return outputs(
+            hp.cosine_scale, h2, self.wo, self.bo, x, self.wx, skip_weight=hp.skip_weight
+        )
 
     def logits(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
         """Raw output scores (n x categories)."""

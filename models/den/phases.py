@@ -65,6 +65,7 @@ def train_output_layer(
     wo = head.wo.clone().requires_grad_(True)
     bo = head.bo.clone().requires_grad_(True)
     scale = head.hparams.cosine_scale
+    weight = head.hparams.skip_weight
     skip = head.wx.shape[1] > 0
     partial = skip and scale is not None and head.hparams.skip_rows == "task"
     rows = torch.as_tensor(list(targets or []), dtype=torch.long)
@@ -83,8 +84,9 @@ def train_output_layer(
         else:
             h, x, fixed = h2_tr[idx], data.x_train[idx], fixed_tr[idx] if partial else fixed_tr
         if partial:
-            return outputs(scale, h, wo, bo, x, head.wx, fixed.index_copy(1, rows, cosines(x, wx)))
-        return outputs(scale, h, wo, bo, x, wx)
+            cos_x = fixed.index_copy(1, rows, cosines(x, wx))
+            return outputs(scale, h, wo, bo, x, head.wx, cos_x, skip_weight=weight)
+        return outputs(scale, h, wo, bo, x, wx, skip_weight=weight)
 
     params = [wo, bo, wx] if skip else [wo, bo]
     objective = Objective(params, forward, [(wo, None)])
@@ -185,6 +187,7 @@ def _masked_forward(
     """The forward pass over ``params``; ``partial`` (rows, their trainable skip weights): only
     those skip rows train and the other rows' cosines are computed once, here."""
     scale = head.hparams.cosine_scale
+    weight = head.hparams.skip_weight
     fixed_tr = fixed_va = torch.zeros(0)
     if partial is not None:
         with torch.no_grad():
@@ -201,6 +204,6 @@ def _masked_forward(
             fixed = fixed_va if val else (fixed_tr if idx is None else fixed_tr[idx])
             cos_x = fixed.index_copy(1, rows, cosines(x, wx_rows))
         wx = params.get("wx", frozen_wx)
-        return outputs(scale, h2, params["wo"], params["bo"], x, wx, cos_x)
+        return outputs(scale, h2, params["wo"], params["bo"], x, wx, cos_x, skip_weight=weight)
 
     return forward
