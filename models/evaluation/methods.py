@@ -9,6 +9,7 @@ to learn from.
 * ``den``: :class:`models.den.DenHead` with :meth:`DenHyperParams.fast` (ours, as served);
 * ``den-no-skip``: ``den`` without the input skip term (the DEN hidden layers alone), so the
   table shows what the skip's cosine class-mean term carries;
+* ``den-no-expansion``: ``den`` that never expands (``tau=0``), the ablation of Algorithm 3;
 * ``den-paper``: :class:`DenHead` with the reference hyper-parameters (batch 5, 50 epochs);
 * ``replay-mlp``: the same rehearsal quota, a fixed-size MLP trained whole, no DEN mechanics;
 * ``finetune``: that MLP on the new data only (the lower bound);
@@ -43,6 +44,7 @@ from models.rehearsal import InMemoryRehearsal, rehearsal_quota
 METHODS = (
     "den",
     "den-no-skip",
+    "den-no-expansion",
     "den-paper",
     "replay-mlp",
     "finetune",
@@ -540,6 +542,9 @@ def _factory(
     if name == "den-no-skip":
         no_skip = {**over, "input_skip": False}
         return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **no_skip))
+    if name == "den-no-expansion":
+        never = {**over, "tau": 0.0}
+        return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **never))
     if name == "den-paper":
         return lambda dim, seed: DenMethod(name, dim, DenHyperParams.paper(seed=seed))
     if name == "replay-mlp":

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from models.evaluation.features import FeatureSet, dataset_features
+from models.den import DenHyperParams
 from models.evaluation.methods import (
+    DenMethod,
     LogisticConfig,
     LogisticMethod,
     MlpConfig,
@@ -83,6 +85,18 @@ def test_every_method_reads_the_runs_fusion_but_orthographicnet_its_own_input() 
     assert feature_kind_of("orthographicnet", "per-view-max-colour") == "per-view-max"
     method = method_factory("knn", fusion="per-view-mean-colour")(8, 0)
     assert method.feature_kind == "per-view-mean-colour"
+
+
+def test_the_den_ablations_change_one_thing_each() -> None:
+    def hparams(name: str) -> DenHyperParams:
+        method = method_factory(name, den_overrides={"hidden": (16, 8)})(8, 3)
+        assert isinstance(method, DenMethod)
+        return method.head.hparams
+
+    den, no_skip, never = hparams("den"), hparams("den-no-skip"), hparams("den-no-expansion")
+    assert den.hidden == no_skip.hidden == never.hidden == (16, 8)
+    assert not no_skip.input_skip and never.input_skip and never.tau == 0.0 < den.tau
+    assert never.to_json() == {**den.to_json(), "tau": 0.0}
 
 
 def test_report_has_sample_std_intervals_and_paired_differences_to_den(
