@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.evaluation.features import FeatureSet, dataset_features
 from models.den import DenHyperParams
+from models.evaluation.features import FeatureSet, dataset_features
 from models.evaluation.methods import (
     DenMethod,
     LogisticConfig,
