@@ -239,7 +239,9 @@ def run(args: argparse.Namespace) -> int:
         # Figures from a busy machine are pessimistic: say how busy it was.
         "machine": {"cpus": os.cpu_count(), "load_average_before": os.getloadavg()},
     }
-    with real_server(env) as server, server.client() as client:
+    if args.server_checkout:
+        results["server_checkout"] = args.server_checkout
+    with real_server(env, cwd=args.server_checkout) as server, server.client() as client:
         _teach_known(client, server, root, args.categories, args.max_s)
         traffic = _stream(client, server, root, args)
     ratio = _summarise(results, traffic)
@@ -396,4 +398,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--examples", type=int, default=6, help="triplets per taught category")
     p.add_argument("--torch-threads", type=int, default=None, help="DEN3D_TORCH_THREADS")
     p.add_argument("--max-s", type=float, default=300.0, help="give up on a cycle after this")
+    p.add_argument(
+        "--server-checkout",
+        default=None,
+        help="start the server from this other den3d checkout (a before/after comparison)",
+    )
     p.add_argument("--out", default=DEFAULT_OUT, help=f"JSON report (default {DEFAULT_OUT})")

@@ -62,3 +62,17 @@ def test_errors_of_every_phase_count() -> None:
     res["throughput"][1]["errors"] = 2
     res["png_1_client_while_learning"]["errors"] = 1
     assert bench_recognize.ratios(res, YARDSTICK)["errors"] == 3
+
+
+def test_a_variant_is_set_against_the_yardstick_measured_around_it() -> None:
+    y = object.__new__(bench_recognize.Yardstick)
+    y.threads, y.build_s = 2, 1.0
+    y._samples = [([4.0, 4.0], [16.0]), ([8.0, 8.0], [32.0]), ([8.0, 8.0], [32.0])]
+    y.runs = [{"when": w} for w in ("before", "mid", "after")]
+    y.b1_ms = [v for one, _ in y._samples for v in one]
+    y.b8_ms = [v for _, eight in y._samples for v in eight]
+    assert y.summary()["batch1_ms"] == 8.0  # pooled
+    around = y.summary(slice(1, 3))
+    assert around["batch1_ms"] == 8.0 and around["batch8_triplets_per_s"] == 250.0
+    assert [r["when"] for r in around["runs"]] == ["mid", "after"]
+    assert y.summary(slice(0, 1))["batch8_ms"] == 16.0

@@ -370,6 +370,7 @@ class Yardstick:
         self.b1_ms: list[float] = []
         self.b8_ms: list[float] = []
         self.runs: list[dict[str, Any]] = []
+        self._samples: list[tuple[list[float], list[float]]] = []
 
     def measure(self, label: str) -> dict[str, Any]:
         """``repeats`` batch-1 and ``repeats / 4`` batch-8 calls, taking turns (after a warm-up)."""
@@ -388,6 +389,7 @@ class Yardstick:
                 b8.append((time.perf_counter() - t0) * 1000)
         self.b1_ms += b1
         self.b8_ms += b8
+        self._samples.append((b1, b8))
         run = {
             "when": label,
             "load_average": [round(v, 2) for v in os.getloadavg()],
@@ -397,9 +399,12 @@ class Yardstick:
         self.runs.append(run)
         return run
 
-    def summary(self) -> dict[str, Any]:
-        b1 = statistics.median(self.b1_ms)
-        b8 = statistics.median(self.b8_ms)
+    def summary(self, runs: slice | None = None) -> dict[str, Any]:
+        """The pooled figures of all measurements, or of the ``runs`` among them (a variant's
+        bracket: the measurement before it, while it idled, and after it)."""
+        picked = self._samples[runs] if runs is not None else self._samples
+        b1 = statistics.median([v for one, _ in picked for v in one])
+        b8 = statistics.median([v for _, eight in picked for v in eight])
         return {
             "what": "one stacked image per triplet, ONNX Runtime fp32, "
             f"{self.threads} threads, in the bench process",
@@ -407,8 +412,11 @@ class Yardstick:
             "batch1_ms": round(b1, 2),
             "batch8_ms": round(b8, 2),
             "batch8_triplets_per_s": round(8000 / b8, 1),
-            "calls": {"batch1": len(self.b1_ms), "batch8": len(self.b8_ms)},
-            "runs": self.runs,
+            "calls": {
+                "batch1": sum(len(one) for one, _ in picked),
+                "batch8": sum(len(eight) for _, eight in picked),
+            },
+            "runs": self.runs[runs] if runs is not None else self.runs,
         }
 
 
@@ -529,6 +537,10 @@ def _x(value: float | None, base: float) -> str:
 def print_results(name: str, res: dict[str, Any], yardstick: dict[str, Any]) -> None:
     b1, b8 = yardstick["batch1_ms"], yardstick["batch8_triplets_per_s"]
     print(f"\n== {name}")
+    print(
+        f"yardstick around this server: batch 1 {b1} ms, batch 8 {yardstick['batch8_ms']} ms "
+        f"({len(yardstick.get('runs', []))} measurements)"
+    )
     rows = []
     for phase in ("png_1_client", "cloud_1_client", "png_1_client_while_learning"):
         if phase not in res:
@@ -654,16 +666,23 @@ def run(args: argparse.Namespace) -> int:
     }
     yardstick = Yardstick(root, threads=args.yardstick_threads, repeats=args.yardstick_repeats)
     yardstick.measure("before")
+    brackets: dict[str, slice] = {}
     for name, env, cwd in variants:
+        first = len(yardstick.runs) - 1  # the measurement just before this server
         report["variants"][name] = bench_one(root, args, env, yardstick, cwd)
         yardstick.measure(f"after {name}")
+        brackets[name] = slice(first, len(yardstick.runs))
     report["yardstick"] = y = yardstick.summary()
     report["machine"]["load_average_after"] = list(os.getloadavg())
     print_yardstick(y)
     for name, res in report["variants"].items():
-        res["ratios"] = figures = ratios(res, y)
+        # With several servers, each is set against the yardstick measured around it: on
+        # shared cores the load drifts within minutes.
+        own = yardstick.summary(brackets[name]) if len(variants) > 1 else y
+        res["yardstick"] = own
+        res["ratios"] = figures = ratios(res, own)
         res["targets"] = check_targets(figures)
-        print_results(name, res, y)
+        print_results(name, res, own)
     write_json(args.out, report)
     if args.out:
         print(f"\nwritten to {args.out}")
