@@ -1,0 +1,126 @@
+"""Scratch measurement (issue 14): is static int8 an option for the default per-view fusion?
+
+COIL-20 or COIL-100, ``per-view-max-colour`` (the service default), ONNX Runtime fp32 vs
+static int8, 2 threads: top-1 agreement of a nearest-class-mean probe fitted on *fp32* train
+features (12 triplets per object on COIL-20; on COIL-100 one, angle 0, which leaves many
+test triplets near a decision boundary, so agreement is a sensitive test) applied to each
+runtime's test features (12 other viewpoints per object), plus the lowest cosine similarity
+of a runtime's test features to fp32's, as ``den3d bench backbone`` does for the stacked fusion;
+the accuracy of a probe re-fitted on the runtime's own features; and interleaved median latency
+of ``embed_triplets`` at batch 1 and 8, next to issue 14's yardstick (stacked fp32) measured in
+the same loop.
+
+int8 is built twice: as ``den3d serve`` builds it (``DEN3D_BACKBONE_RUNTIME=
+onnxruntime-int8-static``, no calibration data: seeded random views) and calibrated on the
+views of 32 train triplets.
+
+    .venv/bin/python docs/bench/int8_per_view.py [REPEATS] [coil-20|coil-100]
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.backbone import Backbone, build_backbone
+from models.fusion import ViewFusion
+from models.views import ViewTriplet
+from tooling.bench.backbone import _unit, ncm_fit, ncm_predict
+from tooling.bench.common import coil20_views
+
+DATASETS = Path("../shared/datasets")
+ROOT = DATASETS / "coil-20"
+FUSION = "per-view-max-colour"
+
+
+def coil100_views(obj: int, angle: int) -> list[bytes]:
+    """COIL-100 ``obj{obj}__{angle}``, +120 and +240 degrees (5-degree steps)."""
+    root = DATASETS / "coil-100"
+    return [(root / f"obj{obj}__{(angle + d) % 360}.png").read_bytes() for d in (0, 120, 240)]
+
+
+def triplets(dataset: str, split: str) -> tuple[list[ViewTriplet], np.ndarray]:
+    """(train or test triplets, labels): COIL-20 starts 0-11 / 12-23; COIL-100 angle 0 /
+    angles 5, 15, .. 115."""
+    out, labels = [], []
+    if dataset == "coil-20":
+        starts = range(0, 12) if split == "train" else range(12, 24)
+        for obj in range(1, 21):
+            for start in starts:
+                views = coil20_views(ROOT, obj, start)
+                out.append(ViewTriplet.from_images(views, colour=True))
+                labels.append(obj)
+    else:
+        angles = range(0, 1) if split == "train" else range(5, 120, 10)
+        for obj in range(1, 101):
+            for angle in angles:
+                out.append(ViewTriplet.from_images(coil100_views(obj, angle), colour=True))
+                labels.append(obj)
+    return out, np.array(labels)
+
+
+def main(repeats: int, dataset: str) -> None:
+    torch.set_num_threads(2)
+    print(f"load average before: {os.getloadavg()}")
+    train, train_y = triplets(dataset, "train")
+    test, test_y = triplets(dataset, "test")
+    views = ViewFusion(FUSION).batch(train[::8][:32])
+    flat = views.reshape(-1, *views.shape[2:])
+    configs: dict[str, Backbone] = {
+        "fp32 (default)": build_backbone(runtime="onnxruntime", fusion=FUSION),
+        "int8-static, as served (random calibration)": build_backbone(
+            runtime="onnxruntime-int8-static", fusion=FUSION
+        ),
+        "int8-static, calibrated on 32 train triplets": build_backbone(
+            runtime="onnxruntime-int8-static", fusion=FUSION, calibration=flat
+        ),
+    }
+    feats = {
+        name: (bb.embed_triplets(train), bb.embed_triplets(test)) for name, bb in configs.items()
+    }
+    ref_train, ref_test = feats["fp32 (default)"]
+    probe = ncm_fit(ref_train, train_y)
+    ref_pred = ncm_predict(probe, ref_test)
+    print(f"{dataset}: {len(test)} test triplets, {len(set(test_y))} objects")
+    for name, (f_train, f_test) in feats.items():
+        pred = ncm_predict(probe, f_test)
+        own = ncm_predict(ncm_fit(f_train, train_y), f_test)
+        cos = np.sum(_unit(f_test) * _unit(ref_test), axis=1)
+        print(
+            f"{name:46s} agree {100 * np.mean(pred == ref_pred):6.2f} %  top-1 (fp32 probe) "
+            f"{100 * np.mean(pred == test_y):6.2f} %  top-1 (own probe) "
+            f"{100 * np.mean(own == test_y):6.2f} %  min cosine to fp32 {cos.min():.4f}"
+        )
+    yardstick = build_backbone(runtime="onnxruntime", fusion="stacked")
+    grey = [ViewTriplet.from_images(coil20_views(ROOT, o, 12)) for o in range(1, 9)]
+    timed: dict[str, tuple[Backbone, list[ViewTriplet]]] = {
+        "yardstick: stacked fp32": (yardstick, grey),
+        **{name: (bb, test[:8]) for name, bb in configs.items()},
+    }
+    for n in (1, 8):
+        times: dict[str, list[float]] = {k: [] for k in timed}
+        for bb, batch in timed.values():
+            bb.embed_triplets(batch[:n])
+        for _ in range(repeats):
+            for key, (bb, batch) in timed.items():
+                t0 = time.perf_counter()
+                bb.embed_triplets(batch[:n])
+                times[key].append((time.perf_counter() - t0) * 1000)
+        base = statistics.median(times["yardstick: stacked fp32"])
+        for key, t in times.items():
+            m = statistics.median(t)
+            print(f"batch {n}: {key:46s} {m:8.2f} ms/call {m / base:5.2f}x yardstick")
+    print(f"load average after: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main(
+        int(sys.argv[1]) if len(sys.argv) > 1 else 20,
+        sys.argv[2] if len(sys.argv) > 2 else "coil-20",
+    )
