@@ -164,6 +164,10 @@ class DenHyperParams:
           one scale.
         * ``val_fraction=0.1``: with a dozen triplets per category, 20 % held out is 2-3 fewer
           training examples per category.
+        * ``val_rows='fixed'``: each category validates on the same never-trained rows in every
+          task, so the ``tau`` trigger and the best-weights check see unseen rows; chosen on
+          validation runs (synthetic40: 91.2 % against 89.0 % with redrawn rows, 3 orders,
+          docs/evaluation/ablation.md), and with it expansion fires where it did not.
         * ``steps_per_phase=100`` makes a task's cost flat where the epoch budget grew with the
           rehearsed set.
         * ``lam=0.01``: the reference drift coefficient (0.7 on a sum of squares over every
@@ -186,6 +190,7 @@ class DenHyperParams:
             "rehearsal_cap": 30,
             "rho": 10,
             "val_fraction": 0.1,
+            "val_rows": "fixed",
             "input_norm": "l2",
             "cosine_scale": 24.0,
             "input_skip": True,
