@@ -50,8 +50,6 @@ from storage.features import encode_features
 
 log = logging.getLogger("den3d.core")
 
-_request_thread = threading.local()  # per request thread: torch threads already set
-
 VIEWS_MEDIA_TYPE = "application/x-den3d-views+npz"
 MONTAGE_MEDIA_TYPE = "image/png;den3d-montage=3"
 LABEL_RE = re.compile(r"^[\w][\w .,'()+/-]*$", re.UNICODE)
@@ -256,7 +254,6 @@ class Den3dService:
         loaded = self.registry.current
         if loaded is None:
             raise NotReadyError(self.not_ready_message())
-        self._limit_request_threads()
         features, batch = self.batcher.embed(self.backbone.fusion.batch([triplet]))
         t1 = time.perf_counter()
         probs = loaded.head.predict(features)[0]
@@ -301,24 +298,6 @@ class Den3dService:
 
     def not_ready_message(self) -> str:
         return self.catalog.not_ready_message()
-
-    def _limit_request_threads(self) -> None:
-        """Torch's intra-op threads in this request thread: ``Settings.request_torch_threads``
-        when the backbone runs on ONNX Runtime (its own pool, sized when it was built).
-
-        What torch does on the request path then is tiny (the input range check, the head,
-        the novelty score), and a 2-thread OpenMP team per request thread cost more than it
-        saved on 2 shared cores: the head took 5-8 ms a request at 8 clients, 0.9 ms on one
-        thread (issue 14). Set once per thread; a torch backbone keeps torch's threads.
-        """
-        wanted = self.settings.request_torch_threads
-        if wanted is None or getattr(_request_thread, "torch_threads", None) == wanted:
-            return
-        _request_thread.torch_threads = wanted
-        if str(getattr(self.backbone, "runtime", "")).startswith("onnxruntime"):
-            import torch
-
-            torch.set_num_threads(wanted)
 
     def _remember(
         self, features: np.ndarray, triplet: ViewTriplet, label: str, conf: float, version: int

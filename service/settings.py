@@ -45,10 +45,6 @@ class Settings(BaseSettings):
     """Side of the stacked-view input in pixels (multiple of 32, paper: 128)."""
     torch_threads: int | None = Field(None, ge=1)
     """Torch intra-op threads per process (None: torch's default)."""
-    request_torch_threads: int | None = Field(1, ge=1)
-    """Torch intra-op threads of a recognize request's thread when the backbone runs on ONNX
-    Runtime (which keeps its own pool): torch only runs the head and input checks there, too
-    small to gain from a thread team (None: leave torch's setting)."""
     backbone_runtime: Literal[
         "eager",
         "channels-last",
