@@ -108,10 +108,7 @@ class DenHead:
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         _, h2 = hidden(x, self.w1, self.b1, self.w2, self.b2)
-        hp = self.hparams
-        return outputs(
-            hp.cosine_scale, h2, self.wo, self.bo, x, self.wx, skip_weight=hp.skip_weight
-        )
+        return outputs(self.hparams.cosine_scale, h2, self.wo, self.bo, x, self.wx)
 
     def logits(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
         """Raw output scores (n x categories)."""
@@ -198,7 +195,7 @@ class DenHead:
     ) -> None:
         """A later task (Algorithm 4): output layer, selective retraining, and expansion with
         pruning when validation accuracy stays below ``tau``."""
-        report.phases.append(phases.train_output_layer(self, data, gen, targets))
+        report.phases.append(phases.train_output_layer(self, data, gen))
         s1, s2 = self.select_subnetwork(targets)
         report.selected_units = [int(s1.sum()), int(s2.sum())]
         report.phases.append(self.selective_retrain(data, s1, s2, gen, targets))

@@ -42,12 +42,10 @@ def outputs(
     x: torch.Tensor,
     wx: torch.Tensor,
     cos_x: torch.Tensor | None = None,
-    skip_weight: float = 0.5,
 ) -> torch.Tensor:
     """The output layer: linear (``scale`` None, paper) or ``scale`` times cosines, plus the
     input skip term when ``wx`` has columns (``input_skip``). ``cos_x``: the skip term's
-    cosines, when the caller has them (selective retraining); ``skip_weight``: the skip
-    term's share of the score in cosine mode (0.5: the two halves of ``scale / 2``)."""
+    cosines, when the caller has them (selective retraining)."""
     skip = wx.shape[1] > 0
     if scale is None:
         out = h2 @ wo.T + bo
@@ -57,9 +55,7 @@ def outputs(
         return scale * cos
     if cos_x is None:
         cos_x = cosines(x, wx)
-    if skip_weight == 0.5:
-        return (scale / 2) * (cos + cos_x)
-    return scale * ((1 - skip_weight) * cos + skip_weight * cos_x)
+    return (scale / 2) * (cos + cos_x)
 
 
 def accuracy(logits: torch.Tensor, labels: torch.Tensor) -> float:

@@ -13,7 +13,6 @@ from models.limits import MAX_CATEGORY_NAME
 InputNorm = Literal["none", "l2"]
 L1Mode = Literal["penalty", "proximal"]
 ValRows = Literal["redrawn", "fixed"]
-SkipRows = Literal["all", "task"]
 
 
 @dataclass(frozen=True)
@@ -102,15 +101,6 @@ class DenHyperParams:
     information the backbone features hold (docs/den.md). Not in the paper; the skip weights
     are not L1-penalised; selective retraining trains only the task's own rows of them (every
     row trains in the output-layer phase)."""
-    skip_weight: float = 0.5
-    """With ``input_skip`` in cosine mode: the skip term's share of the score,
-    ``s * ((1 - w) cos(h2, w_c) + w cos(x, v_c))``; 0.5 is the two equal halves of ``s/2``
-    (not in the paper)."""
-    skip_rows: SkipRows = "all"
-    """With ``input_skip`` in cosine mode: 'all', the output-layer phase trains every
-    category's skip row (selective retraining only the task's); 'task', both phases train
-    only the task's own rows, so an old category's class-mean direction changes only in a
-    task that teaches it (not in the paper)."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -135,10 +125,6 @@ class DenHyperParams:
             raise ValueError("cosine_scale must be > 0 or None")
         if self.val_rows not in ("redrawn", "fixed"):
             raise ValueError("val_rows must be 'redrawn' or 'fixed'")
-        if not 0.0 <= self.skip_weight <= 1.0:
-            raise ValueError("skip_weight must be in [0, 1]")
-        if self.skip_rows not in ("all", "task"):
-            raise ValueError("skip_rows must be 'all' or 'task'")
         if self.select_mass is not None and not 0.0 < self.select_mass <= 1.0:
             raise ValueError("select_mass must be in (0, 1] or None")
 
@@ -217,12 +203,7 @@ class DenHyperParams:
         return cls(**kwargs)
 
 
-_LATER_FIELDS: dict[str, Any] = {
-    "val_rows": "redrawn",
-    "select_mass": None,
-    "skip_rows": "all",
-    "skip_weight": 0.5,
-}
+_LATER_FIELDS: dict[str, Any] = {"val_rows": "redrawn", "select_mass": None}
 """Fields added after head format v1 (issue 18), with the default an older head reads as."""
 
 

@@ -51,56 +51,33 @@ def train_all(head: DenHead, data: TaskData, gen: torch.Generator) -> PhaseRepor
     return train_masked(head, "initial", data, masks, gen, drift=False)
 
 
-def train_output_layer(
-    head: DenHead, data: TaskData, gen: torch.Generator, targets: Sequence[int] | None = None
-) -> PhaseReport:
-    """Eq. 2: all weights into the output layer, hidden layers frozen (features precomputed).
-
-    The skip weights train with them: every row, or with ``skip_rows='task'`` (cosine mode)
-    only the rows of ``targets``, the task's own categories (the other rows' cosines are
-    computed once)."""
+def train_output_layer(head: DenHead, data: TaskData, gen: torch.Generator) -> PhaseReport:
+    """Eq. 2: all weights into the output layer, hidden layers frozen (features precomputed)."""
     with torch.no_grad():
         _, h2_tr = hidden(data.x_train, head.w1, head.b1, head.w2, head.b2)
         _, h2_va = hidden(data.x_val, head.w1, head.b1, head.w2, head.b2)
     wo = head.wo.clone().requires_grad_(True)
     bo = head.bo.clone().requires_grad_(True)
+    wx = head.wx.clone().requires_grad_(True)
     scale = head.hparams.cosine_scale
-    weight = head.hparams.skip_weight
-    skip = head.wx.shape[1] > 0
-    partial = skip and scale is not None and head.hparams.skip_rows == "task"
-    rows = torch.as_tensor(list(targets or []), dtype=torch.long)
-    wx = (head.wx[rows] if partial else head.wx).clone().requires_grad_(True)
-    fixed_tr = fixed_va = torch.zeros(0)
-    if partial:
-        with torch.no_grad():
-            fixed_tr = cosines(data.x_train, head.wx)
-            fixed_va = cosines(data.x_val, head.wx)
 
     def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
         if val:
-            h, x, fixed = h2_va, data.x_val, fixed_va
+            h, x = h2_va, data.x_val
         elif idx is None:
-            h, x, fixed = h2_tr, data.x_train, fixed_tr
+            h, x = h2_tr, data.x_train
         else:
-            h, x, fixed = h2_tr[idx], data.x_train[idx], fixed_tr[idx] if partial else fixed_tr
-        if partial:
-            cos_x = fixed.index_copy(1, rows, cosines(x, wx))
-            return outputs(scale, h, wo, bo, x, head.wx, cos_x, skip_weight=weight)
-        return outputs(scale, h, wo, bo, x, wx, skip_weight=weight)
+            h, x = h2_tr[idx], data.x_train[idx]
+        return outputs(scale, h, wo, bo, x, wx)
 
-    params = [wo, bo, wx] if skip else [wo, bo]
+    params = [wo, bo, wx] if wx.shape[1] > 0 else [wo, bo]
     objective = Objective(params, forward, [(wo, None)])
     rep = fit(head.hparams, "output-layer", data, objective, gen)
     head.wo = zero_small(
         wo.detach(), torch.ones_like(head.wo, dtype=torch.bool), head.hparams.zero_threshold
     )
     head.bo = bo.detach()
-    if partial:
-        full = head.wx.clone()
-        full[rows] = wx.detach()
-        head.wx = full
-    else:
-        head.wx = wx.detach()
+    head.wx = wx.detach()
     return rep
 
 
@@ -187,7 +164,6 @@ def _masked_forward(
     """The forward pass over ``params``; ``partial`` (rows, their trainable skip weights): only
     those skip rows train and the other rows' cosines are computed once, here."""
     scale = head.hparams.cosine_scale
-    weight = head.hparams.skip_weight
     fixed_tr = fixed_va = torch.zeros(0)
     if partial is not None:
         with torch.no_grad():
@@ -204,6 +180,6 @@ def _masked_forward(
             fixed = fixed_va if val else (fixed_tr if idx is None else fixed_tr[idx])
             cos_x = fixed.index_copy(1, rows, cosines(x, wx_rows))
         wx = params.get("wx", frozen_wx)
-        return outputs(scale, h2, params["wo"], params["bo"], x, wx, cos_x, skip_weight=weight)
+        return outputs(scale, h2, params["wo"], params["bo"], x, wx, cos_x)
 
     return forward

@@ -36,8 +36,6 @@ def test_fields_added_later_are_written_only_when_set() -> None:
         {"val_rows": "sometimes"},
         {"select_mass": 0.0},
         {"select_mass": 1.5},
-        {"skip_weight": 1.5},
-        {"skip_rows": "some"},
     ],
 )
 def test_invalid_hyper_parameters_are_refused(bad: dict) -> None:

@@ -8,7 +8,6 @@ import pytest
 import torch
 
 from models.den import DenHead, DenHyperParams
-from models.rehearsal import InMemoryRehearsal
 from tests.models.den.helpers import DIM, clusters, skip_head_on_two, skip_params, small
 
 
@@ -60,23 +59,3 @@ def test_output_layer_phase_trains_only_the_output_layer() -> None:
     for old, now in zip(hidden_before, (head.w1, head.b1, head.w2, head.b2), strict=True):
         assert torch.equal(old, now)
     assert not torch.equal(out_before[0], head.wo) and not torch.equal(out_before[1], head.wx)
-
-
-def test_skip_rows_task_trains_only_the_task_rows_in_every_phase() -> None:
-    train, _ = clusters()
-    hp = DenHyperParams.fast(hidden=(16, 8), steps_per_phase=20, skip_rows="task")
-    head = DenHead(DIM, hp)
-    store = InMemoryRehearsal()
-    head.learn({"c0": train["c0"], "c1": train["c1"]}, store)
-    for c in ("c0", "c1"):
-        store.add(c, train[c])
-    before = head.wx.clone()
-    head.learn({"c2": train["c2"]}, store)
-    assert torch.equal(head.wx[:2], before), "old categories' skip rows are untouched"
-    assert head.wx[2].abs().sum() > 0
-    # 'all' (the default) trains the old rows in the output-layer phase.
-    head_all = DenHead(DIM, DenHyperParams.fast(hidden=(16, 8), steps_per_phase=20))
-    head_all.learn({"c0": train["c0"], "c1": train["c1"]}, store)
-    before = head_all.wx.clone()
-    head_all.learn({"c2": train["c2"]}, store)
-    assert not torch.equal(head_all.wx[:2], before)
