@@ -141,6 +141,13 @@ class TeachAccepted(BaseModel):
     job: Job | None = Field(None, description="the finished job, with ?wait=true")
 
 
+#: What became of a learned version (revision 0004). ``promoted``: it went live (or was
+#: activated by an admin later); ``held``: the ``auto`` policy kept it back because the old
+#: categories' held-out accuracy dropped too far; ``candidate``: waiting for an admin (the
+#: ``manual`` policy); ``discarded``: an admin turned it down. Null for versions learned before.
+Decision = Literal["promoted", "held", "candidate", "discarded"]
+
+
 class ModelVersion(BaseModel):
     version: int
     parent_version: int | None
@@ -152,6 +159,10 @@ class ModelVersion(BaseModel):
     head_sha256: str
     job_id: str | None
     created_at: datetime
+    decision: Decision | None = Field(
+        None, description="promoted, held, candidate or discarded; null for versions before 0004"
+    )
+    decision_reason: str | None = None
 
 
 class NoveltySummary(BaseModel):
@@ -173,12 +184,126 @@ class NoveltySummary(BaseModel):
     banked_examples: int
 
 
+class CategoryScore(BaseModel):
+    n: int = Field(..., description="held-out rows of this category")
+    accuracy: float
+
+
+class HeadScore(BaseModel):
+    """One head's top-1 accuracy on the held-out rows."""
+
+    version: int | None = Field(None, description="null: the candidate itself, not yet stored")
+    accuracy: float | None = Field(None, description="all held-out rows; null when there are none")
+    old_accuracy: float | None = Field(
+        None, description="held-out rows of the categories the active version knew"
+    )
+    per_category: dict[str, CategoryScore] = Field(default_factory=dict)
+
+
+class Evaluation(BaseModel):
+    """A candidate scored against the active version on held-out rows no version trains on."""
+
+    held_out_rows: int
+    candidate: HeadScore
+    active: HeadScore | None = Field(None, description="null for the first version")
+    old_drop_points: float | None = Field(
+        None, description="active minus candidate old-category accuracy, in points"
+    )
+    categories_without_held_out: list[str] = Field(
+        default_factory=list,
+        description="too few examples to hold any out: not gated, taught more to be",
+    )
+    policy: Literal["auto", "manual"]
+    max_old_drop_points: float
+
+
+class ShadowScore(BaseModel):
+    """Live recognitions this API process also answered with the candidate, off the request
+    path (``DEN3D_SHADOW_FRACTION``)."""
+
+    compared: int
+    agreement: float | None = Field(None, description="share with the same top-1 label")
+    active_version: int
+
+
+class Change(BaseModel):
+    """A change to what den3d knows, asked for by someone: it makes a new version."""
+
+    id: int
+    kind: Literal["forget_category", "rename", "merge", "forget_examples"]
+    category: str = Field(..., description="the category it acts on (its name at the time)")
+    target: str | None = Field(None, description="the new name (rename) or the category merged into")
+    example_ids: list[str] = Field(default_factory=list, description="forget_examples only")
+    purge: bool = Field(False, description="examples deleted outright, not tombstoned")
+    examples_affected: int
+    requested_by: str
+    created_at: datetime
+    job_id: str | None
+    applied_version: int | None = Field(None, description="the first version that applies it")
+
+
+class ChangeAccepted(BaseModel):
+    change: Change
+    job: Job | None = Field(None, description="the finished job, with ?wait=true")
+    replayed: bool = Field(False, description="the change had already been made: nothing new")
+
+
+class ChangeList(BaseModel):
+    changes: list[Change]
+
+
+class RenameIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(..., min_length=1, max_length=MAX_LABEL_LENGTH)
+
+
+class MergeIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    into: str = Field(..., min_length=1, max_length=MAX_LABEL_LENGTH)
+
+
+class StoredExample(BaseModel):
+    id: str
+    source: Literal["teach", "correct", "import"]
+    held_out: bool = Field(..., description="kept for evaluating candidates; never trained on")
+    created_at: datetime
+    learned_version: int | None
+    recognition_id: str | None = Field(None, description="the recognition a correct came from")
+    views_url: str | None = Field(None, description="a PNG montage of its three views")
+
+
+class RecentRecognition(BaseModel):
+    id: str
+    label: str
+    confidence: float
+    known: bool | None = Field(None, description="null for recognitions stored before 0004")
+    model_version: int | None
+    created_at: datetime
+    views_url: str | None = Field(None, description="the three views as one PNG, when kept")
+
+
+class RecognitionList(BaseModel):
+    recognitions: list[RecentRecognition]
+
+
+class ExampleList(BaseModel):
+    category: str
+    total: int
+    examples: list[StoredExample]
+
+
 class ModelVersionDetail(ModelVersion):
     active: bool
     report: dict[str, Any] | None
     novelty: NoveltySummary | None = Field(
         None, description="null for versions learned before novelty models existed"
     )
+    evaluation: Evaluation | None = Field(
+        None, description="held-out scores against the version active when it was learned"
+    )
+    changes: list[Change] = Field(default_factory=list, description="the changes it applies")
+    learned_by: str | None = Field(None, description="who asked for what it learned")
+    shadow: ShadowScore | None = None
 
 
 class ModelList(BaseModel):
