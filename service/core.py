@@ -272,7 +272,9 @@ class Den3dService:
             threshold = None
         t_novelty = time.perf_counter()
         self.answers.record(known)
-        rec_id = self._remember(features[0], triplet, cats[best], confidence, loaded.version)
+        rec_id = self._remember(
+            features[0], triplet, cats[best], confidence, loaded.version, known=known
+        )
         t3 = time.perf_counter()
         return RecognitionResult(
             label=cats[best],
@@ -300,7 +302,14 @@ class Den3dService:
         return self.catalog.not_ready_message()
 
     def _remember(
-        self, features: np.ndarray, triplet: ViewTriplet, label: str, conf: float, version: int
+        self,
+        features: np.ndarray,
+        triplet: ViewTriplet,
+        label: str,
+        conf: float,
+        version: int,
+        *,
+        known: bool | None = None,
     ) -> str | None:
         """Keep the recognition for ``correct``; a database outage must not fail recognize."""
         if self.settings.serve_stale_on_db_error and not self.registry.db_ok:
@@ -314,6 +323,7 @@ class Den3dService:
             confidence=conf,
             model_version=version,
             feature_identity=self.feature_identity,
+            known=known,
         )
         if rec_id is None and not self.settings.serve_stale_on_db_error:
             raise Unavailable(

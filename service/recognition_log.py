@@ -56,6 +56,7 @@ class PendingRecognition:
     confidence: float
     model_version: int
     feature_identity: str
+    known: bool | None = None
 
 
 class RecognitionLog:
@@ -89,6 +90,8 @@ class RecognitionLog:
         """False from a failed write until a write succeeds: meanwhile each submission is
         stored synchronously (as without write-behind), so an answer carries an id only if its
         row was kept."""
+        self.after_write: Callable[[list[PendingRecognition]], None] | None = None
+        """Called on the writer thread with each batch stored: off the request path."""
         self._thread = threading.Thread(target=self._run, name="den3d-recognitions", daemon=True)
         if write_behind:
             self._thread.start()
@@ -103,13 +106,14 @@ class RecognitionLog:
         confidence: float,
         model_version: int,
         feature_identity: str,
+        known: bool | None = None,
     ) -> str | None:
         """Queue (or store) one recognition; its id, or None when it is not kept (queue full,
         closed, or a synchronous store failed)."""
         if self._closed:
             return None
         rec = PendingRecognition(
-            new_id(), features, triplet, label, confidence, model_version, feature_identity
+            new_id(), features, triplet, label, confidence, model_version, feature_identity, known
         )
         if not self.write_behind or not self.healthy:
             return rec.recognition_id if self._write([rec]) else None
@@ -188,6 +192,7 @@ class RecognitionLog:
                         label=r.label,
                         confidence=r.confidence,
                         model_version=r.model_version,
+                        known=r.known,
                     )
         except Exception as exc:  # a recognition must never fail or stop on its store
             self.healthy = False
@@ -200,6 +205,11 @@ class RecognitionLog:
                     self.on_drop()
             return False
         self.healthy = True
+        if self.after_write is not None:  # shadow scoring of a candidate (service/shadow.py)
+            try:
+                self.after_write(batch)
+            except Exception:
+                log.exception("shadow scoring failed")
         self._since_prune += len(batch)
         if self._since_prune >= self.prune_every:
             self._since_prune = 0

@@ -78,6 +78,28 @@ class Settings(BaseSettings):
     learn_seed: int = 0
     """Seed of head initialisation and of rehearsal sampling (plus the task number)."""
 
+    holdout_every: int = Field(5, ge=0, le=1000)
+    """Every this-many-th example of a category (the 5th, 10th, ...) is held out: no version
+    trains on it, and candidates are scored on it (0: hold nothing out, gate nothing)."""
+    promotion_policy: Literal["auto", "manual"] = "auto"
+    """``auto``: a new version goes live unless its old categories' held-out accuracy drops by
+    more than ``promotion_max_old_drop`` points (then it is held); ``manual``: every version
+    taught by clients stays a candidate until an admin activates it. Admin changes (forget,
+    rename, merge) always go live."""
+    promotion_max_old_drop: float = Field(5.0, ge=0.0, le=100.0)
+    """Points of held-out accuracy on the old categories a new version may lose (auto)."""
+    promotion_min_lost_rows: int = Field(2, ge=1, le=1000)
+    """...and only a loss of at least this many held-out rows (rows the active version got
+    right and the candidate gets wrong, net of the reverse) holds: one row of a small held-out
+    set is noise, not evidence."""
+    refit_rows_per_category: int = Field(64, ge=1, le=10_000)
+    """Training rows a category touched by a merge or an example's deletion is re-fitted on."""
+    heldout_per_category: int = Field(50, ge=1, le=10_000)
+    """Newest held-out rows per category a candidate is scored on (bounds the worker's cost)."""
+    shadow_fraction: float = Field(0.0, ge=0.0, le=1.0)
+    """Share of live recognitions an API process also answers with the newest candidate or held
+    version, on the recognition writer thread (off the request path); 0: no shadow scoring."""
+
     rejection_threshold: float = Field(0.5, ge=0.0, le=1.0)
     """For versions without a novelty model (learned before it existed): confidence below this
     answers ``known: false``."""

@@ -15,7 +15,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
@@ -25,13 +25,20 @@ from models.den.reports import LearningReport
 from models.errors import HeadFormatError
 from models.novelty import NoveltyModel, NoveltyParams
 from service.faults import fault_point
+from service.gating import GatePolicy, decide, evaluate
 from service.registry import check_digest
 from service.settings import Settings
-from storage import example_repository, job_repository, model_repository, worker_repository
+from storage import (
+    change_repository,
+    example_repository,
+    job_repository,
+    model_repository,
+    worker_repository,
+)
 from storage.errors import LeaseLostError, StorageError
 from storage.example_repository import PendingExamples
 from storage.rehearsal import DatabaseRehearsal
-from storage.tables import JobKind, JobOutcome, WorkerState
+from storage.tables import ChangeKind, Decision, JobKind, JobOutcome, WorkerState
 
 log = logging.getLogger("den3d.worker")
 
@@ -190,21 +197,145 @@ class LearningWorker:
     def _learn(self, job_id: str) -> str:
         t0 = time.perf_counter()
         task = self._load_task()
+        if task.changes and task.base_version is not None:
+            return self._apply_changes(job_id, task, t0)
         skipped = self._skip(job_id, task)
         if skipped is not None:
             return skipped
         head = task.head
+        active = head.clone() if task.base_version is not None else None
         report = self._learn_head(head, task.pending)
         novelty = self._fit_novelty(head)
         blob, meta = head.to_bytes(), head.describe()
         report_dict = report.to_dict()
         report_dict["total_seconds"] = time.perf_counter() - t0
-        learned = _Learned(blob, meta, report, report_dict, novelty)
+        evaluation = self._evaluate(head, active, task, {})
+        decision, reason = decide(
+            evaluation, self._policy(), first=active is None, admin_change=False
+        )
+        learned = _Learned(blob, meta, report, report_dict, novelty, evaluation, decision, reason)
         new_version = self._persist_version(job_id, task, learned)
-        return f"version {new_version} ({', '.join(report.phase_names)})"
+        return f"version {new_version} {decision} ({', '.join(report.phase_names)})"
+
+    def _policy(self) -> GatePolicy:
+        s = self.settings
+        return GatePolicy(s.promotion_policy, s.promotion_max_old_drop, s.promotion_min_lost_rows)
+
+    def _evaluate(
+        self,
+        head: DenHead,
+        active: DenHead | None,
+        task: _Task,
+        rename: dict[str, str | None],
+    ) -> dict[str, Any]:
+        with self.sessions() as session:
+            held = example_repository.held_out_features(
+                session, self.identity, per_category=self.settings.heldout_per_category
+            )
+        return evaluate(
+            head,
+            active,
+            held,
+            active_version=task.started_on if active is not None else None,
+            policy=self._policy(),
+            rename=rename,
+        )
+
+    def _apply_changes(self, job_id: str, task: _Task, t0: float) -> str:
+        """Forgets, renames and merges an admin asked for, applied in order to the active head;
+        the categories they touch are re-fitted on their remaining training rows. The version
+        goes live ungated (the admin asked); examples clients taught meanwhile are learned by
+        the next job, gated as usual."""
+        head, active = task.head, task.head.clone()
+        rename: dict[str, str | None] = {}  # the active head's names -> today's (None: gone)
+
+        def follow(name: str, to: str | None) -> None:
+            for old, now in list(rename.items()):
+                if now == name:
+                    rename[old] = to
+            rename.setdefault(name, to)
+
+        refit: set[str] = set()
+        for change in task.changes:
+            if change.kind == ChangeKind.RENAME.value and change.target is not None:
+                if change.category in head.categories and change.target not in head.categories:
+                    head.rename_category(change.category, change.target)
+                refit = {change.target if c == change.category else c for c in refit}
+                follow(change.category, change.target)
+            elif change.kind == ChangeKind.MERGE.value and change.target is not None:
+                head.remove_categories([change.category])
+                refit.discard(change.category)
+                refit.add(change.target)
+                follow(change.category, change.target)
+            elif change.kind == ChangeKind.FORGET_CATEGORY.value:
+                head.remove_categories([change.category])
+                refit.discard(change.category)
+                follow(change.category, None)
+            else:  # forget_examples: re-fit the category on what is left of it
+                refit.add(change.category)
+        store = DatabaseRehearsal(
+            self.sessions, self.identity, exclude_pending=False, split="train"
+        )
+        counts = store.counts()
+        empty = [c for c in head.categories if counts.get(c, 0) == 0]
+        head.remove_categories(empty)  # every example forgotten: the category goes too
+        for name in empty:
+            follow(name, None)
+        refit = {c for c in refit if c in head.categories}
+        if head.num_categories < 2:
+            raise RuntimeError(
+                f"the changes leave {head.num_categories} category in the head; a model needs two"
+            )
+        report: LearningReport | None = None
+        refit_ids: list[str] = []
+        if refit:
+            quota = dict.fromkeys(sorted(refit), self.settings.refit_rows_per_category)
+            rows = store.sample(quota, seed=self.settings.learn_seed + head.tasks_learned)
+            with self.sessions() as session:
+                refit_ids = [
+                    i
+                    for ids in example_repository.example_ids_by_category(
+                        session, self.identity, sorted(refit), split="train"
+                    ).values()
+                    for i in ids
+                ]
+            report = head.learn(
+                rows,
+                DatabaseRehearsal(self.sessions, self.identity, split="train"),
+                seed=self.settings.learn_seed + head.tasks_learned,
+            )
+        novelty = self._fit_novelty(head)
+        report_dict: dict[str, Any] = (
+            report.to_dict() if report is not None else {"kind": "changes", "phases": []}
+        )
+        report_dict["changes"] = [_change_json(c) for c in task.changes]
+        report_dict["refit_categories"] = sorted(refit)
+        report_dict["forgotten_categories"] = sorted(
+            c for c in active.categories if rename.get(c, c) is None
+        )
+        report_dict["total_seconds"] = time.perf_counter() - t0
+        evaluation = self._evaluate(head, active, task, rename)
+        decision, reason = decide(evaluation, self._policy(), first=False, admin_change=True)
+        ids = ", ".join(f"#{c.id} {c.kind}" for c in task.changes)
+        reason = f"{reason} ({ids})"
+        learned = _Learned(
+            head.to_bytes(),
+            head.describe(),
+            report,
+            report_dict,
+            novelty,
+            evaluation,
+            decision,
+            reason,
+            requested_by=", ".join(dict.fromkeys(c.requested_by for c in task.changes)),
+            learned_ids=refit_ids,
+        )
+        new_version = self._persist_version(job_id, task, learned)
+        return f"version {new_version}: applied {ids}"
 
     def _load_task(self) -> _Task:
-        """The active version's head (a fresh one on a new backbone) and the pending examples."""
+        """The active version's head (a fresh one on a new backbone), the pending training
+        examples and the unapplied changes."""
         with self.sessions() as session:
             active = model_repository.get_active(session)
             base_version = active.version if active else None
@@ -220,12 +351,20 @@ class LearningWorker:
                 if head.backbone_identity != self.identity or head.feature_dim != self.dim:
                     # A new backbone: start a fresh head over the re-embedded examples.
                     head, base_version = None, None
-            pending = example_repository.pending_examples(session, self.identity)
+            # Held-out (val) rows are never trained on: only train rows are pending.
+            pending = example_repository.pending_examples(session, self.identity, split="train")
+            changes = [_ChangeRow.of(c) for c in change_repository.unapplied(session)]
         if head is None:
             head = DenHead(
                 self.dim, hyper_parameters(self.settings), backbone_identity=self.identity
             )
-        return _Task(head=head, base_version=base_version, started_on=started_on, pending=pending)
+        return _Task(
+            head=head,
+            base_version=base_version,
+            started_on=started_on,
+            pending=pending,
+            changes=changes,
+        )
 
     def _skip(self, job_id: str, task: _Task) -> str | None:
         """Finish the job without learning when there is nothing (yet) to learn; its outcome."""
@@ -236,8 +375,8 @@ class LearningWorker:
             self._finish(
                 job_id,
                 "succeeded",
-                message=f"nothing new to learn: an earlier job learned these examples into "
-                f"version {task.started_on}",
+                message=f"nothing new to train on: an earlier job learned these examples, or "
+                f"they were kept as held-out evaluation rows; version {task.started_on} serves",
                 outcome=JobOutcome.NOTHING_TO_LEARN,
                 result_version=task.started_on,
             )
@@ -257,7 +396,7 @@ class LearningWorker:
 
     def _learn_head(self, head: DenHead, pending: PendingExamples) -> LearningReport:
         """One DEN task over the pending examples, rehearsing the stored ones (in place)."""
-        rehearsal = DatabaseRehearsal(self.sessions, self.identity)
+        rehearsal = DatabaseRehearsal(self.sessions, self.identity, split="train")
         report = head.learn(
             pending.features, rehearsal, seed=self.settings.learn_seed + head.tasks_learned
         )
@@ -265,7 +404,8 @@ class LearningWorker:
         return report
 
     def _persist_version(self, job_id: str, task: _Task, learned: _Learned) -> int:
-        """Write the new version, mark its examples, activate it, finish the job: one commit."""
+        """Write the new version with its decision; if promoted, mark its examples and changes
+        and activate it; finish the job: one commit."""
         with self.sessions.begin() as session:
             # Fail before writing anything if another worker took the job over meanwhile.
             job_repository.heartbeat(
@@ -278,6 +418,7 @@ class LearningWorker:
                     f"{now_active.version if now_active else None} during the job"
                 )
             meta, report_dict = learned.meta, learned.report_dict
+            val_accuracy = learned.report.val_accuracy if learned.report is not None else None
             version = model_repository.add_version(
                 session,
                 head=learned.blob,
@@ -286,16 +427,31 @@ class LearningWorker:
                 categories=meta["categories"],
                 hidden_sizes=meta["hidden_sizes"],
                 params=meta["params"],
-                validation_accuracy=learned.report.val_accuracy,
+                validation_accuracy=val_accuracy,
                 report=report_dict,
                 job_id=job_id,
                 novelty=learned.novelty.to_bytes(),
                 novelty_summary=learned.novelty.describe(),
+                decision=learned.decision,
+                decision_reason=learned.reason,
+                evaluation=learned.evaluation,
+                requested_by=learned.requested_by,
             )
-            example_repository.mark_learned(
-                session, task.pending.all_ids, version.version, job_id=job_id
-            )
-            model_repository.set_active(session, version.version, f"job:{job_id}")
+            promoted = learned.decision == Decision.PROMOTED.value
+            ids = learned.learned_ids if task.changes else task.pending.all_ids
+            message = None
+            if promoted:
+                example_repository.mark_learned(session, ids, version.version, job_id=job_id)
+                change_repository.mark_applied(
+                    session, [c.id for c in task.changes], version.version
+                )
+                model_repository.set_active(session, version.version, f"job:{job_id}")
+            else:
+                example_repository.assign_job(session, ids, job_id)
+                message = f"version {version.version} is {learned.decision}: {learned.reason}"
+            if task.changes and task.pending.ids:
+                # What clients taught while the changes waited is learned next, and gated.
+                job_repository.enqueue_learn_job(session, version.version if promoted else None)
             job_repository.finish_job(
                 session,
                 job_id,
@@ -303,6 +459,7 @@ class LearningWorker:
                 status="succeeded",
                 result_version=version.version,
                 report=report_dict,
+                message=message,
                 outcome=JobOutcome.LEARNED.value,
             )
             new_version = version.version
@@ -318,7 +475,9 @@ class LearningWorker:
             bank_per_category=self.settings.novelty_bank_per_category,
             calibration=self.settings.novelty_calibration,
         )
-        store = DatabaseRehearsal(self.sessions, self.identity, exclude_pending=False)
+        store = DatabaseRehearsal(
+            self.sessions, self.identity, exclude_pending=False, split="train"
+        )
         quota = dict.fromkeys(head.categories, params.bank_per_category)
         rows = store.sample(quota, seed=self.settings.learn_seed + head.tasks_learned)
         missing = [c for c in head.categories if c not in rows]
@@ -359,6 +518,32 @@ class _Task:
     base_version: int | None  # the new version's parent; None for a fresh head
     started_on: int | None  # the version active when the job started
     pending: PendingExamples
+    changes: list[_ChangeRow]  # unapplied forgets / renames / merges, oldest first
+
+
+@dataclass(frozen=True, slots=True)
+class _ChangeRow:
+    """A change as the worker applies it (a detached copy of the row)."""
+
+    id: int
+    kind: str
+    category: str
+    target: str | None
+    requested_by: str
+
+    @classmethod
+    def of(cls, row: Any) -> _ChangeRow:
+        return cls(row.id, row.kind, row.category, row.target, row.requested_by)
+
+
+def _change_json(c: _ChangeRow) -> dict[str, Any]:
+    return {
+        "id": c.id,
+        "kind": c.kind,
+        "category": c.category,
+        "target": c.target,
+        "requested_by": c.requested_by,
+    }
 
 
 @dataclass(frozen=True, slots=True)
@@ -367,9 +552,14 @@ class _Learned:
 
     blob: bytes
     meta: dict[str, Any]
-    report: LearningReport
+    report: LearningReport | None  # None: the changes needed no training
     report_dict: dict[str, Any]  # the report as stored, with the job's total seconds
     novelty: NoveltyModel
+    evaluation: dict[str, Any]
+    decision: str
+    reason: str
+    requested_by: str | None = None
+    learned_ids: list[str] = field(default_factory=list)  # changes only: the refit rows
 
 
 class _Heartbeat:

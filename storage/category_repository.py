@@ -5,12 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy import func, select
+from sqlalchemy import and_, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from storage.errors import IntegrityViolation
-from storage.tables import CATEGORY_NAME_LENGTH, Category, Example
+from storage.tables import CATEGORY_NAME_LENGTH, Category, Example, utcnow
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,8 +53,27 @@ def lock_new_names(session: Session) -> None:
 
 
 def list_names(session: Session) -> list[str]:
-    """Every category's name, in creation order."""
-    return list(session.scalars(select(Category.name).order_by(Category.id)))
+    """Every live category's name, in creation order."""
+    return list(
+        session.scalars(
+            select(Category.name).where(Category.deleted_at.is_(None)).order_by(Category.id)
+        )
+    )
+
+
+def forget(session: Session, category: Category) -> None:
+    """Tombstone a category and free its name: it becomes ``~<id>~<name>``, which no label
+    can be (labels start with a letter or digit), so teaching the name again starts afresh."""
+    category.deleted_at = utcnow()
+    category.name = f"~{category.id}~{category.name}"[:CATEGORY_NAME_LENGTH]
+    session.flush()
+
+
+def rename(session: Session, category: Category, new_name: str) -> None:
+    """Give a live category a new name (unique: the caller checked it is free)."""
+    _check_name(new_name)
+    category.name = new_name
+    session.flush()
 
 
 def get_or_create(session: Session, name: str) -> Category:
@@ -84,7 +103,8 @@ def list_with_counts(session: Session) -> list[CategorySummary]:
     count = func.count(Example.id)
     rows = session.execute(
         select(Category.name, count, Category.first_taught_at, Category.created_at)
-        .outerjoin(Example, Example.category_id == Category.id)
+        .outerjoin(Example, and_(Example.category_id == Category.id, Example.deleted_at.is_(None)))
+        .where(Category.deleted_at.is_(None))
         .group_by(Category.id, Category.name, Category.first_taught_at, Category.created_at)
         .order_by(Category.name)
     ).all()

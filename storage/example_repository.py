@@ -9,11 +9,12 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Collection, Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import TypeVar
+from datetime import datetime
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import func, select, update
+from sqlalchemy import Select, delete, func, select, update
 from sqlalchemy.orm import Session
 
 from storage.db import rowcount
@@ -26,6 +27,10 @@ from storage.tables import Category, Example, ExampleSource, Split, utcnow
 IN_CLAUSE_CHUNK = 500
 
 _T = TypeVar("_T")
+
+#: Not forgotten (revision 0004): a tombstoned example is never replayed, pending, banked,
+#: evaluated on or re-embedded.
+_LIVE = Example.deleted_at.is_(None)
 
 
 def chunked(items: Sequence[_T], size: int = IN_CLAUSE_CHUNK) -> Iterator[Sequence[_T]]:
@@ -47,6 +52,7 @@ class NewExample:
     views_media_type: str | None = None
     idempotency_key: str | None = None
     job_id: str | None = None
+    recognition_id: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,6 +105,7 @@ def add_examples(session: Session, category: Category, rows: Iterable[NewExample
                 split=Split(row.split).value,
                 idempotency_key=row.idempotency_key,
                 job_id=row.job_id,
+                recognition_id=row.recognition_id,
                 created_at=now,
             )
         )
@@ -131,7 +138,7 @@ def counts_by_category(
     query = (
         select(Category.name, func.count(Example.id))
         .join(Example, Example.category_id == Category.id)
-        .where(Example.feature_identity == feature_identity)
+        .where(Example.feature_identity == feature_identity, _LIVE)
         .group_by(Category.name)
     )
     if learned_only:
@@ -158,7 +165,7 @@ def example_ids_by_category(
     query = (
         select(Category.name, Example.id)
         .join(Example, Example.category_id == Category.id)
-        .where(Example.feature_identity == feature_identity)
+        .where(Example.feature_identity == feature_identity, _LIVE)
         .order_by(Category.name, Example.id)
     )
     if category_names is not None:
@@ -217,7 +224,11 @@ def pending_examples(
     query = (
         select(Category.name, Example.id)
         .join(Example, Example.category_id == Category.id)
-        .where(Example.feature_identity == feature_identity, Example.learned_version.is_(None))
+        .where(
+            Example.feature_identity == feature_identity,
+            Example.learned_version.is_(None),
+            _LIVE,
+        )
         .order_by(Category.name, Example.id)
     )
     if split is not None:
@@ -268,7 +279,7 @@ def examples_for_reembed(
             Example.feature_identity,
         )
         .join(Category, Category.id == Example.category_id)
-        .where(Example.feature_identity != target_identity, Example.views.is_not(None))
+        .where(Example.feature_identity != target_identity, Example.views.is_not(None), _LIVE)
         .order_by(Example.id)
         .limit(batch)
     )
@@ -315,3 +326,177 @@ def update_features(
     result = session.execute(update(Example).where(Example.id == example_id).values(**values))
     if rowcount(result) == 0:
         raise NotFoundError(f"example {example_id} not found")
+
+
+# ---------------------------------------------------------------------- issue 12: undo, held out
+@dataclass(frozen=True, slots=True)
+class ExampleSummary:
+    """An example as a category's list shows it (no blobs)."""
+
+    id: str
+    category: str
+    source: str
+    split: str
+    created_at: datetime
+    learned_version: int | None
+    recognition_id: str | None
+    has_views: bool
+    deleted: bool
+
+
+def _summaries(session: Session, query: Select[Any]) -> list[ExampleSummary]:
+    return [
+        ExampleSummary(
+            id=r.id,
+            category=r.name,
+            source=r.source,
+            split=r.split,
+            created_at=r.created_at,
+            learned_version=r.learned_version,
+            recognition_id=r.recognition_id,
+            has_views=bool(r.has_views),
+            deleted=r.deleted_at is not None,
+        )
+        for r in session.execute(query).all()
+    ]
+
+
+def _summary_query() -> Select[Any]:
+    query: Select[Any] = select(  # type: ignore[assignment]
+        Example.id,
+        Category.name,
+        Example.source,
+        Example.split,
+        Example.created_at,
+        Example.learned_version,
+        Example.recognition_id,
+        Example.views.is_not(None).label("has_views"),
+        Example.deleted_at,
+    ).join(Category, Category.id == Example.category_id)
+    return query
+
+
+def list_for_category(
+    session: Session, category_id: int, *, limit: int = 50, offset: int = 0
+) -> tuple[int, list[ExampleSummary]]:
+    """(live examples of the category, a page of them newest first)."""
+    where = (Example.category_id == category_id, _LIVE)
+    total = int(session.scalar(select(func.count(Example.id)).where(*where)) or 0)
+    query = (
+        _summary_query()
+        .where(*where)
+        .order_by(Example.created_at.desc(), Example.id.desc())
+        .limit(limit)
+        .offset(offset)
+    )
+    return total, _summaries(session, query)
+
+
+def summaries(session: Session, example_ids: Sequence[str]) -> list[ExampleSummary]:
+    """These examples (tombstoned ones too), in no particular order; unknown ids are absent."""
+    out: list[ExampleSummary] = []
+    for chunk in chunked(list(dict.fromkeys(example_ids))):
+        out.extend(_summaries(session, _summary_query().where(Example.id.in_(chunk))))
+    return out
+
+
+def ids_by_recognition(session: Session, recognition_id: str) -> list[str]:
+    """Live examples a ``correct`` stored from this recognition."""
+    return sorted(
+        session.scalars(select(Example.id).where(Example.recognition_id == recognition_id, _LIVE))
+    )
+
+
+def live_count(session: Session, category_id: int) -> int:
+    """Live examples of a category, any split and feature identity."""
+    return int(
+        session.scalar(
+            select(func.count(Example.id)).where(Example.category_id == category_id, _LIVE)
+        )
+        or 0
+    )
+
+
+def live_ids(session: Session, category_id: int) -> list[str]:
+    return sorted(
+        session.scalars(select(Example.id).where(Example.category_id == category_id, _LIVE))
+    )
+
+
+def forget(session: Session, example_ids: Sequence[str], *, purge: bool) -> int:
+    """Tombstone (or, with ``purge``, delete outright) these examples; returns rows changed.
+
+    A purge removes the row with its views and features: nothing of it stays in the database
+    (heads learned from it are model history and keep their weights).
+    """
+    changed = 0
+    for chunk in chunked(list(dict.fromkeys(example_ids))):
+        if purge:
+            result = session.execute(
+                delete(Example)
+                .where(Example.id.in_(chunk))
+                .execution_options(synchronize_session=False)
+            )
+        else:
+            result = session.execute(
+                update(Example)
+                .where(Example.id.in_(chunk), _LIVE)
+                .values(deleted_at=utcnow())
+                .execution_options(synchronize_session=False)
+            )
+        changed += rowcount(result)
+    return changed
+
+
+def move_to_category(session: Session, from_category_id: int, to_category_id: int) -> int:
+    """Merge: re-label every live example of one category as another's, to be learned anew
+    (``learned_version`` cleared: for the target category they are new examples)."""
+    result = session.execute(
+        update(Example)
+        .where(Example.category_id == from_category_id, _LIVE)
+        .values(category_id=to_category_id, learned_version=None)
+        .execution_options(synchronize_session=False)
+    )
+    return rowcount(result)
+
+
+def views_of(session: Session, example_id: str) -> tuple[bytes | None, str | None]:
+    """A live example's kept originals and their media type; NotFoundError if none is live."""
+    row = session.execute(
+        select(Example.views, Example.views_media_type).where(Example.id == example_id, _LIVE)
+    ).one_or_none()
+    if row is None:
+        raise NotFoundError(f"example {example_id} not found")
+    return row.views, row.views_media_type
+
+
+def held_out_features(
+    session: Session, feature_identity: str, *, per_category: int
+) -> dict[str, npt.NDArray[np.float32]]:
+    """Live held-out (``val``) rows per category, the newest ``per_category`` of each."""
+    ids = example_ids_by_category(session, feature_identity, split=Split.VAL.value)
+    picked = [i for name in sorted(ids) for i in ids[name][-per_category:]]
+    return load_features(session, picked)
+
+
+def assign_job(session: Session, example_ids: Sequence[str], job_id: str) -> None:
+    """Record which job learned these (still pending) examples into a version that was not
+    promoted; promoting that version later marks them learned (:func:`mark_learned_by_job`)."""
+    for chunk in chunked(list(dict.fromkeys(example_ids))):
+        session.execute(
+            update(Example)
+            .where(Example.id.in_(chunk), Example.learned_version.is_(None))
+            .values(job_id=job_id)
+            .execution_options(synchronize_session=False)
+        )
+
+
+def mark_learned_by_job(session: Session, job_id: str, version: int) -> int:
+    """A held or candidate version went live: its job's pending examples are now learned."""
+    result = session.execute(
+        update(Example)
+        .where(Example.job_id == job_id, Example.learned_version.is_(None), _LIVE)
+        .values(learned_version=version)
+        .execution_options(synchronize_session=False)
+    )
+    return rowcount(result)

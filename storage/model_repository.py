@@ -14,7 +14,7 @@ from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, defer, undefer
 
 from storage.errors import NotFoundError
-from storage.tables import ActiveVersion, ModelVersion, utcnow
+from storage.tables import ActiveVersion, Decision, ModelVersion, utcnow
 
 #: The only row of ``active_version``.
 ACTIVE_ROW_ID = 1
@@ -43,6 +43,10 @@ def add_version(
     job_id: str | None = None,
     novelty: bytes | None = None,
     novelty_summary: dict[str, Any] | None = None,
+    decision: str | None = None,
+    decision_reason: str | None = None,
+    evaluation: dict[str, Any] | None = None,
+    requested_by: str | None = None,
 ) -> ModelVersion:
     """Store a new head and its metadata; flushes so ``.version`` is assigned.
 
@@ -66,6 +70,10 @@ def add_version(
         novelty=None if novelty is None else bytes(novelty),
         novelty_sha256=None if novelty is None else hashlib.sha256(novelty).hexdigest(),
         novelty_summary=None if novelty_summary is None else dict(novelty_summary),
+        decision=None if decision is None else Decision(decision).value,
+        decision_reason=decision_reason,
+        evaluation=None if evaluation is None else dict(evaluation),
+        requested_by=requested_by,
     )
     session.add(model)
     session.flush()
@@ -156,3 +164,26 @@ def set_active(
     )
     session.execute(statement)
     return ActivePointer(version=version, updated_at=when, updated_by=by)
+
+
+def set_decision(session: Session, version: int, decision: str, reason: str) -> None:
+    """Record what became of a version (promoted by an admin, discarded): its head stays."""
+    row = session.get(ModelVersion, version)
+    if row is None:
+        raise NotFoundError(f"model version {version} not found")
+    row.decision = Decision(decision).value
+    row.decision_reason = reason
+    session.flush()
+
+
+def count_by_decision(session: Session) -> dict[str, int]:
+    """Versions per decision (every :class:`Decision` a key; versions before 0004 count as
+    promoted, as the migration back-filled them)."""
+    counts = {d.value: 0 for d in Decision}
+    rows = session.execute(
+        select(ModelVersion.decision, func.count()).group_by(ModelVersion.decision)
+    ).all()
+    for decision, n in rows:
+        if decision is not None:
+            counts[str(decision)] = int(n)
+    return counts

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 from sqlalchemy import delete, select
@@ -25,6 +26,7 @@ def add(
     views_png: bytes | None = None,
     created_at: datetime | None = None,
     recognition_id: str | None = None,
+    known: bool | None = None,
 ) -> Recognition:
     """Store one recognition (flushed; ``.id`` is ``recognition_id`` or a fresh UUID4 string)."""
     check_feature_blob(features, feature_dim)
@@ -38,6 +40,7 @@ def add(
         model_version=model_version,
         views_png=views_png,
         created_at=created_at or utcnow(),
+        known=known,
     )
     session.add(recognition)
     session.flush()
@@ -79,3 +82,43 @@ def prune(
         statement = statement.where(Recognition.id.not_in(select(newest.subquery().c.id)))
     result = session.execute(statement.execution_options(synchronize_session=False))
     return rowcount(result)
+
+
+@dataclass(frozen=True, slots=True)
+class RecognitionSummary:
+    id: str
+    label: str
+    confidence: float
+    known: bool | None
+    model_version: int | None
+    created_at: datetime
+    has_views: bool
+
+
+def list_recent(session: Session, limit: int = 50) -> list[RecognitionSummary]:
+    """The newest recognitions, without features or views."""
+    rows = session.execute(
+        select(
+            Recognition.id,
+            Recognition.label,
+            Recognition.confidence,
+            Recognition.known,
+            Recognition.model_version,
+            Recognition.created_at,
+            Recognition.views_png.is_not(None).label("has_views"),
+        )
+        .order_by(Recognition.created_at.desc(), Recognition.id.desc())
+        .limit(limit)
+    ).all()
+    return [
+        RecognitionSummary(
+            id=r.id,
+            label=r.label,
+            confidence=float(r.confidence),
+            known=r.known,
+            model_version=r.model_version,
+            created_at=r.created_at,
+            has_views=bool(r.has_views),
+        )
+        for r in rows
+    ]

@@ -16,6 +16,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    Boolean,
     CheckConstraint,
     DateTime,
     Dialect,
@@ -94,6 +95,24 @@ class JobOutcome(StrEnum):
     NOTHING_TO_LEARN = "nothing_to_learn"
 
 
+class Decision(StrEnum):
+    """What became of a learned version (revision 0004): see ``service.schemas.Decision``."""
+
+    PROMOTED = "promoted"
+    HELD = "held"
+    CANDIDATE = "candidate"
+    DISCARDED = "discarded"
+
+
+class ChangeKind(StrEnum):
+    """A change to what den3d knows, asked for through the API (revision 0004)."""
+
+    FORGET_CATEGORY = "forget_category"
+    RENAME = "rename"
+    MERGE = "merge"
+    FORGET_EXAMPLES = "forget_examples"
+
+
 class WorkerState(StrEnum):
     """What a learning worker was doing at its last heartbeat."""
 
@@ -160,6 +179,9 @@ class Category(Base):
     name: Mapped[str] = mapped_column(String(CATEGORY_NAME_LENGTH), unique=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     first_taught_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    #: Set when the category is forgotten (revision 0004); its name is then freed (rewritten
+    #: to ``~<id>~<name>``, which no label can be) so the same label can be taught afresh.
+    deleted_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
 
 
 class Job(Base):
@@ -202,6 +224,7 @@ class ModelVersion(Base):
 
     __tablename__ = "model_versions"
     __table_args__ = (
+        CheckConstraint(_in_check("decision", Decision), name="decision"),
         # Versions are never reused, even if a row were ever deleted by hand.
         {"sqlite_autoincrement": True},
     )
@@ -227,6 +250,12 @@ class ModelVersion(Base):
     novelty: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
     novelty_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     novelty_summary: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    # Revision 0004: whether the version went live, why, its held-out scores, and who asked for
+    # what it learned. NULL for versions learned before (they were all activated on learning).
+    decision: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    decision_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    evaluation: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    requested_by: Mapped[str | None] = mapped_column(String(200), nullable=True)
 
 
 @event.listens_for(ModelVersion, "before_update")
@@ -282,6 +311,40 @@ class Example(Base):
         ForeignKey("model_versions.version"), nullable=True
     )
     job_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id"), nullable=True)
+    # Revision 0004: a tombstone (a forgotten example is never replayed, banked or evaluated)
+    # and, for an example ``correct`` made from a kept recognition, that recognition's id.
+    deleted_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    recognition_id: Mapped[str | None] = mapped_column(String(36), nullable=True, index=True)
+
+
+class CategoryChange(Base):
+    """A forget, rename or merge an admin asked for (revision 0004).
+
+    The request's transaction changes the stored examples and categories and queues a learn
+    job; the worker then applies every unapplied change, in ``id`` order, to the active head
+    and records the version that did (``applied_version``). So a change is either wholly in
+    the database or not at all, and the head catches up in one later commit.
+    """
+
+    __tablename__ = "category_changes"
+    __table_args__ = (
+        CheckConstraint(_in_check("kind", ChangeKind), name="kind"),
+        {"sqlite_autoincrement": True},
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    kind: Mapped[str] = mapped_column(String(24))
+    category: Mapped[str] = mapped_column(String(CATEGORY_NAME_LENGTH))
+    target: Mapped[str | None] = mapped_column(String(CATEGORY_NAME_LENGTH), nullable=True)
+    example_ids: Mapped[list[str]] = mapped_column(JSON, default=list)
+    purge: Mapped[bool] = mapped_column(Boolean, default=False)
+    examples_affected: Mapped[int] = mapped_column(Integer, default=0)
+    requested_by: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    job_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id"), nullable=True)
+    applied_version: Mapped[int | None] = mapped_column(
+        ForeignKey("model_versions.version"), nullable=True, index=True
+    )
 
 
 class IdempotencyRecord(Base):
@@ -318,6 +381,8 @@ class Recognition(Base):
         ForeignKey("model_versions.version"), nullable=True
     )
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: The answer's ``known`` (revision 0004; NULL for recognitions stored before).
+    known: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
 
 
 class WorkerHeartbeat(Base):

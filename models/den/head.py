@@ -248,6 +248,32 @@ class DenHead:
         self.bo = torch.cat([self.bo, torch.zeros(n)])
         self.wx = torch.cat([self.wx, torch.zeros((n, self.wx.shape[1]))], dim=0)
 
+    # ------------------------------------------------------------------ undo (issue 12)
+    def rename_category(self, old: str, new: str) -> None:
+        """Give an output unit a new label; weights unchanged (a rename is exact)."""
+        if old not in self.categories:
+            raise LearningError(f"the head has no category {old!r}")
+        if new in self.categories:
+            raise LearningError(f"the head already has a category {new!r}")
+        self.categories[self.categories.index(old)] = new
+
+    def remove_categories(self, names: Sequence[str]) -> None:
+        """Drop these categories' output units (their rows of the output and skip layers).
+
+        The softmax then runs over the remaining units only, so the head can never answer a
+        removed label; the hidden layers keep what they learned (they serve every category).
+        Unknown names are ignored.
+        """
+        gone = {self.categories.index(n) for n in names if n in self.categories}
+        if not gone:
+            return
+        keep = [i for i in range(len(self.categories)) if i not in gone]
+        index = torch.tensor(keep, dtype=torch.long)
+        self.wo = self.wo.index_select(0, index).clone()
+        self.bo = self.bo.index_select(0, index).clone()
+        self.wx = self.wx.index_select(0, index).clone()
+        self.categories = [self.categories[i] for i in keep]
+
     # -- the DEN steps (Algorithms 2 and 3), the functions of selection and expansion -------
     select_subnetwork = selection.select_subnetwork
     selective_retrain = selection.selective_retrain
