@@ -17,6 +17,11 @@ Two clients with the same methods, :class:`Den3dClient` (sync) and :class:`Async
   waiting what ``Retry-After`` asks (up to :attr:`RetryPolicy.max_wait_s`).
 * ``teach`` and ``correct`` send an ``Idempotency-Key`` (a fresh one per call unless given),
   the same on each retry of that call, so a retried teach never stores an example twice.
+* The changes of what den3d knows (``forget_category``, ``rename_category``,
+  ``merge_category``, ``forget_example``, ``forget_correction``; admin) are idempotent on the
+  server (a repeated one answers ``replayed``), so they are retried like every other call; they
+  send an ``Idempotency-Key`` too. Names and ids in paths are percent-encoded (a category name
+  may hold spaces, slashes or any unicode).
 
 ``url`` defaults to ``$DEN3D_URL`` (else ``http://127.0.0.1:8000``), ``api_key`` to
 ``$DEN3D_API_KEY``.
@@ -31,6 +36,7 @@ import io
 import os
 import random
 import time
+import urllib.parse
 import uuid
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
@@ -45,6 +51,10 @@ from pydantic import BaseModel, ValidationError
 from service.schemas import (
     Category,
     CategoryList,
+    Change,
+    ChangeAccepted,
+    ChangeList,
+    ExampleList,
     Health,
     Job,
     JobList,
@@ -52,7 +62,9 @@ from service.schemas import (
     ModelVersionDetail,
     Problem,
     Ready,
+    RecentRecognition,
     Recognition,
+    RecognitionList,
     TeachAccepted,
 )
 
@@ -275,6 +287,90 @@ def _correct(recognition_id: str, label: str, wait: bool, key: str | None) -> _R
     )
 
 
+def _segment(value: str, what: str) -> str:
+    """One path segment, percent-encoded (``/`` too): a name can never reach another route."""
+    if not isinstance(value, str):
+        raise TypeError(f"{what} must be a string, got {type(value).__name__}")
+    if not value:
+        raise ValueError(f"{what} must not be empty")
+    quoted = urllib.parse.quote(value, safe="")
+    # "." and ".." would be resolved away as dot-segments (/v1/categories/../merge).
+    return quoted.replace(".", "%2E") if quoted in (".", "..") else quoted
+
+
+def _version(version: int) -> int:
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ValueError(f"a model version is a positive integer, got {version!r}")
+    return version
+
+
+def _limit(limit: int, offset: int = 0) -> dict[str, Any]:
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        raise ValueError(f"limit must be a positive integer, got {limit!r}")
+    if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0:
+        raise ValueError(f"offset must be a non-negative integer, got {offset!r}")
+    return {"limit": limit, "offset": offset} if offset else {"limit": limit}
+
+
+def _change(
+    method: str,
+    path: str,
+    *,
+    purge: bool = False,
+    wait: bool = False,
+    json: Any = None,
+    key: str | None = None,
+) -> _Request:
+    """A change of what den3d knows (admin): ``?purge``, ``?wait``, retry-safe."""
+    params: dict[str, Any] = {}
+    if purge:
+        params["purge"] = "true"
+    if wait:
+        params["wait"] = "true"
+    return _Request(
+        method,
+        path,
+        params=params,
+        json=json,
+        headers={"Idempotency-Key": key or f"den3d-client-{uuid.uuid4()}"},
+        waits=wait,
+    )
+
+
+def _forget_category(name: str, purge: bool, wait: bool, key: str | None) -> _Request:
+    path = f"/v1/categories/{_segment(name, 'category name')}"
+    return _change("DELETE", path, purge=purge, wait=wait, key=key)
+
+
+def _rename_category(name: str, new_name: str, wait: bool, key: str | None) -> _Request:
+    path = f"/v1/categories/{_segment(name, 'category name')}"
+    _segment(new_name, "new name")  # the same checks; it travels in the body
+    return _change("PATCH", path, wait=wait, json={"name": new_name}, key=key)
+
+
+def _merge_category(name: str, into: str, wait: bool, key: str | None) -> _Request:
+    path = f"/v1/categories/{_segment(name, 'category name')}/merge"
+    _segment(into, "category to merge into")
+    if into == name:
+        raise ValueError(f"cannot merge {name!r} into itself")
+    return _change("POST", path, wait=wait, json={"into": into}, key=key)
+
+
+def _category_examples(name: str, limit: int, offset: int) -> _Request:
+    path = f"/v1/categories/{_segment(name, 'category name')}/examples"
+    return _Request("GET", path, params=_limit(limit, offset))
+
+
+def _forget_example(example_id: str, purge: bool, wait: bool, key: str | None) -> _Request:
+    path = f"/v1/examples/{_segment(example_id, 'example id')}"
+    return _change("DELETE", path, purge=purge, wait=wait, key=key)
+
+
+def _forget_correction(recognition_id: str, purge: bool, wait: bool, key: str | None) -> _Request:
+    path = f"/v1/recognitions/{_segment(recognition_id, 'recognition id')}/correction"
+    return _change("DELETE", path, purge=purge, wait=wait, key=key)
+
+
 def _problem(response: httpx.Response) -> Den3dAPIError:
     try:
         problem = Problem.model_validate(response.json())
@@ -433,7 +529,75 @@ class Den3dClient:
 
     def recognition_views(self, recognition_id: str) -> bytes:
         """The PNG of the three views the service used for a recognition."""
-        return self._send(_Request("GET", f"/v1/recognitions/{recognition_id}/views.png")).content
+        path = f"/v1/recognitions/{_segment(recognition_id, 'recognition id')}/views.png"
+        return self._send(_Request("GET", path)).content
+
+    def recognitions(self, *, limit: int = 50) -> list[RecentRecognition]:
+        """The kept recognitions, newest first (``views_url`` names their views' PNG)."""
+        req = _Request("GET", "/v1/recognitions", params=_limit(limit))
+        return self._call(req, RecognitionList).recognitions
+
+    # ----------------------------------------------------------------- changes (admin)
+    def forget_category(
+        self,
+        name: str,
+        *,
+        purge: bool = False,
+        wait: bool = False,
+        idempotency_key: str | None = None,
+    ) -> ChangeAccepted:
+        """Forget a category: a new version without it. Its examples are tombstoned, or deleted
+        outright with ``purge=True``. ``wait=True`` blocks until the learning job ends."""
+        return self._call(_forget_category(name, purge, wait, idempotency_key), ChangeAccepted)
+
+    def rename_category(
+        self, name: str, new_name: str, *, wait: bool = False, idempotency_key: str | None = None
+    ) -> ChangeAccepted:
+        """Rename a category (409 when ``new_name`` exists: merge instead)."""
+        return self._call(_rename_category(name, new_name, wait, idempotency_key), ChangeAccepted)
+
+    def merge_category(
+        self, name: str, into: str, *, wait: bool = False, idempotency_key: str | None = None
+    ) -> ChangeAccepted:
+        """Merge category ``name`` into ``into`` (its examples become ``into``'s)."""
+        return self._call(_merge_category(name, into, wait, idempotency_key), ChangeAccepted)
+
+    def category_examples(self, name: str, *, limit: int = 50, offset: int = 0) -> ExampleList:
+        """A category's stored examples (``views_url``: their views' PNG montage)."""
+        return self._call(_category_examples(name, limit, offset), ExampleList)
+
+    def example_views(self, example_id: str) -> bytes:
+        """The PNG montage of a stored example's three views."""
+        path = f"/v1/examples/{_segment(example_id, 'example id')}/views.png"
+        return self._send(_Request("GET", path)).content
+
+    def forget_example(
+        self,
+        example_id: str,
+        *,
+        purge: bool = False,
+        wait: bool = False,
+        idempotency_key: str | None = None,
+    ) -> ChangeAccepted:
+        """Forget one stored example (a new version learned without it)."""
+        return self._call(_forget_example(example_id, purge, wait, idempotency_key), ChangeAccepted)
+
+    def forget_correction(
+        self,
+        recognition_id: str,
+        *,
+        purge: bool = False,
+        wait: bool = False,
+        idempotency_key: str | None = None,
+    ) -> ChangeAccepted:
+        """Undo a wrong ``correct``: forget the examples it stored from ``recognition_id``."""
+        return self._call(
+            _forget_correction(recognition_id, purge, wait, idempotency_key), ChangeAccepted
+        )
+
+    def changes(self, *, limit: int = 50) -> list[Change]:
+        """The changes asked for, newest first."""
+        return self._call(_Request("GET", "/v1/changes", params=_limit(limit)), ChangeList).changes
 
     # ----------------------------------------------------------------- ops
     def models(self, *, limit: int = 100, offset: int = 0) -> ModelList:
@@ -445,13 +609,18 @@ class Den3dClient:
         return self._call(_Request("GET", f"/v1/models/{int(version)}"), ModelVersionDetail)
 
     def activate(self, version: int) -> ModelVersionDetail:
-        """Roll back or forward to ``version`` (needs an admin key)."""
+        """Roll back or forward to ``version``, or promote a candidate / held one (admin)."""
         return self._call(
             _Request("POST", f"/v1/models/{int(version)}/activate"), ModelVersionDetail
         )
 
+    def discard(self, version: int) -> ModelVersionDetail:
+        """Turn down a candidate or held version (admin; 409 for the active version)."""
+        path = f"/v1/models/{_version(version)}/discard"
+        return self._call(_Request("POST", path), ModelVersionDetail)
+
     def job(self, job_id: str) -> Job:
-        return self._call(_Request("GET", f"/v1/jobs/{job_id}"), Job)
+        return self._call(_Request("GET", f"/v1/jobs/{_segment(job_id, 'job id')}"), Job)
 
     def jobs(self, *, limit: int = 50, status: str | None = None) -> list[Job]:
         params: dict[str, Any] = {"limit": limit, **({"status": status} if status else {})}
@@ -578,8 +747,73 @@ class AsyncDen3dClient:
         )
 
     async def recognition_views(self, recognition_id: str) -> bytes:
-        response = await self._send(_Request("GET", f"/v1/recognitions/{recognition_id}/views.png"))
-        return response.content
+        path = f"/v1/recognitions/{_segment(recognition_id, 'recognition id')}/views.png"
+        return (await self._send(_Request("GET", path))).content
+
+    async def recognitions(self, *, limit: int = 50) -> list[RecentRecognition]:
+        req = _Request("GET", "/v1/recognitions", params=_limit(limit))
+        return (await self._call(req, RecognitionList)).recognitions
+
+    async def forget_category(
+        self,
+        name: str,
+        *,
+        purge: bool = False,
+        wait: bool = False,
+        idempotency_key: str | None = None,
+    ) -> ChangeAccepted:
+        return await self._call(
+            _forget_category(name, purge, wait, idempotency_key), ChangeAccepted
+        )
+
+    async def rename_category(
+        self, name: str, new_name: str, *, wait: bool = False, idempotency_key: str | None = None
+    ) -> ChangeAccepted:
+        return await self._call(
+            _rename_category(name, new_name, wait, idempotency_key), ChangeAccepted
+        )
+
+    async def merge_category(
+        self, name: str, into: str, *, wait: bool = False, idempotency_key: str | None = None
+    ) -> ChangeAccepted:
+        return await self._call(_merge_category(name, into, wait, idempotency_key), ChangeAccepted)
+
+    async def category_examples(
+        self, name: str, *, limit: int = 50, offset: int = 0
+    ) -> ExampleList:
+        return await self._call(_category_examples(name, limit, offset), ExampleList)
+
+    async def example_views(self, example_id: str) -> bytes:
+        path = f"/v1/examples/{_segment(example_id, 'example id')}/views.png"
+        return (await self._send(_Request("GET", path))).content
+
+    async def forget_example(
+        self,
+        example_id: str,
+        *,
+        purge: bool = False,
+        wait: bool = False,
+        idempotency_key: str | None = None,
+    ) -> ChangeAccepted:
+        return await self._call(
+            _forget_example(example_id, purge, wait, idempotency_key), ChangeAccepted
+        )
+
+    async def forget_correction(
+        self,
+        recognition_id: str,
+        *,
+        purge: bool = False,
+        wait: bool = False,
+        idempotency_key: str | None = None,
+    ) -> ChangeAccepted:
+        return await self._call(
+            _forget_correction(recognition_id, purge, wait, idempotency_key), ChangeAccepted
+        )
+
+    async def changes(self, *, limit: int = 50) -> list[Change]:
+        req = _Request("GET", "/v1/changes", params=_limit(limit))
+        return (await self._call(req, ChangeList)).changes
 
     async def models(self, *, limit: int = 100, offset: int = 0) -> ModelList:
         return await self._call(
@@ -594,8 +828,12 @@ class AsyncDen3dClient:
             _Request("POST", f"/v1/models/{int(version)}/activate"), ModelVersionDetail
         )
 
+    async def discard(self, version: int) -> ModelVersionDetail:
+        path = f"/v1/models/{_version(version)}/discard"
+        return await self._call(_Request("POST", path), ModelVersionDetail)
+
     async def job(self, job_id: str) -> Job:
-        return await self._call(_Request("GET", f"/v1/jobs/{job_id}"), Job)
+        return await self._call(_Request("GET", f"/v1/jobs/{_segment(job_id, 'job id')}"), Job)
 
     async def jobs(self, *, limit: int = 50, status: str | None = None) -> list[Job]:
         params: dict[str, Any] = {"limit": limit, **({"status": status} if status else {})}
