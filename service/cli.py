@@ -1,4 +1,5 @@
-"""``den3d`` command line: serve, worker, models, jobs, reembed, evaluate, recognize, teach."""
+"""``den3d`` command line: serve, worker, models, jobs, reembed, evaluate, and the HTTP client
+commands recognize, teach, categories, examples, changes, recognitions."""
 
 from __future__ import annotations
 
@@ -171,7 +172,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_models(args: argparse.Namespace) -> int:
-    """list / show / activate through the catalog the API's routes use (service/catalog.py)."""
+    """list / show / activate / discard through the catalog the API's routes use
+    (service/catalog.py)."""
     settings = _settings()
     if args.action != "list" and args.version is None:
         raise SystemExit(f"den3d models {args.action} needs a VERSION")
@@ -187,6 +189,13 @@ def cmd_models(args: argparse.Namespace) -> int:
         except ServiceError as exc:
             raise SystemExit(exc.detail) from exc
         _print(detail.model_dump(exclude={"active", "novelty"}), args.json)
+        return 0
+    if args.action == "discard":
+        try:
+            catalog.discard(args.version, "cli")
+        except ServiceError as exc:
+            raise SystemExit(f"den3d: {exc.detail}") from exc
+        print(f"v{args.version} is discarded (it stays in the history; activate brings it back)")
         return 0
     # activate: the API's own check, against the identity of the configured backbone;
     # computing that identity builds no network (as the worker does).
@@ -212,10 +221,11 @@ def _print_versions(listed: Any, as_json: bool) -> None:
     else:
         for r in rows:
             mark = "*" if r["active"] else " "
+            decision = f" decision={r['decision']}" if r.get("decision") else ""
             print(
                 f"{mark} v{r['version']:<4} parent={r['parent_version']} "
                 f"categories={len(r['categories'])} hidden={r['hidden_sizes']} "
-                f"params={r['params']} val_acc={r['validation_accuracy']} "
+                f"params={r['params']} val_acc={r['validation_accuracy']}{decision} "
                 f"created={r['created_at']}"
             )
 
@@ -288,7 +298,7 @@ def _run_client_command(args: argparse.Namespace, call: Any, show: Any) -> int:
     except (OSError, ValueError) as exc:  # unreadable files, wrong number of views
         print(f"den3d: {exc}", file=sys.stderr)
         return 2
-    if args.json:
+    if args.json and hasattr(result, "model_dump_json"):
         print(result.model_dump_json(indent=2))
     else:
         show(result)
@@ -361,6 +371,247 @@ def cmd_teach(args: argparse.Namespace) -> int:
             )
 
     return _run_client_command(args, call, show)
+
+
+# ------------------------------------------------ changes of what den3d knows (issue 12)
+def _change_text(change: Any) -> str:
+    """One line saying what a change does."""
+    if change.kind == "forget_category":
+        return f"forget category {change.category!r}"
+    if change.kind == "rename":
+        return f"rename {change.category!r} to {change.target!r}"
+    if change.kind == "merge":
+        return f"merge {change.category!r} into {change.target!r}"
+    n = len(change.example_ids) or change.examples_affected
+    return f"forget {n} example{'s' * (n != 1)} of {change.category!r}"
+
+
+def _show_accepted(accepted: Any) -> None:
+    change = accepted.change
+    what = _change_text(change)
+    kept = "deleted outright (purge)" if change.purge else "tombstoned"
+    affected = f"{change.examples_affected} example{'s' * (change.examples_affected != 1)}"
+    if change.kind in ("forget_category", "forget_examples"):
+        affected += f" {kept}"
+    if accepted.replayed:
+        print(f"already done: change {change.id} ({what}, {affected}); nothing new")
+    else:
+        print(f"change {change.id}: {what} ({affected})")
+    job = accepted.job
+    if job is None:
+        if change.applied_version is not None:
+            print(f"  applied by model v{change.applied_version}")
+        elif change.job_id:
+            print(f"  learning job {change.job_id} queued (--wait blocks until it ends)")
+    elif job.status == "succeeded" and job.result_version is not None:
+        print(f"  job {job.id} succeeded: model v{job.result_version}")
+    else:
+        print(f"  job {job.id} {job.status}: {job.error or job.message or ''}".rstrip())
+
+
+def _nonempty(value: str, what: str) -> str | None:
+    """A usage message when a name or id given on the command line is blank."""
+    return None if value.strip() else f"{what} must not be empty"
+
+
+def cmd_categories(args: argparse.Namespace) -> int:
+    action = args.action
+    if action == "list":
+
+        def show_list(listed: Any) -> None:
+            if not listed.categories:
+                print("no categories yet (den3d teach LABEL VIEWS... teaches one)")
+            for c in listed.categories:
+                out = "-" if c.output_index is None else c.output_index
+                print(
+                    f"{c.name}  examples={c.example_count} output={out} "
+                    f"first_taught={c.first_taught_at}"
+                )
+
+        from service.schemas import CategoryList
+
+        return _run_client_command(
+            args, lambda c: CategoryList(categories=c.categories()), show_list
+        )
+    problem = _nonempty(args.name, "NAME")
+    if problem is None and action == "rename":
+        problem = _nonempty(args.new_name, "NEW")
+    if problem is None and action == "merge":
+        problem = _nonempty(args.into, "INTO")
+        if problem is None and args.into == args.name:
+            problem = f"cannot merge {args.name!r} into itself"
+    if problem is not None:
+        return _usage(f"den3d categories {action}: {problem}")
+    if action == "examples":
+        return _list_examples(args)
+
+    def change(c: Any) -> Any:
+        if action == "forget":
+            return c.forget_category(args.name, purge=args.purge, wait=args.wait)
+        if action == "rename":
+            return c.rename_category(args.name, args.new_name, wait=args.wait)
+        return c.merge_category(args.name, args.into, wait=args.wait)
+
+    return _run_client_command(args, change, _show_accepted)
+
+
+def _list_examples(args: argparse.Namespace) -> int:
+    if args.limit < 1 or args.offset < 0:
+        return _usage("den3d categories examples: --limit must be >= 1 and --offset >= 0")
+
+    def show(listed: Any) -> None:
+        shown = len(listed.examples)
+        first = args.offset + 1 if shown else 0
+        print(
+            f"{listed.category!r}: {listed.total} stored example"
+            f"{'s' * (listed.total != 1)} (showing {first}-{args.offset + shown})"
+        )
+        for e in listed.examples:
+            learned = "-" if e.learned_version is None else f"v{e.learned_version}"
+            split = "held-out" if e.held_out else "train"
+            origin = f" from recognition {e.recognition_id}" if e.recognition_id else ""
+            print(
+                f"  {e.id}  {e.source:<7} {split:<8} learned={learned} "
+                f"created={e.created_at}{origin}"
+            )
+
+    return _run_client_command(
+        args, lambda c: c.category_examples(args.name, limit=args.limit, offset=args.offset), show
+    )
+
+
+def cmd_examples(args: argparse.Namespace) -> int:
+    what = "RECOGNITION_ID" if args.action == "forget-correction" else "ID"
+    problem = _nonempty(args.id, what)
+    if problem is not None:
+        return _usage(f"den3d examples {args.action}: {problem}")
+    if args.action == "views":
+        from pathlib import Path
+
+        def save(c: Any) -> bytes:
+            png: bytes = c.example_views(args.id)
+            Path(args.output).write_bytes(png)  # an OSError here is reported like a bad path
+            return png
+
+        def show(png: bytes) -> None:
+            print(f"wrote the three views of example {args.id} to {args.output} ({len(png)} bytes)")
+
+        return _run_client_command(args, save, show)
+
+    def change(c: Any) -> Any:
+        if args.action == "forget":
+            return c.forget_example(args.id, purge=args.purge, wait=args.wait)
+        return c.forget_correction(args.id, purge=args.purge, wait=args.wait)
+
+    return _run_client_command(args, change, _show_accepted)
+
+
+def cmd_changes(args: argparse.Namespace) -> int:
+    if args.limit < 1:
+        return _usage("den3d changes: --limit must be at least 1")
+    from service.schemas import ChangeList
+
+    def show(listed: Any) -> None:
+        if not listed.changes:
+            print("no changes yet (den3d categories forget|rename|merge makes one)")
+        for ch in listed.changes:
+            applied = "pending" if ch.applied_version is None else f"v{ch.applied_version}"
+            purge = " purge" if ch.purge else ""
+            print(
+                f"#{ch.id}  {ch.created_at}  {_change_text(ch)}  "
+                f"examples={ch.examples_affected}{purge} by={ch.requested_by} applied={applied}"
+            )
+
+    return _run_client_command(
+        args, lambda c: ChangeList(changes=c.changes(limit=args.limit)), show
+    )
+
+
+def cmd_recognitions(args: argparse.Namespace) -> int:
+    if args.limit < 1:
+        return _usage("den3d recognitions: --limit must be at least 1")
+    from service.schemas import RecognitionList
+
+    def show(listed: Any) -> None:
+        if not listed.recognitions:
+            print("no recognitions kept yet")
+        for r in listed.recognitions:
+            known = {True: "known", False: "unknown", None: "-"}[r.known]
+            version = "-" if r.model_version is None else f"v{r.model_version}"
+            print(
+                f"{r.id}  {r.label!r} confidence={r.confidence:.2f} {known} "
+                f"model={version} created={r.created_at}"
+            )
+
+    return _run_client_command(
+        args, lambda c: RecognitionList(recognitions=c.recognitions(limit=args.limit)), show
+    )
+
+
+def _add_change_parsers(sub: Any) -> None:
+    """categories / examples / changes / recognitions: the HTTP routes of issue 12."""
+    cat = sub.add_parser(
+        "categories",
+        help="list categories; forget, rename or merge one (admin); list its stored examples",
+    )
+    cs = cat.add_subparsers(dest="action", required=True)
+    c = cs.add_parser("list", help="the categories, with example counts")
+    _add_client_arguments(c)
+    c = cs.add_parser("forget", help="forget a category: a new version learned without it")
+    c.add_argument("name", help="the category to forget")
+    c.add_argument(
+        "--purge", action="store_true", help="delete its examples outright (not tombstoned)"
+    )
+    c.add_argument("--wait", action="store_true", help="block until the learning job ends")
+    _add_client_arguments(c)
+    c = cs.add_parser("rename", help="rename a category (a new version)")
+    c.add_argument("name", help="the category's current name")
+    c.add_argument("new_name", metavar="NEW", help="its new name (must not exist: merge then)")
+    c.add_argument("--wait", action="store_true", help="block until the learning job ends")
+    _add_client_arguments(c)
+    c = cs.add_parser("merge", help="merge a category into another (a new version)")
+    c.add_argument("name", help="the category that goes away")
+    c.add_argument("into", help="the category that takes its examples")
+    c.add_argument("--wait", action="store_true", help="block until the learning job ends")
+    _add_client_arguments(c)
+    c = cs.add_parser("examples", help="a category's stored examples")
+    c.add_argument("name", help="the category")
+    c.add_argument("--limit", type=int, default=50, help="most examples to list (default 50)")
+    c.add_argument("--offset", type=int, default=0, help="examples to skip (default 0)")
+    _add_client_arguments(c)
+    cat.set_defaults(func=cmd_categories)
+
+    ex = sub.add_parser("examples", help="forget a stored example or a wrong correction (admin)")
+    es = ex.add_subparsers(dest="action", required=True)
+    e = es.add_parser("forget", help="forget one stored example: a new version without it")
+    e.add_argument("id", metavar="ID", help="the example id (den3d categories examples NAME)")
+    e.add_argument("--purge", action="store_true", help="delete it outright (not tombstoned)")
+    e.add_argument("--wait", action="store_true", help="block until the learning job ends")
+    _add_client_arguments(e)
+    e = es.add_parser(
+        "forget-correction", help="forget the examples a correct of this recognition stored"
+    )
+    e.add_argument("id", metavar="RECOGNITION_ID", help="the recognition that was corrected")
+    e.add_argument("--purge", action="store_true", help="delete them outright (not tombstoned)")
+    e.add_argument("--wait", action="store_true", help="block until the learning job ends")
+    _add_client_arguments(e)
+    e = es.add_parser("views", help="save the PNG montage of an example's three views")
+    e.add_argument("id", metavar="ID", help="the example id")
+    e.add_argument("--output", "-o", required=True, help="PNG file to write")
+    _add_client_arguments(e)
+    ex.set_defaults(func=cmd_examples)
+
+    ch = sub.add_parser(
+        "changes", help="the changes asked for (forget, rename, merge), newest first"
+    )
+    ch.add_argument("--limit", type=int, default=50, help="most changes to list (default 50)")
+    _add_client_arguments(ch)
+    ch.set_defaults(func=cmd_changes)
+
+    rg = sub.add_parser("recognitions", help="the kept recognitions, newest first")
+    rg.add_argument("--limit", type=int, default=50, help="most to list (default 50)")
+    _add_client_arguments(rg)
+    rg.set_defaults(func=cmd_recognitions)
 
 
 #: ``den3d bench|loadtest|evaluate`` live in tooling/ (a client of this package, installed with
@@ -442,13 +693,14 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--once", action="store_true", help="run at most one job, then exit")
     w.set_defaults(func=cmd_worker)
 
-    m = sub.add_parser("models", help="list, show or activate model versions")
+    m = sub.add_parser("models", help="list, show, activate or discard model versions")
     m.add_argument(
         "action",
-        choices=["list", "show", "activate"],
-        help="list versions, show VERSION, or activate VERSION (roll back/forward)",
+        choices=["list", "show", "activate", "discard"],
+        help="list versions, show VERSION, activate VERSION (roll back/forward, or promote a "
+        "candidate), or discard VERSION (turn a candidate or held version down)",
     )
-    m.add_argument("version", nargs="?", type=int, help="model version (show, activate)")
+    m.add_argument("version", nargs="?", type=int, help="model version (show, activate, discard)")
     m.add_argument("--json", action="store_true", help="print JSON instead of text")
     m.set_defaults(func=cmd_models)
 
@@ -488,6 +740,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_client_arguments(t)
     t.set_defaults(func=cmd_teach)
 
+    _add_change_parsers(sub)
     _add_tools(sub)
     return p
 

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
@@ -21,6 +24,7 @@ DB_COMMANDS = (
     ["models", "list"],
     ["models", "show", "1"],
     ["models", "activate", "1"],
+    ["models", "discard", "1"],
     ["jobs", "list"],
     ["reembed"],
 )
@@ -193,3 +197,273 @@ def test_models_and_jobs_on_a_service_database(
     assert run_cli(["models", "activate", "1"], monkeypatch, database_url) == (0, "")
     assert capsys.readouterr().out.strip() == "active version is now 1"
     assert client.get("/v1/models").json()["active_version"] == 1
+
+
+# ---------------------------------------------------------------- HTTP client commands (issue 12)
+CLI_KEY = "cli-admin-key-000001"
+NOW = "2026-03-01T12:00:00Z"
+CHANGE = {
+    "id": 7,
+    "kind": "forget_category",
+    "category": "coffee mug",
+    "target": None,
+    "example_ids": [],
+    "purge": False,
+    "examples_affected": 4,
+    "requested_by": "api:admin",
+    "created_at": NOW,
+    "job_id": "job-1",
+    "applied_version": None,
+}
+JOB = {
+    "id": "job-1",
+    "kind": "learn",
+    "status": "succeeded",
+    "base_version": 2,
+    "result_version": 3,
+    "outcome": "learned",
+    "attempts": 1,
+    "error": None,
+    "message": None,
+    "report": None,
+    "created_at": NOW,
+    "started_at": NOW,
+    "finished_at": NOW,
+}
+
+
+class FakeAPI:
+    """What the client commands send, and a scripted answer per (method, path)."""
+
+    def __init__(self) -> None:
+        self.seen: list[httpx.Request] = []
+        self.answers: dict[tuple[str, str], httpx.Response] = {}
+
+    def answer(self, method: str, path: str, status: int = 200, **kw: Any) -> None:
+        self.answers[(method, path)] = httpx.Response(status, **kw)
+
+    def handler(self, request: httpx.Request) -> httpx.Response:
+        self.seen.append(request)
+        path = request.url.raw_path.decode("ascii").partition("?")[0]
+        found = self.answers.get((request.method, path))
+        if found is None:
+            return httpx.Response(
+                404, json={"title": "Not Found", "status": 404, "detail": f"no route {path}"}
+            )
+        return found
+
+    @property
+    def last(self) -> tuple[str, str, dict[str, str], Any]:
+        r = self.seen[-1]
+        body = json.loads(r.content) if r.content else None
+        return r.method, r.url.raw_path.decode().partition("?")[0], dict(r.url.params), body
+
+
+@pytest.fixture
+def api(monkeypatch: pytest.MonkeyPatch) -> FakeAPI:
+    import service.client as client_module
+
+    fake = FakeAPI()
+
+    class Client(client_module.Den3dClient):
+        def __init__(self, url: str | None = None, api_key: str | None = None, **kw: Any) -> None:
+            http = httpx.Client(transport=httpx.MockTransport(fake.handler), base_url="http://x")
+            super().__init__(url, api_key, http=http, sleep=lambda _s: None, **kw)
+
+    monkeypatch.setattr(client_module, "Den3dClient", Client)
+    return fake
+
+
+def cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    code = main([*args, "--key", CLI_KEY])
+    out, err = capsys.readouterr()
+    assert CLI_KEY not in out + err  # the key is never printed
+    return code, out, err
+
+
+def test_categories_forget_purge_wait(api: FakeAPI, capsys: pytest.CaptureFixture[str]) -> None:
+    accepted = {"change": {**CHANGE, "purge": True}, "job": JOB, "replayed": False}
+    api.answer("DELETE", "/v1/categories/coffee%20mug", json=accepted)
+    code, out, _ = cli(["categories", "forget", "coffee mug", "--purge", "--wait"], capsys)
+    assert code == 0
+    assert api.last == (
+        "DELETE",
+        "/v1/categories/coffee%20mug",
+        {"purge": "true", "wait": "true"},
+        None,
+    )
+    assert api.seen[-1].headers["Authorization"] == f"Bearer {CLI_KEY}"
+    assert out.splitlines() == [
+        "change 7: forget category 'coffee mug' (4 examples deleted outright (purge))",
+        "  job job-1 succeeded: model v3",
+    ]
+
+
+def test_categories_forget_queued_and_replayed(
+    api: FakeAPI, capsys: pytest.CaptureFixture[str]
+) -> None:
+    api.answer("DELETE", "/v1/categories/mug%2Fcup", 202, json={"change": CHANGE})
+    code, out, _ = cli(["categories", "forget", "mug/cup"], capsys)
+    assert code == 0 and api.last[2] == {}
+    assert "learning job job-1 queued" in out and "tombstoned" in out
+    replay = {"change": {**CHANGE, "applied_version": 3}, "replayed": True}
+    api.answer("DELETE", "/v1/categories/mug%2Fcup", json=replay)
+    code, out, _ = cli(["categories", "forget", "mug/cup"], capsys)
+    assert code == 0 and out.startswith("already done: change 7") and "applied by model v3" in out
+
+
+def test_categories_rename_and_merge(api: FakeAPI, capsys: pytest.CaptureFixture[str]) -> None:
+    renamed = {**CHANGE, "kind": "rename", "category": "mug", "target": "cup"}
+    api.answer("PATCH", "/v1/categories/mug", 202, json={"change": renamed})
+    code, out, _ = cli(["categories", "rename", "mug", "cup", "--wait"], capsys)
+    assert code == 0
+    assert api.last == ("PATCH", "/v1/categories/mug", {"wait": "true"}, {"name": "cup"})
+    assert out.startswith("change 7: rename 'mug' to 'cup' (4 examples)")
+
+    merged = {**CHANGE, "kind": "merge", "category": "tea cup", "target": "cup"}
+    api.answer("POST", "/v1/categories/tea%20cup/merge", 202, json={"change": merged})
+    code, out, _ = cli(["categories", "merge", "tea cup", "cup"], capsys)
+    assert code == 0 and api.last[3] == {"into": "cup"}
+    assert out.startswith("change 7: merge 'tea cup' into 'cup'")
+
+
+def test_a_refused_change_prints_the_servers_detail(
+    api: FakeAPI, capsys: pytest.CaptureFixture[str]
+) -> None:
+    detail = "a category named 'cup' exists: merge 'mug' into it instead"
+    api.answer(
+        "PATCH",
+        "/v1/categories/mug",
+        409,
+        json={"title": "Conflict", "status": 409, "detail": detail},
+    )
+    code, out, err = cli(["categories", "rename", "mug", "cup"], capsys)
+    assert (code, out) == (1, "") and err.strip() == f"den3d: 409 Conflict: {detail}"
+    code, out, err = cli(["categories", "rename", "mug", "cup", "--json"], capsys)
+    assert code == 1 and json.loads(err)["detail"] == detail
+    code, _, err = cli(["categories", "forget", "nothing"], capsys)
+    assert code == 1 and "404" in err and "no route /v1/categories/nothing" in err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["categories", "forget", " "], "den3d categories forget: NAME must not be empty"),
+        (["categories", "rename", "mug", ""], "den3d categories rename: NEW must not be empty"),
+        (["categories", "merge", "mug", "mug"], "cannot merge 'mug' into itself"),
+        (["categories", "examples", "mug", "--limit", "0"], "--limit must be >= 1"),
+        (["examples", "forget", ""], "den3d examples forget: ID must not be empty"),
+        (["examples", "forget-correction", ""], "RECOGNITION_ID must not be empty"),
+        (["changes", "--limit", "0"], "--limit must be at least 1"),
+        (["recognitions", "--limit", "-1"], "--limit must be at least 1"),
+    ],
+)
+def test_bad_arguments_are_usage_errors_sent_nowhere(
+    args: list[str], message: str, api: FakeAPI, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = cli(args, capsys)
+    assert code == 2 and out == "" and message in err
+    assert api.seen == []
+
+
+def test_category_examples_and_their_views(
+    api: FakeAPI, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    listed = {
+        "category": "mug",
+        "total": 12,
+        "examples": [
+            {
+                "id": "ex-1",
+                "source": "teach",
+                "held_out": False,
+                "created_at": NOW,
+                "learned_version": 2,
+                "views_url": "/v1/examples/ex-1/views.png",
+            },
+            {
+                "id": "ex-2",
+                "source": "correct",
+                "held_out": True,
+                "created_at": NOW,
+                "learned_version": None,
+                "recognition_id": "rec-9",
+            },
+        ],
+    }
+    api.answer("GET", "/v1/categories/mug/examples", json=listed)
+    code, out, _ = cli(["categories", "examples", "mug", "--limit", "2", "--offset", "4"], capsys)
+    assert code == 0 and api.last[2] == {"limit": "2", "offset": "4"}
+    lines = out.splitlines()
+    assert lines[0] == "'mug': 12 stored examples (showing 5-6)"
+    assert lines[1].split()[:4] == ["ex-1", "teach", "train", "learned=v2"]
+    assert lines[2].split()[:4] == ["ex-2", "correct", "held-out", "learned=-"]
+    assert lines[2].endswith("from recognition rec-9")
+    code, out, _ = cli(["categories", "examples", "mug", "--json"], capsys)
+    assert code == 0 and json.loads(out)["total"] == 12
+
+    png = b"\x89PNG\r\n\x1a\nfake"
+    api.answer("GET", "/v1/examples/ex-1/views.png", content=png)
+    target = tmp_path / "ex-1.png"
+    code, out, _ = cli(["examples", "views", "ex-1", "-o", str(target)], capsys)
+    assert code == 0 and target.read_bytes() == png and str(target) in out
+    code, _, err = cli(["examples", "views", "ex-1", "-o", str(tmp_path / "no" / "x.png")], capsys)
+    assert code == 2 and "No such file or directory" in err
+
+
+def test_examples_forget_and_forget_correction(
+    api: FakeAPI, capsys: pytest.CaptureFixture[str]
+) -> None:
+    forgot = {**CHANGE, "kind": "forget_examples", "example_ids": ["ex-1"], "examples_affected": 1}
+    api.answer("DELETE", "/v1/examples/ex-1", 202, json={"change": forgot})
+    code, out, _ = cli(["examples", "forget", "ex-1", "--purge"], capsys)
+    assert code == 0 and api.last[:3] == ("DELETE", "/v1/examples/ex-1", {"purge": "true"})
+    assert out.startswith("change 7: forget 1 example of 'coffee mug' (1 example tombstoned)")
+    api.answer("DELETE", "/v1/recognitions/rec-9/correction", json={"change": forgot, "job": JOB})
+    code, out, _ = cli(["examples", "forget-correction", "rec-9", "--wait"], capsys)
+    assert code == 0 and api.last[:3] == (
+        "DELETE",
+        "/v1/recognitions/rec-9/correction",
+        {"wait": "true"},
+    )
+    assert "job job-1 succeeded: model v3" in out
+
+
+def test_changes_and_recognitions_lists(api: FakeAPI, capsys: pytest.CaptureFixture[str]) -> None:
+    renamed = {**CHANGE, "id": 8, "kind": "rename", "target": "cup", "applied_version": 4}
+    api.answer("GET", "/v1/changes", json={"changes": [renamed, CHANGE]})
+    code, out, _ = cli(["changes", "--limit", "5"], capsys)
+    assert code == 0 and api.last[2] == {"limit": "5"}
+    first, second = out.splitlines()
+    assert first.startswith("#8 ") and "rename 'coffee mug' to 'cup'" in first
+    assert first.endswith("applied=v4") and second.endswith("applied=pending")
+    code, out, _ = cli(["changes", "--json"], capsys)
+    assert [c["id"] for c in json.loads(out)["changes"]] == [8, 7]
+    api.answer("GET", "/v1/changes", json={"changes": []})
+    assert cli(["changes"], capsys)[1].startswith("no changes yet")
+
+    recent = {
+        "recognitions": [
+            {
+                "id": "rec-9",
+                "label": "mug",
+                "confidence": 0.912,
+                "known": False,
+                "model_version": 2,
+                "created_at": NOW,
+                "views_url": "/v1/recognitions/rec-9/views.png",
+            }
+        ]
+    }
+    api.answer("GET", "/v1/recognitions", json=recent)
+    code, out, _ = cli(["recognitions"], capsys)
+    assert code == 0 and api.last[2] == {"limit": "50"}
+    assert out.split()[:5] == ["rec-9", "'mug'", "confidence=0.91", "unknown", "model=v2"]
+    code, out, _ = cli(["recognitions", "--json"], capsys)
+    assert json.loads(out)["recognitions"][0]["id"] == "rec-9"
+
+
+def test_an_unreachable_server_exits_3(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["changes", "--url", "http://127.0.0.1:9", "--key", CLI_KEY, "--timeout", "2"])
+    _, err = capsys.readouterr()
+    assert code == 3 and "cannot reach the server" in err and CLI_KEY not in err
