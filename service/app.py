@@ -19,7 +19,7 @@ from service.guards import BodyLimit, LoopbackGuard
 from service.learning_monitor import LearningMonitor
 from service.metrics import Metrics, MetricsMiddleware
 from service.registry import HeadRegistry
-from service.routers import cloud, docs, health, objects, ops, ui
+from service.routers import cloud, docs, health, lifecycle, objects, ops, ui
 from service.routers.health import ConnectivityCheck, MetricsPage
 from service.settings import Settings
 
@@ -68,6 +68,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
         app.add_middleware(LoopbackGuard)  # outermost: before any other work
     app.include_router(objects.router)
     app.include_router(ops.router)
+    app.include_router(lifecycle.router)
     app.include_router(cloud.router)
     app.include_router(ui.router)
     app.include_router(docs.router)  # /docs, /docs/assets

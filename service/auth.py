@@ -86,6 +86,17 @@ def _digest(key: str) -> bytes:
     return hashlib.sha256(key.encode("utf-8")).digest()
 
 
+def key_id(key: str) -> str:
+    """A name for a key that is safe to store and show: 8 hex digits of its SHA-256."""
+    return _digest(key)[:4].hex()
+
+
+def requested_by(request: Request, role: str) -> str:
+    """Who asked, as recorded on a change and its version: ``api:<role>:key-<id>`` (no key)."""
+    kid = getattr(request.state, "key_id", None)
+    return f"api:{role}:key-{kid}" if kid else f"api:{role}:open-mode"
+
+
 def require(role: str):  # type: ignore[no-untyped-def]
     """A dependency that admits a bearer key whose role is at least ``role``."""
 
@@ -112,6 +123,7 @@ def require(role: str):  # type: ignore[no-untyped-def]
             raise AuthError("unknown API key")
         if _RANK[have] < _RANK[role]:
             raise ForbiddenError(f"this operation needs the '{role}' role; the key has '{have}'")
+        request.state.key_id = key_id(key.strip())
         return have
 
     return check

@@ -10,19 +10,24 @@ into the service's.
 
 from __future__ import annotations
 
+import io
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime
+from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.changes import change_record
 from service.errors import Conflict, NotFound, Unavailable
 from service.records import job_record, version_record
-from service.schemas import Category, Job, ModelList, ModelVersionDetail
+from service.schemas import Category, Job, ModelList, ModelVersionDetail, RecentRecognition
 from storage import (
     category_repository,
+    change_repository,
+    example_repository,
     job_repository,
     model_repository,
     recognition_repository,
@@ -31,6 +36,32 @@ from storage import (
 from storage.db import check_connection
 from storage.errors import NotFoundError, StorageError
 from storage.features import decode_features
+
+#: Height of each view in an example's montage (``GET /v1/examples/{id}/views.png``).
+MONTAGE_SIDE = 128
+
+
+def montage_png(blob: bytes, media_type: str | None) -> bytes:
+    """Three kept views side by side as one PNG; a stored montage is returned as it is."""
+    if media_type is not None and media_type.startswith("image/png"):
+        return blob
+    from PIL import Image
+
+    with np.load(io.BytesIO(blob), allow_pickle=False) as data:
+        encoded = [data[f"view_{i}"].tobytes() for i in range(len(data.files))]
+    tiles = []
+    for raw in encoded:
+        img = Image.open(io.BytesIO(raw)).convert("RGB")
+        width = max(1, round(img.width * MONTAGE_SIDE / max(1, img.height)))
+        tiles.append(img.resize((width, MONTAGE_SIDE)))
+    out = Image.new("RGB", (sum(t.width for t in tiles), MONTAGE_SIDE))
+    x = 0
+    for t in tiles:
+        out.paste(t, (x, 0))
+        x += t.width
+    buf = io.BytesIO()
+    out.save(buf, format="PNG")
+    return buf.getvalue()
 
 
 @dataclass(frozen=True)
@@ -112,21 +143,52 @@ class Catalog:
                 versions=[version_record(r) for r in rows],
             )
 
-    def model(self, version: int) -> ModelVersionDetail:
+    def model(self, version: int, shadow: dict[str, Any] | None = None) -> ModelVersionDetail:
+        """A version with its report, novelty model, held-out evaluation and the changes it
+        applies; ``shadow``: this process's shadow scores of it, if any."""
         with self.sessions() as session:
             try:
-                row = model_repository.get_version(session, version)
+                row = model_repository.get_version(session, version, with_head=False)
             except NotFoundError as exc:
                 raise NotFound(f"model version {version} not found") from exc
             active = model_repository.get_active(session)
+            changes = change_repository.applied_in(session, version)
             return ModelVersionDetail.model_validate(
                 {
                     **version_record(row).model_dump(),
                     "active": bool(active and active.version == version),
                     "report": row.report,
                     "novelty": row.novelty_summary,
+                    "evaluation": row.evaluation,
+                    "changes": [change_record(c) for c in changes],
+                    "learned_by": row.requested_by,
+                    "shadow": shadow,
                 }
             )
+
+    def discard(self, version: int, by: str) -> ModelVersionDetail:
+        """Turn a candidate (or held version) down; its head stays in history."""
+        with self.sessions.begin() as session:
+            active = model_repository.get_active(session, lock=True)
+            if active is not None and active.version == version:
+                raise Conflict(
+                    f"version {version} is active: activate another version before discarding it"
+                )
+            try:
+                model_repository.set_decision(session, version, "discarded", f"discarded by {by}")
+            except NotFoundError as exc:
+                raise NotFound(f"model version {version} not found") from exc
+        return self.model(version)
+
+    def decisions(self) -> dict[str, int]:
+        """Versions per decision (``/metrics``)."""
+        with self.sessions() as session:
+            return model_repository.count_by_decision(session)
+
+    def newest_candidate(self) -> tuple[int, str] | None:
+        """(version, decision) of the newest held or candidate version newer than the active."""
+        with self.sessions() as session:
+            return model_repository.newest_unpromoted(session)
 
     def activate(
         self, version: int, by: str, *, feature_identity: str, feature_dim: int
@@ -186,6 +248,33 @@ class Catalog:
                 raise NotFound("no views were kept for this recognition")
             return bytes(rec.views_png)
 
+    def recent_recognitions(self, limit: int = 50) -> list[RecentRecognition]:
+        with self.sessions() as session:
+            rows = recognition_repository.list_recent(session, limit)
+        return [
+            RecentRecognition(
+                id=r.id,
+                label=r.label,
+                confidence=r.confidence,
+                known=r.known,
+                model_version=r.model_version,
+                created_at=r.created_at,
+                views_url=f"/v1/recognitions/{r.id}/views.png" if r.has_views else None,
+            )
+            for r in rows
+        ]
+
+    def example_png(self, example_id: str) -> bytes:
+        """A live example's three kept views as one PNG montage (what the page shows)."""
+        with self.sessions() as session:
+            try:
+                views, media_type = example_repository.views_of(session, example_id)
+            except NotFoundError as exc:
+                raise NotFound(f"example {example_id} not found") from exc
+        if views is None:
+            raise NotFound("no views were kept for this example")
+        return montage_png(bytes(views), media_type)
+
     def kept_recognition(self, recognition_id: str) -> KeptRecognition:
         """A recognition's features and views, for ``correct``; NotFound once it expired."""
         with self.sessions() as session:
@@ -225,3 +314,8 @@ def activate_version(
     except Exception as exc:
         raise Conflict(f"version {version} cannot be activated: {exc}") from exc
     model_repository.set_active(session, version, by)
+    if row.decision != "promoted":
+        # A held version or a candidate goes live: what its job learned counts as learned.
+        model_repository.set_decision(session, version, "promoted", f"activated by {by}")
+        if row.job_id is not None:
+            example_repository.mark_learned_by_job(session, row.job_id, version)

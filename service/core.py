@@ -29,6 +29,7 @@ from models.errors import ImageDecodeError, LearningError
 from models.views import ViewTriplet
 from service.batching import MicroBatcher
 from service.catalog import Catalog, activate_version
+from service.changes import ChangeDesk
 from service.errors import Conflict, NotReadyError, Unavailable, Unprocessable
 from service.faults import fault_point
 from service.labels import find_lookalike
@@ -37,6 +38,7 @@ from service.recognition_log import RecognitionLog
 from service.registry import HeadRegistry
 from service.schemas import Category, ModelVersionDetail
 from service.settings import Settings
+from service.shadow import ShadowScorer
 from storage import (
     category_repository,
     example_repository,
@@ -193,6 +195,8 @@ class Den3dService:
         self.sessions = session_factory
         self.registry = registry
         self.catalog = catalog if catalog is not None else Catalog(session_factory)
+        self.changes = ChangeDesk(session_factory, validate_label)
+        self.shadow: ShadowScorer | None = None
         # Recognitions are stored after the answer (service/recognition_log.py) unless the
         # settings say recognize must not answer without storing.
         self.answers = AnswerWindow()
@@ -202,6 +206,14 @@ class Den3dService:
             keep=settings.recognition_keep,
             write_behind=settings.recognition_write_behind and settings.serve_stale_on_db_error,
         )
+        if settings.shadow_fraction > 0:
+            self.shadow = ShadowScorer(
+                session_factory,
+                fraction=settings.shadow_fraction,
+                feature_identity=backbone.identity,
+                feature_dim=backbone.feature_dim,
+            )
+            self.recognition_log.after_write = self.shadow.observe
         # Concurrent recognize requests share backbone calls (service/batching.py); a batch is
         # the fusion's (n, V, 3, S, S) views, so a per-view fusion's 3n views go in one call.
         self.batcher = MicroBatcher(
@@ -413,6 +425,7 @@ class Den3dService:
             views_media_type=MONTAGE_MEDIA_TYPE,
             idempotency_key=idempotency_key,
             request_digest=request_digest,
+            recognition_id=recognition_id,
         )
 
     def _store(
@@ -425,6 +438,7 @@ class Den3dService:
         views_media_type: str,
         idempotency_key: str | None,
         request_digest: str | None,
+        recognition_id: str | None = None,
     ) -> TeachResult:
         """The one store step of every teach: a validated ``label``, one kept original per
         example in ``views`` and their ``features`` (computed only when the request is not a
@@ -442,23 +456,29 @@ class Den3dService:
             if replay is not None:
                 return replay
         feats = features()
+        every = self.settings.holdout_every
         try:
             with self.sessions.begin() as session:
                 _refuse_lookalike(session, label)
                 category = category_repository.get_or_create(session, label)
                 active = model_repository.get_active(session)
                 job = job_repository.enqueue_learn_job(session, active.version if active else None)
+                # Every ``holdout_every``-th example of a category is held out: candidates are
+                # scored on it and no version trains on it (service/gating.py).
+                before = example_repository.live_count(session, category.id) if every else 0
                 rows = [
                     NewExample(
                         features=encode_features(f),
                         feature_dim=int(f.shape[0]),
                         feature_identity=self.feature_identity,
                         source=source,
+                        split="val" if every and (before + i + 1) % every == 0 else "train",
                         views=v,
                         views_media_type=views_media_type if v is not None else None,
                         idempotency_key=idempotency_key,
+                        recognition_id=recognition_id,
                     )
-                    for f, v in zip(feats, views, strict=True)
+                    for i, (f, v) in enumerate(zip(feats, views, strict=True))
                 ]
                 example_repository.add_examples(session, category, rows)
                 result = TeachResult(job_id=str(job.id), category=label, examples_stored=n)
@@ -508,6 +528,11 @@ class Den3dService:
         )
         self.registry.refresh()
         return detail
+
+    def model(self, version: int) -> ModelVersionDetail:
+        """A version's detail, with this process's shadow scores of it."""
+        shadow = self.shadow.score(version) if self.shadow is not None else None
+        return self.catalog.model(version, shadow=shadow)
 
     def categories(self) -> list[Category]:
         """The catalog's categories with their output units in the loaded head."""

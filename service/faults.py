@@ -18,6 +18,11 @@ Points (the only names accepted; anything else stops the process at the first ca
 ``teach.committed``
     :meth:`service.core.Den3dService.teach` after the examples, the job and the idempotency
     record were committed, before the HTTP answer is built.
+``change.writing``
+    Inside a forget / rename / merge transaction (service/changes.py): the examples and the
+    category are changed and the change row is inserted, but nothing is committed yet.
+``change.committed``
+    After such a transaction committed, before the HTTP answer is built.
 ``worker.learned``
     :class:`service.worker.LearningWorker` after the head learned, before anything is written.
 ``worker.writing``
@@ -39,7 +44,9 @@ from typing import Final
 log = logging.getLogger("den3d.faults")
 
 FAULTS_ENV: Final = "DEN3D_TEST_FAULTS"
-POINTS: Final = frozenset({"teach.committed", "worker.learned", "worker.writing"})
+POINTS: Final = frozenset(
+    {"teach.committed", "change.writing", "change.committed", "worker.learned", "worker.writing"}
+)
 
 
 @cache

@@ -232,7 +232,7 @@ class Change(BaseModel):
     id: int
     kind: Literal["forget_category", "rename", "merge", "forget_examples"]
     category: str = Field(..., description="the category it acts on (its name at the time)")
-    target: str | None = Field(None, description="the new name (rename) or the category merged into")
+    target: str | None = Field(None, description="the new name (rename) or the merge target")
     example_ids: list[str] = Field(default_factory=list, description="forget_examples only")
     purge: bool = Field(False, description="examples deleted outright, not tombstoned")
     examples_affected: int

@@ -114,3 +114,15 @@ def list_with_counts(session: Session) -> list[CategorySummary]:
         )
         for name, n, first_taught_at, created in rows
     ]
+
+
+def ids_with_examples(session: Session) -> set[int]:
+    """Ids of live categories that hold at least one live example."""
+    return set(
+        session.scalars(
+            select(Category.id)
+            .join(Example, Example.category_id == Category.id)
+            .where(Category.deleted_at.is_(None), Example.deleted_at.is_(None))
+            .distinct()
+        )
+    )

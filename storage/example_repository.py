@@ -400,11 +400,13 @@ def summaries(session: Session, example_ids: Sequence[str]) -> list[ExampleSumma
     return out
 
 
-def ids_by_recognition(session: Session, recognition_id: str) -> list[str]:
-    """Live examples a ``correct`` stored from this recognition."""
-    return sorted(
-        session.scalars(select(Example.id).where(Example.recognition_id == recognition_id, _LIVE))
-    )
+def ids_by_recognition(
+    session: Session, recognition_id: str, *, live_only: bool = True
+) -> list[str]:
+    """Examples a ``correct`` stored from this recognition (tombstoned too unless
+    ``live_only``)."""
+    query = select(Example.id).where(Example.recognition_id == recognition_id)
+    return sorted(session.scalars(query.where(_LIVE) if live_only else query))
 
 
 def live_count(session: Session, category_id: int) -> int:
@@ -417,10 +419,10 @@ def live_count(session: Session, category_id: int) -> int:
     )
 
 
-def live_ids(session: Session, category_id: int) -> list[str]:
-    return sorted(
-        session.scalars(select(Example.id).where(Example.category_id == category_id, _LIVE))
-    )
+def live_ids(session: Session, category_id: int, *, live_only: bool = True) -> list[str]:
+    """A category's examples (tombstoned too unless ``live_only``)."""
+    query = select(Example.id).where(Example.category_id == category_id)
+    return sorted(session.scalars(query.where(_LIVE) if live_only else query))
 
 
 def forget(session: Session, example_ids: Sequence[str], *, purge: bool) -> int:

@@ -187,3 +187,15 @@ def count_by_decision(session: Session) -> dict[str, int]:
         if decision is not None:
             counts[str(decision)] = int(n)
     return counts
+
+
+def newest_unpromoted(session: Session) -> tuple[int, str] | None:
+    """(version, decision) of the newest held or candidate version above the active one."""
+    active = get_active(session)
+    query = select(ModelVersion.version, ModelVersion.decision).where(
+        ModelVersion.decision.in_([Decision.HELD.value, Decision.CANDIDATE.value])
+    )
+    if active is not None:
+        query = query.where(ModelVersion.version > active.version)
+    row = session.execute(query.order_by(ModelVersion.version.desc()).limit(1)).first()
+    return None if row is None else (int(row.version), str(row.decision))

@@ -22,6 +22,7 @@ from service.schemas import (
     ModelList,
     ModelVersionDetail,
     Problem,
+    RecognitionList,
 )
 
 
@@ -86,7 +87,37 @@ async def list_models(
 async def get_model(
     service: ServiceDep, _role: ReadRole, version: VersionPath
 ) -> ModelVersionDetail:
-    return await run_in_threadpool(service.catalog.model, version)
+    return await run_in_threadpool(service.model, version)
+
+
+@router.post(
+    "/models/{version}/discard",
+    operation_id="discardModel",
+    response_model=ModelVersionDetail,
+    responses={**NOT_FOUND, 409: {"model": Problem, "description": "the version is active"}},
+    summary="Turn down a candidate or held version (admin); its head stays in history",
+)
+async def discard_model(
+    service: ServiceDep, role: AdminRole, version: VersionPath
+) -> ModelVersionDetail:
+    return await run_in_threadpool(service.catalog.discard, version, f"api:{role}")
+
+
+@router.get(
+    "/recognitions",
+    operation_id="listRecognitions",
+    response_model=RecognitionList,
+    responses=ERRORS,
+    summary="The newest kept recognitions (to review and correct them)",
+)
+async def list_recognitions(
+    service: ServiceDep, _role: ReadRole, limit: int = Query(50, ge=1, le=500)
+) -> RecognitionList:
+    def read() -> RecognitionList:
+        service.recognition_log.flush()  # what this process answered is listed
+        return RecognitionList(recognitions=service.catalog.recent_recognitions(limit))
+
+    return await run_in_threadpool(read)
 
 
 @router.post(
