@@ -1,9 +1,14 @@
-"""``GET /ui``: the ops dashboard, one self-contained HTML page over the JSON API.
+"""``GET /ui``: the teacher's and operator's page, one self-contained HTML page over the JSON API.
+
+Teach from three uploaded views, review recent recognitions (with their views) and correct
+them, rename / merge / delete categories and forget examples, compare a candidate version with
+the active one per category and promote or discard it, roll back.
 
 The page itself is public (it holds no data); its data calls send the key typed into it
 (kept in the tab's sessionStorage) as a Bearer token, so the usual roles apply. Its inline
 script and style are pinned by hash in a Content-Security-Policy: no other script can run on a
-page that handles API keys, and it can talk only to this server.
+page that handles API keys, and it can talk only to this server. The views' PNGs need the key
+too, so the page fetches them and shows them as ``blob:`` object URLs (``img-src``).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ def dashboard() -> tuple[str, dict[str, str]]:
     csp = (
         "default-src 'none'; "
         f"script-src {' '.join(scripts)}; style-src {' '.join(styles)}; "
-        "connect-src 'self'; img-src 'self' data:; "
+        "connect-src 'self'; img-src 'self' data: blob:; "
         "base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
     )
     headers = {
@@ -42,6 +47,6 @@ def dashboard() -> tuple[str, dict[str, str]]:
 
 @router.get("/ui", include_in_schema=False, response_class=HTMLResponse)
 async def ops_dashboard() -> HTMLResponse:
-    """Active version, versions, a chart of growth and accuracy, jobs, categories; activation."""
+    """Teach, recent recognitions and corrections, candidates, versions, categories, changes."""
     html, headers = dashboard()
     return HTMLResponse(html, headers=headers)
