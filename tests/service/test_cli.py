@@ -17,7 +17,7 @@ from fastapi.testclient import TestClient
 
 from service.cli import build_parser, main
 from tests.faults.processes import synthetic_triplet
-from tests.service.conftest import b64, run_worker
+from tests.service.conftest import ADMIN, b64, run_worker
 
 #: Every command that reads or changes the service's database (never creates it).
 DB_COMMANDS = (
@@ -201,6 +201,7 @@ def test_models_and_jobs_on_a_service_database(
 
 # ---------------------------------------------------------------- HTTP client commands (issue 12)
 CLI_KEY = "cli-admin-key-000001"
+ADMIN_KEY, READ_KEY = "admin-key-0000-0001", "read-key-0000-0001"  # tests/service/conftest.py
 NOW = "2026-03-01T12:00:00Z"
 CHANGE = {
     "id": 7,
@@ -467,3 +468,70 @@ def test_an_unreachable_server_exits_3(capsys: pytest.CaptureFixture[str]) -> No
     code = main(["changes", "--url", "http://127.0.0.1:9", "--key", CLI_KEY, "--timeout", "2"])
     _, err = capsys.readouterr()
     assert code == 3 and "cannot reach the server" in err and CLI_KEY not in err
+
+
+def test_client_commands_against_the_real_routes(
+    make_client: Callable[..., TestClient],
+    database_url: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The HTTP commands through the app's own routes (in process), and models discard."""
+    import service.client as client_module
+
+    client = make_client(promotion_policy="manual")
+    for label, category in (("ellipse", 0), ("rectangle", 1), ("triangle", 2)):
+        views = [{"views": b64(synthetic_triplet(category, v))} for v in range(3)]
+        body = {"label": label, "examples": views}
+        assert client.post("/v1/teach", json=body, headers=ADMIN).status_code == 202
+        run_worker(client)
+    models = client.get("/v1/models", headers=ADMIN).json()
+    assert models["active_version"] == 1 and models["versions"][0]["decision"] == "candidate"
+
+    class InProcess(client_module.Den3dClient):
+        def __init__(self, url: str | None = None, api_key: str | None = None, **kw: Any) -> None:
+            super().__init__(url, api_key, http=client, **kw)
+
+    monkeypatch.setattr(client_module, "Den3dClient", InProcess)
+    capsys.readouterr()
+
+    def den3d(*args: str, key: str = ADMIN_KEY) -> tuple[int, str, str]:
+        code = main([*args, "--key", key])
+        out, err = capsys.readouterr()
+        assert key not in out + err
+        return code, out, err
+
+    code, out, _ = den3d("categories", "list")
+    assert code == 0 and [line.split()[0] for line in out.splitlines()] == [
+        "ellipse",
+        "rectangle",
+        "triangle",
+    ]
+    code, out, err = den3d("categories", "forget", "triangle", key=READ_KEY)
+    assert code == 1 and "403" in err and "admin" in err
+    code, out, _ = den3d("categories", "rename", "rectangle", "square")
+    assert code == 0 and out.startswith("change 1: rename 'rectangle' to 'square' (3 examples)")
+    code, _, err = den3d("categories", "rename", "ellipse", "square")
+    assert code == 1 and err.startswith("den3d: 409 ")
+    code, out, _ = den3d("categories", "examples", "ellipse")
+    assert code == 0 and out.startswith("'ellipse': 3 stored examples (showing 1-3)")
+    example_id = out.splitlines()[1].split()[0]
+    code, out, _ = den3d("examples", "forget", example_id, "--json")
+    assert code == 0 and json.loads(out)["change"]["example_ids"] == [example_id]
+    code, _, err = den3d("examples", "forget-correction", "no-such-recognition")
+    assert code == 1 and "404" in err
+    code, out, _ = den3d("changes")
+    assert code == 0 and [line.split()[0] for line in out.splitlines()] == ["#2", "#1"]
+    code, out, _ = den3d("recognitions")
+    assert (code, out.strip()) == (0, "no recognitions kept yet")
+
+    # models discard: database-direct, like activate (service.catalog.Catalog.discard).
+    assert run_cli(["models", "discard", "2"], monkeypatch, database_url) == (0, "")
+    assert capsys.readouterr().out.startswith("v2 is discarded")
+    assert client.get("/v1/models/2", headers=ADMIN).json()["decision"] == "discarded"
+    code, message = run_cli(["models", "discard", "1"], monkeypatch, database_url)
+    assert code == 1 and "version 1 is active" in message
+    code, message = run_cli(["models", "discard", "9"], monkeypatch, database_url)
+    assert (code, message) == (1, "den3d: model version 9 not found")
+    assert run_cli(["models", "list"], monkeypatch, database_url) == (0, "")
+    assert "decision=discarded" in capsys.readouterr().out

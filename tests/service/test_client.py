@@ -260,3 +260,93 @@ def test_async_retries_share_the_rules() -> None:
 
     assert asyncio.run(scenario()).job_id == "j1"
     assert waits == [1.0] and len({r.headers["Idempotency-Key"] for r in seen}) == 1
+
+
+def test_changes_of_what_den3d_knows_through_the_client(client: TestClient, coil20: Path) -> None:
+    """Issue 12's routes through the typed client, against the real app (in-process worker)."""
+    den3d = Den3dClient(api_key=ADMIN_KEY, http=client)
+    taught = {"duck": 1, "coffee mug": 3, "toy car": 4, "cat": 5}
+    for label, obj in taught.items():
+        den3d.teach(label, examples=[coil20_triplet(coil20, obj, i) for i in range(0, 10, 2)])
+    run_worker(client)
+    assert sorted(den3d.models().versions[0].categories) == sorted(taught)
+
+    # Recent recognitions, a correction, and undoing it.
+    seen = den3d.recognize(coil20_triplet(coil20, 3, 11))
+    assert seen.recognition_id is not None
+    recent = den3d.recognitions(limit=5)
+    assert recent[0].id == seen.recognition_id and recent[0].known == seen.known
+    assert recent[0].views_url == f"/v1/recognitions/{seen.recognition_id}/views.png"
+    den3d.correct(seen.recognition_id, "toy car")
+    stored = [e for e in den3d.category_examples("toy car").examples if e.recognition_id]
+    assert [e.recognition_id for e in stored] == [seen.recognition_id]
+    undone = den3d.forget_correction(seen.recognition_id)
+    assert undone.change.kind == "forget_examples" and undone.change.example_ids == [stored[0].id]
+    assert not undone.replayed
+
+    # A category's examples and their views (a name with a space, percent-encoded).
+    listed = den3d.category_examples("coffee mug", limit=3, offset=1)
+    assert listed.category == "coffee mug" and listed.total == 5 and len(listed.examples) == 3
+    views = listed.examples[0].views_url
+    assert views == f"/v1/examples/{listed.examples[0].id}/views.png"
+    png = den3d.example_views(listed.examples[0].id)
+    assert Image.open(io.BytesIO(png)).size == (3 * 128, 128)
+
+    # Forget one example, rename, merge, forget a category; idempotent when asked again.
+    one = den3d.forget_example(listed.examples[0].id)
+    assert one.change.kind == "forget_examples" and one.change.category == "coffee mug"
+    renamed = den3d.rename_category("coffee mug", "mug")
+    assert (renamed.change.kind, renamed.change.target) == ("rename", "mug")
+    with pytest.raises(Den3dAPIError) as caught:
+        den3d.rename_category("duck", "mug")
+    assert caught.value.status == 409
+    merged = den3d.merge_category("toy car", "mug")
+    assert (merged.change.kind, merged.change.target) == ("merge", "mug")
+    forgot = den3d.forget_category("cat", purge=True)
+    assert forgot.change.purge and forgot.change.examples_affected == 5
+    again = den3d.forget_category("cat", purge=True)
+    assert again.replayed and again.change.id == forgot.change.id
+    with pytest.raises(Den3dAPIError) as caught:
+        den3d.forget_category("no such thing")
+    assert caught.value.status == 404
+    changes = den3d.changes(limit=10)
+    assert [c.kind for c in changes] == [
+        "forget_category",
+        "merge",
+        "rename",
+        "forget_examples",
+        "forget_examples",
+    ]
+    run_worker(client)
+    active = den3d.model(den3d.models().active_version or 0)
+    assert sorted(active.categories) == ["duck", "mug"]
+    assert {c.id for c in active.changes} >= {forgot.change.id, merged.change.id}
+    assert all(c.applied_version is not None for c in den3d.changes(limit=10))
+
+    # A read key may look but not change; discard refuses the active version.
+    reader = Den3dClient(api_key=READ_KEY, http=client)
+    assert reader.changes(limit=1)[0].id == forgot.change.id
+    with pytest.raises(Den3dAPIError) as caught:
+        reader.forget_category("duck")
+    assert caught.value.status == 403
+    with pytest.raises(Den3dAPIError) as caught:
+        den3d.discard(active.version)
+    assert caught.value.status == 409 and "is active" in caught.value.detail
+    old = den3d.discard(1)
+    assert old.decision == "discarded" and not old.active
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="ROUTE MISSING: the server decodes %2F before routing, so /v1/categories/{name} "
+    "does not match a name with a slash (labels may hold '/'); the routes in "
+    "service/routers/lifecycle.py need {name:path}. Remove this marker when they take it.",
+)
+def test_a_category_name_with_a_slash_reaches_its_route(client: TestClient, coil20: Path) -> None:
+    den3d = Den3dClient(api_key=ADMIN_KEY, http=client)
+    for label, obj in (("cup/large", 1), ("cup/small", 3), ("bowl", 4)):
+        den3d.teach(label, examples=[coil20_triplet(coil20, obj, i) for i in range(0, 6, 2)])
+    run_worker(client)
+    assert den3d.category_examples("cup/large").total == 3
+    assert den3d.rename_category("cup/small", "cup (small)").change.target == "cup (small)"
+    assert den3d.forget_category("cup/large").change.category == "cup/large"
