@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+from collections.abc import Callable
 from datetime import UTC, datetime, timedelta
 from email.utils import format_datetime
 from pathlib import Path
@@ -350,3 +351,66 @@ def test_a_category_name_with_a_slash_reaches_its_route(client: TestClient, coil
     assert den3d.category_examples("cup/large").total == 3
     assert den3d.rename_category("cup/small", "cup (small)").change.target == "cup (small)"
     assert den3d.forget_category("cup/large").change.category == "cup/large"
+
+
+def test_undoing_a_correction_keeps_every_other_category(
+    make_client: Callable[..., TestClient], coil20: Path
+) -> None:
+    """The page's review loop: a wrong-looking recognition corrected into a new category, the
+    candidate it made discarded, the correction undone; the categories taught before stay."""
+    client = make_client(promotion_policy="manual")
+    den3d = Den3dClient(api_key=ADMIN_KEY, http=client)
+    for label, obj in (("duck", 1), ("block", 2)):
+        den3d.teach(label, examples=[coil20_triplet(coil20, obj, s) for s in range(0, 20, 2)])
+        run_worker(client)
+    den3d.teach("car", coil20_triplet(coil20, 3, 0))
+    run_worker(client)
+    assert den3d.model(2).decision == "candidate"
+    den3d.activate(2)
+    seen = den3d.recognize(coil20_triplet(coil20, 4, 5))
+    den3d.correct(seen.recognition_id or "", "cat")
+    run_worker(client)
+    assert den3d.model(3).categories == ["block", "duck", "car", "cat"]
+    den3d.discard(3)
+    den3d.forget_correction(seen.recognition_id or "")
+    run_worker(client)
+    active = den3d.model(den3d.models().active_version or 0)
+    assert active.version == 4 and sorted(active.categories) == ["block", "car", "duck"]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="SERVER BUG (service/worker.py _apply_changes): the job reads its changes in "
+    "_load_task but the stored counts later (store.counts()); a rename committed in between "
+    "makes the old name look empty, so the category is removed from the head, and the rename's "
+    "own job then finds nothing to rename: 'block' is lost. Remove this marker once fixed.",
+)
+def test_a_rename_asked_for_while_a_change_is_being_learned_loses_nothing(
+    client: TestClient, coil20: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """As an operator clicking quickly in the page: undo an example, then rename another
+    category while the worker is still learning the first change."""
+    import service.worker
+
+    den3d = Den3dClient(api_key=ADMIN_KEY, http=client)
+    for label, obj in (("duck", 1), ("block", 2), ("car", 3)):
+        den3d.teach(label, examples=[coil20_triplet(coil20, obj, s) for s in range(0, 8, 2)])
+    run_worker(client)
+    example = den3d.category_examples("car").examples[0].id
+    den3d.forget_example(example)
+    fired: list[str] = []
+
+    class RenameMeanwhile(service.worker.DatabaseRehearsal):
+        """The worker's store: the rename lands just as the job reads what is stored."""
+
+        def counts(self) -> dict[str, int]:
+            if not fired:
+                fired.append(den3d.rename_category("block", "wooden block").change.kind)
+            return super().counts()
+
+    monkeypatch.setattr(service.worker, "DatabaseRehearsal", RenameMeanwhile)
+    run_worker(client)
+    assert fired == ["rename"]
+    assert all(c.applied_version is not None for c in den3d.changes())
+    active = den3d.model(den3d.models().active_version or 0)
+    assert sorted(active.categories) == ["car", "duck", "wooden block"], active.categories

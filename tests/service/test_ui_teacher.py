@@ -11,6 +11,7 @@ downloaded one).
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -41,8 +42,6 @@ def until(probe: Callable[[], T | None], what: str, timeout_s: float = 90.0) -> 
 
 @pytest.fixture(scope="module")
 def chromium() -> Iterator[Any]:
-    import os
-
     reason = browser_unavailable()
     if reason is not None:
         if os.environ.get("DEN3D_TEST_REQUIRE_BROWSER") == "1":
@@ -177,6 +176,10 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     )
     assert v3.decision == "candidate"
     page.click("#refresh")
+    expect(page.locator(f'#candidates [data-candidate="{v3.version}"]')).to_be_visible()
+    shot = os.environ.get("DEN3D_UI_TEACHER_SCREENSHOT")
+    if shot:  # e.g. docs/ui-teacher.png
+        page.screenshot(path=shot, full_page=True)
     page.click(f'button[data-discard="{v3.version}"]')
     expect(page.locator("#status")).to_have_text(f"v{v3.version} is discarded")
     assert api.model(v3.version).decision == "discarded"
@@ -189,6 +192,9 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     expect(page.locator("#status")).to_contain_text('forget 1 example of "cat"')
     forgot = api.changes(limit=1)[0]
     assert forgot.kind == "forget_examples" and forgot.example_ids == [listed.examples[0].id]
+    # Applied before the next change is asked for: a rename that lands while the worker is
+    # still applying this one loses the category (the xfail in tests/service/test_client.py).
+    until(lambda: api.changes(limit=1)[0].applied_version, "the undo applied by a new version")
 
     # ---- rename a category (a name with a space travels percent-encoded)
     page.fill('input[data-draft="rename:block"]', "wooden block")
@@ -205,13 +211,34 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     expect(page.locator('#categories tr[data-category="wooden block"]')).to_be_visible()
     expect(page.locator('#categories tr[data-category="block"]')).to_have_count(0)
 
+    # ---- merge: one object taught under two names
+    with Den3dClient(manual_server.url, TEACH_KEY, wait_timeout_s=180) as teacher:
+        examples = [coil20_triplet(coil20, 1, s) for s in range(1, 8, 2)]
+        done = teacher.teach("duckie", examples=examples, wait=True)
+    assert done.job is not None and done.job.result_version is not None
+    api.activate(done.job.result_version)  # a candidate (manual policy): promoted by the API
+    page.click("#refresh")
+    page.select_option('select[data-draft="merge:duckie"]', "duck")
+    page.click('button[data-merge="duckie"]')
+    expect(page.locator("#status")).to_contain_text('merge "duckie" into "duck" (4 examples)')
+    merged = until(
+        lambda: next((c for c in api.changes() if c.kind == "merge" and c.applied_version), None),
+        "the merge applied by a new version",
+    )
+    until(lambda: api.models().active_version == merged.applied_version, "the merge active")
+    assert "duckie" not in api.model(merged.applied_version or 0).categories
+    assert {c.name: c.example_count for c in api.categories()}["duck"] == 14
+    page.click("#refresh")
+    expect(page.locator('#categories tr[data-category="duckie"]')).to_have_count(0)
+    expect(page.locator('#categories tr[data-category="duck"] td').nth(1)).to_have_text("14")
+
     # ---- a category's stored examples, with their views
     page.click('button[data-examples="duck"]')
     examples = api.category_examples("duck", limit=100)
     expect(page.locator("#examples tbody tr")).to_have_count(len(examples.examples))
     expect(page.locator("#examples-total")).to_have_text(f"{examples.total} stored examples")
     held = sum(e.held_out for e in examples.examples)
-    assert held == 2 and page.locator("#examples td", has_text="held out").count() == held
+    assert held >= 2 and page.locator("#examples td", has_text="held out").count() == held
     expect(page.locator("#examples img.thumb[data-loaded=true]").first).to_be_visible()
     page.click("#examples-close")
 
@@ -239,7 +266,7 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     assert ADMIN_KEY not in page.content() and ADMIN_KEY not in page.inner_text("body")
     page.fill("#key", READ_KEY)
     page.click("#save-key")
-    page.wait_for_selector('button[data-delete="duck"]')
+    page.wait_for_selector("body[data-loaded=true]")
     page.click('button[data-delete="duck"]')
     page.click('button[data-delete="duck"]')
     expect(page.locator("#status")).to_contain_text("needs the 'admin' role")
@@ -279,6 +306,7 @@ def test_the_page_says_what_is_missing_before_sending_anything(
     # An admin renaming onto a taught name: the server's 409 detail, verbatim.
     page.fill("#key", ADMIN_KEY)
     page.click("#save-key")
+    page.wait_for_selector("body[data-loaded=true]")
     page.fill('input[data-draft="rename:duck"]', "block")
     page.click('button[data-rename="duck"]')
     expect(page.locator("#status.error")).to_contain_text('Renaming "duck" failed (409): ')
