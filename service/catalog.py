@@ -82,6 +82,7 @@ class LearningCounts:
     jobs: dict[str, int]  # by status
     oldest_queued_at: datetime | None
     examples: int  # stored examples: the rehearsal store's size
+    versions: dict[str, int]  # model versions by decision
 
 
 class Catalog:
@@ -123,6 +124,7 @@ class Catalog:
                 jobs=job_repository.count_by_status(session),
                 oldest_queued_at=job_repository.oldest_queued_at(session),
                 examples=sum(c.example_count for c in categories),
+                versions=model_repository.count_by_decision(session),
             )
 
     def finished_learn_jobs_since(

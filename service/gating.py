@@ -4,8 +4,9 @@ Every ``holdout_every``-th example a client teaches is held out (``split = 'val'
 trains on it. A worker that learns a new head scores it and the active head on those rows,
 overall, per category and on the *old* categories (those the active head knew), and the
 promotion policy decides: ``promoted`` (it goes live), ``held`` (``auto``: the old categories
-lost too much) or ``candidate`` (``manual``: an admin decides). Pure functions: the worker
-reads the rows and writes the decision (service/worker.py).
+lost too much, or a new category's held-out rows are mostly answered as one old category: the
+same object under two names) or ``candidate`` (``manual``: an admin decides). Pure functions:
+the worker reads the rows and writes the decision (service/worker.py).
 """
 
 from __future__ import annotations
@@ -89,6 +90,20 @@ def evaluate(
         "policy": policy.policy,
         "max_old_drop_points": policy.max_old_drop,
     }
+    confusions = []
+    for name in sorted(set(rows) - old) if active is not None else ():
+        answered = [label for label in cand[name] if label in old]
+        if answered:
+            top = max(set(answered), key=answered.count)
+            confusions.append(
+                {
+                    "category": name,
+                    "answered_as": top,
+                    "rows": answered.count(top),
+                    "of": len(cand[name]),
+                }
+            )
+    out["confusions"] = confusions
     if active is not None:
         a_old, c_old = out["active"]["old_accuracy"], out["candidate"]["old_accuracy"]
         if a_old is not None and c_old is not None:
@@ -123,6 +138,14 @@ def decide(
             "not gated: no held-out rows of the old categories yet (every "
             "holdout_every-th example of a category is held out)"
         )
+    for c in evaluation.get("confusions", []):
+        if c["rows"] >= policy.min_lost_rows and 2 * c["rows"] >= c["of"]:
+            return "held", (
+                f"held: {c['rows']} of the {c['of']} held-out rows of the new category "
+                f"{c['category']!r} are answered as the old category {c['answered_as']!r}: one "
+                "object under two names, or views taught under the wrong label? Merge or "
+                "forget one of them, or activate this version if it is right"
+            )
     before = 100.0 * evaluation["active"]["old_accuracy"]
     after = 100.0 * evaluation["candidate"]["old_accuracy"]
     if drop > policy.max_old_drop and lost is not None and lost >= policy.min_lost_rows:

@@ -49,6 +49,7 @@ class LearningSnapshot:
     jobs: dict[str, int]
     oldest_queued_at: datetime | None
     rehearsal_examples: int
+    versions: dict[str, int] = field(default_factory=dict)  # by decision
 
     @property
     def jobs_queued(self) -> int:
@@ -193,6 +194,7 @@ class LearningMonitor:
             counts.jobs,
             counts.oldest_queued_at,
             counts.examples,
+            counts.versions,
         )
 
     def _observe_finished(self) -> None:
@@ -242,6 +244,16 @@ class LearningCollector(Collector):
             for job_status, n in sorted(snap.jobs.items()):
                 jobs.add_metric([job_status], n)
             yield jobs
+            versions = GaugeMetricFamily(
+                "den3d_model_versions",
+                "Model versions by decision: promoted (went live), held (the auto policy kept "
+                "it back: old categories lost held-out accuracy), candidate (waiting for an "
+                "admin), discarded",
+                labels=["decision"],
+            )
+            for decision, n in sorted(snap.versions.items()):
+                versions.add_metric([decision], n)
+            yield versions
             yield _gauge(
                 "den3d_rehearsal_examples",
                 "Stored examples (rehearsal store size)",

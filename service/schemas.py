@@ -209,6 +209,16 @@ class Evaluation(BaseModel):
     old_drop_points: float | None = Field(
         None, description="active minus candidate old-category accuracy, in points"
     )
+    lost_rows: int | None = Field(
+        None,
+        description="old-category rows the active version got right and the candidate gets "
+        "wrong, net of the reverse",
+    )
+    confusions: list[dict[str, Any]] = Field(
+        default_factory=list,
+        description="new categories whose held-out rows the candidate mostly answers as one "
+        "old category: {category, answered_as, rows, of} (one object under two names?)",
+    )
     categories_without_held_out: list[str] = Field(
         default_factory=list,
         description="too few examples to hold any out: not gated, taught more to be",

@@ -449,7 +449,8 @@ class LearningWorker:
             else:
                 example_repository.assign_job(session, ids, job_id)
                 message = f"version {version.version} is {learned.decision}: {learned.reason}"
-            if task.changes and task.pending.ids:
+            leftover = set(task.pending.all_ids) - set(ids)
+            if task.changes and leftover:
                 # What clients taught while the changes waited is learned next, and gated.
                 job_repository.enqueue_learn_job(session, version.version if promoted else None)
             job_repository.finish_job(

@@ -1,0 +1,303 @@
+"""Issue 12: undo as new versions (forget, rename, merge, forget examples) and candidates gated
+on held-out rows, over HTTP on SQLite and PostgreSQL, with the worker run in-process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from service.auth import key_id
+from tests.conftest import coil20_triplet
+from tests.faults.processes import synthetic_triplet
+from tests.service.conftest import ADMIN, READ, TEACH, b64, multipart, run_worker, service_of
+
+ADMIN_KEY = ADMIN["Authorization"].split()[1]
+
+
+def teach(client: TestClient, label: str, triplets: list[list[bytes]]) -> dict[str, Any]:
+    """One JSON teach of several triplets (multipart carries one)."""
+    body = {"label": label, "examples": [{"views": b64(views)} for views in triplets]}
+    r = client.post("/v1/teach", json=body, headers=TEACH)
+    assert r.status_code == 202, r.text
+    return dict(r.json())
+
+
+def teach_synthetic(client: TestClient, label: str, category: int, n: int = 2) -> None:
+    for variant in range(n):
+        r = client.post(
+            "/v1/teach",
+            data={"label": label},
+            files=multipart(synthetic_triplet(category, variant)),
+            headers=TEACH,
+        )
+        assert r.status_code == 202, r.text
+
+
+def active(client: TestClient) -> dict[str, Any]:
+    models = client.get("/v1/models", headers=READ).json()
+    return dict(client.get(f"/v1/models/{models['active_version']}", headers=READ).json())
+
+
+def recognize(client: TestClient, views: list[bytes]) -> str:
+    r = client.post("/v1/recognize", files=multipart(views), headers=READ)
+    assert r.status_code == 200, r.text
+    return str(r.json()["label"])
+
+
+def three_categories(client: TestClient) -> dict[str, Any]:
+    for i, label in enumerate(["ring", "box", "cone"]):
+        teach_synthetic(client, label, i)
+    run_worker(client)
+    return active(client)
+
+
+def test_forget_category_is_a_new_version_and_idempotent(client: TestClient) -> None:
+    v1 = three_categories(client)
+    assert sorted(v1["categories"]) == ["box", "cone", "ring"]
+    assert v1["decision"] == "promoted"
+
+    r = client.delete("/v1/categories/cone", headers=ADMIN)
+    assert r.status_code == 202, r.text
+    change = r.json()["change"]
+    assert change["kind"] == "forget_category" and change["examples_affected"] == 2
+    assert change["requested_by"] == f"api:admin:key-{key_id(ADMIN_KEY)}"
+    assert ADMIN_KEY not in r.text
+    assert run_worker(client) == 1
+    v2 = active(client)
+    assert v2["version"] == v1["version"] + 1 and v2["parent_version"] == v1["version"]
+    assert sorted(v2["categories"]) == ["box", "ring"]
+    assert [c["id"] for c in v2["changes"]] == [change["id"]]
+    assert v2["learned_by"] == change["requested_by"]
+    assert v2["decision"] == "promoted" and "admin" in v2["decision_reason"]
+    # History is kept: the old version still knows the category and can be activated again.
+    old = client.get(f"/v1/models/{v1['version']}", headers=READ).json()
+    assert "cone" in old["categories"]
+    names = [c["name"] for c in client.get("/v1/categories", headers=READ).json()["categories"]]
+    assert names == ["box", "ring"]
+    for variant in range(3):
+        assert recognize(client, synthetic_triplet(2, variant)) != "cone"
+
+    again = client.delete("/v1/categories/cone", headers=ADMIN)
+    assert again.status_code == 200 and again.json()["replayed"] is True
+    assert again.headers["Idempotent-Replayed"] == "true"
+    assert again.json()["change"]["id"] == change["id"]
+    assert run_worker(client) == 0  # nothing new was queued
+    # The name is free again: teaching it starts a new category.
+    teach_synthetic(client, "cone", 2, n=1)
+    run_worker(client)
+    assert "cone" in active(client)["categories"]
+
+
+def test_forget_with_purge_deletes_the_rows(client: TestClient) -> None:
+    from storage.tables import Example
+
+    three_categories(client)
+    r = client.delete("/v1/categories/cone?purge=true", headers=ADMIN)
+    assert r.status_code in (200, 202), r.text
+    assert r.json()["change"]["purge"] is True
+    run_worker(client)
+    with service_of(client).sessions() as session:
+        assert session.scalar(select(func.count(Example.id))) == 4  # only ring and box remain
+
+
+def test_a_model_keeps_two_categories(client: TestClient) -> None:
+    teach_synthetic(client, "ring", 0)
+    teach_synthetic(client, "box", 1)
+    run_worker(client)
+    r = client.delete("/v1/categories/box", headers=ADMIN)
+    assert r.status_code == 409 and "two" in r.json()["detail"]
+    r = client.post("/v1/categories/box/merge", json={"into": "ring"}, headers=ADMIN)
+    assert r.status_code == 409
+
+
+def test_destructive_operations_need_admin(client: TestClient) -> None:
+    three_categories(client)
+    assert client.delete("/v1/categories/cone", headers=TEACH).status_code == 403
+    r = client.patch("/v1/categories/cone", json={"name": "x"}, headers=TEACH)
+    assert r.status_code == 403
+    assert client.delete("/v1/categories/nope", headers=ADMIN).status_code == 404
+    r = client.patch("/v1/categories/cone", json={"name": ""}, headers=ADMIN)
+    assert r.status_code == 422
+    r = client.patch("/v1/categories/cone", json={"name": "~bad"}, headers=ADMIN)
+    assert r.status_code == 422
+    r = client.patch("/v1/categories/cone", json={"name": "box"}, headers=ADMIN)
+    assert r.status_code == 409 and "merge" in r.json()["detail"]
+    r = client.patch("/v1/categories/cone", json={"name": "BOX"}, headers=ADMIN)
+    assert r.status_code == 409
+    r = client.patch(
+        "/v1/categories/cone", content=b"{", headers={**ADMIN, "content-type": "application/json"}
+    )
+    assert r.status_code in (400, 422) and r.json()["detail"]
+
+
+def test_rename_and_merge(client: TestClient) -> None:
+    three_categories(client)
+    r = client.patch("/v1/categories/box", json={"name": "crate"}, headers=ADMIN)
+    assert r.status_code == 202, r.text
+    r = client.post("/v1/categories/cone/merge", json={"into": "ring"}, headers=ADMIN)
+    assert r.status_code == 202, r.text
+    assert run_worker(client) == 1  # both changes coalesce into one job and one version
+    v = active(client)
+    assert sorted(v["categories"]) == ["crate", "ring"]
+    assert [c["kind"] for c in v["changes"]] == ["rename", "merge"]
+    assert v["report"]["refit_categories"] == ["ring"]
+    assert recognize(client, synthetic_triplet(1, 0)) == "crate"
+    assert recognize(client, synthetic_triplet(2, 0)) == "ring"
+    cats = {c["name"]: c for c in client.get("/v1/categories", headers=READ).json()["categories"]}
+    assert cats["ring"]["example_count"] == 4 and "cone" not in cats
+    again = client.patch("/v1/categories/box", json={"name": "crate"}, headers=ADMIN)
+    assert again.status_code == 200 and again.json()["replayed"] is True
+    again = client.post("/v1/categories/cone/merge", json={"into": "ring"}, headers=ADMIN)
+    assert again.status_code == 200 and again.json()["replayed"] is True
+    listed = client.get("/v1/changes", headers=READ).json()["changes"]
+    assert [c["kind"] for c in listed] == ["merge", "rename"]
+    assert all(c["applied_version"] == v["version"] for c in listed)
+
+
+def test_examples_list_views_and_forget_one(client: TestClient) -> None:
+    three_categories(client)
+    page = client.get("/v1/categories/ring/examples", headers=READ).json()
+    assert page["total"] == 2 and len(page["examples"]) == 2
+    first = page["examples"][0]
+    png = client.get(first["views_url"], headers=READ)
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    r = client.delete(f"/v1/examples/{first['id']}", headers=ADMIN)
+    assert r.status_code == 202, r.text
+    assert r.json()["change"]["example_ids"] == [first["id"]]
+    run_worker(client)
+    v = active(client)
+    assert v["report"]["refit_categories"] == ["ring"]
+    assert client.get("/v1/categories/ring/examples", headers=READ).json()["total"] == 1
+    assert client.get(first["views_url"], headers=READ).status_code == 404
+    again = client.delete(f"/v1/examples/{first['id']}", headers=ADMIN)
+    assert again.status_code == 200 and again.json()["replayed"] is True
+    assert client.delete("/v1/examples/not-an-id", headers=ADMIN).status_code == 404
+    assert client.delete("/v1/examples/bad%20id", headers=ADMIN).status_code == 422
+
+
+def test_forget_a_wrong_correction(client: TestClient) -> None:
+    three_categories(client)
+    r = client.post("/v1/recognize", files=multipart(synthetic_triplet(0, 5)), headers=READ)
+    rec_id = r.json()["recognition_id"]
+    recent = client.get("/v1/recognitions", headers=READ).json()["recognitions"]
+    assert recent[0]["id"] == rec_id and recent[0]["known"] in (True, False)
+    r = client.post("/v1/correct", json={"label": "box", "recognition_id": rec_id}, headers=TEACH)
+    assert r.status_code == 202, r.text
+    run_worker(client)
+    box = client.get("/v1/categories/box/examples", headers=READ).json()
+    assert [e["recognition_id"] for e in box["examples"]].count(rec_id) == 1
+    r = client.delete(f"/v1/recognitions/{rec_id}/correction", headers=ADMIN)
+    assert r.status_code in (200, 202), r.text
+    run_worker(client)
+    box = client.get("/v1/categories/box/examples", headers=READ).json()
+    assert rec_id not in [e["recognition_id"] for e in box["examples"]]
+    assert (
+        client.delete(
+            "/v1/recognitions/00000000-0000-4000-8000-000000000000/correction", headers=ADMIN
+        ).status_code
+        == 404
+    )
+
+
+def test_held_out_rows_are_never_trained_on(client: TestClient) -> None:
+    from storage.tables import Example
+
+    teach(client, "ring", [synthetic_triplet(0, v) for v in range(10)])
+    teach(client, "box", [synthetic_triplet(1, v) for v in range(10)])
+    teach(client, "cone", [synthetic_triplet(2, v) for v in range(3)])
+    run_worker(client)
+    v = active(client)
+    # Every 5th example of a category is held out: 2 of ring's 10, 2 of box's, none of cone's 3.
+    with service_of(client).sessions() as session:
+        held = session.execute(select(Example.split, Example.learned_version)).all()
+    assert sorted(s for s, _ in held).count("val") == 4
+    assert all(lv is None for s, lv in held if s == "val")
+    assert all(lv == v["version"] for s, lv in held if s == "train")
+    assert v["report"]["n_train"] + v["report"]["n_val"] == 8 + 8 + 3  # held-out rows absent
+    ev = v["evaluation"]
+    assert ev["held_out_rows"] == 4
+    assert ev["categories_without_held_out"] == ["cone"]
+    assert set(ev["candidate"]["per_category"]) == {"ring", "box"}
+    examples = client.get("/v1/categories/ring/examples?limit=500", headers=READ).json()
+    assert sum(e["held_out"] for e in examples["examples"]) == 2
+
+
+def test_manual_policy_keeps_candidates_until_an_admin_decides(make_client: Any) -> None:
+    client = make_client(promotion_policy="manual")
+    teach_synthetic(client, "ring", 0)
+    teach_synthetic(client, "box", 1)
+    run_worker(client)
+    first = active(client)
+    assert first["decision"] == "promoted"  # nothing to compare the first version with
+    teach_synthetic(client, "cone", 2)
+    job = client.get("/v1/jobs", headers=READ).json()["jobs"][0]
+    run_worker(client)
+    assert active(client)["version"] == first["version"]
+    cand = client.get(f"/v1/models/{first['version'] + 1}", headers=READ).json()
+    assert cand["decision"] == "candidate" and "manual" in cand["decision_reason"]
+    done = client.get(f"/v1/jobs/{job['id']}", headers=READ).json()
+    assert done["result_version"] == cand["version"] and "candidate" in done["message"]
+    assert client.get("/v1/models", headers=READ).json()["versions"][0]["decision"] == "candidate"
+    # Teaching more while it waits learns again on the active version: a sibling candidate.
+    teach_synthetic(client, "cone", 2, n=1)
+    run_worker(client)
+    sibling = client.get(f"/v1/models/{cand['version'] + 1}", headers=READ).json()
+    assert sibling["parent_version"] == first["version"] and sibling["decision"] == "candidate"
+    r = client.post(f"/v1/models/{cand['version']}/discard", headers=ADMIN)
+    assert r.status_code == 200 and r.json()["decision"] == "discarded"
+    r = client.post(f"/v1/models/{sibling['version']}/activate", headers=ADMIN)
+    assert r.status_code == 200, r.text
+    assert r.json()["decision"] == "promoted" and "activated by" in r.json()["decision_reason"]
+    assert client.post(f"/v1/models/{sibling['version']}/discard", headers=ADMIN).status_code == 409
+    assert recognize(client, synthetic_triplet(2, 0)) == "cone"
+    assert run_worker(client) == 0
+    cone = client.get("/v1/categories/cone/examples", headers=READ).json()["examples"]
+    assert all(e["learned_version"] == sibling["version"] for e in cone)
+
+
+def test_metrics_count_decisions(make_client: Any) -> None:
+    client = make_client(promotion_policy="manual")
+    teach_synthetic(client, "ring", 0)
+    teach_synthetic(client, "box", 1)
+    run_worker(client)
+    teach_synthetic(client, "cone", 2)
+    run_worker(client)
+    text = client.get("/metrics", headers=READ).text
+    assert 'den3d_model_versions{decision="promoted"} 1.0' in text
+    assert 'den3d_model_versions{decision="candidate"} 1.0' in text
+
+
+def test_a_mislabelled_teach_is_held_with_real_coil_data(client: TestClient, coil20: Path) -> None:
+    """A new category taught with another category's views (COIL-20 duck views as "toy") is
+    held by the auto policy: the old categories' held-out accuracy falls. Forgetting it then
+    goes live."""
+    objects = {"duck": 1, "car": 3, "cat": 4}
+    for label, obj in objects.items():
+        teach(client, label, [coil20_triplet(coil20, obj, s) for s in range(0, 20, 2)])
+    run_worker(client)
+    v1 = active(client)
+    assert v1["evaluation"]["held_out_rows"] == 6
+    teach(client, "toy", [coil20_triplet(coil20, 1, s) for s in range(1, 21, 2)])
+    run_worker(client)
+    held = client.get(f"/v1/models/{v1['version'] + 1}", headers=READ).json()
+    assert active(client)["version"] == v1["version"], held["evaluation"]
+    assert held["decision"] == "held", held["decision_reason"]
+    # Either the old duck's held-out rows now go to "toy" (a drop of the old categories), or
+    # toy's go to "duck" (a new category answered as an old one): the run decides which.
+    ev = held["evaluation"]
+    assert ev["old_drop_points"] > 5 or ev["confusions"][0]["answered_as"] == "duck"
+    assert "duck" in held["decision_reason"]
+    r = client.delete("/v1/categories/toy", headers=ADMIN)
+    assert r.status_code in (200, 202), r.text
+    run_worker(client)
+    after = active(client)
+    assert after["decision"] == "promoted" and "toy" not in after["categories"]
+    assert after["parent_version"] == v1["version"]
+    # A genuinely new object (COIL-20 object 5) is promoted.
+    teach(client, "cup", [coil20_triplet(coil20, 5, s) for s in range(0, 20, 2)])
+    run_worker(client)
+    cup = active(client)
+    assert "cup" in cup["categories"], cup["decision_reason"]
