@@ -337,12 +337,6 @@ def test_changes_of_what_den3d_knows_through_the_client(client: TestClient, coil
     assert old.decision == "discarded" and not old.active
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="ROUTE MISSING: the server decodes %2F before routing, so /v1/categories/{name} "
-    "does not match a name with a slash (labels may hold '/'); the routes in "
-    "service/routers/lifecycle.py need {name:path}. Remove this marker when they take it.",
-)
 def test_a_category_name_with_a_slash_reaches_its_route(client: TestClient, coil20: Path) -> None:
     den3d = Den3dClient(api_key=ADMIN_KEY, http=client)
     for label, obj in (("cup/large", 1), ("cup/small", 3), ("bowl", 4)):

@@ -190,25 +190,30 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     # ---- and the correction itself undone (an admin change: a new version, not gated)
     page.click(f'button[data-undo-correct="{rid}"]')
     expect(page.locator("#status")).to_contain_text('forget 1 example of "cat"')
-    forgot = api.changes(limit=1)[0]
-    assert forgot.kind == "forget_examples" and forgot.example_ids == [listed.examples[0].id]
+    undo = [c for c in api.changes() if c.category == "cat"]
+    forgot = next(c for c in undo if c.kind == "forget_examples")
+    assert forgot.example_ids == [listed.examples[0].id]
+    # its only example gone, the category goes too (recorded as a change of its own)
+    assert {c.kind for c in undo} <= {"forget_examples", "forget_category"}
     # Applied before the next change is asked for: a rename that lands while the worker is
     # still applying this one loses the category (the xfail in tests/service/test_client.py).
-    until(lambda: api.changes(limit=1)[0].applied_version, "the undo applied by a new version")
+    until(
+        lambda: all(c.applied_version for c in api.changes()), "the undo applied by a new version"
+    )
 
-    # ---- rename a category (a name with a space travels percent-encoded)
-    page.fill('input[data-draft="rename:block"]', "wooden block")
+    # ---- rename a category (then its name, with a space and a slash, travels percent-encoded)
+    page.fill('input[data-draft="rename:block"]', "wooden block/large")
     page.click('button[data-rename="block"]')
-    expect(page.locator("#status")).to_contain_text('rename "block" → "wooden block"')
+    expect(page.locator("#status")).to_contain_text('rename "block" → "wooden block/large"')
     renamed = until(
         lambda: next((c for c in api.changes() if c.kind == "rename" and c.applied_version), None),
         "the rename applied by a new version",
     )
-    assert renamed.category == "block" and renamed.target == "wooden block"
+    assert renamed.category == "block" and renamed.target == "wooden block/large"
     active = api.model(renamed.applied_version or 0)
-    assert "wooden block" in active.categories and "block" not in active.categories
+    assert "wooden block/large" in active.categories and "block" not in active.categories
     until(lambda: api.models().active_version == active.version, "the renamed version active")
-    expect(page.locator('#categories tr[data-category="wooden block"]')).to_be_visible()
+    expect(page.locator('#categories tr[data-category="wooden block/large"]')).to_be_visible()
     expect(page.locator('#categories tr[data-category="block"]')).to_have_count(0)
 
     # ---- merge: one object taught under two names
@@ -233,8 +238,8 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     expect(page.locator('#categories tr[data-category="duck"] td').nth(1)).to_have_text("14")
 
     # ---- a category's stored examples, with their views
-    page.click('button[data-examples="duck"]')
-    examples = api.category_examples("duck", limit=100)
+    page.click('button[data-examples="wooden block/large"]')
+    examples = api.category_examples("wooden block/large", limit=100)
     expect(page.locator("#examples tbody tr")).to_have_count(len(examples.examples))
     expect(page.locator("#examples-total")).to_have_text(f"{examples.total} stored examples")
     held = sum(e.held_out for e in examples.examples)
@@ -246,13 +251,18 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     delete = page.locator('button[data-delete="car"]')
     delete.click()
     expect(delete).to_have_text("Click again to delete")
-    assert not any(c.kind == "forget_category" for c in api.changes())
+    assert not any(c.kind == "forget_category" and c.category == "car" for c in api.changes())
     delete.click()
     expect(page.locator("#status")).to_contain_text("Change #")
     expect(page.locator("#status")).to_contain_text('forget "car"')
     gone = until(
         lambda: next(
-            (c for c in api.changes() if c.kind == "forget_category" and c.applied_version), None
+            (
+                c
+                for c in api.changes()
+                if c.kind == "forget_category" and c.category == "car" and c.applied_version
+            ),
+            None,
         ),
         "the forget applied by a new version",
     )
@@ -260,7 +270,8 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     assert "car" not in api.model(gone.applied_version or 0).categories
     page.click("#refresh")
     expect(page.locator('#categories tr[data-category="car"]')).to_have_count(0)
-    expect(page.locator('#changes tr[data-kind="forget_category"]')).to_have_count(1)
+    shown = page.locator('#changes tr[data-kind="forget_category"]', has_text='forget "car"')
+    expect(shown).to_have_count(1)
 
     # The key never reaches the page's text or markup; a refused change shows the reason.
     assert ADMIN_KEY not in page.content() and ADMIN_KEY not in page.inner_text("body")
