@@ -42,6 +42,115 @@ components:
       - categories
       title: CategoryList
       type: object
+    CategoryScore:
+      properties:
+        accuracy:
+          title: Accuracy
+          type: number
+        n:
+          description: held-out rows of this category
+          title: N
+          type: integer
+      required:
+      - n
+      - accuracy
+      title: CategoryScore
+      type: object
+    Change:
+      description: 'A change to what den3d knows, asked for by someone: it makes a new version.'
+      properties:
+        applied_version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          description: the first version that applies it
+          title: Applied Version
+        category:
+          description: the category it acts on (its name at the time)
+          title: Category
+          type: string
+        created_at:
+          format: date-time
+          title: Created At
+          type: string
+        example_ids:
+          description: forget_examples only
+          items:
+            type: string
+          title: Example Ids
+          type: array
+        examples_affected:
+          title: Examples Affected
+          type: integer
+        id:
+          title: Id
+          type: integer
+        job_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Job Id
+        kind:
+          enum:
+          - forget_category
+          - rename
+          - merge
+          - forget_examples
+          title: Kind
+          type: string
+        purge:
+          default: false
+          description: examples deleted outright, not tombstoned
+          title: Purge
+          type: boolean
+        requested_by:
+          title: Requested By
+          type: string
+        target:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: the new name (rename) or the merge target
+          title: Target
+      required:
+      - id
+      - kind
+      - category
+      - examples_affected
+      - requested_by
+      - created_at
+      - job_id
+      title: Change
+      type: object
+    ChangeAccepted:
+      properties:
+        change:
+          $ref: '#/components/schemas/Change'
+        job:
+          anyOf:
+          - $ref: '#/components/schemas/Job'
+          - type: 'null'
+          description: the finished job, with ?wait=true
+        replayed:
+          default: false
+          description: 'the change had already been made: nothing new'
+          title: Replayed
+          type: boolean
+      required:
+      - change
+      title: ChangeAccepted
+      type: object
+    ChangeList:
+      properties:
+        changes:
+          items:
+            $ref: '#/components/schemas/Change'
+          title: Changes
+          type: array
+      required:
+      - changes
+      title: ChangeList
+      type: object
     CorrectIn:
       additionalProperties: false
       description: Either a ``recognition_id`` the service kept, or the views themselves, plus the label.
@@ -72,6 +181,109 @@ components:
       required:
       - label
       title: CorrectIn
+      type: object
+    Evaluation:
+      description: A candidate scored against the active version on held-out rows no version trains on.
+      properties:
+        active:
+          anyOf:
+          - $ref: '#/components/schemas/HeadScore'
+          - type: 'null'
+          description: null for the first version
+        candidate:
+          $ref: '#/components/schemas/HeadScore'
+        categories_without_held_out:
+          description: 'too few examples to hold any out: not gated, taught more to be'
+          items:
+            type: string
+          title: Categories Without Held Out
+          type: array
+        confusions:
+          description: 'new categories whose held-out rows the candidate mostly answers as one old category:
+            {category, answered_as, rows, of} (one object under two names?)'
+          items:
+            additionalProperties: true
+            type: object
+          title: Confusions
+          type: array
+        held_out_rows:
+          title: Held Out Rows
+          type: integer
+        lost_rows:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          description: old-category rows the active version got right and the candidate gets wrong, net
+            of the reverse
+          title: Lost Rows
+        max_old_drop_points:
+          title: Max Old Drop Points
+          type: number
+        old_drop_points:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: active minus candidate old-category accuracy, in points
+          title: Old Drop Points
+        policy:
+          enum:
+          - auto
+          - manual
+          title: Policy
+          type: string
+      required:
+      - held_out_rows
+      - candidate
+      - policy
+      - max_old_drop_points
+      title: Evaluation
+      type: object
+    ExampleList:
+      properties:
+        category:
+          title: Category
+          type: string
+        examples:
+          items:
+            $ref: '#/components/schemas/StoredExample'
+          title: Examples
+          type: array
+        total:
+          title: Total
+          type: integer
+      required:
+      - category
+      - total
+      - examples
+      title: ExampleList
+      type: object
+    HeadScore:
+      description: One head's top-1 accuracy on the held-out rows.
+      properties:
+        accuracy:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: all held-out rows; null when there are none
+          title: Accuracy
+        old_accuracy:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: held-out rows of the categories the active version knew
+          title: Old Accuracy
+        per_category:
+          additionalProperties:
+            $ref: '#/components/schemas/CategoryScore'
+          title: Per Category
+          type: object
+        version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          description: 'null: the candidate itself, not yet stored'
+          title: Version
+      title: HeadScore
       type: object
     Health:
       properties:
@@ -277,6 +489,22 @@ components:
           format: date-time
           title: Created At
           type: string
+        decision:
+          anyOf:
+          - enum:
+            - promoted
+            - held
+            - candidate
+            - discarded
+            type: string
+          - type: 'null'
+          description: promoted, held, candidate or discarded; null for versions before 0004
+          title: Decision
+        decision_reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Decision Reason
         head_sha256:
           title: Head Sha256
           type: string
@@ -332,10 +560,37 @@ components:
             type: string
           title: Categories
           type: array
+        changes:
+          description: the changes it applies
+          items:
+            $ref: '#/components/schemas/Change'
+          title: Changes
+          type: array
         created_at:
           format: date-time
           title: Created At
           type: string
+        decision:
+          anyOf:
+          - enum:
+            - promoted
+            - held
+            - candidate
+            - discarded
+            type: string
+          - type: 'null'
+          description: promoted, held, candidate or discarded; null for versions before 0004
+          title: Decision
+        decision_reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Decision Reason
+        evaluation:
+          anyOf:
+          - $ref: '#/components/schemas/Evaluation'
+          - type: 'null'
+          description: held-out scores against the version active when it was learned
         head_sha256:
           title: Head Sha256
           type: string
@@ -349,6 +604,12 @@ components:
           - type: string
           - type: 'null'
           title: Job Id
+        learned_by:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: who asked for what it learned
+          title: Learned By
         novelty:
           anyOf:
           - $ref: '#/components/schemas/NoveltySummary'
@@ -368,6 +629,10 @@ components:
             type: object
           - type: 'null'
           title: Report
+        shadow:
+          anyOf:
+          - $ref: '#/components/schemas/ShadowScore'
+          - type: 'null'
         validation_accuracy:
           anyOf:
           - type: number
@@ -518,6 +783,46 @@ components:
       - active_version
       title: Ready
       type: object
+    RecentRecognition:
+      properties:
+        confidence:
+          title: Confidence
+          type: number
+        created_at:
+          format: date-time
+          title: Created At
+          type: string
+        id:
+          title: Id
+          type: string
+        known:
+          anyOf:
+          - type: boolean
+          - type: 'null'
+          description: null for recognitions stored before 0004
+          title: Known
+        label:
+          title: Label
+          type: string
+        model_version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Model Version
+        views_url:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: the three views as one PNG, when kept
+          title: Views Url
+      required:
+      - id
+      - label
+      - confidence
+      - model_version
+      - created_at
+      title: RecentRecognition
+      type: object
     Recognition:
       properties:
         confidence:
@@ -572,6 +877,17 @@ components:
       - timings_ms
       title: Recognition
       type: object
+    RecognitionList:
+      properties:
+        recognitions:
+          items:
+            $ref: '#/components/schemas/RecentRecognition'
+          title: Recognitions
+          type: array
+      required:
+      - recognitions
+      title: RecognitionList
+      type: object
     RecognizeIn:
       additionalProperties: false
       properties:
@@ -603,6 +919,73 @@ components:
       - label
       - score
       title: ScoredLabel
+      type: object
+    ShadowScore:
+      description: 'Live recognitions this API process also answered with the candidate, off the request
+
+        path (``DEN3D_SHADOW_FRACTION``).'
+      properties:
+        active_version:
+          title: Active Version
+          type: integer
+        agreement:
+          anyOf:
+          - type: number
+          - type: 'null'
+          description: share with the same top-1 label
+          title: Agreement
+        compared:
+          title: Compared
+          type: integer
+      required:
+      - compared
+      - active_version
+      title: ShadowScore
+      type: object
+    StoredExample:
+      properties:
+        created_at:
+          format: date-time
+          title: Created At
+          type: string
+        held_out:
+          description: kept for evaluating candidates; never trained on
+          title: Held Out
+          type: boolean
+        id:
+          title: Id
+          type: string
+        learned_version:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Learned Version
+        recognition_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: the recognition a correct came from
+          title: Recognition Id
+        source:
+          enum:
+          - teach
+          - correct
+          - import
+          title: Source
+          type: string
+        views_url:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: a PNG montage of its three views
+          title: Views Url
+      required:
+      - id
+      - source
+      - held_out
+      - created_at
+      - learned_version
+      title: StoredExample
       type: object
     TeachAccepted:
       properties:
@@ -789,6 +1172,492 @@ paths:
       summary: List Categories
       tags:
       - ops
+  /v1/categories/{name}:
+    delete:
+      operationId: forgetCategory
+      parameters:
+      - in: path
+        name: name
+        required: true
+        schema:
+          maxLength: 64
+          minLength: 1
+          title: Name
+          type: string
+      - description: delete the examples outright (views and features), not tombstone them
+        in: query
+        name: purge
+        required: false
+        schema:
+          default: false
+          description: delete the examples outright (views and features), not tombstone them
+          title: Purge
+          type: boolean
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: applied (?wait=true), or already made
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: recorded; the new version is being made
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no such category or example
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: would leave fewer than two categories / name taken
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: 'Forget a category (admin): a new version without it'
+      tags:
+      - lifecycle
+    patch:
+      operationId: renameCategory
+      parameters:
+      - in: path
+        name: name
+        required: true
+        schema:
+          maxLength: 64
+          minLength: 1
+          title: Name
+          type: string
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: applied (?wait=true), or already made
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: recorded; the new version is being made
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no such category or example
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: would leave fewer than two categories / name taken
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: 'Rename a category (admin): a new version with the new name'
+      tags:
+      - lifecycle
+  /v1/categories/{name}/examples:
+    get:
+      operationId: listCategoryExamples
+      parameters:
+      - in: path
+        name: name
+        required: true
+        schema:
+          maxLength: 64
+          minLength: 1
+          title: Name
+          type: string
+      - in: query
+        name: limit
+        required: false
+        schema:
+          default: 50
+          maximum: 500
+          minimum: 1
+          title: Limit
+          type: integer
+      - in: query
+        name: offset
+        required: false
+        schema:
+          default: 0
+          maximum: 2147483647
+          minimum: 0
+          title: Offset
+          type: integer
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ExampleList'
+          description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no such category or example
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: would leave fewer than two categories / name taken
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: A category's stored examples, newest first, with links to their views
+      tags:
+      - lifecycle
+  /v1/categories/{name}/merge:
+    post:
+      operationId: mergeCategory
+      parameters:
+      - in: path
+        name: name
+        required: true
+        schema:
+          maxLength: 64
+          minLength: 1
+          title: Name
+          type: string
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: applied (?wait=true), or already made
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: recorded; the new version is being made
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no such category or example
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: would leave fewer than two categories / name taken
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: 'Merge a category into another (admin): one object heard under two names'
+      tags:
+      - lifecycle
+  /v1/changes:
+    get:
+      operationId: listChanges
+      parameters:
+      - in: query
+        name: limit
+        required: false
+        schema:
+          default: 50
+          maximum: 500
+          minimum: 1
+          title: Limit
+          type: integer
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeList'
+          description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: List Changes
+      tags:
+      - lifecycle
   /v1/correct:
     post:
       operationId: correct
@@ -893,6 +1762,196 @@ paths:
       summary: Correct a recognition (by id, or by resending the views) with the right label
       tags:
       - objects
+  /v1/examples/{example_id}:
+    delete:
+      operationId: forgetExample
+      parameters:
+      - in: path
+        name: example_id
+        required: true
+        schema:
+          maxLength: 64
+          pattern: ^[A-Za-z0-9-]{1,64}$
+          title: Example Id
+          type: string
+      - description: delete the examples outright (views and features), not tombstone them
+        in: query
+        name: purge
+        required: false
+        schema:
+          default: false
+          description: delete the examples outright (views and features), not tombstone them
+          title: Purge
+          type: boolean
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: applied (?wait=true), or already made
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: recorded; the new version is being made
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no such category or example
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: would leave fewer than two categories / name taken
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: 'Forget one example (admin): never replayed again; its category is re-fitted'
+      tags:
+      - lifecycle
+  /v1/examples/{example_id}/views.png:
+    get:
+      operationId: getExampleViews
+      parameters:
+      - in: path
+        name: example_id
+        required: true
+        schema:
+          maxLength: 64
+          pattern: ^[A-Za-z0-9-]{1,64}$
+          title: Example Id
+          type: string
+      responses:
+        '200':
+          content:
+            image/png: {}
+          description: 3 views
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no such category or example
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: would leave fewer than two categories / name taken
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: Example Views
+      tags:
+      - lifecycle
   /v1/jobs:
     get:
       operationId: listJobs
@@ -1329,6 +2388,279 @@ paths:
       summary: Roll back or forward to a version (admin)
       tags:
       - ops
+  /v1/models/{version}/discard:
+    post:
+      operationId: discardModel
+      parameters:
+      - description: model version (a canonical decimal integer)
+        in: path
+        name: version
+        required: true
+        schema:
+          description: model version (a canonical decimal integer)
+          ge: 1
+          le: 2147483647
+          title: Version
+          type: integer
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ModelVersionDetail'
+          description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: not found
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the version is active
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: Turn down a candidate or held version (admin); its head stays in history
+      tags:
+      - ops
+  /v1/recognitions:
+    get:
+      operationId: listRecognitions
+      parameters:
+      - in: query
+        name: limit
+        required: false
+        schema:
+          default: 50
+          maximum: 500
+          minimum: 1
+          title: Limit
+          type: integer
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/RecognitionList'
+          description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: The newest kept recognitions (to review and correct them)
+      tags:
+      - ops
+  /v1/recognitions/{recognition_id}/correction:
+    delete:
+      operationId: forgetCorrection
+      parameters:
+      - in: path
+        name: recognition_id
+        required: true
+        schema:
+          maxLength: 64
+          pattern: ^[A-Za-z0-9-]{1,64}$
+          title: Recognition Id
+          type: string
+      - description: delete the examples outright (views and features), not tombstone them
+        in: query
+        name: purge
+        required: false
+        schema:
+          default: false
+          description: delete the examples outright (views and features), not tombstone them
+          title: Purge
+          type: boolean
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: applied (?wait=true), or already made
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: recorded; the new version is being made
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no such category or example
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: would leave fewer than two categories / name taken
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: Forget the example a wrong correct of this recognition stored (admin)
+      tags:
+      - lifecycle
   /v1/recognitions/{recognition_id}/views.png:
     get:
       operationId: getRecognitionViews

@@ -237,6 +237,12 @@ class ChangeDesk:
                     purge=purge,
                     examples_affected=affected,
                 )
+                category = category_repository.get_by_name(session, cat_name)
+                if category is not None and category.id in emptied:
+                    # Its last example went: the category is forgotten with it (recorded, so
+                    # the worker never has to infer it from the stored examples).
+                    category_repository.forget(session, category)
+                    self._record(session, ChangeKind.FORGET_CATEGORY.value, cat_name, by)
         assert change is not None
         fault_point("change.committed")
         return ChangeResult(change, change.job_id, replayed=False)

@@ -273,14 +273,12 @@ class LearningWorker:
                 follow(change.category, None)
             else:  # forget_examples: re-fit the category on what is left of it
                 refit.add(change.category)
+        # Only the changes read with the task are applied, and nothing is inferred from the
+        # stored examples' names: a change committed while this job runs (a rename, say) would
+        # make them disagree with the head; the next job applies it.
         store = DatabaseRehearsal(
             self.sessions, self.identity, exclude_pending=False, split="train"
         )
-        counts = store.counts()
-        empty = [c for c in head.categories if counts.get(c, 0) == 0]
-        head.remove_categories(empty)  # every example forgotten: the category goes too
-        for name in empty:
-            follow(name, None)
         refit = {c for c in refit if c in head.categories}
         if head.num_categories < 2:
             raise RuntimeError(
@@ -291,6 +289,8 @@ class LearningWorker:
         if refit:
             quota = dict.fromkeys(sorted(refit), self.settings.refit_rows_per_category)
             rows = store.sample(quota, seed=self.settings.learn_seed + head.tasks_learned)
+            refit = set(rows)  # a category renamed since the task was read is re-fitted later
+        if refit:
             with self.sessions() as session:
                 refit_ids = [
                     i

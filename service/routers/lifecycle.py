@@ -61,7 +61,7 @@ async def _answer(service: ServiceDep, run: Callable[[], ChangeResult], wait: bo
 
 
 @router.delete(
-    "/categories/{name}",
+    "/categories/{name:path}",
     operation_id="forgetCategory",
     status_code=202,
     response_model=ChangeAccepted,
@@ -83,7 +83,7 @@ async def forget_category(
 
 
 @router.patch(
-    "/categories/{name}",
+    "/categories/{name:path}",
     operation_id="renameCategory",
     status_code=202,
     response_model=ChangeAccepted,
@@ -100,7 +100,7 @@ async def rename_category(
 
 
 @router.post(
-    "/categories/{name}/merge",
+    "/categories/{name:path}/merge",
     operation_id="mergeCategory",
     status_code=202,
     response_model=ChangeAccepted,
@@ -117,7 +117,7 @@ async def merge_category(
 
 
 @router.get(
-    "/categories/{name}/examples",
+    "/categories/{name:path}/examples",
     operation_id="listCategoryExamples",
     response_model=ExampleList,
     responses=CHANGE_ERRORS,

@@ -372,13 +372,6 @@ def test_undoing_a_correction_keeps_every_other_category(
     assert active.version == 4 and sorted(active.categories) == ["block", "car", "duck"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="SERVER BUG (service/worker.py _apply_changes): the job reads its changes in "
-    "_load_task but the stored counts later (store.counts()); a rename committed in between "
-    "makes the old name look empty, so the category is removed from the head, and the rename's "
-    "own job then finds nothing to rename: 'block' is lost. Remove this marker once fixed.",
-)
 def test_a_rename_asked_for_while_a_change_is_being_learned_loses_nothing(
     client: TestClient, coil20: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -397,10 +390,10 @@ def test_a_rename_asked_for_while_a_change_is_being_learned_loses_nothing(
     class RenameMeanwhile(service.worker.DatabaseRehearsal):
         """The worker's store: the rename lands just as the job reads what is stored."""
 
-        def counts(self) -> dict[str, int]:
+        def sample(self, quota: dict[str, int], seed: int) -> dict[str, np.ndarray]:
             if not fired:
                 fired.append(den3d.rename_category("block", "wooden block").change.kind)
-            return super().counts()
+            return super().sample(quota, seed)
 
     monkeypatch.setattr(service.worker, "DatabaseRehearsal", RenameMeanwhile)
     run_worker(client)
