@@ -87,8 +87,10 @@ def test_every_command_block_runs_or_says_why_not() -> None:
     # command blocks are marked (output blocks never run anyway).
     assert len(markers) == len(skipped)
     assert all(b.language in RUN_LANGUAGES and b.skip for b in skipped)
-    assert all(b.language in (*RUN_LANGUAGES, "text") for b in BLOCKS), [
-        b.name for b in BLOCKS if b.language not in (*RUN_LANGUAGES, "text")
+    # Besides commands: output ("text") and diagrams ("mermaid", drawn by the Markdown viewer).
+    shown = (*RUN_LANGUAGES, "text", "mermaid")
+    assert all(b.language in shown for b in BLOCKS), [
+        b.name for b in BLOCKS if b.language not in shown
     ]
     assert len(RUNNABLE) >= 6, [b.name for b in RUNNABLE]
 

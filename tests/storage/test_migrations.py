@@ -158,3 +158,62 @@ def test_a_0001_database_upgrades_in_place_keeping_every_row(database_url: str) 
 def _t() -> datetime:
     # What UTCDateTime binds on SQLite (naive UTC); PostgreSQL reads it as UTC too.
     return datetime.now(UTC).replace(tzinfo=None)
+
+
+def test_a_0003_database_upgrades_to_0004_keeping_every_row(database_url: str) -> None:
+    # The previous main's schema (revision 0003) with a version, a category, examples and a
+    # recognition: revision 0004 keeps them all, marks the version promoted (it was activated
+    # on learning) and leaves the examples training rows (they were trained on).
+    engine = make_engine(database_url)
+    try:
+        config = alembic_config()
+        with engine.begin() as connection:
+            config.attributes["connection"] = connection
+            command.upgrade(config, "0003")
+        with engine.begin() as c:
+            c.execute(
+                text(
+                    "INSERT INTO model_versions (version, head, head_sha256, backbone_identity, "
+                    "categories, hidden_sizes, params, report, created_at) "
+                    "VALUES (1, :h, 'x', 'bb', '[\"a\", \"b\"]', '[4]', 10, '{}', :t)"
+                ),
+                {"h": b"head", "t": _t()},
+            )
+            c.execute(
+                text("INSERT INTO categories (id, name, created_at) VALUES (1, 'a', :t)"),
+                {"t": _t()},
+            )
+            for i in range(3):
+                c.execute(
+                    text(
+                        "INSERT INTO examples (id, category_id, source, features, feature_dim, "
+                        "feature_identity, split, created_at, learned_version) "
+                        "VALUES (:id, 1, 'teach', :f, 1, 'bb', 'train', :t, 1)"
+                    ),
+                    {"id": f"e{i}", "f": b"\x00\x00\x80\x3f", "t": _t()},
+                )
+            c.execute(
+                text(
+                    "INSERT INTO recognitions (id, features, feature_dim, feature_identity, "
+                    "label, confidence, model_version, created_at) "
+                    "VALUES ('r1', :f, 1, 'bb', 'a', 0.9, 1, :t)"
+                ),
+                {"f": b"\x00\x00\x80\x3f", "t": _t()},
+            )
+        run_migrations(engine)
+        assert _schema_diffs(engine) == []
+        with engine.connect() as c:
+            decision = c.execute(text("SELECT decision, decision_reason FROM model_versions")).one()
+            examples = c.execute(
+                text("SELECT split, deleted_at, learned_version FROM examples")
+            ).all()
+            category = c.execute(text("SELECT name, deleted_at FROM categories")).one()
+            known = c.execute(text("SELECT known FROM recognitions")).scalar_one()
+            changes = c.execute(text("SELECT count(*) FROM category_changes")).scalar_one()
+        assert decision[0] == "promoted" and "0004" in decision[1]
+        assert examples == [("train", None, 1)] * 3
+        assert tuple(category) == ("a", None) and known is None and changes == 0
+        with pytest.raises(Exception, match=r"(?i)check"), engine.begin() as c:
+            c.execute(text("UPDATE model_versions SET decision = 'bogus'"))
+    finally:
+        engine.dispose()
