@@ -213,7 +213,17 @@ class LearningWorker:
         decision, reason = decide(
             evaluation, self._policy(), first=active is None, admin_change=False
         )
-        learned = _Learned(blob, meta, report, report_dict, novelty, evaluation, decision, reason)
+        learned = _Learned(
+            blob,
+            meta,
+            report,
+            report_dict,
+            novelty,
+            evaluation,
+            decision,
+            reason,
+            learned_ids=task.pending.all_ids,
+        )
         new_version = self._persist_version(job_id, task, learned)
         return f"version {new_version} {decision} ({', '.join(report.phase_names)})"
 
@@ -438,7 +448,7 @@ class LearningWorker:
                 requested_by=learned.requested_by,
             )
             promoted = learned.decision == Decision.PROMOTED.value
-            ids = learned.learned_ids if task.changes else task.pending.all_ids
+            ids = learned.learned_ids
             message = None
             if promoted:
                 example_repository.mark_learned(session, ids, version.version, job_id=job_id)
@@ -560,7 +570,7 @@ class _Learned:
     decision: str
     reason: str
     requested_by: str | None = None
-    learned_ids: list[str] = field(default_factory=list)  # changes only: the refit rows
+    learned_ids: list[str] = field(default_factory=list)  # the example rows it learned
 
 
 class _Heartbeat:

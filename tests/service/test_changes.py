@@ -301,3 +301,37 @@ def test_a_mislabelled_teach_is_held_with_real_coil_data(client: TestClient, coi
     run_worker(client)
     cup = active(client)
     assert "cup" in cup["categories"], cup["decision_reason"]
+
+
+def test_changes_before_the_first_model_are_applied_by_it(client: TestClient) -> None:
+    teach_synthetic(client, "ring", 0)
+    r = client.patch("/v1/categories/ring", json={"name": "hoop"}, headers=ADMIN)
+    assert r.status_code == 202, r.text  # no model yet: nothing to keep two categories for
+    teach_synthetic(client, "box", 1)
+    run_worker(client)
+    v = active(client)
+    assert sorted(v["categories"]) == ["box", "hoop"]
+    assert [c["kind"] for c in v["changes"]] == ["rename"]
+    examples = client.get("/v1/categories/hoop/examples", headers=READ).json()["examples"]
+    assert all(e["learned_version"] == v["version"] for e in examples)
+    assert run_worker(client) == 0
+
+
+def test_shadow_scoring_compares_a_candidate_off_the_request_path(make_client: Any) -> None:
+    client = make_client(promotion_policy="manual", shadow_fraction=1.0)
+    teach_synthetic(client, "ring", 0)
+    teach_synthetic(client, "box", 1)
+    run_worker(client)
+    teach_synthetic(client, "cone", 2)
+    run_worker(client)
+    candidate = client.get("/v1/models", headers=READ).json()["versions"][0]
+    assert candidate["decision"] == "candidate"
+    for variant in range(4):
+        recognize(client, synthetic_triplet(variant % 2, variant))
+    service_of(client).recognition_log.flush()
+    shadow = client.get(f"/v1/models/{candidate['version']}", headers=READ).json()["shadow"]
+    assert shadow["compared"] == 4 and shadow["active_version"] == candidate["parent_version"]
+    assert 0.0 <= shadow["agreement"] <= 1.0
+    # The active version is not shadowed against itself.
+    first = client.get(f"/v1/models/{candidate['parent_version']}", headers=READ).json()
+    assert first["shadow"] is None
