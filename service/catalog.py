@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.changes import change_record
 from service.errors import Conflict, NotFound, Unavailable
+from service.kept_views import media_type_of
 from service.records import job_record, version_record
 from service.schemas import Category, Job, ModelList, ModelVersionDetail, RecentRecognition
 from storage import (
@@ -70,7 +71,8 @@ class KeptRecognition:
 
     feature_identity: str
     features: np.ndarray  # (1, feature_dim)
-    views_png: bytes | None
+    views_png: bytes | None  # the originals (npz) or a montage PNG: see views_media_type
+    views_media_type: str
 
 
 @dataclass(frozen=True)
@@ -248,7 +250,8 @@ class Catalog:
                 raise NotFound(f"recognition {recognition_id} not found") from exc
             if rec.views_png is None:
                 raise NotFound("no views were kept for this recognition")
-            return bytes(rec.views_png)
+            blob = bytes(rec.views_png)
+        return montage_png(blob, media_type_of(blob))
 
     def recent_recognitions(self, limit: int = 50) -> list[RecentRecognition]:
         with self.sessions() as session:
@@ -290,6 +293,7 @@ class Catalog:
                 feature_identity=rec.feature_identity,
                 features=decode_features(rec.features, rec.feature_dim)[None, :],
                 views_png=rec.views_png,
+                views_media_type=media_type_of(bytes(rec.views_png or b"")),
             )
 
 

@@ -9,7 +9,6 @@ every SQL statement lives in ``storage``, every learning step in ``models``.
 from __future__ import annotations
 
 import hashlib
-import io
 import logging
 import re
 import threading
@@ -32,6 +31,7 @@ from service.catalog import Catalog, activate_version
 from service.changes import ChangeDesk
 from service.errors import Conflict, NotReadyError, Unavailable, Unprocessable
 from service.faults import fault_point
+from service.kept_views import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, pack_views
 from service.labels import find_lookalike
 from service.labels import normalise as normalise_label
 from service.recognition_log import RecognitionLog
@@ -52,8 +52,6 @@ from storage.features import encode_features
 
 log = logging.getLogger("den3d.core")
 
-VIEWS_MEDIA_TYPE = "application/x-den3d-views+npz"
-MONTAGE_MEDIA_TYPE = "image/png;den3d-montage=3"
 LABEL_RE = re.compile(r"^[\w][\w .,'()+/-]*$", re.UNICODE)
 
 
@@ -92,31 +90,6 @@ def _refuse_lookalike(session: Session, label: str) -> None:
             f"case, width or look-alike characters): teach {clash!r}, or pick a clearly "
             "different name"
         )
-
-
-def pack_views(originals: Sequence[bytes]) -> bytes:
-    """The client's original encoded views, kept so a new backbone can re-embed them."""
-    buf = io.BytesIO()
-    arrays = {f"view_{i}": np.frombuffer(b, dtype=np.uint8) for i, b in enumerate(originals)}
-    np.savez(buf, **arrays)  # type: ignore[arg-type]
-    return buf.getvalue()
-
-
-def unpack_views(blob: bytes, media_type: str | None) -> list[bytes]:
-    """Inverse of :func:`pack_views`; a montage PNG (from ``correct``) is split into 3 views."""
-    if media_type == MONTAGE_MEDIA_TYPE:
-        from PIL import Image
-
-        img = np.asarray(Image.open(io.BytesIO(blob)).convert("L"))
-        side = img.shape[0]
-        out = []
-        for i in range(3):
-            part = io.BytesIO()
-            Image.fromarray(img[:, i * side : (i + 1) * side]).save(part, format="PNG")
-            out.append(part.getvalue())
-        return out
-    with np.load(io.BytesIO(blob), allow_pickle=False) as data:
-        return [data[f"view_{i}"].tobytes() for i in range(len(data.files))]
 
 
 @dataclass
@@ -259,8 +232,15 @@ class Den3dService:
 
     # ------------------------------------------------------------------ recognize
     def recognize(
-        self, triplet: ViewTriplet, *, top_k: int = 3, decode_ms: float = 0.0
+        self,
+        triplet: ViewTriplet,
+        *,
+        top_k: int = 3,
+        decode_ms: float = 0.0,
+        originals: Sequence[bytes] | None = None,
     ) -> RecognitionResult:
+        """``originals``: the client's encoded views, kept (not re-encoded) with the recognition
+        when they are small enough (``recognition_keep_originals_max_bytes``)."""
         if not 1 <= top_k <= self.settings.max_top_k:
             raise Unprocessable(f"top_k must be between 1 and {self.settings.max_top_k}")
         loaded = self.registry.current
@@ -284,8 +264,17 @@ class Den3dService:
             threshold = None
         t_novelty = time.perf_counter()
         self.answers.record(known)
+        limit = self.settings.recognition_keep_originals_max_bytes
+        if originals is not None and sum(len(o) for o in originals) > limit:
+            originals = None  # a large upload: keep the small montage of what was used
         rec_id = self._remember(
-            features[0], triplet, cats[best], confidence, loaded.version, known=known
+            features[0],
+            triplet,
+            cats[best],
+            confidence,
+            loaded.version,
+            known=known,
+            originals=originals,
         )
         t3 = time.perf_counter()
         return RecognitionResult(
@@ -322,6 +311,7 @@ class Den3dService:
         version: int,
         *,
         known: bool | None = None,
+        originals: Sequence[bytes] | None = None,
     ) -> str | None:
         """Keep the recognition for ``correct``; a database outage must not fail recognize."""
         if self.settings.serve_stale_on_db_error and not self.registry.db_ok:
@@ -336,6 +326,7 @@ class Den3dService:
             model_version=version,
             feature_identity=self.feature_identity,
             known=known,
+            originals=originals,
         )
         if rec_id is None and not self.settings.serve_stale_on_db_error:
             raise Unavailable(
@@ -422,7 +413,7 @@ class Den3dService:
             lambda: kept.features,
             [kept.views_png],
             source="correct",
-            views_media_type=MONTAGE_MEDIA_TYPE,
+            views_media_type=kept.views_media_type,
             idempotency_key=idempotency_key,
             request_digest=request_digest,
             recognition_id=recognition_id,

@@ -1,9 +1,10 @@
 """Write-behind storage of recognitions: recognize answers first, one thread stores afterwards.
 
-Every recognition is kept (features, the views as a PNG montage, label, confidence, version) so
-a client can ``correct`` it by id later. Encoding the montage and one INSERT transaction cost
-~3 ms, a fifth of a recognize request on a 2-core machine, and the robot does not need them
-before its answer. So the request only queues the row (with the UUID it returns) and a single
+Every recognition is kept (features, the views, label, confidence, version) so a client can
+``correct`` it by id later. The views are the client's encoded originals as they came when they
+are small (service/kept_views.py: nothing to encode), else a PNG montage of the preprocessed
+views. Encoding a montage and one INSERT transaction cost ~3 ms, a fifth of a recognize request
+on a 2-core machine, and the robot does not need them before its answer. So the request only queues the row (with the UUID it returns) and a single
 writer thread stores whatever is queued in one transaction: under load many rows per commit.
 
 What this changes for clients, and why it is safe:
@@ -28,7 +29,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
 
@@ -36,6 +37,7 @@ import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.views import ViewTriplet
+from service.kept_views import pack_views
 from storage import recognition_repository
 from storage.errors import StorageError
 from storage.features import encode_features
@@ -57,6 +59,9 @@ class PendingRecognition:
     model_version: int
     feature_identity: str
     known: bool | None = None
+    #: The client's encoded views, kept as they came (no encoding on the writer thread);
+    #: None: keep the montage of the preprocessed views (point clouds, large uploads).
+    originals: tuple[bytes, ...] | None = None
 
 
 class RecognitionLog:
@@ -107,13 +112,22 @@ class RecognitionLog:
         model_version: int,
         feature_identity: str,
         known: bool | None = None,
+        originals: Sequence[bytes] | None = None,
     ) -> str | None:
         """Queue (or store) one recognition; its id, or None when it is not kept (queue full,
         closed, or a synchronous store failed)."""
         if self._closed:
             return None
         rec = PendingRecognition(
-            new_id(), features, triplet, label, confidence, model_version, feature_identity, known
+            new_id(),
+            features,
+            triplet,
+            label,
+            confidence,
+            model_version,
+            feature_identity,
+            known,
+            tuple(originals) if originals is not None else None,
         )
         if not self.write_behind or not self.healthy:
             return rec.recognition_id if self._write([rec]) else None
@@ -179,7 +193,11 @@ class RecognitionLog:
 
     def _write(self, batch: list[PendingRecognition]) -> bool:
         try:
-            rows = [(r, r.triplet.to_png()) for r in batch]  # PNG encoding off the request path
+            # Off the request path: the originals as they came, else a PNG montage.
+            rows = [
+                (r, pack_views(r.originals) if r.originals is not None else r.triplet.to_png())
+                for r in batch
+            ]
             with self.sessions.begin() as session:
                 for r, png in rows:
                     recognition_repository.add(

@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from models.errors import InvalidInputError
 from models.views import ViewTriplet
 from service.bootstrap import build_backbone
-from service.core import unpack_views
+from service.kept_views import unpack_views
 from service.settings import Settings
 from storage import example_repository, job_repository, model_repository
 from storage.features import encode_features

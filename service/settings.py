@@ -78,6 +78,11 @@ class Settings(BaseSettings):
     learn_seed: int = 0
     """Seed of head initialisation and of rehearsal sampling (plus the task number)."""
 
+    recognition_keep_originals_max_bytes: int = Field(256 * 1024, ge=0)
+    """A recognition keeps the client's encoded views as they came when together they are at
+    most this big (no encoding on the writer thread; ``correct`` by id then stores originals a
+    new backbone can re-embed); larger ones, and point clouds, keep the S x 3S grey montage of
+    the preprocessed views. 0: always the montage."""
     holdout_every: int = Field(5, ge=0, le=1000)
     """Every this-many-th example of a category (the 5th, 10th, ...) is held out: no version
     trains on it, and candidates are scored on it (0: hold nothing out, gate nothing)."""

@@ -127,7 +127,7 @@ async def recognize(
         t0 = time.perf_counter()
         triplet = service.triplet_from_images(images)
         decode_ms = (time.perf_counter() - t0) * 1000
-        return service.recognize(triplet, top_k=k, decode_ms=decode_ms)
+        return service.recognize(triplet, top_k=k, decode_ms=decode_ms, originals=images)
 
     return recognition_body(await run_in_threadpool(work))
 

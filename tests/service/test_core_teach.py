@@ -12,14 +12,9 @@ from models.backbone import Backbone
 from models.den import MAX_CATEGORY_NAME
 from models.errors import PointCloudError
 from models.evaluation.synthetic import instance_points
-from service.core import (
-    MONTAGE_MEDIA_TYPE,
-    VIEWS_MEDIA_TYPE,
-    Den3dService,
-    unpack_views,
-    validate_label,
-)
+from service.core import Den3dService, validate_label
 from service.errors import Conflict, NotFound, Unprocessable
+from service.kept_views import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, unpack_views
 from service.registry import HeadRegistry
 from service.schemas import MAX_LABEL_LENGTH
 from service.settings import Settings
@@ -153,11 +148,20 @@ def test_correct_by_views_and_by_recognition_id(core: Den3dService) -> None:
         ("triangle", "correct", MONTAGE_MEDIA_TYPE),  # the kept recognition's montage
         ("triangle", "correct", VIEWS_MEDIA_TYPE),
     ]
+    # Recognized with the client's originals at hand, a recognition keeps them as they came,
+    # and a correction by its id stores originals a new backbone can re-embed (colour too).
+    views = synthetic_triplet(2, 2)
+    kept = core.recognize(core.triplet_from_images(views), originals=views)
+    assert kept.recognition_id is not None
+    core.correct("triangle", recognition_id=kept.recognition_id)
+    assert stored(core)[-1] == ("triangle", "correct", VIEWS_MEDIA_TYPE)
+    png = core.recognition_png(kept.recognition_id)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"  # the page still gets one PNG
     # A retried correction is a replay in its own scope ("correct"), not a second example.
     key = {"idempotency_key": "fix-1", "request_digest": "d"}
     first = core.correct("triangle", recognition_id=seen.recognition_id, **key)
     assert core.correct("triangle", recognition_id=seen.recognition_id, **key).replayed
-    assert first.examples_stored == 1 and len(stored(core)) == 9
+    assert first.examples_stored == 1 and len(stored(core)) == 10
 
 
 def test_correct_needs_exactly_one_source_and_a_known_recognition(core: Den3dService) -> None:

@@ -1,0 +1,46 @@
+"""How den3d keeps the views it was shown: the client's original encoded images (an ``npz`` of
+their bytes, so a new backbone or view fusion can re-embed them exactly), or, where there are
+no originals (rendered point clouds, large uploads of a recognition), the S x 3S grey montage
+of the preprocessed views. Examples carry their media type; recognitions are told apart by
+the blob's first bytes (an npz is a zip archive)."""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+
+import numpy as np
+
+VIEWS_MEDIA_TYPE = "application/x-den3d-views+npz"
+MONTAGE_MEDIA_TYPE = "image/png;den3d-montage=3"
+_ZIP_MAGIC = b"PK\x03\x04"
+
+
+def media_type_of(blob: bytes) -> str:
+    """A kept recognition's views: originals (npz) or a montage (PNG)."""
+    return VIEWS_MEDIA_TYPE if blob[:4] == _ZIP_MAGIC else MONTAGE_MEDIA_TYPE
+
+
+def pack_views(originals: Sequence[bytes]) -> bytes:
+    """The client's original encoded views, kept so a new backbone can re-embed them."""
+    buf = io.BytesIO()
+    arrays = {f"view_{i}": np.frombuffer(b, dtype=np.uint8) for i, b in enumerate(originals)}
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
+    return buf.getvalue()
+
+
+def unpack_views(blob: bytes, media_type: str | None) -> list[bytes]:
+    """Inverse of :func:`pack_views`; a montage PNG (from ``correct``) is split into 3 views."""
+    if media_type == MONTAGE_MEDIA_TYPE:
+        from PIL import Image
+
+        img = np.asarray(Image.open(io.BytesIO(blob)).convert("L"))
+        side = img.shape[0]
+        out = []
+        for i in range(3):
+            part = io.BytesIO()
+            Image.fromarray(img[:, i * side : (i + 1) * side]).save(part, format="PNG")
+            out.append(part.getvalue())
+        return out
+    with np.load(io.BytesIO(blob), allow_pickle=False) as data:
+        return [data[f"view_{i}"].tobytes() for i in range(len(data.files))]
