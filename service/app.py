@@ -19,6 +19,7 @@ from service.guards import BodyLimit, LoopbackGuard
 from service.learning_monitor import LearningMonitor
 from service.metrics import Metrics, MetricsMiddleware
 from service.registry import HeadRegistry
+from service.request_id import RequestIdMiddleware
 from service.routers import cloud, docs, health, lifecycle, objects, ops, ui
 from service.routers.health import ConnectivityCheck, MetricsPage
 from service.settings import Settings
@@ -65,7 +66,8 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.add_middleware(MetricsMiddleware)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     if settings.open_access:
-        app.add_middleware(LoopbackGuard)  # outermost: before any other work
+        app.add_middleware(LoopbackGuard)  # before any other work
+    app.add_middleware(RequestIdMiddleware)  # outermost: every answer carries the id
     app.include_router(objects.router)
     app.include_router(ops.router)
     app.include_router(lifecycle.router)

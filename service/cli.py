@@ -32,9 +32,7 @@ def _logging(level: str) -> None:
     from service import logs
 
     logs.install()
-    logging.basicConfig(
-        level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    logging.basicConfig(level=level.upper(), format=logs.FORMAT)
 
 
 def _sessions(settings: Settings) -> Any:

@@ -35,6 +35,7 @@ import h11
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from service.logs import UVICORN_LOG_CONFIG
 from service.settings import Settings
 
 log = logging.getLogger("den3d.http")
@@ -361,6 +362,7 @@ def build_config(app: Any, settings: Settings) -> uvicorn.Config:
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
+        log_config=UVICORN_LOG_CONFIG,  # the request id in uvicorn's lines too
         http=protocol_class(settings.http_impl, limits),
         loop=settings.event_loop,
         ws="none",  # no WebSocket routes; an upgrade would leave the guarded protocol

@@ -5,6 +5,8 @@ A decoded path can hold a NUL, an ANSI escape (``\\x1b[2J``) or a newline that s
 log line. :func:`install` makes every log record escape control characters in its message and
 string arguments, for every logger of the process (den3d's and uvicorn's alike), before any
 handler formats it. Tracebacks (``exc_info``) are left as they are: their newlines are real.
+It also puts the id of the request being served on every record (``request_id``), which
+:data:`FORMAT` and :data:`UVICORN_LOG_CONFIG` print.
 """
 
 from __future__ import annotations
@@ -14,6 +16,28 @@ import re
 from typing import Any
 
 _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+
+#: den3d's log line: time, level, logger, the request id (``-`` outside a request), message.
+FORMAT = "%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s"
+
+#: uvicorn's loggers (errors and the access log) in the same format, request id included.
+UVICORN_LOG_CONFIG: dict[str, Any] = {
+    "version": 1,
+    "disable_existing_loggers": False,
+    "formatters": {"den3d": {"format": FORMAT}},
+    "handlers": {
+        "default": {
+            "class": "logging.StreamHandler",
+            "formatter": "den3d",
+            "stream": "ext://sys.stderr",
+        }
+    },
+    "loggers": {
+        "uvicorn": {"handlers": ["default"], "level": "INFO", "propagate": False},
+        "uvicorn.error": {"level": "INFO"},
+        "uvicorn.access": {"handlers": ["default"], "level": "INFO", "propagate": False},
+    },
+}
 _installed = False
 
 
@@ -37,8 +61,11 @@ def install() -> None:
         return
     make_record = logging.getLogRecordFactory()
 
+    from service.request_id import current as request_id
+
     def factory(*args: Any, **kwargs: Any) -> logging.LogRecord:
         record = make_record(*args, **kwargs)
+        record.request_id = request_id.get()  # service/request_id.py; "-" outside a request
         if isinstance(record.msg, str):
             record.msg = escape_controls(record.msg)
         if isinstance(record.args, tuple):
