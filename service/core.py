@@ -241,63 +241,86 @@ class Den3dService:
     ) -> RecognitionResult:
         """``originals``: the client's encoded views, kept (not re-encoded) with the recognition
         when they are small enough (``recognition_keep_originals_max_bytes``)."""
+        return self.recognize_many(
+            [triplet], top_k=top_k, decode_ms=decode_ms, originals=[originals]
+        )[0]
+
+    def recognize_many(
+        self,
+        triplets: Sequence[ViewTriplet],
+        *,
+        top_k: int = 3,
+        decode_ms: float = 0.0,
+        originals: Sequence[Sequence[bytes] | None] | None = None,
+    ) -> list[RecognitionResult]:
+        """Several objects (one camera frame's) through one backbone call, answered in order."""
         if not 1 <= top_k <= self.settings.max_top_k:
             raise Unprocessable(f"top_k must be between 1 and {self.settings.max_top_k}")
         loaded = self.registry.current
         if loaded is None:
             raise NotReadyError(self.not_ready_message())
-        features, batch = self.batcher.embed(self.backbone.fusion.batch([triplet]))
+        if not triplets:
+            return []
+        features, batch = self.batcher.embed(self.backbone.fusion.batch(list(triplets)))
         t1 = time.perf_counter()
-        probs = loaded.head.predict(features)[0]
+        probs_all = loaded.head.predict(features)
         t2 = time.perf_counter()
-        order = np.argsort(-probs)
-        cats = loaded.head.categories
-        best = int(order[0])
-        confidence = float(probs[best])
-        novelty: float | None = None
-        if loaded.novelty is not None:
-            novelty = float(loaded.novelty.score(features)[0])
-            known = novelty <= loaded.novelty.threshold
-            threshold = loaded.novelty.threshold
-        else:  # a version learned before novelty models existed
-            known = confidence >= self.settings.rejection_threshold
-            threshold = None
+        scores = loaded.novelty.score(features) if loaded.novelty is not None else None
         t_novelty = time.perf_counter()
-        self.answers.record(known)
+        head_ms, novelty_ms = (t2 - t1) * 1000, (t_novelty - t2) * 1000
+        cats = loaded.head.categories
         limit = self.settings.recognition_keep_originals_max_bytes
-        if originals is not None and sum(len(o) for o in originals) > limit:
-            originals = None  # a large upload: keep the small montage of what was used
-        rec_id = self._remember(
-            features[0],
-            triplet,
-            cats[best],
-            confidence,
-            loaded.version,
-            known=known,
-            originals=originals,
-        )
-        t3 = time.perf_counter()
-        return RecognitionResult(
-            label=cats[best],
-            confidence=confidence,
-            known=known,
-            novelty=novelty,
-            novelty_threshold=threshold,
-            top_k=[Scored(cats[int(i)], float(probs[int(i)])) for i in order[:top_k]],
-            model_version=loaded.version,
-            recognition_id=rec_id,
-            timings_ms={
-                "decode": round(decode_ms, 3),
-                # embed: the backbone call this request's views went through (shared by its
-                # batch); batch_queue: waiting for that call to start.
-                "embed": round(batch.embed_ms, 3),
-                "batch_queue": round(batch.queue_ms, 3),
-                "batch_size": batch.batch_size,
-                "head": round((t2 - t1) * 1000, 3),
-                "novelty": round((t_novelty - t2) * 1000, 3),
-                "store": round((t3 - t_novelty) * 1000, 3),
-            },
-        )
+        results = []
+        for i, (triplet, probs) in enumerate(zip(triplets, probs_all, strict=True)):
+            t_item = time.perf_counter()
+            order = np.argsort(-probs)
+            best = int(order[0])
+            confidence = float(probs[best])
+            novelty: float | None = None
+            if loaded.novelty is not None and scores is not None:
+                novelty = float(scores[i])
+                known = novelty <= loaded.novelty.threshold
+                threshold: float | None = loaded.novelty.threshold
+            else:  # a version learned before novelty models existed
+                known = confidence >= self.settings.rejection_threshold
+                threshold = None
+            self.answers.record(known)
+            kept = originals[i] if originals is not None else None
+            if kept is not None and sum(len(o) for o in kept) > limit:
+                kept = None  # a large upload: keep the small montage of what was used
+            rec_id = self._remember(
+                features[i],
+                triplet,
+                cats[best],
+                confidence,
+                loaded.version,
+                known=known,
+                originals=kept,
+            )
+            results.append(
+                RecognitionResult(
+                    label=cats[best],
+                    confidence=confidence,
+                    known=known,
+                    novelty=novelty,
+                    novelty_threshold=threshold,
+                    top_k=[Scored(cats[int(j)], float(probs[int(j)])) for j in order[:top_k]],
+                    model_version=loaded.version,
+                    recognition_id=rec_id,
+                    timings_ms={
+                        "decode": round(decode_ms, 3),
+                        # embed: the backbone call this request's views went through (shared
+                        # by its batch); batch_queue: waiting for that call to start.
+                        "embed": round(batch.embed_ms, 3),
+                        "batch_queue": round(batch.queue_ms, 3),
+                        "batch_size": batch.batch_size,
+                        "head": round(head_ms, 3),
+                        "novelty": round(novelty_ms, 3),
+                        "store": round((time.perf_counter() - t_item) * 1000, 3),
+                    },
+                )
+            )
+        return results
 
     def not_ready_message(self) -> str:
         return self.catalog.not_ready_message()

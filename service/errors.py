@@ -146,6 +146,15 @@ def _classify(exc: Exception) -> tuple[int, str, dict[str, str]]:
     return 500, "Internal server error", {}
 
 
+def item_problem(exc: Exception, where: str) -> dict[str, Any] | None:
+    """One batch item's error as a problem body, or None when it is no client error (a 5xx
+    fails the whole request instead: the item was fine, the service was not)."""
+    status, title, _ = _classify(exc)
+    if status >= 500 or status in (401, 403, 409, 429):
+        return None
+    return {"type": "about:blank", "title": title, "status": status, "detail": f"{where}: {exc}"}
+
+
 def install_handlers(app: FastAPI) -> None:
     """Map every domain error to a problem response, in this one place."""
 

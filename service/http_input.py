@@ -7,12 +7,14 @@ import binascii
 from dataclasses import dataclass
 from typing import TypeVar
 
+import numpy as np
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from service.errors import PayloadTooLarge, ServiceError, Unprocessable, UnsupportedMediaType
+from service.settings import Settings
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -127,3 +129,24 @@ def int_field(value: str | int | None, name: str, default: int) -> int:
         return int(value)
     except (TypeError, ValueError) as exc:
         raise Unprocessable(f"{name} must be an integer, got {value!r}") from exc
+
+
+def check_point_count(count: int, settings: Settings) -> None:
+    if count > settings.max_cloud_points:
+        raise PayloadTooLarge(
+            f"too many points: got {count}, the limit is {settings.max_cloud_points} "
+            "(downsample the cloud, e.g. a voxel grid)"
+        )
+    if count < settings.min_cloud_points:
+        raise Unprocessable(
+            f"too few points: got {count}, need at least {settings.min_cloud_points} "
+            "(is the object segmented correctly?)"
+        )
+
+
+def points_from_json(rows: list[list[float]], settings: Settings) -> np.ndarray:
+    check_point_count(len(rows), settings)
+    if any(len(row) != 3 for row in rows):
+        bad = next(i for i, row in enumerate(rows) if len(row) != 3)
+        raise Unprocessable(f"points[{bad}]: expected [x, y, z], got {len(rows[bad])} values")
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 3)

@@ -106,6 +106,31 @@ class Recognition(BaseModel):
     timings_ms: dict[str, float]
 
 
+class BatchItemIn(BaseModel):
+    """One object of a frame: three base64 views, or a segmented point cloud."""
+
+    model_config = ConfigDict(extra="forbid")
+    views: list[str] | None = Field(None, description="base64 PNG/JPEG: view_0, view_1, view_2")
+    points: list[list[float]] | None = Field(None, description="[[x, y, z], ...]")
+
+
+class RecognizeBatchIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    items: list[BatchItemIn] = Field(..., min_length=1)
+    top_k: int = Field(3, ge=1, description="how many ranked labels to return per item")
+
+
+class BatchItemOut(BaseModel):
+    """Exactly one of ``result`` and ``error``."""
+
+    result: Recognition | None = None
+    error: Problem | None = Field(None, description="why this item was not recognized")
+
+
+class RecognizeBatchOut(BaseModel):
+    items: list[BatchItemOut] = Field(..., description="in the order of the request's items")
+
+
 JobStatus = Literal["queued", "running", "succeeded", "failed"]
 JobOutcome = Literal["learned", "waiting_for_second_category", "nothing_to_learn"]
 

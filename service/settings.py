@@ -83,6 +83,8 @@ class Settings(BaseSettings):
     most this big (no encoding on the writer thread; ``correct`` by id then stores originals a
     new backbone can re-embed); larger ones, and point clouds, keep the S x 3S grey montage of
     the preprocessed views. 0: always the montage."""
+    max_batch_items: int = Field(16, ge=1, le=256)
+    """Most objects one ``POST /v1/recognize/batch`` may carry (422 above)."""
     holdout_every: int = Field(5, ge=0, le=1000)
     """Every this-many-th example of a category (the 5th, 10th, ...) is held out: no version
     trains on it, and candidates are scored on it (0: hold nothing out, gate nothing)."""

@@ -22,8 +22,8 @@ from models.den import MAX_CATEGORY_NAME
 from service.auth import ReadRole, TeachRole
 from service.core import RecognitionResult, request_digest
 from service.deps import ServiceDep
-from service.errors import PayloadTooLarge, Unprocessable
-from service.http_input import parse_json, require_media
+from service.errors import Unprocessable
+from service.http_input import check_point_count, parse_json, points_from_json, require_media
 from service.routers.common import (
     ERRORS,
     JSON,
@@ -65,26 +65,13 @@ class CloudBody:
     top_k: int | None = None
 
 
-def _check_count(count: int, settings: Settings) -> None:
-    if count > settings.max_cloud_points:
-        raise PayloadTooLarge(
-            f"too many points: got {count}, the limit is {settings.max_cloud_points} "
-            "(downsample the cloud, e.g. a voxel grid)"
-        )
-    if count < settings.min_cloud_points:
-        raise Unprocessable(
-            f"too few points: got {count}, need at least {settings.min_cloud_points} "
-            "(is the object segmented correctly?)"
-        )
-
-
 def points_from_raw(raw: bytes, settings: Settings) -> np.ndarray:
     """Little-endian float32 x, y, z per point; N is the body length / 12."""
     if len(raw) % _FLOAT32_TRIPLE:
         raise Unprocessable(
             f"body is {len(raw)} bytes, not a multiple of 12: send N x 3 little-endian float32"
         )
-    _check_count(len(raw) // _FLOAT32_TRIPLE, settings)
+    check_point_count(len(raw) // _FLOAT32_TRIPLE, settings)
     return np.frombuffer(raw, dtype="<f4").reshape(-1, 3).astype(np.float64)
 
 
@@ -123,7 +110,7 @@ def points_from_npy(raw: bytes, settings: Settings) -> np.ndarray:
         raise Unprocessable(f"expected an (N, 3) array of points, got shape {shape}")
     if not names and dtype.kind not in "fiu":
         raise Unprocessable(f"points must be floats or integers, got dtype {dtype}")
-    _check_count(int(shape[0]), settings)
+    check_point_count(int(shape[0]), settings)
     try:
         array = np.load(io.BytesIO(raw), allow_pickle=False)
     except Exception as exc:  # the same zoo, from the same header parser
@@ -131,14 +118,6 @@ def points_from_npy(raw: bytes, settings: Settings) -> np.ndarray:
     if names:
         array = np.stack([array["x"], array["y"], array["z"]], axis=1)
     return np.asarray(array, dtype=np.float64)
-
-
-def points_from_json(rows: list[list[float]], settings: Settings) -> np.ndarray:
-    _check_count(len(rows), settings)
-    if any(len(row) != 3 for row in rows):
-        bad = next(i for i, row in enumerate(rows) if len(row) != 3)
-        raise Unprocessable(f"points[{bad}]: expected [x, y, z], got {len(rows[bad])} values")
-    return np.asarray(rows, dtype=np.float64).reshape(-1, 3)
 
 
 async def read_cloud(request: Request, settings: Settings, model: type[Any]) -> CloudBody:
@@ -149,7 +128,7 @@ async def read_cloud(request: Request, settings: Settings, model: type[Any]) -> 
         # instead of after seconds of parsing (the exact count is checked after parsing).
         rough = raw.count(b"[") - 1
         if rough > settings.max_cloud_points:
-            _check_count(rough, settings)
+            check_point_count(rough, settings)
         body = await run_in_threadpool(parse_json, raw, model)
         points = await run_in_threadpool(points_from_json, body.points, settings)
         return CloudBody(points, getattr(body, "label", None), getattr(body, "top_k", None))

@@ -9,14 +9,16 @@ from fastapi import APIRouter, FastAPI, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
+from models.views import ViewTriplet
 from service.auth import ReadRole, TeachRole
 from service.core import RecognitionResult, request_digest
 from service.deps import ServiceDep
-from service.errors import Unprocessable
+from service.errors import Unprocessable, item_problem
 from service.http_input import (
     decode_b64_views,
     int_field,
     parse_json,
+    points_from_json,
     read_json,
     read_multipart,
     require_media,
@@ -31,9 +33,12 @@ from service.routers.common import (
     recognition_body,
 )
 from service.schemas import (
+    BatchItemOut,
     CorrectIn,
     Problem,
     Recognition,
+    RecognizeBatchIn,
+    RecognizeBatchOut,
     RecognizeIn,
     TeachAccepted,
     TeachIn,
@@ -81,7 +86,7 @@ def document_json_bodies(app: FastAPI) -> None:
             return app.openapi_schema
         schema = build()
         components = schema.setdefault("components", {}).setdefault("schemas", {})
-        for model in (RecognizeIn, TeachIn, CorrectIn):
+        for model in (RecognizeIn, TeachIn, CorrectIn, RecognizeBatchIn):
             body = model.model_json_schema(ref_template="#/components/schemas/{model}")
             for name, sub in body.pop("$defs", {}).items():
                 components.setdefault(name, sub)
@@ -130,6 +135,77 @@ async def recognize(
         return service.recognize(triplet, top_k=k, decode_ms=decode_ms, originals=images)
 
     return recognition_body(await run_in_threadpool(work))
+
+
+@router.post(
+    "/recognize/batch",
+    operation_id="recognizeBatch",
+    response_model=RecognizeBatchOut,
+    responses=ERRORS,
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {JSON: {"schema": {"$ref": "#/components/schemas/RecognizeBatchIn"}}},
+        }
+    },
+    summary="Recognize several objects of one frame in one call (views or point clouds)",
+)
+async def recognize_batch(
+    request: Request, service: ServiceDep, _role: ReadRole
+) -> RecognizeBatchOut:
+    """Items go through the backbone together and are answered in order; a bad item gets its
+    own ``error`` (a problem body) and the others are still recognized."""
+    require_media(request, (JSON,))
+    settings = service.settings
+    raw = await request.body()
+    # A cheap bound before parsing: every item holds "views" or "points".
+    if raw.count(b'"views"') + raw.count(b'"points"') > settings.max_batch_items:
+        raise Unprocessable(f"items: at most {settings.max_batch_items} items per request")
+    body = await run_in_threadpool(parse_json, raw, RecognizeBatchIn)
+    if len(body.items) > settings.max_batch_items:
+        raise Unprocessable(f"items: at most {settings.max_batch_items} items per request")
+
+    def work() -> RecognizeBatchOut:
+        t0 = time.perf_counter()
+        triplets: list[ViewTriplet] = []
+        originals: list[list[bytes] | None] = []
+        where: list[int] = []
+        errors: dict[int, Problem] = {}
+        for i, item in enumerate(body.items):
+            at = f"items[{i}]"
+            try:
+                if (item.views is None) == (item.points is None):
+                    raise Unprocessable("send exactly one of views or points")
+                if item.views is not None:
+                    images = decode_b64_views(item.views, settings.max_image_bytes, "views")
+                    triplets.append(service.triplet_from_images(images))
+                    originals.append(images)
+                else:
+                    assert item.points is not None
+                    points = points_from_json(item.points, settings)
+                    triplets.append(service.triplet_from_points(points))
+                    originals.append(None)
+                where.append(i)
+            except Exception as exc:
+                problem = item_problem(exc, at)
+                if problem is None:
+                    raise
+                errors[i] = Problem.model_validate({**problem, "instance": request.url.path})
+        decode_ms = (time.perf_counter() - t0) * 1000
+        results = service.recognize_many(
+            triplets, top_k=body.top_k, decode_ms=decode_ms, originals=originals
+        )
+        answered = dict(zip(where, results, strict=True))
+        return RecognizeBatchOut(
+            items=[
+                BatchItemOut(result=recognition_body(answered[i]))
+                if i in answered
+                else BatchItemOut(error=errors[i])
+                for i in range(len(body.items))
+            ]
+        )
+
+    return await run_in_threadpool(work)
 
 
 @router.post(

@@ -1,0 +1,82 @@
+"""POST /v1/recognize/batch: several objects of one frame in one call, answered in order."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from fastapi.testclient import TestClient
+
+from models.evaluation.synthetic import FAMILIES, instance_points
+from tests.faults.processes import synthetic_triplet
+from tests.service.conftest import ADMIN, READ, b64, multipart, run_worker
+from tests.service.test_changes import teach_synthetic
+
+
+def learned(client: TestClient) -> None:
+    for i, label in enumerate(["ring", "box", "cone"]):
+        teach_synthetic(client, label, i)
+    run_worker(client)
+
+
+def test_items_are_answered_in_order_with_per_item_errors(client: TestClient) -> None:
+    learned(client)
+    items: list[dict[str, Any]] = [
+        {"views": b64(synthetic_triplet(1, 3))},
+        {"views": ["not base64!", "x", "y"]},
+        {"views": b64(synthetic_triplet(0, 3))},
+        {"views": b64(synthetic_triplet(2, 3))[:2]},
+        {},
+    ]
+    r = client.post("/v1/recognize/batch", json={"items": items, "top_k": 2}, headers=READ)
+    assert r.status_code == 200, r.text
+    out = r.json()["items"]
+    assert len(out) == 5
+    singles = [
+        client.post("/v1/recognize", files=multipart(synthetic_triplet(c, 3)), headers=READ)
+        for c in (1, 0)
+    ]
+    for got, single in zip([out[0], out[2]], singles, strict=True):
+        assert got["error"] is None
+        assert got["result"]["label"] == single.json()["label"]
+        assert len(got["result"]["top_k"]) == 2 and got["result"]["recognition_id"]
+        assert got["result"]["timings_ms"]["batch_size"] >= 2  # one backbone call for both
+    assert out[1]["result"] is None and out[1]["error"]["status"] == 422
+    assert out[1]["error"]["detail"].startswith("items[1]: views[0]: not valid base64")
+    assert "exactly 3 views" in out[3]["error"]["detail"]
+    assert "exactly one of views or points" in out[4]["error"]["detail"]
+    # Every answered item was kept and can be corrected by its id.
+    rec = out[0]["result"]["recognition_id"]
+    assert client.get(f"/v1/recognitions/{rec}/views.png", headers=READ).status_code == 200
+
+
+def test_point_clouds_and_limits(make_client: Any) -> None:
+    client = make_client(max_batch_items=3)
+    learned(client)
+    family = next(iter(FAMILIES))
+    cloud = instance_points(family, 0, view=0).astype(np.float32).tolist()
+    r = client.post(
+        "/v1/recognize/batch",
+        json={"items": [{"points": cloud}, {"points": [[0.0, 0.0, 0.0]]}]},
+        headers=READ,
+    )
+    assert r.status_code == 200, r.text
+    first, second = r.json()["items"]
+    assert first["result"]["label"] in {"ring", "box", "cone"}
+    assert second["error"]["status"] in (413, 422) and "too few points" in second["error"]["detail"]
+    too_many = {"items": [{"views": b64(synthetic_triplet(0))}] * 4}
+    r = client.post("/v1/recognize/batch", json=too_many, headers=READ)
+    assert r.status_code == 422 and "at most 3 items" in r.json()["detail"]
+    assert client.post("/v1/recognize/batch", json={"items": []}, headers=READ).status_code == 422
+    r = client.post("/v1/recognize/batch", json={"items": [{"views": []}], "x": 1}, headers=READ)
+    assert r.status_code == 422
+    assert client.post("/v1/recognize/batch", json={"items": [{}]}).status_code == 401
+    r = client.post("/v1/recognize/batch", json={"items": [{}]}, headers=ADMIN)
+    assert r.status_code == 200
+
+
+def test_no_model_yet_is_one_409(client: TestClient) -> None:
+    r = client.post(
+        "/v1/recognize/batch", json={"items": [{"views": b64(synthetic_triplet(0))}]}, headers=READ
+    )
+    assert r.status_code == 409 and "teach" in r.json()["detail"]
