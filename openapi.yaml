@@ -1,5 +1,45 @@
 components:
   schemas:
+    BatchItemIn:
+      additionalProperties: false
+      description: 'One object of a frame: three base64 views, or a segmented point cloud.'
+      properties:
+        points:
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          default: null
+          description: '[[x, y, z], ...]'
+          title: Points
+        views:
+          anyOf:
+          - items:
+              type: string
+            type: array
+          - type: 'null'
+          default: null
+          description: 'base64 PNG/JPEG: view_0, view_1, view_2'
+          title: Views
+      title: BatchItemIn
+      type: object
+    BatchItemOut:
+      description: Exactly one of ``result`` and ``error``.
+      properties:
+        error:
+          anyOf:
+          - $ref: '#/components/schemas/Problem'
+          - type: 'null'
+          description: why this item was not recognized
+        result:
+          anyOf:
+          - $ref: '#/components/schemas/Recognition'
+          - type: 'null'
+      title: BatchItemOut
+      type: object
     Category:
       properties:
         created_at:
@@ -887,6 +927,37 @@ components:
       required:
       - recognitions
       title: RecognitionList
+      type: object
+    RecognizeBatchIn:
+      additionalProperties: false
+      properties:
+        items:
+          items:
+            $ref: '#/components/schemas/BatchItemIn'
+          minItems: 1
+          title: Items
+          type: array
+        top_k:
+          default: 3
+          description: how many ranked labels to return per item
+          minimum: 1
+          title: Top K
+          type: integer
+      required:
+      - items
+      title: RecognizeBatchIn
+      type: object
+    RecognizeBatchOut:
+      properties:
+        items:
+          description: in the order of the request's items
+          items:
+            $ref: '#/components/schemas/BatchItemOut'
+          title: Items
+          type: array
+      required:
+      - items
+      title: RecognizeBatchOut
       type: object
     RecognizeIn:
       additionalProperties: false
@@ -2848,6 +2919,85 @@ paths:
       security:
       - HTTPBearer: []
       summary: Recognize one object from a view triplet
+      tags:
+      - objects
+  /v1/recognize/batch:
+    post:
+      description: 'Items go through the backbone together and are answered in order; a bad item gets
+        its
+
+        own ``error`` (a problem body) and the others are still recognized.'
+      operationId: recognizeBatch
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/RecognizeBatchIn'
+        required: true
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/RecognizeBatchOut'
+          description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: Recognize several objects of one frame in one call (views or point clouds)
       tags:
       - objects
   /v1/recognize/cloud:

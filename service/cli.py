@@ -311,27 +311,42 @@ def _usage(message: str) -> int:
 def cmd_recognize(args: argparse.Namespace) -> int:
     if (args.cloud is None) == (not args.views):
         return _usage("den3d recognize: give three view images or --cloud FILE (not both)")
-    if args.views and len(args.views) != 3:
-        return _usage(f"den3d recognize: expected 3 view images, got {len(args.views)}")
+    show = _show_recognition
+    if args.views and len(args.views) % 3:
+        return _usage(f"den3d recognize: expected 3 view images per object, got {len(args.views)}")
+    if len(args.views) > 3:  # several objects: one POST /v1/recognize/batch
+        triplets = [args.views[i : i + 3] for i in range(0, len(args.views), 3)]
 
-    def show(r: Any) -> None:
-        ranked = ", ".join(f"{s.label} {s.score:.2f}" for s in r.top_k)
-        if r.known:
-            print(f"{r.label}  (confidence {r.confidence:.2f}, model v{r.model_version})")
-        else:
-            print(
-                f"unknown object: best guess {r.label!r} at confidence {r.confidence:.2f} "
-                f"(model v{r.model_version}); teach it with `den3d teach LABEL ...`"
-            )
-        print(f"  top {len(r.top_k)}: {ranked}")
-        if r.recognition_id:
-            print(f"  recognition {r.recognition_id}")
+        def show_all(items: Any) -> None:
+            for n, item in enumerate(items):
+                print(f"object {n}:")
+                if item.error is not None:
+                    print(f"  not recognized: {item.error.detail}")
+                else:
+                    show(item.result)
 
+        return _run_client_command(
+            args, lambda c: c.recognize_batch(triplets, top_k=args.top_k), show_all
+        )
     return _run_client_command(
         args,
         lambda c: c.recognize(args.views or None, cloud=args.cloud, top_k=args.top_k),
         show,
     )
+
+
+def _show_recognition(r: Any) -> None:
+    ranked = ", ".join(f"{s.label} {s.score:.2f}" for s in r.top_k)
+    if r.known:
+        print(f"{r.label}  (confidence {r.confidence:.2f}, model v{r.model_version})")
+    else:
+        print(
+            f"unknown object: best guess {r.label!r} at confidence {r.confidence:.2f} "
+            f"(model v{r.model_version}); teach it with `den3d teach LABEL ...`"
+        )
+    print(f"  top {len(r.top_k)}: {ranked}")
+    if r.recognition_id:
+        print(f"  recognition {r.recognition_id}")
 
 
 def cmd_teach(args: argparse.Namespace) -> int:
@@ -722,8 +737,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.set_defaults(func=cmd_reembed)
 
-    rc = sub.add_parser("recognize", help="recognize an object (3 view images or --cloud)")
-    rc.add_argument("views", nargs="*", help="view_0 view_1 view_2 (PNG/JPEG)")
+    rc = sub.add_parser(
+        "recognize", help="recognize objects (3 view images each: more than 3 = one batch call)"
+    )
+    rc.add_argument("views", nargs="*", help="view_0 view_1 view_2 (PNG/JPEG), per object")
     rc.add_argument("--cloud", help="a point cloud: .npy (N x 3) or raw little-endian float32")
     rc.add_argument("--top-k", type=int, default=3, help="ranked labels to return (default 3)")
     _add_client_arguments(rc)

@@ -49,6 +49,7 @@ import numpy as np
 from pydantic import BaseModel, ValidationError
 
 from service.schemas import (
+    BatchItemOut,
     Category,
     CategoryList,
     Change,
@@ -65,6 +66,7 @@ from service.schemas import (
     RecentRecognition,
     Recognition,
     RecognitionList,
+    RecognizeBatchOut,
     TeachAccepted,
 )
 
@@ -236,6 +238,24 @@ def _recognize(
         )
     assert views is not None
     return _Request("POST", "/v1/recognize", params={"top_k": top_k}, files=multipart_views(views))
+
+
+#: One object of a batch: 3 views (bytes or paths), or an (N, 3) array of points.
+BatchItem = Sequence[ViewSource] | np.ndarray
+
+
+def _recognize_batch(items: Sequence[BatchItem], top_k: int) -> _Request:
+    if not items:
+        raise ValueError("recognize_batch needs at least one item")
+    body: list[dict[str, Any]] = []
+    for item in items:
+        if isinstance(item, np.ndarray):
+            if item.ndim != 2 or item.shape[1] != 3:
+                raise ValueError(f"a point-cloud item must be (N, 3), got {item.shape}")
+            body.append({"points": np.asarray(item, dtype=np.float64).tolist()})
+        else:
+            body.append(json_examples([item])[0])
+    return _Request("POST", "/v1/recognize/batch", json={"items": body, "top_k": top_k})
 
 
 def _teach(
@@ -498,6 +518,11 @@ class Den3dClient:
         """Recognize one object from 3 views (bytes or paths) or a point cloud."""
         return self._call(_recognize(views, cloud, top_k), Recognition)
 
+    def recognize_batch(self, items: Sequence[BatchItem], *, top_k: int = 3) -> list[BatchItemOut]:
+        """Several objects of one frame in one call (each 3 views or an (N, 3) point array),
+        answered in order: each has a ``result`` or its own ``error``."""
+        return self._call(_recognize_batch(items, top_k), RecognizeBatchOut).items
+
     def teach(
         self,
         label: str,
@@ -719,6 +744,11 @@ class AsyncDen3dClient:
         top_k: int = 3,
     ) -> Recognition:
         return await self._call(_recognize(views, cloud, top_k), Recognition)
+
+    async def recognize_batch(
+        self, items: Sequence[BatchItem], *, top_k: int = 3
+    ) -> list[BatchItemOut]:
+        return (await self._call(_recognize_batch(items, top_k), RecognizeBatchOut)).items
 
     async def teach(
         self,

@@ -80,3 +80,17 @@ def test_no_model_yet_is_one_409(client: TestClient) -> None:
         "/v1/recognize/batch", json={"items": [{"views": b64(synthetic_triplet(0))}]}, headers=READ
     )
     assert r.status_code == 409 and "teach" in r.json()["detail"]
+
+
+def test_the_client_sends_views_and_clouds_in_one_call(client: TestClient) -> None:
+    from service.client import Den3dClient
+
+    learned(client)
+    family = next(iter(FAMILIES))
+    den3d = Den3dClient(api_key=READ["Authorization"].split()[1], http=client)
+    items = den3d.recognize_batch(
+        [synthetic_triplet(1, 4), instance_points(family, 0, view=0).astype(np.float32)],
+        top_k=1,
+    )
+    assert [i.error for i in items] == [None, None]
+    assert items[0].result is not None and len(items[0].result.top_k) == 1

@@ -43,7 +43,7 @@ def test_write_json_creates_the_folder(tmp_path: Path) -> None:
 
 def test_bench_has_every_target() -> None:
     parser = build_parser()
-    for target in ("service", "recognize", "learn", "backbone"):
+    for target in ("service", "recognize", "learn", "backbone", "batch"):
         args = parser.parse_args([target])
         assert callable(args.func)
     args = parser.parse_args(["recognize", "--clients", "1,4,8", "--compare"])
@@ -180,6 +180,27 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
     assert [m["category"] for m in learn["milestones"]] == [2, 3]
     assert all(m["teach_to_active_s"] > 0 for m in learn["milestones"])
     assert learn["worker_peak_rss_mb"] > 50  # a real worker process with torch loaded
+    out = tmp_path / "batch.json"
+    args = parser.parse_args(
+        [
+            "batch",
+            "--data-dir",
+            str(coil20),
+            "--categories",
+            "2",
+            "--items",
+            "3",
+            "--rounds",
+            "2",
+            "--warmup",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
+    assert args.func(args) == 0
+    batch = json.loads(out.read_text())
+    assert batch["errors"] == 0 and batch["batch_median_ms"] > 0 and batch["ratio"] > 0
 
 
 def test_bench_args_namespace_is_plain() -> None:

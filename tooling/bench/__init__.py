@@ -1,4 +1,4 @@
-"""``den3d bench service|recognize|learn|backbone``: the benchmarks, one module per target.
+"""``den3d bench service|recognize|learn|backbone|batch``: the benchmarks, one module per target.
 
 :mod:`tooling.bench.common` holds ``bench service`` and the helpers every target shares (a real
 ``den3d serve`` on loopback, latency summaries, tables, JSON). ``den3d bench ...`` calls
@@ -19,6 +19,7 @@ TARGETS: dict[str, tuple[str, str]] = {
     "recognize": ("tooling.bench.recognize", "recognize latency, throughput, breakdown"),
     "learn": ("tooling.bench.learn", "teach-to-active seconds and worker peak memory"),
     "backbone": ("tooling.bench.backbone", "backbone runtimes: latency and agreement"),
+    "batch": ("tooling.bench.batch", "one recognize/batch call of N against N single calls"),
 }
 
 
