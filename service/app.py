@@ -102,6 +102,7 @@ async def _start(app: FastAPI, settings: Settings, backbone: Backbone | None) ->
     catalog = Catalog(sessions, database.engine)
     service = Den3dService(settings, bb, sessions, registry, catalog=catalog)
     service.recognition_log.on_drop = metrics.recognitions_dropped.inc
+    service.admission.on_refuse.append(metrics.recognitions_refused.inc)
     service.answers.on_answer = lambda known: metrics.recognitions.labels(
         "true" if known else "false"
     ).inc()

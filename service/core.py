@@ -26,6 +26,7 @@ from models.backbone import Backbone
 from models.den import validate_category_name
 from models.errors import ImageDecodeError, LearningError
 from models.views import ViewTriplet
+from service.admission import Admission
 from service.batching import MicroBatcher
 from service.catalog import Catalog, activate_version
 from service.changes import ChangeDesk
@@ -170,6 +171,7 @@ class Den3dService:
         self.catalog = catalog if catalog is not None else Catalog(session_factory)
         self.changes = ChangeDesk(session_factory, validate_label)
         self.shadow: ShadowScorer | None = None
+        self.admission = Admission(settings.recognize_max_in_flight)
         # Recognitions are stored after the answer (service/recognition_log.py) unless the
         # settings say recognize must not answer without storing.
         self.answers = AnswerWindow()

@@ -74,6 +74,12 @@ class Metrics:
             ["known"],
             registry=self.registry,
         )
+        self.recognitions_refused = Counter(
+            "den3d_recognize_refused_total",
+            "Recognize requests answered 503 at once because DEN3D_RECOGNIZE_MAX_IN_FLIGHT "
+            "recognitions were already in flight (load shed, service/admission.py)",
+            registry=self.registry,
+        )
         self.recognitions_dropped = Counter(
             "den3d_recognitions_not_stored_total",
             "Recognitions not kept for correct: write-behind queue full or the database "

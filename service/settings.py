@@ -83,6 +83,9 @@ class Settings(BaseSettings):
     most this big (no encoding on the writer thread; ``correct`` by id then stores originals a
     new backbone can re-embed); larger ones, and point clouds, keep the S x 3S grey montage of
     the preprocessed views. 0: always the montage."""
+    recognize_max_in_flight: int = Field(32, ge=0, le=100_000)
+    """Recognitions (batch items count one each) an API process works on at once; the next
+    is answered 503 with Retry-After at once instead of queueing (0: no limit)."""
     max_batch_items: int = Field(16, ge=1, le=256)
     """Most objects one ``POST /v1/recognize/batch`` may carry (422 above)."""
     holdout_every: int = Field(5, ge=0, le=1000)

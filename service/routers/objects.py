@@ -113,6 +113,11 @@ async def recognize(
     _role: ReadRole,
     top_k: int | None = Query(None, ge=1, description="overrides the body's top_k"),
 ) -> Recognition:
+    with service.admission.slot():  # 503 at once when too many are in flight
+        return await _recognize(request, service, top_k)
+
+
+async def _recognize(request: Request, service: ServiceDep, top_k: int | None) -> Recognition:
     mt = require_media(request, (MULTIPART, JSON))
     max_bytes = service.settings.max_image_bytes
     if mt == JSON:
@@ -164,6 +169,14 @@ async def recognize_batch(
     body = await run_in_threadpool(parse_json, raw, RecognizeBatchIn)
     if len(body.items) > settings.max_batch_items:
         raise Unprocessable(f"items: at most {settings.max_batch_items} items per request")
+    with service.admission.slot(len(body.items)):
+        return await _recognize_batch(request, service, body)
+
+
+async def _recognize_batch(
+    request: Request, service: ServiceDep, body: RecognizeBatchIn
+) -> RecognizeBatchOut:
+    settings = service.settings
 
     def work() -> RecognizeBatchOut:
         t0 = time.perf_counter()
