@@ -43,7 +43,7 @@ def test_write_json_creates_the_folder(tmp_path: Path) -> None:
 
 def test_bench_has_every_target() -> None:
     parser = build_parser()
-    for target in ("service", "recognize", "learn", "backbone", "batch"):
+    for target in ("service", "recognize", "learn", "backbone", "batch", "overload"):
         args = parser.parse_args([target])
         assert callable(args.func)
     args = parser.parse_args(["recognize", "--clients", "1,4,8", "--compare"])
@@ -201,6 +201,33 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
     assert args.func(args) == 0
     batch = json.loads(out.read_text())
     assert batch["errors"] == 0 and batch["batch_median_ms"] > 0 and batch["ratio"] > 0
+    out = tmp_path / "overload.json"
+    args = parser.parse_args(
+        [
+            "overload",
+            "--data-dir",
+            str(coil20),
+            "--categories",
+            "2",
+            "--requests",
+            "5",
+            "--capacity-clients",
+            "2",
+            "--capacity-s",
+            "1",
+            "--senders",
+            "4",
+            "--duration-s",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
+    assert args.func(args) == 0
+    overload = json.loads(out.read_text())
+    assert overload["capacity_per_s"] > 0 and overload["errors"] == 0
+    assert overload["accepted"] + overload["refused"] > 0
+    assert overload["examples_stored"] == overload["taught_during_overload"]
 
 
 def test_bench_args_namespace_is_plain() -> None:

@@ -1,4 +1,5 @@
-"""``den3d bench service|recognize|learn|backbone|batch``: the benchmarks, one module per target.
+"""``den3d bench TARGET``: the benchmarks, one module per target (service, recognize, learn,
+backbone, batch, overload).
 
 :mod:`tooling.bench.common` holds ``bench service`` and the helpers every target shares (a real
 ``den3d serve`` on loopback, latency summaries, tables, JSON). ``den3d bench ...`` calls
@@ -20,6 +21,7 @@ TARGETS: dict[str, tuple[str, str]] = {
     "learn": ("tooling.bench.learn", "teach-to-active seconds and worker peak memory"),
     "backbone": ("tooling.bench.backbone", "backbone runtimes: latency and agreement"),
     "batch": ("tooling.bench.batch", "one recognize/batch call of N against N single calls"),
+    "overload": ("tooling.bench.overload", "recognize at 2x capacity: load shed, nothing lost"),
 }
 
 

@@ -1,0 +1,256 @@
+"""``den3d bench overload``: recognize offered at twice the measured capacity (issue 13).
+
+On a real server on loopback with default settings, in one run:
+
+1. unloaded: one client, sequential recognize; its p99 is the yardstick;
+2. capacity: ``--capacity-clients`` closed-loop clients; served recognitions per second;
+3. overload: open-loop senders offering ``--factor`` x capacity for ``--duration-s``, while a
+   teacher stores examples; every answer is classified: 200 (accepted), 503 with Retry-After
+   (refused by load shedding), anything else (an error).
+
+Targets: accepted p99 <= 2x the unloaded p99, refusals answered fast, 0 other errors, and every
+example taught during the overload stored and learned afterwards. The client runs on the same
+machine and its CPU is part of the load: the printed client CPU share says how much.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from service.client import json_examples, multipart_views
+from tooling.bench.common import (
+    coil20_views,
+    latency_summary,
+    print_table,
+    real_server,
+    write_json,
+)
+
+P99_RATIO_TARGET = 2.0
+
+
+def _body(views: list[bytes]) -> tuple[bytes, str]:
+    request = httpx.Request("POST", "http://x/v1/recognize", files=multipart_views(views))
+    return request.read(), request.headers["Content-Type"]
+
+
+def _closed_loop(
+    url: str, headers: dict[str, str], bodies: list[tuple[bytes, str]], clients: int, s: float
+) -> float:
+    done = [0] * clients
+    stop = time.monotonic() + s
+
+    def client(i: int) -> None:
+        with httpx.Client(base_url=url, headers=headers, timeout=30) as c:
+            n = 0
+            while time.monotonic() < stop:
+                content, media = bodies[(i + n) % len(bodies)]
+                r = c.post("/v1/recognize", content=content, headers={"Content-Type": media})
+                done[i] += r.status_code == 200
+                n += 1
+
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return sum(done) / s
+
+
+def _open_loop(
+    url: str,
+    headers: dict[str, str],
+    bodies: list[tuple[bytes, str]],
+    rate: float,
+    senders: int,
+    seconds: float,
+) -> dict[str, list[Any]]:
+    """``senders`` threads, each firing at ``rate / senders`` per second on its own schedule
+    (sent at once when behind: the offered load does not wait for answers)."""
+    out: dict[str, list[Any]] = {"accepted": [], "refused": [], "errors": []}
+    lock = threading.Lock()
+    start = time.monotonic() + 0.2
+    period = senders / rate
+
+    def sender(i: int) -> None:
+        slot = start + period * i / senders
+        n = 0
+        with httpx.Client(base_url=url, headers=headers, timeout=30) as c:
+            while slot < start + seconds:
+                wait = slot - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                content, media = bodies[(i + n) % len(bodies)]
+                t0 = time.monotonic()
+                value: float | str
+                try:
+                    r = c.post("/v1/recognize", content=content, headers={"Content-Type": media})
+                    ms = (time.monotonic() - t0) * 1000
+                    if r.status_code == 200:
+                        kind, value = "accepted", ms
+                    elif r.status_code == 503 and r.headers.get("Retry-After"):
+                        kind, value = "refused", ms
+                    else:
+                        kind, value = "errors", f"{r.status_code}: {r.text[:120]}"
+                except httpx.HTTPError as exc:
+                    kind, value = "errors", f"{type(exc).__name__}: {exc}"
+                with lock:
+                    out[kind].append(value)
+                slot += period
+                n += 1
+
+    threads = [threading.Thread(target=sender, args=(i,)) for i in range(senders)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    root = Path(args.data_dir)
+    if not (root / "obj1__0.png").exists():
+        raise SystemExit(f"COIL-20 images not found in {root}")
+    objects = list(range(1, args.categories + 1))
+    bodies = [_body(coil20_views(root, objects[i % len(objects)], 3 + i % 20)) for i in range(40)]
+    result: dict[str, Any] = {"load_before": os.getloadavg()[0]}
+    cpu0 = time.process_time()
+    with real_server() as server, server.client() as client:
+        for obj in objects:
+            body = {
+                "label": f"obj{obj}",
+                "examples": json_examples([coil20_views(root, obj, s) for s in (0, 6, 12)]),
+            }
+            client.post("/v1/teach?wait=true", json=body).raise_for_status()
+        server.wait_active(client, len(objects) - 1)
+        for content, media in bodies[:5]:  # warm-up
+            client.post("/v1/recognize", content=content, headers={"Content-Type": media})
+        unloaded = []
+        for i in range(args.requests):
+            content, media = bodies[i % len(bodies)]
+            t0 = time.monotonic()
+            r = client.post("/v1/recognize", content=content, headers={"Content-Type": media})
+            r.raise_for_status()
+            unloaded.append((time.monotonic() - t0) * 1000)
+        capacity = _closed_loop(
+            server.url, server.headers, bodies, args.capacity_clients, args.capacity_s
+        )
+        before = {
+            c["name"]: c["example_count"] for c in client.get("/v1/categories").json()["categories"]
+        }
+        taught: list[int] = []
+        stop = threading.Event()
+
+        def teacher() -> None:  # learning must not lose anything while recognize is shed
+            with server.client() as c:
+                n = 0
+                while not stop.is_set():
+                    obj = objects[n % len(objects)]
+                    body = {
+                        "label": f"obj{obj}",
+                        "examples": json_examples([coil20_views(root, obj, 15 + n % 8)]),
+                    }
+                    taught.append(c.post("/v1/teach", json=body).status_code)
+                    n += 1
+                    stop.wait(1.0)
+
+        teach_thread = threading.Thread(target=teacher)
+        teach_thread.start()
+        t_over = time.monotonic()
+        over = _open_loop(
+            server.url,
+            server.headers,
+            bodies,
+            args.factor * capacity,
+            args.senders,
+            args.duration_s,
+        )
+        over_s = time.monotonic() - t_over
+        stop.set()
+        teach_thread.join()
+        # Everything taught during the overload is stored and then learned.
+        deadline = time.monotonic() + 300
+        while (
+            client.get("/v1/jobs?status=queued").json()["jobs"]
+            or client.get("/v1/jobs?status=running").json()["jobs"]
+        ):
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        after = {
+            c["name"]: c["example_count"] for c in client.get("/v1/categories").json()["categories"]
+        }
+        pending = sum(1 for j in client.get("/v1/jobs?status=failed").json()["jobs"])
+    cpu = time.process_time() - cpu0
+    stored = sum(after.values()) - sum(before.values())
+    un = latency_summary(unloaded)
+    acc = latency_summary(over["accepted"])
+    ref = latency_summary(over["refused"])
+    offered = len(over["accepted"]) + len(over["refused"]) + len(over["errors"])
+    ratio = acc["p99"] / un["p99"] if over["accepted"] else None
+    result.update(
+        {
+            "unloaded_ms": un,
+            "capacity_per_s": round(capacity, 1),
+            "offered_per_s": round(offered / over_s, 1),
+            "accepted": len(over["accepted"]),
+            "refused": len(over["refused"]),
+            "errors": len(over["errors"]),
+            "error_samples": over["errors"][:5],
+            "accepted_ms": acc,
+            "refused_ms": ref,
+            "accepted_p99_ratio": None if ratio is None else round(ratio, 2),
+            "taught_during_overload": len(taught),
+            "teach_answers": sorted(set(taught)),
+            "examples_stored": stored,
+            "failed_jobs": pending,
+            "client_cpu_share_of_machine": round(cpu / (time.monotonic() - t_over) / 2, 2),
+        }
+    )
+    met = (
+        ratio is not None
+        and ratio <= P99_RATIO_TARGET
+        and not over["errors"]
+        and stored == len(taught)
+        and set(taught) <= {202}
+        and pending == 0
+    )
+    result["target_met"] = met
+    print_table(
+        ["figure", "value"],
+        [
+            ["unloaded p50 / p99 ms", f"{un['p50']:.1f} / {un['p99']:.1f}"],
+            ["capacity (closed loop)", f"{capacity:.1f}/s"],
+            ["offered", f"{offered / over_s:.1f}/s ({args.factor}x)"],
+            [
+                "accepted / refused / errors",
+                f"{len(over['accepted'])} / {len(over['refused'])} / {len(over['errors'])}",
+            ],
+            ["accepted p50 / p99 ms", f"{acc.get('p50', 0):.1f} / {acc.get('p99', 0):.1f}"],
+            ["accepted p99 / unloaded p99", f"{ratio:.2f}x (target <= 2x)" if ratio else "-"],
+            ["refused p50 / p99 ms", f"{ref.get('p50', 0):.1f} / {ref.get('p99', 0):.1f}"],
+            ["taught during overload / stored", f"{len(taught)} / {stored}"],
+        ],
+    )
+    print("target:", "met" if met else "MISSED")
+    write_json(args.out, result)
+    return 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-dir", default="../shared/datasets/coil-20", help="COIL-20 folder")
+    p.add_argument("--categories", type=int, default=5)
+    p.add_argument("--requests", type=int, default=100, help="unloaded sequential requests")
+    p.add_argument("--capacity-clients", type=int, default=8)
+    p.add_argument("--capacity-s", type=float, default=8.0)
+    p.add_argument("--factor", type=float, default=2.0, help="offered load / capacity")
+    p.add_argument("--senders", type=int, default=48, help="open-loop sender threads")
+    p.add_argument("--duration-s", type=float, default=10.0)
+    p.add_argument("--out", default=None)
