@@ -116,7 +116,24 @@ class ChangeDesk:
                 done = change_repository.last_of(session, ChangeKind.FORGET_CATEGORY.value, name)
                 if done is not None and (done.purge or not purge):
                     return _replay(done)
-                raise NotFound(f"category {name!r} not found")
+                gone = category_repository.forgotten_ids(session, name)
+                if done is None or not gone:
+                    raise NotFound(f"category {name!r} not found")
+                # Forgotten before, purged now: its tombstoned examples are deleted outright.
+                every = [
+                    i
+                    for cid in gone
+                    for i in example_repository.live_ids(session, cid, live_only=False)
+                ]
+                change = self._record(
+                    session,
+                    ChangeKind.FORGET_CATEGORY.value,
+                    name,
+                    by,
+                    purge=True,
+                    examples_affected=example_repository.forget(session, every, purge=True),
+                )
+                return ChangeResult(change, change.job_id, replayed=False)
             self._keep_two(session, {category.id}, what=f"forgetting {name!r}")
             ids = example_repository.live_ids(session, category.id)
             if purge:  # tombstoned examples of the category too: nothing of it stays
@@ -238,7 +255,7 @@ class ChangeDesk:
                     examples_affected=affected,
                 )
                 category = category_repository.get_by_name(session, cat_name)
-                if category is not None and category.id in emptied:
+                if category is not None and category.deleted_at is None and category.id in emptied:
                     # Its last example went: the category is forgotten with it (recorded, so
                     # the worker never has to infer it from the stored examples).
                     category_repository.forget(session, category)

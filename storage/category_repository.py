@@ -126,3 +126,11 @@ def ids_with_examples(session: Session) -> set[int]:
             .distinct()
         )
     )
+
+
+def forgotten_ids(session: Session, name: str) -> list[int]:
+    """Ids of the forgotten categories once called ``name`` (see :func:`forget`)."""
+    rows = session.execute(
+        select(Category.id, Category.name).where(Category.deleted_at.is_not(None))
+    ).all()
+    return [i for i, n in rows if n == f"~{i}~{name}"[:CATEGORY_NAME_LENGTH]]

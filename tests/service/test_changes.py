@@ -101,6 +101,22 @@ def test_forget_with_purge_deletes_the_rows(client: TestClient) -> None:
     run_worker(client)
     with service_of(client).sessions() as session:
         assert session.scalar(select(func.count(Example.id))) == 4  # only ring and box remain
+    # Forgotten first, purged later: the tombstoned rows go then.
+    assert client.delete("/v1/categories/box", headers=ADMIN).status_code == 409  # 2 left
+    teach_synthetic(client, "cone", 2)
+    run_worker(client)
+    assert client.delete("/v1/categories/box", headers=ADMIN).status_code == 202
+    run_worker(client)
+    with service_of(client).sessions() as session:
+        assert session.scalar(select(func.count(Example.id))) == 6  # box's 2 tombstoned
+    r = client.delete("/v1/categories/box?purge=true", headers=ADMIN)
+    assert r.status_code == 202 and r.json()["change"]["examples_affected"] == 2
+    with service_of(client).sessions() as session:
+        assert session.scalar(select(func.count(Example.id))) == 4
+    again = client.delete("/v1/categories/box?purge=true", headers=ADMIN)
+    assert again.status_code == 200 and again.json()["replayed"] is True
+    run_worker(client)
+    assert sorted(active(client)["categories"]) == ["cone", "ring"]
 
 
 def test_a_model_keeps_two_categories(client: TestClient) -> None:
