@@ -9,6 +9,8 @@ components:
           - items:
               items:
                 type: number
+              maxItems: 3
+              minItems: 3
               type: array
             type: array
           - type: 'null'
@@ -19,6 +21,8 @@ components:
           anyOf:
           - items:
               type: string
+            maxItems: 3
+            minItems: 3
             type: array
           - type: 'null'
           default: null

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 
 from models.limits import MAX_CATEGORY_NAME
 
@@ -110,8 +110,15 @@ class BatchItemIn(BaseModel):
     """One object of a frame: three base64 views, or a segmented point cloud."""
 
     model_config = ConfigDict(extra="forbid")
-    views: list[str] | None = Field(None, description="base64 PNG/JPEG: view_0, view_1, view_2")
-    points: list[list[float]] | None = Field(None, description="[[x, y, z], ...]")
+    # Shapes and types are part of the schema (strict numbers, rows of 3, 3 views), so a body
+    # that breaks them is refused whole (422); what the schema cannot say (a view that does not
+    # decode, too few points) is the item's own error.
+    views: list[str] | None = Field(
+        None, min_length=3, max_length=3, description="base64 PNG/JPEG: view_0, view_1, view_2"
+    )
+    points: list[Annotated[list[StrictFloat], Field(min_length=3, max_length=3)]] | None = Field(
+        None, description="[[x, y, z], ...]"
+    )
 
 
 class RecognizeBatchIn(BaseModel):

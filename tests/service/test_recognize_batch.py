@@ -25,7 +25,7 @@ def test_items_are_answered_in_order_with_per_item_errors(client: TestClient) ->
         {"views": b64(synthetic_triplet(1, 3))},
         {"views": ["not base64!", "x", "y"]},
         {"views": b64(synthetic_triplet(0, 3))},
-        {"views": b64(synthetic_triplet(2, 3))[:2]},
+        {"views": ["aGk=", "aGk=", "aGk="]},  # base64 of "hi": no image
         {},
     ]
     r = client.post("/v1/recognize/batch", json={"items": items, "top_k": 2}, headers=READ)
@@ -43,7 +43,7 @@ def test_items_are_answered_in_order_with_per_item_errors(client: TestClient) ->
         assert got["result"]["timings_ms"]["batch_size"] >= 2  # one backbone call for both
     assert out[1]["result"] is None and out[1]["error"]["status"] == 422
     assert out[1]["error"]["detail"].startswith("items[1]: views[0]: not valid base64")
-    assert "exactly 3 views" in out[3]["error"]["detail"]
+    assert out[3]["error"]["status"] == 422 and out[3]["error"]["detail"].startswith("items[3]")
     assert "exactly one of views or points" in out[4]["error"]["detail"]
     # Every answered item was kept and can be corrected by its id.
     rec = out[0]["result"]["recognition_id"]
@@ -70,6 +70,10 @@ def test_point_clouds_and_limits(make_client: Any) -> None:
     assert client.post("/v1/recognize/batch", json={"items": []}, headers=READ).status_code == 422
     r = client.post("/v1/recognize/batch", json={"items": [{"views": []}], "x": 1}, headers=READ)
     assert r.status_code == 422
+    # What the schema says (3 views, rows of 3 numbers) is checked for the whole body.
+    for item in ({"views": ["aGk="] * 2}, {"points": [[0, 0]]}, {"points": [["1", 2, 3]]}):
+        r = client.post("/v1/recognize/batch", json={"items": [item]}, headers=READ)
+        assert r.status_code == 422, item
     assert client.post("/v1/recognize/batch", json={"items": [{}]}).status_code == 401
     r = client.post("/v1/recognize/batch", json={"items": [{}]}, headers=ADMIN)
     assert r.status_code == 200

@@ -85,7 +85,7 @@ def test_no_runtime_package_imports_tooling() -> None:
 @pytest.mark.parametrize(
     ("argv", "shown"),
     [
-        (["bench", "--help"], "{service,recognize,learn,backbone}"),
+        (["bench", "--help"], "{service,recognize,learn,backbone,batch,overload}"),
         (["bench", "recognize", "--help"], "--clients"),
         (["bench", "learn", "-h"], "--milestones"),
         (["loadtest", "--help"], "--robots"),

@@ -85,5 +85,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--categories", type=int, default=5, help="COIL-20 objects taught first")
     p.add_argument("--items", type=int, default=8, help="triplets per batch")
     p.add_argument("--rounds", type=int, default=30, help="measured rounds (batch + sequential)")
-    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--warmup", type=int, default=3, help="unmeasured rounds first")
     p.add_argument("--out", default=None, help="write the figures as JSON here")

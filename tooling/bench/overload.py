@@ -246,11 +246,13 @@ def run(args: argparse.Namespace) -> int:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="../shared/datasets/coil-20", help="COIL-20 folder")
-    p.add_argument("--categories", type=int, default=5)
+    p.add_argument("--categories", type=int, default=5, help="COIL-20 objects taught first")
     p.add_argument("--requests", type=int, default=100, help="unloaded sequential requests")
-    p.add_argument("--capacity-clients", type=int, default=8)
-    p.add_argument("--capacity-s", type=float, default=8.0)
+    p.add_argument(
+        "--capacity-clients", type=int, default=8, help="closed-loop clients measuring capacity"
+    )
+    p.add_argument("--capacity-s", type=float, default=8.0, help="seconds of the capacity phase")
     p.add_argument("--factor", type=float, default=2.0, help="offered load / capacity")
     p.add_argument("--senders", type=int, default=48, help="open-loop sender threads")
-    p.add_argument("--duration-s", type=float, default=10.0)
-    p.add_argument("--out", default=None)
+    p.add_argument("--duration-s", type=float, default=10.0, help="seconds of overload")
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
