@@ -635,7 +635,8 @@ TOOLS: dict[str, tuple[str, str, str]] = {
     "bench": (
         "tooling.bench",
         "bench",
-        "benchmarks: service|recognize|learn|backbone (real server on loopback, or the backbone)",
+        "benchmarks: service|recognize|learn|scale|backbone|batch|overload "
+        "(real server on loopback, or the backbone)",
     ),
     "loadtest": (
         "tooling.loadtest",

@@ -1,0 +1,536 @@
+"""``den3d bench scale``: how den3d's costs grow from 10 to 1,000 categories.
+
+Starts ``den3d serve`` (API and learning worker) on loopback with a temporary SQLite database and
+teaches categories through the real HTTP API up to the last milestone (default 10, 100, 500,
+1000). The categories before each milestone's window are taught **in bulk** (one ``teach``
+request per category, without ``wait``; the worker coalesces the pending examples into a few
+jobs), so the run takes minutes, not the hours 1,000 one-by-one tasks would; the last
+``--window`` categories before every milestone are taught **one by one** (``teach?wait=true``)
+and their teach-to-active seconds are what is reported. At every milestone it records
+
+* **teach-to-active** (median over the window): from sending the teach until the API answers
+  with the version that job produced;
+* **learn** (the worker's own seconds for the job) and **rehearsal rows replayed** per task (the
+  job report's ``rehearsal``), and the task's training rows;
+* **worker peak memory** (``VmHWM`` of the worker process: a high-water mark since it started);
+* **head parameters** and **hidden units** of the active version;
+* **the head's share of recognize time** (``timings_ms`` of ``--recognize`` single recognize
+  calls: head and novelty milliseconds against the server's total);
+* **version size** in the database (head and novelty blobs of the newest version) and the
+  **database size** (file plus WAL);
+* **accuracy on held-out rows**: the active version's own gating evaluation (every
+  ``DEN3D_HOLDOUT_EVERY``-th taught example is held out, never trained on) and top-1 of real
+  recognize calls on ``--test-per-category`` test triplets of up to ``--test-categories``
+  categories spread over all taught so far.
+
+Data: categories 1-100 are **real COIL-100 objects** (training starts < 60 degrees, test
+starts >= 60, as its README says); beyond 100, category ``100 * v + o`` is object ``o``
+**recoloured** by variant ``v`` (a permutation of the RGB channels and/or inverted intensities),
+generated here from the same photographs: 12 variants, so at most 1,200 categories. Objects that
+are nearly grey look alike under a channel permutation, so some generated categories are
+confusable by construction; accuracy is reported for the real 100 and for all categories.
+Without COIL-100 the command refuses (the synthetic shape families stop at 40 categories).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import itertools
+import os
+import sqlite3
+import statistics
+import sys
+import time
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from service.client import json_examples, multipart_views
+from tooling.bench.common import print_table, real_server, write_json
+from tooling.bench.learn import COIL100_TEST_STARTS, COIL100_TRAIN_STARTS, MemoryWatch
+
+Triplet = list[bytes]
+OBJECTS = 100
+#: (channel order, inverted) per variant; variant 0 is the photograph itself.
+VARIANTS: tuple[tuple[tuple[int, int, int], bool], ...] = tuple(
+    (perm, inverted) for inverted in (False, True) for perm in itertools.permutations((0, 1, 2))
+)
+MAX_CATEGORIES = OBJECTS * len(VARIANTS)
+
+
+class ScaleSource:
+    """COIL-100 photographs (categories 1-100) and their recoloured variants (101-1,200)."""
+
+    def __init__(self, data_dir: Path) -> None:
+        if not (data_dir / "obj1__0.png").exists():
+            raise SystemExit(
+                f"COIL-100 not found in {data_dir} (--data-dir); the scale bench needs its "
+                "photographs for the first 100 categories and the recoloured ones after them"
+            )
+        self.root = data_dir
+
+    @staticmethod
+    def split(category: int) -> tuple[int, int]:
+        """(object 1-100, variant 0-11) of a category number 1-1,200."""
+        return (category - 1) % OBJECTS + 1, (category - 1) // OBJECTS
+
+    def label(self, category: int) -> str:
+        obj, variant = self.split(category)
+        return f"obj{obj}" if variant == 0 else f"obj{obj}-v{variant}"
+
+    def triplets(self, category: int, split: str, n: int) -> list[Triplet]:
+        obj, variant = self.split(category)
+        starts = COIL100_TRAIN_STARTS if split == "train" else COIL100_TEST_STARTS
+        return [
+            [self._view(obj, a + 120 * k, variant) for k in range(3)] for a in _spread(starts, n)
+        ]
+
+    def _view(self, obj: int, angle: int, variant: int) -> bytes:
+        data = (self.root / f"obj{obj}__{angle}.png").read_bytes()
+        return data if variant == 0 else _recolour(data, variant)
+
+
+def _spread(starts: tuple[int, ...], n: int) -> list[int]:
+    """``n`` of ``starts`` spread over the whole range (not the first n angles)."""
+    if n >= len(starts):
+        return list(starts)
+    idx = np.linspace(0, len(starts) - 1, n).round().astype(int)
+    return [starts[i] for i in idx]
+
+
+@lru_cache(maxsize=4096)
+def _recolour(png: bytes, variant: int) -> bytes:
+    from PIL import Image
+
+    perm, inverted = VARIANTS[variant]
+    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))[:, :, list(perm)]
+    if inverted:
+        rgb = 255 - rgb
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _teach(
+    client: httpx.Client, source: ScaleSource, category: int, examples: int, wait: bool
+) -> dict[str, Any]:
+    body = {
+        "label": source.label(category),
+        "examples": json_examples(source.triplets(category, "train", examples)),
+    }
+    r = client.post("/v1/teach" + ("?wait=true" if wait else ""), json=body)
+    if r.status_code >= 400:
+        raise SystemExit(f"teach of category {category} answered {r.status_code}: {r.text}")
+    return dict(r.json())
+
+
+def _wait_job(client: httpx.Client, job_id: str, timeout_s: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] in ("succeeded", "failed"):
+            return dict(job)
+        if time.monotonic() > deadline:
+            raise SystemExit(f"job {job_id} still {job['status']} after {timeout_s:.0f} s")
+        time.sleep(0.2)
+
+
+def _checked(job: dict[str, Any], what: str) -> dict[str, Any]:
+    if job.get("status") != "succeeded":
+        raise SystemExit(f"{what}: job ended {job.get('status')!r}: {job.get('message')}")
+    return job
+
+
+def _activate_if_held(client: httpx.Client, job: dict[str, Any]) -> None:
+    """A bulk job's version the gate held (many new categories at once can look like a drop)
+    is activated, and said so: the bench measures cost, the gate is measured elsewhere."""
+    version = job.get("result_version")
+    if version is None:
+        return
+    model = client.get(f"/v1/models/{version}").json()
+    if model.get("decision") in ("held", "candidate"):
+        print(f"  version {version} was {model['decision']}: activating it", flush=True)
+        r = client.post(f"/v1/models/{version}/activate")
+        if r.status_code >= 400:
+            raise SystemExit(f"activate {version}: {r.status_code} {r.text}")
+
+
+def _bulk(
+    client: httpx.Client,
+    server: Any,
+    source: ScaleSource,
+    categories: range,
+    examples: int,
+    timeout_s: float,
+) -> dict[str, Any]:
+    """Teach ``categories`` without waiting, then wait for every job they queued."""
+    if not categories:
+        return {}
+    t0 = time.perf_counter()
+    jobs: list[str] = []
+    for c in categories:
+        job_id = _teach(client, source, c, examples, wait=False)["job_id"]
+        if not jobs or jobs[-1] != job_id:
+            jobs.append(job_id)
+    taught_s = time.perf_counter() - t0
+    for job_id in jobs:
+        job = _checked(_wait_job(client, job_id, timeout_s), f"bulk job {job_id}")
+        _activate_if_held(client, job)
+    last = _wait_job(client, jobs[-1], timeout_s)
+    if last.get("result_version") is not None:
+        server.wait_active(client, int(last["result_version"]))
+    return {
+        "categories": [categories.start, categories.stop - 1],
+        "jobs": len(jobs),
+        "teach_requests_s": round(taught_s, 1),
+        "total_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def _one_by_one(
+    client: httpx.Client, server: Any, source: ScaleSource, category: int, examples: int
+) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    answer = _teach(client, source, category, examples, wait=True)
+    job = _checked(answer.get("job") or {}, f"category {category}")
+    _activate_if_held(client, job)
+    version = int(job["result_version"])
+    server.wait_active(client, version)
+    report = job.get("report") or {}
+    rehearsal = report.get("rehearsal") or {}
+    return {
+        "category": category,
+        "version": version,
+        "teach_to_active_s": round(time.perf_counter() - t0, 3),
+        "learn_s": round(float(report.get("total_seconds", float("nan"))), 3),
+        "rehearsal_rows": int(sum(rehearsal.values())),
+        "rehearsed_categories": len(rehearsal),
+        "train_rows": report.get("n_train"),
+        "expanded": bool(report.get("expanded")),
+    }
+
+
+def _recognize_share(client: httpx.Client, source: ScaleSource, n: int) -> dict[str, Any]:
+    """Median head / novelty milliseconds of ``n`` single recognize calls, and their share of
+    the median latency the client sees."""
+    head, novelty, wall = [], [], []
+    triplets = [source.triplets(1 + i % OBJECTS, "test", 1)[0] for i in range(n)]
+    for views in triplets:
+        t0 = time.perf_counter()
+        r = client.post("/v1/recognize", files=multipart_views(views))
+        wall.append((time.perf_counter() - t0) * 1000)
+        r.raise_for_status()
+        t = r.json().get("timings_ms") or {}
+        head.append(float(t.get("head", 0.0)))
+        novelty.append(float(t.get("novelty", 0.0)))
+    med = statistics.median
+    return {
+        "recognize_p50_ms": round(med(wall), 2),
+        "head_ms": round(med(head), 3),
+        "novelty_ms": round(med(novelty), 3),
+        "head_share_percent": round(100 * (med(head) + med(novelty)) / med(wall), 1),
+    }
+
+
+def _top1(
+    client: httpx.Client, source: ScaleSource, taught: int, per_category: int, most: int
+) -> dict[str, Any]:
+    """Top-1 of recognize/batch on test triplets: the real categories, and a spread of all."""
+    chosen = sorted(set(np.linspace(1, taught, min(most, taught)).round().astype(int).tolist()))
+    items: list[tuple[int, Triplet]] = [
+        (c, views) for c in chosen for views in source.triplets(c, "test", per_category)
+    ]
+    right: dict[str, list[bool]] = {"real": [], "all": []}
+    for i in range(0, len(items), 16):
+        chunk = items[i : i + 16]
+        body = {"items": [{"views": json_examples([v])[0]["views"]} for _, v in chunk]}
+        r = client.post("/v1/recognize/batch", json=body)
+        r.raise_for_status()
+        for (c, _), item in zip(chunk, r.json()["items"], strict=True):
+            ok = (item.get("result") or {}).get("label") == source.label(c)
+            right["all"].append(ok)
+            if c <= OBJECTS:
+                right["real"].append(ok)
+    return {
+        "top1_percent": round(100 * float(np.mean(right["all"])), 1),
+        "top1_real_percent": round(100 * float(np.mean(right["real"])), 1),
+        "test_triplets": len(items),
+    }
+
+
+def _sizes(db_path: Path, version: int) -> dict[str, Any]:
+    with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as db:
+        head, novelty = db.execute(
+            "SELECT length(head), coalesce(length(novelty), 0) FROM model_versions "
+            "WHERE version = ?",
+            (version,),
+        ).fetchone()
+        versions, blobs = db.execute(
+            "SELECT count(*), coalesce(sum(length(head) + coalesce(length(novelty), 0)), 0) "
+            "FROM model_versions"
+        ).fetchone()
+    files = [db_path, db_path.with_name(db_path.name + "-wal")]
+    size = sum(f.stat().st_size for f in files if f.exists())
+    return {
+        "version_head_mb": round(head / 2**20, 3),
+        "version_novelty_mb": round(novelty / 2**20, 3),
+        "versions": versions,
+        "all_version_blobs_mb": round(blobs / 2**20, 1),
+        "database_mb": round(size / 2**20, 1),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    source = ScaleSource(Path(args.data_dir))
+    milestones = sorted(set(args.milestones))
+    if milestones[0] < args.window + 2:
+        raise SystemExit(f"--milestones: the first must be >= --window + 2 = {args.window + 2}")
+    if milestones[-1] > MAX_CATEGORIES:
+        raise SystemExit(f"--milestones: at most {MAX_CATEGORIES} categories")
+    if not 1 <= args.examples <= len(COIL100_TRAIN_STARTS):
+        raise SystemExit(f"--examples must be 1-{len(COIL100_TRAIN_STARTS)}")
+    env = {k: v for k, v in (e.split("=", 1) for e in args.env)}
+    report: dict[str, Any] = {
+        "command": " ".join(["den3d", *sys.argv[1:]]),
+        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "data": "COIL-100 photographs (1-100), recoloured COIL-100 (101+)",
+        "examples_per_category": args.examples,
+        "window": args.window,
+        "env": env,
+        "load_average_at_start": [round(v, 2) for v in os.getloadavg()],
+    }
+    out: list[dict[str, Any]] = []
+    t_all = time.perf_counter()
+    with real_server(env) as server, server.client(timeout_s=args.timeout_s) as client:
+        pid = server.worker_pid()
+        if pid is None:
+            raise SystemExit("the server started no learning worker (DEN3D_START_WORKER?)")
+        watch = MemoryWatch(pid)
+        taught = 0
+        try:
+            for m in milestones:
+                bulk = _bulk(
+                    client, server, source, range(taught + 1, m - args.window + 1),
+                    args.examples, args.timeout_s,
+                )  # fmt: skip
+                if bulk:
+                    print(f"bulk {bulk}", flush=True)
+                window = [
+                    _one_by_one(client, server, source, c, args.examples)
+                    for c in range(m - args.window + 1, m + 1)
+                ]
+                taught = m
+                row = _milestone(client, server, source, args, m, window, watch)
+                row["bulk"] = bulk
+                out.append(row)
+                print(_progress(row), flush=True)
+        finally:
+            watch.stop()
+    report["total_s"] = round(time.perf_counter() - t_all, 1)
+    report["load_average_at_end"] = [round(v, 2) for v in os.getloadavg()]
+    report["milestones"] = out
+    report["ratios"] = _ratios(out)
+    print()
+    _print_table(out)
+    for name, value in report["ratios"].items():
+        print(f"{name}: {value}")
+    write_json(args.out, report)
+    if args.plot and out:
+        _plot(out, Path(args.plot))
+        print(f"plot written to {args.plot}")
+    if args.out:
+        print(f"written to {args.out}")
+    return 0
+
+
+def _milestone(
+    client: httpx.Client,
+    server: Any,
+    source: ScaleSource,
+    args: argparse.Namespace,
+    m: int,
+    window: list[dict[str, Any]],
+    watch: MemoryWatch,
+) -> dict[str, Any]:
+    med = statistics.median
+    last = window[-1]
+    model = client.get(f"/v1/models/{last['version']}").json()
+    evaluation = model.get("evaluation") or {}
+    row: dict[str, Any] = {
+        "categories": m,
+        "version": last["version"],
+        "median_teach_to_active_s": round(med(w["teach_to_active_s"] for w in window), 3),
+        "median_learn_s": round(med(w["learn_s"] for w in window), 3),
+        "rehearsal_rows": int(med(w["rehearsal_rows"] for w in window)),
+        "train_rows": int(med(w["train_rows"] or 0 for w in window)),
+        "expanded_in_window": sum(w["expanded"] for w in window),
+        "worker_peak_rss_mb": watch.peak_mb(),
+        "head_params": model.get("params"),
+        "hidden_units": model.get("hidden_sizes"),
+        "held_out_percent": _held_out(evaluation),
+        "window": window,
+    }
+    row.update(_recognize_share(client, source, args.recognize))
+    if args.test_per_category:
+        row.update(_top1(client, source, m, args.test_per_category, args.test_categories))
+    row.update(_sizes(server.workdir / "bench.db", last["version"]))
+    return row
+
+
+def _held_out(evaluation: dict[str, Any]) -> float | None:
+    acc = (evaluation.get("candidate") or {}).get("accuracy")
+    return None if acc is None else round(100 * float(acc), 1)
+
+
+def _ratios(out: list[dict[str, Any]]) -> dict[str, float]:
+    by = {r["categories"]: r for r in out}
+    ratios: dict[str, float] = {}
+    if 100 in by and out[-1]["categories"] > 100:
+        top, hundred = out[-1], by[100]
+        n = top["categories"]
+        ratios[f"teach_to_active_{n}_vs_100"] = round(
+            top["median_teach_to_active_s"] / hundred["median_teach_to_active_s"], 2
+        )
+        ratios[f"recognize_p50_{n}_vs_100"] = round(
+            top["recognize_p50_ms"] / hundred["recognize_p50_ms"], 2
+        )
+        ratios[f"version_size_{n}_vs_100"] = round(
+            (top["version_head_mb"] + top["version_novelty_mb"])
+            / (hundred["version_head_mb"] + hundred["version_novelty_mb"]),
+            2,
+        )
+    return ratios
+
+
+def _print_table(out: list[dict[str, Any]]) -> None:
+    print_table(
+        [
+            "categories",
+            "teach-to-active s",
+            "learn s",
+            "replayed rows",
+            "worker peak MB",
+            "head params",
+            "hidden",
+            "head+novelty % of recognize",
+            "recognize p50 ms",
+            "version MB",
+            "database MB",
+            "held-out %",
+            "top-1 % (real)",
+        ],
+        [
+            [
+                r["categories"],
+                r["median_teach_to_active_s"],
+                r["median_learn_s"],
+                r["rehearsal_rows"],
+                r["worker_peak_rss_mb"],
+                r["head_params"],
+                "/".join(str(h) for h in r["hidden_units"] or []),
+                r["head_share_percent"],
+                r["recognize_p50_ms"],
+                round(r["version_head_mb"] + r["version_novelty_mb"], 2),
+                r["database_mb"],
+                r["held_out_percent"],
+                f"{r.get('top1_percent', '-')} ({r.get('top1_real_percent', '-')})",
+            ]
+            for r in out
+        ],
+    )
+
+
+def _plot(out: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["categories"] for r in out]
+    panels = [
+        ("teach-to-active s", [r["median_teach_to_active_s"] for r in out]),
+        ("rehearsal rows per task", [r["rehearsal_rows"] for r in out]),
+        ("worker peak RSS MB", [r["worker_peak_rss_mb"] for r in out]),
+        ("head parameters", [r["head_params"] for r in out]),
+        ("head+novelty % of recognize", [r["head_share_percent"] for r in out]),
+        ("recognize p50 ms", [r["recognize_p50_ms"] for r in out]),
+        ("version size MB", [r["version_head_mb"] + r["version_novelty_mb"] for r in out]),
+        ("database MB", [r["database_mb"] for r in out]),
+        ("top-1 % on test triplets", [r.get("top1_percent") for r in out]),
+    ]
+    fig, axes = plt.subplots(3, 3, figsize=(12, 9))
+    for ax, (title, ys) in zip(axes.flat, panels, strict=True):
+        ax.plot(x, ys, marker="o")
+        ax.set_xscale("log")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("categories")
+        ax.grid(alpha=0.3)
+    fig.suptitle("den3d bench scale")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _progress(r: dict[str, Any]) -> str:
+    return (
+        f"{r['categories']} categories: teach-to-active {r['median_teach_to_active_s']} s, "
+        f"replayed {r['rehearsal_rows']} rows, recognize p50 {r['recognize_p50_ms']} ms "
+        f"(head+novelty {r['head_share_percent']} %), version "
+        f"{r['version_head_mb'] + r['version_novelty_mb']:.2f} MB, db {r['database_mb']} MB, "
+        f"top-1 {r.get('top1_percent')} %"
+    )
+
+
+def _milestones(value: str) -> list[int]:
+    try:
+        out = [int(v) for v in value.split(",") if v.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError("--milestones takes numbers like 10,100,500,1000") from exc
+    if not out:
+        raise argparse.ArgumentTypeError("--milestones needs at least one count")
+    return out
+
+
+def _env(value: str) -> str:
+    if "=" not in value or not value.startswith("DEN3D_"):
+        raise argparse.ArgumentTypeError("--env takes DEN3D_NAME=value")
+    return value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-dir", default="../shared/datasets/coil-100", help="COIL-100 folder")
+    p.add_argument(
+        "--milestones",
+        type=_milestones,
+        default=[10, 100, 500, 1000],
+        help="category counts whose figures are reported (at most 1,200)",
+    )
+    p.add_argument("--examples", type=int, default=5, help="training triplets per category")
+    p.add_argument(
+        "--window",
+        type=int,
+        default=3,
+        help="categories taught one by one before each milestone (their median is reported)",
+    )
+    p.add_argument("--recognize", type=int, default=30, help="single recognize calls per milestone")
+    p.add_argument(
+        "--test-per-category", type=int, default=1, help="test triplets per category (0: skip)"
+    )
+    p.add_argument(
+        "--test-categories", type=int, default=200, help="most categories tested per milestone"
+    )
+    p.add_argument(
+        "--env",
+        type=_env,
+        action="append",
+        default=[],
+        help="DEN3D_NAME=value for the server (repeatable), e.g. an A/B of a setting",
+    )
+    p.add_argument("--timeout-s", type=float, default=900.0, help="per request and per job")
+    p.add_argument("--out", default="docs/bench/scale.json", help="JSON results file")
+    p.add_argument("--plot", default="docs/bench/scale.png", help="PNG plot ('' to skip)")
