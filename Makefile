@@ -8,12 +8,14 @@ PORT   ?= 8000
 
 .PHONY: serve test lint venv clean
 
-# The venv stamp depends on pyproject.toml so a changed dependency list re-installs.
-$(VENV)/.installed: pyproject.toml
+# The venv stamp depends on both pyproject.toml files so a changed dependency list re-installs.
+$(VENV)/.installed: pyproject.toml clients/python/pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 	# torch first and pinned: a CPU wheel sits on local disk; an unpinned torch pulls CUDA.
 	$(PIP) install --quiet torch==2.13.0
+	# the light client (den3d-client, clients/python): service.client is built on it
+	$(PIP) install --quiet -e clients/python
 	# bench + eval: tooling/ (den3d bench|loadtest|evaluate) and its tests; the image has neither.
 	$(PIP) install --quiet -e '.[dev,bench,eval]'
 	touch $@

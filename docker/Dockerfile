@@ -19,6 +19,10 @@ WORKDIR /app
 ARG TORCH_INDEX_URL=""
 RUN pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch==2.13.0
 
+# The light client (den3d-client) before the project, which depends on it and is not on PyPI.
+COPY clients/python/ clients/python/
+RUN pip install ./clients/python
+
 # Dependencies before the code, so a code change does not reinstall them.
 # The runtime only: tooling/ (den3d bench|loadtest|evaluate) and its extras stay out.
 COPY pyproject.toml README.md ./

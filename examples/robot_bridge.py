@@ -11,12 +11,15 @@ it (``POST /v1/teach/cloud``):
   The file then also acts as the teacher of the open-ended protocol: a *confident* answer that
   the file contradicts is corrected (``POST /v1/correct``), so mistakes are learned from too.
 
-Each teach carries an Idempotency-Key derived from the points and the label, so running the
-bridge again over the same folder never stores an example twice. Server outages are logged and
+Each teach carries an Idempotency-Key derived from the file's bytes and the label, so running
+the bridge again over the same folder never stores an example twice. Server outages are logged and
 the bridge moves on to the next frame (the client already retried 429/503 with backoff).
 
     python examples/make_clouds.py /tmp/topic             # demo data + /tmp/topic/labels.json
     python examples/robot_bridge.py /tmp/topic --labels /tmp/topic/labels.json --wait
+
+It needs only the light client, ``pip install ./clients/python`` (httpx; no numpy, no den3d
+server package): the ``.npy`` files travel as they are and the server reads them.
 """
 
 from __future__ import annotations
@@ -32,17 +35,21 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-try:  # imported as examples.<name> (tests) or run as a script (examples/ is on sys.path)
-    from examples.project_env import use_project_environment
-except ModuleNotFoundError:
-    from project_env import use_project_environment  # type: ignore[no-redef]
+try:
+    from den3d_client import (
+        Den3dAPIError,
+        Den3dClient,
+        Den3dClientError,
+        Recognition,
+        TeachAccepted,
+    )
+except ModuleNotFoundError as exc:  # the one dependency: the light client (httpx)
+    raise SystemExit(
+        f"{Path(sys.argv[0]).name}: {exc}; install the light client with "
+        "`pip install ./clients/python` (it needs only httpx)"
+    ) from exc
 
-use_project_environment("numpy", "service.client")  # else re-runs in .venv
-
-import numpy as np  # noqa: E402
-
-from service.client import Den3dAPIError, Den3dClient, Den3dClientError  # noqa: E402
-from service.schemas import Recognition, TeachAccepted  # noqa: E402
+NPY_MAGIC = b"\x93NUMPY"
 
 Teacher = Callable[[Path, Recognition | None], str | None]
 
@@ -121,8 +128,8 @@ def frames(folder: Path, watch: bool, poll_s: float) -> Iterator[Path]:
             time.sleep(poll_s)
 
 
-def idempotency_key(points: np.ndarray, label: str) -> str:
-    digest = hashlib.sha256(np.ascontiguousarray(points, dtype="<f4").tobytes())
+def idempotency_key(cloud: bytes, label: str) -> str:
+    digest = hashlib.sha256(cloud)
     digest.update(label.encode("utf-8"))
     return f"robot-bridge-{digest.hexdigest()[:32]}"
 
@@ -146,20 +153,22 @@ class Bridge:
 
     def handle(self, index: int, file: Path) -> Event:
         try:
-            points = np.load(file, allow_pickle=False)
-        except (OSError, ValueError) as exc:
+            cloud = file.read_bytes()
+        except OSError as exc:
             return Event(index, file.name, "error", detail=f"unreadable: {exc}")
+        if not cloud.startswith(NPY_MAGIC):
+            return Event(index, file.name, "error", detail="unreadable: not a .npy file")
         try:
-            return self._handle(index, file, points)
+            return self._handle(index, file, cloud)
         except Den3dAPIError as exc:
             return Event(index, file.name, "error", detail=str(exc))
         except Den3dClientError as exc:  # unreachable: keep going, the next frame may work
             return Event(index, file.name, "error", detail=str(exc))
 
-    def _handle(self, index: int, file: Path, points: np.ndarray) -> Event:
+    def _handle(self, index: int, file: Path, cloud: bytes) -> Event:
         seen: Recognition | None
         try:
-            seen = self.client.recognize(cloud=points)
+            seen = self.client.recognize(cloud=cloud)
         except Den3dAPIError as exc:
             if exc.status != 409:  # 409: no model yet, so nothing is known
                 raise
@@ -175,7 +184,7 @@ class Bridge:
                     seen.recognition_id,
                     truth,
                     wait=self.wait,
-                    idempotency_key=idempotency_key(points, truth),
+                    idempotency_key=idempotency_key(cloud, truth),
                 )
                 event.action, event.taught, event.job_id = "corrected", truth, done.job_id
                 self._follow(done)
@@ -186,7 +195,7 @@ class Bridge:
             event.detail = "no teacher" if self.teacher is None else "skipped"
             return event
         done = self.client.teach(
-            label, cloud=points, wait=self.wait, idempotency_key=idempotency_key(points, label)
+            label, cloud=cloud, wait=self.wait, idempotency_key=idempotency_key(cloud, label)
         )
         event.action, event.taught, event.job_id = "taught", label, done.job_id
         self._follow(done)

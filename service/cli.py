@@ -4,6 +4,7 @@ commands recognize, teach, categories, examples, changes, recognitions."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import logging
@@ -282,7 +283,7 @@ def _run_client_command(args: argparse.Namespace, call: Any, show: Any) -> int:
             result = call(client)
     except Den3dAPIError as exc:
         if args.json:
-            print(exc.problem.model_dump_json(indent=2), file=sys.stderr)
+            print(json.dumps(dataclasses.asdict(exc.problem), indent=2), file=sys.stderr)
         else:
             print(f"den3d: {exc.status} {exc.problem.title}: {exc.detail}", file=sys.stderr)
         return EXIT_API_ERROR

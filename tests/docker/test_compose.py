@@ -125,7 +125,10 @@ def test_dockerfile_cpu_torch_non_root_and_readyz_healthcheck() -> None:
     runs = [rest for w, rest in instructions if w == "RUN"]
     torch = [r for r in runs if "torch==" in r]
     assert torch and "torch==2.13.0" in torch[0] and "pip install" in torch[0]
-    assert runs.index(torch[0]) < next(i for i, r in enumerate(runs) if r == "pip install .")
+    project = next(i for i, r in enumerate(runs) if r == "pip install .")
+    assert runs.index(torch[0]) < project
+    # den3d depends on the light client, which is not on PyPI: installed from the checkout first
+    assert runs.index("pip install ./clients/python") < project
     user = body["USER"].split(":")[0]
     assert user not in ("root", "0") and words.index("USER") < words.index("CMD")
     assert "/readyz" in body["HEALTHCHECK"] and "127.0.0.1:8000" in body["HEALTHCHECK"]
@@ -133,7 +136,7 @@ def test_dockerfile_cpu_torch_non_root_and_readyz_healthcheck() -> None:
     assert "8000" in body["EXPOSE"]
     baked = [rest for w, rest in instructions if w in ("ENV", "ARG")]
     assert not any("DEN3D_API_KEYS" in rest for rest in baked), "no keys in the image"
-    for package in ("models/", "storage/", "service/"):
+    for package in ("clients/python/", "models/", "storage/", "service/"):
         assert any(w == "COPY" and rest.startswith(package) for w, rest in instructions)
 
 
@@ -141,4 +144,11 @@ def test_build_context_sends_only_what_the_image_needs() -> None:
     ignore = (DOCKER / "Dockerfile.dockerignore").read_text().split()
     assert ignore[ignore.index("*") if "*" in ignore else 0] == "*"
     allowed = {line.lstrip("!").rstrip("/") for line in ignore if line.startswith("!")}
-    assert allowed == {"pyproject.toml", "README.md", "models", "storage", "service"}
+    assert allowed == {
+        "pyproject.toml",
+        "README.md",
+        "models",
+        "storage",
+        "service",
+        "clients/python",
+    }

@@ -1,4 +1,8 @@
-"""The robot bridge and the client CLI against a real `den3d serve` on loopback."""
+"""The robot bridge and the client CLI against a real `den3d serve` on loopback.
+
+The bridge runs from a venv holding only the light client (``tests/clients/light_venv.py``):
+it must need nothing of the server package.
+"""
 
 from __future__ import annotations
 
@@ -14,9 +18,10 @@ import httpx
 import numpy as np
 import pytest
 
+from den3d_client import Den3dClient
 from examples.robot_bridge import Bridge, label_from_mapping
 from models.evaluation.synthetic import instance_points
-from service.client import Den3dClient
+from tests.clients.light_venv import light_python, run_light
 from tests.conftest import coil20_triplet
 from tests.service.test_e2e import READ, Server
 
@@ -53,7 +58,7 @@ def run(
 
 
 def test_bridge_teaches_what_it_does_not_know_and_then_recognizes_it(
-    server: Server, tmp_path: Path
+    server: Server, tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
     topic = tmp_path / "topic"
     made = run(
@@ -69,10 +74,10 @@ def test_bridge_teaches_what_it_does_not_know_and_then_recognizes_it(
     )
     assert made.returncode == 0, made.stderr
     events_path = tmp_path / "events.jsonl"
-    bridge = run(
+    bridge = run_light(
+        light_python(tmp_path_factory),
         [
-            sys.executable,
-            "examples/robot_bridge.py",
+            str(ROOT / "examples" / "robot_bridge.py"),
             str(topic),
             "--url",
             server.url,
@@ -85,7 +90,8 @@ def test_bridge_teaches_what_it_does_not_know_and_then_recognizes_it(
             "20",
             "--events",
             str(events_path),
-        ]
+        ],
+        cwd=tmp_path,
     )
     assert bridge.returncode == 0, bridge.stdout + bridge.stderr
     events = [json.loads(line) for line in events_path.read_text().splitlines()]
@@ -239,3 +245,12 @@ def test_label_mapping_prefers_exact_names_then_stems_then_globs() -> None:
     assert label_from_mapping(mapping, Path("b.npy")) == "y"
     assert label_from_mapping(mapping, Path("c_12.npy")) == "z"
     assert label_from_mapping(mapping, Path("d.npy")) is None
+
+
+def test_a_file_that_is_not_npy_is_an_error_event_and_nothing_is_sent(tmp_path: Path) -> None:
+    (tmp_path / "junk.npy").write_bytes(b"not a cloud")
+    client, seen = scripted_client([])
+    bridge = Bridge(client, None, correct=False, wait=False, out=io.StringIO())
+    event = bridge.handle(0, tmp_path / "junk.npy")
+    assert event.action == "error" and event.detail == "unreadable: not a .npy file"
+    assert seen == []
