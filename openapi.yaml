@@ -570,6 +570,19 @@ components:
           - type: integer
           - type: 'null'
           title: Parent Version
+        pinned:
+          default: false
+          description: 'an admin pinned it: the retention policy never removes its weights'
+          title: Pinned
+          type: boolean
+        pruned_at:
+          anyOf:
+          - format: date-time
+            type: string
+          - type: 'null'
+          description: 'when the retention policy (DEN3D_VERSION_KEEP_WEIGHTS) removed its weights; its
+            record stays, but it can no longer be activated. Null: its weights are kept'
+          title: Pruned At
         validation_accuracy:
           anyOf:
           - type: number
@@ -667,6 +680,19 @@ components:
           - type: integer
           - type: 'null'
           title: Parent Version
+        pinned:
+          default: false
+          description: 'an admin pinned it: the retention policy never removes its weights'
+          title: Pinned
+          type: boolean
+        pruned_at:
+          anyOf:
+          - format: date-time
+            type: string
+          - type: 'null'
+          description: 'when the retention policy (DEN3D_VERSION_KEEP_WEIGHTS) removed its weights; its
+            record stays, but it can no longer be activated. Null: its weights are kept'
+          title: Pruned At
         report:
           anyOf:
           - additionalProperties: true
@@ -2547,6 +2573,177 @@ paths:
       security:
       - HTTPBearer: []
       summary: Turn down a candidate or held version (admin); its head stays in history
+      tags:
+      - ops
+  /v1/models/{version}/pin:
+    delete:
+      operationId: unpinModel
+      parameters:
+      - description: model version (a canonical decimal integer)
+        in: path
+        name: version
+        required: true
+        schema:
+          description: model version (a canonical decimal integer)
+          ge: 1
+          le: 2147483647
+          title: Version
+          type: integer
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ModelVersionDetail'
+          description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: not found
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no model yet / conflict
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: Let the retention policy prune a version's weights again (admin)
+      tags:
+      - ops
+    post:
+      operationId: pinModel
+      parameters:
+      - description: model version (a canonical decimal integer)
+        in: path
+        name: version
+        required: true
+        schema:
+          description: model version (a canonical decimal integer)
+          ge: 1
+          le: 2147483647
+          title: Version
+          type: integer
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ModelVersionDetail'
+          description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: not found
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: its weights were pruned
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address (Retry-After)
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: Keep a version's weights whatever the retention policy says (admin)
       tags:
       - ops
   /v1/recognitions:

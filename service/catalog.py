@@ -35,7 +35,7 @@ from storage import (
     worker_repository,
 )
 from storage.db import check_connection
-from storage.errors import NotFoundError, StorageError
+from storage.errors import NotFoundError, PrunedVersionError, StorageError
 from storage.features import decode_features
 
 #: Height of each view in an example's montage (``GET /v1/examples/{id}/views.png``).
@@ -184,6 +184,17 @@ class Catalog:
                 raise NotFound(f"model version {version} not found") from exc
         return self.model(version)
 
+    def pin(self, version: int, pinned: bool) -> ModelVersionDetail:
+        """Pin (keep its weights whatever the retention policy says) or unpin a version."""
+        with self.sessions.begin() as session:
+            try:
+                model_repository.set_pinned(session, version, pinned)
+            except NotFoundError as exc:
+                raise NotFound(f"model version {version} not found") from exc
+            except PrunedVersionError as exc:
+                raise Conflict(str(exc)) from exc
+        return self.model(version)
+
     def decisions(self) -> dict[str, int]:
         """Versions per decision (``/metrics``)."""
         with self.sessions() as session:
@@ -308,6 +319,8 @@ def activate_version(
         row = model_repository.get_version(session, version)
     except NotFoundError as exc:
         raise NotFound(f"model version {version} not found") from exc
+    if row.pruned_at is not None:
+        raise Conflict(str(PrunedVersionError(version, row.pruned_at)))
     try:
         head = load_head(
             bytes(row.head),

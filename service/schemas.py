@@ -195,6 +195,14 @@ class ModelVersion(BaseModel):
         None, description="promoted, held, candidate or discarded; null for versions before 0004"
     )
     decision_reason: str | None = None
+    pinned: bool = Field(
+        False, description="an admin pinned it: the retention policy never removes its weights"
+    )
+    pruned_at: datetime | None = Field(
+        None,
+        description="when the retention policy (DEN3D_VERSION_KEEP_WEIGHTS) removed its weights; "
+        "its record stays, but it can no longer be activated. Null: its weights are kept",
+    )
 
 
 class NoveltySummary(BaseModel):

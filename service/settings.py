@@ -102,6 +102,18 @@ class Settings(BaseSettings):
     """...and only a loss of at least this many held-out rows (rows the active version got
     right and the candidate gets wrong, net of the reverse) holds: one row of a small held-out
     set is noise, not evidence."""
+    replay_categories: int = Field(128, ge=0, le=1_000_000)
+    """Once the head knows more than this many categories, a learning task replays (and trains
+    the output rows of) only this many old ones: half the nearest to what is taught, half at
+    random; every other category keeps its output rows bitwise and shares the hidden layers. A
+    task's cost then stops growing with the categories (0: replay every old category, as the
+    paper; models/den/params.py ``replay_categories``)."""
+    version_keep_weights: int = Field(30, ge=0, le=1_000_000)
+    """Retention: the worker keeps the weights of the newest this-many versions, the active
+    one, the pinned ones and those waiting for an admin (held, candidate); older versions keep
+    their record but their head and novelty blobs are emptied, so they can no longer be
+    activated (0: keep every version's weights). A version grows with the categories (about
+    27 MB at 1,000), so without a bound teaching one by one grows the database quadratically."""
     refit_rows_per_category: int = Field(64, ge=1, le=10_000)
     """Training rows a category touched by a merge or an example's deletion is re-fitted on."""
     heldout_per_category: int = Field(50, ge=1, le=10_000)

@@ -15,7 +15,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
@@ -368,6 +368,11 @@ class LearningWorker:
             head = DenHead(
                 self.dim, hyper_parameters(self.settings), backbone_identity=self.identity
             )
+        # A deployment-wide bound, not part of the head's architecture: a head learned before
+        # the setting existed (or under another value) follows today's setting.
+        replay = self.settings.replay_categories or None
+        if head.hparams.replay_categories != replay:
+            head.hparams = replace(head.hparams, replay_categories=replay)
         return _Task(
             head=head,
             base_version=base_version,
@@ -456,6 +461,11 @@ class LearningWorker:
                     session, [c.id for c in task.changes], version.version
                 )
                 model_repository.set_active(session, version.version, f"job:{job_id}")
+            pruned = model_repository.prune_weights(
+                session, keep_newest=self.settings.version_keep_weights
+            )
+            if pruned:
+                log.info("retention: pruned the weights of versions %s", _ranges(pruned))
             else:
                 example_repository.assign_job(session, ids, job_id)
                 message = f"version {version.version} is {learned.decision}: {learned.reason}"
@@ -596,3 +606,17 @@ class _Heartbeat:
                 self._beat()
             except Exception as exc:
                 log.warning("heartbeat failed: %s", exc)
+
+
+def _ranges(versions: list[int]) -> str:
+    """``[1, 2, 3, 7]`` as ``1-3, 7`` (a long prune logs one short line)."""
+    out: list[str] = []
+    start = prev = versions[0]
+    for v in [*versions[1:], None]:
+        if v is not None and v == prev + 1:
+            prev = v
+            continue
+        out.append(str(start) if start == prev else f"{start}-{prev}")
+        if v is not None:
+            start = prev = v
+    return ", ".join(out)

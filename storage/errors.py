@@ -45,6 +45,18 @@ class LeaseLostError(ConflictError):
     """A worker acted on a job it no longer holds: another worker re-claimed it or it finished."""
 
 
+class PrunedVersionError(ConflictError):
+    """The retention policy removed this version's weights: it cannot be loaded or pinned."""
+
+    def __init__(self, version: int, pruned_at: Any) -> None:
+        super().__init__(
+            f"model version {version}'s weights were removed by the retention policy "
+            f"(DEN3D_VERSION_KEEP_WEIGHTS) at {pruned_at}; its record is kept. Pin versions "
+            "you may roll back to (POST /v1/models/{v}/pin) to keep their weights."
+        )
+        self.version = version
+
+
 class DuplicateRequestError(StorageError):
     """A concurrent request with the same idempotency key and body committed first.
 

@@ -8,12 +8,12 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, defer, undefer
 
-from storage.errors import NotFoundError
+from storage.errors import NotFoundError, PrunedVersionError
 from storage.tables import ActiveVersion, Decision, ModelVersion, utcnow
 
 #: The only row of ``active_version``.
@@ -187,6 +187,64 @@ def count_by_decision(session: Session) -> dict[str, int]:
         if decision is not None:
             counts[str(decision)] = int(n)
     return counts
+
+
+def set_pinned(session: Session, version: int, pinned: bool) -> ModelVersion:
+    """Pin (keep its weights whatever the retention policy says) or unpin ``version``.
+
+    Pinning a version whose weights were already pruned cannot bring them back: it raises
+    :class:`PrunedVersionError`. Raises :class:`NotFoundError` for an unknown version."""
+    row = session.scalars(
+        select(ModelVersion)
+        .where(ModelVersion.version == version)
+        .options(defer(ModelVersion.head, raiseload=True), defer(ModelVersion.novelty))
+    ).one_or_none()
+    if row is None:
+        raise NotFoundError(f"model version {version} not found")
+    if pinned and row.pruned_at is not None:
+        raise PrunedVersionError(version, row.pruned_at)
+    row.pinned = pinned
+    session.flush()
+    return row
+
+
+def prune_weights(session: Session, keep_newest: int) -> list[int]:
+    """The retention policy: empty the head and novelty blobs of every version except the
+    newest ``keep_newest``, the active one, the pinned ones and those waiting for an admin
+    (held, candidate). Their rows stay (categories, report, evaluation, digests: the history)
+    and ``pruned_at`` records when. ``keep_newest=0`` keeps every version. Returns the versions
+    pruned now, oldest first.
+
+    A Core ``UPDATE``: the ORM guard against rewriting a head (``_refuse_head_change``) is for
+    edits that would falsify a rollback target; this removes the target, and says so."""
+    if keep_newest <= 0:
+        return []
+    newest = select(ModelVersion.version).order_by(ModelVersion.version.desc()).limit(keep_newest)
+    kept = set(session.scalars(newest))
+    active = get_active(session)
+    if active is not None:
+        kept.add(active.version)
+    waiting = [Decision.HELD.value, Decision.CANDIDATE.value]
+    doomed = list(
+        session.scalars(
+            select(ModelVersion.version)
+            .where(
+                ModelVersion.pruned_at.is_(None),
+                ModelVersion.pinned.is_(False),
+                ModelVersion.decision.is_(None) | ModelVersion.decision.not_in(waiting),
+                ModelVersion.version.not_in(kept),
+            )
+            .order_by(ModelVersion.version)
+        )
+    )
+    if doomed:
+        session.execute(
+            update(ModelVersion)
+            .where(ModelVersion.version.in_(doomed))
+            .values(head=b"", novelty=None, pruned_at=utcnow())
+            .execution_options(synchronize_session=False)
+        )
+    return doomed
 
 
 def newest_unpromoted(session: Session) -> tuple[int, str] | None:

@@ -29,6 +29,7 @@ from sqlalchemy import (
     String,
     Text,
     event,
+    false,
     inspect,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, Mapper, mapped_column
@@ -256,6 +257,10 @@ class ModelVersion(Base):
     decision_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
     evaluation: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     requested_by: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    # Revision 0005: retention. A pinned version's weights are never pruned; a pruned one keeps
+    # its row (the history) but its head is empty and its novelty NULL (pruned_at says when).
+    pinned: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    pruned_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
 
 
 @event.listens_for(ModelVersion, "before_update")

@@ -16,12 +16,25 @@ import torch
 import torch.nn.functional as F
 
 from models.den import expansion, phases, selection, serialization
-from models.den.network import accuracy, hidden, init_weights, outputs
+from models.den.network import accuracy, cosines, hidden, init_weights, outputs
 from models.den.params import DenHyperParams
 from models.den.reports import LearningReport
 from models.den.tasks import TaskData, check_examples, sample_replay, split_task
 from models.errors import LearningError
 from models.rehearsal import RehearsalSource
+
+
+class _OnlyCategories:
+    """A rehearsal source restricted to some categories (a sub-head's task)."""
+
+    def __init__(self, source: RehearsalSource, names: set[str]) -> None:
+        self._source, self._names = source, names
+
+    def counts(self) -> dict[str, int]:
+        return {k: v for k, v in self._source.counts().items() if k in self._names}
+
+    def sample(self, quota: Mapping[str, int], seed: int) -> dict[str, np.ndarray]:
+        return self._source.sample({k: v for k, v in quota.items() if k in self._names}, seed)
 
 
 class DenHead:
@@ -156,6 +169,9 @@ class DenHead:
                 "the first task needs examples of at least two categories; "
                 f"got {sorted(new) or 'none'}"
             )
+        subset = self._replay_subset(new, new_names, refined, seed) if not initial else None
+        if subset is not None:
+            return self._learn_on_subset(new, rehearsal, subset, seed, t0)
         replay: dict[str, np.ndarray] = {}
         if not initial and rehearsal is not None:
             n_new = sum(len(v) for v in new.values())
@@ -184,6 +200,79 @@ class DenHead:
             targets = [self.categories.index(n) for n in new_names + refined]
             self._retrain_or_expand(report, data, targets, gen)
         self.tasks_learned += 1
+        report.hidden_sizes = self.hidden_sizes
+        report.params = self.param_count()
+        report.nonzero_params = self.nonzero_param_count()
+        report.seconds = time.perf_counter() - t0
+        return report
+
+    def _replay_subset(
+        self,
+        new: Mapping[str, np.ndarray],
+        new_names: Sequence[str],
+        refined: Sequence[str],
+        seed: int,
+    ) -> list[str] | None:
+        """``replay_categories``: the old categories a task works on, or None for all of them.
+
+        Half are the old categories whose skip rows (class-mean directions) lie nearest the
+        task's new class means, the other half are drawn at random (seeded) from the rest, so
+        the shared hidden layers keep seeing the whole space."""
+        k = self.hparams.replay_categories
+        others = [c for c in self.categories if c not in set(refined)]
+        if k is None or len(others) <= k:
+            return None
+        rng = np.random.default_rng(seed)
+        n_near = k // 2 if self.wx.shape[1] > 0 else 0
+        near: list[int] = []
+        if n_near:
+            idx = torch.tensor([self.categories.index(c) for c in others], dtype=torch.long)
+            means = torch.stack(
+                [F.normalize(self._prepare(new[n]).mean(0), dim=0) for n in sorted(new)]
+            )
+            sims = cosines(means, self.wx.index_select(0, idx)).max(dim=0).values
+            near = torch.topk(sims, n_near).indices.tolist()
+        rest = np.setdiff1d(np.arange(len(others)), np.array(near, dtype=np.int64))
+        drawn = rng.choice(rest, size=k - len(near), replace=False).tolist()
+        chosen = set(near) | {int(i) for i in drawn}
+        keep = {others[i] for i in chosen} | set(refined)
+        return [c for c in self.categories if c in keep]
+
+    def _learn_on_subset(
+        self,
+        new: Mapping[str, np.ndarray],
+        rehearsal: RehearsalSource | None,
+        subset: Sequence[str],
+        seed: int,
+        t0: float,
+    ) -> LearningReport:
+        """One task on a sub-head of ``subset`` (plus the task's new categories): the hidden
+        layers are shared and written back; only the subset's output rows trained, every other
+        category's rows stay bitwise (units added by expansion reach them with zero weights)."""
+        rows = torch.tensor([self.categories.index(c) for c in subset], dtype=torch.long)
+        sub = copy.copy(self)
+        sub.categories = list(subset)
+        sub.hparams = replace(self.hparams, replay_categories=None)
+        sub.wo = self.wo.index_select(0, rows).clone()
+        sub.bo = self.bo.index_select(0, rows).clone()
+        sub.wx = self.wx.index_select(0, rows).clone()
+        source = None if rehearsal is None else _OnlyCategories(rehearsal, set(subset))
+        report = sub.learn(new, source, seed=seed)
+        h2_old, h2_new = self.wo.shape[1], sub.wo.shape[1]
+        wo = torch.cat([self.wo, torch.zeros((len(self.categories), h2_new - h2_old))], dim=1)
+        wo[rows] = sub.wo[: len(subset)]
+        bo, wx = self.bo.clone(), self.wx.clone()
+        bo[rows] = sub.bo[: len(subset)]
+        wx[rows] = sub.wx[: len(subset)]
+        added = sub.categories[len(subset) :]
+        self.wo = torch.cat([wo, sub.wo[len(subset) :]], dim=0)
+        self.bo = torch.cat([bo, sub.bo[len(subset) :]])
+        self.wx = torch.cat([wx, sub.wx[len(subset) :]], dim=0)
+        for name in ("w1", "b1", "w2", "b2", "w2_mask"):
+            setattr(self, name, getattr(sub, name))
+        self.categories.extend(added)
+        self.tasks_learned += 1
+        report.replayed_categories = len(subset) - len(report.refined_categories)
         report.hidden_sizes = self.hidden_sizes
         report.params = self.param_count()
         report.nonzero_params = self.nonzero_param_count()

@@ -35,6 +35,14 @@ class DenHyperParams:
     """Minimum replayed examples per old category (Algorithm 1)."""
     rehearsal_cap: int | None = None
     """Optional upper bound on replayed examples per old category (None: Algorithm 1 as written)."""
+    replay_categories: int | None = None
+    """None: every task replays (and trains the output rows of) every old category, as the
+    paper. An int ``K``: once the head knows more than ``K`` old categories, a task works on a
+    sub-head of the task's categories plus ``K`` old ones (the ``K/2`` whose skip rows lie
+    nearest the task's new class means, the confusable ones, and ``K/2`` drawn at random): only
+    those are replayed and only their output rows train, the hidden layers are shared and
+    written back, and every other category keeps its output rows bitwise. A task's cost then
+    stops growing with the categories (issue 13: 1,000 categories). Not in the paper."""
     batch_size: int = 5
     """Mini-batch size (reference code)."""
     max_epochs: int = 50
@@ -125,6 +133,8 @@ class DenHyperParams:
             raise ValueError("cosine_scale must be > 0 or None")
         if self.val_rows not in ("redrawn", "fixed"):
             raise ValueError("val_rows must be 'redrawn' or 'fixed'")
+        if self.replay_categories is not None and self.replay_categories < 2:
+            raise ValueError("replay_categories must be >= 2 or None")
         if self.select_mass is not None and not 0.0 < self.select_mass <= 1.0:
             raise ValueError("select_mass must be in (0, 1] or None")
 
@@ -203,7 +213,11 @@ class DenHyperParams:
         return cls(**kwargs)
 
 
-_LATER_FIELDS: dict[str, Any] = {"val_rows": "redrawn", "select_mass": None}
+_LATER_FIELDS: dict[str, Any] = {
+    "val_rows": "redrawn",
+    "select_mass": None,
+    "replay_categories": None,
+}
 """Fields added after head format v1 (issue 18), with the default an older head reads as."""
 
 

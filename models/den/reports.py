@@ -44,6 +44,9 @@ class LearningReport:
     params: int = 0
     nonzero_params: int = 0
     seconds: float = 0.0
+    replayed_categories: int | None = None
+    """``replay_categories``: how many old categories the task's sub-head replayed (None:
+    the task worked on the whole head)."""
 
     @property
     def phase_names(self) -> list[str]:

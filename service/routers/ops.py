@@ -103,6 +103,35 @@ async def discard_model(
     return await run_in_threadpool(service.catalog.discard, version, f"api:{role}")
 
 
+_PIN_RESPONSES = {**NOT_FOUND, 409: {"model": Problem, "description": "its weights were pruned"}}
+
+
+@router.post(
+    "/models/{version}/pin",
+    operation_id="pinModel",
+    response_model=ModelVersionDetail,
+    responses=_PIN_RESPONSES,
+    summary="Keep a version's weights whatever the retention policy says (admin)",
+)
+async def pin_model(
+    service: ServiceDep, _role: AdminRole, version: VersionPath
+) -> ModelVersionDetail:
+    return await run_in_threadpool(service.catalog.pin, version, True)
+
+
+@router.delete(
+    "/models/{version}/pin",
+    operation_id="unpinModel",
+    response_model=ModelVersionDetail,
+    responses=NOT_FOUND,
+    summary="Let the retention policy prune a version's weights again (admin)",
+)
+async def unpin_model(
+    service: ServiceDep, _role: AdminRole, version: VersionPath
+) -> ModelVersionDetail:
+    return await run_in_threadpool(service.catalog.pin, version, False)
+
+
 @router.get(
     "/recognitions",
     operation_id="listRecognitions",

@@ -351,3 +351,39 @@ def test_shadow_scoring_compares_a_candidate_off_the_request_path(make_client: A
     # The active version is not shadowed against itself.
     first = client.get(f"/v1/models/{candidate['parent_version']}", headers=READ).json()
     assert first["shadow"] is None
+
+
+def test_retention_keeps_the_newest_weights_and_pins_and_refuses_a_pruned_rollback(
+    make_client: Any,
+) -> None:
+    client = make_client(version_keep_weights=1)
+    teach_synthetic(client, "ring", 0)
+    teach_synthetic(client, "box", 1)
+    run_worker(client)
+    v1 = active(client)["version"]
+    r = client.post(f"/v1/models/{v1}/pin", headers=ADMIN)
+    assert r.status_code == 200 and r.json()["pinned"] is True
+    assert client.post(f"/v1/models/{v1}/pin", headers=TEACH).status_code == 403  # admin only
+    teach_synthetic(client, "cone", 2)
+    run_worker(client)
+    v2 = active(client)["version"]
+    teach_synthetic(client, "cone", 2, n=1)
+    run_worker(client)
+    v3 = active(client)["version"]
+    assert v1 < v2 < v3
+    listed = {m["version"]: m for m in client.get("/v1/models", headers=READ).json()["versions"]}
+    assert listed[v1]["pruned_at"] is None and listed[v1]["pinned"] is True
+    assert listed[v2]["pruned_at"] is not None and listed[v2]["pinned"] is False
+    assert listed[v3]["pruned_at"] is None
+    # A pruned version keeps its record, and says why it cannot be rolled back to.
+    detail = client.get(f"/v1/models/{v2}", headers=READ).json()
+    assert sorted(detail["categories"]) == ["box", "cone", "ring"] and detail["report"]
+    r = client.post(f"/v1/models/{v2}/activate", headers=ADMIN)
+    assert r.status_code == 409 and "retention policy" in r.json()["detail"]
+    assert client.post(f"/v1/models/{v2}/pin", headers=ADMIN).status_code == 409
+    # The pinned one still rolls back.
+    r = client.post(f"/v1/models/{v1}/activate", headers=ADMIN)
+    assert r.status_code == 200, r.text
+    r = client.delete(f"/v1/models/{v1}/pin", headers=ADMIN)
+    assert r.status_code == 200 and r.json()["pinned"] is False
+    assert client.post("/v1/models/999/pin", headers=ADMIN).status_code == 404

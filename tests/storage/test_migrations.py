@@ -217,3 +217,40 @@ def test_a_0003_database_upgrades_to_0004_keeping_every_row(database_url: str) -
             c.execute(text("UPDATE model_versions SET decision = 'bogus'"))
     finally:
         engine.dispose()
+
+
+def test_a_0004_database_upgrades_to_0005_keeping_every_version_weight(database_url: str) -> None:
+    # Revision 0005 adds retention columns: no version is pinned or pruned by the upgrade, and
+    # every head and novelty blob is kept byte for byte.
+    engine = make_engine(database_url)
+    try:
+        config = alembic_config()
+        with engine.begin() as connection:
+            config.attributes["connection"] = connection
+            command.upgrade(config, "0004")
+        with engine.begin() as c:
+            for v in (1, 2):
+                c.execute(
+                    text(
+                        "INSERT INTO model_versions (version, head, head_sha256, "
+                        "backbone_identity, categories, hidden_sizes, params, report, "
+                        "created_at, novelty, decision) VALUES (:v, :h, 'x', 'bb', "
+                        "'[\"a\", \"b\"]', '[4]', 10, '{}', :t, :n, 'promoted')"
+                    ),
+                    {"v": v, "h": b"head%d" % v, "n": b"novelty%d" % v, "t": _t()},
+                )
+        run_migrations(engine)
+        assert _schema_diffs(engine) == []
+        with engine.connect() as c:
+            rows = c.execute(
+                text(
+                    "SELECT version, head, novelty, pinned, pruned_at FROM model_versions "
+                    "ORDER BY version"
+                )
+            ).all()
+        assert [tuple(r) for r in rows] == [
+            (1, b"head1", b"novelty1", False, None),
+            (2, b"head2", b"novelty2", False, None),
+        ]
+    finally:
+        engine.dispose()

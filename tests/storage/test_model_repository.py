@@ -120,3 +120,50 @@ def test_active_pointer_switches_and_rolls_back(session_factory: sessionmaker[Se
     with session_factory() as session:
         active = model_repository.get_active(session)
         assert active is not None and active.version == 1
+
+
+def test_retention_prunes_old_weights_but_keeps_active_pinned_waiting_and_history(
+    session_factory: sessionmaker[Session],
+) -> None:
+    with session_factory.begin() as session:
+        for i in range(1, 9):
+            v = model_repository.add_version(
+                session,
+                b"head%d" % i,
+                backbone_identity=BACKBONE,
+                categories=["mug", "cup"],
+                hidden_sizes=[4, 2],
+                params=10,
+                novelty=b"novelty%d" % i,
+                decision="held" if i == 3 else "promoted",
+            ).version
+            assert v == i
+        model_repository.set_active(session, 2, "test")  # a rollback target, old but active
+        model_repository.set_pinned(session, 1, True)
+    with session_factory.begin() as session:
+        assert model_repository.prune_weights(session, keep_newest=0) == []  # 0 keeps all
+        assert model_repository.prune_weights(session, keep_newest=2) == [4, 5, 6]
+        assert model_repository.prune_weights(session, keep_newest=2) == []  # idempotent
+    with session_factory() as session:
+        kept = {
+            v: (bytes(r.head), r.novelty, r.pruned_at is not None, r.pinned)
+            for v in range(1, 9)
+            for r in [model_repository.get_version(session, v)]
+        }
+        pruned = model_repository.get_version(session, 5)
+        # The history stays: its categories, digest and decision are kept.
+        assert pruned.categories == ["mug", "cup"]
+        assert pruned.head_sha256 == hashlib.sha256(b"head5").hexdigest()
+    assert kept[1] == (b"head1", b"novelty1", False, True)  # pinned
+    assert kept[2][:3] == (b"head2", b"novelty2", False)  # active
+    assert kept[3][:3] == (b"head3", b"novelty3", False)  # held: waits for an admin
+    assert all(kept[v][:3] == (b"", None, True) for v in (4, 5, 6))
+    assert all(kept[v][0] == b"head%d" % v for v in (7, 8))  # the newest two
+    with pytest.raises(Exception, match="retention policy"), session_factory.begin() as session:
+        model_repository.set_pinned(session, 5, True)  # too late: its weights are gone
+    with session_factory.begin() as session:
+        model_repository.set_pinned(session, 1, False)
+        model_repository.set_pinned(session, 7, True)
+        assert model_repository.prune_weights(session, keep_newest=1) == [1]
+    with pytest.raises(NotFoundError), session_factory.begin() as session:
+        model_repository.set_pinned(session, 99, True)
