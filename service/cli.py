@@ -171,7 +171,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_models(args: argparse.Namespace) -> int:
-    """list / show / activate / discard through the catalog the API's routes use
+    """list / show / activate / discard / pin / unpin through the catalog the API's routes use
     (service/catalog.py)."""
     settings = _settings()
     if args.action != "list" and args.version is None:
@@ -188,6 +188,14 @@ def cmd_models(args: argparse.Namespace) -> int:
         except ServiceError as exc:
             raise SystemExit(exc.detail) from exc
         _print(detail.model_dump(exclude={"active", "novelty"}), args.json)
+        return 0
+    if args.action in ("pin", "unpin"):
+        try:
+            catalog.pin(args.version, args.action == "pin")
+        except ServiceError as exc:
+            raise SystemExit(f"den3d: {exc.detail}") from exc
+        said = "pinned: its weights are kept" if args.action == "pin" else "unpinned"
+        print(f"v{args.version} is {said}")
         return 0
     if args.action == "discard":
         try:
@@ -708,14 +716,15 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--once", action="store_true", help="run at most one job, then exit")
     w.set_defaults(func=cmd_worker)
 
-    m = sub.add_parser("models", help="list, show, activate or discard model versions")
+    m = sub.add_parser("models", help="list, show, activate, discard or pin model versions")
     m.add_argument(
         "action",
-        choices=["list", "show", "activate", "discard"],
+        choices=["list", "show", "activate", "discard", "pin", "unpin"],
         help="list versions, show VERSION, activate VERSION (roll back/forward, or promote a "
-        "candidate), or discard VERSION (turn a candidate or held version down)",
+        "candidate), discard VERSION (turn a candidate or held version down), pin / unpin "
+        "VERSION (keep its weights whatever DEN3D_VERSION_KEEP_WEIGHTS says, or not)",
     )
-    m.add_argument("version", nargs="?", type=int, help="model version (show, activate, discard)")
+    m.add_argument("version", nargs="?", type=int, help="model version (all but list)")
     m.add_argument("--json", action="store_true", help="print JSON instead of text")
     m.set_defaults(func=cmd_models)
 

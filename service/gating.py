@@ -29,12 +29,23 @@ class GatePolicy:
     min_lost_rows: int
 
 
-def _labels(head: DenHead, x: np.ndarray, rename: Mapping[str, str | None]) -> list[str | None]:
-    """The head's top-1 labels for ``x``, under today's names (``rename``: old -> new name,
-    None for a category since forgotten)."""
-    if len(x) == 0:
-        return []
-    return [rename.get(c, c) for c in head.predict_labels(x)]
+def _labels(
+    head: DenHead, rows: Mapping[str, np.ndarray], rename: Mapping[str, str | None]
+) -> dict[str, list[str | None]]:
+    """The head's top-1 labels for every category's rows, under today's names (``rename``: old
+    -> new name, None for a category since forgotten). One forward pass over all rows: one per
+    category made the gate's cost grow with the square of the categories (issue 13)."""
+    names = [c for c, x in rows.items() if len(x)]
+    if not names:
+        return {c: [] for c in rows}
+    labels = head.predict_labels(np.concatenate([rows[c] for c in names]))
+    out: dict[str, list[str | None]] = {c: [] for c in rows}
+    at = 0
+    for c in names:
+        n = len(rows[c])
+        out[c] = [rename.get(label, label) for label in labels[at : at + n]]
+        at += n
+    return out
 
 
 def _score(
@@ -73,13 +84,13 @@ def evaluate(
     """
     rename = rename or {}
     rows = {c: held_out[c] for c in candidate.categories if c in held_out and len(held_out[c])}
-    cand = {c: _labels(candidate, x, {}) for c, x in rows.items()}
+    cand = _labels(candidate, rows, {})
     old: set[str] = set()
     act: dict[str, list[str | None]] = {}
     if active is not None:
         today = (rename.get(c, c) for c in active.categories)
         old = {c for c in today if c is not None} & set(candidate.categories)
-        act = {c: _labels(active, x, rename) for c, x in rows.items()}
+        act = _labels(active, rows, rename)
     out: dict[str, Any] = {
         "held_out_rows": sum(len(x) for x in rows.values()),
         "candidate": _score(cand, old, None),

@@ -204,12 +204,21 @@ class LearningWorker:
             return skipped
         head = task.head
         active = head.clone() if task.base_version is not None else None
+        t_load = time.perf_counter()
         report = self._learn_head(head, task.pending)
+        t_learn = time.perf_counter()
         novelty = self._fit_novelty(head)
         blob, meta = head.to_bytes(), head.describe()
         report_dict = report.to_dict()
-        report_dict["total_seconds"] = time.perf_counter() - t0
+        t_novelty = report_dict["total_seconds"] = time.perf_counter() - t0
         evaluation = self._evaluate(head, active, task, {})
+        # Where a job's time went (total_seconds stops before the gate's evaluation).
+        report_dict["stage_seconds"] = {
+            "load": round(t_load - t0, 3),
+            "learn": round(t_learn - t_load, 3),
+            "novelty": round(t0 + t_novelty - t_learn, 3),
+            "evaluate": round(time.perf_counter() - t0 - t_novelty, 3),
+        }
         decision, reason = decide(
             evaluation, self._policy(), first=active is None, admin_change=False
         )

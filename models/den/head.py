@@ -121,7 +121,33 @@ class DenHead:
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         _, h2 = hidden(x, self.w1, self.b1, self.w2, self.b2)
-        return outputs(self.hparams.cosine_scale, h2, self.wo, self.bo, x, self.wx)
+        scale = self.hparams.cosine_scale
+        if scale is None or torch.is_grad_enabled():
+            return outputs(scale, h2, self.wo, self.bo, x, self.wx)
+        # Inference in cosine mode: the output and skip rows normalised once per weight
+        # state, not on every call (at 1,000 categories that was most of a prediction).
+        wo_n, wx_n = self._normalised_outputs()
+        cos = F.normalize(h2, dim=1, eps=1e-8) @ wo_n.T
+        if wx_n.shape[1] == 0:
+            return scale * cos
+        return (scale / 2) * (cos + F.normalize(x, dim=1, eps=1e-8) @ wx_n.T)
+
+    def _normalised_outputs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``wo`` and ``wx`` with unit rows, cached until either tensor is replaced or changed
+        in place (the cache holds the tensors themselves, compared by identity, and PyTorch's
+        version counters)."""
+        wo, wx = self.wo, self.wx
+        cached = self.__dict__.get("_normalised")
+        if (
+            cached is not None
+            and cached[0] is wo
+            and cached[1] is wx
+            and cached[2] == (wo._version, wx._version)
+        ):
+            return cached[3]
+        pair = (F.normalize(wo, dim=1, eps=1e-8), F.normalize(wx, dim=1, eps=1e-8))
+        self.__dict__["_normalised"] = (wo, wx, (wo._version, wx._version), pair)
+        return pair
 
     def logits(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
         """Raw output scores (n x categories)."""

@@ -535,3 +535,11 @@ def test_client_commands_against_the_real_routes(
     assert (code, message) == (1, "den3d: model version 9 not found")
     assert run_cli(["models", "list"], monkeypatch, database_url) == (0, "")
     assert "decision=discarded" in capsys.readouterr().out
+    # models pin / unpin: database-direct too (service.catalog.Catalog.pin).
+    assert run_cli(["models", "pin", "2"], monkeypatch, database_url) == (0, "")
+    assert capsys.readouterr().out.startswith("v2 is pinned")
+    assert client.get("/v1/models/2", headers=ADMIN).json()["pinned"] is True
+    assert run_cli(["models", "unpin", "2"], monkeypatch, database_url) == (0, "")
+    assert client.get("/v1/models/2", headers=ADMIN).json()["pinned"] is False
+    code, message = run_cli(["models", "pin", "9"], monkeypatch, database_url)
+    assert (code, message) == (1, "den3d: model version 9 not found")

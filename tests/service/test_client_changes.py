@@ -286,6 +286,8 @@ CALLS: list[tuple[str, tuple[Any, ...], dict[str, Any], Any, tuple[Any, ...], ty
         ("POST", "/v1/models/3/discard", {}, None),
         ModelVersionDetail,
     ),
+    ("pin", (3,), {}, DETAIL, ("POST", "/v1/models/3/pin", {}, None), ModelVersionDetail),
+    ("unpin", (3,), {}, DETAIL, ("DELETE", "/v1/models/3/pin", {}, None), ModelVersionDetail),
 ]
 IDS = [f"{c[0]}-{i}" for i, c in enumerate(CALLS)]
 

@@ -43,7 +43,7 @@ def test_write_json_creates_the_folder(tmp_path: Path) -> None:
 
 def test_bench_has_every_target() -> None:
     parser = build_parser()
-    for target in ("service", "recognize", "learn", "backbone", "batch", "overload"):
+    for target in ("service", "recognize", "learn", "scale", "backbone", "batch", "overload"):
         args = parser.parse_args([target])
         assert callable(args.func)
     args = parser.parse_args(["recognize", "--clients", "1,4,8", "--compare"])
@@ -277,3 +277,53 @@ def test_busy_fraction_merges_overlapping_jobs_and_clips_to_the_phase() -> None:
         ]
     }
     assert bench_recognize.busy_fraction(jobs, t0, t0 + timedelta(seconds=10)) == 0.7
+
+
+def test_scale_source_transforms_coil100_into_distinct_categories() -> None:
+    from tooling.bench.scale import MAX_CATEGORIES, ScaleSource
+
+    source = ScaleSource(SHARED / "coil-100")
+    assert MAX_CATEGORIES == 1600
+    assert (source.label(1), source.label(100), source.label(101)) == ("obj1", "obj100", "obj1-v1")
+    assert source.split(1600) == (100, 15)
+    real, turned = source.triplets(1, "train", 2), source.triplets(101, "train", 2)
+    assert len(real) == len(turned) == 2 and all(len(t) == 3 for t in turned)
+    assert real[0][0] == (SHARED / "coil-100" / "obj1__0.png").read_bytes()
+    assert turned[0][0] != real[0][0] and turned[0][0].startswith(b"\x89PNG")
+    assert source.triplets(1, "test", 1)[0] != real[0]  # test angles are not training angles
+
+
+def test_bench_scale_runs_end_to_end_with_bounded_replay_and_retention(tmp_path: Path) -> None:
+    out, plot = tmp_path / "scale.json", tmp_path / "scale.png"
+    args = build_parser().parse_args(
+        [
+            "scale",
+            "--data-dir",
+            str(SHARED / "coil-100"),
+            "--milestones",
+            "4,6",
+            "--window",
+            "2",
+            "--examples",
+            "2",
+            "--recognize",
+            "3",
+            "--env",
+            "DEN3D_REPLAY_CATEGORIES=2",
+            "--env",
+            "DEN3D_VERSION_KEEP_WEIGHTS=2",
+            "--out",
+            str(out),
+            "--plot",
+            str(plot),
+        ]
+    )
+    assert args.func(args) == 0
+    report = json.loads(out.read_text())
+    first, last = report["milestones"]
+    assert (first["categories"], last["categories"]) == (4, 6)
+    assert last["median_teach_to_active_s"] > 0 and last["worker_peak_rss_mb"] > 50
+    assert last["replayed_categories"] == 2  # 5 old categories, 2 replayed
+    assert last["versions"] > 2 and last["head_params"] > 0 and last["hidden_units"]
+    assert 0 <= last["head_share_percent"] <= 100 and last["test_triplets"] == 6
+    assert plot.read_bytes().startswith(b"\x89PNG")

@@ -19,7 +19,7 @@ TARGETS: dict[str, tuple[str, str]] = {
     "service": ("tooling.bench.common", "teach a few categories, then sequential recognize"),
     "recognize": ("tooling.bench.recognize", "recognize latency, throughput, breakdown"),
     "learn": ("tooling.bench.learn", "teach-to-active seconds and worker peak memory"),
-    "scale": ("tooling.bench.scale", "costs from 10 to 1,000 categories (COIL-100 + recoloured)"),
+    "scale": ("tooling.bench.scale", "costs from 10 to 1,000 categories (COIL-100 + transformed)"),
     "backbone": ("tooling.bench.backbone", "backbone runtimes: latency and agreement"),
     "batch": ("tooling.bench.batch", "one recognize/batch call of N against N single calls"),
     "overload": ("tooling.bench.overload", "recognize at 2x capacity: load shed, nothing lost"),

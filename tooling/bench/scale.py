@@ -25,18 +25,21 @@ and their teach-to-active seconds are what is reported. At every milestone it re
 
 Data: categories 1-100 are **real COIL-100 objects** (training starts < 60 degrees, test
 starts >= 60, as its README says); beyond 100, category ``100 * v + o`` is object ``o``
-**recoloured** by variant ``v`` (a permutation of the RGB channels and/or inverted intensities),
-generated here from the same photographs: 12 variants, so at most 1,200 categories. Objects that
-are nearly grey look alike under a channel permutation, so some generated categories are
-confusable by construction; accuracy is reported for the real 100 and for all categories.
-Without COIL-100 the command refuses (the synthetic shape families stop at 40 categories).
+**transformed** by variant ``v``, generated here from the same photographs: every view rotated
+in the image plane by 0/90/180/270 degrees, inverted or not, red-tinted or not (16 variants, so
+at most 1,600 categories; the variants come in that order, so 1,000 categories use rotations and
+inversions of every object plus the tinted upright and 90-degree ones). A channel permutation
+was tried first and dropped: 58 of the 100 objects are nearly grey, so their permuted variants
+were pixel-identical categories (684 pairs with a mean difference under 6/255); with these
+transforms 1 object has such pairs (a round one, under rotation). Accuracy is reported for the
+real 100 and for all categories. Without COIL-100 the command refuses (the synthetic shape
+families stop at 40 categories).
 """
 
 from __future__ import annotations
 
 import argparse
 import io
-import itertools
 import os
 import sqlite3
 import statistics
@@ -55,27 +58,31 @@ from tooling.bench.learn import COIL100_TEST_STARTS, COIL100_TRAIN_STARTS, Memor
 
 Triplet = list[bytes]
 OBJECTS = 100
-#: (channel order, inverted) per variant; variant 0 is the photograph itself.
-VARIANTS: tuple[tuple[tuple[int, int, int], bool], ...] = tuple(
-    (perm, inverted) for inverted in (False, True) for perm in itertools.permutations((0, 1, 2))
+#: (quarter turns, inverted, tinted) per variant; variant 0 is the photograph itself.
+VARIANTS: tuple[tuple[int, bool, bool], ...] = tuple(
+    (turns, inverted, tinted)
+    for tinted in (False, True)
+    for inverted in (False, True)
+    for turns in range(4)
 )
+TINT = np.array([1.0, 0.45, 0.45], dtype=np.float32)
 MAX_CATEGORIES = OBJECTS * len(VARIANTS)
 
 
 class ScaleSource:
-    """COIL-100 photographs (categories 1-100) and their recoloured variants (101-1,200)."""
+    """COIL-100 photographs (categories 1-100) and their transformed variants (101-1,600)."""
 
     def __init__(self, data_dir: Path) -> None:
         if not (data_dir / "obj1__0.png").exists():
             raise SystemExit(
                 f"COIL-100 not found in {data_dir} (--data-dir); the scale bench needs its "
-                "photographs for the first 100 categories and the recoloured ones after them"
+                "photographs for the first 100 categories and the transformed ones after them"
             )
         self.root = data_dir
 
     @staticmethod
     def split(category: int) -> tuple[int, int]:
-        """(object 1-100, variant 0-11) of a category number 1-1,200."""
+        """(object 1-100, variant 0-15) of a category number 1-1,600."""
         return (category - 1) % OBJECTS + 1, (category - 1) // OBJECTS
 
     def label(self, category: int) -> str:
@@ -91,7 +98,7 @@ class ScaleSource:
 
     def _view(self, obj: int, angle: int, variant: int) -> bytes:
         data = (self.root / f"obj{obj}__{angle}.png").read_bytes()
-        return data if variant == 0 else _recolour(data, variant)
+        return data if variant == 0 else _transformed(data, variant)
 
 
 def _spread(starts: tuple[int, ...], n: int) -> list[int]:
@@ -103,11 +110,13 @@ def _spread(starts: tuple[int, ...], n: int) -> list[int]:
 
 
 @lru_cache(maxsize=4096)
-def _recolour(png: bytes, variant: int) -> bytes:
+def _transformed(png: bytes, variant: int) -> bytes:
     from PIL import Image
 
-    perm, inverted = VARIANTS[variant]
-    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))[:, :, list(perm)]
+    turns, inverted, tinted = VARIANTS[variant]
+    rgb = np.rot90(np.asarray(Image.open(io.BytesIO(png)).convert("RGB")), turns)
+    if tinted:
+        rgb = (rgb * TINT).astype(np.uint8)
     if inverted:
         rgb = 255 - rgb
     buf = io.BytesIO()
@@ -192,11 +201,19 @@ def _bulk(
 
 
 def _one_by_one(
-    client: httpx.Client, server: Any, source: ScaleSource, category: int, examples: int
+    client: httpx.Client,
+    server: Any,
+    source: ScaleSource,
+    category: int,
+    examples: int,
+    timeout_s: float,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
     answer = _teach(client, source, category, examples, wait=True)
-    job = _checked(answer.get("job") or {}, f"category {category}")
+    job = answer.get("job") or {}
+    if job.get("status") in ("queued", "running"):  # longer than DEN3D_TEACH_WAIT_TIMEOUT_S
+        job = _wait_job(client, answer["job_id"], timeout_s)
+    job = _checked(job, f"category {category}")
     _activate_if_held(client, job)
     version = int(job["result_version"])
     server.wait_active(client, version)
@@ -211,6 +228,8 @@ def _one_by_one(
         "rehearsed_categories": len(rehearsal),
         "train_rows": report.get("n_train"),
         "expanded": bool(report.get("expanded")),
+        "replayed_categories": report.get("replayed_categories"),
+        "held": bool(job.get("message") and "held" in str(job.get("message"))),
     }
 
 
@@ -297,7 +316,7 @@ def run(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {
         "command": " ".join(["den3d", *sys.argv[1:]]),
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "data": "COIL-100 photographs (1-100), recoloured COIL-100 (101+)",
+        "data": "COIL-100 photographs (1-100), rotated/inverted/tinted COIL-100 (101+)",
         "examples_per_category": args.examples,
         "window": args.window,
         "env": env,
@@ -320,7 +339,7 @@ def run(args: argparse.Namespace) -> int:
                 if bulk:
                     print(f"bulk {bulk}", flush=True)
                 window = [
-                    _one_by_one(client, server, source, c, args.examples)
+                    _one_by_one(client, server, source, c, args.examples, args.timeout_s)
                     for c in range(m - args.window + 1, m + 1)
                 ]
                 taught = m
@@ -368,6 +387,8 @@ def _milestone(
         "rehearsal_rows": int(med(w["rehearsal_rows"] for w in window)),
         "train_rows": int(med(w["train_rows"] or 0 for w in window)),
         "expanded_in_window": sum(w["expanded"] for w in window),
+        "held_in_window": sum(w["held"] for w in window),
+        "replayed_categories": window[-1]["replayed_categories"],
         "worker_peak_rss_mb": watch.peak_mb(),
         "head_params": model.get("params"),
         "hidden_units": model.get("hidden_sizes"),
@@ -508,7 +529,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--milestones",
         type=_milestones,
         default=[10, 100, 500, 1000],
-        help="category counts whose figures are reported (at most 1,200)",
+        help="category counts whose figures are reported (at most 1,600)",
     )
     p.add_argument("--examples", type=int, default=5, help="training triplets per category")
     p.add_argument(

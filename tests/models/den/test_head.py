@@ -81,3 +81,31 @@ def test_input_skip_head_learns_ten_categories() -> None:
     learn_sequence(head, train, rehearse=True)
     assert accuracy(head, test, list(train)) > 0.9
     assert accuracy(head, test, ["c0", "c1", "c2"]) > 0.85
+
+
+def test_inference_caches_normalised_outputs_and_follows_every_weight_change() -> None:
+    import numpy as np
+    import torch
+
+    from models.den import DenHyperParams
+    from models.den.network import hidden, outputs
+
+    train, test = clusters(seed=2)
+    head = DenHead(DIM, DenHyperParams.fast(hidden=(16, 8), steps_per_phase=20))
+    head.learn({"c0": train["c0"], "c1": train["c1"], "c2": train["c2"]})
+    x = np.concatenate([test["c0"], test["c2"]])
+
+    def reference() -> np.ndarray:
+        xt = head._prepare(x)
+        with torch.no_grad():  # grad mode: the uncached path
+            _, h2 = hidden(xt, head.w1, head.b1, head.w2, head.b2)
+            logits = outputs(head.hparams.cosine_scale, h2, head.wo, head.bo, xt, head.wx)
+        return torch.softmax(logits, dim=1).numpy()
+
+    assert np.allclose(head.predict(x), reference(), atol=1e-5)
+    head.wx[0] += 3.0  # in place: the cache must notice
+    assert np.allclose(head.predict(x), reference(), atol=1e-5)
+    head.wo = torch.flip(head.wo, dims=[0])  # replaced
+    assert np.allclose(head.predict(x), reference(), atol=1e-5)
+    head.learn({"c3": train["c3"]}, InMemoryRehearsal(dict(train)))
+    assert np.allclose(head.predict(x), reference(), atol=1e-5)

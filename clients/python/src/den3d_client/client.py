@@ -381,6 +381,15 @@ class SyncClient(
         """Turn down a candidate or held version (admin; 409 for the active version)."""
         return _one(self._send(routes.discard(version)), self.results.model_detail)
 
+    def pin(self, version: int) -> ModelDetailT:
+        """Keep ``version``'s weights whatever the retention policy says (admin; 409 when
+        they were already pruned)."""
+        return _one(self._send(routes.pin(version)), self.results.model_detail)
+
+    def unpin(self, version: int) -> ModelDetailT:
+        """Let the retention policy prune ``version``'s weights again (admin)."""
+        return _one(self._send(routes.unpin(version)), self.results.model_detail)
+
     def job(self, job_id: str) -> JobT:
         return _one(self._send(routes.job(job_id)), self.results.job)
 
@@ -585,6 +594,12 @@ class AsyncClient(
 
     async def discard(self, version: int) -> ModelDetailT:
         return _one(await self._send(routes.discard(version)), self.results.model_detail)
+
+    async def pin(self, version: int) -> ModelDetailT:
+        return _one(await self._send(routes.pin(version)), self.results.model_detail)
+
+    async def unpin(self, version: int) -> ModelDetailT:
+        return _one(await self._send(routes.unpin(version)), self.results.model_detail)
 
     async def job(self, job_id: str) -> JobT:
         return _one(await self._send(routes.job(job_id)), self.results.job)

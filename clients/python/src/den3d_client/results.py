@@ -176,6 +176,8 @@ class ModelVersion:
     created_at: datetime
     decision: str | None = None
     decision_reason: str | None = None
+    pinned: bool = False
+    pruned_at: datetime | None = None  # the retention policy removed its weights (then)
 
 
 @dataclass(frozen=True, kw_only=True)

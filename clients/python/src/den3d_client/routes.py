@@ -246,6 +246,14 @@ def discard(number: int) -> ApiRequest:
     return ApiRequest("POST", f"/v1/models/{version(number)}/discard")
 
 
+def pin(number: int) -> ApiRequest:
+    return ApiRequest("POST", f"/v1/models/{version(number)}/pin")
+
+
+def unpin(number: int) -> ApiRequest:
+    return ApiRequest("DELETE", f"/v1/models/{version(number)}/pin")
+
+
 def job(job_id: str) -> ApiRequest:
     return get(f"/v1/jobs/{segment(job_id, 'job id')}")
 
