@@ -4,8 +4,8 @@ Every ``holdout_every``-th example a client teaches is held out (``split = 'val'
 trains on it. A worker that learns a new head scores it and the active head on those rows,
 overall, per category and on the *old* categories (those the active head knew), and the
 promotion policy decides: ``promoted`` (it goes live), ``held`` (``auto``: the old categories
-lost too much, or a new category's held-out rows are mostly answered as one old category: the
-same object under two names) or ``candidate`` (``manual``: an admin decides). Pure functions:
+lost too much, or a new category's held-out rows are mostly answered as one old category, or
+beat it only by a near-tie: the same object under two names) or ``candidate`` (``manual``: an admin decides). Pure functions:
 the worker reads the rows and writes the decision (service/worker.py).
 """
 
@@ -29,23 +29,37 @@ class GatePolicy:
     min_lost_rows: int
 
 
-def _labels(
+#: A held-out row of a new category whose runner-up old category scores at least this share of
+#: its top answer counts as confused with it: the head can barely tell the two apart.
+NEAR_TIE = 0.5
+
+
+def _answers(
     head: DenHead, rows: Mapping[str, np.ndarray], rename: Mapping[str, str | None]
-) -> dict[str, list[str | None]]:
+) -> tuple[dict[str, list[str | None]], dict[str, list[tuple[str | None, float]]]]:
     """The head's top-1 labels for every category's rows, under today's names (``rename``: old
-    -> new name, None for a category since forgotten). One forward pass over all rows: one per
-    category made the gate's cost grow with the square of the categories (issue 13)."""
+    -> new name, None for a category since forgotten), and each row's runner-up with its
+    probability as a share of the top one's. One forward pass over all rows: one per category
+    made the gate's cost grow with the square of the categories (issue 13)."""
+    labels: dict[str, list[str | None]] = {c: [] for c in rows}
+    runners: dict[str, list[tuple[str | None, float]]] = {c: [] for c in rows}
     names = [c for c, x in rows.items() if len(x)]
     if not names:
-        return {c: [] for c in rows}
-    labels = head.predict_labels(np.concatenate([rows[c] for c in names]))
-    out: dict[str, list[str | None]] = {c: [] for c in rows}
+        return labels, runners
+    probs = head.predict(np.concatenate([rows[c] for c in names]))
+    order = np.argsort(-probs, axis=1)[:, :2]
+    cats = head.categories
     at = 0
     for c in names:
-        n = len(rows[c])
-        out[c] = [rename.get(label, label) for label in labels[at : at + n]]
-        at += n
-    return out
+        for i in range(at, at + len(rows[c])):
+            top = order[i, 0]
+            labels[c].append(rename.get(cats[top], cats[top]))
+            if order.shape[1] > 1:
+                second = order[i, 1]
+                share = float(probs[i, second] / max(probs[i, top], 1e-12))
+                runners[c].append((rename.get(cats[second], cats[second]), share))
+        at += len(rows[c])
+    return labels, runners
 
 
 def _score(
@@ -84,13 +98,13 @@ def evaluate(
     """
     rename = rename or {}
     rows = {c: held_out[c] for c in candidate.categories if c in held_out and len(held_out[c])}
-    cand = _labels(candidate, rows, {})
+    cand, runner_up = _answers(candidate, rows, {})
     old: set[str] = set()
     act: dict[str, list[str | None]] = {}
     if active is not None:
         today = (rename.get(c, c) for c in active.categories)
         old = {c for c in today if c is not None} & set(candidate.categories)
-        act = _labels(active, rows, rename)
+        act, _ = _answers(active, rows, rename)
     out: dict[str, Any] = {
         "held_out_rows": sum(len(x) for x in rows.values()),
         "candidate": _score(cand, old, None),
@@ -103,7 +117,14 @@ def evaluate(
     }
     confusions = []
     for name in sorted(set(rows) - old) if active is not None else ():
-        answered = [label for label in cand[name] if label in old]
+        # Answered as an old category, or answered right by a hair over one (a near-tie).
+        answered = [
+            label if label in old else second
+            for label, (second, share) in zip(
+                cand[name], runner_up[name] or [(None, 0.0)] * len(cand[name]), strict=True
+            )
+            if label in old or (second in old and share >= NEAR_TIE)
+        ]
         if answered:
             top = max(set(answered), key=answered.count)
             confusions.append(
