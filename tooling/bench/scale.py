@@ -154,18 +154,20 @@ def _checked(job: dict[str, Any], what: str) -> dict[str, Any]:
     return job
 
 
-def _activate_if_held(client: httpx.Client, job: dict[str, Any]) -> None:
+def _activate_if_held(client: httpx.Client, job: dict[str, Any]) -> bool:
     """A bulk job's version the gate held (many new categories at once can look like a drop)
     is activated, and said so: the bench measures cost, the gate is measured elsewhere."""
     version = job.get("result_version")
     if version is None:
-        return
+        return False
     model = client.get(f"/v1/models/{version}").json()
-    if model.get("decision") in ("held", "candidate"):
-        print(f"  version {version} was {model['decision']}: activating it", flush=True)
-        r = client.post(f"/v1/models/{version}/activate")
-        if r.status_code >= 400:
-            raise SystemExit(f"activate {version}: {r.status_code} {r.text}")
+    if model.get("decision") not in ("held", "candidate"):
+        return False
+    print(f"  version {version} was {model['decision']}: activating it", flush=True)
+    r = client.post(f"/v1/models/{version}/activate")
+    if r.status_code >= 400:
+        raise SystemExit(f"activate {version}: {r.status_code} {r.text}")
+    return True
 
 
 def _bulk(
@@ -214,7 +216,7 @@ def _one_by_one(
     if job.get("status") in ("queued", "running"):  # longer than DEN3D_TEACH_WAIT_TIMEOUT_S
         job = _wait_job(client, answer["job_id"], timeout_s)
     job = _checked(job, f"category {category}")
-    _activate_if_held(client, job)
+    held = _activate_if_held(client, job)
     version = int(job["result_version"])
     server.wait_active(client, version)
     report = job.get("report") or {}
@@ -229,7 +231,7 @@ def _one_by_one(
         "train_rows": report.get("n_train"),
         "expanded": bool(report.get("expanded")),
         "replayed_categories": report.get("replayed_categories"),
-        "held": bool(job.get("message") and "held" in str(job.get("message"))),
+        "held": held,
     }
 
 
