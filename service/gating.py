@@ -5,8 +5,9 @@ trains on it. A worker that learns a new head scores it and the active head on t
 overall, per category and on the *old* categories (those the active head knew), and the
 promotion policy decides: ``promoted`` (it goes live), ``held`` (``auto``: the old categories
 lost too much, or a new category's held-out rows are mostly answered as one old category, or
-beat it only by a near-tie: the same object under two names) or ``candidate`` (``manual``: an admin decides). Pure functions:
-the worker reads the rows and writes the decision (service/worker.py).
+beat it only by a near-tie: the same object under two names) or ``candidate`` (``manual``: an
+admin decides). Pure functions: the worker reads the rows and writes the decision
+(service/worker.py).
 """
 
 from __future__ import annotations
