@@ -308,6 +308,7 @@ def test_each_method_sends_what_the_route_expects(
     assert wire(request) == expected
     assert request.headers["Authorization"] == f"Bearer {KEY}"
     changes = expected[0] in ("DELETE", "PATCH") or method == "merge_category"
+    changes = changes and method not in ("pin", "unpin")  # setting a flag: repeatable as is
     # Changes carry an Idempotency-Key; reads do not need one.
     assert ("Idempotency-Key" in request.headers) == changes
     # ?wait=true may block on the server: the long read timeout, as teach does (otherwise a

@@ -85,7 +85,7 @@ def test_no_runtime_package_imports_tooling() -> None:
 @pytest.mark.parametrize(
     ("argv", "shown"),
     [
-        (["bench", "--help"], "{service,recognize,learn,backbone,batch,overload}"),
+        (["bench", "--help"], "{service,recognize,learn,scale,backbone,batch,overload}"),
         (["bench", "recognize", "--help"], "--clients"),
         (["bench", "learn", "-h"], "--milestones"),
         (["loadtest", "--help"], "--robots"),
@@ -171,6 +171,8 @@ def test_tooling_dependencies_are_extras_not_runtime() -> None:
 
 def test_the_image_ships_the_runtime_only() -> None:
     dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
-    assert "tooling" not in dockerfile.split("COPY", 1)[1] and "pip install .\n" in dockerfile
+    copies = [line for line in dockerfile.splitlines() if line.startswith("COPY")]
+    assert copies and not any("tooling" in line for line in copies)
+    assert "pip install .\n" in dockerfile
     ignore = (ROOT / "docker" / "Dockerfile.dockerignore").read_text().split()
     assert "!tooling/" not in ignore and "!tooling" not in ignore
