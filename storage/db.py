@@ -2,7 +2,8 @@
 
 SQLite is the default engine, so it is configured to behave like a real transactional database:
 
-* ``journal_mode=WAL`` lets readers run while one writer writes;
+* ``journal_mode=WAL`` lets readers run while one writer writes (the switch of a new file is
+  retried within the busy timeout: SQLite fails it at once when another opener holds a lock);
 * ``foreign_keys=ON`` because SQLite ignores foreign keys otherwise;
 * ``busy_timeout`` makes a writer wait for the lock instead of failing at once;
 * the ``sqlite3`` module's own transaction handling is switched off and SQLAlchemy emits
@@ -21,6 +22,8 @@ queries, which is why they live here and not in a ``*_repository.py`` module.
 
 from __future__ import annotations
 
+import sqlite3
+import time
 from pathlib import Path
 from typing import Any, cast
 
@@ -129,6 +132,28 @@ def _translate_unavailable(context: ExceptionContext) -> BaseException | None:
     return error
 
 
+def _switch_to_wal(cursor: Any, busy_timeout_ms: int) -> None:
+    """``PRAGMA journal_mode=WAL``, retried until the busy timeout is spent.
+
+    Switching a new database to WAL needs an exclusive lock, and SQLite does not call the busy
+    handler for that lock when another connection is switching at the same moment: it fails at
+    once with "database is locked". Several processes opening a brand-new file together (the
+    first start-up of a fleet) hit exactly that, so the switch waits here instead. A database
+    already in WAL (the mode is stored in the file) answers at once without a lock.
+    """
+    deadline = time.monotonic() + busy_timeout_ms / 1000.0
+    delay = 0.005
+    while True:
+        try:
+            cursor.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc).lower() or time.monotonic() + delay > deadline:
+                raise
+        time.sleep(delay)
+        delay = min(delay * 2, 0.1)
+
+
 def _make_sqlite_engine(url: URL, echo: bool, busy_timeout_ms: int, **kwargs: Any) -> Engine:
     memory = _is_sqlite_memory(url)
     if not memory and url.database and not url.database.startswith("file:"):
@@ -144,7 +169,7 @@ def _make_sqlite_engine(url: URL, echo: bool, busy_timeout_ms: int, **kwargs: An
             # First, so that switching to WAL also waits for a concurrent opener.
             cursor.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
             if not memory:
-                cursor.execute("PRAGMA journal_mode=WAL")
+                _switch_to_wal(cursor, busy_timeout_ms)
                 # NORMAL is durable across application crashes in WAL mode and much faster.
                 cursor.execute("PRAGMA synchronous=NORMAL")
             cursor.execute("PRAGMA foreign_keys=ON")

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sqlite3
+import threading
+import time
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 
@@ -28,6 +31,47 @@ def test_sqlite_engine_creates_parent_dir_and_sets_pragmas(tmp_path: Path) -> No
         assert path.exists()
     finally:
         engine.dispose()
+
+
+def test_switching_a_new_file_to_wal_waits_for_a_writer_instead_of_failing(
+    tmp_path: Path,
+) -> None:
+    # SQLite answers "database is locked" at once, without calling the busy handler, when a
+    # connection switches a rollback-journal file to WAL while another holds the write lock:
+    # several processes opening a brand-new database together hit that. The switch retries
+    # within the busy timeout instead.
+    path = tmp_path / "den3d.db"
+    holder = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    holder.execute("CREATE TABLE t (i INTEGER)")
+    holder.execute("BEGIN IMMEDIATE")
+    holder.execute("INSERT INTO t VALUES (1)")
+    releaser = threading.Timer(0.3, holder.commit)
+    releaser.start()
+    engine = make_engine(f"sqlite:///{path}", sqlite_busy_timeout_ms=5000)
+    try:
+        started = time.monotonic()
+        with engine.connect() as connection:
+            assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert time.monotonic() - started >= 0.2  # it did wait for the holder
+    finally:
+        releaser.join()
+        engine.dispose()
+        holder.close()
+
+
+def test_switching_to_wal_gives_up_when_the_busy_timeout_is_spent(tmp_path: Path) -> None:
+    path = tmp_path / "den3d.db"
+    holder = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    holder.execute("CREATE TABLE t (i INTEGER)")
+    holder.execute("BEGIN IMMEDIATE")
+    holder.execute("INSERT INTO t VALUES (1)")
+    engine = make_engine(f"sqlite:///{path}", sqlite_busy_timeout_ms=100)
+    try:
+        with pytest.raises(StorageUnavailableError, match="locked"), engine.connect():
+            pass
+    finally:
+        engine.dispose()
+        holder.close()
 
 
 def test_postgres_urls_get_the_psycopg_driver() -> None:
