@@ -1261,7 +1261,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -1369,7 +1370,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -1467,7 +1469,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -1569,7 +1572,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -1668,7 +1672,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -1747,7 +1752,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -1851,7 +1857,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -1959,7 +1966,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2041,7 +2049,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2133,7 +2142,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2217,7 +2227,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2305,7 +2316,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2391,7 +2403,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2477,7 +2490,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2563,7 +2577,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2649,7 +2664,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2734,7 +2750,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2813,7 +2830,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -2921,7 +2939,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -3003,7 +3022,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -3110,7 +3130,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -3189,7 +3210,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -3306,7 +3328,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -3430,7 +3453,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:
@@ -3577,7 +3601,8 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: too many failed key checks from this address (Retry-After)
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
         '503':
           content:
             application/problem+json:

@@ -17,6 +17,7 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPBearer
 
 from service.errors import AuthError, ForbiddenError, TooManyRequests
+from service.rate_limit import KeyRateLimiter, retry_after_s
 from service.settings import ROLES, Settings
 
 _RANK = {role: i for i, role in enumerate(ROLES)}
@@ -33,6 +34,7 @@ class KeyRing:
         self.open = settings.open_access
         self._digests = [(_digest(key), role) for key, role in settings.keys.items()]
         self.failures = FailureLimiter(settings.auth_failures_per_minute)
+        self.rate = KeyRateLimiter(settings.rate_limit_per_key, settings.rate_limit_burst)
 
     def role_of(self, key: str) -> str | None:
         """The role of ``key``, checking every entry so timing does not reveal which matched."""
@@ -103,6 +105,7 @@ def require(role: str):  # type: ignore[no-untyped-def]
     async def check(request: Request, _scheme: object = Depends(BEARER)) -> str:
         ring: KeyRing = request.app.state.keyring
         if ring.open:
+            _limit_rate(request, ring, "open-mode")
             return "admin"
         client = request.client.host if request.client else "?"
         wait = ring.failures.blocked_for(client)
@@ -121,12 +124,31 @@ def require(role: str):  # type: ignore[no-untyped-def]
         if have is None:
             ring.failures.record_failure(client)
             raise AuthError("unknown API key")
+        kid = key_id(key.strip())
+        _limit_rate(request, ring, f"key-{kid}")
         if _RANK[have] < _RANK[role]:
             raise ForbiddenError(f"this operation needs the '{role}' role; the key has '{have}'")
-        request.state.key_id = key_id(key.strip())
+        request.state.key_id = kid
         return have
 
     return check
+
+
+def _limit_rate(request: Request, ring: KeyRing, who: str) -> None:
+    """429 with Retry-After when ``who`` (a key's id, or open mode) is over its rate."""
+    if not ring.rate.enabled:
+        return
+    wait = ring.rate.wait_s(who)
+    if wait > 0:
+        metrics = getattr(request.app.state, "metrics", None)
+        if metrics is not None:
+            metrics.rate_limited.inc()
+        after = retry_after_s(wait)
+        raise TooManyRequests(
+            f"rate limit: this key may make {ring.rate.per_s:g} requests per second "
+            f"(DEN3D_RATE_LIMIT_PER_KEY, burst {ring.rate.burst:g}); retry in {after} s",
+            retry_after=after,
+        )
 
 
 ReadRole = Annotated[str, Depends(require("read"))]

@@ -80,6 +80,12 @@ class Metrics:
             "recognitions were already in flight (load shed, service/admission.py)",
             registry=self.registry,
         )
+        self.rate_limited = Counter(
+            "den3d_rate_limited_total",
+            "Requests answered 429 because their API key was over DEN3D_RATE_LIMIT_PER_KEY "
+            "(service/rate_limit.py)",
+            registry=self.registry,
+        )
         self.recognitions_dropped = Counter(
             "den3d_recognitions_not_stored_total",
             "Recognitions not kept for correct: write-behind queue full or the database "

@@ -154,6 +154,13 @@ class Settings(BaseSettings):
     auth_failures_per_minute: int = Field(30, ge=1)
     """Failed key checks one client address may make in a minute before it gets 429 for the rest
     of that minute (guessing keys online)."""
+    rate_limit_per_key: float = Field(0.0, ge=0.0, le=1_000_000.0)
+    """Requests per second one API key may make to the routes that check a key (in open mode: all
+    local clients together); the excess is answered 429 with Retry-After before the body is
+    read. Per API process. 0: no limit."""
+    rate_limit_burst: int = Field(0, ge=0, le=1_000_000)
+    """Requests one key may make at once above ``rate_limit_per_key`` after being idle (the token
+    bucket's size). 0: one second's worth of the rate (at least 1)."""
     max_examples_per_request: int = Field(64, ge=1)
     """Most view triplets one teach request may carry."""
     max_top_k: int = Field(20, ge=1)

@@ -27,7 +27,8 @@ ERRORS: dict[int | str, dict[str, Any]] = {
         413: "body or image too large",
         415: "unsupported Content-Type",
         422: "invalid input (with the reason)",
-        429: "too many failed key checks from this address (Retry-After)",
+        429: "too many failed key checks from this address, or the key is over its rate "
+        "(DEN3D_RATE_LIMIT_PER_KEY); Retry-After",
         503: "database unavailable or busy (Retry-After)",
     }.items()
 }

@@ -30,8 +30,9 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, db: Path, log: Path) -> None:
+    def __init__(self, db: Path, log: Path, env: dict[str, str] | None = None) -> None:
         self.port = free_port()
+        self.env = env or {}
         self.url = f"http://127.0.0.1:{self.port}"
         self.db = db
         self.log = log
@@ -44,6 +45,7 @@ class Server:
             DEN3D_API_KEYS=KEYS,
             DEN3D_TORCH_THREADS="1",
         )
+        env.update(self.env)
         with self.log.open("ab") as out:
             self.proc = subprocess.Popen(
                 [
