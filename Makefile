@@ -17,7 +17,8 @@ $(VENV)/.installed: pyproject.toml clients/python/pyproject.toml
 	# the light client (den3d-client, clients/python): service.client is built on it
 	$(PIP) install --quiet -e clients/python
 	# bench + eval: tooling/ (den3d bench|loadtest|evaluate) and its tests; the image has neither.
-	$(PIP) install --quiet -e '.[dev,bench,eval]'
+	# otel: the optional tracing (off unless DEN3D_OTEL_ENABLED=true), so its tests run.
+	$(PIP) install --quiet -e '.[dev,bench,eval,otel]'
 	touch $@
 
 venv: $(VENV)/.installed

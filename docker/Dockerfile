@@ -29,7 +29,8 @@ COPY pyproject.toml README.md ./
 COPY models/ models/
 COPY storage/ storage/
 COPY service/ service/
-RUN pip install .
+# otel: tracing stays off unless DEN3D_OTEL_ENABLED=true, but the image can turn it on.
+RUN pip install '.[otel]'
 
 # Never run as root; var/ is the SQLite location of a single-container (lab) run.
 RUN useradd --system --uid 10001 --user-group --home-dir /app --shell /usr/sbin/nologin den3d \

@@ -10,7 +10,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from models.backbone import Backbone
-from service import bootstrap, logs
+from service import bootstrap, logs, tracing
 from service.auth import KeyRing
 from service.catalog import Catalog
 from service.core import Den3dService
@@ -59,6 +59,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     )
     app.state.settings = settings
     app.state.keyring = KeyRing(settings)
+    app.state.tracing = tracing.configure(settings, "api")
     app.state.metrics = Metrics()
     install_handlers(app)
     document_problems(app)
@@ -76,6 +77,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.include_router(docs.router)  # /docs, /docs/assets
 
     app.include_router(health.router)  # /healthz, /readyz, /metrics
+    app.state.tracing.instrument_app(app)  # outermost: the span covers every guard
 
     return app
 
@@ -84,6 +86,7 @@ async def _start(app: FastAPI, settings: Settings, backbone: Backbone | None) ->
     """The lifespan's start: database (bootstrap), backbone, head registry, runtime, learning
     monitor, in ``app.state``. Returns what stops them again, in reverse order."""
     database = await run_in_threadpool(bootstrap.open_database, settings)
+    app.state.tracing.instrument_engine(database.engine)
     sessions = database.sessions
     bb = (
         backbone
@@ -129,5 +132,6 @@ async def _start(app: FastAPI, settings: Settings, backbone: Backbone | None) ->
         service.close()
         registry.stop()
         database.dispose()
+        app.state.tracing.shutdown()
 
     return stop

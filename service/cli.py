@@ -156,17 +156,27 @@ def cmd_worker(args: argparse.Namespace) -> int:
     if settings.worker_nice and hasattr(os, "nice"):
         os.nice(settings.worker_nice)  # recognize first on shared cores (issue 7)
     torch.set_num_threads(1)  # leave the other cores to the API process
-    sessions = _sessions(settings)
+    from service import tracing
+    from service.bootstrap import open_database
+
+    traced = tracing.configure(settings, "worker")
+    database = open_database(settings)
+    traced.instrument_engine(database.engine)
     # The worker learns on stored features and never embeds: it needs the backbone's identity,
     # not the network (building it costs seconds at start-up and ~50 MB RSS).
     identity, dim = backbone_identity(settings)
-    worker = LearningWorker(settings, sessions, feature_identity=identity, feature_dim=dim)
+    worker = LearningWorker(
+        settings, database.sessions, feature_identity=identity, feature_dim=dim, tracing=traced
+    )
     worker.install_signal_handlers()
     _stop_with_parent(worker.stop_event)
-    if args.once:
-        worker.run_once()
-    else:
-        worker.run_forever()
+    try:
+        if args.once:
+            worker.run_once()
+        else:
+            worker.run_forever()
+    finally:
+        traced.shutdown()
     return 0
 
 

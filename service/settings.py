@@ -154,6 +154,13 @@ class Settings(BaseSettings):
     auth_failures_per_minute: int = Field(30, ge=1)
     """Failed key checks one client address may make in a minute before it gets 429 for the rest
     of that minute (guessing keys online)."""
+    otel_enabled: bool = False
+    """Trace HTTP requests, SQL statements and worker jobs with OpenTelemetry (the
+    ``den3d[otel]`` extra; service/tracing.py). Off: nothing is imported or sent."""
+    otel_exporter: Literal["otlp", "console"] = "otlp"
+    """Where spans go when tracing is on: an OTLP/HTTP collector (endpoint, headers and service
+    name from the standard ``OTEL_EXPORTER_OTLP_*`` / ``OTEL_SERVICE_NAME`` variables), or
+    standard output (``console``)."""
     rate_limit_per_key: float = Field(0.0, ge=0.0, le=1_000_000.0)
     """Requests per second one API key may make to the routes that check a key (in open mode: all
     local clients together); the excess is answered 429 with Retry-After before the body is

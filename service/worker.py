@@ -28,6 +28,7 @@ from service.faults import fault_point
 from service.gating import GatePolicy, decide, evaluate
 from service.registry import check_digest
 from service.settings import Settings
+from service.tracing import OFF, Tracing, job_span
 from storage import (
     change_repository,
     example_repository,
@@ -63,8 +64,10 @@ class LearningWorker:
         feature_identity: str,
         feature_dim: int,
         worker_id: str | None = None,
+        tracing: Tracing = OFF,
     ) -> None:
         self.settings = settings
+        self.tracing = tracing
         self.sessions = session_factory
         self.identity = feature_identity
         self.dim = feature_dim
@@ -151,10 +154,16 @@ class LearningWorker:
         self.current_job = job_id
         beat = _Heartbeat(self._heartbeat(job_id), self.settings.job_lease_s / 3)
         beat.start()
+        with job_span(self.tracing, job_id, kind) as traced:
+            traced["outcome"] = "failed"
+            return self._run_claimed(job_id, beat, traced)
+
+    def _run_claimed(self, job_id: str, beat: _Heartbeat, traced: dict[str, str]) -> bool:
         try:
             outcome = self._learn(job_id)
         except LeaseLostError:
             log.warning("lost the lease on job %s; another worker will finish it", job_id)
+            traced["outcome"] = "lease lost"
             return True
         except _ActiveMoved as moved:
             # Someone activated another version while we learned on the old one: learning the
@@ -164,6 +173,7 @@ class LearningWorker:
             beat.stop()
             with self.sessions.begin() as session:
                 job_repository.requeue(session, job_id, self.worker_id)
+            traced["outcome"] = "re-queued"
             return True
         except Exception as exc:
             log.exception("job %s failed", job_id)
@@ -181,6 +191,7 @@ class LearningWorker:
             beat.stop()
             self.current_job = None
         log.info("job %s done: %s", job_id, outcome)
+        traced["outcome"] = outcome
         self.jobs_done += 1
         return True
 
@@ -205,13 +216,16 @@ class LearningWorker:
         head = task.head
         active = head.clone() if task.base_version is not None else None
         t_load = time.perf_counter()
-        report = self._learn_head(head, task.pending)
+        with self.tracing.span("den3d.job.learn"):
+            report = self._learn_head(head, task.pending)
         t_learn = time.perf_counter()
-        novelty = self._fit_novelty(head)
+        with self.tracing.span("den3d.job.novelty"):
+            novelty = self._fit_novelty(head)
         blob, meta = head.to_bytes(), head.describe()
         report_dict = report.to_dict()
         t_novelty = report_dict["total_seconds"] = time.perf_counter() - t0
-        evaluation = self._evaluate(head, active, task, {})
+        with self.tracing.span("den3d.job.evaluate"):
+            evaluation = self._evaluate(head, active, task, {})
         # Where a job's time went (total_seconds stops before the gate's evaluation).
         report_dict["stage_seconds"] = {
             "load": round(t_load - t0, 3),
@@ -233,7 +247,8 @@ class LearningWorker:
             reason,
             learned_ids=task.pending.all_ids,
         )
-        new_version = self._persist_version(job_id, task, learned)
+        with self.tracing.span("den3d.job.persist"):
+            new_version = self._persist_version(job_id, task, learned)
         return f"version {new_version} {decision} ({', '.join(report.phase_names)})"
 
     def _policy(self) -> GatePolicy:

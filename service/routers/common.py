@@ -14,6 +14,7 @@ from fastapi import Header, Query
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
+from service import tracing
 from service.core import Den3dService, RecognitionResult, TeachResult
 from service.schemas import Job, Problem, Recognition, ScoredLabel, TeachAccepted
 
@@ -88,6 +89,7 @@ async def await_job(service: Den3dService, job_id: str, timeout_s: float) -> Job
 
 async def answer_teach(service: Den3dService, result: TeachResult, wait: bool) -> JSONResponse:
     """202 with the job (200 once it has ended, under ``?wait=true``); a replay says so."""
+    tracing.tag("den3d.job_id", result.job_id)  # the worker's job span carries it too
     job = None
     if wait:
         job = await await_job(service, result.job_id, service.settings.teach_wait_timeout_s)

@@ -125,7 +125,7 @@ def test_dockerfile_cpu_torch_non_root_and_readyz_healthcheck() -> None:
     runs = [rest for w, rest in instructions if w == "RUN"]
     torch = [r for r in runs if "torch==" in r]
     assert torch and "torch==2.13.0" in torch[0] and "pip install" in torch[0]
-    project = next(i for i, r in enumerate(runs) if r == "pip install .")
+    project = next(i for i, r in enumerate(runs) if r == "pip install '.[otel]'")
     assert runs.index(torch[0]) < project
     # den3d depends on the light client, which is not on PyPI: installed from the checkout first
     assert runs.index("pip install ./clients/python") < project

@@ -15,6 +15,7 @@ from service.app import create_app
 from service.client import json_examples, multipart_views
 from service.core import Den3dService
 from service.settings import Settings
+from service.tracing import OFF, Tracing
 from service.worker import LearningWorker
 from tests.db_helpers import (
     BACKENDS,
@@ -72,7 +73,7 @@ def service_of(client: TestClient) -> Den3dService:
     return svc
 
 
-def run_worker(client: TestClient, *, refresh: bool = True) -> int:
+def run_worker(client: TestClient, *, refresh: bool = True, tracing: Tracing = OFF) -> int:
     """Run queued jobs in-process until none is left; refresh the app's head. Returns jobs run."""
     svc = service_of(client)
     worker = LearningWorker(
@@ -81,6 +82,7 @@ def run_worker(client: TestClient, *, refresh: bool = True) -> int:
         feature_identity=svc.backbone.identity,
         feature_dim=svc.backbone.feature_dim,
         worker_id="test-worker",
+        tracing=tracing,
     )
     n = 0
     while worker.run_once():

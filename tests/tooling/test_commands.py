@@ -166,13 +166,13 @@ def test_tooling_dependencies_are_extras_not_runtime() -> None:
         for extra in ("bench", "eval")
     }
     assert declared == tooling.EXTRAS
-    assert "[dev,bench,eval]" in (ROOT / "Makefile").read_text()
+    assert "[dev,bench,eval,otel]" in (ROOT / "Makefile").read_text()
 
 
 def test_the_image_ships_the_runtime_only() -> None:
     dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
     copies = [line for line in dockerfile.splitlines() if line.startswith("COPY")]
     assert copies and not any("tooling" in line for line in copies)
-    assert "pip install .\n" in dockerfile
+    assert "pip install '.[otel]'\n" in dockerfile  # the runtime and its optional tracing
     ignore = (ROOT / "docker" / "Dockerfile.dockerignore").read_text().split()
     assert "!tooling/" not in ignore and "!tooling" not in ignore
