@@ -10,7 +10,6 @@ into the service's.
 
 from __future__ import annotations
 
-import io
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime
@@ -22,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.changes import change_record
 from service.errors import Conflict, NotFound, Unavailable
-from service.kept_views import media_type_of
+from service.kept_views import media_type_of, montage_png
 from service.records import job_record, version_record
 from service.schemas import Category, Job, ModelList, ModelVersionDetail, RecentRecognition
 from storage import (
@@ -37,32 +36,6 @@ from storage import (
 from storage.db import check_connection
 from storage.errors import NotFoundError, PrunedVersionError, StorageError
 from storage.features import decode_features
-
-#: Height of each view in an example's montage (``GET /v1/examples/{id}/views.png``).
-MONTAGE_SIDE = 128
-
-
-def montage_png(blob: bytes, media_type: str | None) -> bytes:
-    """Three kept views side by side as one PNG; a stored montage is returned as it is."""
-    if media_type is not None and media_type.startswith("image/png"):
-        return blob
-    from PIL import Image
-
-    with np.load(io.BytesIO(blob), allow_pickle=False) as data:
-        encoded = [data[f"view_{i}"].tobytes() for i in range(len(data.files))]
-    tiles = []
-    for raw in encoded:
-        img = Image.open(io.BytesIO(raw)).convert("RGB")
-        width = max(1, round(img.width * MONTAGE_SIDE / max(1, img.height)))
-        tiles.append(img.resize((width, MONTAGE_SIDE)))
-    out = Image.new("RGB", (sum(t.width for t in tiles), MONTAGE_SIDE))
-    x = 0
-    for t in tiles:
-        out.paste(t, (x, 0))
-        x += t.width
-    buf = io.BytesIO()
-    out.save(buf, format="PNG")
-    return buf.getvalue()
 
 
 @dataclass(frozen=True)

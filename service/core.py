@@ -171,7 +171,10 @@ class Den3dService:
         self.catalog = catalog if catalog is not None else Catalog(session_factory)
         self.changes = ChangeDesk(session_factory, validate_label)
         self.shadow: ShadowScorer | None = None
-        self.admission = Admission(settings.recognize_max_in_flight)
+        self.admission = Admission(
+            settings.recognize_max_in_flight,
+            latency_budget_ms=settings.recognize_latency_budget_ms,
+        )
         # Recognitions are stored after the answer (service/recognition_log.py) unless the
         # settings say recognize must not answer without storing.
         self.answers = AnswerWindow()

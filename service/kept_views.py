@@ -44,3 +44,28 @@ def unpack_views(blob: bytes, media_type: str | None) -> list[bytes]:
         return out
     with np.load(io.BytesIO(blob), allow_pickle=False) as data:
         return [data[f"view_{i}"].tobytes() for i in range(len(data.files))]
+
+
+#: Height of each view in an example's montage (``GET /v1/examples/{id}/views.png``).
+MONTAGE_SIDE = 128
+
+
+def montage_png(blob: bytes, media_type: str | None) -> bytes:
+    """Three kept views side by side as one PNG; a stored montage is returned as it is."""
+    if media_type is not None and media_type.startswith("image/png"):
+        return blob
+    from PIL import Image
+
+    tiles = []
+    for raw in unpack_views(blob, media_type):
+        img = Image.open(io.BytesIO(raw)).convert("RGB")
+        width = max(1, round(img.width * MONTAGE_SIDE / max(1, img.height)))
+        tiles.append(img.resize((width, MONTAGE_SIDE)))
+    out = Image.new("RGB", (sum(t.width for t in tiles), MONTAGE_SIDE))
+    x = 0
+    for t in tiles:
+        out.paste(t, (x, 0))
+        x += t.width
+    buf = io.BytesIO()
+    out.save(buf, format="PNG")
+    return buf.getvalue()

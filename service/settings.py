@@ -86,6 +86,11 @@ class Settings(BaseSettings):
     recognize_max_in_flight: int = Field(32, ge=0, le=100_000)
     """Recognitions (batch items count one each) an API process works on at once; the next
     is answered 503 with Retry-After at once instead of queueing (0: no limit)."""
+    recognize_latency_budget_ms: float = Field(0.0, ge=0.0, le=600_000.0)
+    """A recognize is refused (503 + Retry-After, at once) when the work in flight ahead of it
+    plus its own would take longer than this, at the recently measured cost of one recognition
+    in flight; a request that finds nothing in flight is always served (0: no budget, only
+    ``recognize_max_in_flight``)."""
     max_batch_items: int = Field(16, ge=1, le=256)
     """Most objects one ``POST /v1/recognize/batch`` may carry (422 above)."""
     holdout_every: int = Field(5, ge=0, le=1000)

@@ -257,3 +257,31 @@ def newest_unpromoted(session: Session) -> tuple[int, str] | None:
         query = query.where(ModelVersion.version > active.version)
     row = session.execute(query.order_by(ModelVersion.version.desc()).limit(1)).first()
     return None if row is None else (int(row.version), str(row.decision))
+
+
+@dataclass(frozen=True)
+class BlobSizes:
+    """Bytes one version's weights take, and all versions' together (benchmarks, ops)."""
+
+    head_bytes: int
+    novelty_bytes: int
+    versions: int
+    all_blob_bytes: int
+
+
+def blob_sizes(session: Session, version: int) -> BlobSizes:
+    """Sizes of ``version``'s head and novelty blobs and of every version's blobs (pruned
+    versions count zero). Raises :class:`NotFoundError` for an unknown version."""
+    novelty = func.coalesce(func.length(ModelVersion.novelty), 0)
+    row = session.execute(
+        select(func.length(ModelVersion.head), novelty).where(ModelVersion.version == version)
+    ).first()
+    if row is None:
+        raise NotFoundError(f"model version {version} not found")
+    count, total = session.execute(
+        select(
+            func.count(),
+            func.coalesce(func.sum(func.coalesce(func.length(ModelVersion.head), 0) + novelty), 0),
+        ).select_from(ModelVersion)
+    ).one()
+    return BlobSizes(int(row[0] or 0), int(row[1]), int(count), int(total))

@@ -167,3 +167,12 @@ def test_retention_prunes_old_weights_but_keeps_active_pinned_waiting_and_histor
         assert model_repository.prune_weights(session, keep_newest=1) == [1]
     with pytest.raises(NotFoundError), session_factory.begin() as session:
         model_repository.set_pinned(session, 99, True)
+    with session_factory() as session:
+        # What the weights take: pruned versions count zero (head b"", novelty NULL).
+        sizes = model_repository.blob_sizes(session, 8)
+        assert (sizes.head_bytes, sizes.novelty_bytes, sizes.versions) == (5, 8, 8)
+        kept_now = [2, 3, 7, 8]  # active, held, pinned 7, newest 8 (1 was pruned above)
+        assert sizes.all_blob_bytes == sum(5 + 8 for _ in kept_now)
+        assert model_repository.blob_sizes(session, 5).head_bytes == 0
+        with pytest.raises(NotFoundError):
+            model_repository.blob_sizes(session, 99)

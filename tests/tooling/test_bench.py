@@ -219,12 +219,17 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
             "4",
             "--duration-s",
             "1",
+            "--offered-per-s",
+            "30",
+            "--env",
+            "DEN3D_RECOGNIZE_LATENCY_BUDGET_MS=50",
             "--out",
             str(out),
         ]
     )
     assert args.func(args) == 0
     overload = json.loads(out.read_text())
+    assert overload["server_env"] == {"DEN3D_RECOGNIZE_LATENCY_BUDGET_MS": "50"}
     assert overload["capacity_per_s"] > 0 and overload["errors"] == 0
     assert overload["accepted"] + overload["refused"] > 0
     assert overload["examples_stored"] == overload["taught_during_overload"]

@@ -265,3 +265,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--categories", type=int, default=5, help="COIL-20 objects taught first")
     p.add_argument("--requests", type=int, default=200, help="sequential recognize requests")
     p.add_argument("--out", default=None, help="also write the JSON here")
+
+
+def milestones_arg(value: str) -> list[int]:
+    """``--milestones 10,100,500``: category counts, at least one (bench learn, bench scale)."""
+    try:
+        out = [int(v) for v in value.split(",") if v.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError("--milestones takes numbers like 10,100,500") from exc
+    if not out:
+        raise argparse.ArgumentTypeError("--milestones needs at least one category count")
+    return out
+
+
+def _env_arg(value: str) -> str:
+    if "=" not in value or not value.startswith("DEN3D_"):
+        raise argparse.ArgumentTypeError("--env takes DEN3D_NAME=value")
+    return value
+
+
+def add_env_argument(p: argparse.ArgumentParser) -> None:
+    """``--env DEN3D_NAME=value`` (repeatable): settings for the bench's server."""
+    p.add_argument(
+        "--env",
+        type=_env_arg,
+        action="append",
+        default=[],
+        help="DEN3D_NAME=value for the server (repeatable), e.g. an A/B of a setting",
+    )
+
+
+def server_env(pairs: list[str]) -> dict[str, str]:
+    """The ``--env`` values as the ``env`` of :func:`real_server`."""
+    return dict(pair.split("=", 1) for pair in pairs)

@@ -34,7 +34,7 @@ from typing import Any
 import httpx
 
 from service.client import json_examples, multipart_views
-from tooling.bench.common import print_table, real_server, write_json
+from tooling.bench.common import milestones_arg, print_table, real_server, write_json
 
 Triplet = list[bytes]
 COIL100_TRAIN_STARTS = tuple(range(0, 60, 5))
@@ -307,16 +307,6 @@ def _progress(m: dict[str, Any]) -> None:
     )
 
 
-def _milestones(value: str) -> list[int]:
-    try:
-        out = [int(v) for v in value.split(",") if v.strip()]
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError("--milestones takes numbers like 2,10,50,100") from exc
-    if not out:
-        raise argparse.ArgumentTypeError("--milestones needs at least one category")
-    return out
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="../shared/datasets/coil-100", help="COIL-100 folder")
     p.add_argument(
@@ -327,7 +317,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--milestones",
-        type=_milestones,
+        type=milestones_arg,
         default=[2, 10, 50, 100],
         help="categories whose figures are reported (all before them are taught)",
     )

@@ -26,10 +26,12 @@ import httpx
 
 from service.client import json_examples, multipart_views
 from tooling.bench.common import (
+    add_env_argument,
     coil20_views,
     latency_summary,
     print_table,
     real_server,
+    server_env,
     write_json,
 )
 
@@ -120,9 +122,10 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"COIL-20 images not found in {root}")
     objects = list(range(1, args.categories + 1))
     bodies = [_body(coil20_views(root, objects[i % len(objects)], 3 + i % 20)) for i in range(40)]
-    result: dict[str, Any] = {"load_before": os.getloadavg()[0]}
+    env = server_env(args.env)
+    result: dict[str, Any] = {"load_before": os.getloadavg()[0], "server_env": env}
     cpu0 = time.process_time()
-    with real_server() as server, server.client() as client:
+    with real_server(env) as server, server.client() as client:
         for obj in objects:
             body = {
                 "label": f"obj{obj}",
@@ -168,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
             server.url,
             server.headers,
             bodies,
-            args.factor * capacity,
+            args.offered_per_s or args.factor * capacity,
             args.senders,
             args.duration_s,
         )
@@ -228,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
         [
             ["unloaded p50 / p99 ms", f"{un['p50']:.1f} / {un['p99']:.1f}"],
             ["capacity (closed loop)", f"{capacity:.1f}/s"],
-            ["offered", f"{offered / over_s:.1f}/s ({args.factor}x)"],
+            ["offered", f"{offered / over_s:.1f}/s ({offered / over_s / capacity:.1f}x)"],
             [
                 "accepted / refused / errors",
                 f"{len(over['accepted'])} / {len(over['refused'])} / {len(over['errors'])}",
@@ -253,6 +256,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--capacity-s", type=float, default=8.0, help="seconds of the capacity phase")
     p.add_argument("--factor", type=float, default=2.0, help="offered load / capacity")
+    p.add_argument(
+        "--offered-per-s",
+        type=float,
+        default=None,
+        help="offer this rate instead of --factor x capacity: for a setting that sheds part of "
+        "the capacity phase too, offer 2x the capacity measured without it",
+    )
     p.add_argument("--senders", type=int, default=48, help="open-loop sender threads")
     p.add_argument("--duration-s", type=float, default=10.0, help="seconds of overload")
+    add_env_argument(p)
     p.add_argument("--out", default=None, help="write the figures as JSON here")

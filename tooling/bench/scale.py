@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import io
 import os
-import sqlite3
 import statistics
 import sys
 import time
@@ -53,7 +52,16 @@ import httpx
 import numpy as np
 
 from service.client import json_examples, multipart_views
-from tooling.bench.common import print_table, real_server, write_json
+from storage import model_repository
+from storage.db import make_engine, make_session_factory
+from tooling.bench.common import (
+    add_env_argument,
+    milestones_arg,
+    print_table,
+    real_server,
+    server_env,
+    write_json,
+)
 from tooling.bench.learn import COIL100_TEST_STARTS, COIL100_TRAIN_STARTS, MemoryWatch
 
 Triplet = list[bytes]
@@ -284,23 +292,21 @@ def _top1(
 
 
 def _sizes(db_path: Path, version: int) -> dict[str, Any]:
-    with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as db:
-        head, novelty = db.execute(
-            "SELECT length(head), coalesce(length(novelty), 0) FROM model_versions "
-            "WHERE version = ?",
-            (version,),
-        ).fetchone()
-        versions, blobs = db.execute(
-            "SELECT count(*), coalesce(sum(length(head) + coalesce(length(novelty), 0)), 0) "
-            "FROM model_versions"
-        ).fetchone()
+    engine = make_engine(f"sqlite:///{db_path}")
+    try:
+        with make_session_factory(engine, read_only=True)() as session:
+            blobs = model_repository.blob_sizes(session, version)
+    finally:
+        engine.dispose()
+    head, novelty = blobs.head_bytes, blobs.novelty_bytes
+    versions, all_blobs = blobs.versions, blobs.all_blob_bytes
     files = [db_path, db_path.with_name(db_path.name + "-wal")]
     size = sum(f.stat().st_size for f in files if f.exists())
     return {
         "version_head_mb": round(head / 2**20, 3),
         "version_novelty_mb": round(novelty / 2**20, 3),
         "versions": versions,
-        "all_version_blobs_mb": round(blobs / 2**20, 1),
+        "all_version_blobs_mb": round(all_blobs / 2**20, 1),
         "database_mb": round(size / 2**20, 1),
     }
 
@@ -314,7 +320,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"--milestones: at most {MAX_CATEGORIES} categories")
     if not 1 <= args.examples <= len(COIL100_TRAIN_STARTS):
         raise SystemExit(f"--examples must be 1-{len(COIL100_TRAIN_STARTS)}")
-    env = {k: v for k, v in (e.split("=", 1) for e in args.env)}
+    env = server_env(args.env)
     report: dict[str, Any] = {
         "command": " ".join(["den3d", *sys.argv[1:]]),
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -509,27 +515,11 @@ def _progress(r: dict[str, Any]) -> str:
     )
 
 
-def _milestones(value: str) -> list[int]:
-    try:
-        out = [int(v) for v in value.split(",") if v.strip()]
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError("--milestones takes numbers like 10,100,500,1000") from exc
-    if not out:
-        raise argparse.ArgumentTypeError("--milestones needs at least one count")
-    return out
-
-
-def _env(value: str) -> str:
-    if "=" not in value or not value.startswith("DEN3D_"):
-        raise argparse.ArgumentTypeError("--env takes DEN3D_NAME=value")
-    return value
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="../shared/datasets/coil-100", help="COIL-100 folder")
     p.add_argument(
         "--milestones",
-        type=_milestones,
+        type=milestones_arg,
         default=[10, 100, 500, 1000],
         help="category counts whose figures are reported (at most 1,600)",
     )
@@ -547,13 +537,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--test-categories", type=int, default=200, help="most categories tested per milestone"
     )
-    p.add_argument(
-        "--env",
-        type=_env,
-        action="append",
-        default=[],
-        help="DEN3D_NAME=value for the server (repeatable), e.g. an A/B of a setting",
-    )
+    add_env_argument(p)
     p.add_argument("--timeout-s", type=float, default=900.0, help="per request and per job")
     p.add_argument("--out", default="docs/bench/scale.json", help="JSON results file")
     p.add_argument("--plot", default="docs/bench/scale.png", help="PNG plot ('' to skip)")
