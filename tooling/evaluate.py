@@ -156,6 +156,13 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=128, help="stacked-view side (px)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument(
+        "--runtime",
+        default=None,
+        help="backbone runtime (as DEN3D_BACKBONE_RUNTIME: eager, channels-last, onnxruntime, "
+        "onnxruntime-int8-static, ...); default: the library's channels-last, the same features "
+        "as onnxruntime. int8 ones are calibrated as den3d serve calibrates them",
+    )
+    parser.add_argument(
         "--max-categories", type=int, default=None, help="use only the first N categories"
     )
     parser.add_argument(
@@ -308,7 +315,10 @@ def _load_inputs(args: argparse.Namespace) -> tuple[Any, Any]:
             synthetic_instances=args.synthetic_instances,
         )
         backbone = build_backbone(
-            args.backbone, image_size=args.image_size, num_threads=args.threads
+            args.backbone,
+            image_size=args.image_size,
+            num_threads=args.threads,
+            runtime=args.runtime,
         )
     except DataDirRequiredError as exc:
         raise _Refused(f"dataset {exc.dataset!r} needs --data-dir") from exc

@@ -84,3 +84,27 @@ def test_from_report_with_the_checked_in_coil100_report(tmp_path: Path) -> None:
     text = readme.read_text(encoding="utf-8")
     assert "| den |" in text and "| orthographicnet |" in text and "| joint-lr |" in text
     assert "--fusion per-view-max-colour" in text and "GCA - den (95 % CI)" in text
+
+
+def test_an_unknown_runtime_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert evaluate.run(_args(runtime="bogus")) == 2
+    assert "unknown backbone runtime 'bogus'" in capsys.readouterr().err
+
+
+def test_a_runtime_that_changes_features_is_its_own_feature_identity(tmp_path: Path) -> None:
+    # An int8 A/B (issue 14) evaluates on the served int8 features, cached apart from fp32's.
+    out = tmp_path / "int8"
+    args = _args(
+        runtime="onnxruntime-int8-static",
+        methods="ncm",
+        trials=1,
+        synthetic_categories=3,
+        synthetic_instances=3,
+        out=out,
+        cache_dir=tmp_path / "cache",
+        no_progress=True,
+    )
+    assert evaluate.run(args) == 0
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert ":runtime=onnxruntime-int8-static" in report
+    assert list((tmp_path / "cache").glob("*.npz"))  # embedded once, cached under that identity
