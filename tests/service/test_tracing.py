@@ -14,9 +14,12 @@ from fastapi.testclient import TestClient
 from opentelemetry.sdk.trace import ReadableSpan, TracerProvider
 from opentelemetry.sdk.trace.export import SimpleSpanProcessor
 from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanExporter
+from sqlalchemy import make_url, text
 
 from service import tracing
 from service.settings import Settings
+from storage.db import make_engine
+from tests.db_helpers import pg_admin_url, pg_unavailable_reason
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import (
     READ,
@@ -182,3 +185,27 @@ def test_a_real_server_and_its_worker_print_their_spans_with_the_console_exporte
     assert f'"den3d.job_id": "{job_id}"' in log  # the request's span and the worker's job span
     assert '"name": "den3d.job"' in log and '"service.name": "den3d-worker"' in log
     assert "e2e-teach-key-00001" not in log
+
+
+def test_sql_spans_never_carry_the_database_password() -> None:
+    admin = make_url(pg_admin_url())
+    reason = pg_unavailable_reason(pg_admin_url())
+    if reason is not None:
+        pytest.skip(reason)
+    secret = "s3cret-db-pass-7781"  # trust auth accepts it, and it must not be shown
+    engine = make_engine(admin.set(password=secret))
+    memory = InMemorySpanExporter()
+    provider = TracerProvider()
+    provider.add_span_processor(SimpleSpanProcessor(memory))
+    traced = tracing.Tracing(provider)
+    try:
+        traced.instrument_engine(engine)
+        with engine.connect() as connection:
+            connection.execute(text("SELECT 1"))
+    finally:
+        engine.dispose()
+        traced.shutdown()
+    spans = memory.get_finished_spans()
+    assert any(s.kind.name == "CLIENT" for s in spans)
+    shown = repr([(s.name, dict(s.attributes or {})) for s in spans])
+    assert secret not in shown
