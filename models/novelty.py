@@ -63,6 +63,13 @@ class NoveltyParams:
     similarity: a new example is a new *viewpoint region* of a taught object, as for views of
     one object on a turntable) or ``leave-one-out`` (each row against all others: a new example
     is one more *instance* like the taught ones, e.g. many different mugs per category)."""
+    max_calibration_rows: int = 2048
+    """Most banked rows whose held-out scores calibrate the threshold (drawn at random, seeded,
+    when the bank is larger; each is still scored against the whole bank). Scoring every row
+    against every other costs bank squared: 16 rows x 1,000 categories took 6.9 s a version,
+    2048 rows keep it linear (1.45 s there; the 5 % quantile of 2048 scores is off by about
+    0.5 % in rate, one sigma). Banks up to this size (128 categories at 16 rows) are calibrated
+    on every row, as before."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.target_rate < 1.0:
@@ -71,6 +78,8 @@ class NoveltyParams:
             raise ValueError("bank_per_category must be at least 1")
         if self.calibration not in CALIBRATION_RULES:
             raise ValueError(f"calibration must be one of {CALIBRATION_RULES}")
+        if self.max_calibration_rows < 1:
+            raise ValueError("max_calibration_rows must be at least 1")
 
 
 @dataclass(frozen=True)
@@ -139,7 +148,13 @@ class NoveltyModel:
         if not np.isfinite(bank).all():
             raise LearningError("novelty features must be finite")
         scores = _held_out_scores(
-            params.kind, bank, bank_labels, len(categories), params.calibration
+            params.kind,
+            bank,
+            bank_labels,
+            len(categories),
+            params.calibration,
+            max_rows=params.max_calibration_rows,
+            rng=rng,
         )
         calibration = _calibrate(scores, params)
         if not calibration.calibrated and len(categories) >= 2:
@@ -235,9 +250,13 @@ def _held_out_scores(
     labels: NDArray[np.int32],
     n_categories: int,
     rule: CalibrationRule = "split",
+    *,
+    max_rows: int | None = None,
+    rng: np.random.Generator | None = None,
 ) -> NDArray[np.float32]:
-    """Scores of banked rows against a model that never saw the half of their category they
-    are in: each category (of 2+ rows) is split in two by feature similarity (a 2-means split
+    """Scores of banked rows (at most ``max_rows`` of them, drawn with ``rng``, each against the
+    whole bank) against a model that never saw the half of their category they are in: each
+    category (of 2+ rows) is split in two by feature similarity (a 2-means split
     seeded by its two least similar rows), and each half is scored against the other half plus
     every other category.
 
@@ -258,6 +277,9 @@ def _held_out_scores(
         else:
             groups[members] = c * 2 + _two_means(bank[members])
     scored = np.flatnonzero(groups >= 0)
+    if max_rows is not None and len(scored) > max_rows:
+        draw = rng if rng is not None else np.random.default_rng(0)
+        scored = np.sort(draw.choice(scored, max_rows, replace=False))
     if kind == "knn":
         # One pass over the bank in row blocks (bounded memory): cosines to every banked row,
         # with the row's own half masked out.
@@ -274,12 +296,13 @@ def _held_out_scores(
     scores = np.empty(len(scored), dtype=np.float32)
     out = 0
     for group in np.unique(groups[scored]):
-        rows = np.flatnonzero(groups == group)
+        rows = np.flatnonzero(groups == group)  # the whole half leaves its class mean
         c = int(labels[rows[0]])
         own_sum = sums[c] - bank[rows].sum(axis=0)
         means = class_means.copy()
         means[c] = _normalise((own_sum / max(counts[c] - len(rows), 1.0))[None, :])[0]
-        best = (bank[rows] @ means.T).max(axis=1)
+        drawn = scored[groups[scored] == group]  # its rows that are scored
+        best = (bank[drawn] @ means.T).max(axis=1)
         scores[out : out + len(best)] = 1.0 - best
         out += len(best)
     return scores
@@ -322,10 +345,16 @@ def _class_sums(
     bank: NDArray[np.float32], labels: NDArray[np.int32], n_categories: int
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Per category: the sum of its banked rows and how many there are."""
-    counts = np.bincount(labels, minlength=n_categories).astype(np.float32)
+    counted = np.bincount(labels, minlength=n_categories)
     sums = np.zeros((n_categories, bank.shape[1]), dtype=np.float32)
-    np.add.at(sums, labels, bank)
-    return sums, counts
+    present = np.flatnonzero(counted)
+    if len(present):
+        # Rows sorted by category and summed per run (np.add.at is ~10x slower: 0.25 s at
+        # 16,000 rows, paid again whenever a version's novelty model is loaded).
+        order = np.argsort(labels, kind="stable")
+        starts = (np.cumsum(counted) - counted)[present]
+        sums[present] = np.add.reduceat(bank[order], starts, axis=0)
+    return sums, counted.astype(np.float32)
 
 
 def _means(sums: NDArray[np.float32], counts: NDArray[np.float32]) -> NDArray[np.float32]:

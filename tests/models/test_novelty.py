@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from models.errors import HeadFormatError, LearningError
-from models.novelty import MIN_CALIBRATION_ROWS, NoveltyModel, NoveltyParams, _two_means
+from models.novelty import (
+    MIN_CALIBRATION_ROWS,
+    NoveltyModel,
+    NoveltyParams,
+    _class_sums,
+    _two_means,
+)
 
 DIM = 64
 
@@ -170,3 +176,37 @@ def test_the_calibration_rule_round_trips_and_old_blobs_read_as_split() -> None:
     assert NoveltyModel.from_bytes(old).calibration.rule == "split"
     with pytest.raises(ValueError, match="calibration"):
         NoveltyParams(calibration="bogus")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kind", ["knn", "ncm"])
+def test_a_large_bank_calibrates_on_a_bounded_draw_of_its_rows(kind: str) -> None:
+    # Scoring every banked row against every other is quadratic in the bank; past
+    # max_calibration_rows a seeded draw of rows is scored (each against the whole bank).
+    data = clusters(40, 16, seed=5)
+    full = NoveltyModel.fit(data, NoveltyParams(kind=kind, max_calibration_rows=10**9))  # type: ignore[arg-type]
+    capped = NoveltyModel.fit(data, NoveltyParams(kind=kind, max_calibration_rows=256))  # type: ignore[arg-type]
+    again = NoveltyModel.fit(data, NoveltyParams(kind=kind, max_calibration_rows=256))  # type: ignore[arg-type]
+    assert full.calibration.rows == 640 and capped.calibration.rows == 256
+    assert capped.threshold == again.threshold  # seeded: the same draw every time
+    assert abs(capped.threshold - full.threshold) < 0.02
+    assert np.array_equal(capped.bank, full.bank)  # the bank itself is not cut
+    default = NoveltyModel.fit(data, NoveltyParams(kind=kind))  # type: ignore[arg-type]
+    assert default.threshold == full.threshold  # a bank under the default cap: every row
+    with pytest.raises(ValueError, match="max_calibration_rows"):
+        NoveltyParams(max_calibration_rows=0)
+
+
+def test_class_sums_match_a_plain_accumulation() -> None:
+    rng = np.random.default_rng(7)
+    bank = rng.normal(size=(50, 8)).astype(np.float32)
+    labels = rng.integers(0, 6, size=50).astype(np.int32)
+    labels[labels == 3] = 4  # category 3 has no rows
+    sums, counts = _class_sums(bank, labels, 7)
+    expected = np.zeros((7, 8), dtype=np.float64)
+    for row, label in zip(bank, labels, strict=True):
+        expected[label] += row
+    assert np.allclose(sums, expected, atol=1e-5)
+    assert counts.tolist() == np.bincount(labels, minlength=7).tolist()
+    assert not sums[3].any() and not sums[6].any()
+    empty_sums, empty_counts = _class_sums(bank[:0], labels[:0], 3)
+    assert empty_sums.shape == (3, 8) and not empty_counts.any()
