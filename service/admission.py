@@ -109,12 +109,13 @@ class Admission:
                 f"{self._in_flight} recognitions in flight (the limit is {self.limit}, "
                 "DEN3D_RECOGNIZE_MAX_IN_FLIGHT)"
             )
+        if not (self.latency_budget_s and self._in_flight):
+            return None  # no budget, or nothing ahead: a lone request is always served
         expected = self.expected_s(weight)
-        over = expected is not None and expected > self.latency_budget_s
-        if self.latency_budget_s and self._in_flight and over:
-            return (
-                f"{self._in_flight} recognitions in flight would make this one take about "
-                f"{(expected or 0) * 1000:.0f} ms (the budget is "
-                f"{self.latency_budget_s * 1000:g} ms, DEN3D_RECOGNIZE_LATENCY_BUDGET_MS)"
-            )
-        return None
+        if expected is None or expected <= self.latency_budget_s:
+            return None
+        return (
+            f"{self._in_flight} recognitions in flight would make this one take about "
+            f"{expected * 1000:.0f} ms (the budget is {self.latency_budget_s * 1000:g} ms, "
+            "DEN3D_RECOGNIZE_LATENCY_BUDGET_MS)"
+        )

@@ -110,10 +110,11 @@ def require(role: str):  # type: ignore[no-untyped-def]
         client = request.client.host if request.client else "?"
         wait = ring.failures.blocked_for(client)
         if wait > 0:
+            after = retry_after_s(wait)
             raise TooManyRequests(
                 "too many requests with a missing or unknown API key from this address; "
-                f"retry in {int(wait) + 1} s",
-                retry_after=int(wait) + 1,
+                f"retry in {after} s",
+                retry_after=after,
             )
         header = request.headers.get("authorization", "")
         scheme, _, key = header.partition(" ")
@@ -140,9 +141,7 @@ def _limit_rate(request: Request, ring: KeyRing, who: str) -> None:
         return
     wait = ring.rate.wait_s(who)
     if wait > 0:
-        metrics = getattr(request.app.state, "metrics", None)
-        if metrics is not None:
-            metrics.rate_limited.inc()
+        request.app.state.metrics.rate_limited.inc()
         after = retry_after_s(wait)
         raise TooManyRequests(
             f"rate limit: this key may make {ring.rate.per_s:g} requests per second "

@@ -17,7 +17,7 @@ from contextvars import ContextVar
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.tracing import tag_request
+from service import tracing
 
 HEADER = "x-request-id"
 _VALID = re.compile(r"[A-Za-z0-9._:-]{1,128}")
@@ -50,7 +50,7 @@ class RequestIdMiddleware:
                 break
         rid = accepted(sent)
         token = current.set(rid)
-        tag_request(rid)  # on the request's span, when tracing is on
+        tracing.tag("den3d.request_id", rid)  # on the request's span, when tracing is on
 
         async def send_with_id(message: Message) -> None:
             if message["type"] == "http.response.start":

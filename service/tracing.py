@@ -26,8 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import nullcontext
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -44,6 +43,16 @@ log = logging.getLogger(__name__)
 SCOPE = "den3d"
 
 _INSTALL = "pip install 'den3d[otel]'"
+
+
+class _NoSpan:
+    """What :meth:`Tracing.span` yields when tracing is off."""
+
+    def set_attribute(self, key: str, value: object) -> None:
+        pass
+
+
+_NO_SPAN = _NoSpan()
 
 
 class Tracing:
@@ -85,9 +94,10 @@ class Tracing:
         self._engine_tracers.append(EngineTracer(tracer, engine, usage))
 
     def span(self, name: str, **attributes: str | int | float | bool) -> Any:
-        """A context manager: a span of den3d's own (a job, a stage), or nothing when off."""
+        """A context manager yielding a span of den3d's own (a job, a stage); when off, a
+        stand-in whose ``set_attribute`` does nothing, so callers never check."""
         if self._tracer is None:
-            return nullcontext()
+            return nullcontext(_NO_SPAN)
         return self._tracer.start_as_current_span(name, attributes=attributes)
 
     def shutdown(self) -> None:
@@ -120,7 +130,8 @@ def configure(settings: Settings, role: str, exporter: SpanExporter | None = Non
         attributes["service.name"] = f"den3d-{role}"
     provider = TracerProvider(resource=Resource.create(attributes))
     provider.add_span_processor(BatchSpanProcessor(exporter or _exporter(settings)))
-    _mark_active()
+    global _active
+    _active = True  # tag() may now import the API and find a span
     log.info("OpenTelemetry tracing on (%s exporter, role %s)", settings.otel_exporter, role)
     return Tracing(provider)
 
@@ -137,12 +148,8 @@ def _exporter(settings: Settings) -> SpanExporter:
     return OTLPSpanExporter()  # endpoint and headers from OTEL_EXPORTER_OTLP_* (SDK defaults)
 
 
+#: Whether tracing was switched on in this process (so :func:`tag` has anything to do).
 _active = False
-
-
-def _mark_active() -> None:
-    global _active
-    _active = True
 
 
 def tag(key: str, value: str) -> None:
@@ -153,20 +160,3 @@ def tag(key: str, value: str) -> None:
     from opentelemetry import trace
 
     trace.get_current_span().set_attribute(key, value)
-
-
-def tag_request(request_id: str) -> None:
-    """The request id on the request's span (``den3d.request_id``)."""
-    tag("den3d.request_id", request_id)
-
-
-@contextmanager
-def job_span(tracing: Tracing, job_id: str, kind: str) -> Iterator[dict[str, str]]:
-    """A ``den3d.job`` span around one job; set ``outcome`` in the yielded dict to record it."""
-    result: dict[str, str] = {}
-    with tracing.span("den3d.job", **{"den3d.job_id": job_id, "den3d.job_kind": kind}) as span:
-        try:
-            yield result
-        finally:
-            if span is not None and result.get("outcome"):
-                span.set_attribute("den3d.outcome", result["outcome"])

@@ -28,7 +28,7 @@ from service.faults import fault_point
 from service.gating import GatePolicy, decide, evaluate
 from service.registry import check_digest
 from service.settings import Settings
-from service.tracing import OFF, Tracing, job_span
+from service.tracing import OFF, Tracing
 from storage import (
     change_repository,
     example_repository,
@@ -154,16 +154,17 @@ class LearningWorker:
         self.current_job = job_id
         beat = _Heartbeat(self._heartbeat(job_id), self.settings.job_lease_s / 3)
         beat.start()
-        with job_span(self.tracing, job_id, kind) as traced:
-            traced["outcome"] = "failed"
-            return self._run_claimed(job_id, beat, traced)
+        attributes = {"den3d.job_id": job_id, "den3d.job_kind": kind}
+        with self.tracing.span("den3d.job", **attributes) as span:
+            span.set_attribute("den3d.outcome", "failed")  # until it ends otherwise
+            return self._run_claimed(job_id, beat, span)
 
-    def _run_claimed(self, job_id: str, beat: _Heartbeat, traced: dict[str, str]) -> bool:
+    def _run_claimed(self, job_id: str, beat: _Heartbeat, span: Any) -> bool:
         try:
             outcome = self._learn(job_id)
         except LeaseLostError:
             log.warning("lost the lease on job %s; another worker will finish it", job_id)
-            traced["outcome"] = "lease lost"
+            span.set_attribute("den3d.outcome", "lease lost")
             return True
         except _ActiveMoved as moved:
             # Someone activated another version while we learned on the old one: learning the
@@ -173,7 +174,7 @@ class LearningWorker:
             beat.stop()
             with self.sessions.begin() as session:
                 job_repository.requeue(session, job_id, self.worker_id)
-            traced["outcome"] = "re-queued"
+            span.set_attribute("den3d.outcome", "re-queued")
             return True
         except Exception as exc:
             log.exception("job %s failed", job_id)
@@ -191,7 +192,7 @@ class LearningWorker:
             beat.stop()
             self.current_job = None
         log.info("job %s done: %s", job_id, outcome)
-        traced["outcome"] = outcome
+        span.set_attribute("den3d.outcome", outcome)
         self.jobs_done += 1
         return True
 

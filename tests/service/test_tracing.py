@@ -69,7 +69,8 @@ def test_off_by_default_and_neither_sdk_nor_exporter_is_loaded() -> None:
     loaded, provider = out.stdout.strip().splitlines()
     assert loaded == "[]" and provider == "ProxyTracerProvider"
     with tracing.OFF.span("den3d.job") as span:  # the no-op answers like a span would
-        assert span is None
+        span.set_attribute("den3d.outcome", "ok")  # and records nothing
+    assert tracing.OFF.provider is None and not tracing.OFF.enabled
 
 
 def test_a_request_is_one_server_span_continuing_the_callers_trace_with_its_sql(
