@@ -225,16 +225,16 @@ def prune_weights(session: Session, keep_newest: int) -> list[int]:
     if active is not None:
         kept.add(active.version)
     waiting = [Decision.HELD.value, Decision.CANDIDATE.value]
-    doomed = list(
+    # Sorted here, not by ORDER BY: without it SQLite answers from ix_model_versions_retention
+    # alone instead of scanning rows whose blobs come before these columns (revision 0006).
+    doomed = sorted(
         session.scalars(
-            select(ModelVersion.version)
-            .where(
+            select(ModelVersion.version).where(
                 ModelVersion.pruned_at.is_(None),
                 ModelVersion.pinned.is_(False),
                 ModelVersion.decision.is_(None) | ModelVersion.decision.not_in(waiting),
                 ModelVersion.version.not_in(kept),
             )
-            .order_by(ModelVersion.version)
         )
     )
     if doomed:

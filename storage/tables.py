@@ -226,6 +226,9 @@ class ModelVersion(Base):
     __tablename__ = "model_versions"
     __table_args__ = (
         CheckConstraint(_in_check("decision", Decision), name="decision"),
+        # Revision 0006: the retention prune and the newest held / candidate version read this
+        # index instead of rows that hold tens of MB of blobs before these columns.
+        Index("ix_model_versions_retention", "decision", "pinned", "pruned_at"),
         # Versions are never reused, even if a row were ever deleted by hand.
         {"sqlite_autoincrement": True},
     )
@@ -298,6 +301,17 @@ class Example(Base):
         Index("ix_examples_category_id_feature_identity", "category_id", "feature_identity"),
         Index(
             "ix_examples_feature_identity_learned_version", "feature_identity", "learned_version"
+        ),
+        # Revision 0006: covers the id and count queries of rehearsal, the novelty bank and the
+        # held-out rows, so SQLite never reads a row (and walks its views blob) to answer them.
+        Index(
+            "ix_examples_sampling",
+            "feature_identity",
+            "split",
+            "category_id",
+            "learned_version",
+            "deleted_at",
+            "id",
         ),
     )
 

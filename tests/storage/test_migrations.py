@@ -254,3 +254,38 @@ def test_a_0004_database_upgrades_to_0005_keeping_every_version_weight(database_
         ]
     finally:
         engine.dispose()
+
+
+def test_a_0005_database_upgrades_to_0006_with_its_covering_indexes(database_url: str) -> None:
+    # Revision 0006 adds only indexes: every version and example is kept as it was.
+    engine = make_engine(database_url)
+    try:
+        config = alembic_config()
+        with engine.begin() as connection:
+            config.attributes["connection"] = connection
+            command.upgrade(config, "0005")
+        with engine.begin() as c:
+            c.execute(
+                text(
+                    "INSERT INTO model_versions (version, head, head_sha256, backbone_identity, "
+                    "categories, hidden_sizes, params, report, created_at, novelty, decision, "
+                    "pinned) VALUES (1, :h, 'x', 'bb', '[\"a\", \"b\"]', '[4]', 10, '{}', :t, "
+                    ":n, 'held', :p)"
+                ),
+                {"h": b"head1", "n": b"novelty1", "t": _t(), "p": True},
+            )
+        run_migrations(engine)
+        assert _schema_diffs(engine) == []
+        indexes = {
+            table: {i["name"] for i in inspect(engine).get_indexes(table)}
+            for table in ("examples", "model_versions")
+        }
+        assert "ix_examples_sampling" in indexes["examples"]
+        assert "ix_model_versions_retention" in indexes["model_versions"]
+        with engine.connect() as c:
+            row = c.execute(
+                text("SELECT version, head, novelty, decision, pinned FROM model_versions")
+            ).one()
+        assert tuple(row) == (1, b"head1", b"novelty1", "held", True)
+    finally:
+        engine.dispose()

@@ -44,6 +44,7 @@ import os
 import statistics
 import sys
 import time
+from datetime import datetime
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -226,14 +227,21 @@ def _one_by_one(
     job = _checked(job, f"category {category}")
     held = _activate_if_held(client, job)
     version = int(job["result_version"])
+    t_done = time.perf_counter()
     server.wait_active(client, version)
+    t_active = time.perf_counter()
     report = job.get("report") or {}
     rehearsal = report.get("rehearsal") or {}
     return {
         "category": category,
         "version": version,
-        "teach_to_active_s": round(time.perf_counter() - t0, 3),
+        "teach_to_active_s": round(t_active - t0, 3),
         "learn_s": round(float(report.get("total_seconds", float("nan"))), 3),
+        # Where the time went: the worker's stages (its report), the job row's claim-to-finish
+        # (stages + writing the version), and the API's load of the new version after it.
+        "stage_seconds": report.get("stage_seconds"),
+        "job_s": _job_seconds(job),
+        "reload_s": round(t_active - t_done, 3),
         "rehearsal_rows": int(sum(rehearsal.values())),
         "rehearsed_categories": len(rehearsal),
         "train_rows": report.get("n_train"),
@@ -241,6 +249,15 @@ def _one_by_one(
         "replayed_categories": report.get("replayed_categories"),
         "held": held,
     }
+
+
+def _job_seconds(job: dict[str, Any]) -> float | None:
+    """Claim to finish of a job row (ISO timestamps), None when one is missing."""
+    started, finished = job.get("started_at"), job.get("finished_at")
+    if not started or not finished:
+        return None
+    span = datetime.fromisoformat(finished) - datetime.fromisoformat(started)
+    return round(span.total_seconds(), 3)
 
 
 def _recognize_share(client: httpx.Client, source: ScaleSource, n: int) -> dict[str, Any]:
