@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -92,6 +92,18 @@ class Calibration:
     rule: CalibrationRule = "split"
 
 
+@dataclass(frozen=True)
+class BankBlock:
+    """One category's part of a bank, as fitted: unit-length rows, the half of the category
+    each row was put in for calibration (``split``), and the ids of the examples they came from
+    (``None`` when the caller gave none). A later fit takes a block as it is (no sampling, no
+    split) for a category whose stored examples did not change (:meth:`NoveltyModel.fit`)."""
+
+    rows: NDArray[np.float32]
+    halves: NDArray[np.int8]
+    ids: tuple[str, ...] | None = None
+
+
 class NoveltyModel:
     """Scores feature vectors against the taught categories; see the module docstring."""
 
@@ -102,6 +114,9 @@ class NoveltyModel:
         bank: NDArray[np.float32],
         bank_labels: NDArray[np.int32],
         calibration: Calibration,
+        *,
+        halves: NDArray[np.int8] | None = None,
+        bank_ids: list[str] | None = None,
     ) -> None:
         self.kind = kind
         self.categories = categories
@@ -109,6 +124,24 @@ class NoveltyModel:
         self.bank_labels = bank_labels
         self.calibration = calibration
         self.means = _class_means(bank, bank_labels, len(categories))
+        self.halves = halves  # None: a blob from before halves were stored
+        self.bank_ids = bank_ids  # None: fitted without example ids
+
+    def blocks(self) -> dict[str, BankBlock]:
+        """Every category's :class:`BankBlock` (for reuse by the next version's fit); empty when
+        this model predates stored halves, so the next fit starts over."""
+        if self.halves is None:
+            return {}
+        order = np.argsort(self.bank_labels, kind="stable")
+        counts = np.bincount(self.bank_labels, minlength=len(self.categories))
+        out: dict[str, BankBlock] = {}
+        start = 0
+        for index, name in enumerate(self.categories):
+            rows = order[start : start + counts[index]]
+            start += counts[index]
+            ids = None if self.bank_ids is None else tuple(self.bank_ids[i] for i in rows)
+            out[name] = BankBlock(self.bank[rows], self.halves[rows], ids)
+        return out
 
     @property
     def threshold(self) -> float:
@@ -122,37 +155,49 @@ class NoveltyModel:
     @classmethod
     def fit(
         cls,
-        features: Mapping[str, NDArray[np.floating]],
+        features: Mapping[str, NDArray[np.floating] | BankBlock],
         params: NoveltyParams | None = None,
         *,
         seed: int = 0,
+        ids: Mapping[str, Sequence[str]] | None = None,
     ) -> NoveltyModel:
-        """Bank up to ``bank_per_category`` rows per category and calibrate the threshold."""
+        """Bank up to ``bank_per_category`` rows per category and calibrate the threshold.
+
+        A category given as a :class:`BankBlock` (the previous version's, from
+        :meth:`blocks`) is banked as it was: its rows and halves are not drawn or split again,
+        which keeps a version's fit proportional to what changed, not to every category taught.
+        The threshold is calibrated on the whole new bank either way. ``ids`` (example ids per
+        category, row for row) travel with the banked rows, so a later fit can tell whether a
+        block's examples are all still stored."""
         params = params or NoveltyParams()
         if not features:
             raise LearningError("a novelty model needs at least one category")
         rng = np.random.default_rng(seed)
         categories = list(features)
-        banks, labels = [], []
+        banks, labels, halves = [], [], []
+        bank_ids: list[str] | None = []
         for index, name in enumerate(categories):
-            rows = np.asarray(features[name], dtype=np.float32)
-            if rows.ndim != 2 or len(rows) == 0:
-                raise LearningError(f"category {name!r}: expected a non-empty (N, D) array")
-            if len(rows) > params.bank_per_category:
-                keep = np.sort(rng.choice(len(rows), params.bank_per_category, replace=False))
-                rows = rows[keep]
-            banks.append(_normalise(rows))
-            labels.append(np.full(len(rows), index, dtype=np.int32))
+            block = _block(name, features[name], None if ids is None else ids.get(name))
+            if not isinstance(features[name], BankBlock):
+                block = _fresh_block(block, params, rng)
+            banks.append(block.rows)
+            labels.append(np.full(len(block.rows), index, dtype=np.int32))
+            halves.append(block.halves)
+            if bank_ids is not None and block.ids is not None:
+                bank_ids.extend(block.ids)
+            else:
+                bank_ids = None
+        if len({b.shape[1] for b in banks}) != 1:
+            raise LearningError("novelty features of all categories must have one dimension")
         bank = np.concatenate(banks)
         bank_labels = np.concatenate(labels)
-        if not np.isfinite(bank).all():
-            raise LearningError("novelty features must be finite")
+        bank_halves = np.concatenate(halves).astype(np.int8)
         scores = _held_out_scores(
             params.kind,
             bank,
             bank_labels,
             len(categories),
-            params.calibration,
+            _groups(bank_labels, bank_halves, len(categories), params.calibration),
             max_rows=params.max_calibration_rows,
             rng=rng,
         )
@@ -165,7 +210,15 @@ class NoveltyModel:
             calibration = Calibration(
                 fallback, params.target_rate, None, calibration.rows, False, params.calibration
             )
-        return cls(params.kind, categories, bank, bank_labels, calibration)
+        return cls(
+            params.kind,
+            categories,
+            bank,
+            bank_labels,
+            calibration,
+            halves=bank_halves,
+            bank_ids=bank_ids,
+        )
 
     # ------------------------------------------------------------------ scoring
     def score(self, x: NDArray[np.floating]) -> NDArray[np.float32]:
@@ -197,8 +250,19 @@ class NoveltyModel:
         }
 
     def to_bytes(self) -> bytes:
-        meta = {"format": FORMAT, "categories": self.categories, **self.describe()}
-        tensors = {"bank": self.bank, "bank_labels": self.bank_labels}
+        meta: dict[str, object] = {
+            "format": FORMAT,
+            "categories": self.categories,
+            **self.describe(),
+        }
+        tensors: dict[str, NDArray[np.generic]] = {
+            "bank": self.bank,
+            "bank_labels": self.bank_labels,
+        }
+        if self.halves is not None:
+            tensors["bank_halves"] = self.halves
+        if self.bank_ids is not None:
+            meta["bank_ids"] = self.bank_ids
         return bytes(st_save(tensors, metadata={"den3d": json.dumps(meta, sort_keys=True)}))
 
     @classmethod
@@ -223,6 +287,14 @@ class NoveltyModel:
                 rule=meta.get("calibration_rule", "split"),  # blobs older than the rule: split
             )
             kind = meta["kind"]
+            # Blobs from before revision 0006's worker hold no halves or ids: still served, and
+            # the next version's fit starts over instead of reusing their blocks.
+            halves = tensors.get("bank_halves")
+            if halves is not None:
+                halves = np.asarray(halves, dtype=np.int8)
+            bank_ids = meta.get("bank_ids")
+            if bank_ids is not None:
+                bank_ids = [str(i) for i in bank_ids]
         except HeadFormatError:
             raise
         except Exception as exc:  # safetensors and json raise several types on garbage
@@ -235,7 +307,13 @@ class NoveltyModel:
             raise HeadFormatError("novelty blob labels name no category")
         if not (np.isfinite(bank).all() and math.isfinite(calibration.threshold)):
             raise HeadFormatError("novelty blob holds non-finite numbers")
-        return cls(kind, categories, bank, labels, calibration)
+        if halves is not None and (
+            halves.shape != labels.shape or not np.isin(halves, (0, 1)).all()
+        ):
+            raise HeadFormatError("novelty blob halves do not match its bank")
+        if bank_ids is not None and len(bank_ids) != len(bank):
+            raise HeadFormatError("novelty blob ids do not match its bank")
+        return cls(kind, categories, bank, labels, calibration, halves=halves, bank_ids=bank_ids)
 
 
 def _normalise(rows: NDArray[np.floating]) -> NDArray[np.float32]:
@@ -244,21 +322,72 @@ def _normalise(rows: NDArray[np.floating]) -> NDArray[np.float32]:
     return rows / np.maximum(norms, 1e-12)
 
 
+def _block(name: str, value: object, ids: Sequence[str] | None) -> BankBlock:
+    """``value`` (raw rows, or a previous fit's block) checked and as a :class:`BankBlock`."""
+    if isinstance(value, BankBlock):
+        rows = np.asarray(value.rows, dtype=np.float32)
+        halves, block_ids = np.asarray(value.halves, dtype=np.int8), value.ids
+    else:
+        rows = np.asarray(value, dtype=np.float32)
+        halves, block_ids = np.zeros(len(rows), dtype=np.int8), None
+        if ids is not None:
+            block_ids = tuple(str(i) for i in ids)
+    if rows.ndim != 2 or len(rows) == 0:
+        raise LearningError(f"category {name!r}: expected a non-empty (N, D) array")
+    if len(halves) != len(rows) or (block_ids is not None and len(block_ids) != len(rows)):
+        raise LearningError(f"category {name!r}: {len(rows)} rows but other lengths beside them")
+    if not np.isfinite(rows).all():
+        raise LearningError("novelty features must be finite")
+    return BankBlock(rows, halves, block_ids)
+
+
+def _fresh_block(block: BankBlock, params: NoveltyParams, rng: np.random.Generator) -> BankBlock:
+    """Raw rows made a bank block: at most ``bank_per_category`` of them (a seeded draw),
+    unit length, each in one half of the category (``split``) for calibration."""
+    rows, ids = block.rows, block.ids
+    if len(rows) > params.bank_per_category:
+        keep = np.sort(rng.choice(len(rows), params.bank_per_category, replace=False))
+        rows = rows[keep]
+        ids = None if ids is None else tuple(ids[i] for i in keep)
+    rows = _normalise(rows)
+    halves = np.zeros(len(rows), dtype=np.int8)
+    if params.calibration == "split" and len(rows) >= 2:
+        halves = _two_means(rows).astype(np.int8)
+    return BankBlock(rows, halves, ids)
+
+
+def _groups(
+    labels: NDArray[np.int32],
+    halves: NDArray[np.int8],
+    n_categories: int,
+    rule: CalibrationRule,
+) -> NDArray[np.int64]:
+    """Each banked row's calibration group, held out together: its category's half
+    (``split``) or the row alone (``leave-one-out``); -1 for the row of a one-row category
+    (not scored)."""
+    counts = np.bincount(labels, minlength=n_categories)
+    if rule == "leave-one-out":
+        groups = 2 * len(labels) + np.arange(len(labels), dtype=np.int64)  # apart from halves
+    else:
+        groups = labels.astype(np.int64) * 2 + halves
+    return np.where(counts[labels] >= 2, groups, -1)
+
+
 def _held_out_scores(
     kind: Kind,
     bank: NDArray[np.float32],
     labels: NDArray[np.int32],
     n_categories: int,
-    rule: CalibrationRule = "split",
+    groups: NDArray[np.int64],
     *,
     max_rows: int | None = None,
     rng: np.random.Generator | None = None,
 ) -> NDArray[np.float32]:
     """Scores of banked rows (at most ``max_rows`` of them, drawn with ``rng``, each against the
-    whole bank) against a model that never saw the half of their category they are in: each
-    category (of 2+ rows) is split in two by feature similarity (a 2-means split
-    seeded by its two least similar rows), and each half is scored against the other half plus
-    every other category.
+    whole bank) against a model that never saw their ``groups`` (:func:`_groups`): with the
+    ``split`` rule each category (of 2+ rows) is split in two by feature similarity (a 2-means
+    split seeded by its two least similar rows, :func:`_two_means`), and each half is scored
+    against the other half plus every other category.
 
     Leave-one-out would keep the row's nearest neighbours, which for views taught a few degrees
     apart is far closer than a *new* view is: calibrated that way, COIL-20 objects at untaught
@@ -267,45 +396,59 @@ def _held_out_scores(
     row its own group) is the rule for instance-level data, where a new example is another
     instance rather than another viewpoint (``NoveltyParams.calibration``).
     """
-    groups = np.full(len(bank), -1, dtype=np.int64)  # -1: a singleton's row, not scored
-    for c in range(n_categories):
-        members = np.flatnonzero(labels == c)
-        if len(members) < 2:
-            continue
-        if rule == "leave-one-out":
-            groups[members] = 2 * len(bank) + members  # unique per row, apart from split ids
-        else:
-            groups[members] = c * 2 + _two_means(bank[members])
     scored = np.flatnonzero(groups >= 0)
+    if len(scored) == 0:
+        return np.empty(0, dtype=np.float32)
     if max_rows is not None and len(scored) > max_rows:
         draw = rng if rng is not None else np.random.default_rng(0)
         scored = np.sort(draw.choice(scored, max_rows, replace=False))
     if kind == "knn":
         # One pass over the bank in row blocks (bounded memory): cosines to every banked row,
-        # with the row's own half masked out.
+        # with the row's own half masked out (its members looked up, not found by comparing).
+        members, group_of = _members(groups)
         best = np.empty(len(scored), dtype=np.float32)
         for start in range(0, len(scored), 1024):
             rows = scored[start : start + 1024]
             block = bank[rows] @ bank.T
-            block[groups[rows][:, None] == groups[None, :]] = -np.inf
+            cols = members[group_of[rows]]
+            at = np.broadcast_to(np.arange(len(rows))[:, None], cols.shape)
+            own = cols >= 0
+            block[at[own], cols[own]] = -np.inf
             best[start : start + len(rows)] = block.max(axis=1)
         return (1.0 - best).astype(np.float32)
     # ncm: each half against the class means with that half's rows taken out of its class.
     sums, counts = _class_sums(bank, labels, n_categories)
     class_means = _means(sums, counts)
+    members, group_of = _members(groups)
     scores = np.empty(len(scored), dtype=np.float32)
     out = 0
-    for group in np.unique(groups[scored]):
-        rows = np.flatnonzero(groups == group)  # the whole half leaves its class mean
+    scored_groups = group_of[scored]
+    for group in np.unique(scored_groups):
+        rows = members[group]
+        rows = rows[rows >= 0]  # the whole half leaves its class mean
         c = int(labels[rows[0]])
         own_sum = sums[c] - bank[rows].sum(axis=0)
         means = class_means.copy()
         means[c] = _normalise((own_sum / max(counts[c] - len(rows), 1.0))[None, :])[0]
-        drawn = scored[groups[scored] == group]  # its rows that are scored
+        drawn = scored[scored_groups == group]  # its rows that are scored
         best = (bank[drawn] @ means.T).max(axis=1)
         scores[out : out + len(best)] = 1.0 - best
         out += len(best)
     return scores
+
+
+def _members(groups: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """``members[g]``: the rows of group ``g`` (padded with -1), and each row's ``g``."""
+    live = np.flatnonzero(groups >= 0)
+    _, inverse = np.unique(groups[live], return_inverse=True)
+    sizes = np.bincount(inverse)
+    order = np.argsort(inverse, kind="stable")
+    starts = np.cumsum(sizes) - sizes
+    members = np.full((len(sizes), int(sizes.max())), -1, dtype=np.int64)
+    members[inverse[order], np.arange(len(order)) - starts[inverse[order]]] = live[order]
+    group_of = np.full(len(groups), -1, dtype=np.int64)
+    group_of[live] = inverse
+    return members, group_of
 
 
 def _between_category_scores(
@@ -351,9 +494,12 @@ def _class_sums(
     if len(present):
         # Rows sorted by category and summed per run (np.add.at is ~10x slower: 0.25 s at
         # 16,000 rows, paid again whenever a version's novelty model is loaded).
-        order = np.argsort(labels, kind="stable")
         starts = (np.cumsum(counted) - counted)[present]
-        sums[present] = np.add.reduceat(bank[order], starts, axis=0)
+        if np.all(labels[1:] >= labels[:-1]):  # a fitted bank is in category order already
+            sums[present] = np.add.reduceat(bank, starts, axis=0)
+        else:
+            order = np.argsort(labels, kind="stable")
+            sums[present] = np.add.reduceat(bank[order], starts, axis=0)
     return sums, counted.astype(np.float32)
 
 

@@ -14,7 +14,7 @@ import socket
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -23,10 +23,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from models.den import DenHead, DenHyperParams
 from models.den.reports import LearningReport
 from models.errors import HeadFormatError
-from models.novelty import NoveltyModel, NoveltyParams
+from models.novelty import BankBlock, NoveltyModel, NoveltyParams
 from service.faults import fault_point
 from service.gating import GatePolicy, decide, evaluate
-from service.registry import check_digest
+from service.registry import check_digest, load_novelty
 from service.settings import Settings
 from service.tracing import OFF, Tracing
 from storage import (
@@ -221,9 +221,10 @@ class LearningWorker:
             report = self._learn_head(head, task.pending)
         t_learn = time.perf_counter()
         with self.tracing.span("den3d.job.novelty"):
-            novelty = self._fit_novelty(head)
+            novelty, bank = self._fit_novelty(head, task.novelty, changed=set(task.pending.ids))
         blob, meta = head.to_bytes(), head.describe()
         report_dict = report.to_dict()
+        report_dict["novelty_bank"] = bank
         t_novelty = report_dict["total_seconds"] = time.perf_counter() - t0
         with self.tracing.span("den3d.job.evaluate"):
             evaluation = self._evaluate(head, active, task, {})
@@ -339,10 +340,11 @@ class LearningWorker:
                 DatabaseRehearsal(self.sessions, self.identity, split="train"),
                 seed=self.settings.learn_seed + head.tasks_learned,
             )
-        novelty = self._fit_novelty(head)
+        novelty, bank = self._fit_novelty(head)  # every block drawn afresh after changes
         report_dict: dict[str, Any] = (
             report.to_dict() if report is not None else {"kind": "changes", "phases": []}
         )
+        report_dict["novelty_bank"] = bank
         report_dict["changes"] = [_change_json(c) for c in task.changes]
         report_dict["refit_categories"] = sorted(refit)
         report_dict["forgotten_categories"] = sorted(
@@ -376,6 +378,7 @@ class LearningWorker:
             base_version = active.version if active else None
             started_on = base_version
             head: DenHead | None = None
+            novelty: NoveltyModel | None = None
             if base_version is not None:
                 row = model_repository.get_version(session, base_version)
                 try:
@@ -386,6 +389,8 @@ class LearningWorker:
                 if head.backbone_identity != self.identity or head.feature_dim != self.dim:
                     # A new backbone: start a fresh head over the re-embedded examples.
                     head, base_version = None, None
+                elif row.novelty is not None:
+                    novelty = _parent_novelty(bytes(row.novelty), row.novelty_sha256, head)
             # Held-out (val) rows are never trained on: only train rows are pending.
             pending = example_repository.pending_examples(session, self.identity, split="train")
             changes = [_ChangeRow.of(c) for c in change_repository.unapplied(session)]
@@ -404,6 +409,7 @@ class LearningWorker:
             started_on=started_on,
             pending=pending,
             changes=changes,
+            novelty=novelty,
         )
 
     def _skip(self, job_id: str, task: _Task) -> str | None:
@@ -512,9 +518,22 @@ class LearningWorker:
             fault_point("worker.writing")  # everything above commits together, or not at all
         return new_version
 
-    def _fit_novelty(self, head: DenHead) -> NoveltyModel:
+    def _fit_novelty(
+        self,
+        head: DenHead,
+        previous: NoveltyModel | None = None,
+        *,
+        changed: Collection[str] = (),
+    ) -> tuple[NoveltyModel, dict[str, int]]:
         """The new version's "I don't know": a bank of every category's stored examples (this
-        task's too), threshold calibrated on them leave-one-out (models/novelty.py)."""
+        task's too), threshold calibrated on held-out halves of it (models/novelty.py); and how
+        many categories' banks were kept from ``previous`` or drawn afresh.
+
+        A category of ``previous`` (the parent version's model) keeps its block when it has no
+        ``changed`` (pending) examples and every banked example is still stored, as many as the
+        bank holds: only new and changed categories are read from the database, so a version's
+        bank costs what the task changed, not every category taught. The threshold is
+        recalibrated on the whole bank every time."""
         params = NoveltyParams(
             kind=self.settings.novelty_kind,
             target_rate=self.settings.novelty_target_rate,
@@ -524,12 +543,21 @@ class LearningWorker:
         store = DatabaseRehearsal(
             self.sessions, self.identity, exclude_pending=False, split="train"
         )
-        quota = dict.fromkeys(head.categories, params.bank_per_category)
-        rows = store.sample(quota, seed=self.settings.learn_seed + head.tasks_learned)
-        missing = [c for c in head.categories if c not in rows]
+        stored = store.ids(head.categories)
+        kept = _kept_blocks(previous, params, stored, set(changed))
+        quota = {c: params.bank_per_category for c in head.categories if c not in kept}
+        drawn = store.sample_rows(
+            quota, seed=self.settings.learn_seed + head.tasks_learned, ids=stored
+        )
+        missing = [c for c in head.categories if c not in kept and c not in drawn]
         if missing:
             raise RuntimeError(f"no stored examples for categories {missing}")
-        return NoveltyModel.fit({c: rows[c] for c in head.categories}, params)
+        features: dict[str, Any] = {
+            c: kept[c] if c in kept else drawn[c].features for c in head.categories
+        }
+        ids = {c: drawn[c].ids for c in drawn}
+        model = NoveltyModel.fit(features, params, ids=ids)
+        return model, {"kept_categories": len(kept), "drawn_categories": len(drawn)}
 
     def _finish(
         self,
@@ -552,6 +580,39 @@ class LearningWorker:
             )
 
 
+def _parent_novelty(blob: bytes, sha256: str | None, head: DenHead) -> NoveltyModel | None:
+    """The active version's novelty model, to reuse its banked blocks; None (every block is
+    drawn afresh) when it does not decode or does not match the head."""
+    try:
+        return load_novelty(blob, sha256, head)
+    except HeadFormatError as exc:
+        log.warning("the active version's novelty model is not reused: %s", exc)
+        return None
+
+
+def _kept_blocks(
+    previous: NoveltyModel | None,
+    params: NoveltyParams,
+    stored: Mapping[str, Sequence[str]],
+    changed: set[str],
+) -> dict[str, BankBlock]:
+    """The blocks of ``previous`` a new fit may bank as they are: calibrated by the same rule,
+    of a category with nothing ``changed``, whose example ids are all still ``stored`` (a
+    forgotten example never survives in a bank), and as many as a fresh draw would bank."""
+    if previous is None or previous.calibration.rule != params.calibration:
+        return {}
+    kept = {}
+    for name, block in previous.blocks().items():
+        if name in changed or block.ids is None or name not in stored:
+            continue
+        available = stored[name]
+        if len(block.ids) != min(params.bank_per_category, len(available)):
+            continue
+        if set(block.ids) <= set(available):
+            kept[name] = block
+    return kept
+
+
 class _ActiveMoved(Exception):
     """The active version changed (an admin activation) while a job learned on the old one."""
 
@@ -565,6 +626,7 @@ class _Task:
     started_on: int | None  # the version active when the job started
     pending: PendingExamples
     changes: list[_ChangeRow]  # unapplied forgets / renames / merges, oldest first
+    novelty: NoveltyModel | None = None  # the active version's, whose blocks may be reused
 
 
 @dataclass(frozen=True, slots=True)

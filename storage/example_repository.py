@@ -190,6 +190,19 @@ def load_features(session: Session, ids: Sequence[str]) -> dict[str, npt.NDArray
     Rows keep the order of ``ids``; unknown ids are ignored. Blobs are fetched in chunks of
     :data:`IN_CLAUSE_CHUNK` ids. Raises :class:`IntegrityViolation` if one category mixes dims.
     """
+    return {name: rows.features for name, rows in load_rows(session, ids).items()}
+
+
+@dataclass(frozen=True, slots=True)
+class FeatureRows:
+    """One category's loaded rows: ``features[i]`` is the example ``ids[i]``."""
+
+    ids: list[str]
+    features: npt.NDArray[np.float32]
+
+
+def load_rows(session: Session, ids: Sequence[str]) -> dict[str, FeatureRows]:
+    """As :func:`load_features`, with the id of every row (an id not found has no row)."""
     blobs: dict[str, dict[str, tuple[bytes, int]]] = defaultdict(dict)
     unique_ids = list(dict.fromkeys(ids))
     for chunk in chunked(unique_ids):
@@ -204,14 +217,13 @@ def load_features(session: Session, ids: Sequence[str]) -> dict[str, npt.NDArray
     return {name: _stack(name, by_id, position) for name, by_id in blobs.items()}
 
 
-def _stack(
-    name: str, by_id: dict[str, tuple[bytes, int]], position: dict[str, int]
-) -> npt.NDArray[np.float32]:
+def _stack(name: str, by_id: dict[str, tuple[bytes, int]], position: dict[str, int]) -> FeatureRows:
     ordered = sorted(by_id, key=position.__getitem__)
     dims = {by_id[example_id][1] for example_id in ordered}
     if len(dims) != 1:
         raise IntegrityViolation(f"category {name!r} mixes feature dims {sorted(dims)}")
-    return stack_features([by_id[example_id][0] for example_id in ordered], dims.pop())
+    features = stack_features([by_id[example_id][0] for example_id in ordered], dims.pop())
+    return FeatureRows(ordered, features)
 
 
 def pending_examples(

@@ -8,7 +8,7 @@ so nothing is re-embedded and memory stays proportional to the quota, not to the
 from __future__ import annotations
 
 import random
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -16,6 +16,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from storage import example_repository
 from storage.db import DEFERRED_BEGIN
+from storage.example_repository import FeatureRows
 
 
 class DatabaseRehearsal:
@@ -61,23 +62,44 @@ class DatabaseRehearsal:
         same stored data give the same sample on every engine. Only the picked blobs are loaded.
         Categories with nothing to give (zero quota, unknown or empty) are absent from the result.
         """
+        return {name: rows.features for name, rows in self.sample_rows(quota, seed).items()}
+
+    def sample_rows(
+        self,
+        quota: Mapping[str, int],
+        seed: int,
+        *,
+        ids: Mapping[str, Sequence[str]] | None = None,
+    ) -> dict[str, FeatureRows]:
+        """As :meth:`sample`, with each row's example id. ``ids`` (from :meth:`ids`) saves
+        listing them again when the caller already has them."""
         wanted = sorted(name for name, n in quota.items() if n > 0)
         if not wanted:
             return {}
         rng = random.Random(seed)
         with self._session_factory() as session:
             session.connection(execution_options=DEFERRED_BEGIN)
-            ids = example_repository.example_ids_by_category(
-                session,
-                self.feature_identity,
-                wanted,
-                learned_only=self.exclude_pending,
-                split=self.split,
-            )
+            if ids is None:
+                ids = self._ids(session, wanted)
             picked: list[str] = []
             for name in wanted:
-                available = ids.get(name, [])
+                available = list(ids.get(name, []))
                 take = min(quota[name], len(available))
                 if take:
                     picked.extend(rng.sample(available, take))
-            return example_repository.load_features(session, picked)
+            return example_repository.load_rows(session, picked)
+
+    def ids(self, categories: Collection[str]) -> dict[str, list[str]]:
+        """The ids available per category (sorted; categories with none are absent)."""
+        with self._session_factory() as session:
+            session.connection(execution_options=DEFERRED_BEGIN)
+            return self._ids(session, categories)
+
+    def _ids(self, session: Session, categories: Collection[str]) -> dict[str, list[str]]:
+        return example_repository.example_ids_by_category(
+            session,
+            self.feature_identity,
+            categories,
+            learned_only=self.exclude_pending,
+            split=self.split,
+        )

@@ -210,3 +210,78 @@ def test_class_sums_match_a_plain_accumulation() -> None:
     assert not sums[3].any() and not sums[6].any()
     empty_sums, empty_counts = _class_sums(bank[:0], labels[:0], 3)
     assert empty_sums.shape == (3, 8) and not empty_counts.any()
+
+
+def _ids(data: dict) -> dict:
+    return {name: [f"{name}-{i}" for i in range(len(rows))] for name, rows in data.items()}
+
+
+def test_blocks_survive_the_blob_with_their_halves_and_ids() -> None:
+    data = clusters(4, 9, seed=11)
+    model = NoveltyModel.fit(data, NoveltyParams(bank_per_category=6), ids=_ids(data))
+    back = NoveltyModel.from_bytes(model.to_bytes())
+    assert back.bank_ids == model.bank_ids and back.halves is not None
+    for name, block in back.blocks().items():
+        assert len(block.rows) == len(block.halves) == len(block.ids or ()) == 6
+        assert set(block.halves.tolist()) == {0, 1}  # both halves of a split category
+        own = back.bank[back.bank_labels == back.categories.index(name)]
+        assert (block.rows == own).all()
+        assert set(block.ids or ()) <= set(_ids(data)[name])  # the drawn 6 of 9, with their ids
+
+
+def test_a_fit_from_kept_blocks_equals_a_fit_from_scratch_on_that_bank() -> None:
+    # Keeping a category's block is the same model as banking its rows again; only the new
+    # category is drawn and split.
+    data = clusters(5, 7, seed=12)
+    old = {k: data[k] for k in ("c0", "c1", "c2", "c3")}
+    before = NoveltyModel.fit(old, NoveltyParams(), ids=_ids(old))
+    kept = NoveltyModel.fit({**before.blocks(), "c4": data["c4"]}, NoveltyParams())
+    scratch = NoveltyModel.fit(data, NoveltyParams())
+    assert (kept.bank == scratch.bank).all() and (kept.halves == scratch.halves).all()
+    assert kept.threshold == scratch.threshold
+    assert kept.bank_ids is None  # c4 came without ids: the bank cannot vouch for them
+
+
+def test_a_model_without_halves_offers_no_blocks_but_still_scores() -> None:
+    model = NoveltyModel.fit(clusters(3, 5, seed=13), NoveltyParams())
+    older = NoveltyModel(
+        model.kind, model.categories, model.bank, model.bank_labels, model.calibration
+    )
+    back = NoveltyModel.from_bytes(older.to_bytes())  # a blob of the format before halves
+    assert back.halves is None and back.blocks() == {}
+    assert (back.score(model.bank) == model.score(model.bank)).all()
+
+
+def test_a_blob_whose_halves_or_ids_do_not_match_is_refused() -> None:
+    data = clusters(3, 5, seed=14)
+    model = NoveltyModel.fit(data, NoveltyParams(), ids=_ids(data))
+    model.halves = model.halves[:-1] if model.halves is not None else None
+    with pytest.raises(HeadFormatError, match="halves"):
+        NoveltyModel.from_bytes(model.to_bytes())
+    model = NoveltyModel.fit(data, NoveltyParams(), ids=_ids(data))
+    model.bank_ids = (model.bank_ids or [])[:-1]
+    with pytest.raises(HeadFormatError, match="ids"):
+        NoveltyModel.from_bytes(model.to_bytes())
+
+
+def test_ids_must_match_the_rows() -> None:
+    with pytest.raises(LearningError, match="rows"):
+        NoveltyModel.fit({"a": np.ones((3, DIM)), "b": np.ones((2, DIM))}, ids={"a": ["x"]})
+
+
+@pytest.mark.parametrize("rule", ["split", "leave-one-out"])
+def test_knn_held_out_scores_are_the_brute_force_ones_past_the_row_cap(rule: str) -> None:
+    # More rows than max_calibration_rows: the drawn rows, each against the bank without its
+    # group, looked up per group.
+    data = clusters(30, 6, seed=15)
+    params = NoveltyParams(calibration=rule, max_calibration_rows=50)  # type: ignore[arg-type]
+    model = NoveltyModel.fit(data, params)
+    bank, labels, halves = model.bank, model.bank_labels, model.halves
+    assert halves is not None
+    group = labels * 2 + halves if rule == "split" else np.arange(len(bank)) + 10**6
+    brute = sorted(1.0 - float((bank[group != group[i]] @ bank[i]).max()) for i in range(len(bank)))
+    assert model.calibration.rows == 50  # the cap applied
+    # Scored against every row (cap above the bank), the threshold is the brute-force quantile.
+    full = NoveltyModel.fit(data, NoveltyParams(calibration=rule))  # type: ignore[arg-type]
+    rank = int(np.ceil((len(brute) + 1) * 0.95))
+    assert full.threshold == pytest.approx(brute[rank - 1], abs=1e-5)

@@ -387,3 +387,43 @@ def test_retention_keeps_the_newest_weights_and_pins_and_refuses_a_pruned_rollba
     r = client.delete(f"/v1/models/{v1}/pin", headers=ADMIN)
     assert r.status_code == 200 and r.json()["pinned"] is False
     assert client.post("/v1/models/999/pin", headers=ADMIN).status_code == 404
+
+
+def _blocks(client: TestClient) -> dict[str, Any]:
+    version = service_of(client).registry.current
+    assert version is not None and version.novelty is not None
+    return version.novelty.blocks()
+
+
+def test_a_version_keeps_unchanged_novelty_blocks_and_never_a_forgotten_example(
+    client: TestClient,
+) -> None:
+    # Issue 13 (scale): a version's novelty bank reuses the parent's block of every category
+    # the task did not change, so the cost of a fit follows what changed.
+    v1 = three_categories(client)
+    assert v1["report"]["novelty_bank"] == {"kept_categories": 0, "drawn_categories": 3}
+    first = _blocks(client)
+    teach_synthetic(client, "disc", 3)
+    run_worker(client)
+    assert active(client)["report"]["novelty_bank"] == {"kept_categories": 3, "drawn_categories": 1}
+    second = _blocks(client)
+    for name in ("ring", "box", "cone"):
+        assert second[name].ids == first[name].ids
+        assert (second[name].rows == first[name].rows).all()
+        assert (second[name].halves == first[name].halves).all()
+    r = client.post(
+        "/v1/teach", data={"label": "ring"}, files=multipart(synthetic_triplet(0, 5)), headers=TEACH
+    )
+    assert r.status_code == 202, r.text
+    run_worker(client)  # a refined category is drawn again, with its new example
+    assert active(client)["report"]["novelty_bank"] == {"kept_categories": 3, "drawn_categories": 1}
+    assert len(_blocks(client)["ring"].ids or ()) == 3
+    gone = client.get("/v1/categories/ring/examples", headers=READ).json()["examples"][0]["id"]
+    assert client.delete(f"/v1/examples/{gone}", headers=ADMIN).status_code == 202
+    run_worker(client)  # changes draw every block afresh
+    assert active(client)["report"]["novelty_bank"] == {"kept_categories": 0, "drawn_categories": 4}
+    teach_synthetic(client, "edge", 4)
+    run_worker(client)
+    assert active(client)["report"]["novelty_bank"] == {"kept_categories": 4, "drawn_categories": 1}
+    banked = [i for block in _blocks(client).values() for i in block.ids or ()]
+    assert gone not in banked and len(banked) == len(set(banked)) == 2 * 5
