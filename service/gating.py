@@ -48,7 +48,7 @@ def _answers(
     if not names:
         return labels, runners
     probs = head.predict(np.concatenate([rows[c] for c in names]))
-    order = np.argsort(-probs, axis=1)[:, :2]
+    order = _top_two(probs)
     cats = head.categories
     at = 0
     for c in names:
@@ -61,6 +61,19 @@ def _answers(
                 runners[c].append((rename.get(cats[second], cats[second]), share))
         at += len(rows[c])
     return labels, runners
+
+
+def _top_two(probs: np.ndarray) -> np.ndarray:
+    """Column indices of each row's largest and second-largest value (one column when there is
+    one), without sorting whole rows: a full argsort of 2,000 held-out rows over 1,000
+    categories was most of the gate's time (issue 13)."""
+    if probs.shape[1] < 3:
+        return np.argsort(-probs, axis=1, kind="stable")[:, :2]
+    two = np.argpartition(-probs, 1, axis=1)[:, :2]
+    picked = np.take_along_axis(probs, two, axis=1)
+    swap = picked[:, 1] > picked[:, 0]
+    two[swap] = two[swap][:, ::-1]
+    return two
 
 
 def _score(

@@ -18,10 +18,12 @@ from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.den import DenHead, DenHyperParams
 from models.den.reports import LearningReport
+from models.den.training import warm_up
 from models.errors import HeadFormatError
 from models.novelty import BankBlock, NoveltyModel, NoveltyParams
 from service.faults import fault_point
@@ -76,12 +78,14 @@ class LearningWorker:
         self.jobs_done = 0
         self.current_job: str | None = None
         self._pruned = False
+        self._held_rows: dict[str, np.ndarray] = {}  # held-out example id -> features
 
     # ------------------------------------------------------------------ loop
     def run_forever(self) -> None:
         presence = _Heartbeat(self._presence_beat, self.settings.worker_heartbeat_s)
         self._presence_beat()  # visible before the first poll, not a heartbeat later
         presence.start()
+        warm_up()  # torch's first-step imports, before a client waits on the first job
         log.info("worker %s started", self.worker_id)
         try:
             while not self.stop_event.is_set():
@@ -264,10 +268,7 @@ class LearningWorker:
         task: _Task,
         rename: dict[str, str | None],
     ) -> dict[str, Any]:
-        with self.sessions() as session:
-            held = example_repository.held_out_features(
-                session, self.identity, per_category=self.settings.heldout_per_category
-            )
+        held = self._held_out()
         return evaluate(
             head,
             active,
@@ -276,6 +277,27 @@ class LearningWorker:
             policy=self._policy(),
             rename=rename,
         )
+
+    def _held_out(self) -> dict[str, np.ndarray]:
+        """The gate's held-out rows per category. Their ids are listed every job (an index
+        read); only rows this worker has not loaded yet are read, since a row's features never
+        change under one feature identity. The cache holds exactly today's held-out rows."""
+        with self.sessions() as session:
+            ids = example_repository.held_out_ids(
+                session, self.identity, per_category=self.settings.heldout_per_category
+            )
+            missing = [i for v in ids.values() for i in v if i not in self._held_rows]
+            loaded = example_repository.load_rows(session, missing) if missing else {}
+        for rows in loaded.values():
+            self._held_rows.update(zip(rows.ids, rows.features, strict=True))
+        wanted = [i for v in ids.values() for i in v]
+        self._held_rows = {i: self._held_rows[i] for i in wanted if i in self._held_rows}
+        out = {}
+        for name, v in ids.items():
+            found = [self._held_rows[i] for i in v if i in self._held_rows]
+            if found:
+                out[name] = np.stack(found)
+        return out
 
     def _apply_changes(self, job_id: str, task: _Task, t0: float) -> str:
         """Forgets, renames and merges an admin asked for, applied in order to the active head;

@@ -488,9 +488,16 @@ def held_out_features(
     session: Session, feature_identity: str, *, per_category: int
 ) -> dict[str, npt.NDArray[np.float32]]:
     """Live held-out (``val``) rows per category, the newest ``per_category`` of each."""
+    ids = held_out_ids(session, feature_identity, per_category=per_category)
+    return load_features(session, [i for name in sorted(ids) for i in ids[name]])
+
+
+def held_out_ids(
+    session: Session, feature_identity: str, *, per_category: int
+) -> dict[str, list[str]]:
+    """The ids :func:`held_out_features` loads, per category (for a caller that caches rows)."""
     ids = example_ids_by_category(session, feature_identity, split=Split.VAL.value)
-    picked = [i for name in sorted(ids) for i in ids[name][-per_category:]]
-    return load_features(session, picked)
+    return {name: ids[name][-per_category:] for name in sorted(ids)}
 
 
 def assign_job(session: Session, example_ids: Sequence[str], job_id: str) -> None:

@@ -210,6 +210,16 @@ def adam_step(hp: DenHyperParams, objective: Objective, y_train: torch.Tensor) -
     return step
 
 
+def warm_up() -> None:
+    """Pay torch's one-time cost of a first optimiser step now (the first ``torch.optim.Adam``
+    imports ``torch._dynamo``: about 2 s on a 2-core machine), so it does not land on the first
+    task a freshly started worker learns."""
+    weight = torch.zeros(2, requires_grad=True)
+    opt = torch.optim.Adam([weight], lr=1e-3)
+    (weight * weight).sum().backward()
+    opt.step()
+
+
 def fit(
     hp: DenHyperParams, name: str, data: TaskData, objective: Objective, gen: torch.Generator
 ) -> PhaseReport:

@@ -1,11 +1,19 @@
-"""The worker keeps a parent's novelty block only when the category's stored examples allow it."""
+"""What the worker keeps between versions: novelty blocks (only when the category's stored
+examples allow it) and the gate's held-out rows."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+import pytest
+from fastapi.testclient import TestClient
 
 from models.novelty import NoveltyModel, NoveltyParams
-from service.worker import _kept_blocks
+from service.worker import LearningWorker, _kept_blocks
+from storage import example_repository
+from tests.service.conftest import ADMIN, service_of
+from tests.service.test_changes import teach_synthetic
 
 DIM = 16
 
@@ -51,3 +59,53 @@ def test_another_calibration_rule_or_no_parent_keeps_nothing() -> None:
     other = NoveltyParams(bank_per_category=4, calibration="leave-one-out")
     assert _kept_blocks(model, other, stored, changed=set()) == {}
     assert _kept_blocks(None, params, stored, changed=set()) == {}
+
+
+def test_the_gate_reads_each_held_out_row_once_per_worker(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Issue 13 (scale): the held-out rows of 1,000 categories were read again every job.
+    svc = service_of(client)
+    worker = LearningWorker(
+        svc.settings,
+        svc.sessions,
+        feature_identity=svc.backbone.identity,
+        feature_dim=svc.backbone.feature_dim,
+        worker_id="cache-test",
+    )
+    asked: list[list[str]] = []
+    real = example_repository.load_rows
+
+    def recording(session: Any, ids: Any) -> Any:
+        asked.append(list(ids))
+        return real(session, ids)
+
+    monkeypatch.setattr(example_repository, "load_rows", recording)
+
+    def gate_reads() -> list[set[str]]:
+        with svc.sessions() as session:
+            held = example_repository.held_out_ids(session, svc.backbone.identity, per_category=9)
+        every = {i for v in held.values() for i in v}
+        return [set(ids) for ids in asked if ids and set(ids) <= every]
+
+    teach_synthetic(client, "ring", 0, n=5)  # the 5th example of a category is held out
+    teach_synthetic(client, "box", 1, n=5)
+    assert worker.run_once()
+    assert len(gate_reads()) == 1 and len(gate_reads()[0]) == 2  # both new rows
+    for category, label in enumerate(["cone", "disc"], start=2):
+        teach_synthetic(client, label, category, n=5)
+        asked.clear()
+        assert worker.run_once()
+        with svc.sessions() as session:
+            held = example_repository.held_out_ids(session, svc.backbone.identity, per_category=9)
+        assert gate_reads() == [set(held[label])], label  # only the new category's row
+    cached = worker._held_out()
+    assert sorted(cached) == ["box", "cone", "disc", "ring"]
+    with svc.sessions() as session:
+        rows = example_repository.held_out_features(session, svc.backbone.identity, per_category=9)
+    for name, features in rows.items():
+        assert (cached[name] == features).all()
+    gone = held["box"][0]
+    assert client.delete(f"/v1/examples/{gone}", headers=ADMIN).status_code == 202
+    assert sorted(worker._held_out()) == ["cone", "disc", "ring"]  # a forgotten row leaves
+    assert gone not in worker._held_rows

@@ -329,6 +329,11 @@ def test_bench_scale_runs_end_to_end_with_bounded_replay_and_retention(tmp_path:
     assert (first["categories"], last["categories"]) == (4, 6)
     assert last["median_teach_to_active_s"] > 0 and last["worker_peak_rss_mb"] > 50
     assert last["replayed_categories"] == 2  # 5 old categories, 2 replayed
+    job = last["window"][-1]
+    assert set(job["stage_seconds"]) == {"load", "learn", "novelty", "evaluate"}
+    assert job["job_s"] >= job["learn_s"] > 0 and job["reload_s"] >= 0
+    # the 6th category's version keeps the 5 old categories' novelty blocks, draws its own
+    assert job["novelty_bank"] == {"kept_categories": 5, "drawn_categories": 1}
     assert last["versions"] > 2 and last["head_params"] > 0 and last["hidden_units"]
     assert 0 <= last["head_share_percent"] <= 100 and last["test_triplets"] == 6
     assert plot.read_bytes().startswith(b"\x89PNG")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import socket
 import statistics
@@ -199,6 +200,9 @@ def real_server(
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(timeout=10)
+    # A run that ended well leaves nothing behind (bench scale's database is ~1 GB); one that
+    # raised keeps the folder, whose server.log the error names.
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 def run(args: argparse.Namespace) -> int:

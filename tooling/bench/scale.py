@@ -67,6 +67,8 @@ from tooling.bench.learn import COIL100_TEST_STARTS, COIL100_TRAIN_STARTS, Memor
 
 Triplet = list[bytes]
 OBJECTS = 100
+RECOGNIZE_WARM_UP = 5
+RECOGNIZE_SETTLE_S = 2.0
 #: (quarter turns, inverted, tinted) per variant; variant 0 is the photograph itself.
 VARIANTS: tuple[tuple[int, bool, bool], ...] = tuple(
     (turns, inverted, tinted)
@@ -242,6 +244,7 @@ def _one_by_one(
         "stage_seconds": report.get("stage_seconds"),
         "job_s": _job_seconds(job),
         "reload_s": round(t_active - t_done, 3),
+        "novelty_bank": report.get("novelty_bank"),
         "rehearsal_rows": int(sum(rehearsal.values())),
         "rehearsed_categories": len(rehearsal),
         "train_rows": report.get("n_train"),
@@ -265,6 +268,11 @@ def _recognize_share(client: httpx.Client, source: ScaleSource, n: int) -> dict[
     the median latency the client sees."""
     head, novelty, wall = [], [], []
     triplets = [source.triplets(1 + i % OBJECTS, "test", 1)[0] for i in range(n)]
+    # The milestone's last version was just loaded by the API (and the old one freed): a few
+    # calls not counted, and a moment for both processes to go idle, measure the steady state.
+    for views in triplets[:RECOGNIZE_WARM_UP]:
+        client.post("/v1/recognize", files=multipart_views(views)).raise_for_status()
+    time.sleep(RECOGNIZE_SETTLE_S)
     for views in triplets:
         t0 = time.perf_counter()
         r = client.post("/v1/recognize", files=multipart_views(views))
