@@ -10,7 +10,7 @@ into the service's.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -83,6 +83,11 @@ class Catalog:
                 return job_record(job_repository.get_job(session, job_id))
             except NotFoundError as exc:
                 raise NotFound(f"job {job_id} not found") from exc
+
+    def finished_jobs(self, job_ids: Collection[str]) -> set[str]:
+        """Which of ``job_ids`` have ended (one query; :class:`service.job_watch.JobWatch`)."""
+        with self.sessions() as session:
+            return job_repository.finished_among(session, job_ids)
 
     def jobs(self, limit: int = 50, status: str | None = None) -> list[Job]:
         with self.sessions() as session:

@@ -32,6 +32,7 @@ from service.catalog import Catalog, activate_version
 from service.changes import ChangeDesk
 from service.errors import Conflict, NotReadyError, Unavailable, Unprocessable
 from service.faults import fault_point
+from service.job_watch import JobWatch
 from service.kept_views import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, pack_views
 from service.labels import find_lookalike
 from service.labels import normalise as normalise_label
@@ -170,6 +171,7 @@ class Den3dService:
         self.registry = registry
         self.catalog = catalog if catalog is not None else Catalog(session_factory)
         self.changes = ChangeDesk(session_factory, validate_label)
+        self.job_watch = JobWatch(self.catalog.finished_jobs)  # ?wait=true teaches and changes
         self.shadow: ShadowScorer | None = None
         self.admission = Admission(
             settings.recognize_max_in_flight,

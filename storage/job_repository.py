@@ -30,6 +30,7 @@ from sqlalchemy.orm import Session, aliased
 
 from storage.db import rowcount
 from storage.errors import IntegrityViolation, LeaseLostError, NotFoundError
+from storage.example_repository import chunked
 from storage.tables import Job, JobKind, JobOutcome, JobStatus, ModelVersion, utcnow
 
 #: Default number of claims a job gets before an expired lease fails it.
@@ -317,6 +318,15 @@ def get_job(session: Session, job_id: str) -> Job:
     if job is None:
         raise NotFoundError(f"job {job_id} not found")
     return job
+
+
+def finished_among(session: Session, job_ids: Collection[str]) -> set[str]:
+    """Those of ``job_ids`` that have ended (succeeded or failed); unknown ids are not."""
+    out: set[str] = set()
+    for chunk in chunked(sorted(set(job_ids))):
+        query = select(Job.id).where(Job.id.in_(chunk), Job.status.in_(_FINAL_STATUSES))
+        out.update(session.scalars(query))
+    return out
 
 
 def list_jobs(

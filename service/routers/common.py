@@ -3,11 +3,9 @@ the CSP hashes of the HTML pages (``/ui``, ``/docs``). No router imports from an
 
 from __future__ import annotations
 
-import asyncio
 import base64
 import hashlib
 import re
-import time
 from typing import Annotated, Any
 
 from fastapi import Header, Query
@@ -52,7 +50,6 @@ IdempotencyKey = Annotated[
 Wait = Annotated[bool, Query(description="block until the learning job has finished")]
 
 #: First and longest pause between two looks at a job that ``?wait=true`` waits for.
-_WAIT_FIRST_S, _WAIT_MAX_S = 0.05, 0.5
 
 
 def recognition_body(r: RecognitionResult) -> Recognition:
@@ -70,21 +67,16 @@ def recognition_body(r: RecognitionResult) -> Recognition:
 
 
 async def await_job(service: Den3dService, job_id: str, timeout_s: float) -> Job:
-    """Wait for a job on the event loop: no thread is held while waiting (a thread only for
-    each short look), so a thousand waiting teaches cannot starve recognize or the key check."""
-    deadline = time.monotonic() + timeout_s
-    pause = _WAIT_FIRST_S
-    while True:
-        job = await run_in_threadpool(service.catalog.job, job_id)
-        done = job.status in ("succeeded", "failed")
-        if done or time.monotonic() >= deadline:
-            if job.status == "succeeded" and job.result_version is not None:
-                # Swap now rather than at the next poll: a client that waited for its
-                # version must be able to recognize with it on the very next request.
-                await run_in_threadpool(service.registry.refresh)
-            return job
-        await asyncio.sleep(min(pause, max(0.0, deadline - time.monotonic())))
-        pause = min(pause * 1.5, _WAIT_MAX_S)
+    """Wait for a job on the event loop: the service's :class:`~service.job_watch.JobWatch`
+    looks up every waited job in one query every 50 ms, so no thread is held while waiting
+    and a thousand waiting teaches cannot starve recognize or the key check."""
+    await service.job_watch.wait(job_id, timeout_s)
+    job = await run_in_threadpool(service.catalog.job, job_id)
+    if job.status == "succeeded" and job.result_version is not None:
+        # Swap now rather than at the next poll: a client that waited for its version must
+        # be able to recognize with it on the very next request.
+        await run_in_threadpool(service.registry.refresh)
+    return job
 
 
 async def answer_teach(service: Den3dService, result: TeachResult, wait: bool) -> JSONResponse:

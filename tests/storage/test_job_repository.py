@@ -377,3 +377,16 @@ def test_threads_racing_serial_claims_never_run_two_at_once(
     assert errors == []
     assert done == ids  # each once, oldest first
     assert set(overlaps) == {1}
+
+
+def test_finished_among_names_the_ended_jobs_only(session_factory: sessionmaker[Session]) -> None:
+    with session_factory.begin() as session:
+        done = job_repository.enqueue_learn_job(session, None)
+    with session_factory.begin() as session:
+        claimed = job_repository.claim_next_job(session, "w", lease_seconds=60)
+        assert claimed is not None and claimed.id == done.id
+        job_repository.finish_job(session, done.id, "w", status="succeeded")
+        queued = job_repository.enqueue_learn_job(session, None)
+    with session_factory() as session:
+        found = job_repository.finished_among(session, [done.id, queued.id, "no-such-job"])
+    assert found == {done.id}
