@@ -43,6 +43,11 @@ Kind = Literal["knn", "ncm"]
 CalibrationRule = Literal["split", "leave-one-out"]
 CALIBRATION_RULES: tuple[str, ...] = ("split", "leave-one-out")
 FORMAT = "den3d-novelty-1"
+#: How a version stores its banked rows. Unit-length rows in float16 move a cosine by about
+#: 1e-5 (docs/bench/novelty_fp16.py measures it), and halve the bank: at 1,000 categories it was
+#: 20.7 of a version's 27.8 MB, written, hashed and read again on every version (issue 13).
+#: Blobs of float32 banks read as before.
+BANK_DTYPE = np.float16
 #: Fewest leave-one-out scores a threshold is computed from; below it the fallback is used.
 MIN_CALIBRATION_ROWS = 5
 
@@ -189,7 +194,9 @@ class NoveltyModel:
                 bank_ids = None
         if len({b.shape[1] for b in banks}) != 1:
             raise LearningError("novelty features of all categories must have one dimension")
-        bank = np.concatenate(banks)
+        # Rounded to what a version stores (float16, :data:`BANK_DTYPE`), so the threshold is
+        # calibrated on exactly the bank the API serves.
+        bank = _as_stored(np.concatenate(banks))
         bank_labels = np.concatenate(labels)
         bank_halves = np.concatenate(halves).astype(np.int8)
         scores = _held_out_scores(
@@ -230,7 +237,9 @@ class NoveltyModel:
                 f"features have {rows.shape[1]} dimensions, the novelty model {self.feature_dim}"
             )
         reference = self.bank if self.kind == "knn" else self.means
-        return (1.0 - (rows @ reference.T).max(axis=1)).astype(np.float32)
+        # Clipped: a banked row rounded to float16 is a hair off unit length, so the cosine of
+        # a query with its own stored copy can exceed 1 by ~1e-4.
+        return np.clip(1.0 - (rows @ reference.T).max(axis=1), 0.0, 2.0).astype(np.float32)
 
     def is_known(self, x: NDArray[np.floating]) -> NDArray[np.bool_]:
         return self.score(x) <= self.threshold
@@ -256,7 +265,7 @@ class NoveltyModel:
             **self.describe(),
         }
         tensors: dict[str, NDArray[np.generic]] = {
-            "bank": self.bank,
+            "bank": self.bank.astype(BANK_DTYPE),
             "bank_labels": self.bank_labels,
         }
         if self.halves is not None:
@@ -314,6 +323,11 @@ class NoveltyModel:
         if bank_ids is not None and len(bank_ids) != len(bank):
             raise HeadFormatError("novelty blob ids do not match its bank")
         return cls(kind, categories, bank, labels, calibration, halves=halves, bank_ids=bank_ids)
+
+
+def _as_stored(bank: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``bank`` rounded to :data:`BANK_DTYPE` and back: the values a version's blob holds."""
+    return bank.astype(BANK_DTYPE).astype(np.float32)
 
 
 def _normalise(rows: NDArray[np.floating]) -> NDArray[np.float32]:
