@@ -29,7 +29,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -107,6 +107,12 @@ class BankBlock:
     rows: NDArray[np.float32]
     halves: NDArray[np.int8]
     ids: tuple[str, ...] | None = None
+    keys: NDArray[np.float32] | None = None
+    """Each row's draw key: the calibration scores the rows with the smallest keys."""
+    held: NDArray[np.float32] | None = None
+    """Each row's held-out score in the fit that made the block (NaN: not scored there)."""
+    best: tuple[str | None, ...] | None = None
+    """The category each scored row's held-out score came from (its nearest other row's)."""
 
 
 class NoveltyModel:
@@ -122,15 +128,21 @@ class NoveltyModel:
         *,
         halves: NDArray[np.int8] | None = None,
         bank_ids: list[str] | None = None,
+        keys: NDArray[np.float32] | None = None,
+        held: NDArray[np.float32] | None = None,
+        best: NDArray[np.int32] | None = None,
     ) -> None:
         self.kind = kind
         self.categories = categories
         self.bank = bank
         self.bank_labels = bank_labels
         self.calibration = calibration
-        self.means = _class_means(bank, bank_labels, len(categories))
+        self._means: NDArray[np.float32] | None = None  # ncm's reference, made when first used
         self.halves = halves  # None: a blob from before halves were stored
         self.bank_ids = bank_ids  # None: fitted without example ids
+        # Per row: draw key, held-out score (NaN: not scored) and the category index that score
+        # came from (-1): what lets the next fit score only rows that changed (:meth:`fit`).
+        self.keys, self.held, self.best = keys, held, best
 
     def blocks(self) -> dict[str, BankBlock]:
         """Every category's :class:`BankBlock` (for reuse by the next version's fit); empty when
@@ -145,8 +157,21 @@ class NoveltyModel:
             rows = order[start : start + counts[index]]
             start += counts[index]
             ids = None if self.bank_ids is None else tuple(self.bank_ids[i] for i in rows)
-            out[name] = BankBlock(self.bank[rows], self.halves[rows], ids)
+            block = BankBlock(self.bank[rows], self.halves[rows], ids)
+            if self.keys is not None and self.held is not None and self.best is not None:
+                best = tuple(
+                    self.categories[b] if b >= 0 else None for b in self.best[rows].tolist()
+                )
+                block = replace(block, keys=self.keys[rows], held=self.held[rows], best=best)
+            out[name] = block
         return out
+
+    @property
+    def means(self) -> NDArray[np.float32]:
+        """Unit-length class means (what ``ncm`` scores against; ``knn`` never needs them)."""
+        if self._means is None:
+            self._means = _class_means(self.bank, self.bank_labels, len(self.categories))
+        return self._means
 
     @property
     def threshold(self) -> float:
@@ -179,15 +204,30 @@ class NoveltyModel:
             raise LearningError("a novelty model needs at least one category")
         rng = np.random.default_rng(seed)
         categories = list(features)
-        banks, labels, halves = [], [], []
+        index_of = {name: i for i, name in enumerate(categories)}
+        banks, labels, halves, keys, held, best = [], [], [], [], [], []
+        drawn: list[int] = []  # categories whose rows are new to this fit
         bank_ids: list[str] | None = []
         for index, name in enumerate(categories):
             block = _block(name, features[name], None if ids is None else ids.get(name))
             if not isinstance(features[name], BankBlock):
                 block = _fresh_block(block, params, rng)
+            n = len(block.rows)
+            block_keys, block_held = block.keys, block.held
+            if block_keys is None:
+                block_keys = rng.random(n, dtype=np.float32)
+            block_best = np.full(n, -1, dtype=np.int32)
+            if block_held is None or block.best is None:
+                drawn.append(index)  # rows new to this fit: nothing carried from an earlier one
+                block_held = np.full(n, np.nan, dtype=np.float32)
+            else:
+                block_best = np.array([index_of.get(b, -1) if b else -1 for b in block.best])
             banks.append(block.rows)
-            labels.append(np.full(len(block.rows), index, dtype=np.int32))
+            labels.append(np.full(n, index, dtype=np.int32))
             halves.append(block.halves)
+            keys.append(block_keys)
+            held.append(block_held)
+            best.append(block_best.astype(np.int32))
             if bank_ids is not None and block.ids is not None:
                 bank_ids.extend(block.ids)
             else:
@@ -195,19 +235,24 @@ class NoveltyModel:
         if len({b.shape[1] for b in banks}) != 1:
             raise LearningError("novelty features of all categories must have one dimension")
         # Rounded to what a version stores (float16, :data:`BANK_DTYPE`), so the threshold is
-        # calibrated on exactly the bank the API serves.
+        # calibrated on exactly the bank the API serves (a no-op for a kept block's rows).
         bank = _as_stored(np.concatenate(banks))
         bank_labels = np.concatenate(labels)
         bank_halves = np.concatenate(halves).astype(np.int8)
-        scores = _held_out_scores(
+        bank_keys = np.concatenate(keys).astype(np.float32)
+        groups = _groups(bank_labels, bank_halves, len(categories), params.calibration)
+        bank_held, bank_best = _update_held_out(
             params.kind,
             bank,
             bank_labels,
             len(categories),
-            _groups(bank_labels, bank_halves, len(categories), params.calibration),
-            max_rows=params.max_calibration_rows,
-            rng=rng,
+            groups,
+            _calibration_rows(groups, bank_keys, params.max_calibration_rows),
+            np.concatenate(held).astype(np.float32),
+            np.concatenate(best),
+            np.asarray(drawn, dtype=np.int64),
         )
+        scores = bank_held[~np.isnan(bank_held)]
         calibration = _calibrate(scores, params)
         if not calibration.calibrated and len(categories) >= 2:
             # Too few examples per category (one-shot teaching): no within-category evidence,
@@ -225,6 +270,9 @@ class NoveltyModel:
             calibration,
             halves=bank_halves,
             bank_ids=bank_ids,
+            keys=bank_keys,
+            held=bank_held,
+            best=bank_best,
         )
 
     # ------------------------------------------------------------------ scoring
@@ -270,6 +318,8 @@ class NoveltyModel:
         }
         if self.halves is not None:
             tensors["bank_halves"] = self.halves
+        if self.keys is not None and self.held is not None and self.best is not None:
+            tensors.update(bank_keys=self.keys, held_scores=self.held, held_best=self.best)
         if self.bank_ids is not None:
             meta["bank_ids"] = self.bank_ids
         return bytes(st_save(tensors, metadata={"den3d": json.dumps(meta, sort_keys=True)}))
@@ -301,6 +351,7 @@ class NoveltyModel:
             halves = tensors.get("bank_halves")
             if halves is not None:
                 halves = np.asarray(halves, dtype=np.int8)
+            calibration_state = [tensors.get(k) for k in ("bank_keys", "held_scores", "held_best")]
             bank_ids = meta.get("bank_ids")
             if bank_ids is not None:
                 bank_ids = [str(i) for i in bank_ids]
@@ -322,7 +373,29 @@ class NoveltyModel:
             raise HeadFormatError("novelty blob halves do not match its bank")
         if bank_ids is not None and len(bank_ids) != len(bank):
             raise HeadFormatError("novelty blob ids do not match its bank")
-        return cls(kind, categories, bank, labels, calibration, halves=halves, bank_ids=bank_ids)
+        keys = held = best = None
+        if all(t is not None for t in calibration_state):
+            keys, held, best = (
+                np.asarray(calibration_state[0], dtype=np.float32),
+                np.asarray(calibration_state[1], dtype=np.float32),
+                np.asarray(calibration_state[2], dtype=np.int32),
+            )
+            if not (keys.shape == held.shape == best.shape == labels.shape):
+                raise HeadFormatError("novelty blob calibration state does not match its bank")
+            if len(best) and (best.min() < -1 or best.max() >= len(categories)):
+                raise HeadFormatError("novelty blob calibration state names no category")
+        return cls(
+            kind,
+            categories,
+            bank,
+            labels,
+            calibration,
+            halves=halves,
+            bank_ids=bank_ids,
+            keys=keys,
+            held=held,
+            best=best,
+        )
 
 
 def _as_stored(bank: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -338,9 +411,16 @@ def _normalise(rows: NDArray[np.floating]) -> NDArray[np.float32]:
 
 def _block(name: str, value: object, ids: Sequence[str] | None) -> BankBlock:
     """``value`` (raw rows, or a previous fit's block) checked and as a :class:`BankBlock`."""
+    previous: BankBlock | None = None
     if isinstance(value, BankBlock):
         rows = np.asarray(value.rows, dtype=np.float32)
         halves, block_ids = np.asarray(value.halves, dtype=np.int8), value.ids
+        previous = value
+        sizes = [len(v) for v in (value.keys, value.held, value.best) if v is not None]
+        if any(size != len(rows) for size in sizes):
+            raise LearningError(
+                f"category {name!r}: {len(rows)} rows but other lengths beside them"
+            )
     else:
         rows = np.asarray(value, dtype=np.float32)
         halves, block_ids = np.zeros(len(rows), dtype=np.int8), None
@@ -352,7 +432,9 @@ def _block(name: str, value: object, ids: Sequence[str] | None) -> BankBlock:
         raise LearningError(f"category {name!r}: {len(rows)} rows but other lengths beside them")
     if not np.isfinite(rows).all():
         raise LearningError("novelty features must be finite")
-    return BankBlock(rows, halves, block_ids)
+    if previous is None:
+        return BankBlock(rows, halves, block_ids)
+    return BankBlock(rows, halves, block_ids, previous.keys, previous.held, previous.best)
 
 
 def _fresh_block(block: BankBlock, params: NoveltyParams, rng: np.random.Generator) -> BankBlock:
@@ -387,21 +469,77 @@ def _groups(
     return np.where(counts[labels] >= 2, groups, -1)
 
 
+def _calibration_rows(
+    groups: NDArray[np.int64], keys: NDArray[np.float32], max_rows: int | None
+) -> NDArray[np.int64]:
+    """The banked rows whose held-out scores calibrate: every row of a group (not a one-row
+    category), or the ``max_rows`` of them with the smallest draw keys: a uniform draw that a
+    later fit keeps, but for rows that come or go (``NoveltyParams.max_calibration_rows``)."""
+    rows = np.flatnonzero(groups >= 0)
+    if max_rows is not None and len(rows) > max_rows:
+        rows = np.sort(rows[np.argpartition(keys[rows], max_rows - 1)[:max_rows]])
+    return rows
+
+
+def _update_held_out(
+    kind: Kind,
+    bank: NDArray[np.float32],
+    labels: NDArray[np.int32],
+    n_categories: int,
+    groups: NDArray[np.int64],
+    rows: NDArray[np.int64],
+    held: NDArray[np.float32],
+    best: NDArray[np.int32],
+    drawn: NDArray[np.int64],
+) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
+    """Held-out scores (and the category each came from) of ``rows``; NaN / -1 elsewhere.
+
+    A row a previous fit scored (``held``, ``best``) whose score came from a category still
+    banked as it was keeps it, lowered where a ``drawn`` category (rows new to this fit) comes
+    closer: the same number :func:`_held_out_scores` would compute, since nothing it was
+    computed from changed. Every other row is scored against the whole bank. So a version that
+    adds one category scores a few rows, not ``max_calibration_rows`` against the whole bank.
+    """
+    out_held = np.full(len(bank), np.nan, dtype=np.float32)
+    out_best = np.full(len(bank), -1, dtype=np.int32)
+    fresh_category = np.zeros(n_categories, dtype=bool)
+    fresh_category[drawn] = True
+    carried = ~np.isnan(held[rows]) & (best[rows] >= 0)
+    carried &= ~fresh_category[np.clip(best[rows], 0, None)] & ~fresh_category[labels[rows]]
+    keep, score = rows[carried], rows[~carried]
+    out_held[score], out_best[score] = _held_out_scores(
+        kind, bank, labels, n_categories, groups, score
+    )
+    out_held[keep], out_best[keep] = held[keep], best[keep]
+    if len(keep) and len(drawn):
+        if kind == "knn":
+            ref_rows = np.flatnonzero(fresh_category[labels])
+            reference, ref_labels = bank[ref_rows], labels[ref_rows]
+        else:
+            reference = _class_means(bank, labels, n_categories)[drawn]
+            ref_labels = drawn.astype(np.int32)
+        cos = bank[keep] @ reference.T
+        nearest = cos.argmax(axis=1)
+        closer = (1.0 - cos[np.arange(len(keep)), nearest]).astype(np.float32)
+        lower = closer < out_held[keep]
+        out_held[keep[lower]] = closer[lower]
+        out_best[keep[lower]] = ref_labels[nearest[lower]]
+    return out_held, out_best
+
+
 def _held_out_scores(
     kind: Kind,
     bank: NDArray[np.float32],
     labels: NDArray[np.int32],
     n_categories: int,
     groups: NDArray[np.int64],
-    *,
-    max_rows: int | None = None,
-    rng: np.random.Generator | None = None,
-) -> NDArray[np.float32]:
-    """Scores of banked rows (at most ``max_rows`` of them, drawn with ``rng``, each against the
-    whole bank) against a model that never saw their ``groups`` (:func:`_groups`): with the
-    ``split`` rule each category (of 2+ rows) is split in two by feature similarity (a 2-means
-    split seeded by its two least similar rows, :func:`_two_means`), and each half is scored
-    against the other half plus every other category.
+    scored: NDArray[np.int64],
+) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
+    """Scores of the banked rows ``scored`` against a model that never saw their ``groups``
+    (:func:`_groups`), and the category each score came from: with the ``split`` rule each
+    category (of 2+ rows) is split in two by feature similarity (a 2-means split seeded by its
+    two least similar rows, :func:`_two_means`), and each half is scored against the other half
+    plus every other category.
 
     Leave-one-out would keep the row's nearest neighbours, which for views taught a few degrees
     apart is far closer than a *new* view is: calibrated that way, COIL-20 objects at untaught
@@ -410,17 +548,14 @@ def _held_out_scores(
     row its own group) is the rule for instance-level data, where a new example is another
     instance rather than another viewpoint (``NoveltyParams.calibration``).
     """
-    scored = np.flatnonzero(groups >= 0)
+    scores = np.empty(len(scored), dtype=np.float32)
+    nearest = np.empty(len(scored), dtype=np.int32)
     if len(scored) == 0:
-        return np.empty(0, dtype=np.float32)
-    if max_rows is not None and len(scored) > max_rows:
-        draw = rng if rng is not None else np.random.default_rng(0)
-        scored = np.sort(draw.choice(scored, max_rows, replace=False))
+        return scores, nearest
+    members, group_of = _members(groups)
     if kind == "knn":
         # One pass over the bank in row blocks (bounded memory): cosines to every banked row,
         # with the row's own half masked out (its members looked up, not found by comparing).
-        members, group_of = _members(groups)
-        best = np.empty(len(scored), dtype=np.float32)
         for start in range(0, len(scored), 1024):
             rows = scored[start : start + 1024]
             block = bank[rows] @ bank.T
@@ -428,14 +563,13 @@ def _held_out_scores(
             at = np.broadcast_to(np.arange(len(rows))[:, None], cols.shape)
             own = cols >= 0
             block[at[own], cols[own]] = -np.inf
-            best[start : start + len(rows)] = block.max(axis=1)
-        return (1.0 - best).astype(np.float32)
+            arg = block.argmax(axis=1)
+            scores[start : start + len(rows)] = 1.0 - block[np.arange(len(rows)), arg]
+            nearest[start : start + len(rows)] = labels[arg]
+        return scores, nearest
     # ncm: each half against the class means with that half's rows taken out of its class.
     sums, counts = _class_sums(bank, labels, n_categories)
     class_means = _means(sums, counts)
-    members, group_of = _members(groups)
-    scores = np.empty(len(scored), dtype=np.float32)
-    out = 0
     scored_groups = group_of[scored]
     for group in np.unique(scored_groups):
         rows = members[group]
@@ -444,11 +578,12 @@ def _held_out_scores(
         own_sum = sums[c] - bank[rows].sum(axis=0)
         means = class_means.copy()
         means[c] = _normalise((own_sum / max(counts[c] - len(rows), 1.0))[None, :])[0]
-        drawn = scored[scored_groups == group]  # its rows that are scored
-        best = (bank[drawn] @ means.T).max(axis=1)
-        scores[out : out + len(best)] = 1.0 - best
-        out += len(best)
-    return scores
+        at = np.flatnonzero(scored_groups == group)  # its rows that are scored
+        cos = bank[scored[at]] @ means.T
+        arg = cos.argmax(axis=1)
+        scores[at] = 1.0 - cos[np.arange(len(at)), arg]
+        nearest[at] = arg
+    return scores, nearest
 
 
 def _members(groups: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:

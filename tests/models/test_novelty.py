@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from unittest import mock
+
 import numpy as np
 import pytest
 
+from models import novelty
 from models.errors import HeadFormatError, LearningError
 from models.novelty import (
     MIN_CALIBRATION_ROWS,
@@ -285,3 +288,67 @@ def test_knn_held_out_scores_are_the_brute_force_ones_past_the_row_cap(rule: str
     full = NoveltyModel.fit(data, NoveltyParams(calibration=rule))  # type: ignore[arg-type]
     rank = int(np.ceil((len(brute) + 1) * 0.95))
     assert full.threshold == pytest.approx(brute[rank - 1], abs=1e-5)
+
+
+def _brute_held_out(model: NoveltyModel, rule: str) -> np.ndarray:
+    """Every scored row's held-out score from scratch, on the model's own bank."""
+    bank, labels, halves = model.bank, model.bank_labels, model.halves
+    assert halves is not None and model.held is not None
+    n = len(model.categories)
+    group = labels * 2 + halves if rule == "split" else np.arange(len(bank)) + 10**6
+    out = np.full(len(bank), np.nan)
+    for i in np.flatnonzero(~np.isnan(model.held)):
+        others = group != group[i]
+        if model.kind == "knn":
+            out[i] = 1.0 - float((bank[others] @ bank[i]).max())
+        else:
+            means = []
+            for c in range(n):
+                rows = bank[others & (labels == c)]
+                mean = rows.mean(axis=0)
+                means.append(mean / np.linalg.norm(mean))
+            out[i] = 1.0 - float((np.stack(means) @ bank[i]).max())
+    return out
+
+
+@pytest.mark.parametrize("kind", ["knn", "ncm"])
+@pytest.mark.parametrize("rule", ["split", "leave-one-out"])
+def test_a_fit_from_kept_blocks_scores_only_what_changed_and_equals_scratch(
+    kind: str, rule: str
+) -> None:
+    # The next version keeps 5 categories' blocks, redraws a refined one (c0: its old rows
+    # are gone, so rows whose score came from them are scored again) and adds two: every held
+    # -out score equals the from-scratch one on the new bank, past the row cap.
+    data = clusters(8, 9, seed=16)
+    params = NoveltyParams(
+        kind=kind, calibration=rule, bank_per_category=6, max_calibration_rows=25
+    )  # type: ignore[arg-type]
+    first = NoveltyModel.fit({k: data[k] for k in [f"c{i}" for i in range(6)]}, params, seed=1)
+    assert first.held is not None and (~np.isnan(first.held)).sum() == 25
+    blocks = first.blocks()
+    refined = clusters(8, 9, seed=17)["c0"]
+    scored_from_scratch: list[int] = []
+    real = novelty._held_out_scores
+
+    def counting(*args: object) -> object:
+        scored_from_scratch.append(len(args[-1]))  # type: ignore[arg-type]
+        return real(*args)  # type: ignore[arg-type]
+
+    with mock.patch.object(novelty, "_held_out_scores", counting):
+        second = NoveltyModel.fit(
+            {**blocks, "c0": refined, "c6": data["c6"], "c7": data["c7"]}, params, seed=2
+        )
+    assert 0 < scored_from_scratch[0] < 25  # the rest were carried and only compared to new rows
+    assert second.held is not None and (~np.isnan(second.held)).sum() == 25
+    brute = _brute_held_out(second, rule)
+    scored = ~np.isnan(second.held)
+    assert np.allclose(second.held[scored], brute[scored], atol=1e-5)
+    assert second.calibration.rows == 25
+    # the blob keeps what the next fit needs, and a third fit from it is exact too
+    back = NoveltyModel.from_bytes(second.to_bytes())
+    third = NoveltyModel.fit({**back.blocks(), "c8": clusters(9, 9, seed=18)["c8"]}, params)
+    assert np.allclose(
+        third.held[~np.isnan(third.held)],
+        _brute_held_out(third, rule)[~np.isnan(third.held)],
+        atol=1e-5,
+    )  # type: ignore[index]
