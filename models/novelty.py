@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
@@ -138,6 +139,9 @@ class NoveltyModel:
         self.bank_labels = bank_labels
         self.calibration = calibration
         self._means: NDArray[np.float32] | None = None  # ncm's reference, made when first used
+        # False for a bank read from a float32 blob (before float16 banks): its blocks are
+        # rounded when a later fit takes them, so every fitted bank holds stored values.
+        self.stored_exact = True
         self.halves = halves  # None: a blob from before halves were stored
         self.bank_ids = bank_ids  # None: fitted without example ids
         # Per row: draw key, held-out score (NaN: not scored) and the category index that score
@@ -157,7 +161,8 @@ class NoveltyModel:
             rows = order[start : start + counts[index]]
             start += counts[index]
             ids = None if self.bank_ids is None else tuple(self.bank_ids[i] for i in rows)
-            block = BankBlock(self.bank[rows], self.halves[rows], ids)
+            stored = self.bank[rows] if self.stored_exact else _as_stored(self.bank[rows])
+            block = BankBlock(stored, self.halves[rows], ids)
             if self.keys is not None and self.held is not None and self.best is not None:
                 best = tuple(
                     self.categories[b] if b >= 0 else None for b in self.best[rows].tolist()
@@ -234,9 +239,10 @@ class NoveltyModel:
                 bank_ids = None
         if len({b.shape[1] for b in banks}) != 1:
             raise LearningError("novelty features of all categories must have one dimension")
-        # Rounded to what a version stores (float16, :data:`BANK_DTYPE`), so the threshold is
-        # calibrated on exactly the bank the API serves (a no-op for a kept block's rows).
-        bank = _as_stored(np.concatenate(banks))
+        # Every block holds what a version stores (float16 values, :data:`BANK_DTYPE`): fresh
+        # rows are rounded when drawn, a kept block's rows came from a stored bank. So the
+        # threshold is calibrated on exactly the bank the API serves.
+        bank = np.concatenate(banks)
         bank_labels = np.concatenate(labels)
         bank_halves = np.concatenate(halves).astype(np.int8)
         bank_keys = np.concatenate(keys).astype(np.float32)
@@ -313,7 +319,7 @@ class NoveltyModel:
             **self.describe(),
         }
         tensors: dict[str, NDArray[np.generic]] = {
-            "bank": self.bank.astype(BANK_DTYPE),
+            "bank": _half(self.bank),
             "bank_labels": self.bank_labels,
         }
         if self.halves is not None:
@@ -333,6 +339,7 @@ class NoveltyModel:
             meta = json.loads(header["__metadata__"]["den3d"])
             if meta.get("format") != FORMAT:
                 raise HeadFormatError(f"unknown novelty format {meta.get('format')!r}")
+            stored_exact = tensors["bank"].dtype == BANK_DTYPE
             bank = np.asarray(tensors["bank"], dtype=np.float32)
             labels = np.asarray(tensors["bank_labels"], dtype=np.int32)
             categories = [str(c) for c in meta["categories"]]
@@ -384,7 +391,7 @@ class NoveltyModel:
                 raise HeadFormatError("novelty blob calibration state does not match its bank")
             if len(best) and (best.min() < -1 or best.max() >= len(categories)):
                 raise HeadFormatError("novelty blob calibration state names no category")
-        return cls(
+        model = cls(
             kind,
             categories,
             bank,
@@ -396,11 +403,18 @@ class NoveltyModel:
             held=held,
             best=best,
         )
+        model.stored_exact = stored_exact
+        return model
 
 
-def _as_stored(bank: NDArray[np.float32]) -> NDArray[np.float32]:
-    """``bank`` rounded to :data:`BANK_DTYPE` and back: the values a version's blob holds."""
-    return bank.astype(BANK_DTYPE).astype(np.float32)
+def _half(rows: NDArray[np.float32]) -> NDArray[np.float16]:
+    """``rows`` as :data:`BANK_DTYPE` (torch's conversion: 3x numpy's at 5 M values)."""
+    return torch.from_numpy(np.ascontiguousarray(rows, dtype=np.float32)).half().numpy()
+
+
+def _as_stored(rows: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``rows`` rounded to :data:`BANK_DTYPE` and back: the values a version's blob holds."""
+    return torch.from_numpy(_half(rows)).float().numpy()
 
 
 def _normalise(rows: NDArray[np.floating]) -> NDArray[np.float32]:
@@ -445,7 +459,7 @@ def _fresh_block(block: BankBlock, params: NoveltyParams, rng: np.random.Generat
         keep = np.sort(rng.choice(len(rows), params.bank_per_category, replace=False))
         rows = rows[keep]
         ids = None if ids is None else tuple(ids[i] for i in keep)
-    rows = _normalise(rows)
+    rows = _as_stored(_normalise(rows))  # what a version stores
     halves = np.zeros(len(rows), dtype=np.int8)
     if params.calibration == "split" and len(rows) >= 2:
         halves = _two_means(rows).astype(np.int8)

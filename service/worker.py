@@ -79,6 +79,7 @@ class LearningWorker:
         self.current_job: str | None = None
         self._pruned = False
         self._held_rows: dict[str, np.ndarray] = {}  # held-out example id -> features
+        self._written: tuple[int, bytes, NoveltyModel] | None = None  # the last version written
 
     # ------------------------------------------------------------------ loop
     def run_forever(self) -> None:
@@ -255,7 +256,13 @@ class LearningWorker:
         )
         with self.tracing.span("den3d.job.persist"):
             new_version = self._persist_version(job_id, task, learned)
+        self._remember(new_version, learned)
         return f"version {new_version} {decision} ({', '.join(report.phase_names)})"
+
+    def _remember(self, version: int, learned: _Learned) -> None:
+        """Keep the version just committed in memory: if it is (still) active when the next
+        job starts, that job learns on from it without reading it back."""
+        self._written = (version, learned.blob, learned.novelty)
 
     def _policy(self) -> GatePolicy:
         s = self.settings
@@ -390,6 +397,7 @@ class LearningWorker:
             learned_ids=refit_ids,
         )
         new_version = self._persist_version(job_id, task, learned)
+        self._remember(new_version, learned)
         return f"version {new_version}: applied {ids}"
 
     def _load_task(self) -> _Task:
@@ -401,18 +409,25 @@ class LearningWorker:
             started_on = base_version
             head: DenHead | None = None
             novelty: NoveltyModel | None = None
-            if base_version is not None:
+            written = self._written
+            if base_version is not None and written is not None and written[0] == base_version:
+                # The version this worker wrote last is still active (the usual case): its
+                # bytes and novelty model are at hand, not read, hashed and decoded again.
+                head, novelty = DenHead.from_bytes(written[1]), written[2]
+            elif base_version is not None:
                 row = model_repository.get_version(session, base_version)
                 try:
                     check_digest(bytes(row.head), row.head_sha256)
                     head = DenHead.from_bytes(bytes(row.head))
                 except HeadFormatError as exc:
                     raise RuntimeError(f"active version {base_version} is unusable: {exc}") from exc
-                if head.backbone_identity != self.identity or head.feature_dim != self.dim:
-                    # A new backbone: start a fresh head over the re-embedded examples.
-                    head, base_version = None, None
-                elif row.novelty is not None:
+                if row.novelty is not None:
                     novelty = _parent_novelty(bytes(row.novelty), row.novelty_sha256, head)
+            if head is not None and (
+                head.backbone_identity != self.identity or head.feature_dim != self.dim
+            ):
+                # A new backbone: start a fresh head over the re-embedded examples.
+                head, base_version, novelty = None, None, None
             # Held-out (val) rows are never trained on: only train rows are pending.
             pending = example_repository.pending_examples(session, self.identity, split="train")
             changes = [_ChangeRow.of(c) for c in change_repository.unapplied(session)]

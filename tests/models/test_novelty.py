@@ -352,3 +352,16 @@ def test_a_fit_from_kept_blocks_scores_only_what_changed_and_equals_scratch(
         _brute_held_out(third, rule)[~np.isnan(third.held)],
         atol=1e-5,
     )  # type: ignore[index]
+
+
+def test_a_float32_bank_of_an_older_version_is_rounded_when_its_blocks_are_kept() -> None:
+    data = clusters(3, 5, seed=19)
+    exact = NoveltyModel.fit(data, NoveltyParams())
+    with mock.patch.object(novelty, "_half", lambda rows: rows.astype(np.float32)):
+        old_blob = exact.to_bytes()  # as versions stored banks before float16
+    back = NoveltyModel.from_bytes(old_blob)
+    assert not back.stored_exact and NoveltyModel.from_bytes(exact.to_bytes()).stored_exact
+    for name, block in back.blocks().items():
+        assert (block.rows == block.rows.astype(np.float16).astype(np.float32)).all(), name
+    # and a fitted bank round-trips through its blob bit for bit
+    assert (NoveltyModel.from_bytes(exact.to_bytes()).bank == exact.bank).all()

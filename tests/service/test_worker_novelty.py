@@ -3,6 +3,7 @@ examples allow it) and the gate's held-out rows."""
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -11,7 +12,7 @@ from fastapi.testclient import TestClient
 
 from models.novelty import NoveltyModel, NoveltyParams
 from service.worker import LearningWorker, _kept_blocks
-from storage import example_repository
+from storage import example_repository, model_repository
 from tests.service.conftest import ADMIN, service_of
 from tests.service.test_changes import teach_synthetic
 
@@ -109,3 +110,51 @@ def test_the_gate_reads_each_held_out_row_once_per_worker(
     assert client.delete(f"/v1/examples/{gone}", headers=ADMIN).status_code == 202
     assert sorted(worker._held_out()) == ["cone", "disc", "ring"]  # a forgotten row leaves
     assert gone not in worker._held_rows
+
+
+def test_the_next_job_learns_on_from_the_version_just_written_without_reading_it(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    svc = service_of(client)
+    worker = LearningWorker(
+        svc.settings,
+        svc.sessions,
+        feature_identity=svc.backbone.identity,
+        feature_dim=svc.backbone.feature_dim,
+        worker_id="cache-test",
+    )
+    teach_synthetic(client, "ring", 0)
+    teach_synthetic(client, "box", 1)
+    assert worker.run_once()
+    reads: list[int] = []
+    real = model_repository.get_version
+
+    def recording(session: Any, version: int, **kwargs: Any) -> Any:
+        if threading.current_thread() is threading.main_thread():  # the worker's, not the API's
+            reads.append(version)
+        return real(session, version, **kwargs)
+
+    monkeypatch.setattr(model_repository, "get_version", recording)
+    teach_synthetic(client, "cone", 2)
+    assert worker.run_once()
+    assert reads == []  # the head and novelty model came from memory
+    svc.registry.refresh()
+    current = svc.registry.current
+    assert current is not None and sorted(current.head.categories) == ["box", "cone", "ring"]
+    assert current.novelty is not None and sorted(current.novelty.categories) == [
+        "box",
+        "cone",
+        "ring",
+    ]
+    # another worker (nothing in memory) reads the active version from the database
+    other = LearningWorker(
+        svc.settings,
+        svc.sessions,
+        feature_identity=svc.backbone.identity,
+        feature_dim=svc.backbone.feature_dim,
+        worker_id="fresh",
+    )
+    teach_synthetic(client, "disc", 3)
+    reads.clear()  # the refresh above read it too
+    assert other.run_once()
+    assert reads == [current.version]

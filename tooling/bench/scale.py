@@ -267,6 +267,7 @@ def _recognize_share(client: httpx.Client, source: ScaleSource, n: int) -> dict[
     """Median head / novelty milliseconds of ``n`` single recognize calls, and their share of
     the median latency the client sees."""
     head, novelty, wall = [], [], []
+    stages: dict[str, list[float]] = {}
     triplets = [source.triplets(1 + i % OBJECTS, "test", 1)[0] for i in range(n)]
     # The milestone's last version was just loaded by the API (and the old one freed): a few
     # calls not counted, and a moment for both processes to go idle, measure the steady state.
@@ -279,6 +280,8 @@ def _recognize_share(client: httpx.Client, source: ScaleSource, n: int) -> dict[
         wall.append((time.perf_counter() - t0) * 1000)
         r.raise_for_status()
         t = r.json().get("timings_ms") or {}
+        for name, ms in t.items():
+            stages.setdefault(name, []).append(float(ms))
         head.append(float(t.get("head", 0.0)))
         novelty.append(float(t.get("novelty", 0.0)))
     med = statistics.median
@@ -287,6 +290,7 @@ def _recognize_share(client: httpx.Client, source: ScaleSource, n: int) -> dict[
         "head_ms": round(med(head), 3),
         "novelty_ms": round(med(novelty), 3),
         "head_share_percent": round(100 * (med(head) + med(novelty)) / med(wall), 1),
+        "timings_ms": {name: round(med(v), 3) for name, v in stages.items()},  # the server's
     }
 
 
