@@ -321,11 +321,14 @@ def test_bench_scale_runs_end_to_end_with_bounded_replay_and_retention(tmp_path:
             str(out),
             "--plot",
             str(plot),
+            "--keep-database",
+            str(tmp_path / "kept.db"),
         ]
     )
     assert args.func(args) == 0
     report = json.loads(out.read_text())
     first, last = report["milestones"]
+    assert (tmp_path / "kept.db").stat().st_size > 0
     assert (first["categories"], last["categories"]) == (4, 6)
     assert last["median_teach_to_active_s"] > 0 and last["worker_peak_rss_mb"] > 50
     assert last["replayed_categories"] == 2  # 5 old categories, 2 replayed

@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import io
 import os
+import sqlite3
 import statistics
 import sys
 import time
@@ -254,6 +255,14 @@ def _one_by_one(
     }
 
 
+def _copy_database(source: Path, target: Path) -> None:
+    """A consistent copy of the running server's SQLite file (SQLite's online backup)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with sqlite3.connect(source) as src, sqlite3.connect(target) as dst:
+        src.backup(dst)
+    print(f"database copied to {target}", flush=True)
+
+
 def _job_seconds(job: dict[str, Any]) -> float | None:
     """Claim to finish of a job row (ISO timestamps), None when one is missing."""
     started, finished = job.get("started_at"), job.get("finished_at")
@@ -384,6 +393,8 @@ def run(args: argparse.Namespace) -> int:
                 row["bulk"] = bulk
                 out.append(row)
                 print(_progress(row), flush=True)
+            if args.keep_database:
+                _copy_database(server.workdir / "bench.db", Path(args.keep_database))
         finally:
             watch.stop()
     report["total_s"] = round(time.perf_counter() - t_all, 1)
@@ -570,3 +581,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout-s", type=float, default=900.0, help="per request and per job")
     p.add_argument("--out", default="docs/bench/scale.json", help="JSON results file")
     p.add_argument("--plot", default="docs/bench/scale.png", help="PNG plot ('' to skip)")
+    p.add_argument(
+        "--keep-database",
+        metavar="PATH",
+        help="copy the benchmark's SQLite database here at the end (for probes such as "
+        "docs/bench/novelty_fp16.py); by default it is removed with its temporary folder",
+    )
