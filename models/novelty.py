@@ -111,7 +111,9 @@ class BankBlock:
     keys: NDArray[np.float32] | None = None
     """Each row's draw key: the calibration scores the rows with the smallest keys."""
     held: NDArray[np.float32] | None = None
-    """Each row's held-out score in the fit that made the block (NaN: not scored there)."""
+    """Each row's held-out score in the fit that made the block (NaN: not scored there); valid
+    for that fit's ``kind`` and calibration rule only: a caller that changes either passes raw
+    rows instead (the worker does)."""
     best: tuple[str | None, ...] | None = None
     """The category each scored row's held-out score came from (its nearest other row's)."""
 

@@ -633,10 +633,13 @@ def _kept_blocks(
     stored: Mapping[str, Sequence[str]],
     changed: set[str],
 ) -> dict[str, BankBlock]:
-    """The blocks of ``previous`` a new fit may bank as they are: calibrated by the same rule,
-    of a category with nothing ``changed``, whose example ids are all still ``stored`` (a
-    forgotten example never survives in a bank), and as many as a fresh draw would bank."""
+    """The blocks of ``previous`` a new fit may bank as they are: scored by the same kind and
+    calibration rule (a block's held-out scores are), of a category with nothing ``changed``,
+    whose example ids are all still ``stored`` (a forgotten example never survives in a bank),
+    and as many as a fresh draw would bank."""
     if previous is None or previous.calibration.rule != params.calibration:
+        return {}
+    if previous.kind != params.kind:
         return {}
     kept = {}
     for name, block in previous.blocks().items():

@@ -59,6 +59,8 @@ def test_another_calibration_rule_or_no_parent_keeps_nothing() -> None:
     stored = {"a": ["a-0", "a-1", "a-2"], "b": ["b-0", "b-1", "b-2"]}
     other = NoveltyParams(bank_per_category=4, calibration="leave-one-out")
     assert _kept_blocks(model, other, stored, changed=set()) == {}
+    ncm = NoveltyParams(bank_per_category=4, kind="ncm")  # held-out scores are per kind
+    assert _kept_blocks(model, ncm, stored, changed=set()) == {}
     assert _kept_blocks(None, params, stored, changed=set()) == {}
 
 
