@@ -282,6 +282,14 @@ def _sqlite_file(url: URL) -> Path | None:
     return Path(database).expanduser()
 
 
+def copy_sqlite_file(source: Path, target: Path) -> None:
+    """A consistent copy of a SQLite database that may be in use (SQLite's online backup), for
+    tools that keep a benchmark's database (``den3d bench scale --keep-database``)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with sqlite3.connect(source) as src, sqlite3.connect(target) as dst:
+        src.backup(dst)
+
+
 def open_existing_database(url: str | URL) -> Engine:
     """An engine for a den3d database that already exists; never creates one.
 

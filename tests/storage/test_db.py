@@ -14,7 +14,13 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, StatementError
 from sqlalchemy.orm import Session, sessionmaker
 
 from storage import category_repository
-from storage.db import check_connection, make_engine, make_session_factory, normalise_url
+from storage.db import (
+    check_connection,
+    copy_sqlite_file,
+    make_engine,
+    make_session_factory,
+    normalise_url,
+)
 from storage.errors import IntegrityViolation, StorageUnavailableError
 from storage.tables import Category, Example
 from tests.db_helpers import migrated_engine, sqlite_url
@@ -190,3 +196,17 @@ def test_unreachable_postgres_fails_from_a_repository_call_too() -> None:
             category_repository.get_by_name(session, "mug")
     finally:
         engine.dispose()
+
+
+def test_a_sqlite_database_in_use_copies_consistently(tmp_path: Path) -> None:
+    # bench scale --keep-database copies the server's file while the server still runs.
+    with migrated_engine(sqlite_url(tmp_path, "live.db")) as engine:
+        sessions = make_session_factory(engine)
+        with sessions.begin() as session:
+            category_repository.get_or_create(session, "mug")
+        with sessions() as reader:  # an open connection (WAL) during the copy
+            reader.execute(text("SELECT 1"))
+            copy_sqlite_file(tmp_path / "live.db", tmp_path / "kept" / "copy.db")
+    kept = sqlite_url(tmp_path / "kept", "copy.db")
+    with migrated_engine(kept) as copy, make_session_factory(copy)() as session:
+        assert category_repository.list_names(session) == ["mug"]

@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import io
 import os
-import sqlite3
 import statistics
 import sys
 import time
@@ -55,7 +54,7 @@ import numpy as np
 
 from service.client import json_examples, multipart_views
 from storage import model_repository
-from storage.db import make_engine, make_session_factory
+from storage.db import copy_sqlite_file, make_engine, make_session_factory
 from tooling.bench.common import (
     add_env_argument,
     milestones_arg,
@@ -256,10 +255,8 @@ def _one_by_one(
 
 
 def _copy_database(source: Path, target: Path) -> None:
-    """A consistent copy of the running server's SQLite file (SQLite's online backup)."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with sqlite3.connect(source) as src, sqlite3.connect(target) as dst:
-        src.backup(dst)
+    """A consistent copy of the running server's SQLite file."""
+    copy_sqlite_file(source, target)
     print(f"database copied to {target}", flush=True)
 
 
