@@ -134,6 +134,7 @@ class NoveltyModel:
         keys: NDArray[np.float32] | None = None,
         held: NDArray[np.float32] | None = None,
         best: NDArray[np.int32] | None = None,
+        stored_exact: bool = True,
     ) -> None:
         self.kind = kind
         self.categories = categories
@@ -143,7 +144,7 @@ class NoveltyModel:
         self._means: NDArray[np.float32] | None = None  # ncm's reference, made when first used
         # False for a bank read from a float32 blob (before float16 banks): its blocks are
         # rounded when a later fit takes them, so every fitted bank holds stored values.
-        self.stored_exact = True
+        self.stored_exact = stored_exact
         self.halves = halves  # None: a blob from before halves were stored
         self.bank_ids = bank_ids  # None: fitted without example ids
         # Per row: draw key, held-out score (NaN: not scored) and the category index that score
@@ -393,7 +394,7 @@ class NoveltyModel:
                 raise HeadFormatError("novelty blob calibration state does not match its bank")
             if len(best) and (best.min() < -1 or best.max() >= len(categories)):
                 raise HeadFormatError("novelty blob calibration state names no category")
-        model = cls(
+        return cls(
             kind,
             categories,
             bank,
@@ -404,9 +405,8 @@ class NoveltyModel:
             keys=keys,
             held=held,
             best=best,
+            stored_exact=stored_exact,
         )
-        model.stored_exact = stored_exact
-        return model
 
 
 def _half(rows: NDArray[np.float32]) -> NDArray[np.float16]:

@@ -73,17 +73,25 @@ def service_of(client: TestClient) -> Den3dService:
     return svc
 
 
-def run_worker(client: TestClient, *, refresh: bool = True, tracing: Tracing = OFF) -> int:
-    """Run queued jobs in-process until none is left; refresh the app's head. Returns jobs run."""
+def make_worker(
+    client: TestClient, worker_id: str = "test-worker", *, tracing: Tracing = OFF
+) -> LearningWorker:
+    """An in-process learning worker on the app's settings, database and backbone."""
     svc = service_of(client)
-    worker = LearningWorker(
+    return LearningWorker(
         svc.settings,
         svc.sessions,
         feature_identity=svc.backbone.identity,
         feature_dim=svc.backbone.feature_dim,
-        worker_id="test-worker",
+        worker_id=worker_id,
         tracing=tracing,
     )
+
+
+def run_worker(client: TestClient, *, refresh: bool = True, tracing: Tracing = OFF) -> int:
+    """Run queued jobs in-process until none is left; refresh the app's head. Returns jobs run."""
+    svc = service_of(client)
+    worker = make_worker(client, tracing=tracing)
     n = 0
     while worker.run_once():
         n += 1

@@ -11,9 +11,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from models.novelty import NoveltyModel, NoveltyParams
-from service.worker import LearningWorker, _kept_blocks
+from service.worker import _kept_blocks
 from storage import example_repository, model_repository
-from tests.service.conftest import ADMIN, service_of
+from tests.service.conftest import ADMIN, make_worker, service_of
 from tests.service.test_changes import teach_synthetic
 
 DIM = 16
@@ -69,13 +69,7 @@ def test_the_gate_reads_each_held_out_row_once_per_worker(
 ) -> None:
     # Issue 13 (scale): the held-out rows of 1,000 categories were read again every job.
     svc = service_of(client)
-    worker = LearningWorker(
-        svc.settings,
-        svc.sessions,
-        feature_identity=svc.backbone.identity,
-        feature_dim=svc.backbone.feature_dim,
-        worker_id="cache-test",
-    )
+    worker = make_worker(client, "cache-test")
     asked: list[list[str]] = []
     real = example_repository.load_rows
 
@@ -118,13 +112,7 @@ def test_the_next_job_learns_on_from_the_version_just_written_without_reading_it
     client: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     svc = service_of(client)
-    worker = LearningWorker(
-        svc.settings,
-        svc.sessions,
-        feature_identity=svc.backbone.identity,
-        feature_dim=svc.backbone.feature_dim,
-        worker_id="cache-test",
-    )
+    worker = make_worker(client, "cache-test")
     teach_synthetic(client, "ring", 0)
     teach_synthetic(client, "box", 1)
     assert worker.run_once()
@@ -149,13 +137,7 @@ def test_the_next_job_learns_on_from_the_version_just_written_without_reading_it
         "ring",
     ]
     # another worker (nothing in memory) reads the active version from the database
-    other = LearningWorker(
-        svc.settings,
-        svc.sessions,
-        feature_identity=svc.backbone.identity,
-        feature_dim=svc.backbone.feature_dim,
-        worker_id="fresh",
-    )
+    other = make_worker(client, "fresh")
     teach_synthetic(client, "disc", 3)
     reads.clear()  # the refresh above read it too
     assert other.run_once()

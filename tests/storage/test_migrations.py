@@ -25,6 +25,14 @@ def _schema_diffs(engine: Engine) -> list[object]:
         return list(compare_metadata(context, Base.metadata))
 
 
+def _upgrade_to(engine: Engine, revision: str) -> None:
+    """Migrate ``engine``'s database to ``revision`` only (a database an older main made)."""
+    config = alembic_config()
+    with engine.begin() as connection:
+        config.attributes["connection"] = connection
+        command.upgrade(config, revision)
+
+
 def _current_revision(engine: Engine) -> str | None:
     with engine.connect() as connection:
         return MigrationContext.configure(connection).get_current_revision()
@@ -106,10 +114,7 @@ def test_a_0001_database_upgrades_in_place_keeping_every_row(database_url: str) 
     # jobs of every kind of ending; upgrading must keep them all and fill jobs.outcome in.
     engine = make_engine(database_url)
     try:
-        config = alembic_config()
-        with engine.begin() as connection:
-            config.attributes["connection"] = connection
-            command.upgrade(config, "0001")
+        _upgrade_to(engine, "0001")
         assert "worker_heartbeats" not in inspect(engine).get_table_names()
         with engine.begin() as c:
             c.execute(
@@ -166,10 +171,7 @@ def test_a_0003_database_upgrades_to_0004_keeping_every_row(database_url: str) -
     # on learning) and leaves the examples training rows (they were trained on).
     engine = make_engine(database_url)
     try:
-        config = alembic_config()
-        with engine.begin() as connection:
-            config.attributes["connection"] = connection
-            command.upgrade(config, "0003")
+        _upgrade_to(engine, "0003")
         with engine.begin() as c:
             c.execute(
                 text(
@@ -224,10 +226,7 @@ def test_a_0004_database_upgrades_to_0005_keeping_every_version_weight(database_
     # every head and novelty blob is kept byte for byte.
     engine = make_engine(database_url)
     try:
-        config = alembic_config()
-        with engine.begin() as connection:
-            config.attributes["connection"] = connection
-            command.upgrade(config, "0004")
+        _upgrade_to(engine, "0004")
         with engine.begin() as c:
             for v in (1, 2):
                 c.execute(
@@ -260,10 +259,7 @@ def test_a_0005_database_upgrades_to_0006_with_its_covering_indexes(database_url
     # Revision 0006 adds only indexes: every version and example is kept as it was.
     engine = make_engine(database_url)
     try:
-        config = alembic_config()
-        with engine.begin() as connection:
-            config.attributes["connection"] = connection
-            command.upgrade(config, "0005")
+        _upgrade_to(engine, "0005")
         with engine.begin() as c:
             c.execute(
                 text(
