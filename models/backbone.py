@@ -31,9 +31,11 @@ of a per-view fusion are batched, in every runtime, ONNX included) and pools the
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import tempfile
+import threading
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -266,10 +268,55 @@ RUNTIMES: Final[dict[str, Runtime]] = {
         changes_features=True,
         requires="onnxruntime onnx",
     ),
+    "openvino": Runtime(
+        "OpenVINO CPU plugin, float32 inference precision, compiled from the same ONNX export",
+        changes_features=False,
+        requires="openvino onnx",
+    ),
+    "openvino-bf16": Runtime(
+        "OpenVINO CPU plugin, bfloat16 inference precision (AMX / AVX-512 BF16 CPUs only)",
+        changes_features=True,
+        requires="openvino onnx",
+    ),
 }
 """Runtime name -> what it is. torch's own dynamic int8 (``quantize_dynamic``) only replaces
 nn.Linear/LSTM, of which the convolutional feature extractors have none, so int8 here means ONNX
 Runtime's quantiser."""
+
+
+AUTO_RUNTIME: Final = "auto"
+"""Not a runtime but a choice of one: :func:`resolve_runtime`."""
+
+
+def resolve_runtime(runtime: str | None) -> str | None:
+    """``runtime``, with "auto" resolved for this machine (anything else is returned as is).
+
+    "auto" is "openvino-bf16" where OpenVINO is installed and the CPU computes bfloat16 (AMX or
+    AVX-512 BF16; about twice as fast as float32 for three views per triplet, README), and
+    "onnxruntime" (float32) elsewhere. The two compute different features (different
+    identities), so a fleet whose machines differ must name one runtime for all of them.
+    """
+    if runtime != AUTO_RUNTIME:
+        return runtime
+    return "openvino-bf16" if _cpu_computes_bf16() else "onnxruntime"
+
+
+@functools.cache
+def _cpu_computes_bf16() -> bool:
+    try:
+        import openvino as ov
+    except ImportError:
+        return False
+    try:
+        capabilities = ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    except Exception:  # no CPU plugin on this build: OpenVINO cannot run here at all
+        return False
+    return "BF16" in capabilities
+
+
+def _unknown_runtime(runtime: str) -> BackboneUnavailableError:
+    known = ", ".join((AUTO_RUNTIME, *RUNTIMES))
+    return BackboneUnavailableError(f"unknown backbone runtime {runtime!r}; known: {known}")
 
 
 def identity_equivalent_runtime(runtime: str) -> str:
@@ -277,11 +324,11 @@ def identity_equivalent_runtime(runtime: str) -> str:
 
     For processes that need the identity but never embed (the learning worker): float runtimes
     all share the eager identity, so they need not pay an ONNX export or a compilation.
+    "auto" is resolved first (:func:`resolve_runtime`).
     """
+    runtime = resolve_runtime(runtime) or DEFAULT_RUNTIME
     if runtime not in RUNTIMES:
-        raise BackboneUnavailableError(
-            f"unknown backbone runtime {runtime!r}; known: {', '.join(RUNTIMES)}"
-        )
+        raise _unknown_runtime(runtime)
     return runtime if RUNTIMES[runtime].changes_features else DEFAULT_RUNTIME
 
 
@@ -323,11 +370,9 @@ class Backbone:
         Raises :class:`BackboneUnavailableError` when the network's output is not
         (B, feature_dim) or the runtime cannot be built.
         """
-        runtime = runtime or ("channels-last" if channels_last else "eager")
+        runtime = resolve_runtime(runtime) or ("channels-last" if channels_last else "eager")
         if runtime not in RUNTIMES:
-            raise BackboneUnavailableError(
-                f"unknown backbone runtime {runtime!r}; known: {', '.join(RUNTIMES)}"
-            )
+            raise _unknown_runtime(runtime)
         self.name = name
         self.feature_dim = feature_dim
         self.image_size = image_size
@@ -448,7 +493,60 @@ class Backbone:
                 return out
 
             return run_channels_last
+        if self.runtime.startswith("openvino"):
+            return self._openvino_model()
         return self._onnxruntime_session(calibration)
+
+    def _openvino_model(self) -> Callable[[torch.Tensor], np.ndarray]:
+        """An OpenVINO compiled model of the ONNX export; one infer request per calling thread.
+
+        bfloat16 is only what the runtime's name says where the CPU computes it: elsewhere
+        OpenVINO would silently fall back to float32 and the identity would lie, so building
+        "openvino-bf16" on such a CPU raises :class:`BackboneUnavailableError`.
+        """
+        needs = RUNTIMES[self.runtime].requires
+        try:
+            import openvino as ov
+        except ImportError as exc:
+            raise BackboneUnavailableError(
+                f"backbone runtime {self.runtime!r} needs OpenVINO: pip install {needs}"
+            ) from exc
+        precision = "bf16" if self.runtime == "openvino-bf16" else "f32"
+        core = ov.Core()
+        if precision == "bf16" and "BF16" not in core.get_property(
+            "CPU", "OPTIMIZATION_CAPABILITIES"
+        ):
+            raise BackboneUnavailableError(
+                "backbone runtime 'openvino-bf16' needs a CPU with bfloat16 instructions "
+                "(AMX or AVX-512 BF16), which this one lacks; use 'onnxruntime' or 'openvino'"
+            )
+        model = _export_onnx(self.network, self.image_size, self.runtime)
+        try:
+            # ONNX Runtime's threads follow torch's setting, and so do OpenVINO's.
+            compiled = core.compile_model(
+                core.read_model(model=model, weights=b""),
+                "CPU",
+                {
+                    "INFERENCE_NUM_THREADS": torch.get_num_threads(),
+                    "INFERENCE_PRECISION_HINT": precision,
+                    "PERFORMANCE_HINT": "LATENCY",
+                },
+            )
+        except Exception as exc:  # OpenVINO raises RuntimeError subclasses on a bad graph
+            raise BackboneUnavailableError(
+                f"OpenVINO cannot compile the exported {self.name}: {exc}"
+            ) from exc
+        requests = threading.local()
+
+        def run_request(x: torch.Tensor) -> np.ndarray:
+            request = getattr(requests, "request", None)
+            if request is None:
+                request = requests.request = compiled.create_infer_request()
+            out = request.infer({0: np.ascontiguousarray(x.numpy())})[0]
+            # The output tensor is the request's own buffer, overwritten by its next call.
+            return np.array(out, dtype=np.float32, copy=True)
+
+        return run_request
 
     def _onnxruntime_session(
         self, calibration: torch.Tensor | None
@@ -632,14 +730,13 @@ def build_backbone(
     spec, missing package or file, a file that is not the architecture's state dict, bad sizes.
     """
     _check_image_size(image_size)
+    runtime = resolve_runtime(runtime)
     if batch_size < 1:
         raise BackboneUnavailableError(f"batch_size must be at least 1, got {batch_size}")
     if num_threads is not None and num_threads < 1:
         raise BackboneUnavailableError(f"num_threads must be at least 1, got {num_threads}")
     if runtime is not None and runtime not in RUNTIMES:
-        raise BackboneUnavailableError(
-            f"unknown backbone runtime {runtime!r}; known: {', '.join(RUNTIMES)}"
-        )
+        raise _unknown_runtime(runtime)
     view_fusion = _fusion(fusion)
     name, path = parse_backbone_spec(spec)
     arch = ARCHITECTURES[name]
@@ -714,10 +811,9 @@ def backbone_identity(
     :func:`build_backbone`.
     """
     _check_image_size(image_size)
+    runtime = resolve_runtime(runtime)
     if runtime is not None and runtime not in RUNTIMES:
-        raise BackboneUnavailableError(
-            f"unknown backbone runtime {runtime!r}; known: {', '.join(RUNTIMES)}"
-        )
+        raise _unknown_runtime(runtime)
     view_fusion = _fusion(fusion)
     name, path = parse_backbone_spec(spec)
     _, digest, _ = _read_checked_weights(name, path)

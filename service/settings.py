@@ -53,10 +53,15 @@ class Settings(BaseSettings):
         "onnxruntime",
         "onnxruntime-int8-dynamic",
         "onnxruntime-int8-static",
+        "openvino",
+        "openvino-bf16",
+        "auto",
     ] = "onnxruntime"
     """How the backbone runs on CPU (``den3d bench backbone`` compares them; README table).
-    onnxruntime: same features as torch to ~1e-5, several times faster; int8 ones change the
-    feature identity (heads must be re-learned after ``den3d reembed``)."""
+    onnxruntime and openvino: same features as torch to ~1e-5; int8 ones and openvino-bf16
+    change the feature identity (heads must be re-learned after ``den3d reembed``); auto:
+    openvino-bf16 where the CPU computes bfloat16, else onnxruntime (models.backbone.
+    resolve_runtime), so name one runtime for a fleet of unlike machines."""
     view_fusion: Literal[
         "stacked",
         "per-view-mean",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from models.backbone import (
     backbone_identity,
     build_backbone,
     identity_equivalent_runtime,
+    resolve_runtime,
 )
 from models.errors import BackboneUnavailableError, InvalidInputError
 from models.views import ViewTriplet, stack_tensors
@@ -41,7 +43,7 @@ def views(n: int, seed: int) -> torch.Tensor:
     return torch.rand(n, 3, 128, 128, generator=gen) * 2 - 1
 
 
-@pytest.mark.parametrize("runtime", ["channels-last", "torchscript", "onnxruntime"])
+@pytest.mark.parametrize("runtime", ["channels-last", "torchscript", "onnxruntime", "openvino"])
 def test_float_runtimes_give_eager_features_and_identity(eager: Backbone, runtime: str) -> None:
     bb = build_backbone(preprocessing=PREPROCESSING, runtime=runtime, batch_size=2)
     x = views(5, seed=3)  # 5 with batch_size 2: chunks of 2, 2, 1 (dynamic batch axis)
@@ -61,6 +63,78 @@ def test_static_int8_changes_the_features_and_so_the_identity(eager: Backbone) -
     assert out.shape == (3, 1280) and out.dtype == np.float32 and np.isfinite(out).all()
     assert bb.identity == f"{eager.identity}:runtime=onnxruntime-int8-static"
     assert not np.allclose(out, eager.embed(x), atol=1e-3)  # hence the identity change
+
+
+def _cpu_has_bf16() -> bool:
+    import openvino as ov
+
+    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+@pytest.mark.skipif(not _cpu_has_bf16(), reason="this CPU has no bfloat16 instructions")
+def test_openvino_bf16_is_close_to_float32_but_a_different_identity(eager: Backbone) -> None:
+    bb = build_backbone(preprocessing=PREPROCESSING, runtime="openvino-bf16", batch_size=2)
+    x = views(5, seed=6)
+    out, ref = bb.embed(x), eager.embed(x)
+    assert out.shape == (5, 1280) and out.dtype == np.float32 and np.isfinite(out).all()
+    cosine = np.sum(out * ref, axis=1) / np.linalg.norm(out, axis=1) / np.linalg.norm(ref, axis=1)
+    assert cosine.min() > 0.99  # bfloat16 rounding, not another function
+    assert not np.allclose(out, ref, atol=1e-3)  # but more than float32 rounding: the identity
+    assert bb.identity == f"{eager.identity}:runtime=openvino-bf16"
+    assert identity_equivalent_runtime("openvino-bf16") == "openvino-bf16"
+
+
+def test_openvino_threads_each_get_their_own_request() -> None:
+    bb = build_backbone(preprocessing=PREPROCESSING, runtime="openvino")
+    inputs = [views(2, seed=10 + i) for i in range(4)]
+    alone = [bb.embed(x) for x in inputs]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(bb.embed, inputs * 3))
+    for i, out in enumerate(together):
+        np.testing.assert_allclose(out, alone[i % 4], rtol=1e-5, atol=1e-5)
+
+
+def test_openvino_bf16_refuses_a_cpu_without_bf16(monkeypatch: pytest.MonkeyPatch) -> None:
+    import openvino as ov
+
+    real = ov.Core.get_property
+
+    def no_bf16(self: ov.Core, device: str, name: str) -> object:
+        value = real(self, device, name)
+        return [v for v in value if v != "BF16"] if name == "OPTIMIZATION_CAPABILITIES" else value
+
+    monkeypatch.setattr(ov.Core, "get_property", no_bf16)
+    with pytest.raises(BackboneUnavailableError, match="needs a CPU with bfloat16"):
+        build_backbone(preprocessing=PREPROCESSING, runtime="openvino-bf16")
+
+
+def test_auto_is_bf16_only_where_the_cpu_computes_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    from models import backbone
+
+    for has_bf16, expected in ((True, "openvino-bf16"), (False, "onnxruntime")):
+        monkeypatch.setattr(backbone, "_cpu_computes_bf16", lambda has=has_bf16: has)
+        assert resolve_runtime("auto") == expected
+        assert identity_equivalent_runtime("auto") == identity_equivalent_runtime(expected)
+        identity, _ = backbone_identity(preprocessing=PREPROCESSING, runtime="auto")
+        assert identity == backbone_identity(preprocessing=PREPROCESSING, runtime=expected)[0]
+    assert resolve_runtime("onnxruntime") == "onnxruntime" and resolve_runtime(None) is None
+
+
+def test_auto_without_openvino_is_float32_onnxruntime(monkeypatch: pytest.MonkeyPatch) -> None:
+    from models import backbone
+
+    monkeypatch.setitem(sys.modules, "openvino", None)
+    backbone._cpu_computes_bf16.cache_clear()
+    try:
+        assert resolve_runtime("auto") == "onnxruntime"
+    finally:
+        backbone._cpu_computes_bf16.cache_clear()
+
+
+def test_missing_openvino_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "openvino", None)
+    with pytest.raises(BackboneUnavailableError, match="pip install openvino onnx"):
+        build_backbone(preprocessing=PREPROCESSING, runtime="openvino")
 
 
 def test_default_and_legacy_channels_last_flag() -> None:

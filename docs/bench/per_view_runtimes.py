@@ -1,7 +1,8 @@
-"""Scratch measurement (issue 14): is static int8 an option for the default per-view fusion?
+"""Scratch measurement (issue 14): which cheaper runtime is an option for per-view fusion?
 
 COIL-20 or COIL-100, ``per-view-max-colour`` (the service default), ONNX Runtime fp32 vs
-static int8, 2 threads: top-1 agreement of a nearest-class-mean probe fitted on *fp32* train
+the given runtimes (default: static int8, OpenVINO fp32 and OpenVINO bfloat16), 2 threads:
+top-1 agreement of a nearest-class-mean probe fitted on *fp32* train
 features (12 triplets per object on COIL-20; on COIL-100 one, angle 0, which leaves many
 test triplets near a decision boundary, so agreement is a sensitive test) applied to each
 runtime's test features (12 other viewpoints per object), plus the lowest cosine similarity
@@ -10,11 +11,11 @@ the accuracy of a probe re-fitted on the runtime's own features; and interleaved
 of ``embed_triplets`` at batch 1 and 8, next to issue 14's yardstick (stacked fp32) measured in
 the same loop.
 
-int8 is built twice: as ``den3d serve`` builds it (``DEN3D_BACKBONE_RUNTIME=
+Static int8 is built twice: as ``den3d serve`` builds it (``DEN3D_BACKBONE_RUNTIME=
 onnxruntime-int8-static``, no calibration data: seeded random views) and calibrated on the
 views of 32 train triplets.
 
-    .venv/bin/python docs/bench/int8_per_view.py [REPEATS] [coil-20|coil-100]
+    .venv/bin/python docs/bench/per_view_runtimes.py [REPEATS] [coil-20|coil-100] [RUNTIME,..]
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ def triplets(dataset: str, split: str) -> tuple[list[ViewTriplet], np.ndarray]:
     return out, np.array(labels)
 
 
-def main(repeats: int, dataset: str) -> None:
+def main(repeats: int, dataset: str, runtimes: list[str]) -> None:
     torch.set_num_threads(2)
     print(f"load average before: {os.getloadavg()}")
     train, train_y = triplets(dataset, "train")
@@ -73,14 +74,17 @@ def main(repeats: int, dataset: str) -> None:
     views = ViewFusion(FUSION).batch(train[::8][:32])
     flat = views.reshape(-1, *views.shape[2:])
     configs: dict[str, Backbone] = {
-        "fp32 (default)": build_backbone(runtime="onnxruntime", fusion=FUSION),
-        "int8-static, as served (random calibration)": build_backbone(
-            runtime="onnxruntime-int8-static", fusion=FUSION
-        ),
-        "int8-static, calibrated on 32 train triplets": build_backbone(
-            runtime="onnxruntime-int8-static", fusion=FUSION, calibration=flat
-        ),
+        "fp32 (default)": build_backbone(runtime="onnxruntime", fusion=FUSION)
     }
+    for runtime in runtimes:
+        served = "int8-static, as served (random calibration)"
+        configs[served if runtime == "onnxruntime-int8-static" else runtime] = build_backbone(
+            runtime=runtime, fusion=FUSION
+        )
+        if runtime == "onnxruntime-int8-static":
+            configs["int8-static, calibrated on 32 train triplets"] = build_backbone(
+                runtime=runtime, fusion=FUSION, calibration=flat
+            )
     feats = {
         name: (bb.embed_triplets(train), bb.embed_triplets(test)) for name, bb in configs.items()
     }
@@ -123,4 +127,7 @@ if __name__ == "__main__":
     main(
         int(sys.argv[1]) if len(sys.argv) > 1 else 20,
         sys.argv[2] if len(sys.argv) > 2 else "coil-20",
+        (
+            sys.argv[3] if len(sys.argv) > 3 else "onnxruntime-int8-static,openvino,openvino-bf16"
+        ).split(","),
     )
