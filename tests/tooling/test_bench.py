@@ -217,6 +217,8 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
             "1",
             "--senders",
             "4",
+            "--sender-processes",
+            "2",
             "--duration-s",
             "1",
             "--offered-per-s",
@@ -255,11 +257,11 @@ def test_bench_args_namespace_is_plain() -> None:
 def test_settings_offer_exactly_the_backbone_runtimes() -> None:
     from typing import get_args
 
-    from models.backbone import RUNTIMES
+    from models.backbone import AUTO_RUNTIME, RUNTIMES
     from service.settings import Settings
 
     annotation = Settings.model_fields["backbone_runtime"].annotation
-    assert set(get_args(annotation)) == set(RUNTIMES)
+    assert set(get_args(annotation)) == {*RUNTIMES, AUTO_RUNTIME}
     assert Settings().backbone_runtime == "onnxruntime"
     with pytest.raises(ValueError, match="backbone_runtime"):
         Settings(backbone_runtime="tensorrt")

@@ -11,14 +11,21 @@ On a real server on loopback with default settings, in one run:
 Targets: accepted p99 <= 2x the unloaded p99, refusals answered fast, 0 other errors, and every
 example taught during the overload stored and learned afterwards. The client runs on the same
 machine and its CPU is part of the load: the printed client CPU share says how much.
+
+The open-loop senders run in ``--sender-processes`` processes (threads split between them): in
+one Python process, 48 sender threads queue for one GIL, and a thread whose answer has arrived
+waits its turn (the interpreter's switch interval is 5 ms) before it can take the time, so the
+load generator's own queue was being measured as server latency.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -73,16 +80,21 @@ def _open_loop(
     rate: float,
     senders: int,
     seconds: float,
+    start: float | None = None,
+    phase: float = 0.0,
 ) -> dict[str, list[Any]]:
     """``senders`` threads, each firing at ``rate / senders`` per second on its own schedule
-    (sent at once when behind: the offered load does not wait for answers)."""
+    (sent at once when behind: the offered load does not wait for answers), from ``start``
+    (``time.monotonic()``, which all processes share on Linux; default: in 0.2 s). ``phase``
+    (0 to 1) shifts every schedule by that share of one sender's gap between requests, so that
+    several processes' senders interleave."""
     out: dict[str, list[Any]] = {"accepted": [], "refused": [], "errors": []}
     lock = threading.Lock()
-    start = time.monotonic() + 0.2
+    start = time.monotonic() + 0.2 if start is None else start
     period = senders / rate
 
     def sender(i: int) -> None:
-        slot = start + period * i / senders
+        slot = start + period * (i + phase) / senders
         n = 0
         with httpx.Client(base_url=url, headers=headers, timeout=30) as c:
             while slot < start + seconds:
@@ -114,6 +126,52 @@ def _open_loop(
     for t in threads:
         t.join()
     return out
+
+
+def _open_loop_in_processes(
+    url: str,
+    headers: dict[str, str],
+    bodies: list[tuple[bytes, str]],
+    rate: float,
+    senders: int,
+    seconds: float,
+    processes: int,
+) -> tuple[dict[str, list[Any]], float, float]:
+    """:func:`_open_loop` split over ``processes`` spawned processes, all starting together.
+
+    Returns (the merged answers, the start time, the senders' CPU seconds)."""
+    processes = max(1, min(processes, senders))
+    share = [senders // processes + (i < senders % processes) for i in range(processes)]
+    before = os.times()
+    context = multiprocessing.get_context("spawn")  # this process has threads: no fork
+    with ProcessPoolExecutor(processes, mp_context=context) as pool:
+        # Late enough for every worker to have started and imported (about 0.5 s of CPU
+        # each); a late one would fire its missed requests at once, a burst no server sees.
+        start = time.monotonic() + 3.0 + 0.5 * processes
+        futures = [
+            pool.submit(
+                _open_loop,
+                url,
+                headers,
+                bodies,
+                rate * n / senders,
+                n,
+                seconds,
+                start,
+                i / processes,
+            )
+            for i, n in enumerate(share)
+        ]
+        parts = [f.result() for f in futures]
+    after = os.times()
+    cpu = (after.children_user - before.children_user) + (
+        after.children_system - before.children_system
+    )
+    merged: dict[str, list[Any]] = {"accepted": [], "refused": [], "errors": []}
+    for part in parts:
+        for kind, values in part.items():
+            merged[kind].extend(values)
+    return merged, start, cpu
 
 
 def run(args: argparse.Namespace) -> int:
@@ -166,14 +224,14 @@ def run(args: argparse.Namespace) -> int:
 
         teach_thread = threading.Thread(target=teacher)
         teach_thread.start()
-        t_over = time.monotonic()
-        over = _open_loop(
+        over, t_over, sender_cpu = _open_loop_in_processes(
             server.url,
             server.headers,
             bodies,
             args.offered_per_s or args.factor * capacity,
             args.senders,
             args.duration_s,
+            args.sender_processes,
         )
         over_s = time.monotonic() - t_over
         stop.set()
@@ -191,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
             c["name"]: c["example_count"] for c in client.get("/v1/categories").json()["categories"]
         }
         pending = sum(1 for j in client.get("/v1/jobs?status=failed").json()["jobs"])
-    cpu = time.process_time() - cpu0
+    cpu = time.process_time() - cpu0 + sender_cpu
     stored = sum(after.values()) - sum(before.values())
     un = latency_summary(unloaded)
     acc = latency_summary(over["accepted"])
@@ -250,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="../shared/datasets/coil-20", help="COIL-20 folder")
     p.add_argument("--categories", type=int, default=5, help="COIL-20 objects taught first")
-    p.add_argument("--requests", type=int, default=100, help="unloaded sequential requests")
+    p.add_argument("--requests", type=int, default=300, help="unloaded sequential requests")
     p.add_argument(
         "--capacity-clients", type=int, default=8, help="closed-loop clients measuring capacity"
     )
@@ -264,6 +322,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "the capacity phase too, offer 2x the capacity measured without it",
     )
     p.add_argument("--senders", type=int, default=48, help="open-loop sender threads")
+    p.add_argument(
+        "--sender-processes",
+        type=int,
+        default=4,
+        help="processes the sender threads are split between (1: all in this process)",
+    )
     p.add_argument("--duration-s", type=float, default=10.0, help="seconds of overload")
     add_env_argument(p)
     p.add_argument("--out", default=None, help="write the figures as JSON here")
