@@ -315,6 +315,8 @@ def test_bench_scale_runs_end_to_end_with_bounded_replay_and_retention(tmp_path:
             "2",
             "--recognize",
             "3",
+            "--interleaved-rounds",
+            "2",
             "--env",
             "DEN3D_REPLAY_CATEGORIES=2",
             "--env",
@@ -342,3 +344,27 @@ def test_bench_scale_runs_end_to_end_with_bounded_replay_and_retention(tmp_path:
     assert last["versions"] > 2 and last["head_params"] > 0 and last["hidden_units"]
     assert 0 <= last["head_share_percent"] <= 100 and last["test_triplets"] == 6
     assert plot.read_bytes().startswith(b"\x89PNG")
+    # both milestones' versions (the first pinned past retention) served again, in turns
+    interleaved = report["recognize_interleaved"]
+    assert interleaved["rounds"] == 2 and set(interleaved["p50_ms"]) == {"4", "6"}
+    assert all(v > 0 for v in interleaved["p50_ms"].values())
+
+
+def test_scale_ratios_prefer_the_interleaved_recognize_p50() -> None:
+    from tooling.bench.scale import _ratios
+
+    def row(n: int, p50: float) -> dict[str, float]:
+        return {
+            "categories": n,
+            "median_teach_to_active_s": n / 100,
+            "recognize_p50_ms": p50,
+            "version_head_mb": 1.0,
+            "version_novelty_mb": 1.0,
+        }
+
+    out = [row(100, 10.0), row(1000, 15.0)]
+    assert _ratios(out)["recognize_p50_1000_vs_100"] == 1.5
+    both = _ratios(out, {"p50_ms": {"100": 20.0, "1000": 22.0}})
+    assert both["recognize_p50_1000_vs_100"] == 1.1
+    assert both["recognize_p50_1000_vs_100_at_milestones"] == 1.5
+    assert both["teach_to_active_1000_vs_100"] == 10.0

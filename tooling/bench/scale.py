@@ -297,6 +297,47 @@ def _recognize_share(client: httpx.Client, source: ScaleSource, n: int) -> dict[
         "novelty_ms": round(med(novelty), 3),
         "head_share_percent": round(100 * (med(head) + med(novelty)) / med(wall), 1),
         "timings_ms": {name: round(med(v), 3) for name, v in stages.items()},  # the server's
+        "wall_ms": [round(v, 2) for v in wall],
+    }
+
+
+def _serve(
+    client: httpx.Client, source: ScaleSource, version: int, timeout_s: float = 30.0
+) -> None:
+    """Activate ``version`` and wait until the API answers with it."""
+    r = client.post(f"/v1/models/{version}/activate")
+    if r.status_code >= 400:
+        raise SystemExit(f"activate {version}: {r.status_code} {r.text}")
+    deadline = time.monotonic() + timeout_s
+    views = source.triplets(1, "test", 1)[0]
+    while time.monotonic() < deadline:
+        answer = client.post("/v1/recognize", files=multipart_views(views))
+        if answer.status_code == 200 and answer.json().get("model_version") == version:
+            return
+        time.sleep(0.1)
+    raise SystemExit(f"the API did not serve version {version} within {timeout_s:g} s")
+
+
+def _interleaved_recognize(
+    client: httpx.Client, source: ScaleSource, versions: dict[int, int], rounds: int, n: int
+) -> dict[str, Any]:
+    """Recognize p50 of each milestone's version, measured in turns at the end of the run.
+
+    Milestones are minutes apart, and this machine's speed moves by up to 2x in minutes, so
+    the p50s taken at each milestone compare two moments as much as two heads. Here the
+    (pinned) milestone versions are activated in turn, ``rounds`` times (the order reversed
+    every round), with ``n`` calls each; the newest is left active."""
+    walls: dict[int, list[float]] = {m: [] for m in versions}
+    order = sorted(versions)
+    for r in range(rounds):
+        for m in order if r % 2 == 0 else order[::-1]:
+            _serve(client, source, versions[m])
+            walls[m].extend(_recognize_share(client, source, n)["wall_ms"])
+    _serve(client, source, versions[order[-1]])
+    return {
+        "rounds": rounds,
+        "calls_per_round": n,
+        "p50_ms": {str(m): round(statistics.median(w), 2) for m, w in walls.items()},
     }
 
 
@@ -387,9 +428,20 @@ def run(args: argparse.Namespace) -> int:
                 ]
                 taught = m
                 row = _milestone(client, server, source, args, m, window, watch)
+                # kept whatever the retention policy says: the interleaved recognize uses it
+                client.post(f"/v1/models/{row['version']}/pin").raise_for_status()
                 row["bulk"] = bulk
                 out.append(row)
                 print(_progress(row), flush=True)
+            if args.interleaved_rounds and len(out) > 1:
+                report["recognize_interleaved"] = _interleaved_recognize(
+                    client,
+                    source,
+                    {r["categories"]: r["version"] for r in out},
+                    args.interleaved_rounds,
+                    args.recognize,
+                )
+                print(f"recognize, interleaved: {report['recognize_interleaved']}", flush=True)
             if args.keep_database:
                 _copy_database(server.workdir / "bench.db", Path(args.keep_database))
         finally:
@@ -397,7 +449,7 @@ def run(args: argparse.Namespace) -> int:
     report["total_s"] = round(time.perf_counter() - t_all, 1)
     report["load_average_at_end"] = [round(v, 2) for v in os.getloadavg()]
     report["milestones"] = out
-    report["ratios"] = _ratios(out)
+    report["ratios"] = _ratios(out, report.get("recognize_interleaved"))
     print()
     _print_table(out)
     for name, value in report["ratios"].items():
@@ -452,7 +504,11 @@ def _held_out(evaluation: dict[str, Any]) -> float | None:
     return None if acc is None else round(100 * float(acc), 1)
 
 
-def _ratios(out: list[dict[str, Any]]) -> dict[str, float]:
+def _ratios(
+    out: list[dict[str, Any]], interleaved: dict[str, Any] | None = None
+) -> dict[str, float]:
+    """Largest milestone against 100 categories. The recognize ratio is the interleaved one
+    when measured (the milestone one is kept as ``..._at_milestones``)."""
     by = {r["categories"]: r for r in out}
     ratios: dict[str, float] = {}
     if 100 in by and out[-1]["categories"] > 100:
@@ -461,9 +517,13 @@ def _ratios(out: list[dict[str, Any]]) -> dict[str, float]:
         ratios[f"teach_to_active_{n}_vs_100"] = round(
             top["median_teach_to_active_s"] / hundred["median_teach_to_active_s"], 2
         )
-        ratios[f"recognize_p50_{n}_vs_100"] = round(
-            top["recognize_p50_ms"] / hundred["recognize_p50_ms"], 2
-        )
+        at_milestones = round(top["recognize_p50_ms"] / hundred["recognize_p50_ms"], 2)
+        p50 = (interleaved or {}).get("p50_ms", {})
+        if str(n) in p50 and "100" in p50:
+            ratios[f"recognize_p50_{n}_vs_100"] = round(p50[str(n)] / p50["100"], 2)
+            ratios[f"recognize_p50_{n}_vs_100_at_milestones"] = at_milestones
+        else:
+            ratios[f"recognize_p50_{n}_vs_100"] = at_milestones
         ratios[f"version_size_{n}_vs_100"] = round(
             (top["version_head_mb"] + top["version_novelty_mb"])
             / (hundred["version_head_mb"] + hundred["version_novelty_mb"]),
@@ -568,6 +628,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="categories taught one by one before each milestone (their median is reported)",
     )
     p.add_argument("--recognize", type=int, default=30, help="single recognize calls per milestone")
+    p.add_argument(
+        "--interleaved-rounds",
+        type=int,
+        default=3,
+        help="at the end, rounds of recognize calls on each milestone's version in turn (0: off)",
+    )
     p.add_argument(
         "--test-per-category", type=int, default=1, help="test triplets per category (0: skip)"
     )
