@@ -512,8 +512,9 @@ def _update_held_out(
 
     A row a previous fit scored (``held``, ``best``) whose score came from a category still
     banked as it was keeps it, lowered where a ``drawn`` category (rows new to this fit) comes
-    closer: the same number :func:`_held_out_scores` would compute, since nothing it was
-    computed from changed. Every other row is scored against the whole bank. So a version that
+    closer: the number :func:`_held_out_scores` would compute, since nothing it was computed
+    from changed (up to float32 rounding: BLAS may sum a cosine in another order for another
+    matrix shape). Every other row is scored against the whole bank. So a version that
     adds one category scores a few rows, not ``max_calibration_rows`` against the whole bank.
     """
     out_held = np.full(len(bank), np.nan, dtype=np.float32)

@@ -241,7 +241,10 @@ def test_a_fit_from_kept_blocks_equals_a_fit_from_scratch_on_that_bank() -> None
     kept = NoveltyModel.fit({**before.blocks(), "c4": data["c4"]}, NoveltyParams())
     scratch = NoveltyModel.fit(data, NoveltyParams())
     assert (kept.bank == scratch.bank).all() and (kept.halves == scratch.halves).all()
-    assert kept.threshold == scratch.threshold
+    # The same scores, up to float32 rounding: the kept rows' cosines came from other matrix
+    # shapes, which BLAS may sum in another order (1-ulp differences on some CPUs).
+    np.testing.assert_allclose(kept.held, scratch.held, rtol=0, atol=1e-6)
+    assert kept.threshold == pytest.approx(scratch.threshold, abs=1e-6)
     assert kept.bank_ids is None  # c4 came without ids: the bank cannot vouch for them
 
 
