@@ -19,9 +19,12 @@ while ``num_threads=1`` still gave 9-10 ms per triplet.
 Runtimes (:data:`RUNTIMES`): the same frozen network can run as plain eager torch, eager in
 channels_last (the library default), a frozen TorchScript trace, ``torch.compile``, or an ONNX
 Runtime session exported at build time from the loaded torch module (no files downloaded or
-shipped), in float32 or int8. ``den3d bench backbone`` compares them (latency and top-1 agreement
-with eager); the table is in the README. Float runtimes agree with eager to ~1e-5 and keep the
-identity; int8 runtimes compute different features, so their name goes into the identity.
+shipped), in float32 or int8, or that same export compiled by OpenVINO, in float32 or (on CPUs
+with AMX / AVX-512 BF16) bfloat16. ``den3d bench backbone`` compares them (latency and top-1
+agreement with eager); the table is in the README. Float32 runtimes agree with eager to ~1e-5
+and keep the identity; int8 and bfloat16 runtimes compute different features, so their name goes
+into the identity. OpenVINO's runtime sends nothing anywhere (its telemetry lives in the ``ovc``
+model converter, which den3d does not use).
 
 View fusion (:mod:`models.fusion`): a backbone is built for one fusion, named in its identity.
 :meth:`Backbone.embed` is the raw network on (N, 3, S, S) inputs; :meth:`Backbone.embed_fused`
