@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import importlib
 import io
 import tempfile
 import threading
@@ -301,11 +302,13 @@ def resolve_runtime(runtime: str | None) -> str | None:
     """
     if runtime != AUTO_RUNTIME:
         return runtime
-    return "openvino-bf16" if _cpu_computes_bf16() else "onnxruntime"
+    return "openvino-bf16" if cpu_computes_bf16() else "onnxruntime"
 
 
 @functools.cache
-def _cpu_computes_bf16() -> bool:
+def cpu_computes_bf16() -> bool:
+    """Whether OpenVINO is installed and this CPU computes bfloat16 (what "openvino-bf16"
+    needs and "auto" looks for)."""
     try:
         import openvino as ov
     except ImportError:
@@ -500,6 +503,16 @@ class Backbone:
             return self._openvino_model()
         return self._onnxruntime_session(calibration)
 
+    def _runtime_module(self, module: str, what: str) -> Any:
+        """``import module`` for this runtime, or an error naming the packages to install."""
+        try:
+            return importlib.import_module(module)
+        except ImportError as exc:
+            raise BackboneUnavailableError(
+                f"backbone runtime {self.runtime!r} needs {what}: "
+                f"pip install {RUNTIMES[self.runtime].requires}"
+            ) from exc
+
     def _openvino_model(self) -> Callable[[torch.Tensor], np.ndarray]:
         """An OpenVINO compiled model of the ONNX export; one infer request per calling thread.
 
@@ -507,23 +520,15 @@ class Backbone:
         OpenVINO would silently fall back to float32 and the identity would lie, so building
         "openvino-bf16" on such a CPU raises :class:`BackboneUnavailableError`.
         """
-        needs = RUNTIMES[self.runtime].requires
-        try:
-            import openvino as ov
-        except ImportError as exc:
-            raise BackboneUnavailableError(
-                f"backbone runtime {self.runtime!r} needs OpenVINO: pip install {needs}"
-            ) from exc
+        ov = self._runtime_module("openvino", "OpenVINO")
         precision = "bf16" if self.runtime == "openvino-bf16" else "f32"
-        core = ov.Core()
-        if precision == "bf16" and "BF16" not in core.get_property(
-            "CPU", "OPTIMIZATION_CAPABILITIES"
-        ):
+        if precision == "bf16" and not cpu_computes_bf16():
             raise BackboneUnavailableError(
                 "backbone runtime 'openvino-bf16' needs a CPU with bfloat16 instructions "
                 "(AMX or AVX-512 BF16), which this one lacks; use 'onnxruntime' or 'openvino'"
             )
         model = _export_onnx(self.network, self.image_size, self.runtime)
+        core = ov.Core()
         try:
             # ONNX Runtime's threads follow torch's setting, and so do OpenVINO's.
             compiled = core.compile_model(
@@ -554,13 +559,7 @@ class Backbone:
     def _onnxruntime_session(
         self, calibration: torch.Tensor | None
     ) -> Callable[[torch.Tensor], np.ndarray]:
-        needs = RUNTIMES[self.runtime].requires
-        try:
-            import onnxruntime as ort
-        except ImportError as exc:
-            raise BackboneUnavailableError(
-                f"backbone runtime {self.runtime!r} needs ONNX Runtime: pip install {needs}"
-            ) from exc
+        ort = self._runtime_module("onnxruntime", "ONNX Runtime")
         model = _export_onnx(self.network, self.image_size, self.runtime)
         if self.runtime != "onnxruntime":
             model = _quantize_onnx(model, self.runtime, calibration, self.image_size)

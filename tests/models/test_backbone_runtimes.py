@@ -16,6 +16,7 @@ from models.backbone import (
     Backbone,
     backbone_identity,
     build_backbone,
+    cpu_computes_bf16,
     identity_equivalent_runtime,
     resolve_runtime,
 )
@@ -65,13 +66,7 @@ def test_static_int8_changes_the_features_and_so_the_identity(eager: Backbone) -
     assert not np.allclose(out, eager.embed(x), atol=1e-3)  # hence the identity change
 
 
-def _cpu_has_bf16() -> bool:
-    import openvino as ov
-
-    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
-
-
-@pytest.mark.skipif(not _cpu_has_bf16(), reason="this CPU has no bfloat16 instructions")
+@pytest.mark.skipif(not cpu_computes_bf16(), reason="this CPU has no bfloat16 instructions")
 def test_openvino_bf16_is_close_to_float32_but_a_different_identity(eager: Backbone) -> None:
     bb = build_backbone(preprocessing=PREPROCESSING, runtime="openvino-bf16", batch_size=2)
     x = views(5, seed=6)
@@ -97,6 +92,8 @@ def test_openvino_threads_each_get_their_own_request() -> None:
 def test_openvino_bf16_refuses_a_cpu_without_bf16(monkeypatch: pytest.MonkeyPatch) -> None:
     import openvino as ov
 
+    from models import backbone
+
     real = ov.Core.get_property
 
     def no_bf16(self: ov.Core, device: str, name: str) -> object:
@@ -104,15 +101,20 @@ def test_openvino_bf16_refuses_a_cpu_without_bf16(monkeypatch: pytest.MonkeyPatc
         return [v for v in value if v != "BF16"] if name == "OPTIMIZATION_CAPABILITIES" else value
 
     monkeypatch.setattr(ov.Core, "get_property", no_bf16)
-    with pytest.raises(BackboneUnavailableError, match="needs a CPU with bfloat16"):
-        build_backbone(preprocessing=PREPROCESSING, runtime="openvino-bf16")
+    backbone.cpu_computes_bf16.cache_clear()  # asks the (patched) CPU plugin again
+    try:
+        assert not cpu_computes_bf16()
+        with pytest.raises(BackboneUnavailableError, match="needs a CPU with bfloat16"):
+            build_backbone(preprocessing=PREPROCESSING, runtime="openvino-bf16")
+    finally:
+        backbone.cpu_computes_bf16.cache_clear()
 
 
 def test_auto_is_bf16_only_where_the_cpu_computes_it(monkeypatch: pytest.MonkeyPatch) -> None:
     from models import backbone
 
     for has_bf16, expected in ((True, "openvino-bf16"), (False, "onnxruntime")):
-        monkeypatch.setattr(backbone, "_cpu_computes_bf16", lambda has=has_bf16: has)
+        monkeypatch.setattr(backbone, "cpu_computes_bf16", lambda has=has_bf16: has)
         assert resolve_runtime("auto") == expected
         assert identity_equivalent_runtime("auto") == identity_equivalent_runtime(expected)
         identity, _ = backbone_identity(preprocessing=PREPROCESSING, runtime="auto")
@@ -124,11 +126,11 @@ def test_auto_without_openvino_is_float32_onnxruntime(monkeypatch: pytest.Monkey
     from models import backbone
 
     monkeypatch.setitem(sys.modules, "openvino", None)
-    backbone._cpu_computes_bf16.cache_clear()
+    backbone.cpu_computes_bf16.cache_clear()
     try:
         assert resolve_runtime("auto") == "onnxruntime"
     finally:
-        backbone._cpu_computes_bf16.cache_clear()
+        backbone.cpu_computes_bf16.cache_clear()
 
 
 def test_missing_openvino_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -130,14 +130,14 @@ def _checked_runtimes(requested: list[str]) -> list[str]:
     "openvino-bf16" is left out of the default list and of ``all`` on a CPU without bfloat16
     (it cannot be built there); asked for by name, it is kept and its build error explains.
     """
-    from models.backbone import RUNTIMES, resolve_runtime
+    from models.backbone import RUNTIMES, cpu_computes_bf16
 
     runtimes = list(RUNTIMES) if requested == ["all"] else requested
     unknown = [r for r in runtimes if r not in RUNTIMES]
     if unknown:
         raise SystemExit(f"unknown runtimes {unknown}; known: {', '.join(RUNTIMES)}, or all")
     implicit = requested in (["all"], list(DEFAULT_RUNTIMES))
-    if implicit and resolve_runtime("auto") != "openvino-bf16":
+    if implicit and not cpu_computes_bf16():
         print("openvino-bf16 left out: OpenVINO is missing or this CPU has no bfloat16")
         runtimes = [r for r in runtimes if r != "openvino-bf16"]
     if "eager" not in runtimes:
