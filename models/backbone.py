@@ -231,6 +231,13 @@ ARCHITECTURES: Final[dict[str, Architecture]] = {
 """Backbone name -> architecture; a new backbone is one more entry."""
 
 
+_CALIBRATION_VIEWS: Final = 32
+"""Inputs that calibrate static int8 when the caller gives none (:func:`_calibration_views`)."""
+_CALIBRATION_NAME: Final = "shapes-v1"
+"""Names that default calibration set in the feature identity; bump it when it changes."""
+_CALIBRATION_SEED: Final = 12345
+
+
 @dataclass(frozen=True)
 class Runtime:
     """One way of executing the frozen network on CPU."""
@@ -240,6 +247,8 @@ class Runtime:
     """True when the features differ beyond float rounding: the identity then names the runtime."""
     requires: str | None = None
     """The pip packages it needs beyond torch, for error messages."""
+    identity_tag: str | None = None
+    """What the feature identity calls it when ``changes_features`` (default: its name)."""
 
 
 DEFAULT_RUNTIME: Final = "channels-last"
@@ -268,9 +277,13 @@ RUNTIMES: Final[dict[str, Runtime]] = {
         requires="onnxruntime onnx",
     ),
     "onnxruntime-int8-static": Runtime(
-        "ONNX Runtime, int8 QDQ weights and activations, calibrated on the given views",
+        "ONNX Runtime, int8 QDQ weights and activations, calibrated on the given views "
+        "(by default the views of rendered synthetic shapes: _calibration_views)",
         changes_features=True,
         requires="onnxruntime onnx",
+        # Until session 12 it was calibrated on seeded random views, which computes other
+        # features under the bare name: a store of those must not meet these.
+        identity_tag=f"onnxruntime-int8-static:calibration={_CALIBRATION_NAME}",
     ),
     "openvino": Runtime(
         "OpenVINO CPU plugin, float32 inference precision, compiled from the same ONNX export",
@@ -338,10 +351,6 @@ def identity_equivalent_runtime(runtime: str) -> str:
     return runtime if RUNTIMES[runtime].changes_features else DEFAULT_RUNTIME
 
 
-_CALIBRATION_VIEWS: Final = 32
-"""Seeded random views used to calibrate static int8 when the caller gives none."""
-
-
 class Backbone:
     """A frozen feature extractor: view triplets (B, 3, S, S) in [-1, 1] -> float32 (B, D).
 
@@ -383,9 +392,7 @@ class Backbone:
         self.feature_dim = feature_dim
         self.image_size = image_size
         self.runtime = runtime
-        self.identity = identity + (
-            f":runtime={runtime}" if RUNTIMES[runtime].changes_features else ""
-        )
+        self.identity = identity + _runtime_identity(runtime, calibration)
         self.batch_size = batch_size
         self.fusion = fusion or ViewFusion(DEFAULT_VIEW_FUSION)
         self.channels_last = runtime in ("channels-last", "torchscript", "compile")
@@ -393,6 +400,7 @@ class Backbone:
         if self.channels_last:
             # Module.to's stubs omit memory_format, which it accepts.
             self.network = self.network.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self._calibration = calibration
         self._forward = self._build_runtime(calibration)
         self._warm_up()
 
@@ -404,13 +412,18 @@ class Backbone:
         Raises :class:`InvalidInputError` (a ``ValueError``) on any other input.
         Safe to call from several threads at once (torch modules and ONNX Runtime sessions are).
         """
+        return self._embed_with(self._forward, batch)
+
+    def _embed_with(
+        self, forward: Callable[[torch.Tensor], np.ndarray], batch: torch.Tensor
+    ) -> np.ndarray:
         self._check_batch(batch)
         x = batch.detach().to(device="cpu", dtype=torch.float32)
         out = np.empty((x.shape[0], self.feature_dim), dtype=np.float32)
         with torch.inference_mode():
             for start in range(0, x.shape[0], self.batch_size):
                 chunk = x[start : start + self.batch_size]
-                out[start : start + chunk.shape[0]] = self._forward(chunk)
+                out[start : start + chunk.shape[0]] = forward(chunk)
         return out
 
     def embed_fused(self, batch: torch.Tensor) -> np.ndarray:
@@ -420,6 +433,31 @@ class Backbone:
         inputs go through :meth:`embed` together and are pooled per triplet. Raises
         :class:`InvalidInputError` on any other shape.
         """
+        return self._embed_fused_with(self._forward, batch)
+
+    def single_thread_lanes(self, count: int) -> list[Callable[[torch.Tensor], np.ndarray]]:
+        """``count`` functions like :meth:`embed_fused`, each on its own one-thread runtime.
+
+        For callers that run backbone calls side by side (the service's micro-batcher under
+        concurrency): two one-thread calls on two cores keep both busy with no barrier between
+        them, where one two-thread call's threads wait for each other after every layer, and on
+        cores shared with request threads that wait is where a core idles. Each lane computes
+        the same function as :meth:`embed_fused` (the same exported or compiled model; only the
+        thread count differs). Empty for the torch runtimes, whose thread count is process-wide.
+        """
+        if count <= 0 or not (
+            self.runtime.startswith("onnxruntime") or self.runtime.startswith("openvino")
+        ):
+            return []
+        lanes: list[Callable[[torch.Tensor], np.ndarray]] = []
+        for _ in range(count):
+            forward = self._build_runtime(self._calibration, threads=1)
+            lanes.append(functools.partial(self._embed_fused_with, forward))
+        return lanes
+
+    def _embed_fused_with(
+        self, forward: Callable[[torch.Tensor], np.ndarray], batch: torch.Tensor
+    ) -> np.ndarray:
         views = self.fusion.views_per_triplet
         side = self.image_size
         if (
@@ -432,7 +470,7 @@ class Backbone:
                 f"got {_describe(batch)}"
             )
         count = int(batch.shape[0])
-        flat = self.embed(batch.reshape(count * views, 3, side, side))
+        flat = self._embed_with(forward, batch.reshape(count * views, 3, side, side))
         return self.fusion.pool(flat, count)
 
     def embed_triplets(self, triplets: Sequence[ViewTriplet]) -> np.ndarray:
@@ -476,9 +514,12 @@ class Backbone:
                 )
 
     def _build_runtime(
-        self, calibration: torch.Tensor | None
+        self, calibration: torch.Tensor | None, threads: int | None = None
     ) -> Callable[[torch.Tensor], np.ndarray]:
-        """The function (B, 3, S, S) NCHW float32 -> (B, feature_dim) array for this runtime."""
+        """The function (B, 3, S, S) NCHW float32 -> (B, feature_dim) array for this runtime.
+
+        ``threads``: the ONNX Runtime / OpenVINO thread count (default torch's setting).
+        """
         net = self.network
         probe = torch.zeros(1, 3, self.image_size, self.image_size)
         if self.runtime == "eager":
@@ -499,9 +540,10 @@ class Backbone:
                 return out
 
             return run_channels_last
+        threads = threads or torch.get_num_threads()
         if self.runtime.startswith("openvino"):
-            return self._openvino_model()
-        return self._onnxruntime_session(calibration)
+            return self._openvino_model(threads)
+        return self._onnxruntime_session(calibration, threads)
 
     def _runtime_module(self, module: str, what: str) -> Any:
         """``import module`` for this runtime, or an error naming the packages to install."""
@@ -513,7 +555,7 @@ class Backbone:
                 f"pip install {RUNTIMES[self.runtime].requires}"
             ) from exc
 
-    def _openvino_model(self) -> Callable[[torch.Tensor], np.ndarray]:
+    def _openvino_model(self, threads: int) -> Callable[[torch.Tensor], np.ndarray]:
         """An OpenVINO compiled model of the ONNX export; one infer request per calling thread.
 
         bfloat16 is only what the runtime's name says where the CPU computes it: elsewhere
@@ -527,7 +569,7 @@ class Backbone:
                 "backbone runtime 'openvino-bf16' needs a CPU with bfloat16 instructions "
                 "(AMX or AVX-512 BF16), which this one lacks; use 'onnxruntime' or 'openvino'"
             )
-        model = _export_onnx(self.network, self.image_size, self.runtime)
+        model = self._onnx_model(None)
         core = ov.Core()
         try:
             # ONNX Runtime's threads follow torch's setting, and so do OpenVINO's.
@@ -535,7 +577,7 @@ class Backbone:
                 core.read_model(model=model, weights=b""),
                 "CPU",
                 {
-                    "INFERENCE_NUM_THREADS": torch.get_num_threads(),
+                    "INFERENCE_NUM_THREADS": threads,
                     "INFERENCE_PRECISION_HINT": precision,
                     "PERFORMANCE_HINT": "LATENCY",
                 },
@@ -556,16 +598,28 @@ class Backbone:
 
         return run_request
 
+    def _onnx_model(self, calibration: torch.Tensor | None) -> bytes:
+        """The exported (and for int8 runtimes quantised) model, made once per backbone: every
+        session of it (:meth:`single_thread_lanes`) computes the same function."""
+        cached: bytes | None = getattr(self, "_exported", None)
+        if cached is None:
+            cached = _export_onnx(self.network, self.image_size, self.runtime)
+            if self.runtime.startswith("onnxruntime") and self.runtime != "onnxruntime":
+                cached = _quantize_onnx(
+                    cached, self.runtime, calibration, self.image_size, self.fusion
+                )
+            self._exported = cached
+        return cached
+
     def _onnxruntime_session(
-        self, calibration: torch.Tensor | None
+        self, calibration: torch.Tensor | None, threads: int
     ) -> Callable[[torch.Tensor], np.ndarray]:
         ort = self._runtime_module("onnxruntime", "ONNX Runtime")
-        model = _export_onnx(self.network, self.image_size, self.runtime)
-        if self.runtime != "onnxruntime":
-            model = _quantize_onnx(model, self.runtime, calibration, self.image_size)
+        model = self._onnx_model(calibration)
         options = ort.SessionOptions()
-        # ORT sizes its own thread pool; follow torch's setting so num_threads means the same.
-        options.intra_op_num_threads = torch.get_num_threads()
+        # ORT sizes its own thread pool; by default it follows torch's setting so num_threads
+        # means the same.
+        options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         # No spin-waiting between calls: on 2 shared cores (API threads, the learning worker)
@@ -625,8 +679,39 @@ def _export_onnx(network: nn.Module, image_size: int, runtime: str) -> bytes:
     return buffer.getvalue()
 
 
+def _calibration_views(image_size: int, fusion: ViewFusion) -> torch.Tensor:
+    """The inputs (32, 3, S, S) that calibrate static int8 when the caller gives none.
+
+    The views of rendered synthetic shapes (:mod:`models.evaluation.synthetic`, instances that
+    its datasets never use), through ``fusion``, so each input looks like what the service
+    feeds the network: deterministic, nothing downloaded, no user data. Calibrating on them
+    instead of uniform random views brought the mean cosine of per-view int8 features to
+    float32's from 0.968 to 0.992 on COIL-100, as close as calibrating on COIL-100's own
+    training views (README, Performance).
+    """
+    from models.evaluation.synthetic import FAMILIES, instance_points
+    from models.views import ViewTriplet
+
+    per_triplet = fusion.views_per_triplet
+    count = -(-_CALIBRATION_VIEWS // per_triplet)
+    families = list(FAMILIES)
+    triplets = [
+        ViewTriplet.from_points(
+            instance_points(families[i % len(families)], 900 + i, 0, _CALIBRATION_SEED),
+            image_size=image_size,
+        )
+        for i in range(count)
+    ]
+    views = fusion.batch(triplets).reshape(-1, 3, image_size, image_size)
+    return views[:_CALIBRATION_VIEWS]
+
+
 def _quantize_onnx(
-    model: bytes, runtime: str, calibration: torch.Tensor | None, image_size: int
+    model: bytes,
+    runtime: str,
+    calibration: torch.Tensor | None,
+    image_size: int,
+    fusion: ViewFusion,
 ) -> bytes:
     """int8 version of an exported model (ORT's quantiser works on files, hence the tempdir)."""
     try:
@@ -643,10 +728,7 @@ def _quantize_onnx(
             oq.quantize_dynamic(str(prepared), str(quantized), weight_type=oq.QuantType.QUInt8)
         else:
             if calibration is None:
-                gen = torch.Generator().manual_seed(0)
-                calibration = (
-                    torch.rand(_CALIBRATION_VIEWS, 3, image_size, image_size, generator=gen) * 2 - 1
-                )
+                calibration = _calibration_views(image_size, fusion)
             views = calibration.detach().float().contiguous().numpy()
 
             class Views(oq.CalibrationDataReader):
@@ -824,10 +906,22 @@ def backbone_identity(
 
         preprocessing = preprocessing_identity(image_size, view_fusion.name)
     arch = ARCHITECTURES[name]
-    identity = _base_identity(name, digest, preprocessing)
-    if runtime is not None and RUNTIMES[runtime].changes_features:
-        identity += f":runtime={runtime}"
+    identity = _base_identity(name, digest, preprocessing) + _runtime_identity(runtime)
     return identity, arch.feature_dim(image_size)
+
+
+def _runtime_identity(runtime: str | None, calibration: torch.Tensor | None = None) -> str:
+    """The identity suffix of a runtime that changes the features ("" for one that does not).
+
+    Static int8 computes another function for other calibration views: the default set is
+    named (``calibration=shapes-v1``), a caller's own views by a digest of their values.
+    """
+    if runtime is None or not RUNTIMES[runtime].changes_features:
+        return ""
+    if runtime == "onnxruntime-int8-static" and calibration is not None:
+        values = calibration.detach().float().contiguous().numpy().tobytes()
+        return f":runtime={runtime}:calibration=sha256-{hashlib.sha256(values).hexdigest()[:16]}"
+    return f":runtime={RUNTIMES[runtime].identity_tag or runtime}"
 
 
 def _base_identity(name: str, digest: str, preprocessing: str) -> str:

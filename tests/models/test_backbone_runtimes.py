@@ -14,6 +14,7 @@ from models.backbone import (
     DEFAULT_RUNTIME,
     RUNTIMES,
     Backbone,
+    _calibration_views,
     backbone_identity,
     build_backbone,
     cpu_computes_bf16,
@@ -21,6 +22,7 @@ from models.backbone import (
     resolve_runtime,
 )
 from models.errors import BackboneUnavailableError, InvalidInputError
+from models.fusion import ViewFusion
 from models.views import ViewTriplet, stack_tensors
 
 PREPROCESSING = "test-views-v1:size=128"
@@ -62,8 +64,66 @@ def test_static_int8_changes_the_features_and_so_the_identity(eager: Backbone) -
     x = views(3, seed=5)
     out = bb.embed(x)
     assert out.shape == (3, 1280) and out.dtype == np.float32 and np.isfinite(out).all()
-    assert bb.identity == f"{eager.identity}:runtime=onnxruntime-int8-static"
+    # Its own calibration views are named by their digest: other views, another function.
+    assert bb.identity.startswith(
+        f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=sha256-"
+    )
     assert not np.allclose(out, eager.embed(x), atol=1e-3)  # hence the identity change
+
+
+def test_static_int8_calibrates_on_rendered_shapes_by_default(eager: Backbone) -> None:
+    bb = build_backbone(preprocessing=PREPROCESSING, runtime="onnxruntime-int8-static")
+    assert bb.identity == f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1"
+    # The default calibration views are real rendered inputs (depth views of shapes, mostly
+    # background), deterministic, and what the fusion feeds the network.
+    calibration = _calibration_views(128, bb.fusion)
+    assert calibration.shape == (32, 3, 128, 128)
+    assert torch.equal(calibration, _calibration_views(128, bb.fusion))
+    assert float(calibration.min()) == -1.0 and float(calibration.max()) > 0.5
+    per_view = _calibration_views(128, ViewFusion("per-view-max-colour"))
+    assert per_view.shape == (32, 3, 128, 128)
+    assert torch.equal(per_view[:, 0], per_view[:, 1])  # a grey view copied to 3 channels
+    # Closer to float32 than the random views int8 used to be calibrated on.
+    x = torch.stack([stack_tensors([t])[0] for t in rendered_triplets(4)])
+    rand = build_backbone(
+        preprocessing=PREPROCESSING,
+        runtime="onnxruntime-int8-static",
+        calibration=torch.rand(32, 3, 128, 128, generator=torch.Generator().manual_seed(0)) * 2 - 1,
+    )
+    ref = eager.embed(x)
+    assert cosine(bb.embed(x), ref).mean() > cosine(rand.embed(x), ref).mean()
+
+
+def rendered_triplets(n: int) -> list[ViewTriplet]:
+    from models.evaluation.synthetic import FAMILIES, instance_points
+
+    families = list(FAMILIES)[-n:]  # other shapes than the calibration's first ones
+    return [ViewTriplet.from_points(instance_points(f, 7, 1), image_size=128) for f in families]
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+
+
+@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+def test_single_thread_lanes_compute_the_same_features_on_one_thread_each(
+    runtime: str,
+) -> None:
+    bb = build_backbone(preprocessing=PREPROCESSING, runtime=runtime, fusion="per-view-max-colour")
+    lanes = bb.single_thread_lanes(2)
+    assert len(lanes) == 2
+    batch = bb.fusion.batch(per_view_triplets(3, seed=8))
+    expected = bb.embed_fused(batch)
+    with ThreadPoolExecutor(2) as pool:
+        outs = list(pool.map(lambda lane: lane(batch), lanes))
+    for out in outs:
+        np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+    with pytest.raises(InvalidInputError):
+        lanes[0](batch[:, :2])  # the lanes check their input like embed_fused
+
+
+def test_torch_runtimes_have_no_lanes(eager: Backbone) -> None:
+    assert eager.single_thread_lanes(2) == []
 
 
 @pytest.mark.skipif(not cpu_computes_bf16(), reason="this CPU has no bfloat16 instructions")
@@ -177,7 +237,7 @@ def test_backbone_identity_matches_a_built_backbone_without_building_one(eager: 
         1280,
     )
     int8, _ = backbone_identity(preprocessing=PREPROCESSING, runtime="onnxruntime-int8-static")
-    assert int8 == f"{eager.identity}:runtime=onnxruntime-int8-static"
+    assert int8 == f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1"
     default, _ = backbone_identity()  # views' preprocessing identity, as build_backbone
     assert default == build_backbone(runtime="eager").identity
     with pytest.raises(BackboneUnavailableError, match="unknown backbone runtime"):
