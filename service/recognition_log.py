@@ -199,20 +199,22 @@ class RecognitionLog:
                 (r, pack_views(r.originals) if r.originals is not None else r.triplet.to_png())
                 for r in batch
             ]
+            new = [
+                recognition_repository.NewRecognition(
+                    recognition_id=r.recognition_id,
+                    features=encode_features(r.features),
+                    feature_dim=int(r.features.shape[0]),
+                    feature_identity=r.feature_identity,
+                    views_png=png,
+                    label=r.label,
+                    confidence=r.confidence,
+                    model_version=r.model_version,
+                    known=r.known,
+                )
+                for r, png in rows
+            ]
             with self.sessions.begin() as session:
-                for r, png in rows:
-                    recognition_repository.add(
-                        session,
-                        recognition_id=r.recognition_id,
-                        features=encode_features(r.features),
-                        feature_dim=int(r.features.shape[0]),
-                        feature_identity=r.feature_identity,
-                        views_png=png,
-                        label=r.label,
-                        confidence=r.confidence,
-                        model_version=r.model_version,
-                        known=r.known,
-                    )
+                recognition_repository.add_many(session, new)
         except Exception as exc:  # a recognition must never fail or stop on its store
             self.healthy = False
             if isinstance(exc, StorageError):

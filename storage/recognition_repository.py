@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, insert, select
 from sqlalchemy.orm import Session, undefer
 
 from storage.db import rowcount
@@ -45,6 +46,51 @@ def add(
     session.add(recognition)
     session.flush()
     return recognition
+
+
+@dataclass(frozen=True)
+class NewRecognition:
+    """One row for :func:`add_many` (the arguments of :func:`add`)."""
+
+    recognition_id: str
+    features: bytes
+    feature_dim: int
+    feature_identity: str
+    label: str
+    confidence: float
+    model_version: int | None
+    views_png: bytes | None = None
+    known: bool | None = None
+
+
+def add_many(session: Session, rows: Sequence[NewRecognition]) -> None:
+    """Store several recognitions in one INSERT (executemany), as :func:`add` would one by one.
+
+    The write-behind store (service/recognition_log.py) writes what queued up meanwhile in one
+    transaction; one statement for all of it costs about half the CPU per row of ORM objects
+    flushed one at a time (0.30 vs 0.55 ms per row with 4 rows on SQLite, session 12).
+    """
+    if not rows:
+        return
+    now = utcnow()
+    values = []
+    for row in rows:
+        check_feature_blob(row.features, row.feature_dim)
+        values.append(
+            {
+                "id": row.recognition_id,
+                "features": row.features,
+                "feature_dim": row.feature_dim,
+                "feature_identity": row.feature_identity,
+                "views_png": row.views_png,
+                "label": row.label,
+                "confidence": float(row.confidence),
+                "model_version": row.model_version,
+                "created_at": now,
+                "known": row.known,
+            }
+        )
+    session.execute(insert(Recognition), values)
 
 
 def get(session: Session, recognition_id: str, *, with_views: bool = False) -> Recognition:

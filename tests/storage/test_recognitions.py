@@ -89,3 +89,53 @@ def test_prune_with_keep_last_zero_and_nothing_old(session_factory: sessionmaker
         recognition_repository.get(session, new)
         with pytest.raises(NotFoundError):
             recognition_repository.get(session, old)
+
+
+def test_add_many_stores_every_row_as_add_would(session_factory: sessionmaker[Session]) -> None:
+    vectors = [np.full(3, float(i), dtype=np.float32) for i in range(3)]
+    with session_factory.begin() as session:
+        version = add_one_version(session)
+        recognition_repository.add_many(
+            session,
+            [
+                recognition_repository.NewRecognition(
+                    recognition_id=f"00000000-0000-4000-8000-00000000000{i}",
+                    features=encode_features(v),
+                    feature_dim=3,
+                    feature_identity=IDENTITY,
+                    label=f"obj{i}",
+                    confidence=0.25 * i,
+                    model_version=version if i else None,
+                    views_png=b"png%d" % i if i != 1 else None,
+                    known=i != 2,
+                )
+                for i, v in enumerate(vectors)
+            ],
+        )
+        recognition_repository.add_many(session, [])  # nothing to store: no statement
+    with session_factory() as session:
+        for i, v in enumerate(vectors):
+            got = recognition_repository.get(
+                session, f"00000000-0000-4000-8000-00000000000{i}", with_views=True
+            )
+            np.testing.assert_array_equal(decode_features(got.features, got.feature_dim), v)
+            assert (got.label, got.confidence, got.known) == (f"obj{i}", 0.25 * i, i != 2)
+            assert got.model_version == (version if i else None)
+            assert got.views_png == (b"png%d" % i if i != 1 else None)
+            assert got.created_at is not None and got.created_at.tzinfo is not None
+
+
+def test_add_many_refuses_a_features_blob_of_the_wrong_size(
+    session_factory: sessionmaker[Session],
+) -> None:
+    row = recognition_repository.NewRecognition(
+        recognition_id="00000000-0000-4000-8000-0000000000aa",
+        features=encode_features(np.ones(4, dtype=np.float32)),
+        feature_dim=5,
+        feature_identity=IDENTITY,
+        label="mug",
+        confidence=0.5,
+        model_version=None,
+    )
+    with session_factory.begin() as session, pytest.raises(Exception, match="feature"):
+        recognition_repository.add_many(session, [row])
