@@ -38,6 +38,7 @@ import functools
 import hashlib
 import importlib
 import io
+import platform
 import tempfile
 import threading
 import warnings
@@ -331,6 +332,28 @@ def cpu_computes_bf16() -> bool:
     except Exception:  # no CPU plugin on this build: OpenVINO cannot run here at all
         return False
     return "BF16" in capabilities
+
+
+@functools.cache
+def cpu_int8_kernels() -> str:
+    """How ONNX Runtime's int8 convolutions add up products on this CPU, as named in the
+    identity of static int8 features.
+
+    "vnni" where an x86 CPU has AVX-512 VNNI or AVX-VNNI: exact 32-bit sums. "avx2" on other
+    x86 CPUs: pairs of uint8 x int8 products are first summed in saturating 16 bits
+    (VPMADDUBSW), so a large activation against a large weight can clip, and the features are
+    not the ones a VNNI machine computes (ONNX Runtime's quantisation guide says as much).
+    Elsewhere the machine name (``platform.machine()``), one class per architecture.
+    """
+    machine = platform.machine().lower()
+    if machine not in ("x86_64", "amd64", "i386", "i686"):
+        return machine or "unknown"
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as info:
+            flags = next((line for line in info if line.startswith("flags")), "").split()
+    except OSError:
+        return "avx2"  # cannot tell: assume the saturating kind, the one that differs
+    return "vnni" if {"avx512_vnni", "avx_vnni"} & set(flags) else "avx2"
 
 
 def _unknown_runtime(runtime: str) -> BackboneUnavailableError:
@@ -914,14 +937,19 @@ def _runtime_identity(runtime: str | None, calibration: torch.Tensor | None = No
     """The identity suffix of a runtime that changes the features ("" for one that does not).
 
     Static int8 computes another function for other calibration views: the default set is
-    named (``calibration=shapes-v1``), a caller's own views by a digest of their values.
+    named (``calibration=shapes-v1``), a caller's own views by a digest of their values; and
+    on another kind of integer kernel (``kernels=vnni``, :func:`cpu_int8_kernels`).
     """
     if runtime is None or not RUNTIMES[runtime].changes_features:
         return ""
-    if runtime == "onnxruntime-int8-static" and calibration is not None:
+    if runtime != "onnxruntime-int8-static":
+        return f":runtime={RUNTIMES[runtime].identity_tag or runtime}"
+    kernels = f":kernels={cpu_int8_kernels()}"
+    if calibration is not None:
         values = calibration.detach().float().contiguous().numpy().tobytes()
-        return f":runtime={runtime}:calibration=sha256-{hashlib.sha256(values).hexdigest()[:16]}"
-    return f":runtime={RUNTIMES[runtime].identity_tag or runtime}"
+        digest = hashlib.sha256(values).hexdigest()[:16]
+        return f":runtime={runtime}:calibration=sha256-{digest}{kernels}"
+    return f":runtime={RUNTIMES[runtime].identity_tag}{kernels}"
 
 
 def _base_identity(name: str, digest: str, preprocessing: str) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from models.backbone import (
     backbone_identity,
     build_backbone,
     cpu_computes_bf16,
+    cpu_int8_kernels,
     identity_equivalent_runtime,
     resolve_runtime,
 )
@@ -73,7 +75,10 @@ def test_static_int8_changes_the_features_and_so_the_identity(eager: Backbone) -
 
 def test_static_int8_calibrates_on_rendered_shapes_by_default(eager: Backbone) -> None:
     bb = build_backbone(preprocessing=PREPROCESSING, runtime="onnxruntime-int8-static")
-    assert bb.identity == f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1"
+    assert bb.identity == (
+        f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1"
+        f":kernels={cpu_int8_kernels()}"
+    )
     # The default calibration views are real rendered inputs (depth views of shapes, mostly
     # background), deterministic, and what the fusion feeds the network.
     calibration = _calibration_views(128, bb.fusion)
@@ -92,6 +97,37 @@ def test_static_int8_calibrates_on_rendered_shapes_by_default(eager: Backbone) -
     )
     ref = eager.embed(x)
     assert cosine(bb.embed(x), ref).mean() > cosine(rand.embed(x), ref).mean()
+
+
+def test_int8_kernels_name_the_integer_arithmetic_of_this_cpu(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import models.backbone as backbone
+
+    def kernels(machine: str, flags: str | None) -> str:
+        cpuinfo = tmp_path / "cpuinfo"
+        if flags is None:
+            cpuinfo.unlink(missing_ok=True)
+        else:
+            cpuinfo.write_text(f"processor\t: 0\nflags\t\t: {flags}\n")
+        real_open = open
+        monkeypatch.setattr(backbone.platform, "machine", lambda: machine)
+        monkeypatch.setattr(
+            "builtins.open",
+            lambda path, *a, **k: real_open(cpuinfo if path == "/proc/cpuinfo" else path, *a, **k),
+        )
+        backbone.cpu_int8_kernels.cache_clear()
+        try:
+            return backbone.cpu_int8_kernels()
+        finally:
+            monkeypatch.undo()
+            backbone.cpu_int8_kernels.cache_clear()
+
+    assert kernels("x86_64", "fpu avx2 avx512f avx512_vnni") == "vnni"
+    assert kernels("x86_64", "fpu avx2 avx_vnni") == "vnni"
+    assert kernels("x86_64", "fpu avx2 avx512f avx512bw") == "avx2"  # saturating pairs
+    assert kernels("x86_64", None) == "avx2"  # unknown: the kind that differs
+    assert kernels("aarch64", None) == "aarch64"
 
 
 def rendered_triplets(n: int) -> list[ViewTriplet]:
@@ -237,7 +273,10 @@ def test_backbone_identity_matches_a_built_backbone_without_building_one(eager: 
         1280,
     )
     int8, _ = backbone_identity(preprocessing=PREPROCESSING, runtime="onnxruntime-int8-static")
-    assert int8 == f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1"
+    assert int8 == (
+        f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1"
+        f":kernels={cpu_int8_kernels()}"
+    )
     default, _ = backbone_identity()  # views' preprocessing identity, as build_backbone
     assert default == build_backbone(runtime="eager").identity
     with pytest.raises(BackboneUnavailableError, match="unknown backbone runtime"):
