@@ -22,7 +22,8 @@ instead of one call at a time on all threads: on 2 cores shared with the request
 two-thread call's threads wait for each other at every layer, and a one-thread call keeps its
 core. A lone request still runs inline on the full backbone (all threads: the lowest latency),
 and queued requests wait while as many calls as there are lanes run. With one lane (the
-default where the backbone cannot be copied) nothing changes from the description above.
+service default, ``DEN3D_BACKBONE_LANES=1``: more lanes measured no gain on 2 cores, README)
+nothing changes from the description above.
 
 How long the batching thread waits for company is adaptive, so one client pays nothing (with
 several lanes a free lane never waits: it takes what is queued):

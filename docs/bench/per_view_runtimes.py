@@ -12,7 +12,7 @@ of ``embed_triplets`` at batch 1 and 8, next to issue 14's yardstick (stacked fp
 the same loop.
 
 Static int8 is built twice: as ``den3d serve`` builds it (``DEN3D_BACKBONE_RUNTIME=
-onnxruntime-int8-static``, no calibration data: seeded random views) and calibrated on the
+onnxruntime-int8-static``: calibrated on rendered synthetic shapes) and calibrated on the
 views of 32 train triplets.
 
     .venv/bin/python docs/bench/per_view_runtimes.py [REPEATS] [coil-20|coil-100] [RUNTIME,..]
@@ -77,7 +77,7 @@ def main(repeats: int, dataset: str, runtimes: list[str]) -> None:
         "fp32 (default)": build_backbone(runtime="onnxruntime", fusion=FUSION)
     }
     for runtime in runtimes:
-        served = "int8-static, as served (random calibration)"
+        served = "int8-static, as served (calibrated on rendered shapes)"
         configs[served if runtime == "onnxruntime-int8-static" else runtime] = build_backbone(
             runtime=runtime, fusion=FUSION
         )

@@ -124,3 +124,21 @@ def test_close_drains_every_lane_and_later_calls_run_inline() -> None:
     assert not any(t.is_alive() for t in threading.enumerate() if t.name.startswith("den3d-micro"))
     features, stats = batcher.embed(views(1, 99))
     assert features.shape == (1, 3) and stats.queue_ms == 0
+
+
+def test_the_service_asks_for_lanes_only_when_configured() -> None:
+    from models.backbone import build_backbone
+    from service.core import backbone_lanes
+    from service.settings import Settings
+
+    threads = torch.get_num_threads()
+    try:
+        bb = build_backbone(image_size=128, runtime="onnxruntime", num_threads=1)
+        assert backbone_lanes(bb, Settings()) == []  # default: one call at a time, as before
+        assert len(backbone_lanes(bb, Settings(backbone_lanes=3))) == 3
+        no_batching = Settings(backbone_lanes=3, batch_max_size=1)
+        assert backbone_lanes(bb, no_batching) == []
+        eager = build_backbone(image_size=128, runtime="eager", num_threads=1)
+        assert backbone_lanes(eager, Settings(backbone_lanes=2)) == []  # torch: one pool
+    finally:
+        torch.set_num_threads(threads)
