@@ -67,8 +67,9 @@ def add_many(session: Session, rows: Sequence[NewRecognition]) -> None:
     """Store several recognitions in one INSERT (executemany), as :func:`add` would one by one.
 
     The write-behind store (service/recognition_log.py) writes what queued up meanwhile in one
-    transaction; one statement for all of it costs about half the CPU per row of ORM objects
-    flushed one at a time (0.30 vs 0.55 ms per row with 4 rows on SQLite, session 12).
+    transaction; one statement for all of it costs less CPU per row than ORM objects flushed
+    one at a time (0.27-0.30 vs 0.46-0.50 ms per row with 4 rows on SQLite, session 12:
+    ``docs/bench/recognition_insert_cost.py``).
     """
     if not rows:
         return
