@@ -248,8 +248,6 @@ class Runtime:
     """True when the features differ beyond float rounding: the identity then names the runtime."""
     requires: str | None = None
     """The pip packages it needs beyond torch, for error messages."""
-    identity_tag: str | None = None
-    """What the feature identity calls it when ``changes_features`` (default: its name)."""
 
 
 DEFAULT_RUNTIME: Final = "channels-last"
@@ -282,9 +280,6 @@ RUNTIMES: Final[dict[str, Runtime]] = {
         "(by default the views of rendered synthetic shapes: _calibration_views)",
         changes_features=True,
         requires="onnxruntime onnx",
-        # Until session 12 it was calibrated on seeded random views, which computes other
-        # features under the bare name: a store of those must not meet these.
-        identity_tag=f"onnxruntime-int8-static:calibration={_CALIBRATION_NAME}",
     ),
     "openvino": Runtime(
         "OpenVINO CPU plugin, float32 inference precision, compiled from the same ONNX export",
@@ -423,7 +418,6 @@ class Backbone:
         if self.channels_last:
             # Module.to's stubs omit memory_format, which it accepts.
             self.network = self.network.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        self._calibration = calibration
         self._forward = self._build_runtime(calibration)
         self._warm_up()
 
@@ -435,18 +429,13 @@ class Backbone:
         Raises :class:`InvalidInputError` (a ``ValueError``) on any other input.
         Safe to call from several threads at once (torch modules and ONNX Runtime sessions are).
         """
-        return self._embed_with(self._forward, batch)
-
-    def _embed_with(
-        self, forward: Callable[[torch.Tensor], np.ndarray], batch: torch.Tensor
-    ) -> np.ndarray:
         self._check_batch(batch)
         x = batch.detach().to(device="cpu", dtype=torch.float32)
         out = np.empty((x.shape[0], self.feature_dim), dtype=np.float32)
         with torch.inference_mode():
             for start in range(0, x.shape[0], self.batch_size):
                 chunk = x[start : start + self.batch_size]
-                out[start : start + chunk.shape[0]] = forward(chunk)
+                out[start : start + chunk.shape[0]] = self._forward(chunk)
         return out
 
     def embed_fused(self, batch: torch.Tensor) -> np.ndarray:
@@ -456,31 +445,6 @@ class Backbone:
         inputs go through :meth:`embed` together and are pooled per triplet. Raises
         :class:`InvalidInputError` on any other shape.
         """
-        return self._embed_fused_with(self._forward, batch)
-
-    def single_thread_lanes(self, count: int) -> list[Callable[[torch.Tensor], np.ndarray]]:
-        """``count`` functions like :meth:`embed_fused`, each on its own one-thread runtime.
-
-        For callers that run backbone calls side by side (the service's micro-batcher under
-        concurrency): two one-thread calls on two cores keep both busy with no barrier between
-        them, where one two-thread call's threads wait for each other after every layer, and on
-        cores shared with request threads that wait is where a core idles. Each lane computes
-        the same function as :meth:`embed_fused` (the same exported or compiled model; only the
-        thread count differs). Empty for the torch runtimes, whose thread count is process-wide.
-        """
-        if count <= 0 or not (
-            self.runtime.startswith("onnxruntime") or self.runtime.startswith("openvino")
-        ):
-            return []
-        lanes: list[Callable[[torch.Tensor], np.ndarray]] = []
-        for _ in range(count):
-            forward = self._build_runtime(self._calibration, threads=1)
-            lanes.append(functools.partial(self._embed_fused_with, forward))
-        return lanes
-
-    def _embed_fused_with(
-        self, forward: Callable[[torch.Tensor], np.ndarray], batch: torch.Tensor
-    ) -> np.ndarray:
         views = self.fusion.views_per_triplet
         side = self.image_size
         if (
@@ -493,7 +457,7 @@ class Backbone:
                 f"got {_describe(batch)}"
             )
         count = int(batch.shape[0])
-        flat = self._embed_with(forward, batch.reshape(count * views, 3, side, side))
+        flat = self.embed(batch.reshape(count * views, 3, side, side))
         return self.fusion.pool(flat, count)
 
     def embed_triplets(self, triplets: Sequence[ViewTriplet]) -> np.ndarray:
@@ -537,12 +501,9 @@ class Backbone:
                 )
 
     def _build_runtime(
-        self, calibration: torch.Tensor | None, threads: int | None = None
+        self, calibration: torch.Tensor | None
     ) -> Callable[[torch.Tensor], np.ndarray]:
-        """The function (B, 3, S, S) NCHW float32 -> (B, feature_dim) array for this runtime.
-
-        ``threads``: the ONNX Runtime / OpenVINO thread count (default torch's setting).
-        """
+        """The function (B, 3, S, S) NCHW float32 -> (B, feature_dim) array for this runtime."""
         net = self.network
         probe = torch.zeros(1, 3, self.image_size, self.image_size)
         if self.runtime == "eager":
@@ -563,10 +524,9 @@ class Backbone:
                 return out
 
             return run_channels_last
-        threads = threads or torch.get_num_threads()
         if self.runtime.startswith("openvino"):
-            return self._openvino_model(threads)
-        return self._onnxruntime_session(calibration, threads)
+            return self._openvino_model()
+        return self._onnxruntime_session(calibration)
 
     def _runtime_module(self, module: str, what: str) -> Any:
         """``import module`` for this runtime, or an error naming the packages to install."""
@@ -578,7 +538,7 @@ class Backbone:
                 f"pip install {RUNTIMES[self.runtime].requires}"
             ) from exc
 
-    def _openvino_model(self, threads: int) -> Callable[[torch.Tensor], np.ndarray]:
+    def _openvino_model(self) -> Callable[[torch.Tensor], np.ndarray]:
         """An OpenVINO compiled model of the ONNX export; one infer request per calling thread.
 
         bfloat16 is only what the runtime's name says where the CPU computes it: elsewhere
@@ -592,7 +552,7 @@ class Backbone:
                 "backbone runtime 'openvino-bf16' needs a CPU with bfloat16 instructions "
                 "(AMX or AVX-512 BF16), which this one lacks; use 'onnxruntime' or 'openvino'"
             )
-        model = self._onnx_model(None)
+        model = _export_onnx(self.network, self.image_size, self.runtime)
         core = ov.Core()
         try:
             # ONNX Runtime's threads follow torch's setting, and so do OpenVINO's.
@@ -600,7 +560,7 @@ class Backbone:
                 core.read_model(model=model, weights=b""),
                 "CPU",
                 {
-                    "INFERENCE_NUM_THREADS": threads,
+                    "INFERENCE_NUM_THREADS": torch.get_num_threads(),
                     "INFERENCE_PRECISION_HINT": precision,
                     "PERFORMANCE_HINT": "LATENCY",
                 },
@@ -621,28 +581,16 @@ class Backbone:
 
         return run_request
 
-    def _onnx_model(self, calibration: torch.Tensor | None) -> bytes:
-        """The exported (and for int8 runtimes quantised) model, made once per backbone: every
-        session of it (:meth:`single_thread_lanes`) computes the same function."""
-        cached: bytes | None = getattr(self, "_exported", None)
-        if cached is None:
-            cached = _export_onnx(self.network, self.image_size, self.runtime)
-            if self.runtime.startswith("onnxruntime") and self.runtime != "onnxruntime":
-                cached = _quantize_onnx(
-                    cached, self.runtime, calibration, self.image_size, self.fusion
-                )
-            self._exported = cached
-        return cached
-
     def _onnxruntime_session(
-        self, calibration: torch.Tensor | None, threads: int
+        self, calibration: torch.Tensor | None
     ) -> Callable[[torch.Tensor], np.ndarray]:
         ort = self._runtime_module("onnxruntime", "ONNX Runtime")
-        model = self._onnx_model(calibration)
+        model = _export_onnx(self.network, self.image_size, self.runtime)
+        if self.runtime != "onnxruntime":
+            model = _quantize_onnx(model, self.runtime, calibration, self.image_size, self.fusion)
         options = ort.SessionOptions()
-        # ORT sizes its own thread pool; by default it follows torch's setting so num_threads
-        # means the same.
-        options.intra_op_num_threads = threads
+        # ORT sizes its own thread pool; follow torch's setting so num_threads means the same.
+        options.intra_op_num_threads = torch.get_num_threads()
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         # No spin-waiting between calls: on 2 shared cores (API threads, the learning worker)
@@ -707,10 +655,10 @@ def _calibration_views(image_size: int, fusion: ViewFusion) -> torch.Tensor:
 
     The views of rendered synthetic shapes (:mod:`models.evaluation.synthetic`, instances that
     its datasets never use), through ``fusion``, so each input looks like what the service
-    feeds the network: deterministic, nothing downloaded, no user data. Calibrating on them
-    instead of uniform random views brought the mean cosine of per-view int8 features to
-    float32's from 0.968 to 0.992 on COIL-100, as close as calibrating on COIL-100's own
-    training views (README, Performance).
+    feeds the network: deterministic, nothing downloaded, no user data. Calibrated on them
+    instead of uniform random views, per-view int8 features of COIL-100's test viewpoints came
+    within a lowest cosine of 0.977 of float32's instead of 0.916, as close as when calibrated
+    on COIL-100's training views (docs/evaluation/ablation.md, session 12).
     """
     from models.evaluation.synthetic import FAMILIES, instance_points
     from models.views import ViewTriplet
@@ -936,20 +884,22 @@ def backbone_identity(
 def _runtime_identity(runtime: str | None, calibration: torch.Tensor | None = None) -> str:
     """The identity suffix of a runtime that changes the features ("" for one that does not).
 
-    Static int8 computes another function for other calibration views: the default set is
-    named (``calibration=shapes-v1``), a caller's own views by a digest of their values; and
-    on another kind of integer kernel (``kernels=vnni``, :func:`cpu_int8_kernels`).
+    Static int8 computes another function for other calibration views and on another kind of
+    integer kernel, so its suffix names both: the default views (``calibration=shapes-v1``;
+    until session 12 it was calibrated on random views under the bare runtime name, and a store
+    of those must not meet these) or a digest of the caller's own, and ``kernels=``
+    :func:`cpu_int8_kernels`.
     """
     if runtime is None or not RUNTIMES[runtime].changes_features:
         return ""
     if runtime != "onnxruntime-int8-static":
-        return f":runtime={RUNTIMES[runtime].identity_tag or runtime}"
-    kernels = f":kernels={cpu_int8_kernels()}"
-    if calibration is not None:
+        return f":runtime={runtime}"
+    if calibration is None:
+        views = _CALIBRATION_NAME
+    else:
         values = calibration.detach().float().contiguous().numpy().tobytes()
-        digest = hashlib.sha256(values).hexdigest()[:16]
-        return f":runtime={runtime}:calibration=sha256-{digest}{kernels}"
-    return f":runtime={RUNTIMES[runtime].identity_tag}{kernels}"
+        views = f"sha256-{hashlib.sha256(values).hexdigest()[:16]}"
+    return f":runtime={runtime}:calibration={views}:kernels={cpu_int8_kernels()}"
 
 
 def _base_identity(name: str, digest: str, preprocessing: str) -> str:

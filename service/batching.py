@@ -15,18 +15,7 @@ callers lead batches in turn, with no batching thread, was measured too: it lost
 throughput at 8 clients, because the next leader had to win the GIL from the threads just
 answered before the next backbone call could start.)
 
-**Lanes.** The batching thread can be several (``lanes``: one embed function each, in the
-service one-thread copies of the backbone, :meth:`models.backbone.Backbone.single_thread_lanes`).
-Under concurrency up to that many backbone calls then run side by side, each on one thread,
-instead of one call at a time on all threads: on 2 cores shared with the request threads, a
-two-thread call's threads wait for each other at every layer, and a one-thread call keeps its
-core. A lone request still runs inline on the full backbone (all threads: the lowest latency),
-and queued requests wait while as many calls as there are lanes run. With one lane (the
-service default, ``DEN3D_BACKBONE_LANES=1``: more lanes measured no gain on 2 cores, README)
-nothing changes from the description above.
-
-How long the batching thread waits for company is adaptive, so one client pays nothing (with
-several lanes a free lane never waits: it takes what is queued):
+How long the batching thread waits for company is adaptive, so one client pays nothing:
 
 * it never waits longer than ``max_wait_ms`` after the first queued request;
 * it waits only while fewer requests are queued than were in flight together during the previous
@@ -45,7 +34,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
@@ -84,14 +73,7 @@ class MicroBatcher:
     still batching whatever queued up while the previous batch ran).
     """
 
-    def __init__(
-        self,
-        embed_fn: EmbedFn,
-        *,
-        max_size: int,
-        max_wait_ms: float,
-        lanes: Sequence[EmbedFn] = (),
-    ) -> None:
+    def __init__(self, embed_fn: EmbedFn, *, max_size: int, max_wait_ms: float) -> None:
         if max_wait_ms < 0:
             raise ValueError(f"max_wait_ms must be >= 0, got {max_wait_ms}")
         self._embed_fn = embed_fn
@@ -103,22 +85,13 @@ class MicroBatcher:
         self._in_flight = 0  # submitted and not yet answered
         self._peak_in_flight = 0  # the most in flight at once since the last batch started
         self._expected = 1  # how many requests the next batch waits for (adaptive)
-        self._running = 0  # backbone calls running now (inline or batches)
-        # One batching thread per lane; with none given, one thread runs embed_fn itself.
-        self._lanes: list[EmbedFn] = list(lanes) or [embed_fn]
-        self._threads: list[threading.Thread] = []
+        self._busy = False  # a backbone call (inline or a batch) is running
+        self._thread: threading.Thread | None = None
         if self.enabled:
-            for i, lane in enumerate(self._lanes):
-                thread = threading.Thread(
-                    target=self._run, args=(lane,), name=f"den3d-micro-batcher-{i}", daemon=True
-                )
-                thread.start()
-                self._threads.append(thread)
-
-    @property
-    def lanes(self) -> int:
-        """Backbone calls that may run side by side (one per batching thread)."""
-        return len(self._lanes)
+            self._thread = threading.Thread(
+                target=self._run, name="den3d-micro-batcher", daemon=True
+            )
+            self._thread.start()
 
     @property
     def enabled(self) -> bool:
@@ -137,9 +110,9 @@ class MicroBatcher:
             if not closed:
                 self._in_flight += 1
                 self._peak_in_flight = max(self._peak_in_flight, self._in_flight)
-                inline = not self._running and not self._queue
+                inline = not self._busy and not self._queue
                 if inline:
-                    self._running += 1  # the batching threads wait for this call
+                    self._busy = True  # the batching thread waits for this call
                 else:
                     self._queue.append(request)
                     self._cond.notify_all()
@@ -151,7 +124,7 @@ class MicroBatcher:
                     return self._direct(views)
                 finally:
                     with self._cond:
-                        self._running -= 1
+                        self._busy = False
                         if self._queue:
                             self._cond.notify_all()  # company arrived meanwhile: its turn
             return request.future.result()
@@ -164,12 +137,9 @@ class MicroBatcher:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
-        deadline = time.monotonic() + timeout_s
-        for thread in self._threads:
-            if thread is threading.current_thread():
-                continue
-            thread.join(max(0.0, deadline - time.monotonic()))
-            if thread.is_alive():
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
                 log.warning("micro-batcher thread did not stop within %.0f s", timeout_s)
 
     # ------------------------------------------------------------------ internals
@@ -181,19 +151,17 @@ class MicroBatcher:
         out = self._embed_fn(views)
         return out, BatchStats(int(views.shape[0]), 0.0, (time.perf_counter() - t0) * 1000)
 
-    def _run(self, lane: EmbedFn) -> None:
+    def _run(self) -> None:
         try:
             while True:
                 batch = self._next_batch()
                 if batch is None:
                     return
                 try:
-                    self._execute(batch, lane)
+                    self._execute(batch)
                 finally:
                     with self._cond:
-                        self._running -= 1
-                        if self._queue:
-                            self._cond.notify_all()
+                        self._busy = False
         finally:
             # Whatever stopped the thread, nobody may be left waiting on it.
             with self._cond:
@@ -206,18 +174,15 @@ class MicroBatcher:
     def _next_batch(self) -> list[_Request] | None:
         """Wait for work; gather a batch; None once closed and drained."""
         with self._cond:
-            while not self._queue or self._running >= len(self._lanes):
+            while not self._queue or self._busy:
                 if self._closed and not self._queue:
                     return None
                 self._cond.wait()
             # Only wait for company that the recent past says is coming, and never past the
-            # first request's deadline. With several lanes nobody waits: a lane that is free
-            # now is worth more than a fuller batch (a batch of 8 triplets costs about 8 of 1
-            # per view on one thread; README, Performance).
+            # first request's deadline.
             deadline = self._queue[0].submitted + self.max_wait_s
             while (
-                len(self._lanes) == 1
-                and not self._closed
+                not self._closed
                 and self._rows(self._queue) < self.max_size
                 and len(self._queue) < self._expected
             ):
@@ -235,25 +200,25 @@ class MicroBatcher:
                 rows += n
             self._expected = max(1, min(self.max_size, self._peak_in_flight))
             self._peak_in_flight = self._in_flight
-            self._running += 1  # no inline call starts while this batch runs
+            self._busy = True  # no inline call starts while this batch runs
             return batch
 
     @staticmethod
     def _rows(requests: list[_Request]) -> int:
         return sum(int(r.views.shape[0]) for r in requests)
 
-    def _execute(self, batch: list[_Request], lane: EmbedFn) -> None:
+    def _execute(self, batch: list[_Request]) -> None:
         started = time.perf_counter()
         try:
             views = batch[0].views if len(batch) == 1 else torch.cat([r.views for r in batch])
-            features = lane(views)
+            features = self._embed_fn(views)
         except Exception as exc:
             if len(batch) == 1:
                 batch[0].future.set_exception(exc)
                 return
             # Isolate the error: each request alone, so only the faulty one fails.
             for request in batch:
-                self._execute([request], lane)
+                self._execute([request])
             return
         embed_ms = (time.perf_counter() - started) * 1000
         offset = 0

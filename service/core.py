@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -28,7 +27,7 @@ from models.den import validate_category_name
 from models.errors import ImageDecodeError, LearningError
 from models.views import ViewTriplet
 from service.admission import Admission
-from service.batching import EmbedFn, MicroBatcher
+from service.batching import MicroBatcher
 from service.catalog import Catalog, activate_version
 from service.changes import ChangeDesk
 from service.errors import Conflict, NotReadyError, Unavailable, Unprocessable
@@ -93,15 +92,6 @@ def _refuse_lookalike(session: Session, label: str) -> None:
             f"case, width or look-alike characters): teach {clash!r}, or pick a clearly "
             "different name"
         )
-
-
-def backbone_lanes(backbone: Backbone, settings: Settings) -> list[EmbedFn]:
-    """The micro-batcher's one-thread backbone lanes (``DEN3D_BACKBONE_LANES``); none when one
-    lane is asked for or batching is off, so the batching thread runs the backbone itself."""
-    count = settings.backbone_lanes or min(4, torch.get_num_threads())
-    if count <= 1 or settings.batch_max_size <= 1:
-        return []
-    return backbone.single_thread_lanes(count)
 
 
 @dataclass
@@ -210,7 +200,6 @@ class Den3dService:
             backbone.embed_fused,
             max_size=settings.batch_max_size,
             max_wait_ms=settings.batch_max_wait_ms,
-            lanes=backbone_lanes(backbone, settings),
         )
 
     def close(self) -> None:

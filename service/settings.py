@@ -78,12 +78,6 @@ class Settings(BaseSettings):
     batch_max_wait_ms: float = Field(5.0, ge=0.0, le=1000.0)
     """Longest a recognize waits for others to share its backbone call; only waits while
     recent traffic was concurrent, so a lone client never waits (0: never wait)."""
-    backbone_lanes: int = Field(1, ge=0, le=64)
-    """Backbone calls that run side by side under concurrent recognize traffic, each on one
-    thread (service/batching.py); a lone request still uses every backbone thread. 1 (the
-    default): one call at a time, on all threads; 0: as many as the backbone's threads, at
-    most 4 (onnxruntime and openvino runtimes; the torch ones always have 1). Opt-in: on 2
-    cores it served no more than one lane in three interleaved A/Bs (README, Performance)."""
     den_preset: Literal["fast", "paper"] = "fast"
     """Hyper-parameter preset of the head: bounded-cost 'fast' or the reference 'paper' values."""
     learn_seed: int = 0

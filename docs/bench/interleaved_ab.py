@@ -6,7 +6,8 @@ up; then each round measures the yardstick (one stacked image through ONNX Runti
 threads) and every server at each client count for SECONDS, the order reversed every other
 round. Prints each server's median over rounds, raw and as a ratio to the yardstick.
 
-    .venv/bin/python docs/bench/interleaved_ab.py 1,8 3 5 "" "DEN3D_BACKBONE_LANES=2"
+    .venv/bin/python docs/bench/interleaved_ab.py 1,8 3 5 "" \
+        "DEN3D_BACKBONE_RUNTIME=onnxruntime-int8-static"
 """
 
 from __future__ import annotations

@@ -141,27 +141,6 @@ def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
 
 
-@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
-def test_single_thread_lanes_compute_the_same_features_on_one_thread_each(
-    runtime: str,
-) -> None:
-    bb = build_backbone(preprocessing=PREPROCESSING, runtime=runtime, fusion="per-view-max-colour")
-    lanes = bb.single_thread_lanes(2)
-    assert len(lanes) == 2
-    batch = bb.fusion.batch(per_view_triplets(3, seed=8))
-    expected = bb.embed_fused(batch)
-    with ThreadPoolExecutor(2) as pool:
-        outs = list(pool.map(lambda lane: lane(batch), lanes))
-    for out in outs:
-        np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
-    with pytest.raises(InvalidInputError):
-        lanes[0](batch[:, :2])  # the lanes check their input like embed_fused
-
-
-def test_torch_runtimes_have_no_lanes(eager: Backbone) -> None:
-    assert eager.single_thread_lanes(2) == []
-
-
 @pytest.mark.skipif(not cpu_computes_bf16(), reason="this CPU has no bfloat16 instructions")
 def test_openvino_bf16_is_close_to_float32_but_a_different_identity(eager: Backbone) -> None:
     bb = build_backbone(preprocessing=PREPROCESSING, runtime="openvino-bf16", batch_size=2)

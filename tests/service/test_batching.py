@@ -173,7 +173,7 @@ def test_a_lone_client_does_not_wait_for_company(
 def test_size_0_or_1_disables_batching(size: int) -> None:
     fake = Recorder(cost_s=0.0)
     batcher = MicroBatcher(fake, max_size=size, max_wait_ms=50)
-    assert not batcher.enabled and not batcher._threads
+    assert not batcher.enabled and batcher._thread is None
     features, stats = batcher.embed(views(2, 0))
     assert features.shape == (2, 3) and stats.batch_size == 2 and fake.calls == [2]
     batcher.close()
@@ -193,7 +193,7 @@ def test_close_finishes_queued_work_and_later_calls_run_inline() -> None:
             done.append(f.result(timeout=30))  # no caller is left hanging
         closer.join(timeout=30)
     assert not closer.is_alive()
-    assert batcher._threads and not any(t.is_alive() for t in batcher._threads)
+    assert batcher._thread is not None and not batcher._thread.is_alive()
     for x, result in zip(inputs, done, strict=True):
         assert isinstance(result, tuple)
         np.testing.assert_array_equal(result[0], x.mean(dim=(2, 3)).numpy())

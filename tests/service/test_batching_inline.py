@@ -63,7 +63,7 @@ def test_requests_arriving_during_an_inline_call_are_batched_after_it_never_besi
         np.testing.assert_array_equal(features, x.mean(dim=(2, 3)).numpy())
     assert fake.calls[0] == ("caller_0", 1), fake.calls
     # ... queue for the batching thread, which runs them together once the inline call ends.
-    assert fake.calls[1:] == [("den3d-micro-batcher-0", 7)], fake.calls
+    assert fake.calls[1:] == [("den3d-micro-batcher", 7)], fake.calls
     assert fake.most_at_once == 1  # never two backbone calls at once
     batcher.close()
 
