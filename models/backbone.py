@@ -351,6 +351,16 @@ def cpu_int8_kernels() -> str:
     return "vnni" if {"avx512_vnni", "avx_vnni"} & set(flags) else "avx2"
 
 
+def int8_reduce_range(kernels: str) -> bool:
+    """Whether static int8 quantises its weights to 7 bits (ONNX Runtime's ``reduce_range``)
+    on CPUs of this :func:`cpu_int8_kernels` class: on "avx2", where a pair of uint8 x int8
+    products is summed in saturating 16 bits, 7-bit weights keep every pair sum in range
+    (255 x 64 x 2 < 32768). Measured on an AVX2-only AMD EPYC (`docs/bench/int8_weight_range.py`,
+    session 13): the lowest cosine of a COIL-100 test triplet's features to fp32 rose from
+    0.80 with 8-bit weights to 0.94. VNNI and other classes sum exactly and keep 8 bits."""
+    return kernels == "avx2"
+
+
 def _unknown_runtime(runtime: str) -> BackboneUnavailableError:
     known = ", ".join((AUTO_RUNTIME, *RUNTIMES))
     return BackboneUnavailableError(f"unknown backbone runtime {runtime!r}; known: {known}")
@@ -717,6 +727,7 @@ def _quantize_onnx(
                 per_channel=True,
                 activation_type=oq.QuantType.QUInt8,
                 weight_type=oq.QuantType.QInt8,
+                reduce_range=int8_reduce_range(cpu_int8_kernels()),
             )
         return quantized.read_bytes()
 
@@ -888,7 +899,8 @@ def _runtime_identity(runtime: str | None, calibration: torch.Tensor | None = No
     integer kernel, so its suffix names both: the default views (``calibration=shapes-v1``;
     until session 12 it was calibrated on random views under the bare runtime name, and a store
     of those must not meet these) or a digest of the caller's own, and ``kernels=``
-    :func:`cpu_int8_kernels`.
+    :func:`cpu_int8_kernels`, with ``weights=int7`` where :func:`int8_reduce_range` (until
+    session 13 an "avx2" store held 8-bit weights' features under the bare kernel name).
     """
     if runtime is None or not RUNTIMES[runtime].changes_features:
         return ""
@@ -899,7 +911,9 @@ def _runtime_identity(runtime: str | None, calibration: torch.Tensor | None = No
     else:
         values = calibration.detach().float().contiguous().numpy().tobytes()
         views = f"sha256-{hashlib.sha256(values).hexdigest()[:16]}"
-    return f":runtime={runtime}:calibration={views}:kernels={cpu_int8_kernels()}"
+    kernels = cpu_int8_kernels()
+    weights = ":weights=int7" if int8_reduce_range(kernels) else ""
+    return f":runtime={runtime}:calibration={views}:kernels={kernels}{weights}"
 
 
 def _base_identity(name: str, digest: str, preprocessing: str) -> str:

@@ -85,28 +85,49 @@ def main(repeats: int, dataset: str, runtimes: list[str]) -> None:
             configs["int8-static, calibrated on 32 train triplets"] = build_backbone(
                 runtime=runtime, fusion=FUSION, calibration=flat
             )
-    feats = {
-        name: (bb.embed_triplets(train), bb.embed_triplets(test)) for name, bb in configs.items()
-    }
-    ref_train, ref_test = feats["fp32 (default)"]
-    probe = ncm_fit(ref_train, train_y)
-    ref_pred = ncm_predict(probe, ref_test)
     print(f"{dataset}: {len(test)} test triplets, {len(set(test_y))} objects")
-    for name, (f_train, f_test) in feats.items():
-        pred = ncm_predict(probe, f_test)
-        own = ncm_predict(ncm_fit(f_train, train_y), f_test)
-        cos = np.sum(_unit(f_test) * _unit(ref_test), axis=1)
-        print(
-            f"{name:46s} agree {100 * np.mean(pred == ref_pred):6.2f} %  top-1 (fp32 probe) "
-            f"{100 * np.mean(pred == test_y):6.2f} %  top-1 (own probe) "
-            f"{100 * np.mean(own == test_y):6.2f} %  min cosine to fp32 {cos.min():.4f}"
-        )
+    report_agreement(configs, (train, train_y), (test, test_y))
     yardstick = build_backbone(runtime="onnxruntime", fusion="stacked")
     grey = [ViewTriplet.from_images(coil20_views(ROOT, o, 12)) for o in range(1, 9)]
     timed: dict[str, tuple[Backbone, list[ViewTriplet]]] = {
         "yardstick: stacked fp32": (yardstick, grey),
         **{name: (bb, test[:8]) for name, bb in configs.items()},
     }
+    time_interleaved(timed, repeats)
+    print(f"load average after: {os.getloadavg()}")
+
+
+def report_agreement(
+    configs: dict[str, Backbone],
+    train: tuple[list[ViewTriplet], np.ndarray],
+    test: tuple[list[ViewTriplet], np.ndarray],
+) -> None:
+    """Per configuration: top-1 agreement of an NCM probe fitted on the first (reference)
+    configuration's train features with the reference's test answers, that probe's top-1, the
+    top-1 of a probe re-fitted on the configuration's own features, and the lowest, 1st
+    percentile and mean cosine of a test triplet's features to the reference's."""
+    feats = {
+        name: (bb.embed_triplets(train[0]), bb.embed_triplets(test[0]))
+        for name, bb in configs.items()
+    }
+    ref_train, ref_test = next(iter(feats.values()))
+    probe = ncm_fit(ref_train, train[1])
+    ref_pred = ncm_predict(probe, ref_test)
+    for name, (f_train, f_test) in feats.items():
+        pred = ncm_predict(probe, f_test)
+        own = ncm_predict(ncm_fit(f_train, train[1]), f_test)
+        cos = np.sum(_unit(f_test) * _unit(ref_test), axis=1)
+        print(
+            f"{name:46s} agree {100 * np.mean(pred == ref_pred):6.2f} %  top-1 (fp32 probe) "
+            f"{100 * np.mean(pred == test[1]):6.2f} %  top-1 (own probe) "
+            f"{100 * np.mean(own == test[1]):6.2f} %  cosine to fp32: min {cos.min():.4f} "
+            f"p1 {np.percentile(cos, 1):.4f} mean {cos.mean():.4f}"
+        )
+
+
+def time_interleaved(timed: dict[str, tuple[Backbone, list[ViewTriplet]]], repeats: int) -> None:
+    """Median ``embed_triplets`` latency at batch 1 and 8, the configurations interleaved, each
+    beside the first entry (the yardstick) measured in the same loop."""
     for n in (1, 8):
         times: dict[str, list[float]] = {k: [] for k in timed}
         for bb, batch in timed.values():
@@ -116,11 +137,10 @@ def main(repeats: int, dataset: str, runtimes: list[str]) -> None:
                 t0 = time.perf_counter()
                 bb.embed_triplets(batch[:n])
                 times[key].append((time.perf_counter() - t0) * 1000)
-        base = statistics.median(times["yardstick: stacked fp32"])
+        base = statistics.median(next(iter(times.values())))
         for key, t in times.items():
             m = statistics.median(t)
             print(f"batch {n}: {key:46s} {m:8.2f} ms/call {m / base:5.2f}x yardstick")
-    print(f"load average after: {os.getloadavg()}")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from models.backbone import (
     cpu_computes_bf16,
     cpu_int8_kernels,
     identity_equivalent_runtime,
+    int8_reduce_range,
     resolve_runtime,
 )
 from models.errors import BackboneUnavailableError, InvalidInputError
@@ -28,6 +29,8 @@ from models.fusion import ViewFusion
 from models.views import ViewTriplet, stack_tensors
 
 PREPROCESSING = "test-views-v1:size=128"
+KERNELS = cpu_int8_kernels() + (":weights=int7" if int8_reduce_range(cpu_int8_kernels()) else "")
+"""The kernel part of this CPU's static int8 identity."""
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -76,8 +79,7 @@ def test_static_int8_changes_the_features_and_so_the_identity(eager: Backbone) -
 def test_static_int8_calibrates_on_rendered_shapes_by_default(eager: Backbone) -> None:
     bb = build_backbone(preprocessing=PREPROCESSING, runtime="onnxruntime-int8-static")
     assert bb.identity == (
-        f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1"
-        f":kernels={cpu_int8_kernels()}"
+        f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1:kernels={KERNELS}"
     )
     # The default calibration views are real rendered inputs (depth views of shapes, mostly
     # background), deterministic, and what the fusion feeds the network.
@@ -128,6 +130,37 @@ def test_int8_kernels_name_the_integer_arithmetic_of_this_cpu(
     assert kernels("x86_64", "fpu avx2 avx512f avx512bw") == "avx2"  # saturating pairs
     assert kernels("x86_64", None) == "avx2"  # unknown: the kind that differs
     assert kernels("aarch64", None) == "aarch64"
+
+
+def test_int8_weights_are_7_bit_where_pair_sums_saturate(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On "avx2" CPUs static int8 asks the quantiser for 7-bit weights, so that a pair of
+    uint8 x int8 products (summed in saturating 16 bits there) stays in range, and the identity
+    says so; VNNI and other CPUs keep 8-bit weights and the bare kernel name."""
+    from onnxruntime import quantization as oq
+
+    import models.backbone as backbone
+
+    assert [int8_reduce_range(k) for k in ("avx2", "vnni", "aarch64")] == [True, False, False]
+    assert 255 * 64 * 2 < 2**15 <= 255 * 128 * 2  # why 7 bits suffice and 8 do not
+    seen: list[bool] = []
+    real = oq.quantize_static
+
+    def spy(*args: object, **kwargs: object) -> None:
+        seen.append(bool(kwargs.get("reduce_range")))
+        real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(oq, "quantize_static", spy)
+    for name in ("avx2", "vnni"):
+        monkeypatch.setattr(backbone, "cpu_int8_kernels", lambda name=name: name)
+        bb = build_backbone(
+            preprocessing=PREPROCESSING,
+            runtime="onnxruntime-int8-static",
+            calibration=views(4, seed=6),
+        )
+        suffix = ":kernels=avx2:weights=int7" if name == "avx2" else ":kernels=vnni"
+        assert bb.identity.endswith(suffix)
+        assert backbone._runtime_identity("onnxruntime-int8-static").endswith(suffix)
+    assert seen == [True, False]
 
 
 def rendered_triplets(n: int) -> list[ViewTriplet]:
@@ -253,8 +286,7 @@ def test_backbone_identity_matches_a_built_backbone_without_building_one(eager: 
     )
     int8, _ = backbone_identity(preprocessing=PREPROCESSING, runtime="onnxruntime-int8-static")
     assert int8 == (
-        f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1"
-        f":kernels={cpu_int8_kernels()}"
+        f"{eager.identity}:runtime=onnxruntime-int8-static:calibration=shapes-v1:kernels={KERNELS}"
     )
     default, _ = backbone_identity()  # views' preprocessing identity, as build_backbone
     assert default == build_backbone(runtime="eager").identity
