@@ -109,10 +109,6 @@ class DenHyperParams:
     information the backbone features hold (docs/den.md). Not in the paper; the skip weights
     are not L1-penalised; selective retraining trains only the task's own rows of them (every
     row trains in the output-layer phase)."""
-    input_dropout: float = 0.0
-    """Share of input features dropped (inverted dropout) on the hidden layers' input in the
-    training mini-batches of selective retraining (the skip term reads the clean input). 0:
-    off. Not in the paper; a tuning option (docs/evaluation/ablation.md, session 13)."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -139,8 +135,6 @@ class DenHyperParams:
             raise ValueError("val_rows must be 'redrawn' or 'fixed'")
         if self.replay_categories is not None and self.replay_categories < 2:
             raise ValueError("replay_categories must be >= 2 or None")
-        if not 0.0 <= self.input_dropout < 1.0:
-            raise ValueError("input_dropout must be in [0, 1)")
         if self.select_mass is not None and not 0.0 < self.select_mass <= 1.0:
             raise ValueError("select_mass must be in (0, 1] or None")
 
@@ -223,7 +217,6 @@ _LATER_FIELDS: dict[str, Any] = {
     "val_rows": "redrawn",
     "select_mass": None,
     "replay_categories": None,
-    "input_dropout": 0.0,
 }
 """Fields added after head format v1 (issue 18), with the default an older head reads as."""
 

@@ -170,16 +170,10 @@ def _masked_forward(
             fixed_tr = cosines(data.x_train, head.wx)
             fixed_va = cosines(data.x_val, head.wx)
     frozen_wx = head.wx
-    drop = head.hparams.input_dropout
-    drop_gen = torch.Generator().manual_seed(head.hparams.seed + 7919)
 
     def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
         x = data.x_val if val else (data.x_train if idx is None else data.x_train[idx])
-        xh = x
-        if drop > 0 and idx is not None and not val:  # training mini-batches only
-            keep = torch.rand(x.shape, generator=drop_gen) >= drop
-            xh = x * keep / (1 - drop)
-        _, h2 = hidden(xh, params["w1"], params["b1"], params["w2"], params["b2"])
+        _, h2 = hidden(x, params["w1"], params["b1"], params["w2"], params["b2"])
         cos_x = None
         if partial is not None:
             rows, wx_rows = partial

@@ -83,23 +83,6 @@ def test_input_skip_head_learns_ten_categories() -> None:
     assert accuracy(head, test, ["c0", "c1", "c2"]) > 0.85
 
 
-def test_input_dropout_trains_another_head_deterministically_and_still_learns() -> None:
-    """``input_dropout`` drops input features of the hidden layers' training mini-batches: a
-    different head from the same seed, the same head twice, and one that still learns."""
-    train, test = clusters()
-
-    def learned(**kw: object) -> DenHead:
-        head = DenHead(DIM, skip_params(**kw))
-        learn_sequence(head, train, rehearse=True)
-        return head
-
-    plain, dropped, again = learned(), learned(input_dropout=0.5), learned(input_dropout=0.5)
-    assert dropped.to_bytes() == again.to_bytes()
-    assert dropped.to_bytes() != plain.to_bytes()
-    assert accuracy(dropped, test, list(train)) > 0.9
-    assert DenHead.from_bytes(dropped.to_bytes()).hparams.input_dropout == 0.5
-
-
 def test_inference_caches_normalised_outputs_and_follows_every_weight_change() -> None:
     import numpy as np
     import torch

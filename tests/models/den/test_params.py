@@ -19,7 +19,6 @@ def test_fields_added_later_are_written_only_when_set() -> None:
     """Heads that do not use val_rows / select_mass keep the bytes of the first format."""
     plain = DenHyperParams.paper().to_json()
     assert "val_rows" not in plain and "select_mass" not in plain
-    assert "input_dropout" not in plain
     set_ = DenHyperParams.paper(val_rows="fixed", select_mass=0.5)
     assert set_.to_json()["val_rows"] == "fixed" and set_.to_json()["select_mass"] == 0.5
     assert DenHyperParams.from_json(set_.to_json()) == set_
@@ -37,8 +36,6 @@ def test_fields_added_later_are_written_only_when_set() -> None:
         {"val_rows": "sometimes"},
         {"select_mass": 0.0},
         {"select_mass": 1.5},
-        {"input_dropout": 1.0},
-        {"input_dropout": -0.1},
     ],
 )
 def test_invalid_hyper_parameters_are_refused(bad: dict) -> None:
