@@ -12,7 +12,10 @@ triplet's features to fp32's, and interleaved median ``embed_triplets`` latency 
 beside issue 14's yardstick (stacked fp32). The weight range chosen here is the one this CPU's
 kernel class gets (``cpu_int8_kernels``); on a VNNI CPU both variants are measured all the same.
 
-    .venv/bin/python docs/bench/int8_weight_range.py [REPEATS]
+    .venv/bin/python docs/bench/int8_weight_range.py [REPEATS] [coil-100|coil-20]
+
+COIL-20 is the project's dev set (12 training and 12 other triplets per object there, as in
+``per_view_runtimes.py``).
 """
 
 from __future__ import annotations
@@ -43,17 +46,17 @@ def build_int8(reduce_range: bool) -> Backbone:
         backbone_module.int8_reduce_range = real
 
 
-def main(repeats: int) -> None:
+def main(repeats: int, dataset: str) -> None:
     torch.set_num_threads(2)
     print(f"load average before: {os.getloadavg()}; int8 kernels of this CPU: {cpu_int8_kernels()}")
-    train, train_y = triplets("coil-100", "train")
-    test, test_y = triplets("coil-100", "test")
+    train, train_y = triplets(dataset, "train")
+    test, test_y = triplets(dataset, "test")
     configs: dict[str, Backbone] = {
         "fp32": build_backbone(runtime="onnxruntime", fusion=FUSION),
         "int8, 8-bit weights": build_int8(False),
         "int8, 7-bit weights (reduce_range)": build_int8(True),
     }
-    print(f"coil-100: {len(test)} test triplets, {len(set(test_y))} objects")
+    print(f"{dataset}: {len(test)} test triplets, {len(set(test_y))} objects")
     report_agreement(configs, (train, train_y), (test, test_y))
     yardstick = build_backbone(runtime="onnxruntime", fusion="stacked")
     grey = [ViewTriplet.from_images(coil20_views(ROOT, o, 12)) for o in range(1, 9)]
@@ -64,4 +67,7 @@ def main(repeats: int) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 20)
+    main(
+        int(sys.argv[1]) if len(sys.argv) > 1 else 20,
+        sys.argv[2] if len(sys.argv) > 2 else "coil-100",
+    )
