@@ -68,8 +68,7 @@ def train_new_units(
         n2 = torch.relu(torch.cat([a1, n1], dim=1) @ w2n.T + b2n)
         if scale is not None:
             wo = torch.cat([head.wo[:, :o2], won], dim=1)
-            h = torch.cat([base, n2], dim=1)
-            return outputs(scale, h, wo, head.bo, x, head.wx, data.skip(idx, val))
+            return outputs(scale, torch.cat([base, n2], dim=1), wo, head.bo, x, head.wx)
         out = base @ head.wo[:, :o2].T + head.bo + n2 @ won.T
         return out + x @ head.wx.T if head.wx.shape[1] > 0 else out
 

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from models.den import expansion, phases, selection, serialization, whitening
+from models.den import expansion, phases, selection, serialization
 from models.den.network import accuracy, cosines, hidden, init_weights, outputs
 from models.den.params import DenHyperParams
 from models.den.reports import LearningReport
@@ -70,12 +70,6 @@ class DenHead:
         self.wx = torch.zeros((0, feature_dim if self.hparams.input_skip else 0))
         # True where a W2 connection exists; False for new-h1 -> old-h2 pairs (Algorithm 3).
         self.w2_mask = torch.ones((h2, h1), dtype=torch.bool)
-        # ``skip_whiten``: rows behind each class mean in ``wx``, the pooled within-class
-        # covariance and the rows behind it (models.den.whitening); empty when off.
-        d_white = feature_dim if self.hparams.skip_whiten is not None else 0
-        self.skip_n = torch.zeros(0)
-        self.skip_cov = torch.zeros((d_white, d_white))
-        self.skip_total = torch.zeros(1 if d_white else 0)
 
     # ------------------------------------------------------------------ basic properties
     @property
@@ -125,75 +119,35 @@ class DenHead:
             x = F.normalize(x, dim=1) * math.sqrt(self.feature_dim)
         return x
 
-    @property
-    def whitened(self) -> bool:
-        """The skip term is whitened (``skip_whiten``)."""
-        return self.hparams.skip_whiten is not None
-
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         _, h2 = hidden(x, self.w1, self.b1, self.w2, self.b2)
         scale = self.hparams.cosine_scale
         if scale is None or torch.is_grad_enabled():
-            cos_x = self.skip_cosines(x) if self.whitened else None
-            return outputs(scale, h2, self.wo, self.bo, x, self.wx, cos_x)
+            return outputs(scale, h2, self.wo, self.bo, x, self.wx)
         # Inference in cosine mode: the output and skip rows normalised once per weight
         # state, not on every call (at 1,000 categories that was most of a prediction).
-        wo_n, wx_n, white = self._normalised_outputs()
+        wo_n, wx_n = self._normalised_outputs()
         cos = F.normalize(h2, dim=1, eps=1e-8) @ wo_n.T
         if wx_n.shape[1] == 0:
             return scale * cos
-        xs = x @ white if white is not None else x
-        return (scale / 2) * (cos + F.normalize(xs, dim=1, eps=1e-8) @ wx_n.T)
+        return (scale / 2) * (cos + F.normalize(x, dim=1, eps=1e-8) @ wx_n.T)
 
-    def skip_cosines(self, x: torch.Tensor) -> torch.Tensor:
-        """The whitened skip term of prepared rows ``x`` (``skip_whiten`` only)."""
-        white = self._normalised_outputs()[2]
-        assert white is not None
-        return whitening.skip_cosines(x, self.wx, white)
-
-    def _normalised_outputs(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """``wo`` and ``wx`` with unit rows (``wx`` whitened first with ``skip_whiten``) and
-        the whitener (None when off), cached until one of the tensors behind them is replaced
-        or changed in place (the cache holds the tensors themselves, compared by identity,
-        and PyTorch's version counters)."""
-        sources = (self.wo, self.wx, self.skip_cov)
-        versions = tuple(t._version for t in sources)
+    def _normalised_outputs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``wo`` and ``wx`` with unit rows, cached until either tensor is replaced or changed
+        in place (the cache holds the tensors themselves, compared by identity, and PyTorch's
+        version counters)."""
+        wo, wx = self.wo, self.wx
         cached = self.__dict__.get("_normalised")
         if (
             cached is not None
-            and all(a is b for a, b in zip(cached[0], sources, strict=True))
-            and cached[1] == versions
+            and cached[0] is wo
+            and cached[1] is wx
+            and cached[2] == (wo._version, wx._version)
         ):
-            return cached[2]
-        wo, wx, cov = sources
-        white = None
-        if self.whitened:
-            white = whitening.whitener(cov, float(self.hparams.skip_whiten or 0))
-            wx = wx @ white
-        out = (F.normalize(wo, dim=1, eps=1e-8), F.normalize(wx, dim=1, eps=1e-8), white)
-        self.__dict__["_normalised"] = (sources, versions, out)
-        return out
-
-    def _fold_in(self, rows: Mapping[str, np.ndarray]) -> None:
-        """``skip_whiten``: add a task's new training rows to the class means and the pooled
-        within-class covariance (never replayed or validation rows)."""
-        wx, n = self.wx.clone(), self.skip_n.clone()
-        cov, total = self.skip_cov.to(torch.float64), float(self.skip_total[0])
-        for name in sorted(rows):
-            label = self.categories.index(name)
-            mean, count, cov, total = whitening.fold_in(
-                wx[label], float(n[label]), cov, total, self._prepare(rows[name])
-            )
-            wx[label], n[label] = mean.to(torch.float32), count
-        self.wx, self.skip_n = wx, n
-        self.skip_cov = cov.to(torch.float32)
-        self.skip_total = torch.tensor([total], dtype=torch.float32)
-
-    def _whitened_skip(self, data: TaskData) -> None:
-        """``skip_whiten``: the task's skip cosines, once (the means are fixed in a task)."""
-        with torch.no_grad():
-            data.skip_train = self.skip_cosines(data.x_train)
-            data.skip_val = self.skip_cosines(data.x_val) if data.held_out else data.skip_train
+            return cached[3]
+        pair = (F.normalize(wo, dim=1, eps=1e-8), F.normalize(wx, dim=1, eps=1e-8))
+        self.__dict__["_normalised"] = (wo, wx, (wo._version, wx._version), pair)
+        return pair
 
     def logits(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
         """Raw output scores (n x categories)."""
@@ -254,9 +208,6 @@ class DenHead:
         self.categories.extend(new_names)
         self._grow_outputs(len(new_names), gen)
         data = self._split(new, replay, gen, first_seen=new_names)
-        if self.whitened:
-            self._fold_in(data.new_train)
-            self._whitened_skip(data)
         if self.hparams.cosine_scale is not None and new_names:
             phases.imprint(self, data, [self.categories.index(n) for n in new_names])
         report = LearningReport(
@@ -411,8 +362,6 @@ class DenHead:
         self.wo = torch.cat([self.wo, self._init((n, self.wo.shape[1]), gen)], dim=0)
         self.bo = torch.cat([self.bo, torch.zeros(n)])
         self.wx = torch.cat([self.wx, torch.zeros((n, self.wx.shape[1]))], dim=0)
-        if self.whitened:
-            self.skip_n = torch.cat([self.skip_n, torch.zeros(n)])
 
     # ------------------------------------------------------------------ undo (issue 12)
     def rename_category(self, old: str, new: str) -> None:
@@ -438,10 +387,6 @@ class DenHead:
         self.wo = self.wo.index_select(0, index).clone()
         self.bo = self.bo.index_select(0, index).clone()
         self.wx = self.wx.index_select(0, index).clone()
-        if self.whitened:
-            # The pooled covariance keeps what the removed categories' rows added to it: it
-            # only shapes the metric, and it holds no row that could be answered.
-            self.skip_n = self.skip_n.index_select(0, index).clone()
         self.categories = [self.categories[i] for i in keep]
 
     # -- the DEN steps (Algorithms 2 and 3), the functions of selection and expansion -------
@@ -492,8 +437,6 @@ class DenHead:
         new = replace(self.hparams, **changes)
         if new.input_skip != self.hparams.input_skip:
             raise ValueError("input_skip is part of the architecture; it cannot change later")
-        if new.skip_whiten != self.hparams.skip_whiten:
-            raise ValueError("skip_whiten is part of the architecture; it cannot change later")
         head = self.clone()
         head.hparams = new
         return head

@@ -109,13 +109,6 @@ class DenHyperParams:
     information the backbone features hold (docs/den.md). Not in the paper; the skip weights
     are not L1-penalised; selective retraining trains only the task's own rows of them (every
     row trains in the output-layer phase)."""
-    skip_whiten: float | None = None
-    """None: the skip term is the plain cosine to a trained class-mean row. A float ``a``
-    (needs ``input_skip`` and ``cosine_scale``): the skip term is the cosine after whitening
-    by the pooled within-class covariance of every training row the head has seen, shrunk by
-    ``a * trace / d`` towards the identity (:mod:`models.den.whitening`); the skip rows are
-    then running class means, not trained by gradient. With one row per category it is the
-    plain class-mean cosine. Not in the paper; fixed when a head is created."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -144,13 +137,6 @@ class DenHyperParams:
             raise ValueError("replay_categories must be >= 2 or None")
         if self.select_mass is not None and not 0.0 < self.select_mass <= 1.0:
             raise ValueError("select_mass must be in (0, 1] or None")
-        if self.skip_whiten is not None:
-            if not self.skip_whiten > 0:
-                raise ValueError("skip_whiten must be > 0 or None")
-            if not self.input_skip or self.cosine_scale is None:
-                raise ValueError("skip_whiten needs input_skip and cosine_scale")
-            if self.replay_categories is not None:
-                raise ValueError("skip_whiten and replay_categories cannot be combined")
 
     @classmethod
     def paper(cls, **overrides: Any) -> DenHyperParams:
@@ -231,7 +217,6 @@ _LATER_FIELDS: dict[str, Any] = {
     "val_rows": "redrawn",
     "select_mass": None,
     "replay_categories": None,
-    "skip_whiten": None,
 }
 """Fields added after head format v1 (issue 18), with the default an older head reads as."""
 

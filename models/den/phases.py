@@ -36,8 +36,7 @@ def imprint(head: DenHead, data: TaskData, labels: Sequence[int]) -> None:
             rows = h2[data.y_train == label]
             if len(rows):
                 head.wo[label] = F.normalize(rows.mean(0), dim=0, eps=1e-8) * norm
-        if head.wx.shape[1] > 0 and not head.whitened:
-            # (Whitened, the skip rows are running class means already: models.den.whitening.)
+        if head.wx.shape[1] > 0:
             xn = F.normalize(data.x_train, dim=1, eps=1e-8)
             for label in labels:
                 rows = xn[data.y_train == label]
@@ -59,9 +58,7 @@ def train_output_layer(head: DenHead, data: TaskData, gen: torch.Generator) -> P
         _, h2_va = hidden(data.x_val, head.w1, head.b1, head.w2, head.b2)
     wo = head.wo.clone().requires_grad_(True)
     bo = head.bo.clone().requires_grad_(True)
-    # Whitened, the skip rows are running class means, not trained (models.den.whitening).
-    trains_wx = head.wx.shape[1] > 0 and data.skip_train is None
-    wx = head.wx.clone().requires_grad_(trains_wx)
+    wx = head.wx.clone().requires_grad_(True)
     scale = head.hparams.cosine_scale
 
     def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
@@ -71,17 +68,16 @@ def train_output_layer(head: DenHead, data: TaskData, gen: torch.Generator) -> P
             h, x = h2_tr, data.x_train
         else:
             h, x = h2_tr[idx], data.x_train[idx]
-        return outputs(scale, h, wo, bo, x, wx, data.skip(idx, val))
+        return outputs(scale, h, wo, bo, x, wx)
 
-    params = [wo, bo, wx] if trains_wx else [wo, bo]
+    params = [wo, bo, wx] if wx.shape[1] > 0 else [wo, bo]
     objective = Objective(params, forward, [(wo, None)])
     rep = fit(head.hparams, "output-layer", data, objective, gen)
     head.wo = zero_small(
         wo.detach(), torch.ones_like(head.wo, dtype=torch.bool), head.hparams.zero_threshold
     )
     head.bo = bo.detach()
-    if trains_wx:
-        head.wx = wx.detach()
+    head.wx = wx.detach()
     return rep
 
 
@@ -101,8 +97,7 @@ def train_masked(
     ``skip_rows``: in cosine mode with ``input_skip``, only these rows of the skip weights
     train (the rest stay bitwise); None trains them all."""
     hp = head.hparams
-    # Whitened, the skip rows are running class means, not trained (models.den.whitening).
-    skip = head.wx.shape[1] > 0 and data.skip_train is None
+    skip = head.wx.shape[1] > 0
     # Selective retraining in cosine mode trains only the target categories' skip rows: the
     # other rows' cosine terms are fixed, computed once per phase. Training every category's
     # skip row at every step made a task's cost grow with every category (docs/den.md).
@@ -179,7 +174,7 @@ def _masked_forward(
     def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
         x = data.x_val if val else (data.x_train if idx is None else data.x_train[idx])
         _, h2 = hidden(x, params["w1"], params["b1"], params["w2"], params["b2"])
-        cos_x = data.skip(idx, val)
+        cos_x = None
         if partial is not None:
             rows, wx_rows = partial
             fixed = fixed_va if val else (fixed_tr if idx is None else fixed_tr[idx])

@@ -24,8 +24,6 @@ if TYPE_CHECKING:
 
 FORMAT_VERSION = "den3d-head-v1"
 _WEIGHTS = ("w1", "b1", "w2", "b2", "wo", "bo")
-_WHITENING = ("skip_n", "skip_cov", "skip_total")
-"""The whitened skip term's statistics (``skip_whiten``; models.den.whitening)."""
 
 
 @dataclass
@@ -38,8 +36,7 @@ class DecodedHead:
     categories: list[str]
     tasks_learned: int
     tensors: dict[str, torch.Tensor]
-    """w1, b1, w2, b2, wo, bo, w2_mask (bool), wx (zero columns without ``input_skip``) and
-    the whitened skip term's skip_n, skip_cov, skip_total (empty without ``skip_whiten``)."""
+    """w1, b1, w2, b2, wo, bo, w2_mask (bool) and wx (zero columns without ``input_skip``)."""
 
 
 def encode(head: DenHead) -> bytes:
@@ -56,8 +53,6 @@ def encode(head: DenHead) -> bytes:
     tensors["w2_mask"] = head.w2_mask.to(torch.uint8).contiguous()
     if head.wx.shape[1] > 0:
         tensors["wx"] = head.wx.contiguous()
-    if head.hparams.skip_whiten is not None:
-        tensors.update({n: getattr(head, n).contiguous() for n in _WHITENING})
     # One metadata key: safetensors stores metadata in a hash map, so several keys would come
     # out in a random order and the same head would not always give the same bytes (sha256).
     return bytes(st_save(tensors, metadata={"den3d": json.dumps(meta, sort_keys=True)}))
@@ -86,8 +81,6 @@ def decode(blob: bytes) -> DecodedHead:
     expected = {*_WEIGHTS, "w2_mask"}
     if hparams.input_skip:
         expected.add("wx")
-    if hparams.skip_whiten is not None:
-        expected.update(_WHITENING)
     if set(tensors) != expected:
         raise HeadFormatError(f"head tensors {sorted(tensors)} != {sorted(expected)}")
     if not isinstance(categories, list) or not all(isinstance(c, str) for c in categories):
@@ -98,15 +91,6 @@ def decode(blob: bytes) -> DecodedHead:
     tensors["w2_mask"] = tensors["w2_mask"].to(torch.bool)
     if not hparams.input_skip:
         tensors["wx"] = torch.zeros((len(categories), 0))
-    if hparams.skip_whiten is None:
-        tensors.update(skip_n=torch.zeros(0), skip_cov=torch.zeros((0, 0)))
-        tensors["skip_total"] = torch.zeros(0)
-    elif not (
-        tensors["skip_n"].shape == (len(categories),)
-        and tensors["skip_cov"].shape == (feature_dim, feature_dim)
-        and tensors["skip_total"].shape == (1,)
-    ):
-        raise HeadFormatError("head whitening tensors have inconsistent shapes")
     backbone = meta.get("backbone_identity", "")
     return DecodedHead(feature_dim, hparams, backbone, categories, tasks, tensors)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Collection, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -25,20 +25,6 @@ class TaskData:
     x_val: torch.Tensor
     y_val: torch.Tensor
     held_out: bool
-    new_train: dict[str, np.ndarray] = field(default_factory=dict)
-    """The task's new rows (not replayed ones) that train, per category, as given."""
-    skip_train: torch.Tensor | None = None
-    """``skip_whiten``: the whitened skip cosines of the training rows (n x categories),
-    computed once per task; None: each forward pass computes the plain skip term."""
-    skip_val: torch.Tensor | None = None
-
-    def skip(self, idx: torch.Tensor | None, val: bool) -> torch.Tensor | None:
-        """The precomputed skip cosines of the rows a forward pass reads (or None)."""
-        if self.skip_train is None or self.skip_val is None:
-            return None
-        if val:
-            return self.skip_val
-        return self.skip_train if idx is None else self.skip_train[idx]
 
 
 def check_examples(
@@ -143,7 +129,6 @@ def split_task(
     ys_tr: list[np.ndarray] = []
     xs_va: list[np.ndarray] = []
     ys_va: list[np.ndarray] = []
-    new_train: dict[str, np.ndarray] = {}
     for label, name in enumerate(categories):
         parts = [a for a in (replay.get(name), new.get(name)) if a is not None]
         if not parts:
@@ -152,9 +137,6 @@ def split_task(
         val, train = validation_rows(
             rows, val_fraction, rule, gen, seed=seed, first_seen=name in first_seen
         )
-        if name in new:
-            n_replayed = len(rows) - len(new[name])
-            new_train[name] = rows[np.sort(train[train >= n_replayed])]
         xs_va.append(rows[val])
         ys_va.append(np.full(len(val), label))
         xs_tr.append(rows[train])
@@ -164,6 +146,5 @@ def split_task(
     y_va = torch.as_tensor(np.concatenate(ys_va), dtype=torch.long)
     if len(y_va) == 0:
         # Too few examples to hold any out: decide on the training data and say so.
-        return TaskData(x_tr, y_tr, x_tr, y_tr, held_out=False, new_train=new_train)
-    x_va = prepare(np.concatenate(xs_va))
-    return TaskData(x_tr, y_tr, x_va, y_va, held_out=True, new_train=new_train)
+        return TaskData(x_tr, y_tr, x_tr, y_tr, held_out=False)
+    return TaskData(x_tr, y_tr, prepare(np.concatenate(xs_va)), y_va, held_out=True)
