@@ -86,6 +86,21 @@ def test_cloud_phase_is_skipped_with_a_message_when_the_route_is_absent() -> Non
     assert "skipped" in out and "404" in out["skipped"]
 
 
+def test_http_floor_times_healthz_and_counts_what_is_not_200() -> None:
+    answers = iter([200, 200, 503, 200])
+    seen: list[str] = []
+
+    def reply(request: httpx.Request) -> httpx.Response:
+        seen.append(f"{request.method} {request.url.path}")
+        return httpx.Response(next(answers), json={"status": "ok"})
+
+    with httpx.Client(transport=httpx.MockTransport(reply), base_url="http://test") as client:
+        out = bench_recognize.http_floor(client, 4)
+    assert seen == ["GET /healthz"] * 4
+    assert out["errors"] == 1 and out["latency_ms"]["n"] == 3
+    assert 0 <= out["latency_ms"]["p50"] <= out["latency_ms"]["max"]
+
+
 def test_cloud_requests_are_raw_float32_triples() -> None:
     reqs = bench_recognize.cloud_requests(points=256)
     assert reqs and all(len(r.content or b"") == 256 * 12 for r in reqs)
@@ -157,6 +172,8 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
     assert variant["png_1_client"]["errors"] == 0 and variant["png_1_client"]["latency_ms"]["n"]
     assert [t["clients"] for t in variant["throughput"]] == [1, 2]
     assert "cloud_1_client" in variant
+    floor = variant["http_floor"]
+    assert floor["errors"] == 0 and floor["latency_ms"]["n"] == 5
     out = tmp_path / "learn.json"
     args = parser.parse_args(
         [

@@ -61,7 +61,8 @@ def test_errors_of_every_phase_count() -> None:
     res = _variant(10, 20, 200)
     res["throughput"][1]["errors"] = 2
     res["png_1_client_while_learning"]["errors"] = 1
-    assert bench_recognize.ratios(res, YARDSTICK)["errors"] == 3
+    res["http_floor"] = {"latency_ms": {"n": 9}, "errors": 1}
+    assert bench_recognize.ratios(res, YARDSTICK)["errors"] == 4
 
 
 def test_a_variant_is_set_against_the_yardstick_measured_around_it() -> None:

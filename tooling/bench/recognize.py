@@ -9,6 +9,9 @@ COIL-20 categories, and measures:
   time went: decode, embed (the backbone call), batch_queue (waiting for it), head, store
   (keeping the recognition for ``correct``), and framework (everything else: HTTP, multipart,
   JSON, threadpool hops, the client) = end-to-end minus the server's own timings;
+* **HTTP floor, 1 client**: N sequential ``GET /healthz`` (no body, no work, no threadpool
+  hop) from the same client: the share of ``framework`` that a leaner recognize route cannot
+  cut (the client, loopback, uvicorn and the middleware);
 * **point cloud, 1 client**: the same over ``POST /v1/recognize/cloud`` (raw float32 N x 3), or a
   clear "skipped" when the server has no such route (404);
 * **throughput** with 1/4/8 concurrent closed-loop clients for a fixed time: triplets/s, errors,
@@ -209,6 +212,21 @@ def measure_cloud(client: httpx.Client, points: int, n: int, warmup: int) -> dic
     out = sequential(client, probe, n).summary()
     out["points"] = points
     return out
+
+
+def http_floor(client: httpx.Client, n: int) -> dict[str, Any]:
+    """``n`` sequential ``GET /healthz`` from ``client``: latencies and non-200 answers."""
+    ms: list[float] = []
+    errors = 0
+    for _ in range(n):
+        t0 = time.perf_counter()
+        r = client.get("/healthz")
+        elapsed = (time.perf_counter() - t0) * 1000
+        if r.status_code == 200:
+            ms.append(elapsed)
+        else:
+            errors += 1
+    return {"latency_ms": latency_summary(ms), "errors": errors}
 
 
 def sequential(client: httpx.Client, requests: list[Request], n: int) -> Samples:
@@ -439,7 +457,10 @@ def ratios(res: dict[str, Any], yardstick: dict[str, Any]) -> dict[str, Any]:
         )
     else:
         out["throughput_x"] = None
-    phases = [res.get(k) for k in ("png_1_client", "cloud_1_client", "png_1_client_while_learning")]
+    phases = [
+        res.get(k)
+        for k in ("png_1_client", "http_floor", "cloud_1_client", "png_1_client_while_learning")
+    ]
     out["errors"] = sum(p.get("errors", 0) for p in phases if p) + sum(
         t["errors"] for t in throughput
     )
@@ -508,6 +529,7 @@ def bench_one(
         started = cpu.start()
         result["png_1_client"] = sequential(client, pngs, args.requests).summary()
         result["png_1_client"]["cpu"] = cpu.stop(started, args.requests)
+        result["http_floor"] = http_floor(client, args.requests)
         result["cloud_1_client"] = measure_cloud(
             client, args.cloud_points, args.requests, min(args.warmup, 5)
         )
@@ -566,6 +588,15 @@ def print_results(name: str, res: dict[str, Any], yardstick: dict[str, Any]) -> 
     print_table(
         ["phase", "n", "p50 (x)", "p90", "p99 (x)", "max", *PARTS, "framework", "errors"], rows
     )
+    floor = res.get("http_floor", {}).get("latency_ms", {})
+    framework = res["png_1_client"].get("median_ms", {}).get("framework")
+    if floor.get("p50") is not None:
+        rest = f"{framework - floor['p50']:.2f} ms" if framework is not None else "-"
+        print(
+            f"HTTP floor (GET /healthz, same client): p50 {floor['p50']} ms "
+            f"({_x(floor['p50'], b1)}), p99 {floor['p99']} ms; PNG framework median above "
+            f"it: {rest}"
+        )
     print()
     print(f"throughput (x yardstick batch-8 {b8} triplets/s)")
     print_table(
