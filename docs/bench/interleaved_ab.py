@@ -5,9 +5,12 @@ defaults; "K=V K=V" for more). Every server is started, taught 5 COIL-20 categor
 up; then each round measures the yardstick (one stacked image through ONNX Runtime fp32, 2
 threads) and every server at each client count for SECONDS, the order reversed every other
 round. Prints each server's median over rounds, raw and as a ratio to the yardstick.
+``CHECKOUT=PATH`` in a server's settings starts that server from another checkout of den3d
+(a ``git worktree`` of the commit before a change, say): a before/after in one run.
 
     .venv/bin/python docs/bench/interleaved_ab.py 1,8 3 5 "" \
         "DEN3D_BACKBONE_RUNTIME=onnxruntime-int8-static"
+    .venv/bin/python docs/bench/interleaved_ab.py 1,8 5 5 "CHECKOUT=/tmp/base" ""
 """
 
 from __future__ import annotations
@@ -32,7 +35,12 @@ def main(clients: list[int], rounds: int, seconds: float, configs: list[dict[str
         (i, n): [] for i in range(len(configs)) for n in clients
     }
     with ExitStack() as stack:
-        servers = [stack.enter_context(real_server(c)) for c in configs]
+        servers = [
+            stack.enter_context(
+                real_server({k: v for k, v in c.items() if k != "CHECKOUT"}, cwd=c.get("CHECKOUT"))
+            )
+            for c in configs
+        ]
         requests = png_requests(ROOT, 5)
         for server in servers:
             with server.client() as client:
