@@ -170,11 +170,19 @@ def epoch_loop(run: PhaseRun) -> LoopResult:
     return LoopResult(epochs, train_acc, val_acc)
 
 
+def adam(params: list[torch.Tensor], lr: float) -> torch.optim.Adam:
+    """Adam with the multi-tensor ("foreach") update. PyTorch picks the per-tensor loop on the
+    CPU by default; on a head's handful of tensors the multi-tensor one does the same arithmetic
+    (the learned heads are the same bytes, tests/models/den/test_training.py) in fewer
+    dispatches, which took about 10 % off a task at 40 categories on a 2-core AMD EPYC."""
+    return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
 def adam_step(hp: DenHyperParams, objective: Objective, y_train: torch.Tensor) -> Step:
     """The step function of one phase: Adam on the objective's loss, then the proximal L1
     shrink (``l1_mode='proximal'``) and ``after_step``."""
     proximal = hp.l1_mode == "proximal"
-    opt = torch.optim.Adam(objective.params, lr=hp.lr)
+    opt = adam(objective.params, hp.lr)
 
     def penalty() -> torch.Tensor:
         total = torch.zeros(())
@@ -215,7 +223,7 @@ def warm_up() -> None:
     imports ``torch._dynamo``: about 2 s on a 2-core machine), so it does not land on the first
     task a freshly started worker learns."""
     weight = torch.zeros(2, requires_grad=True)
-    opt = torch.optim.Adam([weight], lr=1e-3)
+    opt = adam([weight], 1e-3)
     (weight * weight).sum().backward()
     opt.step()
 

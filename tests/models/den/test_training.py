@@ -3,9 +3,12 @@ validation helper they share, and the best weights they keep."""
 
 from __future__ import annotations
 
+import hashlib
+
+import pytest
 import torch
 
-from models.den import DenHyperParams
+from models.den import DenHead, DenHyperParams, training
 from models.den.tasks import TaskData
 from models.den.training import (
     BestWeights,
@@ -16,6 +19,7 @@ from models.den.training import (
     fixed_budget_loop,
     validation_accuracy,
 )
+from tests.models.den.helpers import DIM, clusters, learn_sequence, small
 
 N = 10  # training rows of the fake task: 2 batches of 5 (batch_size 5 below)
 
@@ -126,3 +130,26 @@ def _gen() -> torch.Generator:
 def _run(hp: DenHyperParams, rec: _Recorder, best: BestWeights | None = None) -> PhaseRun:
     """A loop's inputs over the fake step and validation of ``rec``, on N rows."""
     return PhaseRun(hp, rec.step, rec.validate, best or BestWeights([]), N, _gen())
+
+
+def test_multi_tensor_adam_learns_the_same_bytes_as_the_per_tensor_loop(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``adam`` uses PyTorch's foreach update for speed; the heads it learns must be exactly
+    those of the default per-tensor loop, so no learned head or reported figure moved."""
+    train, _ = clusters(seed=5, n=8)
+    hp = small(cosine_scale=24.0, input_skip=True, steps_per_phase=20, lam=0.01, mu=0.0)
+    blobs = []
+    for foreach in (True, False):
+        monkeypatch.setattr(
+            training, "adam", lambda p, lr, f=foreach: torch.optim.Adam(p, lr=lr, foreach=f)
+        )
+        head = DenHead(DIM, hp)
+        learn_sequence(head, train, rehearse=True)
+        blobs.append(hashlib.sha256(head.to_bytes()).hexdigest())
+    assert blobs[0] == blobs[1]
+
+
+def test_adam_is_the_multi_tensor_update() -> None:
+    opt = training.adam([torch.zeros(2, requires_grad=True)], 1e-3)
+    assert opt.defaults["foreach"] is True
