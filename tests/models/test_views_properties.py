@@ -83,41 +83,41 @@ def structured_pngs(draw: st.DrawFn) -> bytes:
     the right length with random filter bytes) so that many decode and the decoders' inner
     paths run; the other half have any header at all.
     """
-    if draw(st.booleans(), label="valid geometry"):
-        depth, colour, samples = draw(st.sampled_from(PNG_KINDS), label="kind")
-        width, height = draw(st.integers(1, 32), label="w"), draw(st.integers(1, 32), label="h")
+    if draw(st.booleans()):
+        depth, colour, samples = draw(st.sampled_from(PNG_KINDS))
+        width, height = draw(st.integers(1, 32)), draw(st.integers(1, 32))
     else:
-        width = draw(st.one_of(st.integers(0, 70), st.integers(0, 2**31 - 1)), label="width")
-        height = draw(st.one_of(st.integers(0, 70), st.integers(0, 2**31 - 1)), label="height")
-        depth = draw(st.sampled_from([1, 2, 4, 8, 16, 0, 3, 7, 32]), label="bit depth")
-        colour = draw(st.sampled_from([0, 2, 3, 4, 6, 1, 5, 7]), label="colour type")
+        width = draw(st.one_of(st.integers(0, 70), st.integers(0, 2**31 - 1)))
+        height = draw(st.one_of(st.integers(0, 70), st.integers(0, 2**31 - 1)))
+        depth = draw(st.sampled_from([1, 2, 4, 8, 16, 0, 3, 7, 32]))
+        colour = draw(st.sampled_from([0, 2, 3, 4, 6, 1, 5, 7]))
         samples = 4
-    interlace = draw(st.sampled_from([0, 0, 1, 2]), label="interlace")
+    interlace = draw(st.sampled_from([0, 0, 1, 2]))
     ihdr = struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, interlace)
     chunks = [png_chunk(b"IHDR", ihdr)]
-    if colour == 3 or draw(st.booleans(), label="palette"):
-        entries = draw(st.integers(0, 300), label="palette entries")
+    if colour == 3 or draw(st.booleans()):
+        entries = draw(st.integers(0, 300))
         chunks.append(png_chunk(b"PLTE", draw(st.binary(min_size=entries, max_size=entries))))
-    if draw(st.booleans(), label="tRNS"):
+    if draw(st.booleans()):
         chunks.append(png_chunk(b"tRNS", draw(st.binary(max_size=40))))
     # Scanlines as a decoder expects them: a filter byte (0-4 valid) and the row's bytes.
     row = (min(width, 70) * max(depth, 1) * samples + 7) // 8
     lines = min(height, 70)
-    filters = draw(st.lists(st.integers(0, 4), min_size=lines, max_size=lines), label="filters")
-    if lines and draw(st.integers(0, 9), label="bad filter?") == 0:
-        filters[draw(st.integers(0, lines - 1))] = draw(st.integers(5, 255), label="bad filter")
-    body = draw(st.binary(min_size=row * lines, max_size=row * lines), label="pixels")
+    filters = draw(st.lists(st.integers(0, 4), min_size=lines, max_size=lines))
+    if lines and draw(st.integers(0, 9)) == 0:
+        filters[draw(st.integers(0, lines - 1))] = draw(st.integers(5, 255))
+    body = draw(st.binary(min_size=row * lines, max_size=row * lines))
     raw = b"".join(bytes([f]) + body[i * row : (i + 1) * row] for i, f in enumerate(filters))
-    if draw(st.integers(0, 3), label="truncate raw?") == 0:
-        raw = raw[: draw(st.integers(0, len(raw)), label="raw cut")]
-    payload = zlib.compress(raw) if draw(st.integers(0, 9), label="zlib?") else raw
+    if draw(st.integers(0, 3)) == 0:
+        raw = raw[: draw(st.integers(0, len(raw)))]
+    payload = zlib.compress(raw) if draw(st.integers(0, 9)) else raw
     cut = len(payload)
-    if draw(st.booleans(), label="split IDAT?"):
-        cut = draw(st.integers(0, len(payload)), label="IDAT cut")
+    if draw(st.booleans()):
+        cut = draw(st.integers(0, len(payload)))
     chunks.append(png_chunk(b"IDAT", payload[:cut]))
-    if cut < len(payload) and draw(st.integers(0, 3), label="rest of IDAT?"):
+    if cut < len(payload) and draw(st.integers(0, 3)):
         chunks.append(png_chunk(b"IDAT", payload[cut:]))
-    if draw(st.integers(0, 3), label="IEND?"):
+    if draw(st.integers(0, 3)):
         chunks.append(png_chunk(b"IEND", b""))
     return b"\x89PNG\r\n\x1a\n" + b"".join(chunks)
 
@@ -274,20 +274,18 @@ def test_arbitrary_objects_as_point_clouds(points: Any) -> None:
 @st.composite
 def awkward_clouds(draw: st.DrawFn) -> np.ndarray:
     """A line, plane or blob at magnitudes from subnormal to 1e300, with tiny jitter."""
-    n = draw(st.integers(4, 60), label="points")
-    rank = draw(st.sampled_from([0, 1, 2, 3]), label="rank")
-    scale = 10.0 ** draw(st.integers(-310, 300), label="log10 scale")
-    offset = 10.0 ** draw(st.integers(-300, 300), label="log10 offset") * draw(
-        st.sampled_from([-1.0, 0.0, 1.0]), label="offset sign"
-    )
-    jitter = 10.0 ** draw(st.integers(-20, 0), label="log10 jitter")
-    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1), label="seed"))
+    n = draw(st.integers(4, 60))
+    rank = draw(st.sampled_from([0, 1, 2, 3]))
+    scale = 10.0 ** draw(st.integers(-310, 300))
+    offset = 10.0 ** draw(st.integers(-300, 300)) * draw(st.sampled_from([-1.0, 0.0, 1.0]))
+    jitter = 10.0 ** draw(st.integers(-20, 0))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     basis = rng.standard_normal((3, 3))
     coefficients = rng.standard_normal((n, 3))
-    coefficients[:, rank:] *= jitter if draw(st.booleans(), label="jittered") else 0.0
+    coefficients[:, rank:] *= jitter if draw(st.booleans()) else 0.0
     with np.errstate(over="ignore", under="ignore", invalid="ignore"):
         cloud = (coefficients @ basis) * scale + offset
-    dtype = draw(st.sampled_from([np.float64, np.float32, np.float16]), label="dtype")
+    dtype = draw(st.sampled_from([np.float64, np.float32, np.float16]))
     with np.errstate(over="ignore"):
         return cloud.astype(dtype)
 
