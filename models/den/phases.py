@@ -22,6 +22,11 @@ if TYPE_CHECKING:
 LAYERS = ("w1", "b1", "w2", "b2", "wo", "bo")
 """The six tensors every phase may train (``wx``, the skip weights, comes with the outputs)."""
 _PENALISED = ("w1", "w2", "wo")
+_HIDDEN = ("w1", "w2")
+FAST_MASKS = True
+"""Skip the masking a free mask does not need, and add the hidden layers' drift gradient in
+the gradient hook (:func:`train_masked`); False runs the plain graph the fast path must match
+byte for byte (tests/models/den/test_phases.py)."""
 
 
 def imprint(head: DenHead, data: TaskData, labels: Sequence[int]) -> None:
@@ -114,10 +119,26 @@ def train_masked(
     wx_rows = head.wx[rows].clone().requires_grad_(True)
     forward = _masked_forward(head, data, params, (rows, wx_rows) if partial else None)
 
+    # A mask that frees every entry (mu = 0 selects every unit, and without expansion W2 has
+    # no absent connections) needs no masking: multiplying by 1.0 and keeping every entry are
+    # exact, so skipping them leaves the learned bytes as they were (tests/models/den).
+    free = {n: FAST_MASKS and bool(masks[n].all()) for n in names}
+    # The drift penalty's gradient on the hidden weights, ``2 lam (W - W_old)`` over the
+    # trained entries, is added to the data gradient in the hook instead of back-propagated
+    # through a loss term: the arithmetic autograd does, without the graph, and the same bytes
+    # because a weight used once in the forward pass receives two gradients and a + b = b + a.
+    # Not for ``wo`` (a cosine output layer uses it twice, through its norm) nor beside an L1
+    # term: three gradients could be summed in another order.
+    drift_in_hook = FAST_MASKS and drift and hp.lam > 0 and (hp.mu == 0 or hp.l1_mode == "proximal")
+    hooked = _HIDDEN if drift_in_hook else ()
+
     def drift_penalty() -> torch.Tensor:
         total = torch.zeros(())
         for n in _PENALISED:
-            total = total + hp.lam * (((params[n] - old[n]) * fmask[n]) ** 2).sum()
+            if n in hooked:
+                continue
+            delta = params[n] - old[n]
+            total = total + hp.lam * ((delta if free[n] else delta * fmask[n]) ** 2).sum()
         return total
 
     def after_step() -> None:
@@ -125,14 +146,21 @@ def train_masked(
         # optimizer state leaking into them.
         with torch.no_grad():
             for n in names:
-                p = params[n]
-                p.copy_(torch.where(masks[n], p, old[n]))
+                if not free[n]:
+                    p = params[n]
+                    p.copy_(torch.where(masks[n], p, old[n]))
 
     def grad_hook() -> None:
-        for n in names:
-            g = params[n].grad
-            if g is not None:
-                g.mul_(fmask[n])
+        with torch.no_grad():
+            for n in hooked:
+                g = params[n].grad
+                if g is not None:
+                    mask = None if free[n] else fmask[n]
+                    g.add_(_drift_gradient(params[n], old[n], mask, hp.lam))
+            for n in names:
+                g = params[n].grad
+                if g is not None and not free[n]:
+                    g.mul_(fmask[n])
 
     objective = Objective(
         list(params.values()) + ([wx_rows] if partial else []),
@@ -153,6 +181,16 @@ def train_masked(
         wx[rows] = wx_rows.detach()
         head.wx = wx
     return rep
+
+
+def _drift_gradient(
+    p: torch.Tensor, old: torch.Tensor, fmask: torch.Tensor | None, lam: float
+) -> torch.Tensor:
+    """The gradient of ``lam * sum(((p - old) * fmask) ** 2)`` in the order autograd computes
+    it: ``lam * (2 * delta)``, times the mask again on the way back through the product."""
+    delta = p - old if fmask is None else (p - old) * fmask
+    grad = torch.mul(delta, 2.0).mul_(lam)
+    return grad if fmask is None else grad.mul_(fmask)
 
 
 def _masked_forward(

@@ -3,11 +3,14 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 import torch
 
-from models.den import DenHead, DenHyperParams
+from models.den import DenHead, DenHyperParams, phases
+from models.rehearsal import InMemoryRehearsal
 from tests.models.den.helpers import DIM, clusters, skip_head_on_two, skip_params, small
 
 
@@ -59,3 +62,41 @@ def test_output_layer_phase_trains_only_the_output_layer() -> None:
     for old, now in zip(hidden_before, (head.w1, head.b1, head.w2, head.b2), strict=True):
         assert torch.equal(old, now)
     assert not torch.equal(out_before[0], head.wo) and not torch.equal(out_before[1], head.wx)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        # the fast preset's shape: cosine outputs, the skip term, no L1, every unit selected
+        {"cosine_scale": 24.0, "input_skip": True, "steps_per_phase": 20, "lam": 0.01, "mu": 0.0},
+        # proximal L1: sparse selections (masked entries), expansion on every task (tau > 1)
+        # leaves absent W2 connections, and the drift gradient goes through the hook
+        {"l1_mode": "proximal", "mu": 0.5, "lam": 0.7, "tau": 1.5, "steps_per_phase": 20},
+        # the paper's L1 penalty: the drift stays a loss term, only free masks are skipped
+        {"mu": 1e-3, "lam": 0.7, "tau": 1.5, "max_epochs": 5},
+    ],
+)
+def test_the_fast_masked_trainer_learns_the_same_bytes_as_the_plain_graph(
+    monkeypatch: pytest.MonkeyPatch, overrides: dict[str, object]
+) -> None:
+    """``train_masked`` skips the masking a free mask does not need and adds the hidden
+    layers' drift gradient in its hook; every head it learns must be the bytes of the plain
+    graph (masks applied everywhere, drift back-propagated), so no reported figure moves."""
+    train, _ = clusters(seed=7, n=8)
+    blobs, reports = [], []
+    for fast in (True, False):
+        monkeypatch.setattr(phases, "FAST_MASKS", fast)
+        head = DenHead(DIM, small(**overrides))
+        store = InMemoryRehearsal()
+        reports.append([head.learn({"c0": train["c0"], "c1": train["c1"]}, store)])
+        for name in ("c0", "c1"):
+            store.add(name, train[name])
+        for c in range(2, 6):
+            reports[-1].append(head.learn({f"c{c}": train[f"c{c}"]}, store))
+            store.add(f"c{c}", train[f"c{c}"])
+        blobs.append(hashlib.sha256(head.to_bytes()).hexdigest())
+    assert blobs[0] == blobs[1]
+    phases_run = {p.name for r in reports[0] for p in r.phases}
+    assert "selective-retraining" in phases_run  # the drift phase ran
+    if overrides.get("tau") == 1.5:
+        assert reports[0][-1].hidden_sizes[0] > 32  # expanded: W2 has absent connections
