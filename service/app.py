@@ -23,6 +23,8 @@ from service.request_id import RequestIdMiddleware
 from service.routers import cloud, docs, health, lifecycle, objects, ops, ui
 from service.routers.health import ConnectivityCheck, MetricsPage
 from service.settings import Settings
+from service.supervisor import current_supervisor
+from storage import job_repository
 
 log = logging.getLogger("den3d.app")
 API_VERSION = "1.0.0"
@@ -104,6 +106,9 @@ async def _start(app: FastAPI, settings: Settings, backbone: Backbone | None) ->
     metrics: Metrics = app.state.metrics
     catalog = Catalog(sessions, database.engine)
     service = Den3dService(settings, bb, sessions, registry, catalog=catalog)
+    supervisor = current_supervisor()  # den3d serve's own worker, woken on every queued job
+    if supervisor is not None:
+        job_repository.on_job_queued(sessions, supervisor.wake)
     service.recognition_log.on_drop = metrics.recognitions_dropped.inc
     service.admission.on_refuse.append(metrics.recognitions_refused.inc)
     service.answers.on_answer = lambda known: metrics.recognitions.labels(

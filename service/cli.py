@@ -149,6 +149,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     import torch
 
     from service.bootstrap import backbone_identity
+    from service.wake import WakeListener
     from service.worker import LearningWorker
 
     settings = _settings()
@@ -168,6 +169,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     worker = LearningWorker(
         settings, database.sessions, feature_identity=identity, feature_dim=dim, tracing=traced
     )
+    worker.wake = WakeListener.from_env()  # set by den3d serve for the worker it supervises
     worker.install_signal_handlers()
     _stop_with_parent(worker.stop_event)
     try:

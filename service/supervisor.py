@@ -27,6 +27,7 @@ from enum import StrEnum
 from typing import Protocol
 
 from service.settings import Settings
+from service.wake import WAKE_FD_ENV, WakePipe
 
 log = logging.getLogger("den3d.supervisor")
 
@@ -104,8 +105,10 @@ class WorkerSupervisor:
         stop_timeout_s: float = 60.0,
         poll_s: float = 0.2,
         clock: Callable[[], float] = time.monotonic,
+        wake_pipe: WakePipe | None = None,
     ) -> None:
         self._spawn = spawn
+        self._wake_pipe = wake_pipe
         self.policy = policy or RestartPolicy()
         self._stop_timeout_s = stop_timeout_s
         self._poll_s = poll_s
@@ -131,12 +134,20 @@ class WorkerSupervisor:
         *,
         stop_timeout_s: float = 60.0,
     ) -> WorkerSupervisor:
-        """Supervise ``argv`` run with ``env`` (a real child process)."""
+        """Supervise ``argv`` run with ``env`` (a real child process), each child handed the
+        read end of one wake pipe (service/wake.py) that :meth:`wake` writes to."""
+        pipe = WakePipe()
+        child_env = {**env, WAKE_FD_ENV: str(pipe.read_fd)}
 
         def spawn() -> WorkerHandle:
-            return subprocess.Popen(list(argv), env=env)
+            return subprocess.Popen(list(argv), env=child_env, pass_fds=(pipe.read_fd,))
 
-        return cls(spawn, policy, stop_timeout_s=stop_timeout_s)
+        return cls(spawn, policy, stop_timeout_s=stop_timeout_s, wake_pipe=pipe)
+
+    def wake(self) -> None:
+        """A job is queued: end the worker's idle wait now (no-op without a wake pipe)."""
+        if self._wake_pipe is not None:
+            self._wake_pipe.wake()
 
     # ------------------------------------------------------------------ control
     def start(self) -> None:
@@ -169,15 +180,19 @@ class WorkerSupervisor:
         with _current_lock:
             if _current is self:
                 _current = None
-        if proc is None or proc.poll() is not None:
-            return None if proc is None else proc.poll()
-        proc.send_signal(signal.SIGTERM)
         try:
-            return proc.wait(timeout=self._stop_timeout_s)
-        except subprocess.TimeoutExpired:
-            log.warning("learning worker pid %s did not stop in time; killing it", proc.pid)
-            proc.kill()
-            return proc.wait(timeout=10)
+            if proc is None or proc.poll() is not None:
+                return None if proc is None else proc.poll()
+            proc.send_signal(signal.SIGTERM)
+            try:
+                return proc.wait(timeout=self._stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                log.warning("learning worker pid %s did not stop in time; killing it", proc.pid)
+                proc.kill()
+                return proc.wait(timeout=10)
+        finally:
+            if self._wake_pipe is not None:
+                self._wake_pipe.close()
 
     def status(self) -> SupervisorStatus:
         with self._lock:

@@ -31,6 +31,7 @@ from service.gating import GatePolicy, decide, evaluate
 from service.registry import check_digest, load_novelty
 from service.settings import Settings
 from service.tracing import OFF, Tracing
+from service.wake import WakeListener
 from storage import (
     change_repository,
     example_repository,
@@ -75,6 +76,8 @@ class LearningWorker:
         self.dim = feature_dim
         self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}"
         self.stop_event = threading.Event()
+        #: The wake pipe of a worker ``den3d serve`` started (service/wake.py); None: poll only.
+        self.wake: WakeListener | None = None
         self.jobs_done = 0
         self.current_job: str | None = None
         self._pruned = False
@@ -97,11 +100,19 @@ class LearningWorker:
                     worked = False
                     self.stop_event.wait(2.0)
                 if not worked:
-                    self.stop_event.wait(self.settings.worker_poll_s)
+                    self._idle(self.settings.worker_poll_s)
         finally:
             presence.stop()
             self._leave()
         log.info("worker %s stopped", self.worker_id)
+
+    def _idle(self, timeout_s: float) -> None:
+        """Wait for the next poll: up to ``timeout_s``, less when ``den3d serve`` wakes this
+        worker because it queued a job (service/wake.py), or when asked to stop."""
+        if self.wake is not None and not self.wake.eof:
+            self.wake.wait(timeout_s)  # a stop signal lands here too, after at most timeout_s
+        else:
+            self.stop_event.wait(timeout_s)
 
     def _presence_beat(self) -> None:
         """Tell the fleet this worker is alive, and whether it is learning (never raises)."""

@@ -21,12 +21,12 @@ hosts with synchronised clocks.
 
 from __future__ import annotations
 
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import ColumnElement, and_, case, exists, func, or_, select, update
-from sqlalchemy.orm import Session, aliased
+from sqlalchemy import ColumnElement, and_, case, event, exists, func, or_, select, update
+from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from storage.db import rowcount
 from storage.errors import IntegrityViolation, LeaseLostError, NotFoundError
@@ -59,7 +59,26 @@ def enqueue_learn_job(
     return _enqueue(session, JobKind.LEARN, base_version, max_attempts)
 
 
+_QUEUED = "den3d.job_queued"  # session.info: this transaction queued (or joined) a job
+
+
+def on_job_queued(sessions: sessionmaker[Session], callback: Callable[[], None]) -> None:
+    """Call ``callback`` after each transaction of ``sessions`` that queued a job commits (not
+    after a rollback): ``den3d serve`` wakes its worker with it (service/wake.py)."""
+
+    def committed(session: Session) -> None:
+        if session.info.pop(_QUEUED, False):
+            callback()
+
+    def rolled_back(session: Session, _transaction: Any) -> None:
+        session.info.pop(_QUEUED, None)
+
+    event.listen(sessions, "after_commit", committed)
+    event.listen(sessions, "after_soft_rollback", rolled_back)
+
+
 def _enqueue(session: Session, kind: JobKind, base_version: int | None, max_attempts: int) -> Job:
+    session.info[_QUEUED] = True  # read by on_job_queued's listener when this commits
     if max_attempts < 1:
         raise IntegrityViolation(f"max_attempts must be at least 1, got {max_attempts}")
     if base_version is not None and session.get(ModelVersion, base_version) is None:

@@ -19,6 +19,7 @@ from service.registry import HeadRegistry
 from service.schemas import MAX_LABEL_LENGTH
 from service.settings import Settings
 from service.worker import LearningWorker
+from storage import job_repository
 from storage.db import make_engine, make_session_factory, run_migrations
 from storage.tables import Category, Example, Job
 from tests.faults.processes import synthetic_triplet
@@ -68,12 +69,15 @@ def learn(core: Den3dService) -> None:
 
 
 def test_teach_views_stores_the_originals_and_queues_one_job(core: Den3dService) -> None:
+    wakes: list[int] = []
+    job_repository.on_job_queued(core.sessions, lambda: wakes.append(1))  # as den3d serve
     views = [synthetic_triplet(0, v) for v in range(2)]
     first = core.teach_views("ellipse", views)
     assert (first.category, first.examples_stored, first.status_code) == ("ellipse", 2, 202)
     assert not first.replayed
     again = core.teach_views("rectangle", [synthetic_triplet(1)])
     assert again.job_id == first.job_id  # coalesced: one queued learn job
+    assert len(wakes) == 2  # after each commit
     assert stored(core) == [("ellipse", "teach", VIEWS_MEDIA_TYPE)] * 2 + [
         ("rectangle", "teach", VIEWS_MEDIA_TYPE)
     ]
@@ -89,9 +93,12 @@ def test_teach_views_stores_the_originals_and_queues_one_job(core: Den3dService)
 
 
 def test_teach_views_replays_a_retried_key_and_refuses_its_reuse(core: Den3dService) -> None:
+    wakes: list[int] = []
+    job_repository.on_job_queued(core.sessions, lambda: wakes.append(1))
     views = [synthetic_triplet(0)]
     first = core.teach_views("ellipse", views, idempotency_key="k-1", request_digest="d1")
     replay = core.teach_views("ellipse", views, idempotency_key="k-1", request_digest="d1")
+    assert len(wakes) == 1  # a replay queues nothing, so it wakes nobody
     assert replay.replayed and replay.status_code == 202
     assert replay.body() == first.body()
     assert len(stored(core)) == 1  # nothing stored twice
@@ -108,6 +115,8 @@ def test_the_api_label_limit_is_the_category_name_limit() -> None:
 
 
 def test_teach_refuses_bad_requests_before_storing(core: Den3dService) -> None:
+    wakes: list[int] = []
+    job_repository.on_job_queued(core.sessions, lambda: wakes.append(1))
     with pytest.raises(Unprocessable, match="at least one example"):
         core.teach_views("ellipse", [])
     with pytest.raises(Unprocessable, match="label"):
@@ -115,6 +124,7 @@ def test_teach_refuses_bad_requests_before_storing(core: Den3dService) -> None:
     limit = core.settings.max_examples_per_request
     with pytest.raises(Unprocessable, match=f"at most {limit} examples"):
         core.teach_views("ellipse", [synthetic_triplet(0)] * (limit + 1))
+    assert wakes == []
     core.teach_views("mug", [synthetic_triplet(0)])
     with pytest.raises(Conflict, match="looks like the existing category 'mug'"):
         core.teach_views("MUG", [synthetic_triplet(1)])

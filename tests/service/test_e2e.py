@@ -186,3 +186,36 @@ def test_teach_recognize_restart_rollback(server: Server, coil20: Path) -> None:
         assert "cup" not in rolled["cup"]
         r = client.post("/v1/recognize", files=files(coil20_triplet(coil20, 5, 12)), headers=READ)
         assert r.json()["model_version"] == without_cup
+
+
+def test_the_supervised_worker_starts_a_queued_job_without_waiting_for_its_poll(
+    tmp_path: Path, coil20: Path
+) -> None:
+    """den3d serve wakes its worker when a teach commits (service/wake.py): with a 10 s poll,
+    a job queued just after the worker went idle would otherwise wait nearly 10 s."""
+    from datetime import datetime
+
+    srv = Server(tmp_path / "den3d.db", tmp_path / "server.log", env={"DEN3D_WORKER_POLL_S": "10"})
+    srv.start()
+    try:
+        with httpx.Client(base_url=srv.url, timeout=120) as client:
+            queued = []
+            for label in ("duck", "block"):
+                r = client.post(
+                    "/v1/teach?wait=true",
+                    data={"label": label},
+                    files=files(coil20_triplet(coil20, OBJECTS[label], 0)),
+                    headers=TEACH,
+                )
+                assert r.status_code == 200, r.text
+                job = r.json()["job"]
+                assert job["status"] == "succeeded", job
+                created, started = (
+                    datetime.fromisoformat(job[k]) for k in ("created_at", "started_at")
+                )
+                queued.append((started - created).total_seconds())
+            # The second teach came right after the first job ended, when the worker had just
+            # begun its 10 s idle wait.
+            assert queued[1] < 5.0, queued
+    finally:
+        srv.stop()

@@ -86,6 +86,26 @@ def test_concurrent_enqueues_create_one_job(session_factory: sessionmaker[Sessio
         assert len(job_repository.list_jobs(session, status="queued")) == 1
 
 
+def test_on_job_queued_fires_after_a_commit_that_queued_a_job_only(
+    session_factory: sessionmaker[Session],
+) -> None:
+    calls: list[int] = []
+    job_repository.on_job_queued(session_factory, lambda: calls.append(1))
+    with session_factory.begin() as session:
+        job_repository.enqueue_learn_job(session, None)
+        assert calls == []  # not before the job is visible to the worker
+    assert calls == [1]
+    with session_factory.begin() as session:  # coalesced into the queued job: still a wake
+        job_repository.enqueue_learn_job(session, None)
+    assert calls == [1, 1]
+    with pytest.raises(RuntimeError), session_factory.begin() as session:
+        job_repository.enqueue_learn_job(session, None)
+        raise RuntimeError("rolled back")
+    with session_factory.begin() as session:  # queues nothing, and the rollback left no flag
+        session.get(Job, "no-such-job")
+    assert calls == [1, 1]
+
+
 def test_enqueue_refuses_unknown_base_version(session_factory: sessionmaker[Session]) -> None:
     with session_factory() as session, pytest.raises(NotFoundError):
         job_repository.enqueue_learn_job(session, base_version=5)
