@@ -121,6 +121,34 @@ def test_milestone_medians_use_the_window_before_each_milestone() -> None:
     assert first["median_teach_to_active_s"] == 2.0
 
 
+def test_job_waits_split_queueing_from_running() -> None:
+    job = {
+        "created_at": "2026-12-23T22:00:00.000000+00:00",
+        "started_at": "2026-12-23T22:00:00.250000+00:00",
+        "finished_at": "2026-12-23T22:00:02.000000+00:00",
+    }
+    assert bench_learn._job_waits(job) == {"queued_s": 0.25, "job_s": 1.75}
+    assert bench_learn._job_waits({"created_at": job["created_at"]}) == {}
+    assert bench_learn._job_waits({**job, "finished_at": None}) == {}
+
+
+def test_task_shape_keeps_rows_units_and_phase_seconds() -> None:
+    report = {
+        "n_train": 362,
+        "selected_units": [256, 125],
+        "phases": [
+            {"name": "output-layer", "seconds": 0.6751},
+            {"name": "selective-retraining", "seconds": 1.2904},
+        ],
+    }
+    assert bench_learn._task_shape(report) == {
+        "n_train": 362,
+        "selected_units": [256, 125],
+        "phase_s": {"output-layer": 0.675, "selective-retraining": 1.29},
+    }
+    assert bench_learn._task_shape({"kind": "changes", "phases": []}) == {}
+
+
 def test_nearest_class_mean_probe() -> None:
     rng = np.random.default_rng(0)
     centres = rng.normal(size=(3, 16)) * 5

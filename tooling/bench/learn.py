@@ -170,7 +170,40 @@ def teach_one(
         report = job.get("report") or {}
         if "total_seconds" in report:
             row["learn_s"] = round(float(report["total_seconds"]), 3)
+        if isinstance(report.get("stage_seconds"), dict):
+            row["stage_s"] = report["stage_seconds"]
+        row.update(_task_shape(report))
+        row.update(_job_waits(job))
     return row
+
+
+def _task_shape(report: dict[str, Any]) -> dict[str, Any]:
+    """What the head learned on: training rows, units selected, each phase's seconds."""
+    out: dict[str, Any] = {}
+    if "n_train" in report:
+        out["n_train"] = report["n_train"]
+    if report.get("selected_units"):
+        out["selected_units"] = report["selected_units"]
+    phases = [p for p in report.get("phases") or [] if isinstance(p, dict) and "name" in p]
+    if phases:
+        out["phase_s"] = {p["name"]: round(float(p.get("seconds", 0.0)), 3) for p in phases}
+    return out
+
+
+def _job_waits(job: dict[str, Any]) -> dict[str, float]:
+    """From the job's timestamps: how long it was queued, and how long it ran in the worker."""
+    from datetime import datetime
+
+    try:
+        created, started, finished = (
+            datetime.fromisoformat(str(job[k])) for k in ("created_at", "started_at", "finished_at")
+        )
+    except (KeyError, TypeError, ValueError):
+        return {}
+    return {
+        "queued_s": round((started - created).total_seconds(), 3),
+        "job_s": round((finished - started).total_seconds(), 3),
+    }
 
 
 def milestone_figures(rows: list[dict[str, Any]], milestone: int, window: int) -> dict[str, Any]:
