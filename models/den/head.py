@@ -310,7 +310,8 @@ class DenHead:
     ) -> None:
         """A later task (Algorithm 4): output layer, selective retraining, and expansion with
         pruning when validation accuracy stays below ``tau``."""
-        report.phases.append(phases.train_output_layer(self, data, gen))
+        own_rows = targets if self.hparams.output_skip_rows == "targets" else None
+        report.phases.append(phases.train_output_layer(self, data, gen, own_rows))
         s1, s2 = self.select_subnetwork(targets)
         report.selected_units = [int(s1.sum()), int(s2.sum())]
         report.phases.append(self.selective_retrain(data, s1, s2, gen, targets))

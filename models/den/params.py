@@ -13,6 +13,8 @@ from models.limits import MAX_CATEGORY_NAME
 InputNorm = Literal["none", "l2"]
 L1Mode = Literal["penalty", "proximal"]
 ValRows = Literal["redrawn", "fixed"]
+OutputSkipRows = Literal["all", "targets"]
+AdamKernel = Literal["foreach", "fused"]
 
 
 @dataclass(frozen=True)
@@ -109,6 +111,16 @@ class DenHyperParams:
     information the backbone features hold (docs/den.md). Not in the paper; the skip weights
     are not L1-penalised; selective retraining trains only the task's own rows of them (every
     row trains in the output-layer phase)."""
+    output_skip_rows: OutputSkipRows = "all"
+    """With ``input_skip`` in cosine mode, which skip rows the output-layer phase (Eq. 2)
+    trains: 'all' (every category's, as selective retraining did before session 16), or
+    'targets' (only the task's new and refined categories'; the other rows' cosines are fixed
+    for the phase, as in selective retraining), so the phase's cost does not grow with every
+    category learned (issue 18: learning stays flat). Not in the paper."""
+    adam: AdamKernel = "foreach"
+    """PyTorch's Adam update: 'foreach' (the multi-tensor loop) or 'fused' (one pass per
+    tensor; the same update rounded differently, about 20 % less time per task on a 2-core
+    CPU). Heads learned with either are different bytes."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -133,6 +145,10 @@ class DenHyperParams:
             raise ValueError("cosine_scale must be > 0 or None")
         if self.val_rows not in ("redrawn", "fixed"):
             raise ValueError("val_rows must be 'redrawn' or 'fixed'")
+        if self.output_skip_rows not in ("all", "targets"):
+            raise ValueError("output_skip_rows must be 'all' or 'targets'")
+        if self.adam not in ("foreach", "fused"):
+            raise ValueError("adam must be 'foreach' or 'fused'")
         if self.replay_categories is not None and self.replay_categories < 2:
             raise ValueError("replay_categories must be >= 2 or None")
         if self.select_mass is not None and not 0.0 < self.select_mass <= 1.0:
@@ -169,6 +185,11 @@ class DenHyperParams:
         * ``lam=0.01``: the reference drift coefficient (0.7 on a sum of squares over every
           selected weight) froze the sub-network; without any drift, 100 steps on a small task
           overfit.
+        * ``output_skip_rows='targets'`` and ``adam='fused'`` (session 16): the output-layer
+          phase trains the skip rows of the task's categories only (every row trained at
+          every step made the phase grow with the categories: 0.11 s at 10, 0.47 s at 100),
+          and Adam's fused kernel takes about a fifth off a task; learning is then flat
+          (issue 18), chosen on validation rows (docs/evaluation/ablation.md).
         * hidden 256/128 starts at 384 units instead of 1,280; the rehearsal cap bounds the
           replayed set; normalised inputs make one learning rate fit every backbone; cosine
           outputs with imprinted new weights remove the bias towards the newest category.
@@ -190,6 +211,8 @@ class DenHyperParams:
             "input_norm": "l2",
             "cosine_scale": 24.0,
             "input_skip": True,
+            "output_skip_rows": "targets",
+            "adam": "fused",
         }
         base.update(overrides)
         return cls(**base)
@@ -217,6 +240,8 @@ _LATER_FIELDS: dict[str, Any] = {
     "val_rows": "redrawn",
     "select_mass": None,
     "replay_categories": None,
+    "output_skip_rows": "all",
+    "adam": "foreach",
 }
 """Fields added after head format v1 (issue 18), with the default an older head reads as."""
 

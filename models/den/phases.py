@@ -56,33 +56,59 @@ def train_all(head: DenHead, data: TaskData, gen: torch.Generator) -> PhaseRepor
     return train_masked(head, "initial", data, masks, gen, drift=False)
 
 
-def train_output_layer(head: DenHead, data: TaskData, gen: torch.Generator) -> PhaseReport:
-    """Eq. 2: all weights into the output layer, hidden layers frozen (features precomputed)."""
+def train_output_layer(
+    head: DenHead,
+    data: TaskData,
+    gen: torch.Generator,
+    skip_rows: Sequence[int] | None = None,
+) -> PhaseReport:
+    """Eq. 2: all weights into the output layer, hidden layers frozen (features precomputed).
+
+    ``skip_rows``: in cosine mode with ``input_skip``, only these rows of the skip weights
+    train (``output_skip_rows='targets'``: the task's categories) and the other rows' cosines
+    are computed once for the phase; None trains every row."""
     with torch.no_grad():
         _, h2_tr = hidden(data.x_train, head.w1, head.b1, head.w2, head.b2)
         _, h2_va = hidden(data.x_val, head.w1, head.b1, head.w2, head.b2)
     wo = head.wo.clone().requires_grad_(True)
     bo = head.bo.clone().requires_grad_(True)
-    wx = head.wx.clone().requires_grad_(True)
     scale = head.hparams.cosine_scale
+    skip = head.wx.shape[1] > 0
+    partial = skip and skip_rows is not None and scale is not None
+    rows = torch.as_tensor(list(skip_rows or []), dtype=torch.long)
+    wx = (head.wx[rows] if partial else head.wx).clone().requires_grad_(True)
+    fixed_tr = fixed_va = torch.zeros(0)
+    if partial:
+        with torch.no_grad():
+            fixed_tr = cosines(data.x_train, head.wx)
+            fixed_va = cosines(data.x_val, head.wx)
 
     def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
         if val:
-            h, x = h2_va, data.x_val
+            h, x, fixed = h2_va, data.x_val, fixed_va
         elif idx is None:
-            h, x = h2_tr, data.x_train
+            h, x, fixed = h2_tr, data.x_train, fixed_tr
         else:
             h, x = h2_tr[idx], data.x_train[idx]
+            fixed = fixed_tr[idx] if partial else fixed_tr
+        if partial:
+            cos_x = fixed.index_copy(1, rows, cosines(x, wx))
+            return outputs(scale, h, wo, bo, x, head.wx, cos_x)
         return outputs(scale, h, wo, bo, x, wx)
 
-    params = [wo, bo, wx] if wx.shape[1] > 0 else [wo, bo]
+    params = [wo, bo, wx] if skip else [wo, bo]
     objective = Objective(params, forward, [(wo, None)])
     rep = fit(head.hparams, "output-layer", data, objective, gen)
     head.wo = zero_small(
         wo.detach(), torch.ones_like(head.wo, dtype=torch.bool), head.hparams.zero_threshold
     )
     head.bo = bo.detach()
-    head.wx = wx.detach()
+    if partial:
+        trained = head.wx.clone()
+        trained[rows] = wx.detach()
+        head.wx = trained
+    else:
+        head.wx = wx.detach()
     return rep
 
 

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from models.den.network import accuracy
-from models.den.params import DenHyperParams
+from models.den.params import AdamKernel, DenHyperParams
 from models.den.reports import PhaseReport
 from models.den.tasks import TaskData
 
@@ -170,11 +170,17 @@ def epoch_loop(run: PhaseRun) -> LoopResult:
     return LoopResult(epochs, train_acc, val_acc)
 
 
-def adam(params: list[torch.Tensor], lr: float) -> torch.optim.Adam:
-    """Adam with the multi-tensor ("foreach") update. PyTorch picks the per-tensor loop on the
-    CPU by default; on a head's handful of tensors the multi-tensor one does the same arithmetic
-    (the learned heads are the same bytes, tests/models/den/test_training.py) in fewer
-    dispatches, which took about 10 % off a task at 40 categories on a 2-core AMD EPYC."""
+def adam(params: list[torch.Tensor], lr: float, kernel: AdamKernel = "foreach") -> torch.optim.Adam:
+    """Adam with the multi-tensor ("foreach") update, or the fused one (``hp.adam``).
+
+    PyTorch picks the per-tensor loop on the CPU by default; on a head's handful of tensors the
+    multi-tensor one does the same arithmetic (the learned heads are the same bytes,
+    tests/models/den/test_training.py) in fewer dispatches, which took about 10 % off a task at
+    40 categories on a 2-core AMD EPYC. The fused kernel makes one pass over each tensor and
+    rounds differently: other heads, as accurate on validation rows
+    (docs/evaluation/ablation.md)."""
+    if kernel == "fused":
+        return torch.optim.Adam(params, lr=lr, fused=True)
     return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
@@ -182,7 +188,7 @@ def adam_step(hp: DenHyperParams, objective: Objective, y_train: torch.Tensor) -
     """The step function of one phase: Adam on the objective's loss, then the proximal L1
     shrink (``l1_mode='proximal'``) and ``after_step``."""
     proximal = hp.l1_mode == "proximal"
-    opt = adam(objective.params, hp.lr)
+    opt = adam(objective.params, hp.lr, hp.adam)
 
     def penalty() -> torch.Tensor:
         total = torch.zeros(())
@@ -222,10 +228,11 @@ def warm_up() -> None:
     """Pay torch's one-time cost of a first optimiser step now (the first ``torch.optim.Adam``
     imports ``torch._dynamo``: about 2 s on a 2-core machine), so it does not land on the first
     task a freshly started worker learns."""
-    weight = torch.zeros(2, requires_grad=True)
-    opt = adam([weight], 1e-3)
-    (weight * weight).sum().backward()
-    opt.step()
+    for kernel in ("foreach", "fused"):
+        weight = torch.zeros(2, requires_grad=True)
+        opt = adam([weight], 1e-3, kernel)
+        (weight * weight).sum().backward()
+        opt.step()
 
 
 def fit(

@@ -23,6 +23,9 @@ def test_fields_added_later_are_written_only_when_set() -> None:
     assert set_.to_json()["val_rows"] == "fixed" and set_.to_json()["select_mass"] == 0.5
     assert DenHyperParams.from_json(set_.to_json()) == set_
     assert DenHyperParams.from_json(plain).val_rows == "redrawn"
+    assert "output_skip_rows" not in plain and "adam" not in plain
+    old = DenHyperParams.from_json(plain)
+    assert (old.output_skip_rows, old.adam) == ("all", "foreach")  # as heads learned before
 
 
 @pytest.mark.parametrize(
@@ -36,6 +39,8 @@ def test_fields_added_later_are_written_only_when_set() -> None:
         {"val_rows": "sometimes"},
         {"select_mass": 0.0},
         {"select_mass": 1.5},
+        {"output_skip_rows": "some"},
+        {"adam": "sgd"},
     ],
 )
 def test_invalid_hyper_parameters_are_refused(bad: dict) -> None:

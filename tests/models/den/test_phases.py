@@ -64,6 +64,49 @@ def test_output_layer_phase_trains_only_the_output_layer() -> None:
     assert not torch.equal(out_before[0], head.wo) and not torch.equal(out_before[1], head.wx)
 
 
+def test_the_output_layer_phase_can_train_only_the_task_s_skip_rows() -> None:
+    """``output_skip_rows='targets'``: every output row trains, but only the task's skip rows;
+    the others are the same bytes (their cosines were fixed for the phase), and None (the
+    'all' of older heads) trains them all."""
+    from models.den.phases import train_output_layer
+
+    train, _ = clusters(seed=2)
+    head, store = skip_head_on_two(train)
+    head.learn({"c2": train["c2"]}, store)
+    gen = torch.Generator().manual_seed(0)
+    data = head._split({"c0": train["c0"], "c1": train["c1"], "c2": train["c2"]}, {}, gen)
+    wo, wx = head.wo.clone(), head.wx.clone()
+    report = train_output_layer(head, data, gen, [2])
+    assert report.trained_params == head.wo.numel() + head.bo.numel() + head.wx.shape[1]
+    assert torch.equal(head.wx[:2], wx[:2]) and not torch.equal(head.wx[2], wx[2])
+    assert all(not torch.equal(head.wo[i], wo[i]) for i in range(3))
+    everything = train_output_layer(head, data, gen)
+    assert everything.trained_params == head.wo.numel() + head.bo.numel() + head.wx.numel()
+    assert not torch.equal(head.wx[:2], wx[:2])
+
+
+def test_a_head_with_target_skip_rows_keeps_old_skip_rows_through_the_output_phase(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Through ``learn``: with 'targets' the output-layer phase is handed the task's rows."""
+    seen: list[object] = []
+    real = phases.train_output_layer
+
+    def spy(head: DenHead, data: object, gen: torch.Generator, rows: object = None) -> object:
+        seen.append(rows)
+        return real(head, data, gen, rows)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(phases, "train_output_layer", spy)
+    train, _ = clusters(seed=2)
+    for rows in ("all", "targets"):
+        head, store = skip_head_on_two(train)
+        head.hparams = DenHyperParams.fast(
+            hidden=(32, 16), steps_per_phase=5, output_skip_rows=rows
+        )
+        head.learn({"c2": train["c2"]}, store)
+    assert seen == [None, [2]]
+
+
 @pytest.mark.parametrize(
     "overrides",
     [

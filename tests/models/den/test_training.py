@@ -4,6 +4,7 @@ validation helper they share, and the best weights they keep."""
 from __future__ import annotations
 
 import hashlib
+from dataclasses import replace
 
 import pytest
 import torch
@@ -19,7 +20,7 @@ from models.den.training import (
     fixed_budget_loop,
     validation_accuracy,
 )
-from tests.models.den.helpers import DIM, clusters, learn_sequence, small
+from tests.models.den.helpers import DIM, accuracy, clusters, learn_sequence, small
 
 N = 10  # training rows of the fake task: 2 batches of 5 (batch_size 5 below)
 
@@ -142,7 +143,9 @@ def test_multi_tensor_adam_learns_the_same_bytes_as_the_per_tensor_loop(
     blobs = []
     for foreach in (True, False):
         monkeypatch.setattr(
-            training, "adam", lambda p, lr, f=foreach: torch.optim.Adam(p, lr=lr, foreach=f)
+            training,
+            "adam",
+            lambda p, lr, kernel="foreach", f=foreach: torch.optim.Adam(p, lr=lr, foreach=f),
         )
         head = DenHead(DIM, hp)
         learn_sequence(head, train, rehearse=True)
@@ -153,3 +156,21 @@ def test_multi_tensor_adam_learns_the_same_bytes_as_the_per_tensor_loop(
 def test_adam_is_the_multi_tensor_update() -> None:
     opt = training.adam([torch.zeros(2, requires_grad=True)], 1e-3)
     assert opt.defaults["foreach"] is True
+
+
+def test_the_fused_adam_is_chosen_by_the_hyper_parameter_and_learns_another_head() -> None:
+    """``adam='fused'`` is a different rounding of the same update: the head learns (as well,
+    on these clusters) but is not the same bytes, which is why it is a versioned
+    hyper-parameter and not a silent swap."""
+    assert training.adam([torch.zeros(2, requires_grad=True)], 1e-3, "fused").defaults["fused"]
+    train, test = clusters(seed=5, n=8)
+    hp = small(cosine_scale=24.0, input_skip=True, steps_per_phase=20, lam=0.01, mu=0.0)
+    blobs, accs = [], []
+    for kernel in ("foreach", "fused"):
+        head = DenHead(DIM, replace(hp, adam=kernel))
+        learn_sequence(head, train, rehearse=True)
+        blobs.append(head.to_bytes())
+        accs.append(accuracy(head, test, head.categories))
+    assert blobs[0] != blobs[1]
+    assert DenHead.from_bytes(blobs[1]).hparams.adam == "fused"
+    assert accs[1] >= 0.9 and abs(accs[1] - accs[0]) <= 0.1, accs
