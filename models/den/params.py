@@ -109,8 +109,8 @@ class DenHyperParams:
     classifier on the backbone features and the DEN hidden layers (selected, retrained,
     expanded, pruned as before) add what the raw features miss. The hidden layers alone lose
     information the backbone features hold (docs/den.md). Not in the paper; the skip weights
-    are not L1-penalised; selective retraining trains only the task's own rows of them (every
-    row trains in the output-layer phase)."""
+    are not L1-penalised; selective retraining trains only the task's own rows of them, the
+    output-layer phase every row or the same rows (``output_skip_rows``)."""
     output_skip_rows: OutputSkipRows = "all"
     """With ``input_skip`` in cosine mode, which skip rows the output-layer phase (Eq. 2)
     trains: 'all' (every category's, as selective retraining did before session 16), or

@@ -79,7 +79,8 @@ def selective_retrain(
     """Retrain only the selected sub-network (Eq. 3) with L1 and a drift penalty.
 
     ``targets`` (the task's output units): with ``input_skip``, only their skip rows train
-    here; the output-layer phase before trains every row."""
+    here; the output-layer phase before trains every row, or (``output_skip_rows='targets'``,
+    the ``fast`` preset) the same rows."""
     masks = subnetwork_masks(head, s1, s2)
     return train_masked(
         head, "selective-retraining", data, masks, gen, drift=True, skip_rows=targets
