@@ -3,6 +3,7 @@ on held-out rows, over HTTP on SQLite and PostgreSQL, with the worker run in-pro
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -286,16 +287,24 @@ def test_metrics_count_decisions(make_client: Any) -> None:
     assert 'den3d_model_versions{decision="candidate"} 1.0' in text
 
 
-def test_a_mislabelled_teach_is_held_with_real_coil_data(client: TestClient, coil20: Path) -> None:
+def test_a_mislabelled_teach_is_held_with_real_coil_data(
+    make_client: Callable[..., TestClient], coil20: Path
+) -> None:
     """A new category taught with another category's views (COIL-20 duck views as "toy") is
     held by the auto policy: the old categories' held-out accuracy falls. Forgetting it then
-    goes live."""
+    goes live.
+
+    Every 2nd example is held out (not the default 5th), so each category has 5 held-out
+    rows: one object under two names splits its rows between them, and with 2 held-out rows
+    a category that split 1 / 1 is below the gate's 2-row evidence rule (which learned bytes
+    land on which side of it was luck: the session-16 preset split them 1 / 1)."""
+    client = make_client(holdout_every=2)
     objects = {"duck": 1, "car": 3, "cat": 4}
     for label, obj in objects.items():
         teach(client, label, [coil20_triplet(coil20, obj, s) for s in range(0, 20, 2)])
     run_worker(client)
     v1 = active(client)
-    assert v1["evaluation"]["held_out_rows"] == 6
+    assert v1["evaluation"]["held_out_rows"] == 15
     teach(client, "toy", [coil20_triplet(coil20, 1, s) for s in range(1, 21, 2)])
     run_worker(client)
     held = client.get(f"/v1/models/{v1['version'] + 1}", headers=READ).json()
