@@ -49,6 +49,37 @@ def imprint(head: DenHead, data: TaskData, labels: Sequence[int]) -> None:
                     head.wx[label] = F.normalize(rows.mean(0), dim=0, eps=1e-8)
 
 
+class SkipRows:
+    """Training only some rows of the skip weights (cosine mode with ``input_skip``): ``rows``
+    train as :attr:`weights`, every other row's cosines are fixed for the phase (computed
+    once, here), so a phase's cost does not grow with every category the head knows."""
+
+    def __init__(self, head: DenHead, data: TaskData, rows: Sequence[int]) -> None:
+        self.rows = torch.as_tensor(list(rows), dtype=torch.long)
+        self.weights = head.wx[self.rows].clone().requires_grad_(True)
+        with torch.no_grad():
+            self._train = cosines(data.x_train, head.wx)
+            self._val = cosines(data.x_val, head.wx)
+
+    def cosines(self, x: torch.Tensor, idx: torch.Tensor | None, val: bool) -> torch.Tensor:
+        """The skip term's cosines of the rows ``x`` (validation, all training or ``idx``)."""
+        fixed = self._val if val else (self._train if idx is None else self._train[idx])
+        return fixed.index_copy(1, self.rows, cosines(x, self.weights))
+
+    def written_into(self, wx: torch.Tensor) -> torch.Tensor:
+        """A copy of ``wx`` with the trained rows in place."""
+        out = wx.clone()
+        out[self.rows] = self.weights.detach()
+        return out
+
+
+def _skip_rows(head: DenHead, data: TaskData, rows: Sequence[int] | None) -> SkipRows | None:
+    """A :class:`SkipRows` where ``rows`` are given and the head has a cosine skip term."""
+    if rows is None or head.wx.shape[1] == 0 or head.hparams.cosine_scale is None:
+        return None
+    return SkipRows(head, data, rows)
+
+
 def train_all(head: DenHead, data: TaskData, gen: torch.Generator) -> PhaseReport:
     """Eq. 1: the first task trains every weight."""
     masks = {n: torch.ones_like(getattr(head, n), dtype=torch.bool) for n in LAYERS}
@@ -74,26 +105,18 @@ def train_output_layer(
     bo = head.bo.clone().requires_grad_(True)
     scale = head.hparams.cosine_scale
     skip = head.wx.shape[1] > 0
-    partial = skip and skip_rows is not None and scale is not None
-    rows = torch.as_tensor(list(skip_rows or []), dtype=torch.long)
-    wx = (head.wx[rows] if partial else head.wx).clone().requires_grad_(True)
-    fixed_tr = fixed_va = torch.zeros(0)
-    if partial:
-        with torch.no_grad():
-            fixed_tr = cosines(data.x_train, head.wx)
-            fixed_va = cosines(data.x_val, head.wx)
+    partial = _skip_rows(head, data, skip_rows)
+    wx = partial.weights if partial is not None else head.wx.clone().requires_grad_(True)
 
     def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
         if val:
-            h, x, fixed = h2_va, data.x_val, fixed_va
+            h, x = h2_va, data.x_val
         elif idx is None:
-            h, x, fixed = h2_tr, data.x_train, fixed_tr
+            h, x = h2_tr, data.x_train
         else:
             h, x = h2_tr[idx], data.x_train[idx]
-            fixed = fixed_tr[idx] if partial else fixed_tr
-        if partial:
-            cos_x = fixed.index_copy(1, rows, cosines(x, wx))
-            return outputs(scale, h, wo, bo, x, head.wx, cos_x)
+        if partial is not None:
+            return outputs(scale, h, wo, bo, x, head.wx, partial.cosines(x, idx, val))
         return outputs(scale, h, wo, bo, x, wx)
 
     params = [wo, bo, wx] if skip else [wo, bo]
@@ -103,12 +126,7 @@ def train_output_layer(
         wo.detach(), torch.ones_like(head.wo, dtype=torch.bool), head.hparams.zero_threshold
     )
     head.bo = bo.detach()
-    if partial:
-        trained = head.wx.clone()
-        trained[rows] = wx.detach()
-        head.wx = trained
-    else:
-        head.wx = wx.detach()
+    head.wx = partial.written_into(head.wx) if partial is not None else wx.detach()
     return rep
 
 
@@ -132,18 +150,16 @@ def train_masked(
     # Selective retraining in cosine mode trains only the target categories' skip rows: the
     # other rows' cosine terms are fixed, computed once per phase. Training every category's
     # skip row at every step made a task's cost grow with every category (docs/den.md).
-    partial = skip and skip_rows is not None and hp.cosine_scale is not None
+    partial = _skip_rows(head, data, skip_rows)
     names = list(LAYERS)
-    if skip and not partial:
+    if skip and partial is None:
         # The skip weights are part of the output layer: trained wherever outputs are.
         names.append("wx")
         masks = {**masks, "wx": torch.ones_like(head.wx, dtype=torch.bool)}
     old = {n: getattr(head, n).clone() for n in names}
     params = {n: old[n].clone().requires_grad_(True) for n in names}
     fmask = {n: masks[n].to(torch.float32) for n in names}
-    rows = torch.as_tensor(list(skip_rows or []), dtype=torch.long)
-    wx_rows = head.wx[rows].clone().requires_grad_(True)
-    forward = _masked_forward(head, data, params, (rows, wx_rows) if partial else None)
+    forward = _masked_forward(head, data, params, partial)
 
     # A mask that frees every entry (mu = 0 selects every unit, and without expansion W2 has
     # no absent connections) needs no masking: multiplying by 1.0 and keeping every entry are
@@ -189,7 +205,7 @@ def train_masked(
                     g.mul_(fmask[n])
 
     objective = Objective(
-        list(params.values()) + ([wx_rows] if partial else []),
+        list(params.values()) + ([partial.weights] if partial is not None else []),
         forward,
         [(params[n], fmask[n]) for n in _PENALISED],
         extra_penalty=drift_penalty if drift and hp.lam > 0 else None,
@@ -202,10 +218,8 @@ def train_masked(
         if n.startswith("w"):
             value = zero_small(value, masks[n], hp.zero_threshold)
         setattr(head, n, value)
-    if partial:
-        wx = head.wx.clone()
-        wx[rows] = wx_rows.detach()
-        head.wx = wx
+    if partial is not None:
+        head.wx = partial.written_into(head.wx)
     return rep
 
 
@@ -223,26 +237,16 @@ def _masked_forward(
     head: DenHead,
     data: TaskData,
     params: Mapping[str, torch.Tensor],
-    partial: tuple[torch.Tensor, torch.Tensor] | None,
+    partial: SkipRows | None,
 ) -> Forward:
-    """The forward pass over ``params``; ``partial`` (rows, their trainable skip weights): only
-    those skip rows train and the other rows' cosines are computed once, here."""
+    """The forward pass over ``params``; ``partial``: only those skip rows train."""
     scale = head.hparams.cosine_scale
-    fixed_tr = fixed_va = torch.zeros(0)
-    if partial is not None:
-        with torch.no_grad():
-            fixed_tr = cosines(data.x_train, head.wx)
-            fixed_va = cosines(data.x_val, head.wx)
     frozen_wx = head.wx
 
     def forward(idx: torch.Tensor | None, val: bool) -> torch.Tensor:
         x = data.x_val if val else (data.x_train if idx is None else data.x_train[idx])
         _, h2 = hidden(x, params["w1"], params["b1"], params["w2"], params["b2"])
-        cos_x = None
-        if partial is not None:
-            rows, wx_rows = partial
-            fixed = fixed_va if val else (fixed_tr if idx is None else fixed_tr[idx])
-            cos_x = fixed.index_copy(1, rows, cosines(x, wx_rows))
+        cos_x = None if partial is None else partial.cosines(x, idx, val)
         wx = params.get("wx", frozen_wx)
         return outputs(scale, h2, params["wo"], params["bo"], x, wx, cos_x)
 
