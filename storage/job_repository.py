@@ -78,11 +78,11 @@ def on_job_queued(sessions: sessionmaker[Session], callback: Callable[[], None])
 
 
 def _enqueue(session: Session, kind: JobKind, base_version: int | None, max_attempts: int) -> Job:
-    session.info[_QUEUED] = True  # read by on_job_queued's listener when this commits
     if max_attempts < 1:
         raise IntegrityViolation(f"max_attempts must be at least 1, got {max_attempts}")
     if base_version is not None and session.get(ModelVersion, base_version) is None:
         raise NotFoundError(f"model version {base_version} not found")
+    session.info[_QUEUED] = True  # read by on_job_queued's listener when this commits
     if session.get_bind().dialect.name == "postgresql":
         # Without it two concurrent enqueues would both see no queued job and both insert.
         # Transaction-scoped, so it is released when the caller's unit of work ends.

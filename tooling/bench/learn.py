@@ -28,6 +28,7 @@ import statistics
 import sys
 import threading
 import time
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -192,8 +193,6 @@ def _task_shape(report: dict[str, Any]) -> dict[str, Any]:
 
 def _job_waits(job: dict[str, Any]) -> dict[str, float]:
     """From the job's timestamps: how long it was queued, and how long it ran in the worker."""
-    from datetime import datetime
-
     try:
         created, started, finished = (
             datetime.fromisoformat(str(job[k])) for k in ("created_at", "started_at", "finished_at")
