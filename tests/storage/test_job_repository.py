@@ -104,9 +104,9 @@ def test_on_job_queued_fires_after_a_commit_that_queued_a_job_only(
     with session_factory.begin() as session:  # queues nothing, and the rollback left no flag
         session.get(Job, "no-such-job")
     assert calls == [1, 1]
-    with session_factory.begin() as session:  # a refused enqueue queued nothing
-        with pytest.raises(NotFoundError):
-            job_repository.enqueue_learn_job(session, base_version=5)
+    # a refused enqueue queued nothing (the transaction still commits)
+    with session_factory.begin() as session, pytest.raises(NotFoundError):
+        job_repository.enqueue_learn_job(session, base_version=5)
     assert calls == [1, 1]
 
 
