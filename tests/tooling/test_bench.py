@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -105,6 +108,57 @@ def test_cloud_requests_are_raw_float32_triples() -> None:
     reqs = bench_recognize.cloud_requests(points=256)
     assert reqs and all(len(r.content or b"") == 256 * 12 for r in reqs)
     assert reqs[0].headers["Content-Type"] == "application/octet-stream"
+
+
+def test_learn_paired_teaches_the_yardstick_in_turns_with_the_last_window(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """``--paired``: a second server is taught 1..10-window, then one teach each in turn."""
+    calls: list[tuple[int, int]] = []
+    servers: list[int] = []
+
+    class FakeServer:
+        def __init__(self, n: int) -> None:
+            self.n = n
+
+        def worker_pid(self) -> int:
+            return os.getpid()
+
+        @contextlib.contextmanager
+        def client(self, timeout_s: float) -> Iterator[int]:
+            yield self.n
+
+    @contextlib.contextmanager
+    def fake_real_server(env: dict[str, str]) -> Iterator[FakeServer]:
+        servers.append(len(servers))
+        yield FakeServer(servers[-1])
+
+    def fake_teach(
+        client: int, server: Any, source: Any, category: int, examples: int
+    ) -> dict[str, Any]:
+        calls.append((client, category))
+        seconds = 1.0 + category / 100 if client == 0 else 1.0 + category / 1000
+        return {"category": category, "version": category - 1, "teach_to_active_s": seconds}
+
+    monkeypatch.setattr(bench_learn, "real_server", fake_real_server)
+    monkeypatch.setattr(bench_learn, "teach_one", fake_teach)
+    args = argparse.Namespace(paired=True, window=3, examples=1, timeout_s=5.0, test_per_category=0)
+    source = bench_learn.Source(tmp_path, "synthetic")
+    report: dict[str, Any] = {}
+    rows, _ = bench_learn._teach_categories(args, source, [2, 10, 14], {}, report)
+    assert [c for _, c in calls[:11]] == list(range(1, 12)) and {s for s, _ in calls[:11]} == {0}
+    assert calls[11:18] == [(1, c) for c in range(1, 8)]
+    assert calls[18:] == [(1, 8), (0, 12), (1, 9), (0, 13), (1, 10), (0, 14)]
+    paired = report["paired"]
+    assert paired["yardstick_window"] == [8, 10] and paired["last_window"] == [12, 14]
+    assert paired["yardstick_median_s"] == 1.009 and paired["last_median_s"] == 1.13
+    assert len(rows) == 14 and len(paired["yardstick_per_category"]) == 10
+    # Too few categories for a window after the 10th: no second server.
+    calls.clear()
+    servers.clear()
+    report = {}
+    bench_learn._teach_categories(args, source, [2, 12], {}, report)
+    assert servers == [0] and "paired" not in report
 
 
 def test_milestone_medians_use_the_window_before_each_milestone() -> None:

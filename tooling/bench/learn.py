@@ -14,6 +14,14 @@ a small window around each (``--window``), the worker's peak resident memory (``
 ``/proc``, else the peak of psutil samples) and, with ``--test-per-category``, top-1 accuracy of
 the active model on held-out triplets of every category taught so far.
 
+The last milestone against the 10th is also measured **paired** (on by default, ``--no-paired``
+turns it off): the 10th category of the sequential run was taught minutes before the last, and
+these machines' speed drifts by tens of per cent over minutes. So before the last milestone's
+window a second server (its own database and worker) is taught categories 1..10-window; then
+the two take turns, one teach each: the second server's categories 10-window+1..10 and the first
+server's last window. ``last_vs_10th_paired`` is the ratio of the two windows' medians, both
+measured in the same minutes.
+
 Data: COIL-100 (``--data-dir``; triplets ``obj{N}__{A}``, ``+120``, ``+240``; training starts
 A < 60, test starts A >= 60, as its README says), else the synthetic shape families
 (models/evaluation/synthetic.py, at most 40 categories). Bounded: pick fewer milestones or
@@ -23,6 +31,7 @@ examples for a quick run (``--milestones 2,10 --examples 3``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import statistics
 import sys
@@ -247,11 +256,23 @@ def run(args: argparse.Namespace) -> int:
         report["last_vs_10th"] = round(
             last["median_teach_to_active_s"] / tenth["median_teach_to_active_s"], 2
         )
+    paired = report.get("paired")
+    if paired and paired.get("yardstick_median_s"):
+        report["last_vs_10th_paired"] = round(
+            paired["last_median_s"] / paired["yardstick_median_s"], 2
+        )
     print()
     _print_milestones(milestones_out, args.window)
     if "last_vs_10th" in report:
         print(
             f"\nmedian teach-to-active, category {milestones[-1]} vs 10: {report['last_vs_10th']}x"
+        )
+    if "last_vs_10th_paired" in report:
+        p = report["paired"]
+        print(
+            f"paired (taught in turns): categories {p['last_window']} {p['last_median_s']} s vs "
+            f"a second server's {p['yardstick_window']} {p['yardstick_median_s']} s: "
+            f"{report['last_vs_10th_paired']}x"
         )
     print(
         f"worker peak RSS {report['worker_peak_rss_mb']} MB; total {report['total_s']} s "
@@ -272,17 +293,27 @@ def _teach_categories(
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Teach categories 1..last milestone on a real server: (per-category rows, milestones).
 
-    Adds ``total_s`` and the worker's ``worker_peak_rss_mb`` to ``report``."""
+    Adds ``total_s``, the worker's ``worker_peak_rss_mb`` and, with ``args.paired``, ``paired``
+    (the yardstick server's rows and both windows' medians) to ``report``."""
     rows: list[dict[str, Any]] = []
-    with real_server(env) as server, server.client(timeout_s=args.timeout_s) as client:
+    last = milestones[-1]
+    pair_from = last - args.window + 1 if args.paired and last - args.window >= 10 else None
+    with contextlib.ExitStack() as stack:
+        server = stack.enter_context(real_server(env))
+        client = stack.enter_context(server.client(timeout_s=args.timeout_s))
         pid = server.worker_pid()
         if pid is None:
             raise SystemExit("the server started no learning worker (DEN3D_START_WORKER?)")
         watch = MemoryWatch(pid)
         milestones_out = []
+        yardstick: Yardstick | None = None
         t_all = time.perf_counter()
         try:
-            for category in range(1, milestones[-1] + 1):
+            for category in range(1, last + 1):
+                if category == pair_from:
+                    yardstick = Yardstick(stack, env, args, source)
+                if yardstick is not None:
+                    yardstick.teach_next()
                 rows.append(teach_one(client, server, source, category, args.examples))
                 if category in milestones:
                     m = milestone_figures(rows, category, args.window)
@@ -297,7 +328,56 @@ def _teach_categories(
             watch.stop()
         report["total_s"] = round(time.perf_counter() - t_all, 1)
         report["worker_peak_rss_mb"] = watch.peak_mb()
+        if yardstick is not None:
+            report["paired"] = yardstick.figures(rows[pair_from - 1 :] if pair_from else [])
     return rows, milestones_out
+
+
+class Yardstick:
+    """A second server taught categories 1..10 while the first is taught its last window, one
+    teach each in turn, so that the 10th and the last categories are timed in the same minutes.
+
+    On creation it is taught categories 1..10-window (untimed figures, kept); then each
+    :meth:`teach_next` teaches its next category, up to the 10th."""
+
+    TENTH = 10
+
+    def __init__(
+        self,
+        stack: contextlib.ExitStack,
+        env: dict[str, str],
+        args: argparse.Namespace,
+        source: Source,
+    ) -> None:
+        self.window = args.window
+        self.examples = args.examples
+        self.source = source
+        self.server = stack.enter_context(real_server(env))
+        self.client = stack.enter_context(self.server.client(timeout_s=args.timeout_s))
+        self.rows: list[dict[str, Any]] = []
+        for category in range(1, self.TENTH - self.window + 1):
+            self._teach(category)
+
+    def _teach(self, category: int) -> None:
+        self.rows.append(teach_one(self.client, self.server, self.source, category, self.examples))
+
+    def teach_next(self) -> None:
+        if len(self.rows) < self.TENTH:
+            self._teach(len(self.rows) + 1)
+
+    def figures(self, last_rows: list[dict[str, Any]]) -> dict[str, Any]:
+        """Both windows' categories and median teach-to-active, and the yardstick's rows."""
+        own = [r for r in self.rows[self.TENTH - self.window :] if "teach_to_active_s" in r]
+        last = [r for r in last_rows if "teach_to_active_s" in r]
+        out: dict[str, Any] = {"yardstick_per_category": self.rows}
+        if own and last:
+            out.update(
+                yardstick_window=[own[0]["category"], own[-1]["category"]],
+                yardstick_median_s=round(statistics.median(r["teach_to_active_s"] for r in own), 3),
+                last_window=[last[0]["category"], last[-1]["category"]],
+                last_median_s=round(statistics.median(r["teach_to_active_s"] for r in last), 3),
+            )
+        return out
 
 
 def _print_milestones(milestones_out: list[dict[str, Any]], window: int) -> None:
@@ -365,6 +445,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=2,
         help="held-out triplets per category for top-1 at milestones (0: skip)",
+    )
+    p.add_argument(
+        "--paired",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also time the last window against a second server's categories 10-window+1..10, "
+        "taught in turns with it (the ratio both measured in the same minutes)",
     )
     p.add_argument("--runtime", default=None, help="DEN3D_BACKBONE_RUNTIME for the server")
     p.add_argument("--timeout-s", type=float, default=300.0, help="per request")
