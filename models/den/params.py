@@ -4,7 +4,7 @@ and the rule every category name obeys."""
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
 from models.errors import LearningError
@@ -217,6 +217,15 @@ class DenHyperParams:
         base.update(overrides)
         return cls(**base)
 
+    def following(self, current: DenHyperParams) -> DenHyperParams:
+        """These values with ``current``'s :data:`PROCEDURE_FIELDS` when they differ from
+        ``current`` in those (and ``replay_categories``, a deployment setting) only: a head
+        stored under an older release of today's preset learns its next task with today's
+        kernels. A head of another preset, seed or shape keeps all of its own values."""
+        kernels = {name: getattr(current, name) for name in PROCEDURE_FIELDS}
+        same_method = replace(self, replay_categories=current.replay_categories, **kernels)
+        return replace(self, **kernels) if same_method == current else self
+
     def to_json(self) -> dict[str, Any]:
         """Every field, except those added after the first head format while they hold their
         default: a head that does not use them is written to the same bytes as before."""
@@ -244,6 +253,12 @@ _LATER_FIELDS: dict[str, Any] = {
     "adam": "foreach",
 }
 """Fields added after head format v1 (issue 18), with the default an older head reads as."""
+
+PROCEDURE_FIELDS = ("output_skip_rows", "adam")
+"""Fields that change how fast a head learns, not what it is or what it may learn: the
+validation runs behind them found no accuracy difference (docs/evaluation/ablation.md,
+session 16), so :meth:`DenHyperParams.following` lets a stored head of the same preset take
+today's values."""
 
 
 def validate_category_name(name: str) -> str:

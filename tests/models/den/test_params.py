@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 
 from models.den import MAX_CATEGORY_NAME, DenHyperParams, validate_category_name
@@ -51,3 +53,18 @@ def test_invalid_hyper_parameters_are_refused(bad: dict) -> None:
 def test_category_names_up_to_the_maximum_are_accepted() -> None:
     assert validate_category_name("x" * MAX_CATEGORY_NAME) == "x" * MAX_CATEGORY_NAME
     assert validate_category_name("Tasse à café") == "Tasse à café"
+
+
+def test_a_stored_head_of_the_same_preset_follows_todays_kernels() -> None:
+    today = DenHyperParams.fast(seed=3, replay_categories=128)
+    stored = DenHyperParams.fast(seed=3, output_skip_rows="all", adam="foreach")
+    assert stored.following(today) == replace(stored, output_skip_rows="targets", adam="fused")
+    assert today.following(today) == today
+    # Another preset, seed or architecture keeps every value of its own.
+    for other in (
+        DenHyperParams.paper(seed=3),
+        replace(stored, seed=4),
+        replace(stored, hidden=(64, 32)),
+        replace(stored, val_rows="redrawn"),
+    ):
+        assert other.following(today) is other
