@@ -89,8 +89,14 @@ def test_kill9_of_the_supervised_worker_mid_job_recovers_without_an_operator(
         job_id = r.json()["job_id"]
         at = api.wait_log("TEST FAULT worker.learned reached")
         pid = int(re.search(r"\(pid (\d+)\)", api.log()[at:])[1])  # type: ignore[index]
-        ready = client.get("/readyz").json()["learning"]
-        assert ready["workers_busy"] == 1 and ready["supervisor"] == "running"
+
+        # /readyz reads a cache refreshed every 0.2 s; on a fast CPU the job reaches the fault
+        # point before the cache has seen it running, so wait (inside the 4 s stall).
+        def busy() -> bool:
+            ready = client.get("/readyz").json()["learning"]
+            return bool(ready["workers_busy"] == 1 and ready["supervisor"] == "running")
+
+        wait_until(busy, 3, "readyz to show the supervised worker busy")
         os.kill(pid, signal.SIGKILL)  # the learning worker dies mid-job; no operator acts
 
         # Workers alive goes to 0 (the dead worker's heartbeat goes stale) and back to 1.
