@@ -453,9 +453,7 @@ class LearningWorker:
             head.hparams = replace(head.hparams, replay_categories=replay)
         # A head stored by an older release of today's preset learns with today's kernels
         # (the task's skip rows only, the fused Adam: the same accuracy, less time).
-        head.hparams = head.hparams.following(
-            replace(hyper_parameters(self.settings), replay_categories=replay)
-        )
+        head.hparams = head.hparams.following(hyper_parameters(self.settings))
         return _Task(
             head=head,
             base_version=base_version,

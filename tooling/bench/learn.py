@@ -328,8 +328,8 @@ def _teach_categories(
             watch.stop()
         report["total_s"] = round(time.perf_counter() - t_all, 1)
         report["worker_peak_rss_mb"] = watch.peak_mb()
-        if yardstick is not None:
-            report["paired"] = yardstick.figures(rows[pair_from - 1 :] if pair_from else [])
+        if yardstick is not None and milestones_out:
+            report["paired"] = yardstick.figures(milestones_out[-1])
     return rows, milestones_out
 
 
@@ -365,17 +365,17 @@ class Yardstick:
         if len(self.rows) < self.TENTH:
             self._teach(len(self.rows) + 1)
 
-    def figures(self, last_rows: list[dict[str, Any]]) -> dict[str, Any]:
-        """Both windows' categories and median teach-to-active, and the yardstick's rows."""
-        own = [r for r in self.rows[self.TENTH - self.window :] if "teach_to_active_s" in r]
-        last = [r for r in last_rows if "teach_to_active_s" in r]
+    def figures(self, last: dict[str, Any]) -> dict[str, Any]:
+        """The yardstick's 10th-category window and median (:func:`milestone_figures`) beside
+        the last milestone's (``last``, the first server's), and the yardstick's rows."""
+        tenth = milestone_figures(self.rows, self.TENTH, self.window)
         out: dict[str, Any] = {"yardstick_per_category": self.rows}
-        if own and last:
+        if "median_teach_to_active_s" in tenth and "median_teach_to_active_s" in last:
             out.update(
-                yardstick_window=[own[0]["category"], own[-1]["category"]],
-                yardstick_median_s=round(statistics.median(r["teach_to_active_s"] for r in own), 3),
-                last_window=[last[0]["category"], last[-1]["category"]],
-                last_median_s=round(statistics.median(r["teach_to_active_s"] for r in last), 3),
+                yardstick_window=tenth["window"],
+                yardstick_median_s=tenth["median_teach_to_active_s"],
+                last_window=last["window"],
+                last_median_s=last["median_teach_to_active_s"],
             )
         return out
 

@@ -46,8 +46,7 @@ size = bb.image_size
 aug = {}
 for c in sorted(train):
     n_seen = len(seen[c])
-    if shots:
-        n = len(rows[c])
+    if shots:  # the rows few_shot picks from the seen rows, as indices
         picks = np.unique(np.round(np.linspace(0, n_seen - 1, shots)).astype(int))
     else:
         picks = np.arange(n_seen)
