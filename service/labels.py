@@ -3,12 +3,14 @@
 Labels are stored NFC-normalised (so ``café`` typed as ``e`` + combining accent is the same
 label as the precomposed one), and a new label is refused when it is only a look-alike of an
 existing category: the same text up to case (``Cup``, ``CUP``), compatibility forms (fullwidth
-``ｃｕｐ``, the ligature ``ﬁsh``) or non-Latin homoglyphs (Cyrillic ``сup``). Otherwise a robot
+``ｃｕｐ``, the ligature ``ﬁsh``, small capital ``ᴄup``) or homoglyphs from other scripts
+(Cyrillic ``сup``, Greek lunate sigma ``ϲup``, the click letter ``ǀamp``). Otherwise a robot
 that was taught ``cup`` and ``Cup`` would split one object's examples over two outputs.
 
-Homoglyphs come from the Unicode confusables data as packaged by ``confusable-homoglyphs``;
-only non-ASCII characters are mapped, so deliberately different ASCII labels (``mug1``,
-``mugl``) stay different.
+Two labels are look-alikes when their Unicode TR39 confusable skeletons are equal, computed by
+``disarm`` (its ``skeleton_key``: the TR39 skeleton, case-folded). Digits stay themselves, so
+deliberately different ASCII labels such as ``mug1`` and ``mugl`` stay different; TR39 does
+merge ``I`` with ``l`` (``mugI`` is a look-alike of ``mugl``), as they render alike in many fonts.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import unicodedata
 from collections.abc import Iterable
 from functools import lru_cache
 
-from confusable_homoglyphs import confusables
+from disarm import skeleton_key
 
 
 def normalise(label: str) -> str:
@@ -25,10 +27,10 @@ def normalise(label: str) -> str:
     return unicodedata.normalize("NFC", label)
 
 
+@lru_cache(maxsize=4096)
 def skeleton(label: str) -> str:
-    """What ``label`` looks like: NFKC, non-Latin look-alikes mapped to ASCII, case-folded."""
-    folded = unicodedata.normalize("NFKC", label)
-    return "".join(_ascii_lookalike(ch) for ch in folded).casefold()
+    """What ``label`` looks like: its TR39 confusable skeleton, case-folded."""
+    return skeleton_key(unicodedata.normalize("NFKC", label), digit_policy="numeric")
 
 
 def find_lookalike(label: str, existing: Iterable[str]) -> str | None:
@@ -38,16 +40,3 @@ def find_lookalike(label: str, existing: Iterable[str]) -> str | None:
         if name != label and skeleton(name) == target:
             return name
     return None
-
-
-@lru_cache(maxsize=4096)
-def _ascii_lookalike(ch: str) -> str:
-    if ch.isascii():
-        return ch
-    found = confusables.is_confusable(ch, preferred_aliases=["latin"], greedy=True) or []
-    for entry in found:
-        for glyph in entry.get("homoglyphs", []):
-            candidate = str(glyph.get("c", ""))
-            if candidate.isascii() and candidate:
-                return candidate
-    return ch

@@ -30,7 +30,8 @@ from storage import job_repository
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import ADMIN, KEYS, READ, TEACH, b64, multipart, service_of
 
-LOOKALIKES = ["Cup", "CUP", "\u0441up", "\uff43\uff55\uff50"]  # Cyrillic es; fullwidth
+# Case, Cyrillic es, fullwidth, Greek lunate sigma (U+03F2), Latin small capital C (U+1D04).
+LOOKALIKES = ["Cup", "CUP", "\u0441up", "\uff43\uff55\uff50", "\u03f2up", "\u1d04up"]
 
 
 # ---------------------------------------------------------------- keys and settings
@@ -180,15 +181,19 @@ def test_lookalike_labels_are_refused_naming_the_category(
     make_client: Callable[..., TestClient],
 ) -> None:
     client = make_client()
-    assert _teach(client, "cup").status_code == 202
-    assert _teach(client, "fish").status_code == 202
-    for label in [*LOOKALIKES, "\ufb01sh"]:  # the last one: the "fi" ligature
+    for label in ("cup", "fish", "car", "lamp"):
+        assert _teach(client, label).status_code == 202
+    others = [("\ufb01sh", "fish"), ("\u1d04ar", "car"), ("\u01c0amp", "lamp")]  # fi ligature;
+    # small capital C; dental click U+01C0 for "l"
+    for label, existing in [*((lk, "cup") for lk in LOOKALIKES), *others]:
         r = _teach(client, label)
         assert r.status_code == 409, (label, r.text)
-        assert ("'cup'" in r.json()["detail"]) or ("'fish'" in r.json()["detail"])
+        assert f"'{existing}'" in r.json()["detail"], (label, r.text)
     assert _teach(client, "cup", 1).status_code == 202  # the category itself still teaches
+    assert _teach(client, "mug1").status_code == 202  # digits are not letters: both are new
+    assert _teach(client, "mugl").status_code == 202
     names = [c["name"] for c in client.get("/v1/categories", headers=READ).json()["categories"]]
-    assert sorted(names) == ["cup", "fish"]
+    assert sorted(names) == ["car", "cup", "fish", "lamp", "mug1", "mugl"]
 
 
 def test_labels_are_stored_nfc(make_client: Callable[..., TestClient]) -> None:
