@@ -6,7 +6,9 @@ Without a bound, recognize arriving faster than the backbone answers queues in t
 and the micro-batcher, and every request's latency grows with the queue. With it, accepted
 requests wait at most for ``recognize_max_in_flight`` others (a few batches), and the rest learn
 within a millisecond that they should retry (the typed client honours ``Retry-After``). A batch
-request takes one slot per item. Checked after the key check and before the body is read.
+request takes one slot per item. Taken after the key check and after the body has been read:
+a client that announces a body and sends it slowly (or never) holds a connection, bounded by
+``DEN3D_BODY_IDLE_TIMEOUT_S`` and ``DEN3D_BODY_TIMEOUT_S``, but never a recognition slot.
 
 A count bounds the queue, not the wait: at 44 recognitions/s, 32 in flight is 0.7 s each. The
 latency budget (``recognize_latency_budget_ms``) bounds the wait itself, whatever the machine:

@@ -13,8 +13,16 @@ descriptor table is full. The protocol classes here add, for either parser:
   to the end of the headers; past it, 408 (or a silent close when nothing was sent) and close;
 - ``body_timeout_s``: from the end of the headers to the end of the body (a whole-body
   deadline, so a trickled body is bounded too); past it, 408 and close;
+- ``body_idle_timeout_s``: the longest wait for the next byte of a body; past it, 408 and
+  close (a body announced and then not sent is cut in seconds, not at the whole-body deadline);
 - ``max_connections``: the accepted connection over it is answered 503 and closed at once,
   before anything is read, so it holds a descriptor for microseconds only.
+
+A response that completes before its request's body has arrived (a 401, 403, 413 or 429
+answered without reading the body) closes the connection: uvicorn would otherwise read and
+drop the rest of the body to keep the connection alive, without any bound (6 GB of a chunked
+upload after a 401). The close lingers as for every refusal (below), reading at most
+``LINGER_MAX_BYTES`` more.
 
 Idle keep-alive connections are closed by uvicorn after ``keep_alive_timeout_s``.
 """
@@ -47,6 +55,9 @@ FD_RESERVE = 128
 #: How long a refused connection is drained after its answer before it is closed.
 LINGER_S = 1.0
 
+#: The most bytes read and dropped while a refused connection lingers; past it, close now.
+LINGER_MAX_BYTES = 1024 * 1024
+
 #: End of a request's header block: a blank line (h11 also accepts bare LF line ends).
 _HEADERS_END = re.compile(rb"\n\r?\n")
 
@@ -61,6 +72,7 @@ class ConnectionLimits:
     header_timeout_s: float
     body_timeout_s: float
     max_connections: int
+    body_idle_timeout_s: float = 10.0
 
     @classmethod
     def from_settings(cls, settings: Settings) -> ConnectionLimits:
@@ -69,6 +81,7 @@ class ConnectionLimits:
             header_timeout_s=settings.header_timeout_s,
             body_timeout_s=settings.body_timeout_s,
             max_connections=settings.max_connections,
+            body_idle_timeout_s=settings.body_idle_timeout_s,
         )
 
 
@@ -127,6 +140,9 @@ class _ConnectionGuard:
         self._tail = b""
         self._timer: asyncio.TimerHandle | None = None
         self._refused = False
+        self._lingered = 0  # bytes read and dropped since the refusal
+        self._body_started = 0.0  # loop time at the end of the headers
+        self._body_seen = 0.0  # loop time of the body's latest byte
         self._cycle_at_headers: Any = None
         super().__init__(*args, **kwargs)
 
@@ -153,7 +169,12 @@ class _ConnectionGuard:
 
     def data_received(self, data: bytes) -> None:
         if self._refused:
+            self._lingered += len(data)
+            if self._lingered > LINGER_MAX_BYTES:
+                self.transport.close()
             return
+        if self._phase == _BODY:
+            self._body_seen = self.loop.time()
         if self._phase in (_IDLE, _RECEIVED):
             # The first byte of the next request on a kept-alive (or pipelined) connection.
             self._enter(_HEADERS)
@@ -172,8 +193,14 @@ class _ConnectionGuard:
         self._arm_body_timer()
 
     def on_response_complete(self) -> None:
+        unread = self._phase == _BODY and not self._refused
         super().on_response_complete()  # type: ignore[misc]
         self._sync_phase()
+        if unread and self._phase == _BODY and not self.transport.is_closing():
+            # Answered without reading the body: do not read the rest of it to keep the
+            # connection alive; nothing bounds how much a client may still send.
+            self._refuse("answered before the body arrived", b"", answered=True)
+            return
         self._arm_body_timer()
 
     def _sync_phase(self) -> None:
@@ -216,7 +243,19 @@ class _ConnectionGuard:
         # Armed after the parser has run, so a request without a body (headers and end of
         # message in one chunk) never costs a timer.
         if self._phase == _BODY and self._timer is None and not self._refused:
-            self._timer = self.loop.call_later(self.limits.body_timeout_s, self._timed_out)
+            self._body_started = self._body_seen = self.loop.time()
+            self._timer = self.loop.call_later(self._body_wait_s(), self._timed_out)
+
+    def _body_due(self) -> tuple[float, str]:
+        """When the body in progress times out, and which limit that is."""
+        total = self._body_started + self.limits.body_timeout_s
+        idle = self._body_seen + self.limits.body_idle_timeout_s
+        if idle < total:
+            return idle, "no body byte within body_idle_timeout_s"
+        return total, "body not complete within body_timeout_s"
+
+    def _body_wait_s(self) -> float:
+        return max(0.0, self._body_due()[0] - self.loop.time())
 
     def _cancel_timer(self) -> None:
         if self._timer is not None:
@@ -242,6 +281,12 @@ class _ConnectionGuard:
                     _response(408, "Request Timeout", "request headers not received in time"),
                 )
         elif self._phase == _BODY:
+            due, why = self._body_due()
+            if due > self.loop.time() + 0.001:
+                # Bytes arrived since the timer was armed: wait for the deadline that is due
+                # now (the timer is re-armed here rather than on every chunk of the body).
+                self._timer = self.loop.call_later(due - self.loop.time(), self._timed_out)
+                return
             answer = b""
             if cycle is not None and not cycle.response_started:
                 answer = _response(408, "Request Timeout", "request body not received in time")
@@ -249,16 +294,19 @@ class _ConnectionGuard:
                 # The app waiting for the body sees a disconnect; its answer goes nowhere.
                 cycle.disconnected = True
                 cycle.message_event.set()
-            self._refuse("body not complete within body_timeout_s", answer)
+            self._refuse(why, answer)
 
-    def _refuse(self, reason: str, answer: bytes) -> None:
+    def _refuse(self, reason: str, answer: bytes, *, answered: bool = False) -> None:
+        """Stop reading requests; send ``answer`` (if any) and close, lingering after an
+        answer (``answered``: the app's own response was just sent) so the client reads it."""
         self._refused = True
         self._cancel_timer()
         self.refusals.note(reason)
-        if not answer:
+        if not (answer or answered):
             self.transport.close()
             return
-        self.transport.write(answer)
+        if answer:
+            self.transport.write(answer)
         if self.transport.can_write_eof():
             # Lingering close (as nginx does): FIN now, then read and drop what the client is
             # still sending for a moment. Closing with unread bytes would send an RST, and the

@@ -241,6 +241,10 @@ class Settings(BaseSettings):
     """Longest a request body may take, from the end of its headers to its last byte (408 and
     close after): a whole-body deadline, so a trickled body is cut too. 25 MB in 60 s needs
     ~3.4 Mbit/s; raise it for slow uplinks."""
+    body_idle_timeout_s: float = Field(10.0, gt=0.0, le=3600.0)
+    """Longest wait for the next byte of a request body (408 and close after): a body that
+    stalls is cut long before ``body_timeout_s``, so a connection that announced a body and
+    sent one byte of it holds its descriptor for seconds, not a minute."""
     keep_alive_timeout_s: int = Field(5, ge=1, le=300)
     """An idle kept-alive connection is closed after this many seconds without a new request."""
     max_connections: int = Field(1024, ge=1, le=1_000_000)

@@ -151,12 +151,8 @@ async def recognize_cloud(
     _role: ReadRole,
     top_k: int | None = Query(None, ge=1, description="overrides the body's top_k (default 3)"),
 ) -> Recognition:
-    with service.admission.slot():  # 503 at once when too many are in flight
-        return await _recognize_cloud(request, service, top_k)
-
-
-async def _recognize_cloud(request: Request, service: ServiceDep, top_k: int | None) -> Recognition:
     t0 = time.perf_counter()
+    # The body first, then the slot: a trickled body holds a connection, never a slot.
     cloud = await read_cloud(request, service.settings, CloudIn)
     k = top_k if top_k is not None else cloud.top_k or 3
 
@@ -165,7 +161,8 @@ async def _recognize_cloud(request: Request, service: ServiceDep, top_k: int | N
         decode_ms = (time.perf_counter() - t0) * 1000  # parsing + projection
         return service.recognize(triplet, top_k=k, decode_ms=decode_ms)
 
-    return recognition_body(await run_in_threadpool(work))
+    with service.admission.slot():  # 503 at once when too many are in flight
+        return recognition_body(await run_in_threadpool(work))
 
 
 @router.post(

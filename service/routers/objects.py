@@ -113,11 +113,24 @@ async def recognize(
     _role: ReadRole,
     top_k: int | None = Query(None, ge=1, description="overrides the body's top_k"),
 ) -> Recognition:
+    images, k = await _read_recognize(request, service, top_k)
+
+    def work() -> RecognitionResult:
+        t0 = time.perf_counter()
+        triplet = service.triplet_from_images(images)
+        decode_ms = (time.perf_counter() - t0) * 1000
+        return service.recognize(triplet, top_k=k, decode_ms=decode_ms, originals=images)
+
+    # The slot is taken once the body is in: a client that trickles its body (or never sends
+    # it) holds a connection, bounded by DEN3D_BODY_TIMEOUT_S, but no recognition slot.
     with service.admission.slot():  # 503 at once when too many are in flight
-        return await _recognize(request, service, top_k)
+        return recognition_body(await run_in_threadpool(work))
 
 
-async def _recognize(request: Request, service: ServiceDep, top_k: int | None) -> Recognition:
+async def _read_recognize(
+    request: Request, service: ServiceDep, top_k: int | None
+) -> tuple[list[bytes], int]:
+    """The three encoded views and ``top_k`` of a recognize body (multipart or JSON)."""
     mt = require_media(request, (MULTIPART, JSON))
     max_bytes = service.settings.max_image_bytes
     if mt == JSON:
@@ -130,16 +143,7 @@ async def _recognize(request: Request, service: ServiceDep, top_k: int | None) -
         k = int_field(parsed.fields.get("top_k"), "top_k", 3)
         if k < 1:  # as the JSON body's schema says; checked even when ?top_k overrides it
             raise Unprocessable(f"top_k must be at least 1, got {k}")
-    if top_k is not None:
-        k = top_k
-
-    def work() -> RecognitionResult:
-        t0 = time.perf_counter()
-        triplet = service.triplet_from_images(images)
-        decode_ms = (time.perf_counter() - t0) * 1000
-        return service.recognize(triplet, top_k=k, decode_ms=decode_ms, originals=images)
-
-    return recognition_body(await run_in_threadpool(work))
+    return images, top_k if top_k is not None else k
 
 
 @router.post(

@@ -20,7 +20,7 @@ import pytest
 
 from service.http_server import ConnectionLimits, build_config, fit_to_open_files
 from service.settings import Settings
-from tests.faults.processes import ApiProcess
+from tests.faults.processes import ApiProcess, multipart, synthetic_triplet
 
 KEYS = "read:security-read-key-0001,teach:security-teach-key-0001,admin:security-admin-key-01"
 READ_KEY = "security-read-key-0001"
@@ -28,6 +28,8 @@ READ_KEY = "security-read-key-0001"
 MAX_HEADER_BYTES = 16 * 1024
 HEADER_TIMEOUT_S = 1.5
 BODY_TIMEOUT_S = 2.0
+BODY_IDLE_TIMEOUT_S = 0.5
+MAX_IN_FLIGHT = 4
 KEEP_ALIVE_S = 1
 MAX_CONNECTIONS = 24
 #: Slack for a loaded 2-core machine on top of a timeout before a test calls it missed.
@@ -38,6 +40,8 @@ LIMITS_ENV = {
     "DEN3D_MAX_HEADER_BYTES": str(MAX_HEADER_BYTES),
     "DEN3D_HEADER_TIMEOUT_S": str(HEADER_TIMEOUT_S),
     "DEN3D_BODY_TIMEOUT_S": str(BODY_TIMEOUT_S),
+    "DEN3D_BODY_IDLE_TIMEOUT_S": str(BODY_IDLE_TIMEOUT_S),
+    "DEN3D_RECOGNIZE_MAX_IN_FLIGHT": str(MAX_IN_FLIGHT),
     "DEN3D_KEEP_ALIVE_TIMEOUT_S": str(KEEP_ALIVE_S),
     "DEN3D_MAX_CONNECTIONS": str(MAX_CONNECTIONS),
     "DEN3D_TORCH_THREADS": "1",
@@ -220,6 +224,67 @@ def test_a_trickled_body_is_closed_after_the_body_timeout(server: ApiProcess) ->
         data, _ = read_until_closed(sock, 1.0)
     assert data.startswith(b"HTTP/1.1 408 "), data[:200]
     assert took > BODY_TIMEOUT_S - 0.5
+    healthz_ok(server)
+
+
+def _recognize_head(media: bytes = b"application/json") -> bytes:
+    return (
+        b"POST /v1/recognize HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+        b"Authorization: Bearer " + READ_KEY.encode() + b"\r\n"
+        b"Content-Type: " + media + b"\r\nContent-Length: 1000\r\n\r\n"
+    )
+
+
+def test_a_stalled_body_is_closed_after_the_idle_timeout(server: ApiProcess) -> None:
+    """One byte of a 1000-byte body, then nothing: 408 at the idle bound, long before the
+    whole-body deadline."""
+    with raw(server) as sock:
+        sock.sendall(_recognize_head() + b"{")
+        data, took = read_until_closed(sock, BODY_TIMEOUT_S + SLACK_S)
+    assert data.startswith(b"HTTP/1.1 408 "), data[:200]
+    assert BODY_IDLE_TIMEOUT_S - 0.2 < took < BODY_TIMEOUT_S - 0.3
+
+
+def test_bodies_on_their_way_hold_no_recognition_slot(server: ApiProcess) -> None:
+    """MAX_IN_FLIGHT + 2 recognize bodies announced and not sent: a whole recognize sent then
+    is not refused as overloaded (no head is learned here, so it is answered 409 'no model')."""
+    socks = []
+    try:
+        for _ in range(MAX_IN_FLIGHT + 2):
+            sock = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+            sock.sendall(_recognize_head(b"multipart/form-data; boundary=x") + b"-")
+            socks.append(sock)
+        time.sleep(0.2)  # every one of them routed and waiting for its body
+        r = httpx.post(
+            f"{server.url}/v1/recognize",
+            files=multipart(synthetic_triplet(1)),
+            headers={"Authorization": f"Bearer {READ_KEY}"},
+            timeout=10,
+        )
+    finally:
+        for sock in socks:
+            sock.close()
+    assert "overloaded" not in r.text, r.text
+    assert r.status_code == 409 and "no categories learned yet" in r.json()["detail"], r.text
+
+
+def test_a_body_left_unread_by_a_401_is_not_drained(server: ApiProcess) -> None:
+    """A chunked teach with no key: after the 401 the server closes instead of reading (and
+    dropping) whatever the client goes on sending."""
+    chunk = b"%x\r\n%s\r\n" % (256 * 1024, b"x" * 256 * 1024)
+    sent = 0
+    with raw(server) as sock:
+        sock.sendall(
+            b"POST /v1/teach HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+            b"Content-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n" + chunk
+        )
+        answer = read_response(sock)
+        assert answer.startswith(b"HTTP/1.1 401 "), answer[:200]
+        with contextlib.suppress(BrokenPipeError, ConnectionResetError, TimeoutError):
+            while sent < 256 * 1024 * 1024:
+                sock.sendall(chunk)
+                sent += len(chunk)
+    assert sent < 64 * 1024 * 1024, f"the server read {sent} bytes after its 401"
     healthz_ok(server)
 
 

@@ -1,5 +1,5 @@
 """``den3d bench TARGET``: the benchmarks, one module per target (service, recognize, learn,
-backbone, batch, overload).
+backbone, batch, overload, costs).
 
 :mod:`tooling.bench.common` holds ``bench service`` and the helpers every target shares (a real
 ``den3d serve`` on loopback, latency summaries, tables, JSON). ``den3d bench ...`` calls
@@ -23,6 +23,7 @@ TARGETS: dict[str, tuple[str, str]] = {
     "backbone": ("tooling.bench.backbone", "backbone runtimes: latency and agreement"),
     "batch": ("tooling.bench.batch", "one recognize/batch call of N against N single calls"),
     "overload": ("tooling.bench.overload", "recognize at 2x capacity: load shed, nothing lost"),
+    "costs": ("tooling.bench.costs", "slow bodies, decode bombs, metric labels: bounded costs"),
 }
 
 
