@@ -95,15 +95,32 @@ class Metrics:
         )
 
 
+#: The methods counted by name; any other method is counted as ``other``. Every label of
+#: the request series comes from a closed set (route templates, these, status codes), so
+#: no request can add a series: with h11, a method is any token of up to 32 KB.
+METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+OTHER = "other"
+
+
+def method_label(method: str) -> str:
+    return method if method in METHODS else OTHER
+
+
+def status_label(status: int) -> str:
+    return str(status) if 100 <= status <= 599 else OTHER
+
+
 def route_template(request: Request) -> str:
-    """The matched route's path template, so ids do not explode label cardinality."""
+    """The matched route's path template, so ids do not explode label cardinality; a path
+    no route matches is ``unmatched``."""
     matched = request.scope.get("route")
-    if matched is not None and hasattr(matched, "path"):
+    if matched is not None and isinstance(getattr(matched, "path", None), str):
         return str(matched.path)
     for route in request.app.router.routes:
         match, _ = route.matches(request.scope)
-        if match == Match.FULL:
-            return str(getattr(route, "path", request.url.path))
+        path = getattr(route, "path", None)
+        if match == Match.FULL and isinstance(path, str):
+            return path
     return "unmatched"
 
 
@@ -137,6 +154,6 @@ class MetricsMiddleware:
             request = Request(scope)
             metrics: Metrics = request.app.state.metrics
             route = route_template(request)
-            method = str(scope["method"])
-            metrics.requests.labels(route, method, str(status)).inc()
+            method = method_label(str(scope["method"]))
+            metrics.requests.labels(route, method, status_label(status)).inc()
             metrics.latency.labels(route, method).observe(time.perf_counter() - t0)

@@ -95,3 +95,29 @@ def test_the_background_refresh_runs_on_its_own(make_client: Callable[..., TestC
         r"den3d_learning_oldest_queued_job_age_seconds ([0-9.e+-]+)", client.get("/metrics").text
     )
     assert age is not None and float(age[1]) >= 0.0
+
+
+def test_every_request_label_comes_from_a_closed_set(client: TestClient) -> None:
+    """Unknown methods (h11 passes any token on, up to the header limit) share ``other``; a
+    path no route matches is ``unmatched``: no request can add a series."""
+    import random
+    import string
+
+    from service.metrics import METHODS
+
+    rng = random.Random(0)
+    for _ in range(40):
+        method = "".join(rng.choices(string.ascii_uppercase, k=2000))
+        client.request(method, "/v1/recognize")
+        client.request(method, f"/v1/nowhere/{rng.random()}")
+    client.get(f"/v1/jobs/{'0' * 32}")
+    time.sleep(1.1)  # the page is rendered afresh after this (routers/health.py)
+    text = client.get("/metrics").text
+    series = re.findall(r"^den3d_http_requests_total\{(.*)\} ", text, flags=re.M)
+    labels = [dict(re.findall(r'(\w+)="([^"]*)"', s)) for s in series]
+    methods = {lab["method"] for lab in labels}
+    assert methods <= METHODS | {"other"} and "other" in methods, methods
+    routes = {lab["route"] for lab in labels}
+    assert "unmatched" in routes and "/v1/jobs/{job_id}" in routes, routes
+    assert all(r == "unmatched" or (r.startswith("/") and len(r) < 100) for r in routes), routes
+    assert len(text) < 200_000
