@@ -1,5 +1,12 @@
 """``den3d`` command line: serve, worker, models, jobs, reembed, evaluate, and the HTTP client
-commands recognize, teach, categories, examples, changes, recognitions."""
+commands recognize, teach, correct, categories, examples, changes, recognitions.
+
+Every command first says on stderr which deployment it touches: the server URL or the database
+URL (password masked), and where that came from (an option, an environment variable or the
+default), so ``models activate`` is never run against the wrong fleet unnoticed. ``models`` and
+``jobs`` work either way: over HTTP with a key (``--url`` / ``DEN3D_URL``), or on the database
+(``--database-url`` / ``DEN3D_DATABASE_URL``).
+"""
 
 from __future__ import annotations
 
@@ -12,21 +19,91 @@ import os
 import signal
 import sys
 import threading
+from dataclasses import dataclass
 from typing import Any
 
-from pydantic import ValidationError
-
-from service.settings import Settings
+from service.settings import Settings, SettingsError, load_settings
 from service.supervisor import WorkerSupervisor, restart_policy
 
 log = logging.getLogger("den3d.cli")
 
+#: The light client's default server URL (den3d_client.DEFAULT_URL), without importing httpx.
+DEFAULT_SERVER_URL = "http://127.0.0.1:8000"
+
 
 def _settings(**overrides: Any) -> Settings:
     try:
-        return Settings(**{k: v for k, v in overrides.items() if v is not None})
-    except ValidationError as exc:
+        return load_settings(**overrides)
+    except SettingsError as exc:
         raise SystemExit(f"den3d: invalid settings:\n{exc}") from exc
+
+
+@dataclass(frozen=True)
+class Target:
+    """The deployment a command touches: a server (``http``) or a database, and who said so."""
+
+    http: bool
+    url: str
+    source: str  # "--url", "DEN3D_URL", "--database-url", "DEN3D_DATABASE_URL" or "default"
+
+    def shown(self) -> str:
+        """The URL as it may be printed: any password masked."""
+        if self.http:
+            return _masked_server_url(self.url)
+        from storage.db import masked_url
+
+        return masked_url(self.url)
+
+    def announce(self) -> None:
+        """One line on stderr (stdout stays the answer, ``--json`` included)."""
+        what = "server" if self.http else "database"
+        print(f"den3d: {what} {self.shown()} (from {self.source})", file=sys.stderr)
+
+
+def _masked_server_url(url: str) -> str:
+    from urllib.parse import urlsplit, urlunsplit
+
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    host = parts.hostname or ""
+    netloc = f"{parts.username or ''}:***@{host}" + (f":{parts.port}" if parts.port else "")
+    return urlunsplit(parts._replace(netloc=netloc))
+
+
+def _server_target(url: str | None) -> Target:
+    """Where the HTTP commands go: ``--url``, else ``DEN3D_URL``, else the local default."""
+    if url:
+        return Target(True, url.rstrip("/"), "--url")
+    env = os.environ.get("DEN3D_URL")
+    if env:
+        return Target(True, env.rstrip("/"), "DEN3D_URL")
+    return Target(True, DEFAULT_SERVER_URL, "default")
+
+
+def _database_target(database_url: str | None) -> Target:
+    """The database of serve, worker and reembed: ``--database-url``, else the settings'."""
+    if database_url:
+        return Target(False, database_url, "--database-url")
+    env = "DEN3D_DATABASE_URL" in os.environ
+    return Target(False, _settings().database_url, "DEN3D_DATABASE_URL" if env else "default")
+
+
+def _ops_target(args: argparse.Namespace) -> Target:
+    """``models`` and ``jobs``: a server (with a key; no database credentials needed) or a
+    database. Options win; with neither, the one environment variable set; both set is refused
+    rather than guessed (the two may be different deployments)."""
+    if args.url and args.database_url:
+        raise SystemExit("den3d: give --url (a server) or --database-url (a database), not both")
+    if args.url or args.database_url:
+        return _server_target(args.url) if args.url else _database_target(args.database_url)
+    server, database = os.environ.get("DEN3D_URL"), os.environ.get("DEN3D_DATABASE_URL")
+    if server and database:
+        raise SystemExit(
+            "den3d: both DEN3D_URL and DEN3D_DATABASE_URL are set and may name different "
+            "deployments: pass --url or --database-url to say which one this command touches"
+        )
+    return _server_target(None) if server else _database_target(None)
 
 
 def _logging(level: str) -> None:
@@ -56,10 +133,19 @@ def _existing_sessions(settings: Settings) -> Any:
     try:
         return open_existing(settings).sessions
     except (StorageError, ValueError) as exc:  # ValueError: not a SQLite/PostgreSQL URL
-        raise SystemExit(
-            f"den3d: {exc}\n(set DEN3D_DATABASE_URL to the service's database; only "
-            "`den3d serve`, `den3d worker` and migrations create one)"
-        ) from exc
+        raise SystemExit(f"den3d: {exc}\n{_creation_hint(settings.database_url)}") from exc
+
+
+def _creation_hint(database_url: str) -> str:
+    """What makes a database, which differs by engine: den3d creates a SQLite file, but on
+    PostgreSQL only the schema, in a database ``createdb`` made."""
+    where = "(set --database-url or DEN3D_DATABASE_URL to the service's database; "
+    if database_url.startswith("sqlite"):
+        return where + "`den3d serve`, `den3d worker` and migrations create a SQLite file)"
+    return where + (
+        "on PostgreSQL `createdb NAME` creates the database, then `den3d serve`, "
+        "`den3d worker` and migrations create its tables)"
+    )
 
 
 def _catalog(settings: Settings) -> Any:
@@ -92,7 +178,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from service import http_server
     from service.app import create_app
 
-    settings = _settings(host=args.host, port=args.port)
+    settings = _settings(host=args.host, port=args.port, database_url=args.database_url)
+    # Before uvicorn and the worker start: a database that cannot be opened is one line and
+    # exit status 1, not a lifespan traceback and a worker restarted with backoff.
+    _open_at_start(settings, "serve").dispose()
+    _database_target(args.database_url).announce()
     _logging(settings.log_level)
     worker: WorkerSupervisor | None = None
     if settings.start_worker and not args.no_worker:
@@ -125,6 +215,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _open_at_start(settings: Settings, command: str) -> Any:
+    """The database of ``serve`` / ``worker`` (created and migrated, as
+    :func:`service.bootstrap.open_database`); exits with one line naming it when it cannot be
+    opened: unreachable, or a PostgreSQL database that was never created (``createdb``)."""
+    from service.bootstrap import open_database
+    from storage.errors import StorageError
+
+    try:
+        return open_database(settings)
+    except (StorageError, ValueError) as exc:  # ValueError: not a SQLite/PostgreSQL URL
+        raise SystemExit(f"den3d {command}: {' '.join(str(exc).split())}") from exc
+
+
 def _stop_with_parent(stop: threading.Event) -> None:
     """A worker started by ``den3d serve`` stops (after its job) when that process is gone.
 
@@ -152,16 +255,16 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from service.wake import WakeListener
     from service.worker import LearningWorker
 
-    settings = _settings()
+    settings = _settings(database_url=args.database_url)
     _logging(settings.log_level)
     if settings.worker_nice and hasattr(os, "nice"):
         os.nice(settings.worker_nice)  # recognize first on shared cores (issue 7)
     torch.set_num_threads(1)  # leave the other cores to the API process
     from service import tracing
-    from service.bootstrap import open_database
 
+    database = _open_at_start(settings, "worker")
+    _database_target(args.database_url).announce()
     traced = tracing.configure(settings, "worker")
-    database = open_database(settings)
     traced.instrument_engine(database.engine)
     # The worker learns on stored features and never embeds: it needs the backbone's identity,
     # not the network (building it costs seconds at start-up and ~50 MB RSS).
@@ -183,50 +286,71 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_models(args: argparse.Namespace) -> int:
-    """list / show / activate / discard / pin / unpin through the catalog the API's routes use
+    """list / show / activate / discard / pin / unpin: over HTTP (the API's routes, a key's
+    role checked) or on the database through the catalog those routes use
     (service/catalog.py)."""
-    settings = _settings()
     if args.action != "list" and args.version is None:
         raise SystemExit(f"den3d models {args.action} needs a VERSION")
+    target = _ops_target(args)
+    if target.http:
+        return _run_client_command(
+            args, lambda c: _models_over_http(c, args), lambda r: _show_models(args, r), target
+        )
+    target.announce()
+    settings = _settings(database_url=target.url)
     catalog = _catalog(settings)
-    if args.action == "list":
-        _print_versions(catalog.models(limit=1000), args.json)
-        return 0
     from service.errors import ServiceError
 
-    if args.action == "show":
-        try:
-            detail = catalog.model(args.version)
-        except ServiceError as exc:
-            raise SystemExit(exc.detail) from exc
-        _print(detail.model_dump(exclude={"active", "novelty"}), args.json)
-        return 0
-    if args.action in ("pin", "unpin"):
-        try:
-            catalog.pin(args.version, args.action == "pin")
-        except ServiceError as exc:
-            raise SystemExit(f"den3d: {exc.detail}") from exc
-        said = "pinned: its weights are kept" if args.action == "pin" else "unpinned"
-        print(f"v{args.version} is {said}")
-        return 0
-    if args.action == "discard":
-        try:
-            catalog.discard(args.version, "cli")
-        except ServiceError as exc:
-            raise SystemExit(f"den3d: {exc.detail}") from exc
-        print(f"v{args.version} is discarded (it stays in the history; activate brings it back)")
-        return 0
-    # activate: the API's own check, against the identity of the configured backbone;
-    # computing that identity builds no network (as the worker does).
-    from service.bootstrap import backbone_identity
-
-    identity, dim = backbone_identity(settings)
     try:
-        catalog.activate(args.version, "cli", feature_identity=identity, feature_dim=dim)
+        if args.action == "list":
+            result: Any = catalog.models(limit=1000)
+        elif args.action == "show":
+            result = catalog.model(args.version)
+        elif args.action in ("pin", "unpin"):
+            result = catalog.pin(args.version, args.action == "pin")
+        elif args.action == "discard":
+            result = catalog.discard(args.version, "cli")
+        else:
+            # activate: the API's own check, against the identity of the configured backbone;
+            # computing that identity builds no network (as the worker does).
+            from service.bootstrap import backbone_identity
+
+            identity, dim = backbone_identity(settings)
+            result = catalog.activate(
+                args.version, "cli", feature_identity=identity, feature_dim=dim
+            )
     except ServiceError as exc:
         raise SystemExit(f"den3d: {exc.detail}") from exc
-    print(f"active version is now {args.version}")
+    _show_models(args, result)
     return 0
+
+
+def _models_over_http(client: Any, args: argparse.Namespace) -> Any:
+    if args.action == "list":
+        return client.models(limit=1000)
+    call = {
+        "show": client.model,
+        "activate": client.activate,
+        "discard": client.discard,
+        "pin": client.pin,
+        "unpin": client.unpin,
+    }[args.action]
+    return call(args.version)
+
+
+def _show_models(args: argparse.Namespace, result: Any) -> None:
+    """The same lines whether the answer came over HTTP or from the database."""
+    if args.action == "list":
+        _print_versions(result, args.json)
+    elif args.action == "show" or args.json:
+        _print(result.model_dump(mode="json", exclude={"active", "novelty"}), args.json)
+    elif args.action in ("pin", "unpin"):
+        said = "pinned: its weights are kept" if args.action == "pin" else "unpinned"
+        print(f"v{args.version} is {said}")
+    elif args.action == "discard":
+        print(f"v{args.version} is discarded (it stays in the history; activate brings it back)")
+    else:
+        print(f"active version is now {args.version}")
 
 
 def _print_versions(listed: Any, as_json: bool) -> None:
@@ -250,16 +374,43 @@ def _print_versions(listed: Any, as_json: bool) -> None:
 
 
 def cmd_jobs(args: argparse.Namespace) -> int:
-    jobs = _catalog(_settings()).jobs(args.limit, args.status)
-    if args.json:
-        _print([j.model_dump() for j in jobs], True)
+    """list / show ID, over HTTP or on the database (as ``models``)."""
+    if args.action == "show" and not (args.id or "").strip():
+        raise SystemExit("den3d jobs show needs a job ID (den3d jobs list shows them)")
+    target = _ops_target(args)
+
+    def show(result: Any) -> None:
+        if args.action == "show":
+            _print(result.model_dump(mode="json"), args.json)
+        elif args.json:
+            _print([j.model_dump(mode="json") for j in result], True)
+        else:
+            for j in result:
+                note = (j.message or j.error or "").strip().splitlines()
+                print(
+                    f"{j.id}  {j.status:<9} {_job_result(j.result_version)} "
+                    f"attempts={j.attempts} created={j.created_at} {note[0] if note else ''}"
+                )
+
+    if target.http:
+
+        def call(c: Any) -> Any:
+            if args.action == "show":
+                return c.job(args.id)
+            return c.jobs(limit=args.limit, status=args.status)
+
+        return _run_client_command(args, call, show, target)
+    target.announce()
+    catalog = _catalog(_settings(database_url=target.url))
+    if args.action == "show":
+        from service.errors import ServiceError
+
+        try:
+            show(catalog.job(args.id))
+        except ServiceError as exc:
+            raise SystemExit(f"den3d: {exc.detail}") from exc
     else:
-        for j in jobs:
-            note = (j.message or j.error or "").strip().splitlines()
-            print(
-                f"{j.id}  {j.status:<9} {_job_result(j.result_version)} "
-                f"attempts={j.attempts} created={j.created_at} {note[0] if note else ''}"
-            )
+        show(catalog.jobs(args.limit, args.status))
     return 0
 
 
@@ -271,7 +422,8 @@ def _job_result(version: int | None) -> str:
 def cmd_reembed(args: argparse.Namespace) -> int:
     from service.reembed import reembed_all
 
-    settings = _settings()
+    settings = _settings(database_url=args.database_url)
+    _database_target(args.database_url).announce()
     _logging(settings.log_level)
     sessions = _existing_sessions(settings)
     n = reembed_all(settings, sessions, batch_size=args.batch_size)
@@ -286,20 +438,54 @@ EXIT_API_ERROR = 1
 EXIT_UNREACHABLE = 3
 
 
-def _add_client_arguments(p: argparse.ArgumentParser) -> None:
+def _add_client_arguments(p: argparse.ArgumentParser, *, json_help: str | None = None) -> None:
     p.add_argument(
         "--url", default=None, help="server URL (DEN3D_URL, default http://127.0.0.1:8000)"
     )
     p.add_argument("--key", default=None, help="API key, sent as Bearer (DEN3D_API_KEY)")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds per request")
-    p.add_argument("--json", action="store_true", help="print the API's JSON answer")
+    p.add_argument("--json", action="store_true", help=json_help or "print the API's JSON answer")
 
 
-def _run_client_command(args: argparse.Namespace, call: Any, show: Any) -> int:
+def _add_ops_arguments(p: argparse.ArgumentParser) -> None:
+    """``models`` / ``jobs``: a server with a key, or a database."""
+    _add_client_arguments(p, json_help="print JSON instead of text")
+    p.add_argument(
+        "--database-url",
+        default=None,
+        help="work on this database instead of a server (DEN3D_DATABASE_URL); give this or --url",
+    )
+
+
+def _add_database_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--database-url",
+        default=None,
+        help="SQLAlchemy URL of the service's database (DEN3D_DATABASE_URL, "
+        "default sqlite:///./var/den3d.db)",
+    )
+
+
+def _run_client_command(
+    args: argparse.Namespace,
+    call: Any,
+    show: Any,
+    target: Target | None = None,
+    *,
+    dump_json: bool | None = None,
+) -> int:
+    """``call(client)`` against the target server, then ``show(result)``; API errors,
+    an unreachable server and bad files become exit statuses 1, 3 and 2. With ``--json`` the
+    answer is printed as the API's JSON unless ``show`` prints it (``dump_json`` False; the
+    default for ``models`` / ``jobs``, whose ``target`` is passed in)."""
     from service.client import Den3dAPIError, Den3dClient, Den3dConnectionError
 
+    if dump_json is None:
+        dump_json = target is None
+    target = target or _server_target(args.url)
+    target.announce()
     try:
-        with Den3dClient(args.url, args.key, timeout_s=args.timeout) as client:
+        with Den3dClient(target.url, args.key, timeout_s=args.timeout) as client:
             result = call(client)
     except Den3dAPIError as exc:
         if args.json:
@@ -309,15 +495,15 @@ def _run_client_command(args: argparse.Namespace, call: Any, show: Any) -> int:
         return EXIT_API_ERROR
     except Den3dConnectionError as exc:
         print(
-            f"den3d: cannot reach the server ({exc}); is `den3d serve` running? "
-            "(--url / DEN3D_URL)",
+            f"den3d: cannot reach the server at {target.shown()} ({exc}); is `den3d serve` "
+            "running? (--url / DEN3D_URL)",
             file=sys.stderr,
         )
         return EXIT_UNREACHABLE
     except (OSError, ValueError) as exc:  # unreadable files, wrong number of views
         print(f"den3d: {exc}", file=sys.stderr)
         return 2
-    if args.json and hasattr(result, "model_dump_json"):
+    if dump_json and args.json and hasattr(result, "model_dump_json"):
         print(result.model_dump_json(indent=2))
     else:
         show(result)
@@ -383,28 +569,45 @@ def cmd_teach(args: argparse.Namespace) -> int:
         examples = [args.views[i : i + 3] for i in range(0, len(args.views), 3)]
         return c.teach(args.label, examples=examples, wait=args.wait, idempotency_key=key)
 
-    def show(r: Any) -> None:
-        stored = f"stored {r.examples_stored} example{'s' * (r.examples_stored != 1)}"
-        job = r.job
-        if job is None:
-            print(
-                f"{stored} of {r.category!r}; learning job {r.job_id} queued "
-                f"(den3d teach --wait blocks until it ends)"
-            )
-        elif job.status == "succeeded" and job.result_version is not None:
-            print(
-                f"{stored} of {r.category!r}; job {job.id} succeeded: "
-                f"model v{job.result_version} is active"
-            )
-        elif job.status == "succeeded":
-            print(f"{stored} of {r.category!r}; job {job.id} succeeded: {job.message or ''}")
-        else:
-            print(
-                f"{stored} of {r.category!r}; job {job.id} {job.status}: "
-                f"{job.error or job.message or 'still running'}"
-            )
+    return _run_client_command(args, call, _show_taught)
 
-    return _run_client_command(args, call, show)
+
+def _show_taught(r: Any) -> None:
+    """What a teach or a correct stored, and what became of its learning job."""
+    stored = f"stored {r.examples_stored} example{'s' * (r.examples_stored != 1)}"
+    job = r.job
+    if job is None:
+        print(
+            f"{stored} of {r.category!r}; learning job {r.job_id} queued "
+            f"(--wait blocks until it ends; den3d jobs show {r.job_id})"
+        )
+    elif job.status == "succeeded" and job.result_version is not None:
+        print(
+            f"{stored} of {r.category!r}; job {job.id} succeeded: "
+            f"model v{job.result_version} is active"
+        )
+    elif job.status == "succeeded":
+        print(f"{stored} of {r.category!r}; job {job.id} succeeded: {job.message or ''}")
+    else:
+        print(
+            f"{stored} of {r.category!r}; job {job.id} {job.status}: "
+            f"{job.error or job.message or 'still running'}"
+        )
+
+
+def cmd_correct(args: argparse.Namespace) -> int:
+    """Tell the server a kept recognition really was LABEL (POST /v1/correct)."""
+    for value, what in ((args.recognition_id, "RECOGNITION_ID"), (args.label, "LABEL")):
+        problem = _nonempty(value, what)
+        if problem is not None:
+            return _usage(f"den3d correct: {problem}")
+
+    def call(c: Any) -> Any:
+        return c.correct(
+            args.recognition_id, args.label, wait=args.wait, idempotency_key=args.idempotency_key
+        )
+
+    return _run_client_command(args, call, _show_taught)
 
 
 # ------------------------------------------------ changes of what den3d knows (issue 12)
@@ -698,12 +901,9 @@ def _run_tool(args: argparse.Namespace) -> int:
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
+    from service import __version__
 
-    try:
-        return version("den3d")
-    except PackageNotFoundError:  # running from a source tree that was never installed
-        return "unknown (not installed)"
+    return __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -722,10 +922,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--host", default=None, help="bind address (DEN3D_HOST, default 127.0.0.1)")
     s.add_argument("--port", type=int, default=None, help="port (DEN3D_PORT, default 8000)")
     s.add_argument("--no-worker", action="store_true", help="do not start a learning worker")
+    _add_database_argument(s)
     s.set_defaults(func=cmd_serve)
 
     w = sub.add_parser("worker", help="run a learning worker")
     w.add_argument("--once", action="store_true", help="run at most one job, then exit")
+    _add_database_argument(w)
     w.set_defaults(func=cmd_worker)
 
     m = sub.add_parser("models", help="list, show, activate, discard or pin model versions")
@@ -737,18 +939,23 @@ def build_parser() -> argparse.ArgumentParser:
         "VERSION (keep its weights whatever DEN3D_VERSION_KEEP_WEIGHTS says, or not)",
     )
     m.add_argument("version", nargs="?", type=int, help="model version (all but list)")
-    m.add_argument("--json", action="store_true", help="print JSON instead of text")
+    _add_ops_arguments(m)
     m.set_defaults(func=cmd_models)
 
-    j = sub.add_parser("jobs", help="list learning jobs")
-    j.add_argument("action", choices=["list"], help="list the most recent jobs, newest first")
+    j = sub.add_parser("jobs", help="list learning jobs, or show one")
+    j.add_argument(
+        "action",
+        choices=["list", "show"],
+        help="list the most recent jobs, newest first; show ID: one job with its report",
+    )
+    j.add_argument("id", nargs="?", metavar="ID", help="the job id (show)")
     j.add_argument("--limit", type=int, default=20, help="most jobs to list (default 20)")
     j.add_argument(
         "--status",
         choices=["queued", "running", "succeeded", "failed"],
         help="only jobs in this status",
     )
-    j.add_argument("--json", action="store_true", help="print JSON instead of text")
+    _add_ops_arguments(j)
     j.set_defaults(func=cmd_jobs)
 
     r = sub.add_parser("reembed", help="re-embed stored originals with the configured backbone")
@@ -758,6 +965,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=64,
         help="examples embedded per backbone call (default 64)",
     )
+    _add_database_argument(r)
     r.set_defaults(func=cmd_reembed)
 
     rc = sub.add_parser(
@@ -777,6 +985,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--idempotency-key", help="reuse to make a retried command a no-op")
     _add_client_arguments(t)
     t.set_defaults(func=cmd_teach)
+
+    co = sub.add_parser(
+        "correct", help="say what a kept recognition really was (stores it as an example)"
+    )
+    co.add_argument("recognition_id", metavar="RECOGNITION_ID", help="from recognize's answer")
+    co.add_argument("label", metavar="LABEL", help="the right category name")
+    co.add_argument("--wait", action="store_true", help="block until the learning job ends")
+    co.add_argument("--idempotency-key", help="reuse to make a retried command a no-op")
+    _add_client_arguments(co)
+    co.set_defaults(func=cmd_correct)
 
     _add_change_parsers(sub)
     _add_tools(sub)

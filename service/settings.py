@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import ipaddress
 from functools import cached_property
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from models.limits import DEFAULT_MAX_POINTS, DEFAULT_MIN_POINTS
@@ -19,7 +19,8 @@ MIN_KEY_DISTINCT = 8
 
 
 class Settings(BaseSettings):
-    """Validated at start-up; a bad value stops the process with a message naming the field."""
+    """Validated at start-up; a bad value stops the process with a message naming its
+    environment variable (:func:`load_settings`)."""
 
     # hide_input_in_errors: a bad value is named by its field, never echoed (it may be a key or
     # a database URL with a password in it).
@@ -270,7 +271,7 @@ class Settings(BaseSettings):
     @classmethod
     def _image_size(cls, v: int) -> int:
         if v < 32 or v > 1024 or v % 32:
-            raise ValueError("image_size must be a multiple of 32 between 32 and 1024")
+            raise ValueError("DEN3D_IMAGE_SIZE must be a multiple of 32 between 32 and 1024")
         return v
 
     @field_validator("api_keys")
@@ -298,7 +299,7 @@ class Settings(BaseSettings):
     @model_validator(mode="after")
     def _cloud_limits(self) -> Settings:
         if self.min_cloud_points > self.max_cloud_points:
-            raise ValueError("min_cloud_points must not exceed max_cloud_points")
+            raise ValueError("DEN3D_MIN_CLOUD_POINTS must not exceed DEN3D_MAX_CLOUD_POINTS")
         return self
 
     @model_validator(mode="after")
@@ -319,7 +320,7 @@ class Settings(BaseSettings):
                 ipaddress.ip_network(item, strict=False)
             except ValueError:
                 raise ValueError(
-                    f"trusted_proxies entries are IP addresses or networks, not {item!r}"
+                    f"DEN3D_TRUSTED_PROXIES entries are IP addresses or networks, not {item!r}"
                 ) from None
         return v
 
@@ -327,9 +328,12 @@ class Settings(BaseSettings):
     def _worker_liveness(self) -> Settings:
         if self.worker_stale_s < 2 * self.worker_heartbeat_s:
             # One late beat (a busy database, a loaded machine) must not read as a dead worker.
-            raise ValueError("worker_stale_s must be at least twice worker_heartbeat_s")
+            raise ValueError("DEN3D_WORKER_STALE_S must be at least twice DEN3D_WORKER_HEARTBEAT_S")
         if self.worker_restart_backoff_max_s < self.worker_restart_backoff_s:
-            raise ValueError("worker_restart_backoff_max_s must not be below the first backoff")
+            raise ValueError(
+                "DEN3D_WORKER_RESTART_BACKOFF_MAX_S must not be below "
+                "DEN3D_WORKER_RESTART_BACKOFF_S"
+            )
         return self
 
     @cached_property
@@ -341,6 +345,38 @@ class Settings(BaseSettings):
     def open_access(self) -> bool:
         """No key check at all (no keys configured, or auth explicitly disabled)."""
         return self.auth_disabled or not self.keys
+
+
+ENV_PREFIX = "DEN3D_"
+
+
+class SettingsError(ValueError):
+    """Settings that do not validate; the message names each bad variable (never its value)."""
+
+
+def env_name(field: str) -> str:
+    """The environment variable that sets ``field`` (``view_fusion`` -> ``DEN3D_VIEW_FUSION``)."""
+    return f"{ENV_PREFIX}{field.upper()}"
+
+
+def describe_errors(exc: ValidationError) -> str:
+    """One line per problem, each naming the variable an operator sets, not the field."""
+    lines = []
+    for error in exc.errors(include_url=False, include_input=False):
+        loc = error.get("loc") or ()
+        message = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
+        where = f"{env_name(str(loc[0]))}: " if loc else ""
+        lines.append(f"  {where}{message}")
+    return "\n".join(lines)
+
+
+def load_settings(**overrides: Any) -> Settings:
+    """Settings from the environment and ``overrides`` (``None`` values are left out);
+    :class:`SettingsError` names every variable that does not validate."""
+    try:
+        return Settings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        raise SettingsError(describe_errors(exc)) from None
 
 
 def parse_api_keys(spec: str) -> dict[str, str]:

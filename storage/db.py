@@ -22,6 +22,7 @@ queries, which is why they live here and not in a ``*_repository.py`` module.
 
 from __future__ import annotations
 
+import re
 import sqlite3
 import time
 from pathlib import Path
@@ -34,7 +35,12 @@ from sqlalchemy.engine import URL, ExceptionContext, make_url
 from sqlalchemy.exc import ArgumentError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from storage.errors import DatabaseMissingError, StorageBusyError, StorageUnavailableError
+from storage.errors import (
+    DatabaseMissingError,
+    DatabaseNotCreatedError,
+    StorageBusyError,
+    StorageUnavailableError,
+)
 
 #: Execution option read by the SQLite ``begin`` hook: "IMMEDIATE" or "DEFERRED".
 SQLITE_BEGIN_OPTION = "den3d_sqlite_begin"
@@ -68,6 +74,17 @@ def normalise_url(url: str | URL) -> URL:
     if parsed.drivername in ("postgresql", "postgres"):
         parsed = parsed.set(drivername="postgresql+psycopg")
     return parsed
+
+
+def masked_url(url: str | URL) -> str:
+    """``url`` as it may be printed or logged: its password replaced by ``***``.
+
+    A string that does not parse as a URL is never repeated (it may hold a password).
+    """
+    try:
+        return normalise_url(url).render_as_string(hide_password=True)
+    except ArgumentError:
+        return "(not a database URL)"
 
 
 def _is_sqlite_memory(url: URL) -> bool:
@@ -109,6 +126,32 @@ def make_engine(
 
 #: SQLite messages that mean "retry later" rather than "your statement is wrong".
 _SQLITE_UNAVAILABLE = ("database is locked", "unable to open database file", "disk i/o error")
+#: PostgreSQL's refusal of a connection to a database that was never created (libpq gives a
+#: failed connection no SQLSTATE, so the server's message is what tells it apart).
+_PG_NO_DATABASE = re.compile(r'database "(?P<name>[^"]+)" does not exist')
+
+
+def createdb_command(url: URL, name: str) -> str:
+    """The ``createdb`` command line that makes the PostgreSQL database ``url`` names."""
+    parts = ["createdb"]
+    if url.host:
+        parts += ["-h", url.host]
+    if url.port:
+        parts += ["-p", str(url.port)]
+    if url.username:
+        parts += ["-U", url.username]
+    return " ".join([*parts, name])
+
+
+def _missing_database(url: URL, original: BaseException) -> DatabaseNotCreatedError | None:
+    found = _PG_NO_DATABASE.search(str(original))
+    if url.get_backend_name() != "postgresql" or found is None:
+        return None
+    shown = url.render_as_string(hide_password=True)
+    return DatabaseNotCreatedError(
+        f"database {shown} does not exist: create it with `{createdb_command(url, found['name'])}`"
+        " (den3d creates its tables, not the PostgreSQL database)"
+    )
 
 
 def _translate_unavailable(context: ExceptionContext) -> BaseException | None:
@@ -124,6 +167,10 @@ def _translate_unavailable(context: ExceptionContext) -> BaseException | None:
     )
     if not unavailable:
         return None
+    missing = _missing_database(context.engine.url, original) if context.engine else None
+    if missing is not None:
+        missing.__cause__ = context.sqlalchemy_exception or original
+        return missing
     url = context.engine.url.render_as_string(hide_password=True) if context.engine else "?"
     busy = "database is locked" in str(original).lower()
     cls = StorageBusyError if busy else StorageUnavailableError

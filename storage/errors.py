@@ -28,8 +28,17 @@ class StorageBusyError(StorageUnavailableError):
 class DatabaseMissingError(StorageError):
     """The configured database was never created (no SQLite file, or no den3d schema in it).
 
-    Only ``den3d serve``, ``den3d worker`` and migrations create a database; commands that read
-    one (``den3d models``, ``jobs``, ``reembed``) refuse instead of creating an empty one.
+    ``den3d serve``, ``den3d worker`` and migrations create a SQLite file and the den3d schema
+    (never a PostgreSQL database: ``createdb``); commands that read one (``den3d models``,
+    ``jobs``, ``reembed``) refuse instead of creating an empty one.
+    """
+
+
+class DatabaseNotCreatedError(DatabaseMissingError, StorageUnavailableError):
+    """The PostgreSQL server answers but the database the URL names does not exist.
+
+    den3d creates its schema in a database, never the PostgreSQL database itself (``createdb``
+    does). Unavailable too: a database dropped under a running service still answers 503.
     """
 
 

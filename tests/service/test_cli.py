@@ -65,12 +65,18 @@ def test_every_argument_of_every_command_has_help() -> None:
 
 
 def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    """One version: the package's metadata, ``den3d --version`` and ``/openapi.json`` agree."""
     from importlib.metadata import version
+
+    from service import __version__
+    from service.openapi_export import openapi_document
 
     with pytest.raises(SystemExit) as exit_:
         main(["--version"])
     assert exit_.value.code == 0
-    assert capsys.readouterr().out.strip() == f"den3d {version('den3d')}"
+    assert capsys.readouterr().out.strip() == f"den3d {__version__}"
+    assert version("den3d") == __version__
+    assert openapi_document()["info"]["version"] == __version__
 
 
 @pytest.mark.parametrize("args", DB_COMMANDS, ids=" ".join)
@@ -84,9 +90,12 @@ def test_a_database_that_was_never_created_is_refused(
         path = Path(database_url.removeprefix("sqlite:///"))
         assert "does not exist" in message and str(path) in message
         assert not path.exists()
+        assert "`den3d serve`, `den3d worker` and migrations create a SQLite file" in message
     else:
         assert "no den3d schema" in message
-    assert "only `den3d serve`, `den3d worker` and migrations create one" in message
+        # den3d makes the tables of a PostgreSQL database, never the database itself.
+        assert "on PostgreSQL `createdb NAME` creates the database" in message
+        assert "create a SQLite file" not in message
 
 
 def test_an_unreachable_database_is_named_with_its_password_masked(
@@ -339,9 +348,11 @@ def test_a_refused_change_prints_the_servers_detail(
         json={"title": "Conflict", "status": 409, "detail": detail},
     )
     code, out, err = cli(["categories", "rename", "mug", "cup"], capsys)
-    assert (code, out) == (1, "") and err.strip() == f"den3d: 409 Conflict: {detail}"
+    target, refused = err.strip().splitlines()
+    assert (code, out) == (1, "") and refused == f"den3d: 409 Conflict: {detail}"
+    assert target == "den3d: server http://127.0.0.1:8000 (from default)"
     code, out, err = cli(["categories", "rename", "mug", "cup", "--json"], capsys)
-    assert code == 1 and json.loads(err)["detail"] == detail
+    assert code == 1 and json.loads(err.partition("\n")[2])["detail"] == detail
     code, _, err = cli(["categories", "forget", "nothing"], capsys)
     assert code == 1 and "404" in err and "no route /v1/categories/nothing" in err
 
@@ -512,7 +523,7 @@ def test_client_commands_against_the_real_routes(
     code, out, _ = den3d("categories", "rename", "rectangle", "square")
     assert code == 0 and out.startswith("change 1: rename 'rectangle' to 'square' (3 examples)")
     code, _, err = den3d("categories", "rename", "ellipse", "square")
-    assert code == 1 and err.startswith("den3d: 409 ")
+    assert code == 1 and err.splitlines()[1].startswith("den3d: 409 ")
     code, out, _ = den3d("categories", "examples", "ellipse")
     assert code == 0 and out.startswith("'ellipse': 3 stored examples (showing 1-3)")
     example_id = out.splitlines()[1].split()[0]
@@ -543,3 +554,255 @@ def test_client_commands_against_the_real_routes(
     assert client.get("/v1/models/2", headers=ADMIN).json()["pinned"] is False
     code, message = run_cli(["models", "pin", "9"], monkeypatch, database_url)
     assert (code, message) == (1, "den3d: model version 9 not found")
+
+
+# ------------------------------------------------ which deployment a command touches
+def in_process_client(monkeypatch: pytest.MonkeyPatch, client: TestClient) -> list[str]:
+    """Route the CLI's HTTP client to ``client``; returns the URLs it was built for."""
+    import service.client as client_module
+
+    urls: list[str] = []
+
+    class InProcess(client_module.Den3dClient):
+        def __init__(self, url: str | None = None, api_key: str | None = None, **kw: Any) -> None:
+            urls.append(str(url))
+            super().__init__(url, api_key, http=client, **kw)
+
+    monkeypatch.setattr(client_module, "Den3dClient", InProcess)
+    return urls
+
+
+def test_models_and_jobs_over_http_with_a_key(
+    make_client: Callable[..., TestClient],
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """With DEN3D_URL (or --url) ``models`` and ``jobs`` use the API, no database credentials:
+    the same lines as on the database, the key's role checked, the server named on stderr."""
+    client = make_client(promotion_policy="manual")
+    for label, category in (("ellipse", 0), ("rectangle", 1), ("triangle", 2)):
+        views = [{"views": b64(synthetic_triplet(category, v))} for v in range(3)]
+        body = {"label": label, "examples": views}
+        assert client.post("/v1/teach", json=body, headers=ADMIN).status_code == 202
+        run_worker(client)
+    urls = in_process_client(monkeypatch, client)
+    monkeypatch.delenv("DEN3D_DATABASE_URL", raising=False)
+    monkeypatch.setenv("DEN3D_URL", "http://fleet-b.example:8000")
+    capsys.readouterr()
+
+    def den3d(*args: str, key: str = ADMIN_KEY) -> tuple[int, str, str]:
+        code = main([*args, "--key", key])
+        out, err = capsys.readouterr()
+        assert key not in out + err
+        assert err.splitlines()[0] == "den3d: server http://fleet-b.example:8000 (from DEN3D_URL)"
+        return code, out, err
+
+    code, out, _ = den3d("models", "list", key=READ_KEY)
+    assert code == 0 and [line.split()[:2] for line in out.splitlines()] == [
+        ["v2", "parent=1"],
+        ["*", "v1"],
+    ]
+    assert "decision=candidate" in out.splitlines()[0]
+    assert urls[-1] == "http://fleet-b.example:8000"
+    code, out, _ = den3d("models", "show", "2", key=READ_KEY)
+    assert code == 0 and "categories: ['ellipse', 'rectangle', 'triangle']" in out
+    code, _, err = den3d("models", "activate", "2", key=READ_KEY)
+    assert code == 1 and "403" in err and "admin" in err
+    code, out, _ = den3d("models", "pin", "2")
+    assert (code, out.strip()) == (0, "v2 is pinned: its weights are kept")
+    assert client.get("/v1/models/2", headers=ADMIN).json()["pinned"] is True
+    code, out, _ = den3d("models", "unpin", "2")
+    assert (code, out.strip()) == (0, "v2 is unpinned")
+    code, out, _ = den3d("models", "activate", "2")
+    assert (code, out.strip()) == (0, "active version is now 2")
+    assert client.get("/v1/models", headers=ADMIN).json()["active_version"] == 2
+    code, _, err = den3d("models", "discard", "2")
+    assert code == 1 and "409" in err and "version 2 is active" in err
+    code, out, _ = den3d("models", "discard", "1")
+    assert code == 0 and out.startswith("v1 is discarded")
+    code, _, err = den3d("models", "show", "9")
+    assert code == 1 and "404" in err and "model version 9 not found" in err
+    code, out, _ = den3d("models", "list", "--json", key=READ_KEY)
+    assert [(r["version"], r["active"]) for r in json.loads(out)] == [(2, True), (1, False)]
+
+    code, out, _ = den3d("jobs", "list", key=READ_KEY)
+    jobs = out.splitlines()
+    assert code == 0 and len(jobs) == 3 and "result=v2" in jobs[0]
+    job_id = jobs[0].split()[0]
+    code, out, _ = den3d("jobs", "show", job_id, key=READ_KEY)
+    assert code == 0 and f"id: {job_id}" in out and "result_version: 2" in out
+    code, out, _ = den3d("jobs", "show", job_id, "--json", key=READ_KEY)
+    assert json.loads(out)["result_version"] == 2
+    code, _, err = den3d("jobs", "show", "no-such-job", key=READ_KEY)
+    assert code == 1 and "404" in err
+
+
+def test_jobs_show_on_the_database(
+    make_client: Callable[..., TestClient],
+    database_url: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    client = make_client(api_keys="")
+    teach(client, "ellipse", 0)
+    job_id = client.get("/v1/jobs").json()["jobs"][0]["id"]
+    capsys.readouterr()
+    assert run_cli(["jobs", "show", job_id], monkeypatch, database_url) == (0, "")
+    out, err = capsys.readouterr()
+    assert f"id: {job_id}" in out and "outcome: waiting_for_second_category" in out
+    assert err.startswith("den3d: database ") and "(from DEN3D_DATABASE_URL)" in err
+    code, message = run_cli(["jobs", "show", "no-such-job"], monkeypatch, database_url)
+    assert (code, message) == (1, "den3d: job no-such-job not found")
+    code, message = run_cli(["jobs", "show"], monkeypatch, database_url)
+    assert code == 1 and "needs a job ID" in message
+
+
+def test_the_database_target_is_printed_with_its_password_masked(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    url = "postgresql+psycopg://den3d:Sup3rSecretPassw0rd@127.0.0.1:9/den3d?connect_timeout=2"
+    monkeypatch.delenv("DEN3D_URL", raising=False)
+    monkeypatch.delenv("DEN3D_DATABASE_URL", raising=False)
+    with pytest.raises(SystemExit):
+        main(["models", "list", "--database-url", url])
+    err = capsys.readouterr().err
+    assert err.splitlines()[0] == (
+        "den3d: database postgresql+psycopg://den3d:***@127.0.0.1:9/den3d?connect_timeout=2 "
+        "(from --database-url)"
+    )
+    assert "Sup3rSecretPassw0rd" not in err
+
+
+def test_the_server_target_is_printed_with_its_password_masked(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    code = main(
+        ["changes", "--url", "http://ops:Sup3rSecretPassw0rd@127.0.0.1:9", "--timeout", "2"]
+    )
+    err = capsys.readouterr().err
+    assert code == 3
+    assert err.splitlines()[0] == "den3d: server http://ops:***@127.0.0.1:9 (from --url)"
+    assert "Sup3rSecretPassw0rd" not in err.splitlines()[0]
+
+
+@pytest.mark.parametrize("command", [["models", "list"], ["jobs", "list"]], ids=" ".join)
+def test_two_deployments_named_at_once_are_refused(
+    command: list[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """DEN3D_URL and DEN3D_DATABASE_URL both set may be two fleets: say which, never guess."""
+    monkeypatch.setenv("DEN3D_URL", "http://fleet-b.example:8000")
+    code, message = run_cli(command, monkeypatch, "sqlite:///./var/den3d.db")
+    assert code == 1 and "pass --url or --database-url" in message
+    code, message = run_cli(
+        [*command, "--url", "http://a:1", "--database-url", "sqlite://"],
+        monkeypatch,
+        "sqlite://",
+    )
+    assert code == 1 and "not both" in message
+
+
+def test_the_database_option_wins_over_the_server_variable(
+    make_client: Callable[..., TestClient],
+    database_url: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    client = make_client(api_keys="")
+    teach(client, "ellipse", 0)
+    teach(client, "rectangle", 1)
+    monkeypatch.setenv("DEN3D_URL", "http://127.0.0.1:9")  # nothing listens there
+    monkeypatch.delenv("DEN3D_DATABASE_URL", raising=False)
+    capsys.readouterr()
+    assert main(["models", "list", "--database-url", database_url]) == 0
+    out, err = capsys.readouterr()
+    assert out.split()[:2] == ["*", "v1"] and "(from --database-url)" in err
+
+
+def test_correct_sends_the_recognition_and_label(
+    api: FakeAPI, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``den3d correct`` was an invalid choice: it is POST /v1/correct."""
+    taught = {"job_id": "job-1", "category": "mug", "examples_stored": 1, "job": JOB}
+    api.answer("POST", "/v1/correct", json=taught)
+    code, out, _ = cli(["correct", "rec-9", "mug", "--wait"], capsys)
+    assert code == 0
+    assert api.last == (
+        "POST",
+        "/v1/correct",
+        {"wait": "true"},
+        {"recognition_id": "rec-9", "label": "mug"},
+    )
+    assert out.strip() == "stored 1 example of 'mug'; job job-1 succeeded: model v3 is active"
+    code, _, err = cli(["correct", "rec-9", " "], capsys)
+    assert code == 2 and "LABEL must not be empty" in err
+
+
+# ------------------------------------------------ fleet start-up on a PostgreSQL never created
+def missing_pg_database_url() -> str:
+    """A URL of the local PostgreSQL naming a database that does not exist, with a password."""
+    import uuid
+
+    from sqlalchemy.engine import make_url
+
+    from tests.db_helpers import pg_admin_url, pg_required, pg_unavailable_reason
+
+    admin = pg_admin_url()
+    reason = pg_unavailable_reason(admin)
+    if reason is not None:
+        if pg_required():
+            pytest.fail(reason)
+        pytest.skip(reason)
+    missing = f"den3d_never_created_{uuid.uuid4().hex[:8]}"
+    url = make_url(admin).set(database=missing, password="Sup3rSecretPassw0rd")
+    return url.render_as_string(hide_password=False)
+
+
+@pytest.mark.parametrize(
+    "command",
+    [["worker", "--once"], ["serve", "--no-worker", "--port", "8"], ["serve", "--port", "8"]],
+    ids=" ".join,
+)
+def test_fleet_start_up_on_a_database_that_does_not_exist(command: list[str]) -> None:
+    """The API server and the worker, as an operator starts them, against the real local
+    PostgreSQL: one line naming the URL (password masked) and ``createdb NAME``, status 1."""
+    from sqlalchemy.engine import make_url
+
+    url = missing_pg_database_url()
+    parsed = make_url(url)
+    name, host, port, user = parsed.database, parsed.host, parsed.port or 5432, parsed.username
+    env = {
+        **{k: v for k, v in os.environ.items() if not k.startswith("DEN3D_")},
+        "DEN3D_DATABASE_URL": url,
+    }
+    done = subprocess.run(
+        [sys.executable, "-m", "service.cli", *command],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = (done.stdout + done.stderr).strip().splitlines()
+    assert done.returncode == 1, lines
+    assert len(lines) == 1, lines
+    (line,) = lines
+    assert line.startswith(f"den3d {command[0]}: database postgresql+psycopg://")
+    assert "does not exist" in line and f"createdb -h {host} -p {port} -U {user} {name}" in line
+    assert f":***@{host}:{port}/{name}" in line
+    assert "Sup3rSecretPassw0rd" not in line
+
+
+def test_invalid_settings_name_the_environment_variable(monkeypatch: pytest.MonkeyPatch) -> None:
+    """What an operator sets is DEN3D_VIEW_FUSION, not the field ``view_fusion``."""
+    monkeypatch.setenv("DEN3D_VIEW_FUSION", "bogus")
+    monkeypatch.setenv("DEN3D_MIN_CLOUD_POINTS", "5000")
+    monkeypatch.setenv("DEN3D_MAX_CLOUD_POINTS", "100")
+    code, message = run_cli(["models", "list"], monkeypatch, "sqlite://")
+    assert code == 1 and message.startswith("den3d: invalid settings:")
+    problems = message.splitlines()[1:]
+    assert problems[0].startswith("  DEN3D_VIEW_FUSION: Input should be 'stacked'")
+    assert "view_fusion" not in message and "bogus" not in message
+    monkeypatch.delenv("DEN3D_VIEW_FUSION")
+    code, message = run_cli(["models", "list"], monkeypatch, "sqlite://")
+    assert message.splitlines()[1] == (
+        "  DEN3D_MIN_CLOUD_POINTS must not exceed DEN3D_MAX_CLOUD_POINTS"
+    )
