@@ -846,6 +846,11 @@ components:
           - not ready
           title: Status
           type: string
+        upgrade:
+          anyOf:
+          - $ref: '#/components/schemas/Upgrade'
+          - type: 'null'
+          description: null unless the active version reads another feature pipeline
       required:
       - status
       - database
@@ -1128,6 +1133,56 @@ components:
       - label
       - examples
       title: TeachIn
+      type: object
+    Upgrade:
+      description: 'A move to the configured feature pipeline while the active version serves with its
+        own
+
+        (service/upgrade.py).'
+      properties:
+        detail:
+          title: Detail
+          type: string
+        examples:
+          description: live stored examples
+          title: Examples
+          type: integer
+        reembedded:
+          description: of them, stored under the target pipeline
+          title: Reembedded
+          type: integer
+        serving_pipeline:
+          description: its feature identity
+          title: Serving Pipeline
+          type: string
+        serving_version:
+          description: the active version, on its own pipeline
+          title: Serving Version
+          type: integer
+        state:
+          description: 're-embedding: the worker embeds the kept originals with the new pipeline; learning:
+            a head is learned on them and gated; held: the gate held it (activate it to finish); blocked:
+            examples kept no originals, see detail'
+          enum:
+          - re-embedding
+          - learning
+          - held
+          - blocked
+          title: State
+          type: string
+        target_pipeline:
+          description: the configured feature identity
+          title: Target Pipeline
+          type: string
+      required:
+      - state
+      - serving_version
+      - serving_pipeline
+      - target_pipeline
+      - examples
+      - reembedded
+      - detail
+      title: Upgrade
       type: object
     ViewsIn:
       additionalProperties: false

@@ -18,6 +18,7 @@ from service.errors import document_problems, install_handlers
 from service.guards import BodyLimit, LoopbackGuard
 from service.learning_monitor import LearningMonitor
 from service.metrics import Metrics, MetricsMiddleware
+from service.pipelines import ServingPipelines
 from service.registry import HeadRegistry
 from service.request_id import RequestIdMiddleware
 from service.routers import cloud, docs, health, lifecycle, objects, ops, ui
@@ -95,17 +96,20 @@ async def _start(app: FastAPI, settings: Settings, backbone: Backbone | None) ->
         if backbone is not None
         else await run_in_threadpool(bootstrap.build_backbone, settings)
     )
+    # An active version of another feature pipeline (an upgrade) is served with its own.
+    pipelines = ServingPipelines(settings, bb)
     registry = HeadRegistry(
         sessions,
         feature_identity=bb.identity,
         feature_dim=bb.feature_dim,
         poll_s=settings.version_poll_s,
+        pipelines=pipelines,
     )
     await run_in_threadpool(registry.refresh)
     registry.start()
     metrics: Metrics = app.state.metrics
     catalog = Catalog(sessions, database.engine)
-    service = Den3dService(settings, bb, sessions, registry, catalog=catalog)
+    service = Den3dService(settings, bb, sessions, registry, catalog=catalog, pipelines=pipelines)
     supervisor = current_supervisor()  # den3d serve's own worker, woken on every queued job
     if supervisor is not None:
         job_repository.on_job_queued(sessions, supervisor.wake)

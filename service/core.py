@@ -33,14 +33,16 @@ from service.changes import ChangeDesk
 from service.errors import Conflict, NotReadyError, Unavailable, Unprocessable
 from service.faults import fault_point
 from service.job_watch import JobWatch
-from service.kept_views import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, pack_views
+from service.kept_views import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, pack_views, unpack_views
 from service.labels import find_lookalike
 from service.labels import normalise as normalise_label
+from service.pipelines import ServingPipelines
 from service.recognition_log import RecognitionLog
 from service.registry import HeadRegistry
 from service.schemas import Category, ModelVersionDetail
 from service.settings import Settings
 from service.shadow import ShadowScorer
+from service.upgrade import UpgradeStatus, upgrade_status
 from storage import (
     category_repository,
     example_repository,
@@ -48,7 +50,7 @@ from storage import (
     job_repository,
     model_repository,
 )
-from storage.errors import ConflictError, DuplicateRequestError
+from storage.errors import ConflictError, DuplicateRequestError, StorageError
 from storage.example_repository import NewExample
 from storage.features import encode_features
 
@@ -164,9 +166,14 @@ class Den3dService:
         registry: HeadRegistry,
         *,
         catalog: Catalog | None = None,
+        pipelines: ServingPipelines | None = None,
     ) -> None:
         self.settings = settings
         self.backbone = backbone
+        #: Other pipelines than ``backbone``'s the active head may read (an upgrade under way).
+        self.pipelines = pipelines
+        self._upgrade: tuple[float, tuple[int, str], UpgradeStatus | None] | None = None
+        self._upgrade_lock = threading.Lock()
         self.sessions = session_factory
         self.registry = registry
         self.catalog = catalog if catalog is not None else Catalog(session_factory)
@@ -205,6 +212,8 @@ class Den3dService:
     def close(self) -> None:
         """Finish queued recognize work and stop the micro-batching and recognition threads."""
         self.batcher.close()
+        if self.pipelines is not None:
+            self.pipelines.close()
         self.recognition_log.close()
 
     @property
@@ -268,7 +277,12 @@ class Den3dService:
             raise NotReadyError(self.not_ready_message())
         if not triplets:
             return []
-        features, batch = self.batcher.embed(self.backbone.fusion.batch(list(triplets)))
+        # The active head's own pipeline: another than the configured one while an upgrade
+        # re-embeds the stored examples (service/upgrade.py).
+        pipeline = loaded.pipeline
+        backbone = pipeline.backbone if pipeline is not None else self.backbone
+        batcher = pipeline.batcher if pipeline is not None else self.batcher
+        features, batch = batcher.embed(backbone.fusion.batch(list(triplets)))
         t1 = time.perf_counter()
         probs_all = loaded.head.predict(features)
         t2 = time.perf_counter()
@@ -303,6 +317,7 @@ class Den3dService:
                 loaded.version,
                 known=known,
                 originals=kept,
+                feature_identity=backbone.identity,
             )
             results.append(
                 RecognitionResult(
@@ -330,7 +345,48 @@ class Den3dService:
         return results
 
     def not_ready_message(self) -> str:
+        rejected = self.registry.last_error
+        if rejected is not None and " rejected: " in rejected:
+            return (
+                f"{rejected}. The learning worker re-embeds the kept originals for this "
+                "service's feature pipeline and learns a head on them; `den3d reembed` does "
+                "the same by hand"
+            )
         return self.catalog.not_ready_message()
+
+    def upgrade(self) -> UpgradeStatus | None:
+        """Where the move to the configured feature pipeline stands while the active version
+        is served with its own; None when the active head reads the configured pipeline. Read
+        at most every ``learning_refresh_s`` (``/readyz`` is polled)."""
+        loaded = self.registry.current
+        if loaded is None or loaded.pipeline is None:
+            return None
+        key = (loaded.version, loaded.pipeline.identity)
+        now = time.monotonic()
+        with self._upgrade_lock:
+            cached = self._upgrade
+            fresh = cached is not None and cached[1] == key
+            if cached is not None and fresh and now - cached[0] < self.settings.learning_refresh_s:
+                return cached[2]
+            old_fusion = loaded.pipeline.backbone.fusion.name
+            keep = (
+                f"DEN3D_VIEW_FUSION={old_fusion}"
+                if old_fusion != self.backbone.fusion.name
+                else "DEN3D_BACKBONE_RUNTIME to the runtime it was learned with"
+            )
+            try:
+                with self.sessions() as session:
+                    status: UpgradeStatus | None = upgrade_status(
+                        session,
+                        serving_version=loaded.version,
+                        serving_pipeline=loaded.pipeline.identity,
+                        target_pipeline=self.feature_identity,
+                        keep_setting=keep,
+                    )
+            except StorageError:
+                status = cached[2] if cached is not None and fresh else None
+            self._upgrade = (now, key, status)
+        return status
 
     def _remember(
         self,
@@ -342,6 +398,7 @@ class Den3dService:
         *,
         known: bool | None = None,
         originals: Sequence[bytes] | None = None,
+        feature_identity: str | None = None,
     ) -> str | None:
         """Keep the recognition for ``correct``; a database outage must not fail recognize."""
         if self.settings.serve_stale_on_db_error and not self.registry.db_ok:
@@ -354,7 +411,7 @@ class Den3dService:
             label=label,
             confidence=conf,
             model_version=version,
-            feature_identity=self.feature_identity,
+            feature_identity=feature_identity or self.feature_identity,
             known=known,
             originals=originals,
         )
@@ -436,11 +493,29 @@ class Den3dService:
         label = validate_label(label)
         self.recognition_log.flush()  # what this process answered is stored before lookup
         kept = self.catalog.kept_recognition(recognition_id)
+
+        def features() -> np.ndarray:
+            return kept.features
+
         if kept.feature_identity != self.feature_identity:
-            raise Conflict("that recognition was made with another backbone; resend views")
+            # Answered by the active version's own pipeline during an upgrade (or by another
+            # backbone): its kept views are embedded with this service's pipeline instead.
+            if kept.views_png is None:
+                raise Conflict(
+                    "that recognition was made with another feature pipeline and kept no "
+                    "views; resend views"
+                )
+            views_kept = unpack_views(bytes(kept.views_png), kept.views_media_type)
+            triplet = ViewTriplet.from_images(
+                views_kept, colour=self.backbone.fusion.colour, image_size=self.settings.image_size
+            )
+
+            def features() -> np.ndarray:
+                return self.embed([triplet])
+
         return self._store(
             label,
-            lambda: kept.features,
+            features,
             [kept.views_png],
             source="correct",
             views_media_type=kept.views_media_type,

@@ -11,6 +11,7 @@ import hashlib
 import logging
 import threading
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
@@ -21,6 +22,9 @@ from models.novelty import NoveltyModel
 from storage import model_repository
 from storage.errors import StorageError
 
+if TYPE_CHECKING:
+    from service.pipelines import Pipeline, ServingPipelines
+
 log = logging.getLogger("den3d.registry")
 
 
@@ -29,6 +33,9 @@ class LoadedHead:
     version: int
     head: DenHead
     novelty: NoveltyModel | None = None  # None: a version learned before novelty existed
+    #: The feature pipeline the head reads when it is not the configured one: a version learned
+    #: before an upgrade changed the pipeline, served with its own until its successor is active.
+    pipeline: Pipeline | None = None
 
 
 def load_novelty(blob: bytes, sha256: str | None, head: DenHead) -> NoveltyModel:
@@ -83,7 +90,12 @@ def load_head(
 
 
 class HeadRegistry:
-    """Holds the active head and follows the database's active-version pointer."""
+    """Holds the active head and follows the database's active-version pointer.
+
+    With ``pipelines``, an active version of another feature pipeline that today's code still
+    builds is served with that pipeline (service/pipelines.py) instead of being rejected; the
+    pipelines the new head does not read are released when it is swapped in.
+    """
 
     def __init__(
         self,
@@ -92,8 +104,10 @@ class HeadRegistry:
         feature_identity: str,
         feature_dim: int,
         poll_s: float,
+        pipelines: ServingPipelines | None = None,
     ) -> None:
         self._sessions = session_factory
+        self._pipelines = pipelines
         self._identity = feature_identity
         self._dim = feature_dim
         self._poll_s = poll_s
@@ -129,6 +143,7 @@ class HeadRegistry:
                         return False
                     row = model_repository.get_version(session, version)
                     blob, digest = bytes(row.head), row.head_sha256
+                    head_identity = str(row.backbone_identity)
                     novelty_blob = None if row.novelty is None else bytes(row.novelty)
                     novelty_digest = row.novelty_sha256
             except StorageError as exc:
@@ -137,10 +152,13 @@ class HeadRegistry:
                 self.db_ok = False
                 self.last_error = str(exc)
                 return False
+            identity, dim, pipeline = self._identity, self._dim, None
+            if head_identity != self._identity and self._pipelines is not None:
+                pipeline = self._pipelines.for_identity(head_identity)
+                if pipeline is not None:
+                    identity, dim = pipeline.identity, pipeline.backbone.feature_dim
             try:
-                head = load_head(
-                    blob, feature_identity=self._identity, feature_dim=self._dim, sha256=digest
-                )
+                head = load_head(blob, feature_identity=identity, feature_dim=dim, sha256=digest)
                 novelty = (
                     None
                     if novelty_blob is None
@@ -152,8 +170,10 @@ class HeadRegistry:
                 log.error("not activating version %s: %s", version, exc)
                 return False
             old = self._current.version if self._current else None
-            self._current = LoadedHead(version, head, novelty)
+            self._current = LoadedHead(version, head, novelty, pipeline)
             self.last_error = None
+            if self._pipelines is not None:
+                self._pipelines.release_except(identity)
             log.info("active head %s -> %s (%d categories)", old, version, head.num_categories)
             return True
 

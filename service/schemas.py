@@ -411,10 +411,33 @@ class Ready(BaseModel):
     backbone: str
     active_version: int | None
     detail: str | None = None
+class Upgrade(BaseModel):
+    """A move to the configured feature pipeline while the active version serves with its own
+    (service/upgrade.py)."""
+
+    state: Literal["re-embedding", "learning", "held", "blocked"] = Field(
+        ...,
+        description=(
+            "re-embedding: the worker embeds the kept originals with the new pipeline; "
+            "learning: a head is learned on them and gated; held: the gate held it (activate "
+            "it to finish); blocked: examples kept no originals, see detail"
+        ),
+    )
+    serving_version: int = Field(..., description="the active version, on its own pipeline")
+    serving_pipeline: str = Field(..., description="its feature identity")
+    target_pipeline: str = Field(..., description="the configured feature identity")
+    examples: int = Field(..., description="live stored examples")
+    reembedded: int = Field(..., description="of them, stored under the target pipeline")
+    detail: str
+
+
     learning: Learning | None = None
     recent_recognitions: int = Field(
         0, description="recognitions in this process's window (the last 500 at most)"
     )
     recent_unknown_rate: float | None = Field(
         None, description="share of them answered known: false (the robot's ask rate)"
+    )
+    upgrade: Upgrade | None = Field(
+        None, description="null unless the active version reads another feature pipeline"
     )

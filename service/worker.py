@@ -16,7 +16,7 @@ import time
 import traceback
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
@@ -26,6 +26,7 @@ from models.den.reports import LearningReport
 from models.den.training import warm_up
 from models.errors import HeadFormatError
 from models.novelty import BankBlock, NoveltyModel, NoveltyParams
+from service import upgrade
 from service.faults import fault_point
 from service.gating import GatePolicy, decide, evaluate
 from service.registry import check_digest, load_novelty
@@ -33,6 +34,7 @@ from service.settings import Settings
 from service.tracing import OFF, Tracing
 from service.wake import WakeListener
 from storage import (
+    category_repository,
     change_repository,
     example_repository,
     job_repository,
@@ -83,6 +85,7 @@ class LearningWorker:
         self._pruned = False
         self._held_rows: dict[str, np.ndarray] = {}  # held-out example id -> features
         self._written: tuple[int, bytes, NoveltyModel] | None = None  # the last version written
+        self._upgrade_checked = False  # whether a pipeline upgrade was looked for (once)
 
     # ------------------------------------------------------------------ loop
     def run_forever(self) -> None:
@@ -151,6 +154,8 @@ class LearningWorker:
 
     def run_once(self) -> bool:
         """Claim and run one job; False when there was none."""
+        if not self._upgrade_checked:
+            self._queue_pipeline_upgrade()
         with self.sessions.begin() as session:
             retired = job_repository.fail_retired_jobs(session)
             if retired:
@@ -221,10 +226,90 @@ class LearningWorker:
 
         return beat
 
+    def _queue_pipeline_upgrade(self) -> None:
+        """Queue a learn job when the active version reads another feature pipeline than this
+        worker's and no version was learned for this one since (service/upgrade.py): its job
+        re-embeds the kept originals and learns a head on them, gated like any other."""
+        with self.sessions.begin() as session:
+            active = model_repository.get_active(session)
+            self._upgrade_checked = True
+            if active is None:
+                return
+            identity = model_repository.get_version(session, active.version).backbone_identity
+            if identity == self.identity:
+                return
+            if model_repository.newest_of_identity(session, self.identity, above=active.version):
+                return  # an earlier attempt was held: the next teach (or an admin) moves on
+            job_repository.enqueue_learn_job(session, active.version)
+            log.info(
+                "active version %s reads another feature pipeline: queued its upgrade (re-embed "
+                "the kept originals, learn and gate a head on them)",
+                active.version,
+            )
+
+    def _reembed_for_upgrade(self, task: _Task) -> str | None:
+        """Re-embed the kept originals with this worker's pipeline (its backbone is built for
+        this job only: the worker otherwise never embeds); why not, when it must not."""
+        from service.bootstrap import build_backbone
+        from service.reembed import reembed_examples
+
+        assert task.upgrading is not None
+        with self.sessions() as session:
+            counts = example_repository.identity_counts(session)
+        blocked = upgrade.blocked_reason(
+            counts,
+            self.identity,
+            serving_version=task.upgrading.version,
+            keep_setting="DEN3D_VIEW_FUSION (or DEN3D_BACKBONE_RUNTIME) as before",
+        )
+        if blocked is not None:
+            return blocked
+        if not any(c.with_views for c in counts if c.identity != self.identity):
+            return None
+        backbone = build_backbone(self.settings)
+        if backbone.identity != self.identity:
+            raise RuntimeError(
+                f"the configured backbone computes {backbone.identity!r}, not this worker's "
+                f"{self.identity!r}"
+            )
+        n = reembed_examples(self.settings, self.sessions, backbone)
+        log.info("upgrade: re-embedded %d examples for %s", n, self.identity)
+        return None
+
+    def _upgrade_reference(self, task: _Task) -> DenHead | None:
+        """The active head of the old pipeline as the gate scores it: on the held-out examples
+        embedded again from their originals with its own pipeline; None when today's code cannot
+        build that pipeline (the first version for this one is then not gated)."""
+        from service.bootstrap import build_backbone
+        from service.pipelines import pipeline_settings
+        from service.reembed import embed_kept
+
+        assert task.upgrading is not None
+        variant = pipeline_settings(self.settings, task.upgrading.identity)
+        if variant is None:
+            log.warning("upgrade: the active version's pipeline cannot be built; not gated")
+            return None
+        self._held_out()  # today's held-out rows, by id
+        with self.sessions() as session:
+            items = example_repository.stored_views(session, list(self._held_rows))
+        ids, old = embed_kept(items, build_backbone(variant), image_size=self.settings.image_size)
+        rows = {self._held_rows[i].tobytes(): f for i, f in zip(ids, old, strict=True)}
+        # Typed as the gate's DenHead: it calls only categories and predict.
+        return cast(DenHead, upgrade.OtherPipelineHead(task.upgrading.head, rows))
+
     # ------------------------------------------------------------------ one task
     def _learn(self, job_id: str) -> str:
         t0 = time.perf_counter()
         task = self._load_task()
+        if task.upgrading is not None:
+            blocked = self._reembed_for_upgrade(task)
+            if blocked is not None:
+                with self.sessions.begin() as session:
+                    job_repository.finish_job(
+                        session, job_id, self.worker_id, status="failed", error=blocked
+                    )
+                return "upgrade blocked: " + blocked
+            task = self._load_task()  # every re-embedded example is pending now
         if task.changes and task.base_version is not None:
             return self._apply_changes(job_id, task, t0)
         skipped = self._skip(job_id, task)
@@ -232,6 +317,8 @@ class LearningWorker:
             return skipped
         head = task.head
         active = head.clone() if task.base_version is not None else None
+        if task.upgrading is not None:
+            active = self._upgrade_reference(task)
         t_load = time.perf_counter()
         with self.tracing.span("den3d.job.learn"):
             report = self._learn_head(head, task.pending)
@@ -254,6 +341,8 @@ class LearningWorker:
         decision, reason = decide(
             evaluation, self._policy(), first=active is None, admin_change=False
         )
+        if task.upgrading is not None:
+            decision, reason = self._gate_upgrade(head, task, decision, reason, report_dict)
         learned = _Learned(
             blob,
             meta,
@@ -269,6 +358,34 @@ class LearningWorker:
             new_version = self._persist_version(job_id, task, learned)
         self._remember(new_version, learned)
         return f"version {new_version} {decision} ({', '.join(report.phase_names)})"
+
+    def _gate_upgrade(
+        self,
+        head: DenHead,
+        task: _Task,
+        decision: str,
+        reason: str,
+        report: dict[str, Any],
+    ) -> tuple[str, str]:
+        """The gate's decision for a head learned on re-embedded examples, held where it lacks
+        a category the active head serves that still has examples (they kept no originals)."""
+        assert task.upgrading is not None
+        report["upgrade"] = {
+            "from_version": task.upgrading.version,
+            "from_pipeline": task.upgrading.identity,
+            "to_pipeline": self.identity,
+        }
+        with self.sessions() as session:
+            live = category_repository.list_names(session)
+        lost = upgrade.lost_categories(head, task.upgrading.head, live)
+        if lost and decision == Decision.PROMOTED.value:
+            shown = ", ".join(repr(c) for c in lost[:5])
+            return Decision.HELD.value, (
+                f"held: learned on the re-embedded examples, it lacks {len(lost)} categories "
+                f"version {task.upgrading.version} serves ({shown}): their examples kept no "
+                "original views. Teach them again, or activate this version to drop them"
+            )
+        return decision, f"feature pipeline upgrade from version {task.upgrading.version}: {reason}"
 
     def _remember(self, version: int, learned: _Learned) -> None:
         """Keep the version just committed in memory: if it is (still) active when the next
@@ -434,10 +551,14 @@ class LearningWorker:
                     raise RuntimeError(f"active version {base_version} is unusable: {exc}") from exc
                 if row.novelty is not None:
                     novelty = _parent_novelty(bytes(row.novelty), row.novelty_sha256, head)
+            upgrading: _Upgrading | None = None
             if head is not None and (
                 head.backbone_identity != self.identity or head.feature_dim != self.dim
             ):
-                # A new backbone: start a fresh head over the re-embedded examples.
+                # A new feature pipeline: start a fresh head over the re-embedded examples,
+                # gated against the active head on its own pipeline (service/upgrade.py).
+                assert base_version is not None
+                upgrading = _Upgrading(base_version, head, head.backbone_identity)
                 head, base_version, novelty = None, None, None
             # Held-out (val) rows are never trained on: only train rows are pending.
             pending = example_repository.pending_examples(session, self.identity, split="train")
@@ -461,6 +582,7 @@ class LearningWorker:
             pending=pending,
             changes=changes,
             novelty=novelty,
+            upgrading=upgrading,
         )
 
     def _skip(self, job_id: str, task: _Task) -> str | None:
@@ -681,6 +803,16 @@ class _Task:
     pending: PendingExamples
     changes: list[_ChangeRow]  # unapplied forgets / renames / merges, oldest first
     novelty: NoveltyModel | None = None  # the active version's, whose blocks may be reused
+    upgrading: _Upgrading | None = None  # the active version, when it reads another pipeline
+
+
+@dataclass(frozen=True, slots=True)
+class _Upgrading:
+    """The active version of another feature pipeline a fresh head is learned to replace."""
+
+    version: int
+    head: DenHead
+    identity: str
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,7 +14,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import Select, delete, func, select, update
+from sqlalchemy import Select, case, delete, func, select, update
 from sqlalchemy.orm import Session
 
 from storage.db import rowcount
@@ -309,6 +309,61 @@ def examples_for_reembed(
                 views_media_type=media_type,
                 feature_identity=identity,
             )
+        )
+    return items
+
+
+@dataclass(frozen=True, slots=True)
+class IdentityCount:
+    """Live examples stored under one feature identity: with and without kept original views."""
+
+    identity: str
+    with_views: int
+    without_views: int
+
+    @property
+    def total(self) -> int:
+        return self.with_views + self.without_views
+
+
+def identity_counts(session: Session) -> list[IdentityCount]:
+    """Live examples per feature identity (one grouped read of the covering index and views)."""
+    kept = func.sum(case((Example.views.is_not(None), 1), else_=0))
+    rows = session.execute(
+        select(Example.feature_identity, kept, func.count())
+        .where(_LIVE)
+        .group_by(Example.feature_identity)
+        .order_by(Example.feature_identity)
+    ).all()
+    return [IdentityCount(str(i), int(k or 0), int(n) - int(k or 0)) for i, k, n in rows]
+
+
+def stored_views(session: Session, ids: Sequence[str]) -> list[ReembedItem]:
+    """The kept views of the live examples ``ids`` that kept them, ordered by id."""
+    items: list[ReembedItem] = []
+    for part in chunked(sorted(ids)):
+        rows = session.execute(
+            select(
+                Example.id,
+                Category.name,
+                Example.views,
+                Example.views_media_type,
+                Example.feature_identity,
+            )
+            .join(Category, Category.id == Example.category_id)
+            .where(Example.id.in_(part), Example.views.is_not(None), _LIVE)
+            .order_by(Example.id)
+        ).all()
+        items.extend(
+            ReembedItem(
+                id=example_id,
+                category=name,
+                views=views,
+                views_media_type=media_type,
+                feature_identity=identity,
+            )
+            for example_id, name, views, media_type, identity in rows
+            if views is not None
         )
     return items
 

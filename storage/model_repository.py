@@ -259,6 +259,19 @@ def newest_unpromoted(session: Session) -> tuple[int, str] | None:
     return None if row is None else (int(row.version), str(row.decision))
 
 
+def newest_of_identity(session: Session, identity: str, *, above: int) -> ModelVersion | None:
+    """The newest version above ``above`` whose head reads features of ``identity`` (no blobs)."""
+    return session.scalars(
+        select(ModelVersion)
+        .options(
+            defer(ModelVersion.head, raiseload=True), defer(ModelVersion.novelty, raiseload=True)
+        )
+        .where(ModelVersion.backbone_identity == identity, ModelVersion.version > above)
+        .order_by(ModelVersion.version.desc())
+        .limit(1)
+    ).first()
+
+
 @dataclass(frozen=True)
 class BlobSizes:
     """Bytes one version's weights take, and all versions' together (benchmarks, ops)."""

@@ -5,7 +5,8 @@ None of them may cost the serving path anything measurable, however often they a
 by :class:`service.learning_monitor.LearningMonitor`; ``/readyz`` reads the same cache for its
 ``learning`` field, and its database round trip is shared: at most one is in flight per process
 and its answer is reused for :data:`DB_CHECK_REUSE_S`. Nothing here waits on the thread pool
-that recognize and teach use, except that one shared connectivity check.
+that recognize and teach use, except that one shared connectivity check and, only while an
+upgrade moves the stored examples to a new feature pipeline, its cached status (``upgrade``).
 
 Readiness (HTTP 200 vs 503) is the database, the backbone and an active head: what recognize
 needs. The learning side (workers alive, queued jobs, a supervisor that gave up) is reported in
@@ -18,6 +19,7 @@ cure nothing, since no API replica can start a worker elsewhere. Alert on
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -32,7 +34,7 @@ from service.core import Den3dService
 from service.errors import Unavailable
 from service.learning_monitor import LearningHealth, LearningMonitor
 from service.metrics import Metrics
-from service.schemas import Health, Learning, Ready
+from service.schemas import Health, Learning, Ready, Upgrade
 
 log = logging.getLogger("den3d.app")
 
@@ -116,6 +118,11 @@ def learning_body(health: LearningHealth) -> Learning:
     )
 
 
+def upgrade_body(service: Den3dService) -> Upgrade | None:
+    status = service.upgrade()
+    return None if status is None else Upgrade(**dataclasses.asdict(status))
+
+
 @router.get("/healthz", operation_id="healthz", response_model=Health)
 async def healthz() -> Health:
     """The process is alive."""
@@ -141,6 +148,11 @@ async def readyz(request: Request) -> Any:
     if loaded is None and detail is None:
         detail = "no active model yet: " + service.not_ready_message()
     ok = db_ok and loaded is not None
+    # Only while the active version reads another feature pipeline (an upgrade): its status is
+    # read from the database at most every learning_refresh_s.
+    upgrade = None
+    if loaded is not None and loaded.pipeline is not None:
+        upgrade = await run_in_threadpool(upgrade_body, service)
     body = Ready(
         status="ready" if ok else "not ready",
         database=db_ok,
@@ -148,6 +160,7 @@ async def readyz(request: Request) -> Any:
         active_version=loaded.version if loaded else None,
         detail=detail,
         learning=learning_body(monitor.health()),
+        upgrade=upgrade,
         recent_recognitions=service.answers.unknown_rate()[0],
         recent_unknown_rate=service.answers.unknown_rate()[1],
     )

@@ -270,8 +270,10 @@ def test_a_store_never_mixes_fusions_and_reembed_migrates_it(
     coil20: Path,
 ) -> None:
     """A store written by the paper's stacked fusion (every database from before fusions
-    existed) read by the default per-view service: its head is refused (another identity), the
-    examples keep their identity, ``den3d reembed`` re-embeds them and the next head serves."""
+    existed) read by the default per-view service: its head keeps serving with its own pipeline,
+    the examples keep their identity until re-embedded (``den3d reembed`` by hand here; the
+    worker does it itself otherwise: tests/service/test_upgrade.py), and the next head serves
+    with the service's pipeline."""
     assert backbone.fusion.name == "per-view-max-colour"  # the service default
     old = Settings(database_url=database_url, api_keys=KEYS, view_fusion="stacked")
     with TestClient(
@@ -292,11 +294,13 @@ def test_a_store_never_mixes_fusions_and_reembed_migrates_it(
     with per_view:
         svc = service_of(per_view)
         assert "fuse=view-max" in svc.feature_identity
-        assert svc.registry.current is None  # the stacked head is of another identity
+        loaded = svc.registry.current  # the stacked head, served with the stacked pipeline
+        assert loaded is not None and loaded.pipeline is not None
+        assert loaded.pipeline.identity == old_identity
         r = per_view.post(
             "/v1/recognize", json={"views": b64(coil20_triplet(coil20, 1, 14))}, headers=READ
         )
-        assert r.status_code == 409, r.text
+        assert r.status_code == 200 and r.json()["label"] == "duck", r.text
         with svc.sessions() as session:
             identities = set(session.scalars(select(Example.feature_identity)))
         assert identities == {old_identity}  # stored examples keep what they were made with
@@ -306,7 +310,8 @@ def test_a_store_never_mixes_fusions_and_reembed_migrates_it(
             identities = set(session.scalars(select(Example.feature_identity)))
         assert identities == {svc.feature_identity}
         run_worker(per_view)
-        assert svc.registry.current is not None
+        loaded = svc.registry.current
+        assert loaded is not None and loaded.version == 2 and loaded.pipeline is None
         for obj, label in ((1, "duck"), (3, "car")):
             r = per_view.post(
                 "/v1/recognize",
