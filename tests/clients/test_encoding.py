@@ -41,6 +41,7 @@ with Den3dClient(http=http) as den3d:
     den3d.recognize(cloud=sys.argv[1])                         # a .npy path
     den3d.recognize(cloud=open(sys.argv[1], "rb").read())      # .npy bytes
     den3d.recognize(cloud=b"\\0" * 12 * 40)                     # raw float32
+    den3d.recognize(cloud=[[0.0, 1.0, 2.0]] * 40)               # rows of numbers
     den3d.recognize_batch([[[0.0, 1.0, 2.0]] * 40])             # rows of numbers
 print(json.dumps({"seen": seen, "loaded": [m for m in ("numpy", "PIL") if m in sys.modules]}))
 """
@@ -73,8 +74,25 @@ def test_clouds_as_npy_files_bytes_and_rows_never_import_numpy(tmp_path: Path) -
         ["/v1/recognize/cloud", "application/x-npy"],
         ["/v1/recognize/cloud", "application/x-npy"],
         ["/v1/recognize/cloud", "application/octet-stream"],
+        ["/v1/recognize/cloud", "application/json"],
         ["/v1/recognize/batch", "application/json"],
     ]
+
+
+def test_a_cloud_as_rows_of_numbers_is_sent_as_json_points() -> None:
+    """``recognize(cloud=[[x, y, z], ...])`` and ``teach(..., cloud=rows)``: the JSON body
+    the cloud routes accept, no numpy needed; a bad row is refused before anything is sent."""
+    den3d, seen = scripted()
+    den3d.recognize(cloud=[[0, 1, 2.5], (3.0, 4.0, 5.0)], top_k=2)
+    request = seen[-1]
+    assert request.url.path == "/v1/recognize/cloud" and request.url.params["top_k"] == "2"
+    assert request.headers["content-type"] == "application/json"
+    assert json.loads(request.content) == {"points": [[0.0, 1.0, 2.5], [3.0, 4.0, 5.0]]}
+    with pytest.raises(ValueError, match="point 1 must be 3 numbers"):
+        den3d.recognize(cloud=[[0.0, 1.0, 2.0], [1.0, 2.0]])
+    with pytest.raises(ValueError, match="finite"):
+        den3d.recognize(cloud=[[0.0, float("nan"), 2.0]])
+    assert len(seen) == 1
 
 
 def test_an_array_is_sent_as_npy_keeping_its_dtype_and_shape() -> None:

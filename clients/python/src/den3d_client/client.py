@@ -254,7 +254,8 @@ class SyncClient(
         top_k: int = 3,
     ) -> RecognitionT:
         """Recognize one object from 3 views (bytes, paths or PIL images) or a point cloud
-        (an (N, 3) numpy array, or ``.npy`` / raw float32 bytes, or such a file)."""
+        (an (N, 3) numpy array, rows ``[[x, y, z], ...]``, ``.npy`` / raw float32 bytes, or
+        such a file)."""
         return _one(self._send(routes.recognize(views, cloud, top_k)), self.results.recognition)
 
     def recognize_batch(self, items: Sequence[BatchItem], *, top_k: int = 3) -> list[BatchResultT]:

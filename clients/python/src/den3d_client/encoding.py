@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 import math
 import sys
 import typing
@@ -22,12 +23,13 @@ if TYPE_CHECKING:
     from PIL import Image
 
     ViewSource: TypeAlias = bytes | str | Path | Image.Image
-    CloudSource: TypeAlias = np.ndarray | bytes | str | Path
+    CloudSource: TypeAlias = np.ndarray | Sequence[Sequence[float]] | bytes | str | Path
     BatchItem: TypeAlias = Sequence[ViewSource] | np.ndarray | Sequence[Sequence[float]]
 else:  # annotations only: at run time they must not import the optional libraries
     ViewSource = CloudSource = BatchItem = Any
 # ViewSource: PNG/JPEG bytes, the path of such a file, or a PIL image.
-# CloudSource: an (N, 3) array, .npy or raw little-endian float32 bytes, or such a file.
+# CloudSource: an (N, 3) array, rows of 3 numbers, .npy or raw little-endian float32 bytes,
+# or such a file.
 # BatchItem: 3 views, or the points of one object (an (N, 3) array or rows of 3 numbers).
 
 NPY_MAGIC = b"\x93NUMPY"
@@ -95,10 +97,14 @@ def json_examples(examples: Sequence[Sequence[ViewSource]]) -> list[dict[str, li
 def cloud_body(cloud: CloudSource) -> tuple[bytes, str]:
     """The body and Content-Type of a point cloud (.npy keeps the caller's dtype and shape).
 
-    An array is saved as ``.npy`` (numpy is loaded: the caller made the array); files and
-    bytes are sent as they are, as ``.npy`` when they start with its magic, else as raw
+    An array is saved as ``.npy`` (numpy is loaded: the caller made the array); rows of
+    ``[x, y, z]`` numbers go as JSON ``{"points": [...]}`` (no numpy needed); files and bytes
+    are sent as they are, as ``.npy`` when they start with its magic, else as raw
     little-endian float32.
     """
+    if isinstance(cloud, Sequence) and not isinstance(cloud, str | bytes | bytearray):
+        rows = [_point(row, i) for i, row in enumerate(cloud)]
+        return json.dumps({"points": rows}, separators=(",", ":")).encode(), "application/json"
     if is_array(cloud):
         import numpy as np  # loaded already: the array exists
 
