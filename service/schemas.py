@@ -405,12 +405,6 @@ class Learning(BaseModel):
     )
 
 
-class Ready(BaseModel):
-    status: Literal["ready", "not ready"]
-    database: bool
-    backbone: str
-    active_version: int | None
-    detail: str | None = None
 class Upgrade(BaseModel):
     """A move to the configured feature pipeline while the active version serves with its own
     (service/upgrade.py)."""
@@ -431,13 +425,19 @@ class Upgrade(BaseModel):
     detail: str
 
 
+class Ready(BaseModel):
+    status: Literal["ready", "not ready"]
+    database: bool
+    backbone: str
+    active_version: int | None
+    detail: str | None = None
     learning: Learning | None = None
+    upgrade: Upgrade | None = Field(
+        None, description="null unless the active version reads another feature pipeline"
+    )
     recent_recognitions: int = Field(
         0, description="recognitions in this process's window (the last 500 at most)"
     )
     recent_unknown_rate: float | None = Field(
         None, description="share of them answered known: false (the robot's ask rate)"
-    )
-    upgrade: Upgrade | None = Field(
-        None, description="null unless the active version reads another feature pipeline"
     )
