@@ -58,6 +58,7 @@ __all__ = [
     "check_view_fusion",
     "decode_image",
     "decode_image_rgb",
+    "decoded_pixels",
     "orthographic_views",
     "preprocessing_identity",
     "stack_tensors",
@@ -67,7 +68,9 @@ __all__ = [
 DEFAULT_IMAGE_SIZE = 128
 """Side of each view in pixels: OrthographicNet's resolution, and cheap on CPU."""
 DEFAULT_MAX_IMAGE_PIXELS = 25_000_000
-"""Decompression-bomb guard per image (width * height), checked before any pixel is decoded."""
+"""Most pixels decoded per image (width * height), checked before any pixel is decoded: a PNG
+over it is refused, a JPEG over it is decoded at 1/2, 1/4 or 1/8 scale to fit (see
+:func:`jpeg_scale`). The service passes ``DEN3D_MAX_IMAGE_PIXELS``, far lower."""
 DEFAULT_MAX_IMAGE_BYTES = 20 * 1024 * 1024
 """Largest encoded image accepted; a 25 MP photo as JPEG is well under this."""
 PREPROCESSING_VERSION = "v1"
@@ -173,11 +176,15 @@ def decode_image(
     """Decode one view to a grey ``uint8`` array of shape ``(H, W)`` (a fresh copy).
 
     * ``bytes`` (or ``bytearray``/``memoryview``): PNG or JPEG only; any other format raises
-      :class:`ImageDecodeError` naming it. More than ``max_bytes`` bytes, or a header announcing
-      more than ``max_pixels`` pixels, raises :class:`ImageTooLargeError` before any pixel is
-      decoded. Empty, zero-size, truncated or corrupt data raises :class:`ImageDecodeError`.
-      The EXIF orientation is applied, so a phone photo comes out upright; of a multi-frame file
-      (APNG, MPO) only the first frame is used.
+      :class:`ImageDecodeError` naming it. More than ``max_bytes`` bytes raises
+      :class:`ImageTooLargeError`, and so does a header announcing more than ``max_pixels``
+      pixels that no reduced decode brings within it (a PNG; a JPEG even at 1/8), before any
+      pixel is decoded. A JPEG over ``max_pixels`` is decoded at the least reduction (1/2,
+      1/4, 1/8: libjpeg's DCT scaling, :func:`jpeg_scale`) that fits: the views become
+      ``image_size`` pixels, so the full size buys only time and memory. An image within
+      ``max_pixels`` is decoded in full. Empty, zero-size, truncated or corrupt data raises
+      :class:`ImageDecodeError`. The EXIF orientation is applied, so a phone photo comes out
+      upright; of a multi-frame file (APNG, MPO) only the first frame is used.
     * ``np.ndarray``: ``HxW``, ``HxWx1`` (grey), ``HxWx2`` (grey + alpha), ``HxWx3`` (RGB) or
       ``HxWx4`` (RGBA); ``uint8``, ``bool`` (True = 255), ``uint16`` (16-bit, rounded to 8 bits),
       other integers within [0, 255], or floats within [0, 1] (NaN or outside -> error).
@@ -266,7 +273,43 @@ def _decode_bytes(
     with image:
         if image.format not in _ACCEPTED_FORMATS:  # defensive: formats= already restricts this
             raise ImageDecodeError(f"unsupported image format {image.format}; send PNG or JPEG")
+        scale = jpeg_scale(image, max_pixels)
+        if scale > 1:
+            # Before any pixel is read: libjpeg then decodes the reduced image directly.
+            # draft() picks the largest scale whose result is at least the size it is given;
+            # the floor of width / scale asks for exactly ``scale``.
+            image.draft(None, (max(1, image.width // scale), max(1, image.height // scale)))
         return _pil_to_pixels(image, max_pixels=max_pixels, owned=True, colour=colour)
+
+
+#: The reductions libjpeg decodes directly (DCT scaling), least first.
+_JPEG_SCALES = (1, 2, 4, 8)
+
+
+def jpeg_scale(image: Image.Image, max_pixels: int) -> int:
+    """The reduction an opened (not yet loaded) image is decoded at under ``max_pixels``.
+
+    1 when it fits or is not a JPEG (a PNG over the bound is then refused by the pixel check);
+    for a JPEG over it, the least of 2, 4 and 8 that fits, or 8 when none does (refused then).
+    """
+    width, height = image.size
+    if width * height <= max_pixels or image.format != "JPEG":
+        return 1
+    for scale in _JPEG_SCALES[1:]:
+        if -(-width // scale) * -(-height // scale) <= max_pixels:
+            return scale
+    return _JPEG_SCALES[-1]
+
+
+def decoded_pixels(data: bytes | bytearray | memoryview, max_pixels: int) -> int:
+    """Pixels :func:`decode_image` would decode from ``data`` under ``max_pixels``, from its
+    header alone; 0 for data it refuses before decoding (unreadable, not PNG/JPEG)."""
+    try:
+        with Image.open(io.BytesIO(data), formats=_DECODE_FORMATS) as image:
+            scale = jpeg_scale(image, max_pixels)
+            return -(-image.width // scale) * -(-image.height // scale)
+    except Exception:
+        return 0
 
 
 def _unsupported_format_message(data: bytes | bytearray | memoryview) -> str:

@@ -6,8 +6,11 @@ the blob's first bytes (an npz is a zip archive)."""
 
 from __future__ import annotations
 
+import hashlib
 import io
-from collections.abc import Sequence
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -50,15 +53,59 @@ def unpack_views(blob: bytes, media_type: str | None) -> list[bytes]:
 MONTAGE_SIDE = 128
 
 
+#: Montages of kept originals held in memory (each a few tens of KB), newest use last.
+MONTAGE_CACHE_SIZE = 256
+
+
+class MontageCache:
+    """Montages by the SHA-256 of the kept blob: a view page shown again, or polled, costs a
+    dictionary lookup instead of decoding three originals again."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._lock = threading.Lock()
+        self._pngs: OrderedDict[bytes, bytes] = OrderedDict()
+        self.built = 0  # montages actually rendered (tests)
+
+    def get(self, blob: bytes, build: Callable[[], bytes]) -> bytes:
+        key = hashlib.sha256(blob).digest()
+        with self._lock:
+            png = self._pngs.get(key)
+            if png is not None:
+                self._pngs.move_to_end(key)
+                return png
+        png = build()
+        with self._lock:
+            self.built += 1
+            self._pngs[key] = png
+            while len(self._pngs) > self.size:
+                self._pngs.popitem(last=False)
+        return png
+
+
+MONTAGES = MontageCache(MONTAGE_CACHE_SIZE)
+
+
 def montage_png(blob: bytes, media_type: str | None) -> bytes:
-    """Three kept views side by side as one PNG; a stored montage is returned as it is."""
+    """Three kept views side by side as one PNG; a stored montage is returned as it is.
+
+    Rendered once per kept blob (:data:`MONTAGES`); JPEG originals are decoded at the least
+    DCT reduction that still gives the montage's height.
+    """
     if media_type is not None and media_type.startswith("image/png"):
         return blob
+    return MONTAGES.get(blob, lambda: _render_montage(blob, media_type))
+
+
+def _render_montage(blob: bytes, media_type: str | None) -> bytes:
     from PIL import Image
 
     tiles = []
     for raw in unpack_views(blob, media_type):
-        img = Image.open(io.BytesIO(raw)).convert("RGB")
+        opened = Image.open(io.BytesIO(raw))
+        side = (max(1, opened.width * MONTAGE_SIDE // max(1, opened.height)), MONTAGE_SIDE)
+        opened.draft("RGB", side)  # JPEG: decode at the least reduction still this large
+        img = opened.convert("RGB")
         width = max(1, round(img.width * MONTAGE_SIDE / max(1, img.height)))
         tiles.append(img.resize((width, MONTAGE_SIDE)))
     out = Image.new("RGB", (sum(t.width for t in tiles), MONTAGE_SIDE))

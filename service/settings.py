@@ -154,8 +154,16 @@ class Settings(BaseSettings):
     """Largest request body accepted (413 above)."""
     max_image_bytes: int = Field(10 * 1024 * 1024, ge=1024)
     """Largest single encoded image accepted."""
-    max_image_pixels: int = Field(16_000_000, ge=1024)
-    """Largest decoded image (width x height): decompression-bomb guard (422 above)."""
+    max_image_pixels: int = Field(2_097_152, ge=1024)
+    """Most pixels decoded for one view (width x height; 2 MP holds a 1920x1080 frame), checked
+    on the header before any pixel is decoded. A JPEG over it is decoded at 1/2, 1/4 or 1/8
+    scale to fit (libjpeg's DCT scaling); a PNG over it, or a JPEG still over it at 1/8, is
+    refused with 422. Views become ``image_size`` (128) pixels a side, so more buys nothing:
+    three all-zero 4000x4000 PNGs (46 KB each) cost 1.4 s and 220 MB of decoding."""
+    max_batch_pixels: int = Field(50_331_648, ge=1024)
+    """Most pixels one ``/v1/recognize/batch`` request may decode, all views together (counted
+    from the headers as for ``max_image_pixels``; the default holds 16 triplets of 1 MP views).
+    Items past it are answered with their own 422 and not decoded."""
     min_view_side: int = Field(16, ge=1, le=1024)
     """Smallest width or height of a view in pixels (422 below): a 1x1 view carries nothing and
     would be scaled up 128 times."""

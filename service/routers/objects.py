@@ -9,7 +9,7 @@ from fastapi import APIRouter, FastAPI, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from models.views import ViewTriplet
+from models.views import ViewTriplet, decoded_pixels
 from service.auth import ReadRole, TeachRole
 from service.core import RecognitionResult, request_digest
 from service.deps import ServiceDep
@@ -188,6 +188,7 @@ async def _recognize_batch(
         originals: list[list[bytes] | None] = []
         where: list[int] = []
         errors: dict[int, Problem] = {}
+        pixels = 0  # decoded so far, all views together (DEN3D_MAX_BATCH_PIXELS)
         for i, item in enumerate(body.items):
             at = f"items[{i}]"
             try:
@@ -195,6 +196,14 @@ async def _recognize_batch(
                     raise Unprocessable("send exactly one of views or points")
                 if item.views is not None:
                     images = decode_b64_views(item.views, settings.max_image_bytes, "views")
+                    cost = sum(decoded_pixels(v, settings.max_image_pixels) for v in images)
+                    if pixels + cost > settings.max_batch_pixels:
+                        raise Unprocessable(
+                            f"views: this item's views would decode to {cost} pixels, past "
+                            f"the {settings.max_batch_pixels} one request may decode "
+                            "(DEN3D_MAX_BATCH_PIXELS); send smaller views or fewer items"
+                        )
+                    pixels += cost
                     triplets.append(service.triplet_from_images(images))
                     originals.append(images)
                 else:

@@ -30,6 +30,8 @@ from models.views import (
     ViewTriplet,
     check_image_size,
     decode_image,
+    decode_image_rgb,
+    decoded_pixels,
     orthographic_views,
     preprocessing_identity,
     stack_tensors,
@@ -317,6 +319,33 @@ def test_highly_compressed_large_png_is_rejected() -> None:
     assert len(data) < 50_000
     with pytest.raises(ImageTooLargeError):
         decode_image(data, max_pixels=1_000_000)
+
+
+def test_a_jpeg_over_the_pixel_bound_is_decoded_at_the_least_reduction_that_fits() -> None:
+    rng = np.random.default_rng(0)
+    photo = Image.fromarray(rng.integers(0, 255, (3000, 4000, 3), dtype=np.uint8))
+    data = encode(photo, "JPEG")
+    # 12 MP: 1/2 is still 3 MP, 1/4 (1000 x 750) fits 2 MP.
+    assert decode_image(data, max_pixels=2_097_152).shape == (750, 1000)
+    assert decoded_pixels(data, 2_097_152) == 750_000
+    assert decode_image_rgb(data, max_pixels=4_000_000).shape == (1500, 2000, 3)
+    with pytest.raises(ImageTooLargeError, match="500x375"):  # even 1/8 is over the bound
+        decode_image(data, max_pixels=100_000)
+    # Within the bound nothing changes: the same pixels as a full decode.
+    small = encode(photo.resize((400, 300)), "JPEG")
+    full = np.asarray(Image.open(io.BytesIO(small)).convert("L"))
+    assert np.array_equal(decode_image(small, max_pixels=120_000), full)
+    assert decoded_pixels(small, 120_000) == 120_000
+
+
+def test_a_png_over_the_pixel_bound_is_refused_before_decoding() -> None:
+    data = encode(Image.new("RGB", (4000, 4000)), "PNG")  # 46 KB of zeros, 48 MB decoded
+    assert decoded_pixels(data, 2_097_152) == 16_000_000
+    started = time.perf_counter()
+    with pytest.raises(ImageTooLargeError, match="4000x4000"):
+        decode_image(data, max_pixels=2_097_152)
+    assert time.perf_counter() - started < 0.1
+    assert decoded_pixels(b"not an image", 2_097_152) == 0
 
 
 def test_max_pixels_is_inclusive() -> None:

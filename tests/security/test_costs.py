@@ -1,0 +1,90 @@
+"""A cheap request cannot buy an expensive one: decode bounds, montages, the failed-key table,
+and the smaller findings of the same probe (SQLite and PostgreSQL where storage is involved).
+
+The connection-level bounds (slots after the body, the body idle timeout, closing after an
+answer that left the body unread) are in ``test_connections.py``; metric labels in
+``tests/service/test_metrics.py``.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import time
+from collections.abc import Callable
+
+import pytest
+from fastapi.testclient import TestClient
+from PIL import Image
+
+from service import kept_views
+from tests.faults.processes import synthetic_triplet
+from tests.service.conftest import READ, TEACH, multipart, run_worker
+
+
+def _learned(client: TestClient) -> None:
+    for label, category in (("ring", 0), ("box", 1)):
+        for variant in range(2):
+            r = client.post(
+                "/v1/teach",
+                data={"label": label},
+                files=multipart(synthetic_triplet(category, variant)),
+                headers=TEACH,
+            )
+            assert r.status_code == 202, r.text
+    run_worker(client)
+
+
+def _zero_png(side: int) -> bytes:
+    buf = io.BytesIO()
+    Image.new("RGB", (side, side)).save(buf, format="PNG", optimize=True)
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------- decoding
+def test_a_decompression_bomb_is_refused_before_it_is_decoded(
+    make_client: Callable[..., TestClient],
+) -> None:
+    """Three 46 KB all-zero PNGs declaring 4000x4000: 422 at once (was 200 after seconds)."""
+    client = make_client()
+    bomb = _zero_png(4000)
+    assert len(bomb) < 60_000
+    started = time.perf_counter()
+    r = client.post("/v1/recognize", files=multipart([bomb] * 3), headers=READ)
+    assert r.status_code == 422, r.text
+    assert "4000x4000" in r.json()["detail"] and "pixels" in r.json()["detail"]
+    assert time.perf_counter() - started < 1.0
+
+
+def test_a_batch_is_bounded_in_the_pixels_it_decodes(
+    make_client: Callable[..., TestClient],
+) -> None:
+    per_item = 3 * 96 * 96  # synthetic_triplet's views
+    client = make_client(max_batch_pixels=2 * per_item)
+    _learned(client)
+    views = [base64.b64encode(v).decode() for v in synthetic_triplet(1, 3)]
+    r = client.post("/v1/recognize/batch", json={"items": [{"views": views}] * 4}, headers=READ)
+    assert r.status_code == 200, r.text
+    items = r.json()["items"]
+    assert [i.get("result") is not None for i in items] == [True, True, False, False]
+    for item in items[2:]:
+        assert item["error"]["status"] == 422
+        assert "DEN3D_MAX_BATCH_PIXELS" in item["error"]["detail"]
+
+
+def test_a_kept_montage_is_rendered_once(
+    make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """views.png of a recognition decodes its originals once, not on every call."""
+    monkeypatch.setattr(kept_views, "MONTAGES", kept_views.MontageCache(8))
+    client = make_client()
+    _learned(client)
+    r = client.post("/v1/recognize", files=multipart(synthetic_triplet(1, 5)), headers=READ)
+    assert r.status_code == 200, r.text
+    url = f"/v1/recognitions/{r.json()['recognition_id']}/views.png"
+    first = client.get(url, headers=READ)
+    assert first.status_code == 200 and first.headers["content-type"] == "image/png"
+    for _ in range(3):
+        again = client.get(url, headers=READ)
+        assert again.content == first.content
+    assert kept_views.MONTAGES.built == 1
