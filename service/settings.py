@@ -6,7 +6,14 @@ import ipaddress
 from functools import cached_property
 from typing import Any, Literal
 
-from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
+from pydantic import (
+    Field,
+    SecretStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from models.limits import DEFAULT_MAX_POINTS, DEFAULT_MIN_POINTS
@@ -83,6 +90,10 @@ class Settings(BaseSettings):
     """Hyper-parameter preset of the head: bounded-cost 'fast' or the reference 'paper' values."""
     learn_seed: int = 0
     """Seed of head initialisation and of rehearsal sampling (plus the task number)."""
+    den_options: str = ""
+    """A JSON object of head hyper-parameters applied over ``den_preset`` for new heads, keys
+    the fields of ``models.den.DenHyperParams`` (``{"hidden": [512, 256], "tau": 0}``: a head of
+    that size that never expands); empty: the preset as it is (service/den_options.py)."""
 
     recognition_keep_originals_max_bytes: int = Field(256 * 1024, ge=0)
     """A recognition keeps the client's encoded views as they came when together they are at
@@ -280,6 +291,15 @@ class Settings(BaseSettings):
     def _image_size(cls, v: int) -> int:
         if v < 32 or v > 1024 or v % 32:
             raise ValueError("DEN3D_IMAGE_SIZE must be a multiple of 32 between 32 and 1024")
+        return v
+
+    @field_validator("den_options")
+    @classmethod
+    def _den_options(cls, v: str, info: ValidationInfo) -> str:
+        if v.strip() and "den_preset" in info.data:  # (a bad preset is reported on its own)
+            from service.den_options import hyper_parameters  # loads torch: only when set
+
+            hyper_parameters(info.data["den_preset"], info.data.get("learn_seed", 0), v)
         return v
 
     @field_validator("api_keys")

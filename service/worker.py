@@ -26,7 +26,7 @@ from models.den.reports import LearningReport
 from models.den.training import warm_up
 from models.errors import HeadFormatError
 from models.novelty import BankBlock, NoveltyModel, NoveltyParams
-from service import upgrade
+from service import den_options, upgrade
 from service.faults import fault_point
 from service.gating import GatePolicy, decide, evaluate
 from service.registry import check_digest, load_novelty
@@ -53,9 +53,10 @@ PRUNE_DEAD_WORKERS_AFTER_S = 24 * 3600.0
 
 
 def hyper_parameters(settings: Settings) -> DenHyperParams:
-    if settings.den_preset == "paper":
-        return DenHyperParams.paper(seed=settings.learn_seed)
-    return DenHyperParams.fast(seed=settings.learn_seed)
+    """The preset's hyper-parameters with ``DEN3D_DEN_OPTIONS`` over them (new heads)."""
+    return den_options.hyper_parameters(
+        settings.den_preset, settings.learn_seed, settings.den_options
+    )
 
 
 class LearningWorker:

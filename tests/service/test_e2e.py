@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -219,3 +220,54 @@ def test_the_supervised_worker_starts_a_queued_job_without_waiting_for_its_poll(
             assert queued[1] < 5.0, queued
     finally:
         srv.stop()
+
+
+#: The earlier release's stacked store (tests/service/fixtures/make_stacked_store.py): label ->
+#: synthetic shape, variants 0-3 taught.
+STACKED_STORE = Path(__file__).parent / "fixtures" / "stacked_store.sqlite"
+STACKED_SHAPES = {"ellipse": 0, "rectangle": 1, "triangle": 2}
+
+
+def test_a_store_of_the_stacked_release_upgrades_while_it_answers(tmp_path: Path) -> None:
+    """``den3d serve`` (default per-view fusion) on the earlier release's stacked database: it
+    migrates it in place, answers with version 2 on its own pipeline at once, its worker
+    re-embeds the originals and promotes a head learned on them, and every answer on the way
+    is a 200 with the right label."""
+    from tests.faults.processes import synthetic_triplet
+
+    db = tmp_path / "den3d.db"
+    shutil.copyfile(STACKED_STORE, db)
+    srv = Server(db, tmp_path / "server.log")
+    srv.start()
+    answers: list[tuple[str, str, int]] = []  # (expected, answered, version)
+    states: list[str | None] = []
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60) as client:
+            deadline = time.monotonic() + 240
+            while time.monotonic() < deadline:
+                ready = client.get("/readyz")
+                assert ready.status_code == 200, ready.text
+                upgrade = ready.json()["upgrade"]
+                states.append(upgrade["state"] if upgrade else None)
+                for label, shape in STACKED_SHAPES.items():
+                    r = client.post(
+                        "/v1/recognize", files=files(synthetic_triplet(shape, 5)), headers=READ
+                    )
+                    assert r.status_code == 200, r.text
+                    answers.append((label, r.json()["label"], r.json()["model_version"]))
+                if answers[-1][2] != 2 and states[-1] is None:
+                    break
+                time.sleep(0.2)
+            models = client.get("/v1/models", headers=READ).json()
+    finally:
+        srv.stop()
+    assert all(expected == answered for expected, answered, _ in answers), answers
+    versions = [v for _, _, v in answers]
+    assert versions[0] == 2 and versions[-1] == 3, versions  # before and after
+    assert versions == sorted(versions)  # never back to the old one
+    assert states[0] in ("re-embedding", "learning"), states
+    new = models["versions"][0]
+    assert models["active_version"] == 3 and new["decision"] == "promoted", new
+    assert [v["version"] for v in models["versions"]] == [3, 2, 1]
+    seen = {s: states.count(s) for s in dict.fromkeys(states)}
+    print(f"upgrade: {versions.count(2)} answers by version 2, then version 3; /readyz {seen}")
