@@ -6,12 +6,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
+import numpy as np
+import numpy.typing as npt
 from sqlalchemy import delete, insert, select
 from sqlalchemy.orm import Session, undefer
 
 from storage.db import rowcount
 from storage.errors import IntegrityViolation, NotFoundError
-from storage.features import check_feature_blob
+from storage.example_repository import chunked
+from storage.features import check_feature_blob, stack_features
 from storage.tables import Recognition, new_id, utcnow
 
 
@@ -106,6 +109,45 @@ def get(session: Session, recognition_id: str, *, with_views: bool = False) -> R
     if recognition is None:
         raise NotFoundError(f"recognition {recognition_id} not found")
     return recognition
+
+
+@dataclass(frozen=True, slots=True)
+class RecognitionFeatures:
+    """Stored features of recognitions: ``features[i]`` is what recognition ``ids[i]`` was
+    answered from, embedded by the pipeline ``feature_identities[i]`` names."""
+
+    ids: list[str]
+    features: npt.NDArray[np.float32]
+    feature_identities: list[str]
+
+
+def load_features(session: Session, ids: Sequence[str]) -> RecognitionFeatures:
+    """Features of the recognitions ``ids``, in the order of ``ids`` (duplicates once); an id
+    not stored (dropped, pruned, never kept) has no row. Read only; blobs are fetched in chunks.
+    Raises :class:`IntegrityViolation` if the rows found mix feature dims."""
+    found: dict[str, tuple[bytes, int, str]] = {}
+    unique_ids = list(dict.fromkeys(ids))
+    for chunk in chunked(unique_ids):
+        rows = session.execute(
+            select(
+                Recognition.id,
+                Recognition.features,
+                Recognition.feature_dim,
+                Recognition.feature_identity,
+            ).where(Recognition.id.in_(chunk))
+        ).all()
+        for recognition_id, blob, dim, identity in rows:
+            found[recognition_id] = (blob, dim, identity)
+    ordered = [i for i in unique_ids if i in found]
+    dims = {found[i][1] for i in ordered}
+    if len(dims) > 1:
+        raise IntegrityViolation(f"the recognitions mix feature dims {sorted(dims)}")
+    features = (
+        stack_features([found[i][0] for i in ordered], dims.pop())
+        if ordered
+        else np.empty((0, 0), dtype=np.float32)
+    )
+    return RecognitionFeatures(ordered, features, [found[i][2] for i in ordered])
 
 
 def prune(

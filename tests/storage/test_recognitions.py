@@ -139,3 +139,31 @@ def test_add_many_refuses_a_features_blob_of_the_wrong_size(
     )
     with session_factory.begin() as session, pytest.raises(Exception, match="feature"):
         recognition_repository.add_many(session, [row])
+
+
+def test_load_features_keeps_the_order_asked_and_skips_ids_not_stored(
+    session_factory: sessionmaker[Session],
+) -> None:
+    vectors = [np.array([i, -1.0, 0.5], dtype=np.float32) for i in range(3)]
+    with session_factory.begin() as session:
+        ids = [
+            recognition_repository.add(
+                session,
+                features=encode_features(v),
+                feature_dim=3,
+                feature_identity=IDENTITY,
+                label="mug",
+                confidence=0.5,
+                model_version=None,
+            ).id
+            for v in vectors
+        ]
+    with session_factory() as session:
+        asked = [ids[2], "never-stored", ids[0], ids[2]]
+        loaded = recognition_repository.load_features(session, asked)
+        empty = recognition_repository.load_features(session, [])
+    assert loaded.ids == [ids[2], ids[0]]
+    np.testing.assert_array_equal(loaded.features, np.stack([vectors[2], vectors[0]]))
+    assert loaded.features.dtype == np.float32
+    assert loaded.feature_identities == [IDENTITY, IDENTITY]
+    assert empty.ids == [] and empty.features.shape == (0, 0)

@@ -442,6 +442,11 @@ def test_bench_scale_runs_end_to_end_with_bounded_replay_and_retention(tmp_path:
     assert job["novelty_bank"] == {"kept_categories": 5, "drawn_categories": 1}
     assert last["versions"] > 2 and last["head_params"] > 0 and last["hidden_units"]
     assert 0 <= last["head_share_percent"] <= 100 and last["test_triplets"] == 6
+    # the class mean scored on the same six triplets' stored features, and the trained rows
+    # (2 per category: DEN3D_HOLDOUT_EVERY=5 holds none of them out)
+    assert last["ncm_test_triplets"] == 6 and last["ncm_train_rows"] == 12
+    assert 0 <= last["ncm_top1_percent"] <= 100 and last["expanded_jobs_total"] >= 0
+    assert "top1_minus_ncm_points_6" in report["ratios"]
     assert plot.read_bytes().startswith(b"\x89PNG")
     # both milestones' versions (the first pinned past retention) served again, in turns
     interleaved = report["recognize_interleaved"]

@@ -21,7 +21,14 @@ and their teach-to-active seconds are what is reported. At every milestone it re
 * **accuracy on held-out rows**: the active version's own gating evaluation (every
   ``DEN3D_HOLDOUT_EVERY``-th taught example is held out, never trained on) and top-1 of real
   recognize calls on ``--test-per-category`` test triplets of up to ``--test-categories``
-  categories spread over all taught so far.
+  categories spread over all taught so far;
+* **the nearest class mean on the same features** (``ncm top-1``): cosine to the class means of
+  the L2-normalised training rows the head learned (split ``train``; the gate's held-out rows
+  are not among them), scored on the features stored with the recognitions those test
+  triplets were answered from. Both are read from the benchmark's database, so den and the
+  class mean see exactly the same rows, embedded once by the server;
+* **expansions**: the tasks whose report says the head expanded (bulk jobs included), beside
+  the hidden units of the active version.
 
 Data: categories 1-100 are **real COIL-100 objects** (training starts < 60 degrees, test
 starts >= 60, as its README says); beyond 100, category ``100 * v + o`` is object ``o``
@@ -44,6 +51,8 @@ import os
 import statistics
 import sys
 import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from datetime import datetime
 from functools import lru_cache
 from pathlib import Path
@@ -53,8 +62,9 @@ import httpx
 import numpy as np
 
 from service.client import json_examples, multipart_views
-from storage import model_repository
+from storage import example_repository, model_repository, recognition_repository
 from storage.db import copy_sqlite_file, make_engine, make_session_factory
+from storage.tables import Split
 from tooling.bench.common import (
     add_env_argument,
     milestones_arg,
@@ -69,6 +79,8 @@ Triplet = list[bytes]
 OBJECTS = 100
 RECOGNIZE_WARM_UP = 5
 RECOGNIZE_SETTLE_S = 2.0
+#: Longest wait for the test recognitions to reach the database (they are stored write-behind).
+STORED_RECOGNITIONS_WAIT_S = 15.0
 #: (quarter turns, inverted, tinted) per variant; variant 0 is the photograph itself.
 VARIANTS: tuple[tuple[int, bool, bool], ...] = tuple(
     (turns, inverted, tinted)
@@ -199,8 +211,10 @@ def _bulk(
         if not jobs or jobs[-1] != job_id:
             jobs.append(job_id)
     taught_s = time.perf_counter() - t0
+    expanded = 0
     for job_id in jobs:
         job = _checked(_wait_job(client, job_id, timeout_s), f"bulk job {job_id}")
+        expanded += bool((job.get("report") or {}).get("expanded"))
         _activate_if_held(client, job)
     last = _wait_job(client, jobs[-1], timeout_s)
     if last.get("result_version") is not None:
@@ -208,6 +222,7 @@ def _bulk(
     return {
         "categories": [categories.start, categories.stop - 1],
         "jobs": len(jobs),
+        "expanded_jobs": expanded,
         "teach_requests_s": round(taught_s, 1),
         "total_s": round(time.perf_counter() - t0, 1),
     }
@@ -341,30 +356,126 @@ def _interleaved_recognize(
     }
 
 
+@dataclass(frozen=True)
+class TripletAnswer:
+    """One test triplet recognize/batch answered: its true label, whether den's answer was
+    right, and the recognition its features were stored with (None: not kept)."""
+
+    label: str
+    real: bool
+    den_right: bool
+    recognition_id: str | None
+
+
 def _top1(
-    client: httpx.Client, source: ScaleSource, taught: int, per_category: int, most: int
+    client: httpx.Client,
+    source: ScaleSource,
+    db_path: Path,
+    taught: int,
+    per_category: int,
+    most: int,
 ) -> dict[str, Any]:
-    """Top-1 of recognize/batch on test triplets: the real categories, and a spread of all."""
+    """Top-1 of recognize/batch on test triplets (the real categories, and a spread of all),
+    and the nearest class mean's on the same triplets' stored features (:func:`_ncm_top1`)."""
     chosen = sorted(set(np.linspace(1, taught, min(most, taught)).round().astype(int).tolist()))
     items: list[tuple[int, Triplet]] = [
         (c, views) for c in chosen for views in source.triplets(c, "test", per_category)
     ]
-    right: dict[str, list[bool]] = {"real": [], "all": []}
+    tested: list[TripletAnswer] = []
     for i in range(0, len(items), 16):
         chunk = items[i : i + 16]
         body = {"items": [{"views": json_examples([v])[0]["views"]} for _, v in chunk]}
         r = client.post("/v1/recognize/batch", json=body)
         r.raise_for_status()
         for (c, _), item in zip(chunk, r.json()["items"], strict=True):
-            ok = (item.get("result") or {}).get("label") == source.label(c)
-            right["all"].append(ok)
-            if c <= OBJECTS:
-                right["real"].append(ok)
-    return {
-        "top1_percent": round(100 * float(np.mean(right["all"])), 1),
-        "top1_real_percent": round(100 * float(np.mean(right["real"])), 1),
+            result = item.get("result") or {}
+            label = source.label(c)
+            tested.append(
+                TripletAnswer(
+                    label, c <= OBJECTS, result.get("label") == label, result.get("recognition_id")
+                )
+            )
+    row = {
+        "top1_percent": _percent([t.den_right for t in tested]),
+        "top1_real_percent": _percent([t.den_right for t in tested if t.real]),
         "test_triplets": len(items),
     }
+    row.update(_ncm_top1(db_path, tested))
+    return row
+
+
+def _percent(right: Sequence[bool]) -> float | None:
+    return round(100 * float(np.mean(right)), 1) if right else None
+
+
+def _ncm_top1(
+    db_path: Path, tested: Sequence[TripletAnswer], wait_s: float = STORED_RECOGNITIONS_WAIT_S
+) -> dict[str, Any]:
+    """Top-1 of the nearest class mean on the features the server used: the class means of
+    the training rows the head learned, scored on the stored features of ``tested``'s
+    recognitions. A triplet whose recognition was not kept is left out (and counted)."""
+    ids = [t.recognition_id for t in tested if t.recognition_id is not None]
+    train, recognized = _stored_features(db_path, ids, wait_s)
+    by_id = dict(zip(recognized.ids, recognized.features, strict=True))
+    scored = [t for t in tested if t.recognition_id in by_id]
+    right: list[bool] = []
+    if scored and train:
+        features = np.stack([by_id[t.recognition_id] for t in scored if t.recognition_id])
+        right = ncm_right(train, features, [t.label for t in scored])
+    real = [ok for t, ok in zip(scored, right, strict=True) if t.real] if right else []
+    missing = len(tested) - len(scored)
+    if missing:
+        print(f"  ncm: {missing} test recognitions were not stored; left out", flush=True)
+    return {
+        "ncm_top1_percent": _percent(right),
+        "ncm_top1_real_percent": _percent(real),
+        "ncm_test_triplets": len(scored),
+        "ncm_train_rows": int(sum(len(rows) for rows in train.values())),
+    }
+
+
+def ncm_right(
+    train: Mapping[str, np.ndarray], features: np.ndarray, labels: Sequence[str]
+) -> list[bool]:
+    """Whether the nearest class mean (cosine on L2-normalised rows, the class means of the
+    L2-normalised ``train`` rows; ``den3d evaluate``'s ``ncm``) answers each row's label."""
+    from models.evaluation.methods import NcmMethod
+
+    method = NcmMethod()
+    method.learn(train)
+    return [p == label for p, label in zip(method.predict(features), labels, strict=True)]
+
+
+def _stored_features(
+    db_path: Path, recognition_ids: Sequence[str], wait_s: float
+) -> tuple[dict[str, np.ndarray], recognition_repository.RecognitionFeatures]:
+    """The learned training rows per category, and the recognitions' features, from the
+    benchmark's database: the recognitions are awaited up to ``wait_s`` (write-behind)."""
+    engine = make_engine(f"sqlite:///{db_path}")
+    try:
+        sessions = make_session_factory(engine, read_only=True)
+        deadline = time.monotonic() + wait_s
+        while True:
+            with sessions() as session:
+                recognized = recognition_repository.load_features(session, recognition_ids)
+            if len(recognized.ids) == len(set(recognition_ids)) or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
+        identities = set(recognized.feature_identities)
+        if len(identities) > 1:
+            raise SystemExit(f"the test recognitions mix feature pipelines {sorted(identities)}")
+        if not identities:
+            return {}, recognized
+        with sessions() as session:
+            ids = example_repository.example_ids_by_category(
+                session, identities.pop(), learned_only=True, split=Split.TRAIN.value
+            )
+            train = example_repository.load_features(
+                session, [i for name in sorted(ids) for i in ids[name]]
+            )
+    finally:
+        engine.dispose()
+    return train, recognized
 
 
 def _sizes(db_path: Path, version: int) -> dict[str, Any]:
@@ -414,6 +525,7 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit("the server started no learning worker (DEN3D_START_WORKER?)")
         watch = MemoryWatch(pid)
         taught = 0
+        expanded = 0
         try:
             for m in milestones:
                 bulk = _bulk(
@@ -427,7 +539,9 @@ def run(args: argparse.Namespace) -> int:
                     for c in range(m - args.window + 1, m + 1)
                 ]
                 taught = m
+                expanded += bulk.get("expanded_jobs", 0) + sum(w["expanded"] for w in window)
                 row = _milestone(client, server, source, args, m, window, watch)
+                row["expanded_jobs_total"] = expanded
                 # kept whatever the retention policy says: the interleaved recognize uses it
                 client.post(f"/v1/models/{row['version']}/pin").raise_for_status()
                 row["bulk"] = bulk
@@ -494,7 +608,16 @@ def _milestone(
     }
     row.update(_recognize_share(client, source, args.recognize))
     if args.test_per_category:
-        row.update(_top1(client, source, m, args.test_per_category, args.test_categories))
+        row.update(
+            _top1(
+                client,
+                source,
+                server.workdir / "bench.db",
+                m,
+                args.test_per_category,
+                args.test_categories,
+            )
+        )
     row.update(_sizes(server.workdir / "bench.db", last["version"]))
     return row
 
@@ -508,9 +631,16 @@ def _ratios(
     out: list[dict[str, Any]], interleaved: dict[str, Any] | None = None
 ) -> dict[str, float]:
     """Largest milestone against 100 categories. The recognize ratio is the interleaved one
-    when measured (the milestone one is kept as ``..._at_milestones``)."""
+    when measured (the milestone one is kept as ``..._at_milestones``). At every milestone with
+    both figures, den's top-1 minus the nearest class mean's, in points (all categories, and
+    the real ones)."""
     by = {r["categories"]: r for r in out}
     ratios: dict[str, float] = {}
+    for r in out:
+        for part in ("", "_real"):
+            den, ncm = r.get(f"top1{part}_percent"), r.get(f"ncm_top1{part}_percent")
+            if den is not None and ncm is not None:
+                ratios[f"top1{part}_minus_ncm_points_{r['categories']}"] = round(den - ncm, 1)
     if 100 in by and out[-1]["categories"] > 100:
         top, hundred = out[-1], by[100]
         n = top["categories"]
@@ -542,12 +672,14 @@ def _print_table(out: list[dict[str, Any]]) -> None:
             "worker peak MB",
             "head params",
             "hidden",
+            "expanded",
             "head+novelty % of recognize",
             "recognize p50 ms",
             "version MB",
             "database MB",
             "held-out %",
             "top-1 % (real)",
+            "ncm top-1 % (real)",
         ],
         [
             [
@@ -558,12 +690,14 @@ def _print_table(out: list[dict[str, Any]]) -> None:
                 r["worker_peak_rss_mb"],
                 r["head_params"],
                 "/".join(str(h) for h in r["hidden_units"] or []),
+                r.get("expanded_jobs_total", "-"),
                 r["head_share_percent"],
                 r["recognize_p50_ms"],
                 round(r["version_head_mb"] + r["version_novelty_mb"], 2),
                 r["database_mb"],
                 r["held_out_percent"],
                 f"{r.get('top1_percent', '-')} ({r.get('top1_real_percent', '-')})",
+                f"{r.get('ncm_top1_percent', '-')} ({r.get('ncm_top1_real_percent', '-')})",
             ]
             for r in out
         ],
@@ -595,6 +729,12 @@ def _plot(out: list[dict[str, Any]], path: Path) -> None:
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("categories")
         ax.grid(alpha=0.3)
+    ncm = [r.get("ncm_top1_percent") for r in out]
+    if any(v is not None for v in ncm):
+        top1 = axes.flat[-1]
+        top1.plot(x, ncm, marker="s", linestyle="--", label="ncm (same rows)")
+        top1.lines[0].set_label("den")
+        top1.legend(fontsize=8)
     fig.suptitle("den3d bench scale")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -608,7 +748,8 @@ def _progress(r: dict[str, Any]) -> str:
         f"replayed {r['rehearsal_rows']} rows, recognize p50 {r['recognize_p50_ms']} ms "
         f"(head+novelty {r['head_share_percent']} %), version "
         f"{r['version_head_mb'] + r['version_novelty_mb']:.2f} MB, db {r['database_mb']} MB, "
-        f"top-1 {r.get('top1_percent')} %"
+        f"top-1 {r.get('top1_percent')} % (ncm {r.get('ncm_top1_percent')} %), "
+        f"expanded {r.get('expanded_jobs_total')} tasks"
     )
 
 
