@@ -1833,7 +1833,8 @@ paths:
           description: block until the learning job has finished
           title: Wait
           type: boolean
-      - description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
+      - description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer; keys are
+          scoped to the API key that sent them'
         in: header
         name: Idempotency-Key
         required: false
@@ -1844,7 +1845,8 @@ paths:
             pattern: ^[\x21-\x7e]+$
             type: string
           - type: 'null'
-          description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
+          description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer; keys
+            are scoped to the API key that sent them'
           title: Idempotency-Key
       requestBody:
         content:
@@ -3409,7 +3411,8 @@ paths:
           description: block until the learning job has finished
           title: Wait
           type: boolean
-      - description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
+      - description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer; keys are
+          scoped to the API key that sent them'
         in: header
         name: Idempotency-Key
         required: false
@@ -3420,7 +3423,8 @@ paths:
             pattern: ^[\x21-\x7e]+$
             type: string
           - type: 'null'
-          description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
+          description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer; keys
+            are scoped to the API key that sent them'
           title: Idempotency-Key
       requestBody:
         content:
@@ -3546,7 +3550,8 @@ paths:
           description: block until the learning job has finished
           title: Wait
           type: boolean
-      - description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
+      - description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer; keys are
+          scoped to the API key that sent them'
         in: header
         name: Idempotency-Key
         required: false
@@ -3557,7 +3562,8 @@ paths:
             pattern: ^[\x21-\x7e]+$
             type: string
           - type: 'null'
-          description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer'
+          description: 'retry-safe key (printable ASCII, no spaces): a retry replays the answer; keys
+            are scoped to the API key that sent them'
           title: Idempotency-Key
       requestBody:
         content:

@@ -8,11 +8,12 @@ import hashlib
 import re
 from typing import Annotated, Any
 
-from fastapi import Header, Query
+from fastapi import Depends, Header, Query, Request
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from service import tracing
+from service.auth import key_id
 from service.core import Den3dService, RecognitionResult, TeachResult
 from service.schemas import Job, Problem, Recognition, ScoredLabel, TeachAccepted
 
@@ -37,16 +38,36 @@ JSON = "application/json"
 
 #: Printable ASCII, 1-200 characters: an empty or control-character key is refused (422), never
 #: used as a real key that unrelated requests would then collide on.
-IdempotencyKey = Annotated[
+ClientIdempotencyKey = Annotated[
     str | None,
     Header(
         alias="Idempotency-Key",
         min_length=1,
         max_length=200,
         pattern=r"^[\x21-\x7e]+$",
-        description="retry-safe key (printable ASCII, no spaces): a retry replays the answer",
+        description="retry-safe key (printable ASCII, no spaces): a retry replays the answer; "
+        "keys are scoped to the API key that sent them",
     ),
 ]
+
+
+def scoped_idempotency_key(request: Request, key: ClientIdempotencyKey = None) -> str | None:
+    """The client's Idempotency-Key as stored: scoped to the API key that sent it.
+
+    Another API key's request with the same Idempotency-Key is a different request: it never
+    replays this key's answer, and it cannot learn by a 409 that this key used it. Stored as
+    ``key-<id>:<sha256 of the client's key>`` (77 characters whatever the client sent, within
+    the 200 the column holds); the key check has already passed when this runs, so the
+    ``Authorization`` header holds a configured key (or none, in open mode).
+    """
+    if key is None:
+        return None
+    _scheme, _, bearer = request.headers.get("authorization", "").partition(" ")
+    owner = f"key-{key_id(bearer.strip())}" if bearer.strip() else "open-mode"
+    return f"{owner}:{hashlib.sha256(key.encode('ascii')).hexdigest()}"
+
+
+IdempotencyKey = Annotated[str | None, Depends(scoped_idempotency_key)]
 Wait = Annotated[bool, Query(description="block until the learning job has finished")]
 
 #: First and longest pause between two looks at a job that ``?wait=true`` waits for.

@@ -9,9 +9,13 @@ answer that left the body unread) are in ``test_connections.py``; metric labels 
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -19,7 +23,7 @@ from PIL import Image
 
 from service import kept_views
 from tests.faults.processes import synthetic_triplet
-from tests.service.conftest import READ, TEACH, multipart, run_worker
+from tests.service.conftest import ADMIN, KEYS, READ, TEACH, multipart, run_worker, service_of
 
 
 def _learned(client: TestClient) -> None:
@@ -88,3 +92,71 @@ def test_a_kept_montage_is_rendered_once(
         again = client.get(url, headers=READ)
         assert again.content == first.content
     assert kept_views.MONTAGES.built == 1
+
+
+# ---------------------------------------------------------------- what keys share
+def _teach_with(client: TestClient, headers: dict[str, str], variant: int = 0) -> Any:
+    return client.post(
+        "/v1/teach",
+        data={"label": "mug"},
+        files=multipart(synthetic_triplet(2, variant)),
+        headers={**headers, "Idempotency-Key": "robot-7-teach-1"},
+    )
+
+
+def test_an_idempotency_key_is_scoped_to_the_api_key_that_sent_it(
+    make_client: Callable[..., TestClient],
+) -> None:
+    client = make_client()
+
+    def stored() -> int:
+        r = client.get("/v1/categories/mug/examples", headers=READ)
+        return len(r.json()["examples"])
+
+    first = _teach_with(client, TEACH)
+    assert first.status_code == 202, first.text
+    # Another API key, the same Idempotency-Key and body: its own request, not a replay.
+    other = _teach_with(client, ADMIN)
+    assert other.status_code == 202, other.text
+    assert other.json()["teach_id"] != first.json()["teach_id"] and stored() == 2
+    # A different body under the first key's Idempotency-Key is no 409 for another key: it
+    # cannot learn that way which keys the first one used.
+    assert _teach_with(client, ADMIN, 1).status_code == 409  # the admin key's own, reused
+    third = make_client(api_keys=KEYS + ",teach:other-teach-key-0001")
+    r = _teach_with(third, {"Authorization": "Bearer other-teach-key-0001"}, variant=1)
+    assert r.status_code == 202, r.text
+    # The key's owner still gets its replay.
+    again = _teach_with(client, TEACH)
+    assert again.status_code == 202 and again.json()["teach_id"] == first.json()["teach_id"]
+    assert stored() == 3
+
+
+def test_two_racing_requests_with_one_idempotency_key_get_one_answer(
+    make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Both look for a stored answer before either has stored one (a barrier holds them
+    there): one stores, the other's insert conflicts and it answers what the first stored."""
+    client = make_client()
+    service = service_of(client)
+    barrier = threading.Barrier(2, timeout=10)
+    original = service._replay
+    looks: list[int] = []
+
+    def replay(key: str, scope: str, digest: str) -> Any:
+        found = original(key, scope, digest)
+        if not looks:
+            looks.append(1)
+        elif len(looks) == 1:
+            looks.append(2)
+        if len(looks) <= 2 and found is None:
+            with contextlib.suppress(threading.BrokenBarrierError):
+                barrier.wait()
+        return found
+
+    monkeypatch.setattr(service, "_replay", replay)
+    with ThreadPoolExecutor(2) as pool:
+        answers = list(pool.map(lambda _: _teach_with(client, TEACH), range(2)))
+    assert [a.status_code for a in answers] == [202, 202], [a.text for a in answers]
+    assert answers[0].json()["job_id"] == answers[1].json()["job_id"]
+    examples = client.get("/v1/categories/mug/examples", headers=READ).json()["examples"]
+    assert len(examples) == 1
