@@ -11,6 +11,7 @@ import hashlib
 import hmac
 import threading
 import time
+from collections import OrderedDict
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -50,8 +51,11 @@ class FailureLimiter:
     """At most ``per_minute`` failed key checks per client address in a fixed one-minute window.
 
     In memory and per process: it slows online guessing against one replica; a fleet behind a
-    proxy should rate-limit there too (README, Security review). The table is bounded: windows
-    that ended are dropped whenever it grows past ``max_clients``.
+    proxy should rate-limit there too (README, Security review). The table holds at most
+    ``max_clients`` addresses, ordered by when their window started, so every failure costs
+    O(1) whatever the table's size: windows that ended are dropped from the front, and when
+    the table is full of live windows the oldest one goes (an attacker with more addresses
+    than that is a proxy's to limit).
     """
 
     WINDOW_S = 60.0
@@ -60,7 +64,8 @@ class FailureLimiter:
         self.per_minute = per_minute
         self.max_clients = max_clients
         self._lock = threading.Lock()
-        self._windows: dict[str, tuple[float, int]] = {}  # client -> (window start, failures)
+        # client -> (window start, failures); oldest window first.
+        self._windows: OrderedDict[str, tuple[float, int]] = OrderedDict()
 
     def blocked_for(self, client: str, now: float | None = None) -> float:
         """Seconds until ``client`` may try again (0: it may try now)."""
@@ -75,13 +80,19 @@ class FailureLimiter:
         now = time.monotonic() if now is None else now
         with self._lock:
             start, count = self._windows.get(client, (now, 0))
-            if now - start >= self.WINDOW_S:
+            if now - start >= self.WINDOW_S or count == 0:
                 start, count = now, 0
+                self._windows.pop(client, None)  # a new window goes to the back
             self._windows[client] = (start, count + 1)
-            if len(self._windows) > self.max_clients:
-                self._windows = {
-                    c: w for c, w in self._windows.items() if now - w[0] < self.WINDOW_S
-                }
+            windows = self._windows
+            while windows:
+                oldest, (began, _) = next(iter(windows.items()))
+                if now - began < self.WINDOW_S and len(windows) <= self.max_clients:
+                    break
+                del windows[oldest]
+
+    def __len__(self) -> int:
+        return len(self._windows)
 
 
 def _digest(key: str) -> bytes:

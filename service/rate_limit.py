@@ -13,8 +13,10 @@ its items are bounded by ``DEN3D_MAX_BATCH_ITEMS``); health probes and ``/metric
 and are never limited. In open mode (no keys, loopback only) all local clients share one bucket.
 
 In memory and per API process, like the failed-key limiter: N replicas behind a balancer allow
-up to N times the rate. The table is bounded: buckets that have refilled (idle for a burst's
-worth of time) are dropped when it grows past ``max_keys``.
+up to N times the rate. The table holds at most ``max_keys`` buckets, least recently used
+first, so each request costs O(1) whatever its size: buckets that have refilled (idle for a
+burst's worth of time) are dropped from the front, and past ``max_keys`` the least recently
+used one goes (it is the fullest; a key dropped that way starts again from a full bucket).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import OrderedDict
 
 
 class KeyRateLimiter:
@@ -32,7 +35,8 @@ class KeyRateLimiter:
         self.burst = float(burst if burst > 0 else max(1, math.ceil(per_s)))
         self.max_keys = max_keys
         self._lock = threading.Lock()
-        self._buckets: dict[str, tuple[float, float]] = {}  # key -> (tokens, at)
+        # key -> (tokens, at), least recently used first.
+        self._buckets: OrderedDict[str, tuple[float, float]] = OrderedDict()
 
     @property
     def enabled(self) -> bool:
@@ -44,7 +48,7 @@ class KeyRateLimiter:
             return 0.0
         now = time.monotonic() if now is None else now
         with self._lock:
-            tokens, at = self._buckets.get(key, (self.burst, now))
+            tokens, at = self._buckets.pop(key, (self.burst, now))
             tokens = min(self.burst, tokens + (now - at) * self.per_s)
             if tokens >= 1.0:
                 self._buckets[key] = (tokens - 1.0, now)
@@ -52,13 +56,18 @@ class KeyRateLimiter:
             else:
                 self._buckets[key] = (tokens, now)
                 wait = (1.0 - tokens) / self.per_s
-            if len(self._buckets) > self.max_keys:
-                self._drop_full(now)
+            self._drop_oldest(now)
         return wait
 
-    def _drop_full(self, now: float) -> None:
+    def _drop_oldest(self, now: float) -> None:
+        """Drop refilled buckets from the front, and the oldest past ``max_keys``. Locked."""
         refill_s = self.burst / self.per_s
-        self._buckets = {k: b for k, b in self._buckets.items() if now - b[1] < refill_s}
+        buckets = self._buckets
+        while buckets:
+            oldest, (_, at) = next(iter(buckets.items()))
+            if now - at < refill_s and len(buckets) <= self.max_keys:
+                break
+            del buckets[oldest]
 
     def __len__(self) -> int:
         return len(self._buckets)

@@ -22,6 +22,8 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 from service import kept_views
+from service.auth import FailureLimiter
+from service.rate_limit import KeyRateLimiter
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import ADMIN, KEYS, READ, TEACH, multipart, run_worker, service_of
 
@@ -160,3 +162,55 @@ def test_two_racing_requests_with_one_idempotency_key_get_one_answer(
     assert answers[0].json()["job_id"] == answers[1].json()["job_id"]
     examples = client.get("/v1/categories/mug/examples", headers=READ).json()["examples"]
     assert len(examples) == 1
+
+
+# ---------------------------------------------------------------- limiter tables
+def _per_failure_s(limiter: FailureLimiter, clients: int, now: float) -> float:
+    """Seconds per failure from ``clients`` new addresses (best of three rounds)."""
+    best = float("inf")
+    for round_ in range(3):
+        started = time.perf_counter()
+        for i in range(clients):
+            limiter.record_failure(f"10.{round_}.{i // 256}.{i % 256}", now=now)
+        best = min(best, (time.perf_counter() - started) / clients)
+    return best
+
+
+def test_a_failure_costs_the_same_whatever_the_table_holds() -> None:
+    """16,000 addresses failing within one minute: each failure is O(1) (the table used to be
+    rebuilt on every one past 10,000) and the table stays bounded."""
+    big = FailureLimiter(per_minute=30, max_clients=10_000)
+    for i in range(16_000):
+        big.record_failure(f"172.16.{i // 256}.{i % 256}", now=1.0)
+    assert len(big) == 10_000
+    small = FailureLimiter(per_minute=30, max_clients=10_000)
+    cost_big = _per_failure_s(big, 2_000, now=2.0)
+    cost_small = _per_failure_s(small, 100, now=2.0)
+    assert cost_big < 10 * cost_small + 20e-6, (cost_big, cost_small)
+    assert len(big) == 10_000
+
+
+def test_the_failed_key_table_keeps_its_promises() -> None:
+    limiter = FailureLimiter(per_minute=3, max_clients=4)
+    for _ in range(3):
+        limiter.record_failure("203.0.113.9", now=0.0)
+    assert limiter.blocked_for("203.0.113.9", now=10.0) == pytest.approx(50.0)
+    for i in range(3):  # newer windows beside it: the oldest stays while the table has room
+        limiter.record_failure(f"198.51.100.{i}", now=20.0)
+    assert limiter.blocked_for("203.0.113.9", now=20.0) == pytest.approx(40.0)
+    assert limiter.blocked_for("203.0.113.9", now=60.0) == 0.0  # its window ended
+    limiter.record_failure("198.51.100.9", now=61.0)  # the ended window is dropped first
+    assert len(limiter) == 4
+    limiter.record_failure("198.51.100.10", now=62.0)  # full of live windows: the oldest goes
+    assert len(limiter) == 4
+
+
+def test_the_rate_table_is_bounded_at_o1_per_request() -> None:
+    limiter = KeyRateLimiter(per_s=1.0, burst=2, max_keys=1_000)
+    for i in range(5_000):
+        limiter.wait_s(f"key-{i}", now=0.0)
+    assert len(limiter) == 1_000
+    assert limiter.wait_s("key-4999", now=0.0) == 0.0  # its second token
+    assert limiter.wait_s("key-4999", now=0.0) == pytest.approx(1.0)  # kept: recently used
+    limiter.wait_s("key-new", now=10.0)  # every other bucket has refilled: all dropped
+    assert len(limiter) == 1
