@@ -393,7 +393,9 @@ def describe_errors(exc: ValidationError) -> str:
     for error in exc.errors(include_url=False, include_input=False):
         loc = error.get("loc") or ()
         message = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
-        where = f"{env_name(str(loc[0]))}: " if loc else ""
+        variable = env_name(str(loc[0])) if loc else ""
+        # a message that already begins with its variable (a validator's own) is not prefixed
+        where = f"{variable}: " if variable and not message.startswith(variable) else ""
         lines.append(f"  {where}{message}")
     return "\n".join(lines)
 

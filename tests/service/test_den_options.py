@@ -10,7 +10,8 @@ from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
 from models.den import DenHyperParams
-from service.settings import Settings
+from service.den_options import OWNED_ELSEWHERE as OWNED
+from service.settings import Settings, SettingsError, load_settings
 from service.worker import hyper_parameters
 from tests.service.conftest import READ, run_worker, teach_synthetic
 
@@ -80,3 +81,14 @@ def test_the_worker_starts_new_heads_with_the_options(
     for version in (1, 2):
         model = client.get(f"/v1/models/{version}", headers=READ).json()
         assert model["hidden_sizes"] == [24, 12]  # tau 0: never expanded
+
+
+def test_start_up_names_the_variable_once() -> None:
+    with pytest.raises(SettingsError) as caught:
+        load_settings(den_options='{"taux": 1}', image_size=33)
+    assert str(caught.value).splitlines() == [
+        "  DEN3D_IMAGE_SIZE must be a multiple of 32 between 32 and 1024",
+        "  DEN3D_DEN_OPTIONS: unknown key 'taux' (the head's are: "
+        + ", ".join(sorted(f.name for f in fields(DenHyperParams) if f.name not in OWNED))
+        + ")",
+    ]
