@@ -77,9 +77,11 @@ class LoopbackGuard:
 
     * The ``Host`` must be a loopback name (``localhost``, ``*.localhost``, ``127.0.0.0/8``,
       ``[::1]``): a DNS-rebinding page reaches 127.0.0.1 under its own name and is refused.
-    * A state-changing request (anything but GET/HEAD/OPTIONS) with a foreign ``Origin`` or with
+    * A state-changing request (anything but GET/HEAD/OPTIONS) whose ``Origin`` is not this
+      server's own (scheme, host and port, as the request addressed it) or with
       ``Sec-Fetch-Site: cross-site`` is refused: a multipart or body-less POST is a "simple"
-      request that any web page can make a browser send without a CORS preflight.
+      request that any web page can make a browser send without a CORS preflight, and a page
+      of another local web app (``http://localhost:9999``) is as foreign as any other.
 
     Off in keyed mode: there a request needs ``Authorization``, which no page can add to a
     cross-site request without a preflight, and den3d answers no preflight.
@@ -112,16 +114,39 @@ def refusal(scope: Scope) -> str | None:
     if scope["method"] in SAFE_METHODS:
         return None
     origin = _header(scope, b"origin")
-    if origin is not None:
-        name = urlsplit(origin.decode("latin-1")).hostname if origin != b"null" else None
-        if name is None or not is_loopback_name(name):
-            return (
-                "cross-site request refused: this den3d runs without API keys, so it accepts "
-                "state-changing requests only from local pages and non-browser clients"
-            )
+    if origin is not None and not _is_own_origin(origin.decode("latin-1"), scope, host):
+        return (
+            "cross-origin request refused: this den3d runs without API keys, so it accepts "
+            "state-changing requests only from its own pages and non-browser clients"
+        )
     if _header(scope, b"sec-fetch-site") == b"cross-site":
         return "cross-site request refused (Sec-Fetch-Site: cross-site) in open mode"
     return None
+
+
+_DEFAULT_PORTS = {"http": 80, "https": 443}
+
+
+def _is_own_origin(origin: str, scope: Scope, host: bytes | None) -> bool:
+    """``origin`` is the origin the request was addressed to: same scheme, host and port."""
+    if origin == "null":
+        return False
+    try:
+        parts = urlsplit(origin)
+        origin_port = parts.port or _DEFAULT_PORTS.get(parts.scheme)
+    except ValueError:  # a port that is not a number
+        return False
+    scheme = str(scope.get("scheme", "http"))
+    if host is not None:
+        own = urlsplit(f"{scheme}://{host.decode('latin-1')}")
+        try:
+            own_name, own_port = own.hostname, own.port or _DEFAULT_PORTS.get(scheme)
+        except ValueError:
+            return False
+    else:  # HTTP/1.0 without Host: the address the connection reached
+        server = scope.get("server") or ("", None)
+        own_name, own_port = str(server[0]).lower(), server[1]
+    return parts.scheme == scheme and parts.hostname == own_name and origin_port == own_port
 
 
 def is_loopback_name(name: str) -> bool:

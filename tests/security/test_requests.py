@@ -123,9 +123,19 @@ def open_client(make_client: Callable[..., TestClient]) -> TestClient:
     [
         {"Host": "rebind.evil.example:8000"},
         {"Host": "localhost.evil.example"},
+        {"Host": "evillocalhost"},  # a name ending in "localhost" is not a .localhost name
+        {"Host": "192.168.1.5:8000"},  # private addresses are not loopback ones
+        {"Host": "10.0.0.1"},
+        {"Host": "[fd00::1]:8000"},
         {"Origin": "https://evil.example", "Host": "localhost:8000"},
         {"Origin": "null"},
         {"Sec-Fetch-Site": "cross-site"},
+        # Another local web app is another origin: scheme, host and port must all be ours.
+        {"Origin": "http://localhost:9999", "Host": "localhost:8000"},
+        {"Origin": "http://127.0.0.1:8000", "Host": "localhost:8000"},
+        {"Origin": "https://localhost:8000", "Host": "localhost:8000"},
+        {"Origin": "http://localhost:8000"},  # the request went to localhost:80
+        {"Origin": "http://localhost:x", "Host": "localhost:8000"},
         {
             "Origin": "https://evil.example",
             "Host": "rebind.evil.example:8000",
@@ -148,8 +158,15 @@ def test_open_mode_refuses_rebinding_and_cross_site_writes(
         {"Host": "127.0.0.1:8000"},
         {"Host": "[::1]:8000"},
         {"Host": "den3d.localhost"},
-        {"Origin": "http://localhost:8000"},
-        {"Origin": "http://127.0.0.1:8000", "Sec-Fetch-Site": "same-origin"},
+        {"Origin": "http://localhost:8000", "Host": "localhost:8000"},
+        {"Origin": "http://localhost", "Host": "localhost"},
+        {"Origin": "http://localhost:80"},
+        {
+            "Origin": "http://127.0.0.1:8000",
+            "Host": "127.0.0.1:8000",
+            "Sec-Fetch-Site": "same-origin",
+        },
+        {"Origin": "http://[::1]:8000", "Host": "[::1]:8000"},
     ],
 )
 def test_open_mode_serves_local_clients(open_client: TestClient, headers: dict[str, str]) -> None:
