@@ -6,12 +6,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Query, Request
+from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.auth import AdminRole, ReadRole, requested_by
 from service.changes import ChangeResult
+from service.core import validate_label
 from service.deps import ServiceDep
 from service.http_input import read_json, require_media
 from service.routers.common import ERRORS, JSON, Wait, await_job
@@ -31,6 +32,15 @@ router = APIRouter(prefix="/v1", tags=["lifecycle"])
 
 #: A category name in the path (URL-encoded by the client); looked up NFC-normalised.
 NamePath = Annotated[str, Path(min_length=1, max_length=MAX_LABEL_LENGTH)]
+
+
+def category_name(name: NamePath) -> str:
+    """A category name from the path, validated exactly as a label is (422 for a NUL or any
+    other character no label may hold: never a database error), NFC-normalised."""
+    return validate_label(name)
+
+
+CategoryName = Annotated[str, Depends(category_name)]
 IdPath = Annotated[str, Path(max_length=MAX_ID_LENGTH, pattern=ID_PATTERN)]
 Purge = Annotated[
     bool,
@@ -72,7 +82,7 @@ async def forget_category(
     request: Request,
     service: ServiceDep,
     role: AdminRole,
-    name: NamePath,
+    name: CategoryName,
     purge: Purge = False,
     wait: Wait = False,
 ) -> Response:
@@ -91,7 +101,7 @@ async def forget_category(
     summary="Rename a category (admin): a new version with the new name",
 )
 async def rename_category(
-    request: Request, service: ServiceDep, role: AdminRole, name: NamePath, wait: Wait = False
+    request: Request, service: ServiceDep, role: AdminRole, name: CategoryName, wait: Wait = False
 ) -> Response:
     require_media(request, (JSON,))
     body: RenameIn = await read_json(request, RenameIn)
@@ -108,12 +118,13 @@ async def rename_category(
     summary="Merge a category into another (admin): one object heard under two names",
 )
 async def merge_category(
-    request: Request, service: ServiceDep, role: AdminRole, name: NamePath, wait: Wait = False
+    request: Request, service: ServiceDep, role: AdminRole, name: CategoryName, wait: Wait = False
 ) -> Response:
     require_media(request, (JSON,))
     body: MergeIn = await read_json(request, MergeIn)
     by = requested_by(request, role)
-    return await _answer(service, lambda: service.changes.merge(name, body.into, by=by), wait)
+    into = validate_label(body.into)  # as the path's name: 422, never a database error
+    return await _answer(service, lambda: service.changes.merge(name, into, by=by), wait)
 
 
 @router.get(
@@ -126,7 +137,7 @@ async def merge_category(
 async def category_examples(
     service: ServiceDep,
     _role: ReadRole,
-    name: NamePath,
+    name: CategoryName,
     limit: int = Query(50, ge=1, le=500),
     offset: int = Query(0, ge=0, le=2**31 - 1),
 ) -> ExampleList:

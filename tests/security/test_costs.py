@@ -214,3 +214,28 @@ def test_the_rate_table_is_bounded_at_o1_per_request() -> None:
     assert limiter.wait_s("key-4999", now=0.0) == pytest.approx(1.0)  # kept: recently used
     limiter.wait_s("key-new", now=10.0)  # every other bucket has refilled: all dropped
     assert len(limiter) == 1
+
+
+# ---------------------------------------------------------------- names
+@pytest.mark.parametrize(
+    ("method", "path", "body"),
+    [
+        ("GET", "/v1/categories/a%00b/examples", None),
+        ("DELETE", "/v1/categories/a%00b", None),
+        ("PATCH", "/v1/categories/a%00b", {"name": "mug"}),
+        ("POST", "/v1/categories/a%00b/merge", {"into": "mug"}),
+        ("PATCH", "/v1/categories/mug", {"name": "a\u0000b"}),
+        ("POST", "/v1/categories/mug/merge", {"into": "a\u0000b"}),
+        ("POST", "/v1/categories/mug/merge", {"into": "a\u001bb"}),
+        ("GET", "/v1/categories/%20mug/examples", None),
+    ],
+)
+def test_names_in_paths_and_bodies_are_validated_as_labels(
+    make_client: Callable[..., TestClient], method: str, path: str, body: Any
+) -> None:
+    """A NUL in a name was a psycopg DataError (500) on PostgreSQL and a 404 on SQLite."""
+    client = make_client()
+    assert _teach_with(client, TEACH).status_code == 202
+    r = client.request(method, path, json=body, headers=ADMIN)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"].startswith("label: "), r.text
