@@ -30,14 +30,22 @@ from service.settings import Settings
 log = logging.getLogger("den3d.pipelines")
 
 
+#: (backbone spec, image size, fusion, runtime) -> its feature identity (None: not buildable);
+#: each one hashes the weights file, so an API process computes it once.
+_IDENTITIES: dict[tuple[str, int, str, str | None], str | None] = {}
+
+
 def _identity(settings: Settings, fusion: str, runtime: str | None) -> str | None:
-    try:
-        ident, _ = backbone_identity(
-            settings.backbone, image_size=settings.image_size, runtime=runtime, fusion=fusion
-        )
-    except BackboneUnavailableError:
-        return None
-    return ident
+    key = (settings.backbone, settings.image_size, fusion, runtime)
+    if key not in _IDENTITIES:
+        try:
+            ident: str | None = backbone_identity(
+                settings.backbone, image_size=settings.image_size, runtime=runtime, fusion=fusion
+            )[0]
+        except BackboneUnavailableError:
+            ident = None
+        _IDENTITIES[key] = ident
+    return _IDENTITIES[key]
 
 
 def pipeline_settings(settings: Settings, identity: str) -> Settings | None:
@@ -48,6 +56,9 @@ def pipeline_settings(settings: Settings, identity: str) -> Settings | None:
     names (every float runtime does), so the old pipeline runs as fast as the new one.
     """
     configured = resolve_runtime(settings.backbone_runtime)
+    own = _identity(settings, settings.view_fusion, configured)
+    if own is None or _weights(own) != _weights(identity):
+        return None  # another backbone or weights file: no fusion or runtime makes it
     runtimes = [configured, *(r for r in RUNTIMES if r != configured)]
     for fusion in VIEW_FUSIONS:
         for runtime in runtimes:
@@ -58,6 +69,11 @@ def pipeline_settings(settings: Settings, identity: str) -> Settings | None:
                 update["backbone_runtime"] = runtime
             return settings.model_copy(update=update)
     return None
+
+
+def _weights(identity: str) -> str:
+    """The part of a feature identity that names the network and its weights file."""
+    return identity.split(":views-", 1)[0]
 
 
 @dataclass(frozen=True)
