@@ -1079,6 +1079,12 @@ components:
           - import
           title: Source
           type: string
+        teach_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: the teach or correct that stored it (DELETE /v1/teaches/{teach_id})
+          title: Teach Id
         views_url:
           anyOf:
           - type: string
@@ -1109,6 +1115,13 @@ components:
         job_id:
           title: Job Id
           type: string
+        teach_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: 'this request''s examples together: DELETE /v1/teaches/{teach_id} forgets them
+            in one change (null for a teach stored before teaches had ids)'
+          title: Teach Id
       required:
       - job_id
       - category
@@ -3675,3 +3688,113 @@ paths:
       summary: Teach a label with one object's segmented point cloud
       tags:
       - objects
+  /v1/teaches/{teach_id}:
+    delete:
+      description: '``teach_id`` is in the teach''s (or correct''s) answer and on each stored example.'
+      operationId: forgetTeach
+      parameters:
+      - in: path
+        name: teach_id
+        required: true
+        schema:
+          maxLength: 64
+          pattern: ^[A-Za-z0-9-]{1,64}$
+          title: Teach Id
+          type: string
+      - description: delete the examples outright (views and features), not tombstone them
+        in: query
+        name: purge
+        required: false
+        schema:
+          default: false
+          description: delete the examples outright (views and features), not tombstone them
+          title: Purge
+          type: boolean
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: applied (?wait=true), or already made
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChangeAccepted'
+          description: recorded; the new version is being made
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no such category or example
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: would leave fewer than two categories / name taken
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: 'Forget every example one teach stored (admin): one change, one new version'
+      tags:
+      - lifecycle

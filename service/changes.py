@@ -264,6 +264,17 @@ class ChangeDesk:
         fault_point("change.committed")
         return ChangeResult(change, change.job_id, replayed=False)
 
+    def forget_teach(self, teach_id: str, *, by: str, purge: bool) -> ChangeResult:
+        """Forget every example one teach (or correct) request stored: one change, one new
+        version, however many examples it sent."""
+        with self.sessions() as session:
+            ids = example_repository.ids_by_teach(session, teach_id, live_only=False)
+        if not ids:
+            raise NotFound(f"no example was stored by teach {teach_id}")
+        return self.forget_examples(
+            ids, by=by, purge=purge, what=f"the examples of teach {teach_id}"
+        )
+
     def forget_correction(self, recognition_id: str, *, by: str, purge: bool) -> ChangeResult:
         """Forget the examples ``correct`` stored from this recognition (a wrong correction)."""
         with self.sessions() as session:
@@ -300,6 +311,7 @@ class ChangeDesk:
                     learned_version=e.learned_version,
                     recognition_id=e.recognition_id,
                     views_url=f"/v1/examples/{e.id}/views.png" if e.has_views else None,
+                    teach_id=e.teach_id,
                 )
                 for e in rows
             ],

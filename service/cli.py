@@ -573,8 +573,14 @@ def cmd_teach(args: argparse.Namespace) -> int:
 
 
 def _show_taught(r: Any) -> None:
-    """What a teach or a correct stored, and what became of its learning job."""
+    """What a teach or a correct stored, what became of its learning job, how to undo it."""
     stored = f"stored {r.examples_stored} example{'s' * (r.examples_stored != 1)}"
+    _say_taught(r, stored)
+    if r.teach_id:
+        print(f"  teach {r.teach_id} (undo: den3d examples forget-teach {r.teach_id})")
+
+
+def _say_taught(r: Any, stored: str) -> None:
     job = r.job
     if job is None:
         print(
@@ -707,9 +713,10 @@ def _list_examples(args: argparse.Namespace) -> int:
             learned = "-" if e.learned_version is None else f"v{e.learned_version}"
             split = "held-out" if e.held_out else "train"
             origin = f" from recognition {e.recognition_id}" if e.recognition_id else ""
+            teach = f" teach={e.teach_id}" if e.teach_id else ""
             print(
                 f"  {e.id}  {e.source:<7} {split:<8} learned={learned} "
-                f"created={e.created_at}{origin}"
+                f"created={e.created_at}{teach}{origin}"
             )
 
     return _run_client_command(
@@ -718,7 +725,9 @@ def _list_examples(args: argparse.Namespace) -> int:
 
 
 def cmd_examples(args: argparse.Namespace) -> int:
-    what = "RECOGNITION_ID" if args.action == "forget-correction" else "ID"
+    what = {"forget-correction": "RECOGNITION_ID", "forget-teach": "TEACH_ID"}.get(
+        args.action, "ID"
+    )
     problem = _nonempty(args.id, what)
     if problem is not None:
         return _usage(f"den3d examples {args.action}: {problem}")
@@ -738,6 +747,8 @@ def cmd_examples(args: argparse.Namespace) -> int:
     def change(c: Any) -> Any:
         if args.action == "forget":
             return c.forget_example(args.id, purge=args.purge, wait=args.wait)
+        if args.action == "forget-teach":
+            return c.forget_teach(args.id, purge=args.purge, wait=args.wait)
         return c.forget_correction(args.id, purge=args.purge, wait=args.wait)
 
     return _run_client_command(args, change, _show_accepted)
@@ -818,11 +829,23 @@ def _add_change_parsers(sub: Any) -> None:
     _add_client_arguments(c)
     cat.set_defaults(func=cmd_categories)
 
-    ex = sub.add_parser("examples", help="forget a stored example or a wrong correction (admin)")
+    ex = sub.add_parser(
+        "examples", help="forget a stored example, one teach's examples or a wrong correction"
+    )
     es = ex.add_subparsers(dest="action", required=True)
     e = es.add_parser("forget", help="forget one stored example: a new version without it")
     e.add_argument("id", metavar="ID", help="the example id (den3d categories examples NAME)")
     e.add_argument("--purge", action="store_true", help="delete it outright (not tombstoned)")
+    e.add_argument("--wait", action="store_true", help="block until the learning job ends")
+    _add_client_arguments(e)
+    e = es.add_parser(
+        "forget-teach",
+        help="forget every example one teach stored: one change, one new version",
+    )
+    e.add_argument(
+        "id", metavar="TEACH_ID", help="from the teach's answer (or den3d categories examples)"
+    )
+    e.add_argument("--purge", action="store_true", help="delete them outright (not tombstoned)")
     e.add_argument("--wait", action="store_true", help="block until the learning job ends")
     _add_client_arguments(e)
     e = es.add_parser(

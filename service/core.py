@@ -13,6 +13,7 @@ import logging
 import re
 import threading
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -122,12 +123,14 @@ class TeachResult:
     examples_stored: int
     status_code: int = 202
     replayed: bool = False
+    teach_id: str | None = None  # None: a replay of an answer stored before teaches had ids
 
     def body(self) -> dict[str, Any]:
         return {
             "job_id": self.job_id,
             "category": self.category,
             "examples_stored": self.examples_stored,
+            "teach_id": self.teach_id,
         }
 
 
@@ -553,6 +556,7 @@ class Den3dService:
                 return replay
         feats = features()
         every = self.settings.holdout_every
+        teach_id = str(uuid.uuid4())  # this request's examples, forgotten together if asked
         try:
             with self.sessions.begin() as session:
                 _refuse_lookalike(session, label)
@@ -573,11 +577,14 @@ class Den3dService:
                         views_media_type=views_media_type if v is not None else None,
                         idempotency_key=idempotency_key,
                         recognition_id=recognition_id,
+                        teach_id=teach_id,
                     )
                     for i, (f, v) in enumerate(zip(feats, views, strict=True))
                 ]
                 example_repository.add_examples(session, category, rows)
-                result = TeachResult(job_id=str(job.id), category=label, examples_stored=n)
+                result = TeachResult(
+                    job_id=str(job.id), category=label, examples_stored=n, teach_id=teach_id
+                )
                 if idempotency_key is not None:
                     idempotency_repository.save(
                         session,
@@ -650,6 +657,7 @@ def _replayed(response: Any, status_code: int) -> TeachResult:
         examples_stored=int(body["examples_stored"]),
         status_code=int(status_code),
         replayed=True,
+        teach_id=body.get("teach_id"),
     )
 
 

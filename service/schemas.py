@@ -170,6 +170,11 @@ class TeachAccepted(BaseModel):
     job_id: str
     category: str
     examples_stored: int
+    teach_id: str | None = Field(
+        None,
+        description="this request's examples together: DELETE /v1/teaches/{teach_id} forgets "
+        "them in one change (null for a teach stored before teaches had ids)",
+    )
     job: Job | None = Field(None, description="the finished job, with ?wait=true")
 
 
@@ -320,6 +325,9 @@ class StoredExample(BaseModel):
     learned_version: int | None
     recognition_id: str | None = Field(None, description="the recognition a correct came from")
     views_url: str | None = Field(None, description="a PNG montage of its three views")
+    teach_id: str | None = Field(
+        None, description="the teach or correct that stored it (DELETE /v1/teaches/{teach_id})"
+    )
 
 
 class RecentRecognition(BaseModel):

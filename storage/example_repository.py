@@ -53,6 +53,7 @@ class NewExample:
     idempotency_key: str | None = None
     job_id: str | None = None
     recognition_id: str | None = None
+    teach_id: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,6 +107,7 @@ def add_examples(session: Session, category: Category, rows: Iterable[NewExample
                 idempotency_key=row.idempotency_key,
                 job_id=row.job_id,
                 recognition_id=row.recognition_id,
+                teach_id=row.teach_id,
                 created_at=now,
             )
         )
@@ -409,6 +411,7 @@ class ExampleSummary:
     recognition_id: str | None
     has_views: bool
     deleted: bool
+    teach_id: str | None = None
 
 
 def _summaries(session: Session, query: Select[Any]) -> list[ExampleSummary]:
@@ -423,6 +426,7 @@ def _summaries(session: Session, query: Select[Any]) -> list[ExampleSummary]:
             recognition_id=r.recognition_id,
             has_views=bool(r.has_views),
             deleted=r.deleted_at is not None,
+            teach_id=r.teach_id,
         )
         for r in session.execute(query).all()
     ]
@@ -439,6 +443,7 @@ def _summary_query() -> Select[Any]:
         Example.recognition_id,
         Example.views.is_not(None).label("has_views"),
         Example.deleted_at,
+        Example.teach_id,
     ).join(Category, Category.id == Example.category_id)
     return query
 
@@ -473,6 +478,12 @@ def ids_by_recognition(
     """Examples a ``correct`` stored from this recognition (tombstoned too unless
     ``live_only``)."""
     query = select(Example.id).where(Example.recognition_id == recognition_id)
+    return sorted(session.scalars(query.where(_LIVE) if live_only else query))
+
+
+def ids_by_teach(session: Session, teach_id: str, *, live_only: bool = True) -> list[str]:
+    """Examples one teach (or correct) request stored (tombstoned too unless ``live_only``)."""
+    query = select(Example.id).where(Example.teach_id == teach_id)
     return sorted(session.scalars(query.where(_LIVE) if live_only else query))
 
 

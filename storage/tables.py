@@ -334,6 +334,9 @@ class Example(Base):
     # and, for an example ``correct`` made from a kept recognition, that recognition's id.
     deleted_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     recognition_id: Mapped[str | None] = mapped_column(String(36), nullable=True, index=True)
+    # Revision 0007: the teach (or correct) request that stored it, with the request's other
+    # examples; forgetting that request forgets them together.
+    teach_id: Mapped[str | None] = mapped_column(String(36), nullable=True, index=True)
 
 
 class CategoryChange(Base):

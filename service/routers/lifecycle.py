@@ -1,5 +1,6 @@
-"""Undo as new versions: forget / rename / merge categories, forget examples, the change log,
-a category's stored examples (issue 12). Destructive operations need the admin role."""
+"""Undo as new versions: forget / rename / merge categories, forget examples (one, or one
+teach's), the change log, a category's stored examples. Destructive operations need the admin
+role."""
 
 from __future__ import annotations
 
@@ -180,6 +181,29 @@ async def forget_example(
             [example_id], by=by, purge=purge, what=f"example {example_id}"
         ),
         wait,
+    )
+
+
+@router.delete(
+    "/teaches/{teach_id}",
+    operation_id="forgetTeach",
+    status_code=202,
+    response_model=ChangeAccepted,
+    responses={**CHANGE_ERRORS, **ACCEPTED},
+    summary="Forget every example one teach stored (admin): one change, one new version",
+)
+async def forget_teach(
+    request: Request,
+    service: ServiceDep,
+    role: AdminRole,
+    teach_id: IdPath,
+    purge: Purge = False,
+    wait: Wait = False,
+) -> Response:
+    """``teach_id`` is in the teach's (or correct's) answer and on each stored example."""
+    by = requested_by(request, role)
+    return await _answer(
+        service, lambda: service.changes.forget_teach(teach_id, by=by, purge=purge), wait
     )
 
 

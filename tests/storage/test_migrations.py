@@ -285,3 +285,50 @@ def test_a_0005_database_upgrades_to_0006_with_its_covering_indexes(database_url
         assert tuple(row) == (1, b"head1", b"novelty1", "held", True)
     finally:
         engine.dispose()
+
+
+def test_a_0006_database_upgrades_to_0007_with_its_examples_grouped_by_teach(
+    database_url: str,
+) -> None:
+    """Examples stored before teaches had ids: one request wrote its examples with one
+    ``created_at`` and one category, so those that share both become one teach."""
+    engine = make_engine(database_url)
+    first, second = datetime(2026, 3, 1, 12, 0, 0, 1), datetime(2026, 3, 1, 12, 0, 0, 2)
+    rows = [  # (id, category, created_at, source)
+        ("e3", 1, first, "teach"),
+        ("e1", 1, first, "teach"),
+        ("e2", 1, first, "teach"),
+        ("e4", 1, second, "teach"),
+        ("e5", 2, first, "teach"),
+        ("e6", 1, first, "correct"),
+    ]
+    try:
+        _upgrade_to(engine, "0006")
+        with engine.begin() as c:
+            for cid, name in ((1, "a"), (2, "b")):
+                c.execute(
+                    text("INSERT INTO categories (id, name, created_at) VALUES (:i, :n, :t)"),
+                    {"i": cid, "n": name, "t": _t()},
+                )
+            for example_id, cid, created, source in rows:
+                c.execute(
+                    text(
+                        "INSERT INTO examples (id, category_id, source, features, feature_dim, "
+                        "feature_identity, split, created_at) "
+                        "VALUES (:id, :c, :s, :f, 1, 'bb', 'train', :t)"
+                    ),
+                    {
+                        "id": example_id,
+                        "c": cid,
+                        "s": source,
+                        "f": b"\x00\x00\x80\x3f",
+                        "t": created,
+                    },
+                )
+        run_migrations(engine)
+        assert _schema_diffs(engine) == []
+        with engine.connect() as c:
+            teach_of = dict(c.execute(text("SELECT id, teach_id FROM examples")).all())
+        assert teach_of == {"e1": "e1", "e2": "e1", "e3": "e1", "e4": "e4", "e5": "e5", "e6": "e6"}
+    finally:
+        engine.dispose()

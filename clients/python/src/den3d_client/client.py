@@ -351,6 +351,19 @@ class SyncClient(
         req = routes.forget_example(example_id, purge, wait, idempotency_key)
         return _one(self._send(req), self.results.change_accepted)
 
+    def forget_teach(
+        self,
+        teach_id: str,
+        *,
+        purge: bool = False,
+        wait: bool = False,
+        idempotency_key: str | None = None,
+    ) -> ChangeAcceptedT:
+        """Undo a teach: forget every example it stored (``teach_id`` from its answer) in one
+        change and one new version."""
+        req = routes.forget_teach(teach_id, purge, wait, idempotency_key)
+        return _one(self._send(req), self.results.change_accepted)
+
     def forget_correction(
         self,
         recognition_id: str,
@@ -568,6 +581,17 @@ class AsyncClient(
         idempotency_key: str | None = None,
     ) -> ChangeAcceptedT:
         req = routes.forget_example(example_id, purge, wait, idempotency_key)
+        return _one(await self._send(req), self.results.change_accepted)
+
+    async def forget_teach(
+        self,
+        teach_id: str,
+        *,
+        purge: bool = False,
+        wait: bool = False,
+        idempotency_key: str | None = None,
+    ) -> ChangeAcceptedT:
+        req = routes.forget_teach(teach_id, purge, wait, idempotency_key)
         return _one(await self._send(req), self.results.change_accepted)
 
     async def forget_correction(

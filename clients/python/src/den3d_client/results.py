@@ -104,6 +104,7 @@ class TeachAccepted:
     category: str
     examples_stored: int
     job: Job | None = None
+    teach_id: str | None = None  # forget_teach(teach_id) undoes this request's examples
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -151,6 +152,7 @@ class StoredExample:
     learned_version: int | None
     recognition_id: str | None = None
     views_url: str | None = None
+    teach_id: str | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -221,6 +221,11 @@ def forget_example(example_id: str, purge: bool, wait: bool, key: str | None) ->
     return change("DELETE", path, purge=purge, wait=wait, key=key)
 
 
+def forget_teach(teach_id: str, purge: bool, wait: bool, key: str | None) -> ApiRequest:
+    path = f"/v1/teaches/{segment(teach_id, 'teach id')}"
+    return change("DELETE", path, purge=purge, wait=wait, key=key)
+
+
 def forget_correction(recognition_id: str, purge: bool, wait: bool, key: str | None) -> ApiRequest:
     path = f"/v1/recognitions/{segment(recognition_id, 'recognition id')}/correction"
     return change("DELETE", path, purge=purge, wait=wait, key=key)
