@@ -235,3 +235,32 @@ def test_concurrent_get_or_create_of_a_new_name(session_factory: sessionmaker[Se
     assert results["first"] == results["second"]
     with session_factory() as session:
         assert [s.name for s in category_repository.list_with_counts(session)] == ["mug"]
+
+
+def test_identity_counts_and_stored_views_of_live_examples(
+    session_factory: sessionmaker[Session],
+) -> None:
+    """What a feature pipeline upgrade reads: live examples per identity, with and without kept
+    views, and the kept views of given examples (a forgotten one is neither)."""
+    with session_factory.begin() as session:
+        mug = category_repository.get_or_create(session, "mug")
+        kept = example_repository.add_examples(
+            session, mug, [new_example(np.ones(DIM), views=b"v%d" % i) for i in range(3)]
+        )
+        bare = example_repository.add_examples(session, mug, [new_example(np.ones(DIM))])
+        example_repository.forget(session, [kept[2].id], purge=False)
+        example_repository.update_features(
+            session, kept[1].id, encode_features(np.zeros(4)), 4, OTHER_IDENTITY
+        )
+    with session_factory() as session:
+        counts = example_repository.identity_counts(session)
+        assert {(c.identity, c.with_views, c.without_views, c.total) for c in counts} == {
+            (IDENTITY, 1, 1, 2),
+            (OTHER_IDENTITY, 1, 0, 1),
+        }
+        ids = [kept[0].id, kept[1].id, kept[2].id, bare[0].id, "missing"]
+        items = example_repository.stored_views(session, ids)
+    assert [(i.id, i.views, i.feature_identity) for i in items] == sorted(
+        [(kept[0].id, b"v0", IDENTITY), (kept[1].id, b"v1", OTHER_IDENTITY)]
+    )
+    assert {i.category for i in items} == {"mug"}

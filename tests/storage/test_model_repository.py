@@ -176,3 +176,27 @@ def test_retention_prunes_old_weights_but_keeps_active_pinned_waiting_and_histor
         assert model_repository.blob_sizes(session, 5).head_bytes == 0
         with pytest.raises(NotFoundError):
             model_repository.blob_sizes(session, 99)
+
+
+def test_newest_of_identity_above_a_version(session_factory: sessionmaker[Session]) -> None:
+    def add(identity: str) -> int:
+        return model_repository.add_version(
+            session,
+            b"h" + identity.encode(),
+            backbone_identity=identity,
+            categories=["a", "b"],
+            hidden_sizes=[4],
+            params=10,
+        ).version
+
+    with session_factory.begin() as session:
+        old, new, newer, other = add("old"), add("new"), add("new"), add("other")
+    with session_factory() as session:
+        found = model_repository.newest_of_identity(session, "new", above=old)
+        assert found is not None and found.version == newer
+        assert model_repository.newest_of_identity(session, "new", above=newer) is None
+        assert model_repository.newest_of_identity(session, "old", above=old) is None
+        last = model_repository.newest_of_identity(session, "other", above=new)
+        assert last is not None and last.version == other
+        with pytest.raises(InvalidRequestError):
+            _ = found.head  # no blob is read
