@@ -15,7 +15,7 @@ from service.auth import KeyRing
 from service.catalog import Catalog
 from service.core import Den3dService
 from service.errors import document_problems, install_handlers
-from service.guards import BodyLimit, LoopbackGuard
+from service.guards import BodyLimit, LoopbackGuard, SecurityHeaders
 from service.learning_monitor import LearningMonitor
 from service.metrics import Metrics, MetricsMiddleware
 from service.pipelines import ServingPipelines
@@ -71,6 +71,7 @@ def create_app(settings: Settings | None = None, *, backbone: Backbone | None = 
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     if settings.open_access:
         app.add_middleware(LoopbackGuard)  # before any other work
+    app.add_middleware(SecurityHeaders)  # every answer, the guards' refusals included
     app.add_middleware(RequestIdMiddleware)  # outermost: every answer carries the id
     app.include_router(objects.router)
     app.include_router(ops.router)

@@ -23,6 +23,10 @@ from service.settings import ROLES, Settings
 
 _RANK = {role: i for i, role in enumerate(ROLES)}
 
+#: Query parameters a client may have put a key in; never read, and redacted from log lines
+#: (:func:`service.logs.redact_query_secrets`).
+KEY_QUERY_NAMES = frozenset({"api_key", "apikey", "key", "token", "access_token"})
+
 #: Declares the Bearer scheme on every operation that checks a key, so ``/docs`` has an
 #: Authorize button and generated clients send the header. It never raises by itself.
 BEARER = HTTPBearer(auto_error=False, description="Authorization: Bearer <key>")
@@ -131,6 +135,11 @@ def require(role: str):  # type: ignore[no-untyped-def]
         scheme, _, key = header.partition(" ")
         if scheme.lower() != "bearer" or not key.strip():
             ring.failures.record_failure(client)
+            if any(name.lower() in KEY_QUERY_NAMES for name in request.query_params):
+                raise AuthError(
+                    "missing API key: keys are read only from the 'Authorization: Bearer <key>' "
+                    "header, never from the URL's query string (which lands in access logs)"
+                )
             raise AuthError("missing API key: send 'Authorization: Bearer <key>'")
         have = ring.role_of(key.strip())
         if have is None:

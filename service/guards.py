@@ -1,6 +1,7 @@
-"""ASGI guards that run before routing: the body-size limit and the open-mode loopback guard.
+"""ASGI guards that run before routing: the body-size limit, the open-mode loopback guard, and
+the security headers every response carries.
 
-Both are plain ASGI (not ``BaseHTTPMiddleware``), answer with the same problem bodies as every
+All are plain ASGI (not ``BaseHTTPMiddleware``), answer with the same problem bodies as every
 other error, and cost a dict lookup on the request path.
 """
 
@@ -70,6 +71,28 @@ class BodyLimit:
         # The rest of the body is not read: close rather than leave it in the connection.
         response.headers["Connection"] = "close"
         await response(scope, receive, send)
+
+
+class SecurityHeaders:
+    """``X-Content-Type-Options: nosniff`` on every response: a browser must take an image, a
+    problem body or a JSON answer for the type it is declared as, never sniff it into HTML."""
+
+    HEADERS = ((b"x-content-type-options", b"nosniff"),)
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", ()), *self.HEADERS]}
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
 
 
 class LoopbackGuard:

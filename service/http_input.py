@@ -102,6 +102,8 @@ async def read_multipart(request: Request, max_bytes: int) -> ParsedBody:
                     raise image_too_large(name, max_bytes)
                 files[name] = data
             else:
+                if name in fields:  # which one would count is the client's guess: refuse
+                    raise Unprocessable(f"field {name!r} sent twice")
                 fields[name] = str(value)
     finally:
         await form.close()

@@ -4,7 +4,8 @@ Request paths, headers and labels end up in log messages (uvicorn's access log, 
 A decoded path can hold a NUL, an ANSI escape (``\\x1b[2J``) or a newline that starts a fake
 log line. :func:`install` makes every log record escape control characters in its message and
 string arguments, for every logger of the process (den3d's and uvicorn's alike), before any
-handler formats it. Tracebacks (``exc_info``) are left as they are: their newlines are real.
+handler formats it, and redact key-like query parameters (``?api_key=...``) there.
+Tracebacks (``exc_info``) are left as they are: their newlines are real.
 It also puts the id of the request being served on every record (``request_id``), which
 :data:`FORMAT` and :data:`UVICORN_LOG_CONFIG` print.
 """
@@ -16,6 +17,12 @@ import re
 from typing import Any
 
 _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+
+#: ``?api_key=...`` and its kin in a logged URL (uvicorn's access log prints the query string).
+#: Keys are only read from the Authorization header, but a client may still send one this way.
+_QUERY_SECRET = re.compile(
+    r"([?&](?:api_key|apikey|key|token|access_token)=)[^&#\s\"]*", re.IGNORECASE
+)
 
 #: den3d's log line: time, level, logger, the request id (``-`` outside a request), message.
 FORMAT = "%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s"
@@ -46,11 +53,16 @@ def escape_controls(text: str) -> str:
     return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", text)
 
 
+def redact_query_secrets(text: str) -> str:
+    """``text`` with the value of every key-like query parameter written as ``[redacted]``."""
+    return _QUERY_SECRET.sub(r"\1[redacted]", text) if "=" in text else text
+
+
 def _clean(value: Any) -> Any:
     if isinstance(value, str):
-        return escape_controls(value)
+        return escape_controls(redact_query_secrets(value))
     if isinstance(value, bytes):
-        return escape_controls(value.decode("latin-1"))
+        return escape_controls(redact_query_secrets(value.decode("latin-1")))
     return value
 
 
@@ -67,7 +79,7 @@ def install() -> None:
         record = make_record(*args, **kwargs)
         record.request_id = request_id.get()  # service/request_id.py; "-" outside a request
         if isinstance(record.msg, str):
-            record.msg = escape_controls(record.msg)
+            record.msg = escape_controls(redact_query_secrets(record.msg))
         if isinstance(record.args, tuple):
             record.args = tuple(_clean(a) for a in record.args)
         elif isinstance(record.args, dict):

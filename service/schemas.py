@@ -37,7 +37,8 @@ class ViewsIn(BaseModel):
 
 
 class RecognizeIn(ViewsIn):
-    top_k: int = Field(3, ge=1, description="how many ranked labels to return")
+    # strict: JSON true is not 1
+    top_k: int = Field(3, ge=1, strict=True, description="how many ranked labels to return")
 
 
 class TeachIn(BaseModel):
@@ -66,7 +67,7 @@ class CloudIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     points: list[list[float]] = Field(..., description="[[x, y, z], ...]")
-    top_k: int = Field(3, ge=1, description="how many ranked labels to return")
+    top_k: int = Field(3, ge=1, strict=True, description="how many ranked labels to return")
 
 
 class TeachCloudIn(BaseModel):
@@ -124,7 +125,9 @@ class BatchItemIn(BaseModel):
 class RecognizeBatchIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     items: list[BatchItemIn] = Field(..., min_length=1)
-    top_k: int = Field(3, ge=1, description="how many ranked labels to return per item")
+    top_k: int = Field(
+        3, ge=1, strict=True, description="how many ranked labels to return per item"
+    )
 
 
 class BatchItemOut(BaseModel):

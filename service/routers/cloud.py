@@ -91,7 +91,10 @@ def points_from_npy(raw: bytes, settings: Settings) -> np.ndarray:
     except Exception as exc:
         # The header is a Python literal parsed by ast.literal_eval: hostile bytes raise
         # ValueError, SyntaxError, TokenError, MemoryError... all of them mean "not a .npy".
-        raise Unprocessable(f"not a .npy file: {exc}") from exc
+        # Their text is not repeated: it can hold the parser's objects and heap addresses.
+        raise Unprocessable(
+            "not a .npy file: its header is not a valid .npy header (write it with numpy.save)"
+        ) from exc
     if dtype.hasobject:
         raise Unprocessable("object arrays are not accepted: send a float (N, 3) array")
     names = dtype.names or ()
@@ -114,7 +117,9 @@ def points_from_npy(raw: bytes, settings: Settings) -> np.ndarray:
     try:
         array = np.load(io.BytesIO(raw), allow_pickle=False)
     except Exception as exc:  # the same zoo, from the same header parser
-        raise Unprocessable(f"cannot read the .npy data: {exc}") from exc
+        raise Unprocessable(
+            "cannot read the .npy data: it is truncated or does not match its header"
+        ) from exc
     if names:
         array = np.stack([array["x"], array["y"], array["z"]], axis=1)
     return np.asarray(array, dtype=np.float64)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import io
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -239,3 +240,87 @@ def test_names_in_paths_and_bodies_are_validated_as_labels(
     r = client.request(method, path, json=body, headers=ADMIN)
     assert r.status_code == 422, r.text
     assert r.json()["detail"].startswith("label: "), r.text
+
+
+# ---------------------------------------------------------------- small leaks and ambiguities
+def _npy_with_header(header: str) -> bytes:
+    body = header.encode("latin-1")
+    pad = 64 - (10 + len(body) + 1) % 64
+    body += b" " * pad + b"\n"
+    return b"\x93NUMPY\x01\x00" + len(body).to_bytes(2, "little") + body + b"\x00" * 36
+
+
+def test_a_hostile_npy_header_is_refused_without_echoing_the_parser(
+    make_client: Callable[..., TestClient],
+) -> None:
+    client = make_client()
+    hostile = "{'descr': f(), 'fortran_order': False, 'shape': (3, 3), }"
+    for raw in (_npy_with_header(hostile), _npy_with_header("{'descr': '<f4'")):
+        r = client.post(
+            "/v1/recognize/cloud",
+            content=raw,
+            headers={**READ, "Content-Type": "application/x-npy"},
+        )
+        assert r.status_code == 422, r.text
+        detail = r.json()["detail"]
+        assert detail.startswith("not a .npy file") and "0x" not in detail and "<" not in detail
+
+
+def test_a_boolean_top_k_is_refused(make_client: Callable[..., TestClient]) -> None:
+    client = make_client()
+    views = [base64.b64encode(v).decode() for v in synthetic_triplet(1)]
+    for path, body in (
+        ("/v1/recognize", {"views": views, "top_k": True}),
+        ("/v1/recognize/batch", {"items": [{"views": views}], "top_k": True}),
+        ("/v1/recognize/cloud", {"points": [[0.0, 0.0, 0.0]] * 40, "top_k": True}),
+    ):
+        r = client.post(path, json=body, headers=READ)
+        assert r.status_code == 422 and "top_k" in r.json()["detail"], (path, r.text)
+
+
+def test_a_field_sent_twice_is_refused(make_client: Callable[..., TestClient]) -> None:
+    client = make_client()
+    r = client.post(
+        "/v1/teach",
+        data={"label": ["cup", "car"]},
+        files=multipart(synthetic_triplet(1)),
+        headers=TEACH,
+    )
+    assert r.status_code == 422 and "'label' sent twice" in r.json()["detail"], r.text
+    assert client.get("/v1/categories", headers=READ).json()["categories"] == []
+
+
+def test_a_key_in_the_query_string_is_not_read_and_not_logged(
+    make_client: Callable[..., TestClient], caplog: pytest.LogCaptureFixture
+) -> None:
+    client = make_client()
+    r = client.get("/v1/models?api_key=admin-key-0000-0001")
+    assert r.status_code == 401
+    assert "never from the URL" in r.json()["detail"], r.text
+    assert "admin-key-0000-0001" not in r.text
+    with caplog.at_level(logging.INFO, logger="uvicorn.access"):
+        # uvicorn's access-log call, as it makes it for every request
+        logging.getLogger("uvicorn.access").info(
+            '%s - "%s %s HTTP/%s" %d',
+            "127.0.0.1:5000",
+            "GET",
+            "/v1/models?x=1&api_key=admin-key-0000-0001&token=t0k3n",
+            "1.1",
+            401,
+        )
+    line = caplog.records[-1].getMessage()
+    assert "admin-key-0000-0001" not in line and "t0k3n" not in line
+    assert "?x=1&api_key=[redacted]&token=[redacted]" in line
+
+
+def test_every_answer_says_nosniff(make_client: Callable[..., TestClient]) -> None:
+    client = make_client()
+    answers = [
+        client.get("/healthz"),
+        client.get("/v1/models"),  # 401
+        client.get("/v1/models", headers=READ),
+        client.post("/v1/recognize", files=multipart(synthetic_triplet(1)), headers=READ),
+        make_client(api_keys="").get("/v1/models", headers={"Host": "evil.example"}),  # 403
+    ]
+    for r in answers:
+        assert r.headers.get("x-content-type-options") == "nosniff", (r.status_code, r.headers)
