@@ -380,11 +380,11 @@ class LearningWorker:
             live = category_repository.list_names(session)
         lost = upgrade.lost_categories(head, task.upgrading.head, live)
         if lost and decision == Decision.PROMOTED.value:
-            shown = ", ".join(repr(c) for c in lost[:5])
+            shown = ", ".join(repr(c) for c in lost[:5]) + (" ..." if len(lost) > 5 else "")
             return Decision.HELD.value, (
-                f"held: learned on the re-embedded examples, it lacks {len(lost)} categories "
-                f"version {task.upgrading.version} serves ({shown}): their examples kept no "
-                "original views. Teach them again, or activate this version to drop them"
+                f"held: learned on the re-embedded examples, it lacks {shown}, which version "
+                f"{task.upgrading.version} serves: no example of theirs kept its original "
+                "views. Teach them again, or activate this version to drop them"
             )
         return decision, f"feature pipeline upgrade from version {task.upgrading.version}: {reason}"
 

@@ -21,7 +21,7 @@ from alembic.script import ScriptDirectory
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-from models.backbone import Backbone
+from models.backbone import Backbone, build_backbone
 from service import bootstrap
 from service.app import create_app
 from service.pipelines import pipeline_settings
@@ -30,7 +30,16 @@ from service.settings import Settings
 from storage.db import alembic_config
 from storage.tables import Example, Job
 from tests.faults.processes import synthetic_triplet
-from tests.service.conftest import KEYS, READ, TEACH, make_worker, multipart, service_of
+from tests.service.conftest import (
+    ADMIN,
+    KEYS,
+    READ,
+    TEACH,
+    make_worker,
+    multipart,
+    run_worker,
+    service_of,
+)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "stacked_store.sqlite"
 #: label -> synthetic shape taught in the fixture (variants 0-3 are taught)
@@ -231,3 +240,70 @@ def test_without_kept_originals_the_upgrade_waits_for_den3d_reembed(
         loaded = svc.registry.current
         assert loaded is not None and loaded.version == 3 and loaded.pipeline is None
         assert _all_right(_answers(client))
+
+
+def test_a_head_that_would_drop_a_category_is_held(old_store: Path, backbone: Backbone) -> None:
+    """Every triangle lost its originals: after ``den3d reembed`` the head learned on the rest
+    lacks 'triangle', so the gate holds it; version 2 keeps answering triangles, /readyz says
+    the upgrade is held and how to finish it, and activating the held version finishes it."""
+    with sqlite3.connect(old_store) as db:
+        db.execute(
+            "UPDATE examples SET views = NULL, views_media_type = NULL WHERE category_id = "
+            "(SELECT id FROM categories WHERE name = 'triangle')"
+        )
+    with TestClient(create_app(_settings(old_store), backbone=backbone)) as client:
+        svc = service_of(client)
+        assert _readyz(client)["upgrade"]["state"] == "blocked"
+        assert reembed_all(svc.settings, svc.sessions) == 8
+        run_worker(client)
+        detail = client.get("/v1/models/3", headers=READ).json()
+        assert detail["decision"] == "held" and "lacks 'triangle'" in detail["decision_reason"]
+        upgrade = _readyz(client)["upgrade"]
+        assert upgrade["state"] == "held" and "activate version 3" in upgrade["detail"]
+        assert _all_right(_answers(client))  # version 2, triangles included
+        r = client.post("/v1/models/3/activate", headers=ADMIN)
+        assert r.status_code == 200, r.text
+        loaded = svc.registry.current
+        assert loaded is not None and loaded.version == 3 and loaded.pipeline is None
+        assert loaded.head.categories == ["ellipse", "rectangle"]
+
+
+@pytest.fixture(scope="module")
+def stacked_backbone() -> Backbone:
+    return build_backbone(image_size=128, num_threads=2, fusion="stacked")
+
+
+def test_the_worker_upgrades_a_stacked_store_on_its_own(
+    database_url: str, backbone: Backbone, stacked_backbone: Backbone
+) -> None:
+    """On SQLite and PostgreSQL: a store taught under the stacked fusion with held-out rows is
+    upgraded by the worker without a command, gated on those rows under both pipelines."""
+    old = Settings(database_url=database_url, api_keys=KEYS, view_fusion="stacked")
+    with TestClient(create_app(old, backbone=stacked_backbone)) as stacked:
+        for label, shape in SHAPES.items():
+            for variant in range(5):  # the 5th of each is held out (holdout_every=5)
+                r = stacked.post(
+                    "/v1/teach",
+                    data={"label": label},
+                    files=multipart(synthetic_triplet(shape, variant)),
+                    headers=TEACH,
+                )
+                assert r.status_code == 202, r.text
+        run_worker(stacked)
+        assert _all_right(_answers(stacked))
+    new = Settings(database_url=database_url, api_keys=KEYS)
+    with TestClient(create_app(new, backbone=backbone)) as client:
+        svc = service_of(client)
+        loaded = svc.registry.current
+        assert loaded is not None and loaded.version == 1 and loaded.pipeline is not None
+        assert _all_right(_answers(client))
+        assert run_worker(client) == 1  # the worker queued the upgrade itself
+        detail = client.get("/v1/models/2", headers=READ).json()
+        assert detail["decision"] == "promoted", detail["decision_reason"]
+        evaluation = detail["evaluation"]
+        assert evaluation["held_out_rows"] == 3 and evaluation["active"]["version"] == 1
+        assert evaluation["active"]["accuracy"] == evaluation["candidate"]["accuracy"] == 1.0
+        loaded = svc.registry.current
+        assert loaded is not None and loaded.version == 2 and loaded.pipeline is None
+        after = _answers(client)
+        assert _all_right(after) and {v for _, _, v in after} == {2}
