@@ -21,12 +21,10 @@ components:
           anyOf:
           - items:
               type: string
-            maxItems: 3
-            minItems: 3
             type: array
           - type: 'null'
           default: null
-          description: 'base64 PNG/JPEG: view_0, view_1, view_2'
+          description: 'base64 PNG/JPEG: view_0, view_1, view_2 (exactly 3)'
           title: Views
       title: BatchItemIn
       type: object

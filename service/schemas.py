@@ -111,11 +111,11 @@ class BatchItemIn(BaseModel):
     """One object of a frame: three base64 views, or a segmented point cloud."""
 
     model_config = ConfigDict(extra="forbid")
-    # Shapes and types are part of the schema (strict numbers, rows of 3, 3 views), so a body
-    # that breaks them is refused whole (422); what the schema cannot say (a view that does not
-    # decode, too few points) is the item's own error.
+    # Types are part of the schema (strict numbers, rows of 3, strings), so a body that breaks
+    # them is refused whole (422); what one object's sensor data can get wrong (not 3 views, a
+    # view that does not decode, too few points) is that item's own error.
     views: list[str] | None = Field(
-        None, min_length=3, max_length=3, description="base64 PNG/JPEG: view_0, view_1, view_2"
+        None, description="base64 PNG/JPEG: view_0, view_1, view_2 (exactly 3)"
     )
     points: list[Annotated[list[StrictFloat], Field(min_length=3, max_length=3)]] | None = Field(
         None, description="[[x, y, z], ...]"

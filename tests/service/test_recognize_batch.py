@@ -27,11 +27,12 @@ def test_items_are_answered_in_order_with_per_item_errors(client: TestClient) ->
         {"views": b64(synthetic_triplet(0, 3))},
         {"views": ["aGk=", "aGk=", "aGk="]},  # base64 of "hi": no image
         {},
+        {"views": b64(synthetic_triplet(2, 3))[:2]},  # a camera dropped a frame: 2 views
     ]
     r = client.post("/v1/recognize/batch", json={"items": items, "top_k": 2}, headers=READ)
     assert r.status_code == 200, r.text
     out = r.json()["items"]
-    assert len(out) == 5
+    assert len(out) == 6
     singles = [
         client.post("/v1/recognize", files=multipart(synthetic_triplet(c, 3)), headers=READ)
         for c in (1, 0)
@@ -45,6 +46,10 @@ def test_items_are_answered_in_order_with_per_item_errors(client: TestClient) ->
     assert out[1]["error"]["detail"].startswith("items[1]: views[0]: not valid base64")
     assert out[3]["error"]["status"] == 422 and out[3]["error"]["detail"].startswith("items[3]")
     assert "exactly one of views or points" in out[4]["error"]["detail"]
+    assert out[5]["result"] is None and out[5]["error"]["status"] == 422
+    assert out[5]["error"]["detail"] == (
+        "items[5]: views: expected exactly 3 views (view_0, view_1, view_2), got 2"
+    )
     # Every answered item was kept and can be corrected by its id.
     rec = out[0]["result"]["recognition_id"]
     assert client.get(f"/v1/recognitions/{rec}/views.png", headers=READ).status_code == 200
@@ -70,8 +75,8 @@ def test_point_clouds_and_limits(make_client: Any) -> None:
     assert client.post("/v1/recognize/batch", json={"items": []}, headers=READ).status_code == 422
     r = client.post("/v1/recognize/batch", json={"items": [{"views": []}], "x": 1}, headers=READ)
     assert r.status_code == 422
-    # What the schema says (3 views, rows of 3 numbers) is checked for the whole body.
-    for item in ({"views": ["aGk="] * 2}, {"points": [[0, 0]]}, {"points": [["1", 2, 3]]}):
+    # What the schema says (rows of 3 numbers, strings) is checked for the whole body.
+    for item in ({"views": [1, 2, 3]}, {"points": [[0, 0]]}, {"points": [["1", 2, 3]]}):
         r = client.post("/v1/recognize/batch", json={"items": [item]}, headers=READ)
         assert r.status_code == 422, item
     assert client.post("/v1/recognize/batch", json={"items": [{}]}).status_code == 401
