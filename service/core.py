@@ -226,10 +226,13 @@ class Den3dService:
     # ------------------------------------------------------------------ input
     def triplet_from_images(self, images: Sequence[bytes]) -> ViewTriplet:
         """Decode three encoded views (domain errors name the bad view); their colour is kept
-        when the backbone's view fusion reads it."""
+        when the backbone's view fusion reads it, or the active head's own pipeline's does."""
+        loaded = self.registry.current
+        pipeline = loaded.pipeline if loaded is not None else None
         return ViewTriplet.from_images(
             list(images),
-            colour=self.backbone.fusion.colour,
+            colour=self.backbone.fusion.colour
+            or (pipeline is not None and pipeline.backbone.fusion.colour),
             image_size=self.settings.image_size,
             max_pixels=self.settings.max_image_pixels,
             max_bytes=self.settings.max_image_bytes,

@@ -21,12 +21,16 @@ from alembic.script import ScriptDirectory
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-from models.backbone import Backbone, build_backbone
+from models.backbone import Backbone, BackboneUnavailableError, build_backbone
 from service import bootstrap
 from service.app import create_app
-from service.pipelines import pipeline_settings
+from service.core import Den3dService
+from service.errors import NotReadyError
+from service.pipelines import ServingPipelines, pipeline_settings
 from service.reembed import reembed_all
+from service.registry import HeadRegistry
 from service.settings import Settings
+from service.worker import LearningWorker
 from storage.db import alembic_config
 from storage.tables import Example, Job
 from tests.faults.processes import synthetic_triplet
@@ -307,3 +311,48 @@ def test_the_worker_upgrades_a_stacked_store_on_its_own(
         assert loaded is not None and loaded.version == 2 and loaded.pipeline is None
         after = _answers(client)
         assert _all_right(after) and {v for _, _, v in after} == {2}
+
+
+def test_an_active_version_whose_pipeline_cannot_be_built_names_den3d_reembed(
+    old_store: Path, backbone: Backbone
+) -> None:
+    """Where this process cannot build the active version's pipeline (say its runtime is not
+    installed), recognize is not ready and says why and what recovers it; the worker's upgrade
+    still runs, and its head serves."""
+    settings = _settings(old_store)
+    database = bootstrap.open_database(settings)
+
+    def unavailable(_: Settings) -> Backbone:
+        raise BackboneUnavailableError("its runtime is not installed here")
+
+    pipelines = ServingPipelines(settings, backbone, build=unavailable)
+    registry = HeadRegistry(
+        database.sessions,
+        feature_identity=backbone.identity,
+        feature_dim=backbone.feature_dim,
+        poll_s=settings.version_poll_s,
+        pipelines=pipelines,
+    )
+    service = Den3dService(settings, backbone, database.sessions, registry, pipelines=pipelines)
+    try:
+        assert registry.refresh() is False and registry.current is None
+        message = service.not_ready_message()
+        assert "version 2 rejected" in message and "den3d reembed" in message
+        with pytest.raises(NotReadyError, match="den3d reembed"):
+            service.recognize(service.triplet_from_images(synthetic_triplet(0, 4)))
+        worker = LearningWorker(
+            settings,
+            database.sessions,
+            feature_identity=backbone.identity,
+            feature_dim=backbone.feature_dim,
+        )
+        while worker.run_once():
+            pass
+        assert registry.refresh() is True
+        loaded = registry.current
+        assert loaded is not None and loaded.version == 3 and loaded.pipeline is None
+        answer = service.recognize(service.triplet_from_images(synthetic_triplet(1, 4)))
+        assert (answer.label, answer.model_version) == ("rectangle", 3)
+    finally:
+        service.close()
+        database.dispose()
