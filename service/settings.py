@@ -80,7 +80,9 @@ class Settings(BaseSettings):
     """How the three views reach the backbone (models/fusion.py): ``stacked`` is the paper's
     (three grey views as one image, one pass); ``per-view-*`` embeds each view (grey, or its
     colour) in one batched call of three and pools the features (mean or max). Part of the
-    feature identity: examples stored under another fusion need ``den3d reembed``."""
+    feature identity: a store whose active version was learned under another fusion keeps
+    answering with it while the worker re-embeds the kept originals (README: Upgrading to a
+    new feature pipeline)."""
     batch_max_size: int = Field(8, ge=0, le=256)
     """Most concurrent recognize triplets embedded in one backbone call (0 or 1: no batching)."""
     batch_max_wait_ms: float = Field(5.0, ge=0.0, le=1000.0)

@@ -69,7 +69,8 @@ class Split(StrEnum):
 
 
 class JobKind(StrEnum):
-    """What a background job does. Re-embedding is no job: ``den3d reembed`` runs it inline."""
+    """What a background job does. Re-embedding is no job of its own: ``den3d reembed`` runs it
+    inline, and a learn job whose active version reads another feature pipeline runs it first."""
 
     LEARN = "learn"
 
