@@ -14,7 +14,7 @@ import io
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -324,3 +324,25 @@ def test_every_answer_says_nosniff(make_client: Callable[..., TestClient]) -> No
     ]
     for r in answers:
         assert r.headers.get("x-content-type-options") == "nosniff", (r.status_code, r.headers)
+
+
+# ---------------------------------------------------------------- the body bound's edge
+def test_a_declared_length_of_exactly_the_limit_plus_one_is_413(
+    make_client: Callable[..., TestClient],
+) -> None:
+    client = make_client(max_body_bytes=4096)
+    json_body = {**READ, "Content-Type": "application/json"}
+    over = client.post("/v1/recognize", content=b" " * 4097, headers=json_body)
+    assert over.status_code == 413, over.text
+    assert "DEN3D_MAX_BODY_BYTES" in over.json()["detail"]
+    at = client.post("/v1/recognize", content=b" " * 4096, headers=json_body)
+    assert at.status_code == 422, at.text  # read and parsed: an empty body, not a size
+
+    def chunks(n: int) -> Iterator[bytes]:  # no Content-Length: counted while it streams
+        yield b" " * (n - 1)
+        yield b" "
+
+    streamed = client.post("/v1/recognize", content=chunks(4097), headers=json_body)
+    assert streamed.status_code == 413, streamed.text
+    streamed = client.post("/v1/recognize", content=chunks(4096), headers=json_body)
+    assert streamed.status_code == 422, streamed.text

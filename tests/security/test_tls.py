@@ -8,6 +8,7 @@ what turns ``X-Forwarded-For`` on.
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import ssl
@@ -26,7 +27,22 @@ from service.settings import Settings
 from tests.faults.processes import START_TIMEOUT_S, Den3dProcess, free_port, serve_args, wait_until
 from tests.security.test_connections import KEYS, READ_KEY
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
+#: Set to 1 (``.ci/run`` does, after installing openssl) to fail instead of skipping when the
+#: openssl command line is missing.
+REQUIRE_OPENSSL_ENV = "DEN3D_TEST_REQUIRE_OPENSSL"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def openssl() -> None:
+    if shutil.which("openssl") is not None:
+        return
+    reason = (
+        "OPENSSL MISSING: the TLS tests need the openssl command line (apt-get install "
+        f"openssl; .ci/run does this); set {REQUIRE_OPENSSL_ENV}=1 to make this a failure"
+    )
+    if os.environ.get(REQUIRE_OPENSSL_ENV) == "1":
+        pytest.fail(reason, pytrace=False)
+    pytest.skip(reason)
 
 
 @pytest.fixture(scope="module")

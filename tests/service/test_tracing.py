@@ -19,7 +19,7 @@ from sqlalchemy import make_url, text
 from service import tracing
 from service.settings import Settings
 from storage.db import make_engine
-from tests.db_helpers import pg_admin_url, pg_unavailable_reason
+from tests.db_helpers import pg_admin_url, pg_required, pg_unavailable_reason
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import (
     READ,
@@ -192,6 +192,8 @@ def test_sql_spans_never_carry_the_database_password() -> None:
     admin = make_url(pg_admin_url())
     reason = pg_unavailable_reason(pg_admin_url())
     if reason is not None:
+        if pg_required():  # DEN3D_TEST_REQUIRE_PG=1 (CI): a missing PostgreSQL fails
+            pytest.fail(reason, pytrace=False)
         pytest.skip(reason)
     secret = "s3cret-db-pass-7781"  # trust auth accepts it, and it must not be shown
     engine = make_engine(admin.set(password=secret))
