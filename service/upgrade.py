@@ -25,9 +25,9 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from models.den import DenHead
-from storage import example_repository, model_repository
+from storage import example_repository, job_repository, model_repository
 from storage.example_repository import IdentityCount
-from storage.tables import Decision
+from storage.tables import Decision, JobStatus
 
 UpgradeState = Literal["re-embedding", "learning", "held", "blocked"]
 
@@ -93,6 +93,14 @@ def upgrade_status(
     if blocked is not None:
         return status("blocked", blocked)
     newest = model_repository.newest_of_identity(session, target_pipeline, above=serving_version)
+    failed = _last_failure(session)
+    if failed is not None:
+        return status(
+            "re-embedding" if left else "learning",
+            f"the last upgrade job failed ({failed}); version {serving_version} keeps serving "
+            "with its own pipeline, and the next teach or worker start tries again (the "
+            "worker's log says more; `den3d reembed` re-embeds by hand)",
+        )
     if left:
         return status(
             "re-embedding",
@@ -122,6 +130,14 @@ def upgrade_status(
         f"learned on them and goes through the promotion gate, and version {serving_version} "
         "keeps serving with its own pipeline until it is promoted",
     )
+
+
+def _last_failure(session: Session) -> str | None:
+    """The first line of the newest job's error, when the newest job failed."""
+    newest = job_repository.list_jobs(session, limit=1)
+    if not newest or newest[0].status != JobStatus.FAILED.value:
+        return None
+    return (newest[0].error or "no error recorded").splitlines()[0][:300]
 
 
 class OtherPipelineHead:

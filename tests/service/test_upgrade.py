@@ -356,3 +356,21 @@ def test_an_active_version_whose_pipeline_cannot_be_built_names_den3d_reembed(
     finally:
         service.close()
         database.dispose()
+
+
+def test_a_failed_upgrade_job_is_shown_and_version_2_keeps_serving(
+    old_store: Path, backbone: Backbone, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    with TestClient(create_app(_settings(old_store), backbone=backbone)) as client:
+        worker = make_worker(client)
+
+        def unavailable(_: Settings) -> Backbone:
+            raise BackboneUnavailableError("weights file not found: /gone.pth")
+
+        monkeypatch.setattr(bootstrap, "build_backbone", unavailable)  # the worker's only
+        assert worker.run_once() is True
+        upgrade = _readyz(client)["upgrade"]
+        assert upgrade["state"] == "re-embedding", upgrade
+        assert "the last upgrade job failed" in upgrade["detail"]
+        assert "BackboneUnavailableError: weights file not found" in upgrade["detail"]
+        assert _all_right(_answers(client))
