@@ -72,11 +72,17 @@ class Event:
 
 @dataclass
 class Summary:
+    """Counts over the frames handled. ``unknown``: frames den3d did not recognize (answered
+    ``known: false``, or no model yet), whatever the bridge did next; ``untaught``: those of
+    them nobody gave a label for. The actions ``recognized``, ``taught``, ``corrected`` and
+    ``errors`` count each frame once."""
+
     frames: int = 0
     recognized: int = 0
     taught: int = 0
     corrected: int = 0
     unknown: int = 0
+    untaught: int = 0
     errors: int = 0
     late_frames: int = 0
     labels: dict[str, int] = field(default_factory=dict)
@@ -224,21 +230,26 @@ class Bridge:
             "recognized": "recognized",
             "taught": "taught",
             "corrected": "corrected",
-            "unknown": "unknown",
+            "unknown": "untaught",
             "error": "errors",
         }[event.action]
         setattr(s, key, getattr(s, key) + 1)
+        if event.action != "error" and not event.known:
+            s.unknown += 1
         if event.taught:
             s.labels[event.taught] = s.labels.get(event.taught, 0) + 1
-        said = (
-            f"{event.label} ({event.confidence:.2f}, v{event.model_version})"
-            if event.label is not None
-            else "no model yet"
-        )
+        if event.label is None:
+            said = "no model yet"
+        else:
+            said = f"{event.label} ({event.confidence:.2f}, v{event.model_version})"
+            if not event.known:  # what was taught next must not read as what was recognized
+                said = f"unknown, best guess {said}"
         if event.action == "recognized":
-            text = f"-> {said}" if event.known else f"-> unknown, best guess {said}"
+            text = f"-> {said}"
         elif event.action in ("taught", "corrected"):
             text = f"-> {said}; {event.action} {event.taught!r} (job {event.job_id})"
+        elif event.action == "unknown":
+            text = f"-> {said}; not taught: {event.detail}"
         else:
             text = f"-> {said}; {event.action}: {event.detail}"
         print(f"[{event.frame:4d}] {event.file} {text}", file=self.out, flush=True)

@@ -108,6 +108,18 @@ def test_bridge_teaches_what_it_does_not_know_and_then_recognizes_it(
     right = [e for e in last if e["label"] == e["file"].split("_")[1]]
     assert len(right) >= 2, last
     assert "summary: " in bridge.stdout and "[   0] 000_chair_0.npy" in bridge.stdout
+    summary = json.loads(bridge.stdout.rsplit("summary: ", 1)[1].splitlines()[0])
+    not_known = [e for e in events if not e["known"]]
+    assert summary["unknown"] == len(not_known) >= 2  # the cold start's two at least
+    lines = {
+        e["frame"]: line
+        for e in events
+        for line in bridge.stdout.splitlines()
+        if line.startswith(f"[{e['frame']:4d}] ")
+    }
+    for e in not_known:  # an unknown frame never reads as recognized, taught or not
+        said = lines[e["frame"]]
+        assert "no model yet" in said if e["label"] is None else "-> unknown, best guess" in said
     with Den3dClient(server.url, READ_KEY) as client:
         cats = {c.name: c.example_count for c in client.categories()}
         assert set(cats) == set(FAMILIES), cats
@@ -237,6 +249,27 @@ def test_teacher_file_corrects_confident_mistakes_and_skips_when_it_has_no_label
     np.save(tmp_path / "008_cone_0.npy", instance_points("cone", 0, 0))
     event = bridge.handle(1, tmp_path / "008_cone_0.npy")
     assert event.action == "unknown" and event.detail == "skipped" and len(seen) == 3
+
+
+def test_an_unknown_frame_that_is_taught_is_printed_and_counted_as_unknown(
+    tmp_path: Path,
+) -> None:
+    np.save(tmp_path / "012_chair_1.npy", instance_points("chair", 1, 0).astype(np.float32))
+    np.save(tmp_path / "013_mug_1.npy", instance_points("mug", 1, 0).astype(np.float32))
+    client, _ = scripted_client(
+        [recognition("mug", 0.36, False), ACCEPTED, recognition("mug", 0.91, True)]
+    )
+    out = io.StringIO()
+    bridge = Bridge(client, lambda f, _s: f.stem.split("_")[1], correct=False, wait=False, out=out)
+    for frame, name in enumerate(("012_chair_1.npy", "013_mug_1.npy")):
+        bridge.record(bridge.handle(frame, tmp_path / name))
+    first, second = out.getvalue().splitlines()
+    assert first == (
+        "[   0] 012_chair_1.npy -> unknown, best guess mug (0.36, v3); taught 'chair' (job j9)"
+    )
+    assert second == "[   1] 013_mug_1.npy -> mug (0.91, v3)"
+    summary = bridge.summary
+    assert (summary.unknown, summary.taught, summary.recognized, summary.untaught) == (1, 1, 1, 0)
 
 
 def test_label_mapping_prefers_exact_names_then_stems_then_globs() -> None:
