@@ -236,8 +236,8 @@ class LearningWorker:
             self._upgrade_checked = True
             if active is None:
                 return
-            identity = model_repository.get_version(session, active.version).backbone_identity
-            if identity == self.identity:
+            identity = model_repository.version_identity(session, active.version)
+            if identity is None or identity == self.identity:
                 return
             if model_repository.newest_of_identity(session, self.identity, above=active.version):
                 return  # an earlier attempt was held: the next teach (or an admin) moves on

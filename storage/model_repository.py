@@ -259,6 +259,13 @@ def newest_unpromoted(session: Session) -> tuple[int, str] | None:
     return None if row is None else (int(row.version), str(row.decision))
 
 
+def version_identity(session: Session, version: int) -> str | None:
+    """The feature identity ``version``'s head reads (None: no such version); no blobs."""
+    return session.scalar(
+        select(ModelVersion.backbone_identity).where(ModelVersion.version == version)
+    )
+
+
 def newest_of_identity(session: Session, identity: str, *, above: int) -> ModelVersion | None:
     """The newest version above ``above`` whose head reads features of ``identity`` (no blobs)."""
     return session.scalars(
