@@ -251,6 +251,15 @@ components:
         held_out_rows:
           title: Held Out Rows
           type: integer
+        look_alikes:
+          description: 'categories whose new examples the active version, before learning them, answered
+            as one other category, known and confidently: {category, looks_like, rows, known, of, new,
+            held} (held: more than DEN3D_PROMOTION_LOOKALIKE_SHARE of them)'
+          items:
+            additionalProperties: true
+            type: object
+          title: Look Alikes
+          type: array
         lost_rows:
           anyOf:
           - type: integer

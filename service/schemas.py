@@ -267,6 +267,12 @@ class Evaluation(BaseModel):
         description="new categories whose held-out rows the candidate mostly answers as one "
         "old category: {category, answered_as, rows, of} (one object under two names?)",
     )
+    look_alikes: list[dict[str, Any]] = Field(
+        default_factory=list,
+        description="categories whose new examples the active version, before learning them, "
+        "answered as one other category, known and confidently: {category, looks_like, rows, "
+        "known, of, new, held} (held: more than DEN3D_PROMOTION_LOOKALIKE_SHARE of them)",
+    )
     categories_without_held_out: list[str] = Field(
         default_factory=list,
         description="too few examples to hold any out: not gated, taught more to be",

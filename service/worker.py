@@ -28,7 +28,7 @@ from models.errors import HeadFormatError
 from models.novelty import BankBlock, NoveltyModel, NoveltyParams
 from service import den_options, upgrade
 from service.faults import fault_point
-from service.gating import GatePolicy, decide, evaluate
+from service.gating import GatePolicy, Recognized, decide, evaluate, recognize_new
 from service.registry import check_digest, load_novelty
 from service.settings import Settings
 from service.tracing import OFF, Tracing
@@ -320,6 +320,14 @@ class LearningWorker:
         active = head.clone() if task.base_version is not None else None
         if task.upgrading is not None:
             active = self._upgrade_reference(task)
+        held = self._held_out()
+        # What the active version answers for the new examples before learning them: the
+        # gate's evidence for teaches too small to have held-out rows (service/gating.py).
+        # Not for an upgrade: every example is pending then, and the reference head reads
+        # another feature pipeline.
+        recognized: list[Recognized] = []
+        if active is not None and task.upgrading is None:
+            recognized = self._recognize_new(active, task, held)
         t_load = time.perf_counter()
         with self.tracing.span("den3d.job.learn"):
             report = self._learn_head(head, task.pending)
@@ -331,7 +339,7 @@ class LearningWorker:
         report_dict["novelty_bank"] = bank
         t_novelty = report_dict["total_seconds"] = time.perf_counter() - t0
         with self.tracing.span("den3d.job.evaluate"):
-            evaluation = self._evaluate(head, active, task, {})
+            evaluation = self._evaluate(head, active, task, {}, held=held, recognized=recognized)
         # Where a job's time went (total_seconds stops before the gate's evaluation).
         report_dict["stage_seconds"] = {
             "load": round(t_load - t0, 3),
@@ -395,7 +403,26 @@ class LearningWorker:
 
     def _policy(self) -> GatePolicy:
         s = self.settings
-        return GatePolicy(s.promotion_policy, s.promotion_max_old_drop, s.promotion_min_lost_rows)
+        return GatePolicy(
+            s.promotion_policy,
+            s.promotion_max_old_drop,
+            s.promotion_min_lost_rows,
+            lookalike_share=s.promotion_lookalike_share,
+            lookalike_min_confidence=s.promotion_lookalike_min_confidence,
+            lookalike_max_novelty=s.promotion_lookalike_max_novelty,
+            rejection_threshold=s.rejection_threshold,
+        )
+
+    def _recognize_new(
+        self, active: DenHead, task: _Task, held: Mapping[str, np.ndarray]
+    ) -> list[Recognized]:
+        """The active version's answers for the task's new examples: its pending training rows,
+        and the held-out rows of categories it does not know (all of them new)."""
+        rows = dict(task.pending.features)
+        for name, x in held.items():
+            if name not in active.categories and len(x):
+                rows[name] = np.concatenate([rows[name], x]) if name in rows else x
+        return recognize_new(active, task.novelty, rows)
 
     def _evaluate(
         self,
@@ -403,15 +430,18 @@ class LearningWorker:
         active: DenHead | None,
         task: _Task,
         rename: dict[str, str | None],
+        *,
+        held: Mapping[str, np.ndarray] | None = None,
+        recognized: Sequence[Recognized] = (),
     ) -> dict[str, Any]:
-        held = self._held_out()
         return evaluate(
             head,
             active,
-            held,
+            self._held_out() if held is None else held,
             active_version=task.started_on if active is not None else None,
             policy=self._policy(),
             rename=rename,
+            recognized=recognized,
         )
 
     def _held_out(self) -> dict[str, np.ndarray]:

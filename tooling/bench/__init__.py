@@ -23,6 +23,7 @@ TARGETS: dict[str, tuple[str, str]] = {
     "backbone": ("tooling.bench.backbone", "backbone runtimes: latency and agreement"),
     "batch": ("tooling.bench.batch", "one recognize/batch call of N against N single calls"),
     "overload": ("tooling.bench.overload", "recognize at 2x capacity: load shed, nothing lost"),
+    "gate": ("tooling.bench.gate", "promotion gate: mislabelled teaches held, new ones promoted"),
     "costs": ("tooling.bench.costs", "slow bodies, decode bombs, metric labels: bounded costs"),
 }
 
