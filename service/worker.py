@@ -528,6 +528,8 @@ class LearningWorker:
                 DatabaseRehearsal(self.sessions, self.identity, split="train"),
                 seed=self.settings.learn_seed + head.tasks_learned,
             )
+        # The analytic term holds every taught row: rebuilt from the rows that remain.
+        head.refit_analytic(DatabaseRehearsal(self.sessions, self.identity, split="train"))
         novelty, bank = self._fit_novelty(head)  # every block drawn afresh after changes
         report_dict: dict[str, Any] = (
             report.to_dict() if report is not None else {"kind": "changes", "phases": []}

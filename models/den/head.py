@@ -9,19 +9,22 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from models.den import expansion, phases, selection, serialization
+from models.den.analytic import RidgeTerm
 from models.den.network import accuracy, cosines, hidden, init_weights, outputs
 from models.den.params import DenHyperParams
 from models.den.reports import LearningReport
 from models.den.tasks import TaskData, check_examples, sample_replay, split_task
 from models.errors import LearningError
 from models.rehearsal import RehearsalSource
+
+ScorePart = Literal["served", "network", "analytic"]
 
 
 class _OnlyCategories:
@@ -70,6 +73,12 @@ class DenHead:
         self.wx = torch.zeros((0, feature_dim if self.hparams.input_skip else 0))
         # True where a W2 connection exists; False for new-h1 -> old-h2 pairs (Algorithm 3).
         self.w2_mask = torch.ones((h2, h1), dtype=torch.bool)
+        # The analytic output term (``analytic='ridge'``): statistics of every row taught.
+        self.ridge: RidgeTerm | None = (
+            RidgeTerm(feature_dim, 0, self.hparams.ridge_lambda)
+            if self.hparams.analytic == "ridge"
+            else None
+        )
 
     # ------------------------------------------------------------------ basic properties
     @property
@@ -86,9 +95,11 @@ class DenHead:
         return self.num_categories >= 2
 
     def param_count(self) -> int:
-        """Parameters that exist (masked-out W2 connections do not)."""
+        """Parameters that exist (masked-out W2 connections do not), the analytic term's
+        statistics included."""
         return int(
-            self.w1.numel()
+            (self.ridge.param_count() if self.ridge is not None else 0)
+            + self.w1.numel()
             + self.b1.numel()
             + int(self.w2_mask.sum())
             + self.b2.numel()
@@ -98,7 +109,9 @@ class DenHead:
         )
 
     def nonzero_param_count(self) -> int:
-        tensors = (self.w1, self.b1, self.w2, self.b2, self.wo, self.bo, self.wx)
+        tensors = [self.w1, self.b1, self.w2, self.b2, self.wo, self.bo, self.wx]
+        if self.ridge is not None:
+            tensors += list(self.ridge.tensors().values())
         return sum(int((t != 0).sum()) for t in tensors)
 
     def clone(self) -> DenHead:
@@ -119,7 +132,22 @@ class DenHead:
             x = F.normalize(x, dim=1) * math.sqrt(self.feature_dim)
         return x
 
-    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+    def _forward(self, x: torch.Tensor, analytic: bool = True) -> torch.Tensor:
+        """The served scores; ``analytic`` False: the DEN network's alone (what learning
+        validates, so the expansion trigger reads the hidden layers' capacity)."""
+        net = self._network_forward(x)
+        if (
+            not analytic
+            or self.ridge is None
+            or self.hparams.analytic == "none"
+            or torch.is_grad_enabled()
+        ):
+            return net
+        assert self.hparams.cosine_scale is not None
+        weight = self.hparams.cosine_scale * self.hparams.analytic_weight
+        return net + weight * self.ridge.scores(x)
+
+    def _network_forward(self, x: torch.Tensor) -> torch.Tensor:
         _, h2 = hidden(x, self.w1, self.b1, self.w2, self.b2)
         scale = self.hparams.cosine_scale
         if scale is None or torch.is_grad_enabled():
@@ -149,12 +177,20 @@ class DenHead:
         self.__dict__["_normalised"] = (wo, wx, (wo._version, wx._version), pair)
         return pair
 
-    def logits(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
-        """Raw output scores (n x categories)."""
+    def logits(self, features: np.ndarray | torch.Tensor, part: ScorePart = "served") -> np.ndarray:
+        """Raw output scores (n x categories): the served ones, or one ``part`` of them: the
+        DEN ``network`` alone, or the ``analytic`` term alone (its ridge scores)."""
         if not self.is_trained:
             raise LearningError("the head has not learned two categories yet")
         with torch.inference_mode():
-            return self._forward(self._prepare(features)).numpy()
+            x = self._prepare(features)
+            if part == "network":
+                return self._forward(x, analytic=False).numpy()
+            if part == "analytic":
+                if self.ridge is None:
+                    raise LearningError("the head has no analytic term")
+                return self.ridge.scores(x).numpy()
+            return self._forward(x).numpy()
 
     def predict(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
         """Class probabilities (n x categories, softmax), columns in ``self.categories`` order."""
@@ -195,6 +231,8 @@ class DenHead:
                 "the first task needs examples of at least two categories; "
                 f"got {sorted(new) or 'none'}"
             )
+        if self.hparams.analytic == "ridge":
+            self._teach_ridge(new, new_names, rehearsal)
         subset = self._replay_subset(new, new_names, refined, seed) if not initial else None
         if subset is not None:
             return self._learn_on_subset(new, rehearsal, subset, seed, t0)
@@ -231,6 +269,42 @@ class DenHead:
         report.nonzero_params = self.nonzero_param_count()
         report.seconds = time.perf_counter() - t0
         return report
+
+    def _teach_ridge(
+        self,
+        new: Mapping[str, np.ndarray],
+        new_names: Sequence[str],
+        rehearsal: RehearsalSource | None,
+    ) -> None:
+        """Add the task's rows to the analytic term (new categories appended in the order
+        :meth:`learn` appends their output units). A head without statistics for the
+        categories it knows (learned before it had the term) first builds them from every
+        stored row of ``rehearsal``."""
+        if self.ridge is None or self.ridge.num_categories != len(self.categories):
+            self.refit_analytic(rehearsal)
+        assert self.ridge is not None
+        self.ridge.lam = self.hparams.ridge_lambda
+        self.ridge.add_categories(len(new_names))
+        index = {c: i for i, c in enumerate(self.categories)}
+        index.update({c: len(self.categories) + j for j, c in enumerate(new_names)})
+        for name in sorted(new):
+            x = torch.as_tensor(new[name])
+            self.ridge.add(x, torch.full((len(x),), index[name], dtype=torch.long))
+
+    def refit_analytic(self, rehearsal: RehearsalSource | None) -> None:
+        """Rebuild the analytic term from every row ``rehearsal`` stores for the head's
+        categories (none without it): after examples were forgotten, their rows leave the
+        statistics too. A no-op for a head without the term."""
+        if self.hparams.analytic != "ridge":
+            return
+        rows: dict[str, np.ndarray] = {}
+        if rehearsal is not None and self.categories:
+            counts = rehearsal.counts()
+            quota = {c: counts[c] for c in self.categories if counts.get(c, 0) > 0}
+            rows = rehearsal.sample(quota, self.hparams.seed) if quota else {}
+        self.ridge = RidgeTerm.rebuilt(
+            self.feature_dim, self.hparams.ridge_lambda, self.categories, rows
+        )
 
     def _replay_subset(
         self,
@@ -278,7 +352,8 @@ class DenHead:
         rows = torch.tensor([self.categories.index(c) for c in subset], dtype=torch.long)
         sub = copy.copy(self)
         sub.categories = list(subset)
-        sub.hparams = replace(self.hparams, replay_categories=None)
+        sub.hparams = replace(self.hparams, replay_categories=None, analytic="none")
+        sub.ridge = None  # the whole head's term was taught in learn()
         sub.wo = self.wo.index_select(0, rows).clone()
         sub.bo = self.bo.index_select(0, rows).clone()
         sub.wx = self.wx.index_select(0, rows).clone()
@@ -352,7 +427,7 @@ class DenHead:
         if len(y) == 0:
             return 1.0
         with torch.no_grad():
-            return accuracy(self._forward(x), y)
+            return accuracy(self._forward(x, analytic=False), y)
 
     def _init(self, shape: tuple[int, int], gen: torch.Generator) -> torch.Tensor:
         return init_weights(shape, gen, self.hparams.init_std)
@@ -388,6 +463,8 @@ class DenHead:
         self.wo = self.wo.index_select(0, index).clone()
         self.bo = self.bo.index_select(0, index).clone()
         self.wx = self.wx.index_select(0, index).clone()
+        if self.ridge is not None:
+            self.ridge.remove_categories(keep)
         self.categories = [self.categories[i] for i in keep]
 
     # -- the DEN steps (Algorithms 2 and 3), the functions of selection and expansion -------
@@ -416,6 +493,7 @@ class DenHead:
         head.backbone_identity = decoded.backbone_identity
         head.categories = decoded.categories
         head.tasks_learned = decoded.tasks_learned
+        head.ridge = decoded.ridge
         for name, tensor in decoded.tensors.items():
             setattr(head, name, tensor)
         return head
@@ -440,4 +518,8 @@ class DenHead:
             raise ValueError("input_skip is part of the architecture; it cannot change later")
         head = self.clone()
         head.hparams = new
+        if new.analytic == "none":
+            head.ridge = None
+        elif head.ridge is not None:
+            head.ridge.lam = new.ridge_lambda
         return head

@@ -15,6 +15,7 @@ L1Mode = Literal["penalty", "proximal"]
 ValRows = Literal["redrawn", "fixed"]
 OutputSkipRows = Literal["all", "targets"]
 AdamKernel = Literal["foreach", "fused"]
+Analytic = Literal["none", "ridge"]
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,18 @@ class DenHyperParams:
     """PyTorch's Adam update: 'foreach' (the multi-tensor loop) or 'fused' (one pass per
     tensor; the same update rounded differently, about 20 % less time per task on a 2-core
     CPU). Heads learned with either are different bytes."""
+    analytic: Analytic = "none"
+    """'none': the served score is the DEN network's alone (paper). 'ridge': the head also keeps
+    streaming ridge-regression statistics of every row it is taught (a Gram matrix of the
+    unit-length features and one sum per category, :mod:`models.den.analytic`) and the served
+    score adds ``cosine_scale * analytic_weight`` times the ridge scores to the network's.
+    The network is learned as before, and its own validation accuracy (without the ridge
+    term) decides expansion, so expansion reads the capacity of the hidden layers (not in the
+    paper; docs/den.md)."""
+    ridge_lambda: float = 1.0
+    """Ridge coefficient of the analytic term on unit-length rows (large: a class-mean rule)."""
+    analytic_weight: float = 1.0
+    """Weight of the ridge scores against the network's scaled cosines in the served score."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -153,11 +166,19 @@ class DenHyperParams:
             raise ValueError("replay_categories must be >= 2 or None")
         if self.select_mass is not None and not 0.0 < self.select_mass <= 1.0:
             raise ValueError("select_mass must be in (0, 1] or None")
+        if self.analytic not in ("none", "ridge"):
+            raise ValueError("analytic must be 'none' or 'ridge'")
+        if self.ridge_lambda <= 0 or self.analytic_weight < 0:
+            raise ValueError("ridge_lambda must be > 0 and analytic_weight >= 0")
+        if self.analytic == "ridge" and self.cosine_scale is None:
+            raise ValueError("analytic='ridge' needs cosine outputs (cosine_scale)")
 
     @classmethod
     def paper(cls, **overrides: Any) -> DenHyperParams:
-        """The faithful configuration (reference hyper-parameters)."""
-        return cls(**overrides)
+        """The faithful configuration (reference hyper-parameters), with one flaw of the
+        reference code removed: expansion is decided on fixed validation rows that no task
+        trains on (``val_rows='fixed'``), not on rows redrawn from the replayed ones."""
+        return cls(**{"val_rows": "fixed", **overrides})
 
     @classmethod
     def fast(cls, **overrides: Any) -> DenHyperParams:
@@ -213,6 +234,7 @@ class DenHyperParams:
             "input_skip": True,
             "output_skip_rows": "targets",
             "adam": "fused",
+            "analytic": "ridge",
         }
         base.update(overrides)
         return cls(**base)
@@ -224,7 +246,12 @@ class DenHyperParams:
         kernels. A head of another preset, seed or shape keeps all of its own values."""
         kernels = {name: getattr(current, name) for name in PROCEDURE_FIELDS}
         same_method = replace(self, replay_categories=current.replay_categories, **kernels)
-        return replace(self, **kernels) if same_method == current else self
+        own = replace(self, **kernels) if same_method == current else self
+        if own.cosine_scale is None or current.cosine_scale is None:
+            return own
+        # The analytic term sits beside the network whatever its shape: a cosine head takes
+        # today's (its statistics are built from the stored rows at its next task).
+        return replace(own, **{name: getattr(current, name) for name in ANALYTIC_FIELDS})
 
     def to_json(self) -> dict[str, Any]:
         """Every field, except those added after the first head format while they hold their
@@ -251,6 +278,9 @@ _LATER_FIELDS: dict[str, Any] = {
     "replay_categories": None,
     "output_skip_rows": "all",
     "adam": "foreach",
+    "analytic": "none",
+    "ridge_lambda": 1.0,
+    "analytic_weight": 1.0,
 }
 """Fields added after head format v1 (issue 18), with the default an older head reads as."""
 
@@ -259,6 +289,11 @@ PROCEDURE_FIELDS = ("output_skip_rows", "adam")
 validation runs behind them found no accuracy difference (docs/evaluation/ablation.md,
 session 16), so :meth:`DenHyperParams.following` lets a stored head of the same preset take
 today's values."""
+
+
+ANALYTIC_FIELDS = ("analytic", "ridge_lambda", "analytic_weight")
+"""The analytic output term's fields, which a stored cosine head takes from today's preset
+(:meth:`DenHyperParams.following`)."""
 
 
 def validate_category_name(name: str) -> str:

@@ -16,6 +16,7 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from models.den.analytic import RidgeTerm
 from models.den.params import DenHyperParams
 from models.errors import HeadFormatError
 
@@ -37,6 +38,8 @@ class DecodedHead:
     tasks_learned: int
     tensors: dict[str, torch.Tensor]
     """w1, b1, w2, b2, wo, bo, w2_mask (bool) and wx (zero columns without ``input_skip``)."""
+    ridge: RidgeTerm | None = None
+    """The analytic term's statistics (``analytic='ridge'``; None when it has none yet)."""
 
 
 def encode(head: DenHead) -> bytes:
@@ -53,6 +56,8 @@ def encode(head: DenHead) -> bytes:
     tensors["w2_mask"] = head.w2_mask.to(torch.uint8).contiguous()
     if head.wx.shape[1] > 0:
         tensors["wx"] = head.wx.contiguous()
+    if head.ridge is not None:
+        tensors.update(head.ridge.tensors())
     # One metadata key: safetensors stores metadata in a hash map, so several keys would come
     # out in a random order and the same head would not always give the same bytes (sha256).
     return bytes(st_save(tensors, metadata={"den3d": json.dumps(meta, sort_keys=True)}))
@@ -81,6 +86,10 @@ def decode(blob: bytes) -> DecodedHead:
     expected = {*_WEIGHTS, "w2_mask"}
     if hparams.input_skip:
         expected.add("wx")
+    ridge_keys = {"ridge_gram", "ridge_sums", "ridge_counts"}
+    # A head that adopted the analytic term stores it from its next task on.
+    if hparams.analytic == "ridge" and ridge_keys & set(tensors):
+        expected |= ridge_keys
     if set(tensors) != expected:
         raise HeadFormatError(f"head tensors {sorted(tensors)} != {sorted(expected)}")
     if not isinstance(categories, list) or not all(isinstance(c, str) for c in categories):
@@ -88,11 +97,19 @@ def decode(blob: bytes) -> DecodedHead:
     if len(set(categories)) != len(categories):
         raise HeadFormatError("head categories contain duplicates")
     _check_tensors(tensors, feature_dim, len(categories), hparams.input_skip)
+    ridge = None
+    if "ridge_gram" in expected:
+        ridge = RidgeTerm.from_tensors(
+            {k: tensors.pop(k) for k in sorted(ridge_keys)},
+            feature_dim,
+            len(categories),
+            hparams.ridge_lambda,
+        )
     tensors["w2_mask"] = tensors["w2_mask"].to(torch.bool)
     if not hparams.input_skip:
         tensors["wx"] = torch.zeros((len(categories), 0))
     backbone = meta.get("backbone_identity", "")
-    return DecodedHead(feature_dim, hparams, backbone, categories, tasks, tensors)
+    return DecodedHead(feature_dim, hparams, backbone, categories, tasks, tensors, ridge)
 
 
 def _check_tensors(

@@ -10,6 +10,10 @@ to learn from.
 * ``den-no-skip``: ``den`` without the input skip term (the DEN hidden layers alone), so the
   table shows what the skip's cosine class-mean term carries;
 * ``den-no-expansion``: ``den`` that never expands (``tau=0``), the ablation of Algorithm 3;
+* ``den-no-hidden``: ``den``'s analytic term alone (its streaming ridge scores), so the table
+  shows what the DEN network adds to it;
+* ``den-no-analytic``: ``den`` without the analytic term (the network with its skip term);
+* ``den-fixed``: ``den`` at its final size from the start that never expands (``tau=0``);
 * ``den-paper``: :class:`DenHead` with the reference hyper-parameters (batch 5, 50 epochs);
 * ``replay-mlp``: the same rehearsal quota, a fixed-size MLP trained whole, no DEN mechanics;
 * ``finetune``: that MLP on the new data only (the lower bound);
@@ -18,6 +22,9 @@ to learn from.
 * ``joint-lr``: offline multinomial logistic regression on all training data seen so far
   (L-BFGS to convergence, weight decay chosen on validation runs): the bound quoted;
 * ``ncm``: nearest class mean (cosine); ``slda``: streaming LDA (Hayes & Kanan 2020);
+  ``lda-shrunk``: the same statistics with a shrinkage tuned on validation rows;
+* ``ranpac``: a random ReLU projection of the features, streaming Gram matrix and ridge
+  regression (McDonnell et al., NeurIPS 2023);
 * ``knn``: 1-nearest neighbour (cosine) over every stored training triplet;
 * ``orthographicnet``: the same instance-based 1-NN on OrthographicNet's own input (Kasaei
   2019): per-view grey features max-pooled (``per-view-max``), whatever the run's fusion.
@@ -38,6 +45,7 @@ import torch
 import torch.nn.functional as F
 
 from models.den import DenHead, DenHyperParams
+from models.den.head import ScorePart
 from models.evaluation.features import FeatureKind
 from models.rehearsal import InMemoryRehearsal, rehearsal_quota
 
@@ -45,6 +53,8 @@ METHODS = (
     "den",
     "den-no-skip",
     "den-no-expansion",
+    "den-no-hidden",
+    "den-no-analytic",
     "den-paper",
     "replay-mlp",
     "finetune",
@@ -52,6 +62,8 @@ METHODS = (
     "joint-lr",
     "ncm",
     "slda",
+    "lda-shrunk",
+    "ranpac",
     "knn",
     "orthographicnet",
 )
@@ -102,10 +114,13 @@ class DenMethod:
 
     feature_kind: FeatureKind = "stacked"
 
-    def __init__(self, name: str, feature_dim: int, hparams: DenHyperParams) -> None:
+    def __init__(
+        self, name: str, feature_dim: int, hparams: DenHyperParams, part: ScorePart = "served"
+    ) -> None:
         self.name = name
         self.head = DenHead(feature_dim, hparams)
         self.store = InMemoryRehearsal()
+        self.part: ScorePart = part
 
     def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
         rep = self.head.learn(dict(new), self.store if self.head.is_trained else None)
@@ -121,17 +136,20 @@ class DenMethod:
         )
 
     def predict(self, x: np.ndarray) -> list[str]:
-        return self.head.predict_labels(x)
+        return [self.head.categories[i] for i in self.logits(x).argmax(1)]
 
     def logits(self, x: np.ndarray) -> np.ndarray:
-        """The served head's raw scores (the open-set probe's msp / energy)."""
-        return self.head.logits(x)
+        """The head's raw scores, the served ones unless ``part`` says (the open-set probe's
+        msp / energy)."""
+        return self.head.logits(x, self.part)
 
     def hidden_units(self) -> list[int] | None:
         return self.head.hidden_sizes
 
     def param_count(self) -> int:
-        return self.head.param_count()
+        """The head's numbers and every row of its rehearsal store (what it keeps to learn)."""
+        rows = sum(self.store.counts().values())
+        return self.head.param_count() + rows * self.head.feature_dim
 
 
 # ----------------------------------------------------------------------------- MLP baselines
@@ -304,7 +322,9 @@ class MlpMethod:
         return list(self.cfg.hidden)
 
     def param_count(self) -> int:
-        return self.net.count()
+        """The network and, for the replaying methods, every stored row."""
+        rows = 0 if self.replay == "none" else sum(self.store.counts().values())
+        return self.net.count() + rows * self.dim
 
 
 # ----------------------------------------------------------------------------- logistic regression
@@ -430,10 +450,13 @@ class SldaMethod:
 
     feature_kind: FeatureKind = "stacked"
 
-    def __init__(self, dim: int, name: str = "slda", shrinkage: float = 1e-4) -> None:
+    def __init__(
+        self, dim: int, name: str = "slda", shrinkage: float = 1e-4, relative: bool = False
+    ) -> None:
         self.name = name
         self.dim = dim
         self.shrinkage = shrinkage
+        self.relative = relative
         self.means: dict[str, np.ndarray] = {}
         self.counts: dict[str, int] = {}
         self.cov = np.zeros((dim, dim))
@@ -458,9 +481,13 @@ class SldaMethod:
             self.n = total
             self.means[c] = (m_old * n_old + x.sum(0)) / (n_old + k)
             self.counts[c] = n_old + k
-        precision = np.linalg.inv(
-            (1 - self.shrinkage) * self.cov + self.shrinkage * np.eye(self.dim)
-        )
+        if self.relative:  # Sigma + a * trace(Sigma) / d * I (``lda-shrunk``)
+            ridge = self.shrinkage * float(np.trace(self.cov)) / self.dim
+            precision = np.linalg.inv(self.cov + ridge * np.eye(self.dim))
+        else:
+            precision = np.linalg.inv(
+                (1 - self.shrinkage) * self.cov + self.shrinkage * np.eye(self.dim)
+            )
         mu = np.stack(list(self.means.values()))
         self._w = mu @ precision
         self._b = -0.5 * np.sum(self._w * mu, axis=1)
@@ -477,6 +504,63 @@ class SldaMethod:
 
     def param_count(self) -> int:
         return int(len(self.means) * self.dim + self.dim * self.dim)
+
+
+@dataclass(frozen=True)
+class RanpacConfig:
+    """``ranpac``'s projection size and ridge coefficient (chosen on validation rows only,
+    docs/evaluation/ablation.md)."""
+
+    projection: int = 2048
+    """Random ReLU features; RanPAC's 10,000 costs a 10,000^2 Gram matrix and its inverse."""
+    lam: float = 10.0
+    """Ridge coefficient on the Gram matrix of the projected unit-length features."""
+
+
+class RanpacMethod:
+    """RanPAC (McDonnell et al., NeurIPS 2023) on frozen features: ``h = ReLU(x R)`` with a
+    fixed Gaussian ``R``, streaming ``G = sum h h^T`` and class sums ``C = sum h y^T``, and
+    scores ``h^T (G + lam I)^-1 C``: exact joint ridge regression over every row seen."""
+
+    feature_kind: FeatureKind = "stacked"
+
+    def __init__(self, dim: int, seed: int, cfg: RanpacConfig, name: str = "ranpac") -> None:
+        self.name = name
+        self.cfg = cfg
+        gen = torch.Generator().manual_seed(seed)
+        self.proj = torch.randn((dim, cfg.projection), generator=gen, dtype=torch.float64)
+        self.gram = torch.zeros((cfg.projection, cfg.projection), dtype=torch.float64)
+        self.sums: dict[str, torch.Tensor] = {}
+        self._w: torch.Tensor | None = None
+
+    def _features(self, x: np.ndarray) -> torch.Tensor:
+        z = torch.as_tensor(_l2(np.asarray(x, np.float32)), dtype=torch.float64)
+        return torch.relu(z @ self.proj)
+
+    def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
+        for c, rows in new.items():
+            h = self._features(rows)
+            self.gram += h.T @ h
+            self.sums[c] = self.sums.get(c, torch.zeros(self.cfg.projection, dtype=torch.float64))
+            self.sums[c] = self.sums[c] + h.sum(0)
+        a = self.gram + self.cfg.lam * torch.eye(self.cfg.projection, dtype=torch.float64)
+        self._w = torch.cholesky_solve(
+            torch.stack(list(self.sums.values())).T, torch.linalg.cholesky(a)
+        )
+        return TaskInfo()
+
+    def predict(self, x: np.ndarray) -> list[str]:
+        assert self._w is not None
+        names = list(self.sums)
+        return [names[i] for i in (self._features(x) @ self._w).argmax(1).tolist()]
+
+    def hidden_units(self) -> list[int] | None:
+        return None
+
+    def param_count(self) -> int:
+        """The projection, the Gram matrix's upper triangle and the class sums."""
+        m = self.cfg.projection
+        return int(self.proj.numel() + m * (m + 1) // 2 + len(self.sums) * m)
 
 
 class NearestNeighbourMethod:
@@ -545,8 +629,15 @@ def _factory(
     if name == "den-no-expansion":
         never = {**over, "tau": 0.0}
         return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **never))
+    if name == "den-no-hidden":
+        return lambda dim, seed: DenMethod(
+            name, dim, DenHyperParams.fast(seed=seed, **over), part="analytic"
+        )
+    if name == "den-no-analytic":
+        none = {**over, "analytic": "none"}
+        return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **none))
     if name == "den-paper":
-        return lambda dim, seed: DenMethod(name, dim, DenHyperParams.paper(seed=seed))
+        return lambda dim, seed: DenMethod(name, dim, DenHyperParams.paper(seed=seed, **over))
     if name == "replay-mlp":
         return lambda dim, seed: MlpMethod(name, dim, MlpConfig(), seed, replay="quota")
     if name == "finetune":
@@ -561,11 +652,21 @@ def _factory(
         return lambda dim, seed: NcmMethod(name)
     if name == "slda":
         return lambda dim, seed: SldaMethod(dim, name)
+    if name == "lda-shrunk":
+        return lambda dim, seed: SldaMethod(dim, name, LDA_SHRINKAGE, relative=True)
+    if name == "ranpac":
+        return lambda dim, seed: RanpacMethod(dim, seed, RANPAC_CONFIG, name)
     if name == "knn":
         return lambda dim, seed: NearestNeighbourMethod(name, "stacked")
     if name == "orthographicnet":
         return lambda dim, seed: NearestNeighbourMethod(name, "per-view-max")
     raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+
+
+LDA_SHRINKAGE = 0.1
+"""``lda-shrunk``: ``Sigma + a * trace(Sigma) / d * I``, ``a`` chosen on validation rows
+(docs/evaluation/ablation.md)."""
+RANPAC_CONFIG = RanpacConfig()
 
 
 ORTHOGRAPHICNET_INPUT: FeatureKind = "per-view-max"

@@ -69,6 +69,30 @@ def test_learn_expands_when_validation_accuracy_is_below_tau() -> None:
     assert report.params == head.param_count()
 
 
+def test_old_h2_units_never_read_new_h1_units_in_later_tasks() -> None:
+    """The W2 mask outlives the expansion: selective retraining and a second expansion in
+    later tasks leave ``w2[:old_h2, new_h1:]`` exactly zero (those weights would change the old
+    units' outputs)."""
+    train, _ = clusters(seed=4)
+    head = DenHead(DIM, small(tau=1.01, prune_eps=0.0))
+    head.learn({"c0": train["c0"], "c1": train["c1"]})
+    store = InMemoryRehearsal({"c0": train["c0"], "c1": train["c1"]})
+    h1, h2 = head.hidden_sizes
+    head.learn({"c2": train["c2"]}, store)  # expands by 5 + 5
+    store.add("c2", train["c2"])
+    head.hparams = small(tau=0.0)  # later tasks retrain selectively and never expand
+    for c in (3, 4):
+        head.learn({f"c{c}": train[f"c{c}"]}, store)
+        store.add(f"c{c}", train[f"c{c}"])
+        assert torch.count_nonzero(head.w2[:h2, h1:]) == 0
+        assert not head.w2_mask[:h2, h1:].any()
+    head.hparams = small(tau=1.01, prune_eps=0.0)  # a second expansion
+    head.learn({"c5": train["c5"]}, store)
+    assert head.hidden_sizes == [h1 + 10, h2 + 10]
+    assert torch.count_nonzero(head.w2[: h2 + 5, h1 + 5 :]) == 0
+    assert torch.count_nonzero(head.w2[:h2, h1:]) == 0
+
+
 def test_expansion_trains_the_new_units_and_keeps_what_it_trained() -> None:
     """A mutant that throws away the dynamic-expansion phase's training (new units left at their
     random initial weights) must fail: every new unit's weights moved from where expand put

@@ -33,6 +33,9 @@ def test_rehearsal_quota_is_algorithm_1() -> None:
     assert rehearsal_quota(100, ["a", "b"], rho=20) == {"a": 50, "b": 50}
     assert rehearsal_quota(100, ["a", "b"], rho=20, cap=30) == {"a": 30, "b": 30}
     assert rehearsal_quota(5, [], rho=20) == {}
+    # n_new / (t - 1) rounds up: 101 new rows over 2 old categories is 51 each, not 50.
+    assert rehearsal_quota(101, ["a", "b"], rho=20) == {"a": 51, "b": 51}
+    assert rehearsal_quota(7, ["a", "b", "c"], rho=1) == {"a": 3, "b": 3, "c": 3}
     store = InMemoryRehearsal({"a": np.arange(40, dtype=np.float32).reshape(20, 2)})
     s1 = store.sample({"a": 5, "missing": 3}, seed=1)
     assert list(s1) == ["a"] and s1["a"].shape == (5, 2)
