@@ -60,12 +60,28 @@ components:
         name:
           title: Name
           type: string
+        note:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: what a not_learned category's admin can do
+          title: Note
         output_index:
           anyOf:
           - type: integer
           - type: 'null'
           description: output unit in the active head
           title: Output Index
+        state:
+          anyOf:
+          - enum:
+            - learned
+            - pending
+            - not_learned
+            type: string
+          - type: 'null'
+          description: 'learned, pending or not_learned (null: no training example)'
+          title: State
       required:
       - name
       - example_count
@@ -443,6 +459,30 @@ components:
       required:
       - jobs
       title: JobList
+      type: object
+    LearnAccepted:
+      description: A category's stored examples were queued to be learned into the next version.
+      properties:
+        category:
+          title: Category
+          type: string
+        examples_queued:
+          description: training examples the next version learns
+          title: Examples Queued
+          type: integer
+        job:
+          anyOf:
+          - $ref: '#/components/schemas/Job'
+          - type: 'null'
+          description: the finished job, with ?wait=true
+        job_id:
+          title: Job Id
+          type: string
+      required:
+      - category
+      - examples_queued
+      - job_id
+      title: LearnAccepted
       type: object
     Learning:
       description: The learning side of readiness; it never makes ``/readyz`` fail (recognize still works).
@@ -1658,6 +1698,110 @@ paths:
       security:
       - HTTPBearer: []
       summary: A category's stored examples, newest first, with links to their views
+      tags:
+      - lifecycle
+  /v1/categories/{name}/learn:
+    post:
+      description: 'A category whose examples only versions that are not active learned (its ``state``
+        is
+
+        ``not_learned``) is learned into the next version, gated as a teach is.'
+      operationId: learnCategory
+      parameters:
+      - in: path
+        name: name
+        required: true
+        schema:
+          maxLength: 64
+          minLength: 1
+          title: Name
+          type: string
+      - description: block until the learning job has finished
+        in: query
+        name: wait
+        required: false
+        schema:
+          default: false
+          description: block until the learning job has finished
+          title: Wait
+          type: boolean
+      responses:
+        '200':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LearnAccepted'
+          description: learned (?wait=true)
+        '202':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LearnAccepted'
+          description: Successful Response
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: malformed body (cannot be parsed as its Content-Type)
+        '401':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing or unknown API key
+        '403':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: the key's role is too low
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: no such category
+        '409':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: already learned, or no example to learn
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: body or image too large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported Content-Type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid input (with the reason)
+        '429':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: too many failed key checks from this address, or the key is over its rate (DEN3D_RATE_LIMIT_PER_KEY);
+            Retry-After
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: database unavailable or busy (Retry-After)
+      security:
+      - HTTPBearer: []
+      summary: 'Learn a category the active version lacks (admin): after a rollback'
       tags:
       - lifecycle
   /v1/categories/{name}/merge:

@@ -199,9 +199,11 @@ class Catalog:
 
     # ------------------------------------------------------------------ categories
     def categories(self, output_index: Mapping[str, int] | None = None) -> list[Category]:
-        """Every category with its example count; ``output_index``: the active head's units."""
+        """Every category with its example count and learning state; ``output_index``: the
+        active head's units."""
         index = output_index or {}
         with self.sessions() as session:
+            states = example_repository.learning_states(session)
             return [
                 Category(
                     name=c.name,
@@ -209,6 +211,7 @@ class Catalog:
                     first_taught_at=c.first_taught_at,
                     created_at=c.created_at,
                     output_index=index.get(c.name),
+                    **_learning_state(index.get(c.name), states.get(c.name)),
                 )
                 for c in category_repository.list_with_counts(session)
             ]
@@ -284,6 +287,26 @@ class Catalog:
                 views_png=rec.views_png,
                 views_media_type=media_type_of(bytes(rec.views_png or b"")),
             )
+
+
+def _learning_state(
+    output_index: int | None, state: example_repository.LearningState | None
+) -> dict[str, Any]:
+    """``state`` and ``note`` of a category (see :data:`service.schemas.CategoryState`)."""
+    if output_index is not None:
+        return {"state": "learned", "note": None}
+    if state is None:
+        return {"state": None, "note": None}
+    if state.pending:
+        return {"state": "pending", "note": None}
+    return {
+        "state": "not_learned",
+        "note": (
+            f"learned by v{state.last_learned_version}, which is not active (a rollback): the "
+            "next version leaves it out. Learn it again: POST /v1/categories/{name}/learn "
+            "(den3d categories learn NAME), or forget it: DELETE /v1/categories/{name}"
+        ),
+    }
 
 
 def activate_version(

@@ -44,6 +44,13 @@ def change_record(row: CategoryChange) -> Change:
     return Change.model_validate(row, from_attributes=True)
 
 
+@dataclass(frozen=True)
+class LearnResult:
+    category: str
+    examples_queued: int
+    job_id: str
+
+
 def _replay(row: CategoryChange) -> ChangeResult:
     return ChangeResult(change_record(row), row.job_id, replayed=True)
 
@@ -263,6 +270,27 @@ class ChangeDesk:
         assert change is not None
         fault_point("change.committed")
         return ChangeResult(change, change.job_id, replayed=False)
+
+    def learn(self, name: str) -> LearnResult:
+        """Queue a category the active version lacks (its examples were learned only by
+        versions that are no longer active, after a rollback) to be learned into the next
+        version, gated as any teach. Idempotent: asked again, it joins the queued job."""
+        name = normalise_label(name)
+        with self.sessions.begin() as session:
+            category = self._live(session, name)
+            if category is None:
+                raise NotFound(f"category {name!r} not found")
+            active = model_repository.get_active(session)
+            if active is not None:
+                row = model_repository.get_version(session, active.version, with_head=False)
+                if name in row.categories:
+                    raise Conflict(f"{name!r} is already learned by the active v{active.version}")
+            example_repository.requeue_for_learning(session, category.id)
+            state = example_repository.learning_states(session).get(name)
+            if state is None or not state.pending:
+                raise Conflict(f"{name!r} holds no training example to learn: teach it")
+            job_id = self._enqueue(session)
+        return LearnResult(name, state.pending, job_id)
 
     def forget_teach(self, teach_id: str, *, by: str, purge: bool) -> ChangeResult:
         """Forget every example one teach (or correct) request stored: one change, one new

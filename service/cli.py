@@ -505,6 +505,13 @@ def _run_client_command(
         return 2
     if dump_json and args.json and hasattr(result, "model_dump_json"):
         print(result.model_dump_json(indent=2))
+    elif (
+        dump_json
+        and args.json
+        and dataclasses.is_dataclass(result)
+        and not isinstance(result, type)
+    ):
+        print(json.dumps(dataclasses.asdict(result), indent=2, default=str))  # the light client's
     else:
         show(result)
     return 0
@@ -668,8 +675,10 @@ def cmd_categories(args: argparse.Namespace) -> int:
                 out = "-" if c.output_index is None else c.output_index
                 print(
                     f"{c.name}  examples={c.example_count} output={out} "
-                    f"first_taught={c.first_taught_at}"
+                    f"state={c.state or '-'} first_taught={c.first_taught_at}"
                 )
+                if c.note:
+                    print(f"  {c.note}")
 
         from service.schemas import CategoryList
 
@@ -687,6 +696,22 @@ def cmd_categories(args: argparse.Namespace) -> int:
         return _usage(f"den3d categories {action}: {problem}")
     if action == "examples":
         return _list_examples(args)
+    if action == "learn":
+
+        def show_learn(r: Any) -> None:
+            queued = f"{r.examples_queued} example{'s' * (r.examples_queued != 1)}"
+            print(f"{r.category!r}: {queued} queued to be learned into the next version")
+            job = r.job
+            if job is None:
+                print(f"  learning job {r.job_id} queued (--wait blocks until it ends)")
+            elif job.status == "succeeded" and job.result_version is not None:
+                print(f"  job {job.id} succeeded: model v{job.result_version}")
+            else:
+                print(f"  job {job.id} {job.status}: {job.error or job.message or ''}".rstrip())
+
+        return _run_client_command(
+            args, lambda c: c.learn_category(args.name, wait=args.wait), show_learn
+        )
 
     def change(c: Any) -> Any:
         if action == "forget":
@@ -820,6 +845,13 @@ def _add_change_parsers(sub: Any) -> None:
     c = cs.add_parser("merge", help="merge a category into another (a new version)")
     c.add_argument("name", help="the category that goes away")
     c.add_argument("into", help="the category that takes its examples")
+    c.add_argument("--wait", action="store_true", help="block until the learning job ends")
+    _add_client_arguments(c)
+    c = cs.add_parser(
+        "learn",
+        help="learn a category the active version lacks (state not_learned, after a rollback)",
+    )
+    c.add_argument("name", help="the category")
     c.add_argument("--wait", action="store_true", help="block until the learning job ends")
     _add_client_arguments(c)
     c = cs.add_parser("examples", help="a category's stored examples")

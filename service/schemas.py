@@ -378,12 +378,32 @@ class ModelList(BaseModel):
     versions: list[ModelVersion]
 
 
+#: Where a category stands with the active version: ``learned`` (it has an output unit),
+#: ``pending`` (examples waiting for a learn job, or for a second category), ``not_learned``
+#: (its examples were learned only by versions that are not active, after a rollback: the next
+#: version leaves it out unless asked to learn it, ``POST /v1/categories/{name}/learn``).
+CategoryState = Literal["learned", "pending", "not_learned"]
+
+
 class Category(BaseModel):
     name: str
     example_count: int
     first_taught_at: datetime | None
     created_at: datetime
     output_index: int | None = Field(None, description="output unit in the active head")
+    state: CategoryState | None = Field(
+        None, description="learned, pending or not_learned (null: no training example)"
+    )
+    note: str | None = Field(None, description="what a not_learned category's admin can do")
+
+
+class LearnAccepted(BaseModel):
+    """A category's stored examples were queued to be learned into the next version."""
+
+    category: str
+    examples_queued: int = Field(..., description="training examples the next version learns")
+    job_id: str
+    job: Job | None = Field(None, description="the finished job, with ?wait=true")
 
 
 class JobList(BaseModel):

@@ -487,6 +487,45 @@ def ids_by_teach(session: Session, teach_id: str, *, live_only: bool = True) -> 
     return sorted(session.scalars(query.where(_LIVE) if live_only else query))
 
 
+@dataclass(frozen=True, slots=True)
+class LearningState:
+    """Where a category's live training examples stand with learning."""
+
+    pending: int  # not learned by any version yet: the next learn job takes them
+    last_learned_version: int | None  # the newest version that learned one of them
+
+
+def learning_states(session: Session) -> dict[str, LearningState]:
+    """Per live category name: its pending training examples and the newest version that
+    learned any (categories without a live training example are absent)."""
+    pending = func.count(case((Example.learned_version.is_(None), Example.id)))
+    rows = session.execute(
+        select(Category.name, pending, func.max(Example.learned_version))
+        .join(Example, Example.category_id == Category.id)
+        .where(Category.deleted_at.is_(None), _LIVE, Example.split == Split.TRAIN.value)
+        .group_by(Category.name)
+    ).all()
+    return {name: LearningState(int(n), last) for name, n, last in rows}
+
+
+def requeue_for_learning(session: Session, category_id: int) -> int:
+    """Mark a category's live training examples as not learned yet, so the next learn job
+    learns them into a new version (a category the active version lacks after a rollback).
+    Returns how many were learned before."""
+    result = session.execute(
+        update(Example)
+        .where(
+            Example.category_id == category_id,
+            _LIVE,
+            Example.split == Split.TRAIN.value,
+            Example.learned_version.is_not(None),
+        )
+        .values(learned_version=None, job_id=None)
+        .execution_options(synchronize_session=False)
+    )
+    return rowcount(result)
+
+
 def live_count(session: Session, category_id: int) -> int:
     """Live examples of a category, any split and feature identity."""
     return int(

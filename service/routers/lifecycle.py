@@ -24,6 +24,7 @@ from service.schemas import (
     ChangeAccepted,
     ChangeList,
     ExampleList,
+    LearnAccepted,
     MergeIn,
     Problem,
     RenameIn,
@@ -126,6 +127,39 @@ async def merge_category(
     by = requested_by(request, role)
     into = validate_label(body.into)  # as the path's name: 422, never a database error
     return await _answer(service, lambda: service.changes.merge(name, into, by=by), wait)
+
+
+@router.post(
+    "/categories/{name:path}/learn",
+    operation_id="learnCategory",
+    status_code=202,
+    response_model=LearnAccepted,
+    responses={
+        **ERRORS,
+        404: {"model": Problem, "description": "no such category"},
+        409: {"model": Problem, "description": "already learned, or no example to learn"},
+        200: {"model": LearnAccepted, "description": "learned (?wait=true)"},
+    },
+    summary="Learn a category the active version lacks (admin): after a rollback",
+)
+async def learn_category(
+    service: ServiceDep, _role: AdminRole, name: NamePath, wait: Wait = False
+) -> Response:
+    """A category whose examples only versions that are not active learned (its ``state`` is
+    ``not_learned``) is learned into the next version, gated as a teach is."""
+    result = await run_in_threadpool(service.changes.learn, name)
+    job = None
+    if wait:
+        job = await await_job(service, result.job_id, service.settings.teach_wait_timeout_s)
+    body = LearnAccepted(
+        category=result.category,
+        examples_queued=result.examples_queued,
+        job_id=result.job_id,
+        job=job,
+    )
+    done = job is not None and job.status in ("succeeded", "failed")
+    headers = {"Location": f"/v1/jobs/{result.job_id}"}
+    return JSONResponse(body.model_dump(mode="json"), 200 if done else 202, headers=headers)
 
 
 @router.get(

@@ -36,6 +36,7 @@ from den3d_client.results import (
     HealthT,
     Job,
     JobT,
+    LearnAccepted,
     ModelDetailT,
     ModelList,
     ModelListT,
@@ -175,6 +176,10 @@ class _Transport(
         if delay is None:
             raise _problem(outcome)
         return delay
+
+
+def _learn_accepted(data: Any) -> LearnAccepted:
+    return decode(LearnAccepted, data)
 
 
 def _done(req: routes.ApiRequest, response: httpx.Response) -> bool:
@@ -329,6 +334,11 @@ class SyncClient(
         """Merge category ``name`` into ``into`` (its examples become ``into``'s)."""
         req = routes.merge_category(name, into, wait, idempotency_key)
         return _one(self._send(req), self.results.change_accepted)
+
+    def learn_category(self, name: str, *, wait: bool = False) -> LearnAccepted:
+        """Learn a category the active version lacks (its ``state`` is ``not_learned``, after a
+        rollback) into the next version (admin)."""
+        return _one(self._send(routes.learn_category(name, wait)), _learn_accepted)
 
     def category_examples(self, name: str, *, limit: int = 50, offset: int = 0) -> ExampleListT:
         """A category's stored examples (``views_url``: their views' PNG montage)."""
@@ -562,6 +572,9 @@ class AsyncClient(
     ) -> ChangeAcceptedT:
         req = routes.merge_category(name, into, wait, idempotency_key)
         return _one(await self._send(req), self.results.change_accepted)
+
+    async def learn_category(self, name: str, *, wait: bool = False) -> LearnAccepted:
+        return _one(await self._send(routes.learn_category(name, wait)), _learn_accepted)
 
     async def category_examples(
         self, name: str, *, limit: int = 50, offset: int = 0

@@ -108,6 +108,18 @@ class TeachAccepted:
 
 
 @dataclass(frozen=True, kw_only=True)
+class LearnAccepted:
+    """A category the active version lacks was queued to be learned into the next version.
+
+    Both clients (this package's and ``service.client``) answer with this dataclass."""
+
+    category: str
+    examples_queued: int
+    job_id: str
+    job: Job | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
 class RecentRecognition:
     id: str
     label: str
@@ -208,6 +220,8 @@ class Category:
     first_taught_at: datetime | None
     created_at: datetime
     output_index: int | None = None
+    state: str | None = None  # learned | pending | not_learned
+    note: str | None = None  # what to do about a not_learned category
 
 
 @dataclass(frozen=True, kw_only=True)

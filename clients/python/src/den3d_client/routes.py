@@ -208,6 +208,11 @@ def merge_category(name: str, into: str, wait: bool, key: str | None) -> ApiRequ
     return change("POST", path, wait=wait, json={"into": into}, key=key)
 
 
+def learn_category(name: str, wait: bool) -> ApiRequest:
+    path = f"/v1/categories/{segment(name, 'category name')}/learn"
+    return ApiRequest("POST", path, params={"wait": "true"} if wait else {}, waits=wait)
+
+
 def category_examples(name: str, count: int, offset: int) -> ApiRequest:
     return get(f"/v1/categories/{segment(name, 'category name')}/examples", limit(count, offset))
 
