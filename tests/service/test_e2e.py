@@ -243,7 +243,8 @@ def test_a_store_of_the_stacked_release_upgrades_while_it_answers(tmp_path: Path
     states: list[str | None] = []
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as client:
-            deadline = time.monotonic() + 240
+            started = time.monotonic()
+            deadline, took = started + 240, float("nan")
             while time.monotonic() < deadline:
                 ready = client.get("/readyz")
                 assert ready.status_code == 200, ready.text
@@ -256,6 +257,7 @@ def test_a_store_of_the_stacked_release_upgrades_while_it_answers(tmp_path: Path
                     assert r.status_code == 200, r.text
                     answers.append((label, r.json()["label"], r.json()["model_version"]))
                 if answers[-1][2] != 2 and states[-1] is None:
+                    took = time.monotonic() - started
                     break
                 time.sleep(0.2)
             models = client.get("/v1/models", headers=READ).json()
@@ -270,4 +272,7 @@ def test_a_store_of_the_stacked_release_upgrades_while_it_answers(tmp_path: Path
     assert models["active_version"] == 3 and new["decision"] == "promoted", new
     assert [v["version"] for v in models["versions"]] == [3, 2, 1]
     seen = {s: states.count(s) for s in dict.fromkeys(states)}
-    print(f"upgrade: {versions.count(2)} answers by version 2, then version 3; /readyz {seen}")
+    print(
+        f"upgrade: {versions.count(2)} answers by version 2, then version 3 after {took:.1f} s "
+        f"(from ready); /readyz {seen}"
+    )

@@ -195,6 +195,8 @@ def test_newest_of_identity_above_a_version(session_factory: sessionmaker[Sessio
         found = model_repository.newest_of_identity(session, "new", above=old)
         assert found is not None and found.version == newer
         assert model_repository.newest_of_identity(session, "new", above=newer) is None
+        assert model_repository.version_identity(session, other) == "other"
+        assert model_repository.version_identity(session, other + 1) is None
         assert model_repository.newest_of_identity(session, "old", above=old) is None
         last = model_repository.newest_of_identity(session, "other", above=new)
         assert last is not None and last.version == other
