@@ -211,6 +211,12 @@ class DenHyperParams:
           every step made the phase grow with the categories: 0.11 s at 10, 0.47 s at 100),
           and Adam's fused kernel takes about a fifth off a task; learning is then flat
           (issue 18), chosen on validation rows (docs/evaluation/ablation.md).
+        * ``analytic='ridge'``, ``ridge_lambda=0.3``, ``analytic_weight=4``: the served score
+          adds exact streaming ridge regression on the features to the network's; screened
+          on validation rows of synthetic40 and one-triplet COIL-100 (3 orders each,
+          docs/evaluation/ablation.md): the ridge term alone reached 92.5 % and 99.67 %, the
+          network alone 91.3 % and 99.1 %, and smaller weights let the network pull the sum
+          below the term alone.
         * hidden 256/128 starts at 384 units instead of 1,280; the rehearsal cap bounds the
           replayed set; normalised inputs make one learning rate fit every backbone; cosine
           outputs with imprinted new weights remove the bias towards the newest category.
@@ -235,6 +241,8 @@ class DenHyperParams:
             "output_skip_rows": "targets",
             "adam": "fused",
             "analytic": "ridge",
+            "ridge_lambda": 0.3,
+            "analytic_weight": 4.0,
         }
         base.update(overrides)
         return cls(**base)

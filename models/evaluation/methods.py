@@ -45,6 +45,7 @@ import torch
 import torch.nn.functional as F
 
 from models.den import DenHead, DenHyperParams
+from models.den.analytic import RidgeTerm
 from models.den.head import ScorePart
 from models.evaluation.features import FeatureKind
 from models.rehearsal import InMemoryRehearsal, rehearsal_quota
@@ -150,6 +151,40 @@ class DenMethod:
         """The head's numbers and every row of its rehearsal store (what it keeps to learn)."""
         rows = sum(self.store.counts().values())
         return self.head.param_count() + rows * self.head.feature_dim
+
+
+class AnalyticMethod:
+    """``den-no-hidden``: ``den``'s analytic term alone. The term's statistics do not depend on
+    the network (it learns beside them, :mod:`models.den.analytic`), so they are kept here
+    without learning one: the same scores as ``DenHead.logits(x, "analytic")`` of ``den``."""
+
+    feature_kind: FeatureKind = "stacked"
+
+    def __init__(self, name: str, feature_dim: int, hparams: DenHyperParams) -> None:
+        self.name = name
+        self.ridge = RidgeTerm(feature_dim, 0, hparams.ridge_lambda)
+        self.categories: list[str] = []
+
+    def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
+        fresh = sorted(c for c in new if c not in self.categories)
+        self.ridge.add_categories(len(fresh))
+        self.categories += fresh
+        for c in sorted(new):
+            x = torch.as_tensor(np.asarray(new[c], np.float32))
+            self.ridge.add(x, torch.full((len(x),), self.categories.index(c), dtype=torch.long))
+        return TaskInfo()
+
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        return self.ridge.scores(torch.as_tensor(np.asarray(x, np.float32))).numpy()
+
+    def predict(self, x: np.ndarray) -> list[str]:
+        return [self.categories[i] for i in self.logits(x).argmax(1)]
+
+    def hidden_units(self) -> list[int] | None:
+        return None
+
+    def param_count(self) -> int:
+        return self.ridge.param_count()
 
 
 # ----------------------------------------------------------------------------- MLP baselines
@@ -513,8 +548,9 @@ class RanpacConfig:
 
     projection: int = 2048
     """Random ReLU features; RanPAC's 10,000 costs a 10,000^2 Gram matrix and its inverse."""
-    lam: float = 10.0
-    """Ridge coefficient on the Gram matrix of the projected unit-length features."""
+    lam: float = 100.0
+    """Ridge coefficient on the Gram matrix of the projected unit-length features (0.1 to
+    1,000 screened; 100 best on synthetic40)."""
 
 
 class RanpacMethod:
@@ -630,9 +666,7 @@ def _factory(
         never = {**over, "tau": 0.0}
         return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **never))
     if name == "den-no-hidden":
-        return lambda dim, seed: DenMethod(
-            name, dim, DenHyperParams.fast(seed=seed, **over), part="analytic"
-        )
+        return lambda dim, seed: AnalyticMethod(name, dim, DenHyperParams.fast(seed=seed, **over))
     if name == "den-no-analytic":
         none = {**over, "analytic": "none"}
         return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **none))
@@ -665,7 +699,7 @@ def _factory(
 
 LDA_SHRINKAGE = 0.1
 """``lda-shrunk``: ``Sigma + a * trace(Sigma) / d * I``, ``a`` chosen on validation rows
-(docs/evaluation/ablation.md)."""
+(docs/evaluation/ablation.md; 0.01 to 0.1 tie on synthetic40, the largest is kept)."""
 RANPAC_CONFIG = RanpacConfig()
 
 
