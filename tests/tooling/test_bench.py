@@ -46,7 +46,8 @@ def test_write_json_creates_the_folder(tmp_path: Path) -> None:
 
 def test_bench_has_every_target() -> None:
     parser = build_parser()
-    for target in ("service", "recognize", "learn", "scale", "backbone", "batch", "overload"):
+    targets = ("service", "recognize", "learn", "scale", "backbone", "batch", "overload", "costs")
+    for target in targets:
         args = parser.parse_args([target])
         assert callable(args.func)
     args = parser.parse_args(["recognize", "--clients", "1,4,8", "--compare"])
@@ -334,6 +335,40 @@ def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) ->
     assert overload["capacity_per_s"] > 0 and overload["errors"] == 0
     assert overload["accepted"] + overload["refused"] > 0
     assert overload["examples_stored"] == overload["taught_during_overload"]
+
+
+def test_bench_costs_runs_end_to_end_with_small_probes(tmp_path: Path) -> None:
+    """Each probe on a real server, scaled down: slow bodies hold no slot, a bomb is refused,
+    random methods add no metric series."""
+    out = tmp_path / "costs.json"
+    args = build_parser().parse_args(
+        [
+            "costs",
+            "--connections",
+            "4",
+            "--slow-body-wait-s",
+            "20",
+            "--bomb-side",
+            "2000",
+            "--bomb-items",
+            "2",
+            "--method-requests",
+            "20",
+            "--method-bytes",
+            "500",
+            "--out",
+            str(out),
+        ]
+    )
+    assert args.func(args) == 0
+    costs = json.loads(out.read_text())
+    assert costs["slow_body"]["seconds_to_a_200"] < 20
+    assert costs["bomb"]["single"]["status"] == 422
+    assert costs["bomb"]["batch"]["item_errors"] == 2
+    assert costs["bomb"]["views_png"]["recognize_status"] == 200
+    assert len(costs["bomb"]["views_png"]["seconds"]) == 3
+    metrics = costs["metrics"]
+    assert metrics["metrics_bytes_after"] < metrics["metrics_bytes_before"] + 20 * 1000
 
 
 def test_bench_args_namespace_is_plain() -> None:
