@@ -227,9 +227,9 @@ def test_a_trickled_body_is_closed_after_the_body_timeout(server: ApiProcess) ->
     healthz_ok(server)
 
 
-def _recognize_head(media: bytes = b"application/json") -> bytes:
+def _recognize_head(media: bytes = b"application/json", path: bytes = b"/v1/recognize") -> bytes:
     return (
-        b"POST /v1/recognize HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+        b"POST " + path + b" HTTP/1.1\r\nHost: 127.0.0.1\r\n"
         b"Authorization: Bearer " + READ_KEY.encode() + b"\r\n"
         b"Content-Type: " + media + b"\r\nContent-Length: 1000\r\n\r\n"
     )
@@ -246,26 +246,41 @@ def test_a_stalled_body_is_closed_after_the_idle_timeout(server: ApiProcess) -> 
 
 
 def test_bodies_on_their_way_hold_no_recognition_slot(server: ApiProcess) -> None:
-    """MAX_IN_FLIGHT + 2 recognize bodies announced and not sent: a whole recognize sent then
-    is not refused as overloaded (no head is learned here, so it is answered 409 'no model')."""
+    """MAX_IN_FLIGHT + 2 recognize bodies (views and clouds) announced and not sent: a whole
+    recognize sent then is not refused as overloaded (no head is learned here, so it is
+    answered 409 'no model')."""
     socks = []
+    auth = {"Authorization": f"Bearer {READ_KEY}"}
     try:
-        for _ in range(MAX_IN_FLIGHT + 2):
+        for i in range(MAX_IN_FLIGHT + 2):
             sock = socket.create_connection(("127.0.0.1", server.port), timeout=5)
-            sock.sendall(_recognize_head(b"multipart/form-data; boundary=x") + b"-")
+            if i % 2:
+                head = _recognize_head(b"application/octet-stream", b"/v1/recognize/cloud")
+            else:
+                head = _recognize_head(b"multipart/form-data; boundary=x")
+            sock.sendall(head + b"-")
             socks.append(sock)
         time.sleep(0.2)  # every one of them routed and waiting for its body
-        r = httpx.post(
-            f"{server.url}/v1/recognize",
-            files=multipart(synthetic_triplet(1)),
-            headers={"Authorization": f"Bearer {READ_KEY}"},
-            timeout=10,
-        )
+        answers = [
+            httpx.post(
+                f"{server.url}/v1/recognize",
+                files=multipart(synthetic_triplet(1)),
+                headers=auth,
+                timeout=10,
+            ),
+            httpx.post(
+                f"{server.url}/v1/recognize/cloud",
+                json={"points": [[i * 0.01, (i % 7) * 0.02, (i % 5) * 0.03] for i in range(64)]},
+                headers=auth,
+                timeout=10,
+            ),
+        ]
     finally:
         for sock in socks:
             sock.close()
-    assert "overloaded" not in r.text, r.text
-    assert r.status_code == 409 and "no categories learned yet" in r.json()["detail"], r.text
+    for r in answers:
+        assert "overloaded" not in r.text, r.text
+        assert r.status_code == 409 and "no categories learned yet" in r.json()["detail"], r.text
 
 
 def test_a_body_left_unread_by_a_401_is_not_drained(server: ApiProcess) -> None:
