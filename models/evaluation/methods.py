@@ -517,7 +517,8 @@ class SldaMethod:
             self.means[c] = (m_old * n_old + x.sum(0)) / (n_old + k)
             self.counts[c] = n_old + k
         if self.relative:  # Sigma + a * trace(Sigma) / d * I (``lda-shrunk``)
-            ridge = self.shrinkage * float(np.trace(self.cov)) / self.dim
+            # No within-class scatter yet (one row per category): a Euclidean class-mean rule.
+            ridge = max(self.shrinkage * float(np.trace(self.cov)) / self.dim, 1e-8)
             precision = np.linalg.inv(self.cov + ridge * np.eye(self.dim))
         else:
             precision = np.linalg.inv(
