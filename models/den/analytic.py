@@ -38,6 +38,7 @@ class RidgeTerm:
         self.sums = torch.zeros((n_categories, dim))
         self.counts = torch.zeros(n_categories)
         self._solved: tuple[tuple[int, int, float], torch.Tensor] | None = None
+        """The factor of :meth:`_factor` and the statistics' state it was computed for."""
 
     @property
     def num_categories(self) -> int:
@@ -98,20 +99,22 @@ class RidgeTerm:
         return term
 
     # ------------------------------------------------------------------ scores
-    def _projection(self) -> torch.Tensor:
-        """``(G + lambda I)^-1``, cached until the statistics change."""
-        key = (self.gram._version, id(self.gram), self.lam)
+    def _factor(self) -> torch.Tensor:
+        """The Cholesky factor of ``G + lambda I`` (float64), cached until the statistics
+        change: one ``dim^3 / 3`` factorisation per head state, whatever the categories."""
+        key = (id(self.gram), self.gram._version, self.lam)
         if self._solved is not None and self._solved[0] == key:
             return self._solved[1]
         a = self.gram.double() + self.lam * torch.eye(self.dim, dtype=torch.float64)
-        inverse = torch.cholesky_inverse(torch.linalg.cholesky(a)).float()
-        self._solved = (key, inverse)
-        return inverse
+        factor = torch.linalg.cholesky(a)
+        self._solved = (key, factor)
+        return factor
 
     def scores(self, x: torch.Tensor) -> torch.Tensor:
         """Ridge scores (n x categories) of feature rows ``x`` (any scale)."""
-        z = F.normalize(x, dim=1, eps=_EPS)
-        return (z @ self._projection()) @ self.sums.T
+        z = F.normalize(x.double(), dim=1, eps=_EPS)
+        solved = torch.cholesky_solve(z.T, self._factor())  # (G + lambda I)^-1 z^T
+        return (solved.T @ self.sums.double().T).float()
 
     # ------------------------------------------------------------------ bytes
     def tensors(self) -> dict[str, torch.Tensor]:
