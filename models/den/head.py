@@ -439,7 +439,7 @@ class DenHead:
         self.bo = torch.cat([self.bo, torch.zeros(n)])
         self.wx = torch.cat([self.wx, torch.zeros((n, self.wx.shape[1]))], dim=0)
 
-    # ------------------------------------------------------------------ undo (issue 12)
+    # ------------------------------------------------------------------ undo
     def rename_category(self, old: str, new: str) -> None:
         """Give an output unit a new label; weights unchanged (a rename is exact)."""
         if old not in self.categories:

@@ -45,7 +45,7 @@ class DenHyperParams:
     nearest the task's new class means, the confusable ones, and ``K/2`` drawn at random): only
     those are replayed and only their output rows train, the hidden layers are shared and
     written back, and every other category keeps its output rows bitwise. A task's cost then
-    stops growing with the categories (issue 13: 1,000 categories). Not in the paper."""
+    stops growing with the categories (toward 1,000 categories). Not in the paper."""
     batch_size: int = 5
     """Mini-batch size (reference code)."""
     max_epochs: int = 50
@@ -114,10 +114,10 @@ class DenHyperParams:
     output-layer phase every row or the same rows (``output_skip_rows``)."""
     output_skip_rows: OutputSkipRows = "all"
     """With ``input_skip`` in cosine mode, which skip rows the output-layer phase (Eq. 2)
-    trains: 'all' (every category's, as selective retraining did before session 16), or
+    trains: 'all' (every category's, as the first heads of this preset did), or
     'targets' (only the task's new and refined categories'; the other rows' cosines are fixed
     for the phase, as in selective retraining), so the phase's cost does not grow with every
-    category learned (issue 18: learning stays flat). Not in the paper."""
+    category learned (learning stays flat). Not in the paper."""
     adam: AdamKernel = "foreach"
     """PyTorch's Adam update: 'foreach' (the multi-tensor loop) or 'fused' (one pass per
     tensor; the same update rounded differently, about 20 % less time per task on a 2-core
@@ -206,11 +206,11 @@ class DenHyperParams:
         * ``lam=0.01``: the reference drift coefficient (0.7 on a sum of squares over every
           selected weight) froze the sub-network; without any drift, 100 steps on a small task
           overfit.
-        * ``output_skip_rows='targets'`` and ``adam='fused'`` (session 16): the output-layer
+        * ``output_skip_rows='targets'`` and ``adam='fused'``: the output-layer
           phase trains the skip rows of the task's categories only (every row trained at
           every step made the phase grow with the categories: 0.11 s at 10, 0.47 s at 100),
           and Adam's fused kernel takes about a fifth off a task; learning is then flat
-          (issue 18), chosen on validation rows (docs/evaluation/ablation.md).
+          chosen on validation rows (docs/evaluation/ablation.md).
         * ``analytic='ridge'``, ``ridge_lambda=0.3``, ``analytic_weight=4``: the served score
           adds exact streaming ridge regression on the features to the network's; screened
           on validation rows of synthetic40 and one-triplet COIL-100 (3 orders each,
@@ -290,12 +290,11 @@ _LATER_FIELDS: dict[str, Any] = {
     "ridge_lambda": 1.0,
     "analytic_weight": 1.0,
 }
-"""Fields added after head format v1 (issue 18), with the default an older head reads as."""
+"""Fields added after the first heads of format v1, with the default an older head reads as."""
 
 PROCEDURE_FIELDS = ("output_skip_rows", "adam")
 """Fields that change how fast a head learns, not what it is or what it may learn: the
-validation runs behind them found no accuracy difference (docs/evaluation/ablation.md,
-session 16), so :meth:`DenHyperParams.following` lets a stored head of the same preset take
+validation runs behind them found no accuracy difference (docs/evaluation/ablation.md), so :meth:`DenHyperParams.following` lets a stored head of the same preset take
 today's values."""
 
 

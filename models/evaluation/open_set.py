@@ -1,4 +1,4 @@
-"""Open-set evaluation: does a version notice the objects it was never taught? (issue 11)
+"""Open-set evaluation: does a version notice the objects it was never taught?
 
 ``den3d evaluate --open-set`` runs the usual protocol (:mod:`models.evaluation.protocol`) and,
 after every task that leaves some category of the order untaught, an :class:`OpenSetProbe`:
