@@ -294,8 +294,8 @@ _LATER_FIELDS: dict[str, Any] = {
 
 PROCEDURE_FIELDS = ("output_skip_rows", "adam")
 """Fields that change how fast a head learns, not what it is or what it may learn: the
-validation runs behind them found no accuracy difference (docs/evaluation/ablation.md), so :meth:`DenHyperParams.following` lets a stored head of the same preset take
-today's values."""
+validation runs behind them found no accuracy difference (docs/evaluation/ablation.md), so
+:meth:`DenHyperParams.following` lets a stored head of the same preset take today's values."""
 
 
 ANALYTIC_FIELDS = ("analytic", "ridge_lambda", "analytic_weight")
