@@ -7,7 +7,8 @@ alone, the ridge term alone and their sums over the grid. Reads no test split.
 
     .venv/bin/python docs/evaluation/tuning/analytic_screen.py synthetic 0,1,2
     .venv/bin/python docs/evaluation/tuning/analytic_screen.py coil-100-1 0,1,2
-    .venv/bin/python docs/evaluation/tuning/analytic_screen.py synthetic 0,1,2 '{"input_skip": false}'
+    .venv/bin/python docs/evaluation/tuning/analytic_screen.py synthetic 0,1,2 \
+        '{"input_skip": false}'
 
 The optional third argument is a JSON object of ``den`` hyper-parameter overrides.
 """
