@@ -1,5 +1,6 @@
 """``den3d`` command line: serve, worker, models, jobs, reembed, evaluate, and the HTTP client
-commands recognize, teach, correct, categories, examples, changes, recognitions.
+commands recognize, teach, correct, categories, examples, changes, recognitions; backup and
+restore (service/backup.py).
 
 Every command first says on stderr which deployment it touches: the server URL or the database
 URL (password masked), and where that came from (an option, an environment variable or the
@@ -22,6 +23,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
+from service.backup import add_commands as add_backup_commands
 from service.settings import Settings, SettingsError, load_settings
 from service.supervisor import WorkerSupervisor, restart_policy
 
@@ -1052,6 +1054,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.set_defaults(func=cmd_correct)
 
     _add_change_parsers(sub)
+    add_backup_commands(sub)
     _add_tools(sub)
     return p
 
