@@ -1,7 +1,9 @@
-"""Every command block README.md tells a user to run is run, against a real ``den3d serve``.
+"""Every command block README.md and the pages of ``docs/`` tell a user to run is run, against
+a real ``den3d serve``.
 
-The ```` ```sh ```` and ```` ```python ```` blocks run in README order (as a reader follows it)
-in the repository root, with ``.venv/bin`` first on ``PATH`` (the README's "activated venv"),
+The ```` ```sh ```` and ```` ```python ```` blocks run in order, README first and then the
+pages of ``docs/`` by name (each page in its own order, as a reader follows it), in the
+repository root, with ``.venv/bin`` first on ``PATH`` (the README's "activated venv"),
 against one ``den3d serve`` with its own worker, no keys (open on loopback, as ``make serve``)
 and a fresh SQLite database; ``localhost:8000`` / ``127.0.0.1:8000`` become its port. A block
 preceded by ``<!-- readme-test: skip (why) -->`` is not run; the reason must be given. In
@@ -25,6 +27,8 @@ from tests.faults.processes import ApiProcess, serving
 
 ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
+#: README, then every page of docs/ (not the generated reports in its folders).
+PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
 VENV_BIN = Path(sys.executable).parent
 RUN_LANGUAGES = ("sh", "python")
 SKIP_MARKER = re.compile(r"^<!-- readme-test: skip \((?P<why>[^)]+)\) -->$")
@@ -39,6 +43,7 @@ curl() { command curl --fail-with-body --max-time 120 "$@"; echo; }
 
 @dataclass(frozen=True)
 class Block:
+    page: str  # the file, relative to the repository root
     line: int  # of the opening fence, 1-based
     language: str
     code: str
@@ -46,10 +51,10 @@ class Block:
 
     @property
     def name(self) -> str:
-        return f"README.md:{self.line}:{self.language}"
+        return f"{self.page}:{self.line}:{self.language}"
 
 
-def readme_blocks(text: str) -> list[Block]:
+def readme_blocks(text: str, page: str = "README.md") -> list[Block]:
     """The fenced blocks of ``text`` with their language and skip marker."""
     blocks: list[Block] = []
     lines = text.splitlines()
@@ -65,6 +70,7 @@ def readme_blocks(text: str) -> list[Block]:
         marker = SKIP_MARKER.match(before)
         blocks.append(
             Block(
+                page,
                 start + 1,
                 fence.group(1),
                 "\n".join(lines[start + 1 : end]) + "\n",
@@ -75,24 +81,37 @@ def readme_blocks(text: str) -> list[Block]:
     return blocks
 
 
-BLOCKS = readme_blocks(README.read_text(encoding="utf-8"))
+BLOCKS = [
+    block
+    for page in PAGES
+    for block in readme_blocks(page.read_text(encoding="utf-8"), str(page.relative_to(ROOT)))
+]
 RUNNABLE = [b for b in BLOCKS if b.language in RUN_LANGUAGES and b.skip is None]
 
 
-def test_every_command_block_runs_or_says_why_not() -> None:
-    text = README.read_text(encoding="utf-8")
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_command_block_runs_or_says_why_not(page: Path) -> None:
+    name = str(page.relative_to(ROOT))
+    text = page.read_text(encoding="utf-8")
     markers = [n for n, line in enumerate(text.splitlines(), 1) if SKIP_MARKER.match(line)]
-    skipped = [b for b in BLOCKS if b.skip is not None]
+    blocks = [b for b in BLOCKS if b.page == name]
+    skipped = [b for b in blocks if b.skip is not None]
     # Every marker sits right before a block (none left dangling after an edit), and only
     # command blocks are marked (output blocks never run anyway).
     assert len(markers) == len(skipped)
     assert all(b.language in RUN_LANGUAGES and b.skip for b in skipped)
-    # Besides commands: output ("text") and diagrams ("mermaid", drawn by the Markdown viewer).
-    shown = (*RUN_LANGUAGES, "text", "mermaid")
-    assert all(b.language in shown for b in BLOCKS), [
-        b.name for b in BLOCKS if b.language not in shown
+    # Besides commands: output ("text", or no language) and diagrams ("mermaid", drawn by the
+    # Markdown viewer).
+    shown = (*RUN_LANGUAGES, "text", "mermaid", "")
+    assert all(b.language in shown for b in blocks), [
+        b.name for b in blocks if b.language not in shown
     ]
-    assert len(RUNNABLE) >= 6, [b.name for b in RUNNABLE]
+
+
+def test_the_readme_tour_runs() -> None:
+    readme = [b for b in RUNNABLE if b.page == "README.md"]
+    assert len(readme) >= 5, [b.name for b in readme]
+    assert len(RUNNABLE) >= 10, [b.name for b in RUNNABLE]
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +146,7 @@ def block_env(server: ApiProcess) -> dict[str, str]:
 @pytest.mark.parametrize("block", RUNNABLE, ids=lambda b: b.name)
 def test_readme_block(block: Block, server: ApiProcess) -> None:
     code = re.sub(r"(localhost|127\.0\.0\.1):8000", f"127.0.0.1:{server.port}", block.code)
-    assert ":8000" not in code, "a README block names port 8000 in a form this test misses"
+    assert ":8000" not in code, f"{block.name} names port 8000 in a form this test misses"
     if block.language == "sh":
         cmd = ["bash", "-c", SHELL_PRELUDE + code]
     else:
