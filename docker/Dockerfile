@@ -2,9 +2,8 @@
 #
 #   docker build -f docker/Dockerfile -t den3d .        # from the repository root
 #
-# CPU-only: the backbone runs on CPU and the wheels stay small. No Docker engine was available
-# where this file was written, so it has not been built; tests/docker/ checks what can be
-# checked without one (see README, "Reliability and fault tolerance").
+# CPU-only: the backbone runs on CPU and the wheels stay small. tests/docker/ checks what can
+# be checked without a Docker engine (see docs/operations.md, "Docker").
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \

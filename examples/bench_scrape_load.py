@@ -1,4 +1,4 @@
-"""What looping ``/metrics`` scrapers cost recognize and ``/readyz`` (issue 17), A/B in one run.
+"""What looping ``/metrics`` scrapers cost recognize and ``/readyz``, A/B in one run.
 
 For each source tree given (``--tree name=DIR``; the current checkout by default) it starts a
 real ``den3d serve`` from that tree on loopback (temporary SQLite, its own worker, one torch

@@ -10,21 +10,20 @@ Weights are only ever read from local files (nothing is downloaded at run time),
 :attr:`Backbone.identity` so that a head trained on one backbone is never silently used with
 features from another.
 
-Speed (2-core CPU VM, EfficientNet-Lite0 at 128 px, 2 torch threads, medians): one triplet
-14.5 ms in NCHW, 9.0 ms in channels_last; 8.1 vs 5.4 ms per triplet at batch 32. MobileNetV2
-and VGG16 gain 1.2-1.3x too, hence ``channels_last=True`` by default. When the cores are busy
-with other work (load ~6), 2 intra-op threads were 4-40x slower than 1 (OpenMP spin-waiting),
-while ``num_threads=1`` still gave 9-10 ms per triplet.
+Speed: channels_last is about 1.5x faster than NCHW on CPU for these networks, hence
+``channels_last=True`` by default. On busy cores several intra-op threads can be many times
+slower than one (OpenMP spin-waiting), so ``num_threads=1`` is the safe choice there.
+``den3d bench backbone`` measures a machine (docs/benchmarks.md).
 
 Runtimes (:data:`RUNTIMES`): the same frozen network can run as plain eager torch, eager in
 channels_last (the library default), a frozen TorchScript trace, ``torch.compile``, or an ONNX
 Runtime session exported at build time from the loaded torch module (no files downloaded or
-shipped), in float32 or int8, or that same export compiled by OpenVINO, in float32 or (on CPUs
-with AMX / AVX-512 BF16) bfloat16. ``den3d bench backbone`` compares them (latency and top-1
-agreement with eager); the table is in the README. Float32 runtimes agree with eager to ~1e-5
-and keep the identity; int8 and bfloat16 runtimes compute different features, so their name goes
-into the identity. OpenVINO's runtime sends nothing anywhere (its telemetry lives in the ``ovc``
-model converter, which den3d does not use).
+shipped), in float32 or int8, or that same export compiled by OpenVINO, in float32 or (on CPUs with
+AMX / AVX-512 BF16) bfloat16. ``den3d bench backbone`` compares them (latency and top-1 agreement
+with eager); the table is in docs/benchmarks.md. Float32 runtimes agree with eager to ~1e-5 and keep
+the identity; int8 and bfloat16 runtimes compute different features, so their name goes into the
+identity. OpenVINO's runtime sends nothing anywhere (its telemetry lives in the ``ovc`` model
+converter, which den3d does not use).
 
 View fusion (:mod:`models.fusion`): a backbone is built for one fusion, named in its identity.
 :meth:`Backbone.embed` is the raw network on (N, 3, S, S) inputs; :meth:`Backbone.embed_fused`
@@ -305,7 +304,8 @@ def resolve_runtime(runtime: str | None) -> str | None:
     """``runtime``, with "auto" resolved for this machine (anything else is returned as is).
 
     "auto" is "openvino-bf16" where OpenVINO is installed and the CPU computes bfloat16 (AMX or
-    AVX-512 BF16; about twice as fast as float32 for three views per triplet, README), and
+    AVX-512 BF16; about twice as fast as float32 for three views per triplet,
+    docs/benchmarks.md), and
     "onnxruntime" (float32) elsewhere. The two compute different features (different
     identities), so a fleet whose machines differ must name one runtime for all of them.
     """
@@ -355,8 +355,8 @@ def int8_reduce_range(kernels: str) -> bool:
     """Whether static int8 quantises its weights to 7 bits (ONNX Runtime's ``reduce_range``)
     on CPUs of this :func:`cpu_int8_kernels` class: on "avx2", where a pair of uint8 x int8
     products is summed in saturating 16 bits, 7-bit weights keep every pair sum in range
-    (255 x 64 x 2 < 32768). Measured on an AVX2-only AMD EPYC (`docs/bench/int8_weight_range.py`,
-    session 13): the lowest cosine of a COIL-100 test triplet's features to fp32 rose from
+    (255 x 64 x 2 < 32768). Measured on an AVX2-only CPU (`docs/bench/int8_weight_range.py`):
+    the lowest cosine of a COIL-100 test triplet's features to fp32 rose from
     0.80 with 8-bit weights to 0.94. VNNI and other classes sum exactly and keep 8 bits."""
     return kernels == "avx2"
 
@@ -668,7 +668,7 @@ def _calibration_views(image_size: int, fusion: ViewFusion) -> torch.Tensor:
     feeds the network: deterministic, nothing downloaded, no user data. Calibrated on them
     instead of uniform random views, per-view int8 features of COIL-100's test viewpoints came
     within a lowest cosine of 0.977 of float32's instead of 0.916, as close as when calibrated
-    on COIL-100's training views (docs/evaluation/ablation.md, session 12).
+    on COIL-100's training views (docs/evaluation/ablation.md).
     """
     from models.evaluation.synthetic import FAMILIES, instance_points
     from models.views import ViewTriplet
@@ -897,10 +897,10 @@ def _runtime_identity(runtime: str | None, calibration: torch.Tensor | None = No
 
     Static int8 computes another function for other calibration views and on another kind of
     integer kernel, so its suffix names both: the default views (``calibration=shapes-v1``;
-    until session 12 it was calibrated on random views under the bare runtime name, and a store
-    of those must not meet these) or a digest of the caller's own, and ``kernels=``
-    :func:`cpu_int8_kernels`, with ``weights=int7`` where :func:`int8_reduce_range` (until
-    session 13 an "avx2" store held 8-bit weights' features under the bare kernel name).
+    a store of features calibrated on random views under the bare runtime name must not meet
+    these) or a digest of the caller's own, and ``kernels=``
+    :func:`cpu_int8_kernels`, with ``weights=int7`` where :func:`int8_reduce_range` (an
+    "avx2" store of 8-bit weights' features carries the bare kernel name).
     """
     if runtime is None or not RUNTIMES[runtime].changes_features:
         return ""

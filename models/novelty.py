@@ -1,4 +1,4 @@
-"""Novelty: does a recognition show an object the head was never taught? (issue 11)
+"""Novelty: does a recognition show an object the head was never taught?
 
 The head's softmax cannot say so: over the taught categories its probabilities sum to one, so
 with two or three categories an unseen object still gets a confident label. Distances in the
@@ -46,7 +46,7 @@ CALIBRATION_RULES: tuple[str, ...] = ("split", "leave-one-out")
 FORMAT = "den3d-novelty-1"
 #: How a version stores its banked rows. Unit-length rows in float16 move a cosine by about
 #: 1e-5 (docs/bench/novelty_fp16.py measures it), and halve the bank: at 1,000 categories it was
-#: 20.7 of a version's 27.8 MB, written, hashed and read again on every version (issue 13).
+#: 20.7 of a version's 27.8 MB, written, hashed and read again on every version.
 #: Blobs of float32 banks read as before.
 BANK_DTYPE = np.float16
 #: Fewest leave-one-out scores a threshold is computed from; below it the fallback is used.

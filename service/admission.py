@@ -1,4 +1,4 @@
-"""Load shedding for recognize (issue 13): a bounded number of recognitions in flight per API
+"""Load shedding for recognize: a bounded number of recognitions in flight per API
 process, and optionally a latency budget; the next one is refused at once with 503 and
 ``Retry-After`` instead of queueing.
 

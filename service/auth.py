@@ -55,7 +55,7 @@ class FailureLimiter:
     """At most ``per_minute`` failed key checks per client address in a fixed one-minute window.
 
     In memory and per process: it slows online guessing against one replica; a fleet behind a
-    proxy should rate-limit there too (README, Security review). The table holds at most
+    proxy should rate-limit there too (docs/security.md). The table holds at most
     ``max_clients`` addresses, ordered by when their window started, so every failure costs
     O(1) whatever the table's size: windows that ended are dropped from the front, and when
     the table is full of live windows the oldest one goes (an attacker with more addresses

@@ -8,7 +8,7 @@ its own rows. A CNN forward pass over 8 triplets costs far less than 8 single pa
 
 A request that finds the batcher idle (nothing queued, no batch running) runs its backbone call
 inline, in its own thread: a lone client pays no hand-over to the batching thread and back (two
-condition wake-ups each way, ~5 % of the API process's CPU in the issue-14 profile). Requests that
+condition wake-ups each way, ~5 % of the API process's CPU in a profile). Requests that
 arrive while such a call (or a batch) runs queue for the batching thread, which starts when it
 ends; under steady concurrency the batching thread runs batch after batch, as before. (Letting
 callers lead batches in turn, with no batching thread, was measured too: it lost 5-15 % of the

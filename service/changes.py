@@ -1,4 +1,4 @@
-"""Undo as new versions: forget a category or an example, rename, merge (issue 12).
+"""Undo as new versions: forget a category or an example, rename, merge.
 
 Each request is one transaction: the examples and categories change, a row of the change log
 records what was asked and by whom, and a learn job is queued. The worker then applies every

@@ -260,7 +260,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     settings = _settings(database_url=args.database_url)
     _logging(settings.log_level)
     if settings.worker_nice and hasattr(os, "nice"):
-        os.nice(settings.worker_nice)  # recognize first on shared cores (issue 7)
+        os.nice(settings.worker_nice)  # recognize gets the CPU first
     torch.set_num_threads(1)  # leave the other cores to the API process
     from service import tracing
 
@@ -625,7 +625,7 @@ def cmd_correct(args: argparse.Namespace) -> int:
     return _run_client_command(args, call, _show_taught)
 
 
-# ------------------------------------------------ changes of what den3d knows (issue 12)
+# ---------------------------------------------------------- changes of what den3d knows
 def _change_text(change: Any) -> str:
     """One line saying what a change does."""
     if change.kind == "forget_category":
@@ -824,7 +824,7 @@ def cmd_recognitions(args: argparse.Namespace) -> int:
 
 
 def _add_change_parsers(sub: Any) -> None:
-    """categories / examples / changes / recognitions: the HTTP routes of issue 12."""
+    """categories / examples / changes / recognitions: the routes that edit what den3d knows."""
     cat = sub.add_parser(
         "categories",
         help="list categories; forget, rename or merge one (admin); list its stored examples",

@@ -11,7 +11,7 @@ from service.core import Den3dService
 
 async def get_service(request: Request) -> Den3dService:
     """The app's service. ``async``: FastAPI runs a plain ``def`` dependency in the threadpool,
-    which cost every request a round trip to a worker thread and back (issue 14)."""
+    which would cost every request a round trip to a worker thread and back."""
     service: Den3dService = request.app.state.service
     return service
 

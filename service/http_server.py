@@ -1,4 +1,4 @@
-"""``den3d serve``'s HTTP server: uvicorn with connection-level limits (issue 17).
+"""``den3d serve``'s HTTP server: uvicorn with connection-level limits.
 
 uvicorn bounds none of what a client does before the app sees a request: httptools accepts
 headers of any size (a 100 MB header was parsed, then answered 200), a fresh connection that

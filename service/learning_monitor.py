@@ -1,11 +1,11 @@
 """The learning side as an API process sees it, read from the database by ONE background thread.
 
-``/metrics`` and ``/readyz`` must cost the serving path nothing measurable however often they
-are called (issue 17: 100 looping scrapers that each queried the database pushed recognize to a
-6.2 s median). So :class:`LearningMonitor` reads everything database-derived every
-``learning_refresh_s`` on its own thread, through a catalog on read-only sessions
-(:class:`service.catalog.Catalog`), and keeps the answer in
-memory: a scrape renders the cached registry, a probe reads the cached :class:`LearningSnapshot`.
+``/metrics`` and ``/readyz`` must cost the serving path nothing measurable however often they are
+called (100 looping scrapers that each queried the database pushed recognize to a median of seconds;
+``examples/bench_scrape_load.py`` measures it). So :class:`LearningMonitor` reads everything
+database-derived every ``learning_refresh_s`` on its own thread, through a catalog on read-only
+sessions (:class:`service.catalog.Catalog`), and keeps the answer in memory: a scrape renders the
+cached registry, a probe reads the cached :class:`LearningSnapshot`.
 
 What it reads: workers alive and busy (their heartbeats, :mod:`storage.worker_repository`),
 jobs by status, the oldest queued job, the rehearsal store size, and each newly finished learn

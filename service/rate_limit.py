@@ -1,4 +1,4 @@
-"""Per-key request rate limit (issue 13): a token bucket per API key, answered 429 + Retry-After.
+"""Per-key request rate limit: a token bucket per API key, answered 429 + Retry-After.
 
 Load shedding (:mod:`service.admission`) protects the process from everyone together; this
 protects every client from one: a robot stuck in a loop, or a fleet that shares one key, gets

@@ -1,4 +1,4 @@
-"""A request id on every response and in every log line written while serving it (issue 13).
+"""A request id on every response and in every log line written while serving it.
 
 A client (or a proxy, or the robot bridge) may send ``X-Request-ID``; a well-formed one (1-128
 of ``A-Z a-z 0-9 . _ : -``) is kept, anything else is replaced by a fresh one, so a header

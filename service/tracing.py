@@ -1,4 +1,4 @@
-"""Optional OpenTelemetry tracing (issue 13): off by default, on with ``DEN3D_OTEL_ENABLED=true``.
+"""Optional OpenTelemetry tracing: off by default, on with ``DEN3D_OTEL_ENABLED=true``.
 
 When on, an API process traces every HTTP request (``opentelemetry-instrumentation-fastapi``:
 one server span per request, W3C ``traceparent`` from the client continued, the request id as

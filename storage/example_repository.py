@@ -397,7 +397,7 @@ def update_features(
         raise NotFoundError(f"example {example_id} not found")
 
 
-# ---------------------------------------------------------------------- issue 12: undo, held out
+# ------------------------------------------------------------------------ undo, held out
 @dataclass(frozen=True, slots=True)
 class ExampleSummary:
     """An example as a category's list shows it (no blobs)."""

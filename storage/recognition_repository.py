@@ -71,7 +71,7 @@ def add_many(session: Session, rows: Sequence[NewRecognition]) -> None:
 
     The write-behind store (service/recognition_log.py) writes what queued up meanwhile in one
     transaction; one statement for all of it costs less CPU per row than ORM objects flushed
-    one at a time (0.27-0.30 vs 0.46-0.50 ms per row with 4 rows on SQLite, session 12:
+    one at a time (0.27-0.30 vs 0.46-0.50 ms per row with 4 rows on SQLite:
     ``docs/bench/recognition_insert_cost.py``).
     """
     if not rows:

@@ -49,7 +49,7 @@ from tooling.bench.common import (
 
 #: What the issue sets as acceptable: p99 during learning within this factor of idle.
 P99_TARGET_RATIO = 2.0
-#: ... and at least this share of the offered frames served, idle and while learning (issue 14).
+#: ... and at least this share of the offered frames served, idle and while learning.
 SERVED_TARGET = 0.97
 DEFAULT_OUT = "docs/bench/loadtest.json"
 

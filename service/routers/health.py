@@ -1,7 +1,7 @@
 """``/healthz``, ``/readyz``, ``/metrics``: probes and scrapers, no key (see the security review).
 
-None of them may cost the serving path anything measurable, however often they are called
-(issue 17): ``/metrics`` renders the app's registry, whose database-derived series are cached
+None of them may cost the serving path anything measurable, however often they are called:
+``/metrics`` renders the app's registry, whose database-derived series are cached
 by :class:`service.learning_monitor.LearningMonitor`; ``/readyz`` reads the same cache for its
 ``learning`` field, and its database round trip is shared: at most one is in flight per process
 and its answer is reused for :data:`DB_CHECK_REUSE_S`. Nothing here waits on the thread pool

@@ -3,7 +3,7 @@
 Every operation gets ``DEN3D_FUZZ_EXAMPLES`` generated requests (default 12: a bounded run
 inside ``make test``, derandomised so it is repeatable). The server is a real process on
 loopback with a learned head and an admin key, so the handlers behind auth are reached and
-well-formed views get real answers. The long run (see README, "Reliability")::
+well-formed views get real answers. The long run (docs/operations.md, "Fuzzing")::
 
     DEN3D_FUZZ_EXAMPLES=300 DEN3D_FUZZ_SEED=random .venv/bin/pytest -q tests/faults/test_fuzz_api.py
 

@@ -3,7 +3,7 @@
 The browser test needs Debian's chromium (/usr/bin/chromium) and the playwright package; it
 never downloads a browser. `.ci/run` installs chromium when it is missing and sets
 DEN3D_TEST_REQUIRE_BROWSER=1, so there a missing browser fails instead of skipping. Set
-DEN3D_UI_SCREENSHOT=docs/ui.png to refresh the screenshot in the README.
+DEN3D_UI_SCREENSHOT=docs/ui.png to refresh the screenshot README shows.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """``den3d bench batch``: one ``POST /v1/recognize/batch`` of N triplets against N sequential
-``POST /v1/recognize`` calls, on a real server on loopback (issue 13: N = 8 within 0.5x).
+``POST /v1/recognize`` calls, on a real server on loopback (target: N = 8 within 0.5x).
 
 Both sides send the same COIL-20 triplets as base64 JSON (the batch route takes JSON only, so
 the single calls use the JSON body too: the comparison is of the calls, not of the encodings).

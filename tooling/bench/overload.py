@@ -1,4 +1,4 @@
-"""``den3d bench overload``: recognize offered at twice the measured capacity (issue 13).
+"""``den3d bench overload``: recognize offered at twice the measured capacity.
 
 On a real server on loopback with default settings, in one run:
 

@@ -19,7 +19,7 @@ COIL-20 categories, and measures:
 * **while learning**: 1-client latency while another client keeps teaching new categories (so
   the worker is busy learning), against the idle p99.
 
-Every figure is also given as a ratio to a **yardstick measured in the same run** (issue 14):
+Every figure is also given as a ratio to a **yardstick measured in the same run**:
 the backbone alone, one *stacked* image through ONNX Runtime fp32 with ``--yardstick-threads``
 (2) threads in this process (``den3d bench backbone --runtimes onnxruntime``), median batch-1
 latency and batch-8 triplets/s, measured before the server starts, while it idles between
@@ -60,7 +60,7 @@ from tooling.bench.common import (
 
 PARTS = ("decode", "embed", "batch_queue", "head", "novelty", "store")
 COMPARE: tuple[tuple[str, dict[str, str]], ...] = (
-    # The session-2 default: recognitions stored before answering, pure-Python HTTP and loop.
+    # The former default: recognitions stored before answering, pure-Python HTTP and loop.
     (
         "store before answering, h11 + asyncio",
         {
@@ -74,7 +74,7 @@ COMPARE: tuple[tuple[str, dict[str, str]], ...] = (
 )
 CLOUD_FAMILIES = ("mug", "bottle", "chair", "table", "teapot", "torus")
 
-#: Issue 14's targets, as ratios to the same run's yardstick: (name, figure, op, bound, stretch).
+#: The targets, as ratios to the same run's yardstick: (name, figure, op, bound, stretch).
 #: ``figure`` is a key of :func:`ratios`; ``op`` "<=" or ">=".
 TARGETS: tuple[tuple[str, str, str, float, bool], ...] = (
     ("PNG p50 at 1 client <= 2.5x yardstick batch-1 latency", "p50_x", "<=", 2.5, False),
@@ -638,7 +638,7 @@ def print_results(name: str, res: dict[str, Any], yardstick: dict[str, Any]) -> 
             f"({learning['teach_jobs_meanwhile']} teach jobs meanwhile; a job was running "
             f"{100 * learning['learning_busy_fraction']:.0f} % of the phase)"
         )
-    print("\ntargets (issue 14, ratios to this run's yardstick):")
+    print("\ntargets (ratios to this run's yardstick):")
     for t in res["targets"]:
         verdict = "not measured" if t["met"] is None else ("met" if t["met"] else "MISSED")
         print(f"  {verdict:>12}  {t['target']}: {t['value']}")

@@ -1,4 +1,4 @@
-"""A model version's novelty model (issue 11): the calibrated "I don't know" of that head.
+"""A model version's novelty model: the calibrated "I don't know" of that head.
 
 Upgrades a database made by revision 0002 in place: every version is kept and keeps serving;
 versions learned before this revision have no novelty model (NULL) and answer ``known`` by the

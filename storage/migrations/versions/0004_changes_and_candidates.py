@@ -1,4 +1,4 @@
-"""Undo as new versions, and candidates gated on held-out data (issue 12).
+"""Undo as new versions, and candidates gated on held-out data.
 
 Upgrades a database made by revision 0003 in place: every version, example, category and
 recognition is kept and nothing is re-learned.

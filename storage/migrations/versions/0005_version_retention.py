@@ -1,4 +1,4 @@
-"""Version retention (issue 13): pinned versions, and versions whose weights were pruned.
+"""Version retention: pinned versions, and versions whose weights were pruned.
 
 Upgrades a database made by revision 0004 in place: every version keeps its weights, and
 nothing is pinned or pruned by the upgrade itself. From then on the worker keeps the weights

@@ -1,4 +1,4 @@
-"""Covering indexes for the learner's per-job queries (issue 13, scale).
+"""Covering indexes for the learner's per-job queries, so their cost stays flat at 1,000 categories.
 
 SQLite stores a row's columns in order, and a large blob in a chain of overflow pages. A
 query that reads a column stored *after* a blob walks that chain for every row it looks at:
