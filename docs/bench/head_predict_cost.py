@@ -1,4 +1,4 @@
-"""Issue 13 scratch probe: head predict and novelty score of one row at 100 and 1,000 categories
+"""Probe: head predict and novelty score of one row at 100 and 1,000 categories
 (random weights and banks of the service's shapes, 4 banked rows per category; 2 torch threads).
 
     .venv/bin/python docs/bench/head_predict_cost.py

@@ -1,4 +1,4 @@
-"""Scratch measurement (session 13): static int8 per-view features with 8-bit and with 7-bit
+"""Measurement: static int8 per-view features with 8-bit and with 7-bit
 (``reduce_range``) weights, on this CPU, against fp32.
 
 On x86 CPUs without VNNI ONNX Runtime's int8 convolutions sum pairs of uint8 x int8 products in
@@ -9,7 +9,7 @@ agreement of a fp32-fitted nearest-class-mean probe with fp32's answers (COIL-10
 triplet per object at angle 0, 12 test triplets per object), the top-1 of that probe and of one
 re-fitted on the variant's own features, the lowest / 1st-percentile / mean cosine of a test
 triplet's features to fp32's, and interleaved median ``embed_triplets`` latency at batch 1 and 8
-beside issue 14's yardstick (stacked fp32). The weight range chosen here is the one this CPU's
+beside the bench yardstick (stacked fp32). The weight range chosen here is the one this CPU's
 kernel class gets (``cpu_int8_kernels``); on a VNNI CPU both variants are measured all the same.
 
     .venv/bin/python docs/bench/int8_weight_range.py [REPEATS] [coil-100|coil-20]

@@ -1,4 +1,4 @@
-"""Issue 18 scratch A/B: one learning task of the ``fast`` head at N categories, with the
+"""A/B: one learning task of the ``fast`` head at N categories, with the
 output-layer phase training every skip row or only the task's (``output_skip_rows``) and Adam's
 multi-tensor or fused kernel (``adam``); one torch thread, as the worker.
 

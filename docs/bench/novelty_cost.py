@@ -3,7 +3,7 @@
 Synthetic 1280-d features, 32 stored per category; prints the calibration (fit) time the worker
 pays per learned version and the per-recognize score time, for 16 and 32 banked per category,
 and, for 16 banked, the fit with every banked row calibrated (no ``max_calibration_rows`` cap:
-the cost before session 9, quadratic in the bank). Single-threaded BLAS, as the worker runs.
+the uncapped cost, quadratic in the bank). Single-threaded BLAS, as the worker runs.
 From the repository root:
 
     OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 .venv/bin/python docs/bench/novelty_cost.py

@@ -1,4 +1,4 @@
-"""What storing a version's novelty bank in float16 changes (issue 13: the bank was 20.7 of a
+"""What storing a version's novelty bank in float16 changes (in float32 the bank was 20.7 of a
 version's 27.8 MB at 1,000 categories).
 
 Takes a den3d SQLite database (e.g. one ``den3d bench scale`` built), fits the active

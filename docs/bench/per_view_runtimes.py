@@ -1,4 +1,4 @@
-"""Scratch measurement (issue 14): which cheaper runtime is an option for per-view fusion?
+"""Measurement: which cheaper runtime is an option for per-view fusion?
 
 COIL-20 or COIL-100, ``per-view-max-colour`` (the service default), ONNX Runtime fp32 vs
 the given runtimes (default: static int8, OpenVINO fp32 and OpenVINO bfloat16), 2 threads:
@@ -8,7 +8,7 @@ test triplets near a decision boundary, so agreement is a sensitive test) applie
 runtime's test features (12 other viewpoints per object), plus the lowest cosine similarity
 of a runtime's test features to fp32's, as ``den3d bench backbone`` does for the stacked fusion;
 the accuracy of a probe re-fitted on the runtime's own features; and interleaved median latency
-of ``embed_triplets`` at batch 1 and 8, next to issue 14's yardstick (stacked fp32) measured in
+of ``embed_triplets`` at batch 1 and 8, next to the bench yardstick (stacked fp32) measured in
 the same loop.
 
 Static int8 is built twice: as ``den3d serve`` builds it (``DEN3D_BACKBONE_RUNTIME=

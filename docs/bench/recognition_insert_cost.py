@@ -1,4 +1,4 @@
-"""Scratch timing (issue 14): CPU per stored recognition, ORM rows flushed one by one
+"""Timing: CPU per stored recognition, ORM rows flushed one by one
 (``recognition_repository.add``) vs one INSERT per transaction (``add_many``), on a fresh
 SQLite database, 200 transactions of 1 and of 4 rows each (40 kB of views, 1280-d features).
 

@@ -1,4 +1,4 @@
-"""Validation-only probe of novelty calibration rules (issue 11); never reads a test split.
+"""Validation-only probe of novelty calibration rules; never reads a test split.
 
 For COIL-100, COIL-20 and synthetic40 on the service's default features (cached by ``den3d
 evaluate``): the last 25 % of every category's training rows are held back (as ``den3d evaluate

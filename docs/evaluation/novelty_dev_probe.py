@@ -1,4 +1,4 @@
-"""Dev-set probe of novelty threshold rules on COIL-20 (issue 11); tuning only, no test data.
+"""Dev-set probe of novelty threshold rules on COIL-20; tuning only, no test data.
 
 60 trials: 2-12 taught objects, 2-12 taught triplets each, taught angles either spread around
 the object or clustered 10 degrees apart; the other COIL-20 objects are the unknowns. Prints,

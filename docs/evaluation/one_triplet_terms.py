@@ -1,4 +1,4 @@
-"""Scratch check (session 17, docs/evaluation/ablation.md "Why den trails ncm with one training
+"""Scratch check (docs/evaluation/ablation.md "Why den trails ncm with one training
 triplet"): teach ``den`` (the ``fast`` preset) one-triplet COIL-100's validation split in the
 category orders of ``den3d evaluate --seed 0``, then split the final head's score
 ``s/2 * (cos(h2, w_c) + cos(x, v_c))`` into its two terms and measure each alone, beside cosine

@@ -1,4 +1,4 @@
-"""Scratch check (session 13, docs/evaluation/ablation.md "Offline: a whitened class-mean term"):
+"""Scratch check (docs/evaluation/ablation.md "Offline: a whitened class-mean term"):
 final accuracy of class-mean and LDA rules on a dataset's validation rows (the split of
 ``den3d evaluate --validation``), fp32 per-view colour features from the evaluation cache
 (embedded on a miss). Not GCA, no category orders: every rule here ends order-independent.

@@ -1,4 +1,4 @@
-"""Choose joint-lr's weight decay on validation rows only (issue 18): never reads the test split.
+"""Choose joint-lr's weight decay on validation rows only: never reads the test split.
 
 For each fusion's cached COIL-100 features (``den3d evaluate`` fills the cache), the training
 rows of every category are split as ``den3d evaluate --validation`` does (the last 25 %, i.e.

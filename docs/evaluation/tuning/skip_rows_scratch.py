@@ -1,4 +1,4 @@
-"""Scratch driver (session 17, docs/evaluation/ablation.md "Why den trails ncm with one training
+"""Scratch driver (docs/evaluation/ablation.md "Why den trails ncm with one training
 triplet"): ``den3d evaluate`` with the ``den`` head's skip rows frozen at their imprint (the
 class-mean direction of each category's first training rows) or trained at a fraction of the
 learning rate. It patches :mod:`models.den.phases` and :mod:`models.den.training` in this

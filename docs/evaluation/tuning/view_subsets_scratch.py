@@ -1,4 +1,4 @@
-"""Scratch check (session 17, docs/evaluation/ablation.md "Why den trails ncm with one training
+"""Scratch check (docs/evaluation/ablation.md "Why den trails ncm with one training
 triplet"): teach ``den`` each category's one training triplet plus rows pooled from subsets of
 its three views (max over each pair of views: ``pairs``; and each view alone:
 ``pairs+singles``; ``none``: the triplet only, as ``den3d evaluate``), then measure on the
