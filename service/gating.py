@@ -48,10 +48,10 @@ class GatePolicy:
     #: category (see :func:`look_alikes`).
     lookalike_share: float = 0.5
     #: ... each answered with at least this top probability by the active head,
-    lookalike_min_confidence: float = 0.9
+    lookalike_min_confidence: float = 0.0
     #: ... and with a novelty score at most this multiple of the novelty threshold (1: known,
     #: as recognize answers it).
-    lookalike_max_novelty: float = 0.7
+    lookalike_max_novelty: float = 1.0
     #: "known" for an active version without a novelty model: the recognize path's rule.
     rejection_threshold: float = 0.5
 
@@ -387,29 +387,32 @@ def decide(
 
 def _look_alike_reason(c: Mapping[str, Any]) -> str:
     """What a held look-alike says, and the two ways out of it."""
-    views = "this view" if c["of"] == 1 else f"these {c['of']} views"
+    one = c["of"] == 1
+    views, look, them = (
+        ("this view", "looks", "it") if one else (f"these {c['of']} views", "look", "them")
+    )
+    name, like = str(c["category"]), str(c["looks_like"])
     known = c.get("known", c["rows"])
     seen = f"{c['rows']}/{c['of']}, " + ("known" if known == c["rows"] else f"{known} known")
     if c["new"]:
         return (
-            f"{views} taught as the new category {c['category']!r} look like "
-            f"{c['looks_like']!r} to the active version ({seen}): the same object under a "
-            f"second name? Forget {c['category']!r} and teach them under {c['looks_like']!r}, "
-            "or activate this version to keep both"
+            f"{views} taught as the new category {name!r} {look} like {like!r} to the active "
+            f"version ({seen}): the same object under a second name? Forget {name!r} and teach "
+            f"{them} under {like!r}, or activate this version to keep both"
         )
+    examples = "this example" if one else "these examples"
     return (
-        f"{views} taught as {c['category']!r} look like {c['looks_like']!r} to the active "
-        f"version ({seen}): views of {c['looks_like']!r} under the wrong label? Forget these "
-        f"examples of {c['category']!r} (or teach them under {c['looks_like']!r}), or activate "
-        "this version to learn them as they were taught"
+        f"{views} taught as {name!r} {look} like {like!r} to the active version ({seen}): "
+        f"views of {like!r} under the wrong label? Forget {examples} of {name!r} (or teach "
+        f"{them} under {like!r}), or activate this version to learn {them} as taught"
     )
 
 
 def _weak_evidence(evaluation: Mapping[str, Any], policy: GatePolicy) -> list[str]:
     """Look-alikes and confusions too few to hold, said so the reason matches the evaluation."""
     notes = [
-        f"{c['rows']} of {c['of']} new views of {c['category']!r} look like "
-        f"{c['looks_like']!r} (a hold needs more than {policy.lookalike_share:.0%})"
+        f"{c['rows']} of {c['of']} new views of {str(c['category'])!r} look like "
+        f"{str(c['looks_like'])!r} (a hold needs more than {policy.lookalike_share:.0%})"
         for c in evaluation.get("look_alikes", [])
         if not c["held"]
     ]

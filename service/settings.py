@@ -131,13 +131,15 @@ class Settings(BaseSettings):
     *look like* one other category to the active version, before it learns them (the evidence
     a teach of one triplet has; service/gating.py ``look_alikes``, docs/gate.md): the same
     object under a second name, or views taught under the wrong label."""
-    promotion_lookalike_min_confidence: float = Field(0.9, ge=0.0, le=1.0)
+    promotion_lookalike_min_confidence: float = Field(0.0, ge=0.0, le=1.0)
     """A new example looks like another category only when the active head answers it with
-    at least this probability (chosen with ``den3d bench gate`` on its dev categories)."""
-    promotion_lookalike_max_novelty: float = Field(0.7, gt=0.0, le=10.0)
+    at least this probability (0: any answer; ``den3d bench gate`` found the novelty margin
+    below decides alone on its dev categories, docs/gate.md)."""
+    promotion_lookalike_max_novelty: float = Field(1.0, gt=0.0, le=10.0)
     """...and its novelty score is at most this multiple of the active version's novelty
-    threshold (1: known, as recognize answers it; a little above 1 also counts the few views
-    of a known object recognize calls unknown). Chosen with ``den3d bench gate``."""
+    threshold (1: known, as recognize answers it; lower: known by a margin, fewer new objects
+    held and fewer mislabelled views; docs/gate.md has the rates of each, measured with
+    ``den3d bench gate``)."""
     replay_categories: int = Field(128, ge=0, le=1_000_000)
     """Once the head knows more than this many categories, a learning task replays (and trains
     the output rows of) only this many old ones: half the nearest to what is taught, half at

@@ -132,7 +132,9 @@ def test_eight_views_of_an_old_category_under_a_new_name_are_held_with_what_to_d
 
 def test_one_mislabelled_view_is_evidence_enough() -> None:
     _, decision, reason = gate_teach({"toy": views(0, 1)}, {"duck": views(0, 2)})
-    assert decision == "held" and "this view taught as the new category 'toy'" in reason
+    assert decision == "held"
+    assert "this view taught as the new category 'toy' looks like 'duck'" in reason
+    assert "Forget 'toy' and teach it under 'duck'" in reason
 
 
 def test_examples_moved_from_one_old_category_to_another_are_held() -> None:
@@ -143,6 +145,7 @@ def test_examples_moved_from_one_old_category_to_another_are_held() -> None:
     assert decision == "held"
     assert "these 3 views taught as 'car' look like 'duck'" in reason
     assert "Forget these examples of 'car' (or teach them under 'duck')" in reason
+    assert reason.endswith("or activate this version to learn them as taught")
 
 
 def test_a_correction_the_taught_category_also_knows_is_not_held() -> None:

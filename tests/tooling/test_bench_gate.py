@@ -73,7 +73,7 @@ def test_mislabelled_teaches_are_held_and_new_categories_promoted_on_clear_data(
         ]
     held = next(t for t in teaches if t.kind == bench_gate.MISLABELLED[0])
     decision, reason = bench_gate.decision(held, policy)
-    assert decision == "held" and "taught as the new category 'taught-new'" in reason
+    assert decision == "held" and "taught as the new category 'new-name'" in reason
 
 
 def test_the_sweep_chooses_the_largest_smallest_margin() -> None:

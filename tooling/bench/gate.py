@@ -27,12 +27,15 @@ category).
 
 Thresholds (``DEN3D_PROMOTION_LOOKALIKE_MIN_CONFIDENCE`` and ``..._MAX_NOVELTY``) are chosen on
 the **dev** part of each dataset (COIL-100 objects 1-50, the synthetic families of even index
-in models/evaluation/synthetic.py ``FAMILIES``): the grid point with the largest smallest
-margin to the targets (>= 95 % of mislabelled teaches held, <= 5 % of new categories held)
-over both datasets and every size. The rates are reported on the disjoint **report** part
-(COIL-100 objects 51-100, the families of odd index), for the chosen thresholds and for the
-settings' defaults. Runs in a few minutes on 2 cores once features are cached (the first run
-embeds COIL-100 and 2,400 synthetic triplets, about a minute).
+in models/evaluation/synthetic.py ``FAMILIES``) over a grid: per dataset (and over both) the
+point with the largest smallest margin to the targets (>= 95 % of mislabelled teaches held,
+<= 5 % of new categories held) over every size. The settings' defaults are COIL-100's point:
+real photographs of taught objects seen again are what the service is for, and on the
+synthetic families no grid point holds more than about 90 % of the mislabelled teaches, so a
+compromise over both would only give that case away. The rates are reported on the disjoint
+**report** part (COIL-100 objects 51-100, the families of odd index) for every chosen point.
+Runs in a few minutes of CPU on 2 cores once features are cached (the first run embeds
+COIL-100 and 2,400 synthetic triplets, about a minute more).
 
     den3d bench gate --data-dir ../shared/datasets/coil-100 --out docs/bench/gate.json
 """
@@ -61,6 +64,8 @@ TARGET_HELD_MISLABELLED = 0.95
 TARGET_HELD_GENUINE = 0.05
 NOVELTY_GRID = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5)
 CONFIDENCE_GRID = (0.0, 0.3, 0.5, 0.7, 0.9)
+#: The dataset whose dev part chooses the settings' thresholds (see :func:`run`).
+REFERENCE = "coil-100"
 
 
 @dataclass(frozen=True)
@@ -105,7 +110,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="COIL-100 photographs (obj{N}__{A}.png); without them only the synthetic families",
     )
     p.add_argument("--sizes", default="1,3,8", help="triplets per teach (comma-separated)")
-    p.add_argument("--worlds", type=int, default=8, help="active versions per dataset and part")
+    p.add_argument("--worlds", type=int, default=6, help="active versions per dataset and part")
     p.add_argument("--teaches", type=int, default=4, help="teaches of each kind per world, size")
     p.add_argument("--base", type=int, default=10, help="categories the active version knows")
     p.add_argument("--base-triplets", type=int, default=10, help="triplets each was taught")
@@ -137,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("--sizes wants positive integers, e.g. 1,3,8")
     settings = Settings(database_url="sqlite://")
     load_before = list(os.getloadavg())
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     parts = load_parts(args.data_dir, settings, args.cache_dir)
     print(f"features ready in {time.perf_counter() - t0:.1f} s", flush=True)
     config = WorldConfig(
@@ -150,27 +155,36 @@ def run(args: argparse.Namespace) -> int:
     )
     dev = [t for p in parts if p.side == "dev" for t in gate_part(p, settings, config, False)]
     grid = sweep(dev, settings)
-    chosen = choose(grid)
+    per_dataset = {d: choose(grid, dataset=d) for d in sorted({t.dataset for t in dev})}
+    both = choose(grid)
+    # Real photographs of the objects a robot was taught, seen again, are the case the service
+    # is for; on the synthetic families no grid point holds more than about 90 % of the
+    # mislabelled teaches (docs/gate.md), so a compromise over both only gives that case away.
+    chosen = per_dataset.get(REFERENCE, both)
     print(
-        f"chosen on dev: min confidence {chosen['min_confidence']}, max novelty "
-        f"{chosen['max_novelty']} (smallest margin to the targets {chosen['margin']:+.3f})",
+        f"chosen on the dev part of {REFERENCE if REFERENCE in per_dataset else 'every dataset'}: "
+        f"min confidence {chosen['min_confidence']}, max novelty {chosen['max_novelty']} "
+        f"(smallest margin to the targets {chosen['margin']:+.3f})",
         flush=True,
     )
-    per_dataset = {d: choose(grid, dataset=d) for d in sorted({t.dataset for t in dev})}
     learn = not args.no_learn
-    # The candidates do not depend on the look-alike thresholds: learned once, decided per policy.
-    held_out = [
-        t for p in parts if p.side == "report" for t in gate_part(p, settings, config, learn)
-    ]
     policies = {"chosen": chosen_policy(settings, chosen)}
     if default_policy(settings) != policies["chosen"]:
         policies["defaults"] = default_policy(settings)
+    policies["chosen on every dataset"] = chosen_policy(settings, both)
     for name, point in per_dataset.items():
-        policies[f"chosen for {name}"] = chosen_policy(settings, point)
+        policies[f"chosen on {name}"] = chosen_policy(settings, point)
+    # The candidates do not depend on the look-alike thresholds: learned once (where some
+    # policy needs them), decided per policy.
+    held_out = [
+        t
+        for p in parts
+        if p.side == "report"
+        for t in gate_part(p, settings, config, learn, list(policies.values()))
+    ]
     report: dict[str, Any] = {}
     for name, policy in policies.items():
-        only = name.removeprefix("chosen for ") if name.startswith("chosen for ") else None
-        teaches = [t for t in held_out if only is None or t.dataset == only]
+        teaches = held_out
         report[name] = {
             "thresholds": _policy_json(policy),
             "rates": rates(teaches, policy, learned=learn),
@@ -188,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
             "load_average_after": list(os.getloadavg()),
         },
         "seconds": round(time.perf_counter() - t0, 1),
+        # This process's CPU seconds: the wall time depends on what else the machine runs.
+        "cpu_seconds": round(time.process_time() - cpu0, 1),
         "protocol": {
             "worlds": config.worlds,
             "base_categories": config.base,
@@ -201,11 +217,13 @@ def run(args: argparse.Namespace) -> int:
         },
         "targets": {"mislabelled_held": TARGET_HELD_MISLABELLED, "new_held": TARGET_HELD_GENUINE},
         "chosen": chosen,
+        "chosen_on": REFERENCE if REFERENCE in per_dataset else "every dataset",
+        "chosen_on_every_dataset": both,
         "chosen_per_dataset": per_dataset,
         "report": report,
         "dev_grid": grid,
     }
-    print(f"{result['seconds']:.0f} s in all")
+    print(f"{result['seconds']:.0f} s in all ({result['cpu_seconds']:.0f} s of CPU)")
     write_json(args.out or None, result)
     return 0
 
@@ -293,8 +311,16 @@ def _unit(x: np.ndarray) -> np.ndarray:
     return np.asarray(x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12))
 
 
-def gate_part(part: Part, settings: Any, config: WorldConfig, learn: bool) -> Iterator[Teach]:
-    """Every teach of every world of ``part``, gated under ``settings``."""
+def gate_part(
+    part: Part,
+    settings: Any,
+    config: WorldConfig,
+    learn: bool,
+    policies: Sequence[Any] = (),
+) -> Iterator[Teach]:
+    """Every teach of every world of ``part``, gated under ``settings``. With ``learn``, a
+    teach's candidate is learned and scored on the held-out rows, unless every one of
+    ``policies`` holds it before learning already (the candidate cannot change that)."""
     from models.den import DenHead
     from models.novelty import NoveltyModel, NoveltyParams
     from models.rehearsal import InMemoryRehearsal
@@ -312,7 +338,8 @@ def gate_part(part: Part, settings: Any, config: WorldConfig, learn: bool) -> It
     for world in range(config.worlds):
         rng = np.random.default_rng([config.seed, salt, world])
         cats = part.categories
-        base = sorted(rng.choice(cats, size=min(config.base, len(cats) - 2), replace=False))
+        chosen = rng.choice(cats, size=min(config.base, len(cats) - 2), replace=False)
+        base = sorted(str(c) for c in chosen)
         rest = [c for c in cats if c not in base]
         taught = {c: part.taught[c][: config.base_triplets] for c in base}
         split = {c: _split(x, settings.holdout_every) for c, x in taught.items()}
@@ -333,7 +360,8 @@ def gate_part(part: Part, settings: Any, config: WorldConfig, learn: bool) -> It
                 seen = rows if new else t_rows
                 recognized = recognize_new(active, novelty, {name: seen})
                 teach = Teach(part.dataset, part.side, kind, size, recognized)
-                if learn and len(t_rows):
+                needed = not policies or not all(held_before_learning(teach, p) for p in policies)
+                if learn and needed and len(t_rows):
                     candidate = active.clone()
                     candidate.learn(
                         {name: t_rows}, InMemoryRehearsal(train), seed=settings.learn_seed + 1
@@ -364,7 +392,7 @@ def _teaches(
         return rows[np.sort(rng.choice(len(rows), size=min(size, len(rows)), replace=False))]
 
     for x in rng.choice(base, size=config.teaches, replace=config.teaches > len(base)):
-        yield MISLABELLED[0], "taught-new", pick(part.again[x])
+        yield MISLABELLED[0], "new-name", pick(part.again[x])
         y = rng.choice([b for b in base if b != x])
         yield MISLABELLED[1], str(y), pick(part.again[x])
     for z in rng.choice(rest, size=config.teaches, replace=config.teaches > len(rest)):
@@ -373,7 +401,7 @@ def _teaches(
         yield GENUINE[1], str(z), pick(part.fresh[z])
     if part.instances:
         for x in rng.choice(base, size=config.teaches, replace=config.teaches > len(base)):
-            yield UNJUDGED[0], "taught-new", pick(part.instances[x])
+            yield UNJUDGED[0], "new-name", pick(part.instances[x])
 
 
 # ----------------------------------------------------------------------------- policies
@@ -434,8 +462,13 @@ def decision(teach: Teach, policy: Any) -> tuple[str, str]:
     decides it (the look-alikes of its before-learning answers, then the held-out rules)."""
     from service.gating import decide, look_alikes
 
-    assert teach.evaluation is not None
-    ev = {**teach.evaluation, "look_alikes": look_alikes(teach.recognized, policy)}
+    found = look_alikes(teach.recognized, policy)
+    if teach.evaluation is None:  # not learned: held before learning (gate_part's policies)
+        verdict = decide({"look_alikes": found}, policy, first=False, admin_change=False)
+        if verdict[0] != "held":
+            raise ValueError("a teach gate_part did not learn is decided by its look-alikes")
+        return verdict
+    ev = {**teach.evaluation, "look_alikes": found}
     return decide(ev, policy, first=False, admin_change=False)
 
 
@@ -520,8 +553,6 @@ def _examples(teaches: Sequence[Teach], policy: Any) -> dict[str, str]:
     """One reason per dataset, kind, size and decision, as the gate writes it (for the docs)."""
     out: dict[str, str] = {}
     for t in teaches:
-        if t.evaluation is None:
-            continue
         verdict, reason = decision(t, policy)
         out.setdefault(f"{t.dataset}, {t.kind}, {t.size} triplets: {verdict}", reason)
     return out
