@@ -100,9 +100,8 @@ def test_every_command_block_runs_or_says_why_not(page: Path) -> None:
     # command blocks are marked (output blocks never run anyway).
     assert len(markers) == len(skipped)
     assert all(b.language in RUN_LANGUAGES and b.skip for b in skipped)
-    # Besides commands: output ("text", or no language) and diagrams ("mermaid", drawn by the
-    # Markdown viewer).
-    shown = (*RUN_LANGUAGES, "text", "mermaid", "")
+    # Besides commands: output ("text") and diagrams ("mermaid", drawn by the Markdown viewer).
+    shown = (*RUN_LANGUAGES, "text", "mermaid")
     assert all(b.language in shown for b in blocks), [
         b.name for b in blocks if b.language not in shown
     ]
@@ -164,6 +163,5 @@ def test_readme_block(block: Block, server: ApiProcess) -> None:
         f"{block.name} failed ({done.returncode}):\n{code}\n--- stdout ---\n{done.stdout[-3000:]}"
         f"\n--- stderr ---\n{done.stderr[-3000:]}\n{server.tail(3000)}"
     )
-    assert sorted(p.name for p in ROOT.iterdir()) == top_level, (
-        f"{block.name} left files in the repository root"
-    )
+    left = sorted(set(p.name for p in ROOT.iterdir()) - set(top_level))
+    assert left == [], f"{block.name} left {left} in the repository root"
