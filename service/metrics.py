@@ -128,8 +128,8 @@ class MetricsMiddleware:
     """Counts and times every HTTP request by route template, method and status.
 
     A plain ASGI middleware: Starlette's ``BaseHTTPMiddleware`` (``@app.middleware("http")``)
-    runs the rest of the app in a separate task with memory streams between them, which cost
-    ~1.5 ms of a 2-core machine's CPU on every recognize request.
+    runs the rest of the app in a separate task with memory streams between them, which costs
+    CPU on every recognize request.
     """
 
     def __init__(self, app: ASGIApp) -> None:

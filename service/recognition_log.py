@@ -3,8 +3,8 @@
 Every recognition is kept (features, the views, label, confidence, version) so a client can
 ``correct`` it by id later. The views are the client's encoded originals as they came when they
 are small (service/kept_views.py: nothing to encode), else a PNG montage of the preprocessed
-views. Encoding a montage and one INSERT transaction cost ~3 ms, a fifth of a recognize request
-on a 2-core machine, and the robot does not need them before its answer. So the request only
+views. Encoding a montage and one INSERT transaction are a sizeable share of a recognize request's
+time, and the robot does not need them before its answer. So the request only
 queues the row (with the UUID it returns) and a single writer thread stores whatever is queued
 in one transaction: under load many rows per commit.
 
