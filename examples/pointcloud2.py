@@ -37,10 +37,16 @@ AXES = ("x", "y", "z")
 
 
 class PointFieldLike(Protocol):
-    name: str
-    offset: int
-    datatype: int
-    count: int
+    """A ``sensor_msgs/PointField`` as the decoder reads it (ROS 1, ROS 2 or :class:`Field`)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def offset(self) -> int: ...
+    @property
+    def datatype(self) -> int: ...
+    @property
+    def count(self) -> int: ...
 
 
 @dataclass(frozen=True)

@@ -181,6 +181,7 @@ class BridgeCore:
                 self.publish_ask(
                     {
                         "seq": seq,
+                        "frame_id": frame_id,
                         "question": QUESTION,
                         "guess": answer["label"],
                         "recognition_id": answer["recognition_id"],

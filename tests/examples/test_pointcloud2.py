@@ -31,7 +31,8 @@ XYZ = [Field(a, 4 * i, FLOAT32) for i, a in enumerate("xyz")]
 
 
 def _structured(points: np.ndarray, layout: dict[str, Any], itemsize: int) -> bytes:
-    arr = np.zeros(len(points), dtype=np.dtype({**layout, "itemsize": itemsize}))
+    spec: Any = {**layout, "itemsize": itemsize}
+    arr = np.zeros(len(points), dtype=np.dtype(spec))
     for i, axis in enumerate("xyz"):
         arr[axis] = points[:, i]
     if "intensity" in layout["names"]:
@@ -101,7 +102,12 @@ def test_an_organized_cloud_with_row_padding_and_no_returns() -> None:
         rows.append(_structured(grid[r], layout, step) + b"\xab" * 12)
     data = b"".join(rows)[:-12]  # the last row's padding may be missing
     fields = [Field(a, 4 * i, FLOAT32) for i, a in enumerate("xyz")]
-    kw = {"width": width, "height": height, "point_step": step, "row_step": row_step}
+    kw: dict[str, Any] = {
+        "width": width,
+        "height": height,
+        "point_step": step,
+        "row_step": row_step,
+    }
     out = decode_xyz(fields, data, is_bigendian=False, **kw)
     flat = grid.reshape(-1, 3)
     valid = np.isfinite(flat).all(axis=1)
@@ -138,7 +144,7 @@ def test_an_empty_cloud_is_zero_points() -> None:
 def test_a_layout_the_data_does_not_hold_is_refused_with_the_reason(
     fields: list[Field], data: bytes, kw: dict[str, int], message: str
 ) -> None:
-    args = {"width": 1, "height": 1, "point_step": 12, "row_step": 12, **kw}
+    args: dict[str, Any] = {"width": 1, "height": 1, "point_step": 12, "row_step": 12, **kw}
     with pytest.raises(CloudLayoutError, match=message):
         decode_xyz(fields, data, is_bigendian=False, **args)
 
@@ -165,7 +171,7 @@ def test_a_message_object_with_ros2_s_array_data() -> None:
 
 def _ros() -> Any:
     try:
-        import sensor_msgs.point_cloud2  # type: ignore[import-not-found]
+        import sensor_msgs.point_cloud2
     except ModuleNotFoundError:
         if SYSTEM_ROS_PYTHON not in sys.path:
             sys.path.append(SYSTEM_ROS_PYTHON)
@@ -182,7 +188,7 @@ def _ros() -> Any:
 def test_a_cloud_built_by_ros_s_own_create_cloud() -> None:
     sensor_msgs = _ros()
     from sensor_msgs.msg import PointField
-    from std_msgs.msg import Header  # type: ignore[import-not-found]
+    from std_msgs.msg import Header
 
     fields = [
         PointField("x", 0, PointField.FLOAT32, 1),
