@@ -7,7 +7,7 @@ as a robot builds one: ``--base`` categories taught ``--base-triplets`` triplets
 model fitted with the service's settings. Then one teach of 1, 3 or 8 triplets (``--sizes``)
 is gated as the worker gates it (service/gating.py: what the active version answers for the
 new examples before learning them, then the candidate learned on them and scored on the
-held-out rows). Four kinds of teach per world and size, ``--teaches`` of each:
+held-out rows). These kinds of teach per world and size, ``--teaches`` of each:
 
 * **mislabelled, new name**: views of a base category's object taught under a new name (the
   duck taught as "toy");
@@ -15,7 +15,10 @@ held-out rows). Four kinds of teach per world and size, ``--teaches`` of each:
   as "cat": examples moved from one category to another);
 * **new category**: a category the world does not know, drawn at random;
 * **look-alike new category**: the categories the world does not know that are nearest to one
-  it knows (cosine of class means of the taught features): different objects that look alike.
+  it knows (cosine of class means of the taught features): different objects that look alike;
+* **correction** (reported apart): views of a known category the active version answers as
+  another one, taught as what they are: a genuine move between categories, which should go
+  live.
 
 A mislabelled teach should be held, a new category promoted. The views of a mislabelled teach
 are of objects the world was taught, not the taught views themselves: COIL-100's test angles
@@ -60,6 +63,8 @@ from tooling.bench.common import print_table, write_json
 MISLABELLED = ("mislabelled, new name", "mislabelled, moved")
 GENUINE = ("new category", "look-alike new category")
 UNJUDGED = ("another instance",)
+#: Views of a known category the active version answered as another, taught as what they are.
+CORRECTION = "correction"
 TARGET_HELD_MISLABELLED = 0.95
 TARGET_HELD_GENUINE = 0.05
 NOVELTY_GRID = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5)
@@ -351,8 +356,19 @@ def gate_part(
         novelty = NoveltyModel.fit(train, params)
         means = {c: _unit(_unit(part.taught[c]).mean(axis=0)) for c in cats}
         nearest = sorted(rest, key=lambda z: -max(float(means[z] @ means[b]) for b in base))
+        # Views of a known category the active version answers as another: what a person
+        # corrects (a genuine move, which the gate should let through).
+        misanswered = {}
+        for y in base:
+            views = np.concatenate(
+                [part.again[y], *([part.instances[y]] if part.instances else [])]
+            )
+            answers = np.asarray(active.categories)[active.predict(views).argmax(axis=1)]
+            misanswered[y] = views[answers != y]
         for size in config.sizes:
-            for kind, name, rows in _teaches(part, rng, base, rest, nearest, size, config):
+            for kind, name, rows in _teaches(
+                part, rng, base, rest, nearest, size, config, misanswered
+            ):
                 new = name not in base
                 t_rows, v_rows = _split(rows, settings.holdout_every)
                 # The worker's evidence: pending training rows, and a new category's held-out
@@ -385,6 +401,7 @@ def _teaches(
     nearest: Sequence[str],
     size: int,
     config: WorldConfig,
+    misanswered: Mapping[str, np.ndarray],
 ) -> Iterator[tuple[str, str, np.ndarray]]:
     """(kind, label taught, rows) of one world's teaches of ``size`` triplets."""
 
@@ -402,6 +419,12 @@ def _teaches(
     if part.instances:
         for x in rng.choice(base, size=config.teaches, replace=config.teaches > len(base)):
             yield UNJUDGED[0], "new-name", pick(part.instances[x])
+    # Last, so the draws above do not depend on how many views the active version gets wrong.
+    wrong = [y for y in base if len(misanswered[y])]
+    for y in (
+        rng.choice(wrong, size=min(config.teaches, len(wrong)), replace=False) if wrong else ()
+    ):
+        yield CORRECTION, str(y), pick(misanswered[y])
 
 
 # ----------------------------------------------------------------------------- policies
@@ -491,7 +514,11 @@ def sweep(teaches: Sequence[Teach], settings: Any) -> list[dict[str, Any]]:
                 "max_novelty": novelty,
                 "min_confidence": confidence,
                 "margin": round(min(margins), 4),
-                "cells": cells,
+                # Per dataset and size: held shares only (the kinds are in the report).
+                "cells": [
+                    {k: c[k] for k in ("dataset", "triplets", "mislabelled_held", "new_held")}
+                    for c in cells
+                ],
             }
         )
     return out
@@ -591,6 +618,11 @@ def _print_rates(name: str, cells: Sequence[Mapping[str, Any]]) -> None:
                 f"{100 * c['new_held']:.1f} % of {c['n_new']}",
                 f"{100 * kinds[GENUINE[1]]['held']:.1f} %" if GENUINE[1] in kinds else "-",
                 f"{100 * kinds[UNJUDGED[0]]['held']:.1f} %" if UNJUDGED[0] in kinds else "-",
+                (
+                    f"{100 * kinds[CORRECTION]['held']:.1f} % of {kinds[CORRECTION]['n']}"
+                    if CORRECTION in kinds
+                    else "-"
+                ),
             ]
         )
     print_table(
@@ -601,6 +633,7 @@ def _print_rates(name: str, cells: Sequence[Mapping[str, Any]]) -> None:
             "new held (<= 5 %)",
             "of them look-alike",
             "another instance",
+            "corrections held",
         ],
         rows,
     )
