@@ -100,8 +100,9 @@ def test_every_command_block_runs_or_says_why_not(page: Path) -> None:
     # command blocks are marked (output blocks never run anyway).
     assert len(markers) == len(skipped)
     assert all(b.language in RUN_LANGUAGES and b.skip for b in skipped)
-    # Besides commands: output ("text") and diagrams ("mermaid", drawn by the Markdown viewer).
-    shown = (*RUN_LANGUAGES, "text", "mermaid")
+    # Besides commands: output ("text", "json") and diagrams ("mermaid", drawn by the Markdown
+    # viewer).
+    shown = (*RUN_LANGUAGES, "text", "json", "mermaid")
     assert all(b.language in shown for b in blocks), [
         b.name for b in blocks if b.language not in shown
     ]
