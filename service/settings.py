@@ -65,7 +65,7 @@ class Settings(BaseSettings):
         "openvino-bf16",
         "auto",
     ] = "onnxruntime"
-    """How the backbone runs on CPU (``den3d bench backbone`` compares them; README table).
+    """How the backbone runs on CPU (``den3d bench backbone`` compares them; docs/benchmarks.md).
     onnxruntime and openvino: same features as torch to ~1e-5; int8 ones and openvino-bf16
     change the feature identity (heads must be re-learned after ``den3d reembed``); auto:
     openvino-bf16 where the CPU computes bfloat16, else onnxruntime (models.backbone.
@@ -81,8 +81,8 @@ class Settings(BaseSettings):
     (three grey views as one image, one pass); ``per-view-*`` embeds each view (grey, or its
     colour) in one batched call of three and pools the features (mean or max). Part of the
     feature identity: a store whose active version was learned under another fusion keeps
-    answering with it while the worker re-embeds the kept originals (README: Upgrading to a
-    new feature pipeline)."""
+    answering with it while the worker re-embeds the kept originals
+    (docs/operations.md, "Upgrading to a new feature pipeline")."""
     batch_max_size: int = Field(8, ge=0, le=256)
     """Most concurrent recognize triplets embedded in one backbone call (0 or 1: no batching)."""
     batch_max_wait_ms: float = Field(5.0, ge=0.0, le=1000.0)
@@ -172,7 +172,7 @@ class Settings(BaseSettings):
     """How a version's threshold is calibrated on its banked examples: ``split`` when a new
     example of a taught category is mostly a new viewpoint of a taught object (a robot showing
     the same objects from new sides), ``leave-one-out`` when it is mostly a new instance (many
-    different mugs per category). See README, Novelty."""
+    different mugs per category). See docs/novelty.md."""
     novelty_bank_per_category: int = Field(16, ge=1, le=1024)
     """Examples per category a version's novelty model keeps. Its calibration costs
     (categories x this)^2 x 1280 multiply-adds per learned version: 16 at 100 categories is
