@@ -120,8 +120,8 @@ class DenHyperParams:
     category learned (learning stays flat). Not in the paper."""
     adam: AdamKernel = "foreach"
     """PyTorch's Adam update: 'foreach' (the multi-tensor loop) or 'fused' (one pass per
-    tensor; the same update rounded differently, about 20 % less time per task on a 2-core
-    CPU). Heads learned with either are different bytes."""
+    tensor; the same update rounded differently, and less time per task: docs/den.md). Heads
+    learned with either are different bytes."""
     analytic: Analytic = "none"
     """'none': the served score is the DEN network's alone (paper). 'ridge': the head also keeps
     streaming ridge-regression statistics of every row it is taught (a Gram matrix of the

@@ -175,8 +175,8 @@ def adam(params: list[torch.Tensor], lr: float, kernel: AdamKernel = "foreach") 
 
     PyTorch picks the per-tensor loop on the CPU by default; on a head's handful of tensors the
     multi-tensor one does the same arithmetic (the learned heads are the same bytes,
-    tests/models/den/test_training.py) in fewer dispatches, which took about 10 % off a task at
-    40 categories on a 2-core AMD EPYC. The fused kernel makes one pass over each tensor and
+    tests/models/den/test_training.py) in fewer dispatches (less time per task; docs/den.md).
+    The fused kernel makes one pass over each tensor and
     rounds differently: other heads, as accurate on validation rows
     (docs/evaluation/ablation.md)."""
     if kernel == "fused":
@@ -226,7 +226,7 @@ def adam_step(hp: DenHyperParams, objective: Objective, y_train: torch.Tensor) -
 
 def warm_up() -> None:
     """Pay torch's one-time cost of a first optimiser step now (the first ``torch.optim.Adam``
-    imports ``torch._dynamo``: about 2 s on a 2-core machine), so it does not land on the first
+    imports ``torch._dynamo``, seconds of start-up), so it does not land on the first
     task a freshly started worker learns."""
     for kernel in ("foreach", "fused"):
         weight = torch.zeros(2, requires_grad=True)
