@@ -26,6 +26,7 @@ from models.den.reports import LearningReport
 from models.den.training import warm_up
 from models.errors import HeadFormatError
 from models.novelty import BankBlock, NoveltyModel, NoveltyParams
+from models.rehearsal import InMemoryRehearsal
 from service import den_options, upgrade
 from service.faults import fault_point
 from service.gating import GatePolicy, Recognized, decide, evaluate, recognize_new
@@ -528,8 +529,13 @@ class LearningWorker:
                 DatabaseRehearsal(self.sessions, self.identity, split="train"),
                 seed=self.settings.learn_seed + head.tasks_learned,
             )
-        # The analytic term holds every taught row: rebuilt from the rows that remain.
-        head.refit_analytic(DatabaseRehearsal(self.sessions, self.identity, split="train"))
+        # The analytic term holds every taught row: rebuilt from the rows that remain, the
+        # re-fitted categories' (merged rows wait as pending under their new name) included.
+        learned = DatabaseRehearsal(self.sessions, self.identity, split="train")
+        remaining = learned.sample(learned.counts(), seed=0)
+        counts = store.counts()
+        refit_rows = store.sample({c: counts[c] for c in refit if counts.get(c)}, seed=0)
+        head.refit_analytic(InMemoryRehearsal({**remaining, **refit_rows}))
         novelty, bank = self._fit_novelty(head)  # every block drawn afresh after changes
         report_dict: dict[str, Any] = (
             report.to_dict() if report is not None else {"kind": "changes", "phases": []}
