@@ -79,6 +79,7 @@ Triplet = list[bytes]
 OBJECTS = 100
 RECOGNIZE_WARM_UP = 5
 RECOGNIZE_SETTLE_S = 2.0
+TEACH_RETRIES = 10
 #: Longest wait for the test recognitions to reach the database (they are stored write-behind).
 STORED_RECOGNITIONS_WAIT_S = 15.0
 #: (quarter turns, inverted, tinted) per variant; variant 0 is the photograph itself.
@@ -154,7 +155,11 @@ def _teach(
         "label": source.label(category),
         "examples": json_examples(source.triplets(category, "train", examples)),
     }
-    r = client.post("/v1/teach" + ("?wait=true" if wait else ""), json=body)
+    for _ in range(TEACH_RETRIES):
+        r = client.post("/v1/teach" + ("?wait=true" if wait else ""), json=body)
+        if r.status_code != 503:  # busy (a SQLite write lock): retried as the answer says
+            break
+        time.sleep(float(r.headers.get("Retry-After", "1")))
     if r.status_code >= 400:
         raise SystemExit(f"teach of category {category} answered {r.status_code}: {r.text}")
     return dict(r.json())
