@@ -1,9 +1,11 @@
-"""docker/: no Docker engine runs here, so check what can be checked without one.
+"""docker/: what can be checked without a Docker engine (tests/docker/test_image.py builds and
+runs the image where one answers).
 
 The fleet in ``docker/compose.yaml`` must run exactly what the fault tests run as real
 processes against the local PostgreSQL (``tests/faults/processes.py``: the same ``den3d``
 sub-commands and arguments, the same fleet settings), with settings the service accepts.
-The Dockerfile must install the pinned CPU torch, run as a non-root user and check ``/readyz``.
+The Dockerfile must install the pinned CPU torch, run as a non-root user and check ``/readyz``;
+docker/build.sh must send only the runtime's sources.
 """
 
 from __future__ import annotations
@@ -120,20 +122,38 @@ def dockerfile_instructions() -> list[tuple[str, str]]:
 def test_dockerfile_cpu_torch_non_root_and_readyz_healthcheck() -> None:
     instructions = dockerfile_instructions()
     words = [w for w, _ in instructions]
-    body = dict(instructions)
-    assert body["FROM"].startswith("python:3.11")
+    froms = [rest for w, rest in instructions if w == "FROM"]
+    # the dependencies, den3d, the runtime: a code change rebuilds only den3d's small layers
+    assert froms == ["${BASE_IMAGE} AS deps", "${BASE_IMAGE} AS app", "${BASE_IMAGE}"]
+    assert instructions[0] == ("ARG", "BASE_IMAGE=python:3.11-slim")
+    runtime = instructions[len(words) - words[::-1].index("FROM") - 1 :]
+    body = dict(runtime)
     runs = [rest for w, rest in instructions if w == "RUN"]
+    # torch first, pinned to the Makefile's version, from the local CPU wheel only
+    makefile = (ROOT / "Makefile").read_text()
+    pinned = re.search(r"install --quiet torch==([0-9.]+)", makefile)
+    assert pinned and ("ARG", f"TORCH_VERSION={pinned.group(1)}") in instructions
     torch = [r for r in runs if "torch==" in r]
-    assert torch and "torch==2.13.0" in torch[0] and "pip install" in torch[0]
-    project = next(i for i, r in enumerate(runs) if r == "pip install '.[otel]'")
+    assert "--find-links /tmp/build/wheels" in torch[0] and "pip install" in torch[0]
+    assert all('"torch==${TORCH_VERSION}+cpu"' in r for r in torch)
+    project = next(i for i, r in enumerate(runs) if "install --no-deps" in r)
+    assert "--python /opt/den3d/bin/python" in runs[project] and runs[project].endswith(" .")
     assert runs.index(torch[0]) < project
     # den3d depends on the light client, which is not on PyPI: installed from the checkout first
     assert runs.index("pip install ./clients/python") < project
+    # no pip (nor setuptools, wheel) left in the runtime's virtualenv; no compiler anywhere
+    requirements = next(i for i, r in enumerate(runs) if "requirements.txt" in r)
+    assert runs[requirements].endswith("pip uninstall -y -q pip setuptools wheel")
+    assert requirements < project
+    assert not any(re.search(r"\b(gcc|build-essential|apt-get install)\b", r) for r in runs)
     user = body["USER"].split(":")[0]
     assert user not in ("root", "0") and words.index("USER") < words.index("CMD")
-    assert "/readyz" in body["HEALTHCHECK"] and "127.0.0.1:8000" in body["HEALTHCHECK"]
+    assert "/readyz" in body["HEALTHCHECK"] and "127.0.0.1:" in body["HEALTHCHECK"]
     assert yaml.safe_load(body["CMD"]) == ["den3d", *serve_args("0.0.0.0", 8000)]
     assert "8000" in body["EXPOSE"]
+    assert ("COPY", "--from=deps /opt/den3d /opt/den3d") in runtime
+    assert ("COPY", "--from=app /opt/den3d-app /opt/den3d-app") in runtime
+    assert not any(w == "RUN" and "pip" in rest for w, rest in runtime)
     baked = [rest for w, rest in instructions if w in ("ENV", "ARG")]
     assert not any("DEN3D_API_KEYS" in rest for rest in baked), "no keys in the image"
     for package in ("clients/python/", "models/", "storage/", "service/"):
@@ -141,14 +161,17 @@ def test_dockerfile_cpu_torch_non_root_and_readyz_healthcheck() -> None:
 
 
 def test_build_context_sends_only_what_the_image_needs() -> None:
-    ignore = (DOCKER / "Dockerfile.dockerignore").read_text().split()
-    assert ignore[ignore.index("*") if "*" in ignore else 0] == "*"
-    allowed = {line.lstrip("!").rstrip("/") for line in ignore if line.startswith("!")}
-    assert allowed == {
+    """docker/build.sh assembles the context: the runtime's sources, the wheel, the CA bundle."""
+    script = (DOCKER / "build.sh").read_text()
+    sources = re.search(r"tar -c [^\n]*\\\n\s*(?P<paths>[^|]+)\|", script)
+    assert sources, "build.sh copies the sources with one tar"
+    assert sources.group("paths").split() == [
         "pyproject.toml",
         "README.md",
         "models",
         "storage",
         "service",
         "clients/python",
-    }
+    ]
+    assert "--exclude=__pycache__" in script and "docker build --network host" in script
+    assert (DOCKER / ".gitignore").read_text().split()[-1] == ".context/"
