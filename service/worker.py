@@ -531,8 +531,8 @@ class LearningWorker:
             )
         # The analytic term holds every taught row: rebuilt from the rows that remain, the
         # re-fitted categories' (merged rows wait as pending under their new name) included.
-        learned = DatabaseRehearsal(self.sessions, self.identity, split="train")
-        remaining = learned.sample(learned.counts(), seed=0)
+        taught = DatabaseRehearsal(self.sessions, self.identity, split="train")
+        remaining = taught.sample(taught.counts(), seed=0)
         counts = store.counts()
         refit_rows = store.sample({c: counts[c] for c in refit if counts.get(c)}, seed=0)
         head.refit_analytic(InMemoryRehearsal({**remaining, **refit_rows}))
