@@ -253,13 +253,15 @@ class DenHyperParams:
         stored under an older release of today's preset learns its next task with today's
         kernels. A head of another preset, seed or shape keeps all of its own values."""
         kernels = {name: getattr(current, name) for name in PROCEDURE_FIELDS}
-        same_method = replace(self, replay_categories=current.replay_categories, **kernels)
-        own = replace(self, **kernels) if same_method == current else self
-        if own.cosine_scale is None or current.cosine_scale is None:
-            return own
         # The analytic term sits beside the network whatever its shape: a cosine head takes
         # today's (its statistics are built from the stored rows at its next task).
-        return replace(own, **{name: getattr(current, name) for name in ANALYTIC_FIELDS})
+        cosine = self.cosine_scale is not None and current.cosine_scale is not None
+        analytic = {name: getattr(current, name) for name in ANALYTIC_FIELDS} if cosine else {}
+        same = replace(self, replay_categories=current.replay_categories, **kernels, **analytic)
+        own = replace(self, **kernels) if same == current else self
+        if all(getattr(own, name) == value for name, value in analytic.items()):
+            return own
+        return replace(own, **analytic)
 
     def to_json(self) -> dict[str, Any]:
         """Every field, except those added after the first head format while they hold their

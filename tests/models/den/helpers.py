@@ -64,7 +64,7 @@ def skip_params(**kw: object) -> DenHyperParams:
         steps_per_phase=40,
         input_skip=True,
         seed=3,
-        **kw,  # type: ignore[arg-type]
+        **{"analytic": "none", **kw},  # type: ignore[arg-type]
     )
 
 

@@ -91,7 +91,9 @@ def test_inference_caches_normalised_outputs_and_follows_every_weight_change() -
     from models.den.network import hidden, outputs
 
     train, test = clusters(seed=2)
-    head = DenHead(DIM, DenHyperParams.fast(hidden=(16, 8), steps_per_phase=20))
+    # The network's cached path; the analytic term's scores are tested in test_analytic.py.
+    hp = DenHyperParams.fast(hidden=(16, 8), steps_per_phase=20, analytic="none")
+    head = DenHead(DIM, hp)
     head.learn({"c0": train["c0"], "c1": train["c1"], "c2": train["c2"]})
     x = np.concatenate([test["c0"], test["c2"]])
 

@@ -10,7 +10,8 @@ from models.den import MAX_CATEGORY_NAME, DenHyperParams, validate_category_name
 
 
 def test_presets_and_json_round_trip() -> None:
-    assert DenHyperParams.paper() == DenHyperParams()
+    # The reference values, with expansion decided on fixed validation rows.
+    assert DenHyperParams.paper() == DenHyperParams(val_rows="fixed")
     fast = DenHyperParams.fast(seed=4)
     assert fast.steps_per_phase == 100 and fast.input_skip and fast.seed == 4
     assert DenHyperParams.from_json(fast.to_json()) == fast
@@ -19,7 +20,7 @@ def test_presets_and_json_round_trip() -> None:
 
 def test_fields_added_later_are_written_only_when_set() -> None:
     """Heads that do not use val_rows / select_mass keep the bytes of the first format."""
-    plain = DenHyperParams.paper().to_json()
+    plain = DenHyperParams().to_json()
     assert "val_rows" not in plain and "select_mass" not in plain
     set_ = DenHyperParams.paper(val_rows="fixed", select_mass=0.5)
     assert set_.to_json()["val_rows"] == "fixed" and set_.to_json()["select_mass"] == 0.5
@@ -68,3 +69,9 @@ def test_a_stored_head_of_the_same_preset_follows_todays_kernels() -> None:
         replace(stored, val_rows="redrawn"),
     ):
         assert other.following(today) is other
+    # The analytic term sits beside any cosine head: one stored without it takes today's.
+    before = replace(stored, analytic="none", ridge_lambda=1.0, analytic_weight=1.0)
+    taken = before.following(today)
+    assert (taken.analytic, taken.ridge_lambda, taken.analytic_weight) == ("ridge", 0.3, 4.0)
+    assert taken == replace(today, replay_categories=None)
+    assert DenHyperParams.paper(seed=3).following(today).analytic == "none"

@@ -32,7 +32,7 @@ def test_input_skip_imprints_class_means_and_round_trips() -> None:
     # the old rows keep their trained values until the output phases train them.
     data_mean = torch.nn.functional.normalize(torch.as_tensor(train["c2"]), dim=1).mean(0)
     head.hparams = DenHyperParams.fast(
-        hidden=(32, 16), steps_per_phase=1, input_skip=True, seed=3, lr=1e-12
+        hidden=(32, 16), steps_per_phase=1, input_skip=True, seed=3, lr=1e-12, analytic="none"
     )
     head.learn({"c2": train["c2"]}, store)
     cos = torch.nn.functional.cosine_similarity(head.wx[2], data_mean, dim=0)
