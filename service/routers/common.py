@@ -51,7 +51,7 @@ ClientIdempotencyKey = Annotated[
 ]
 
 
-def scoped_idempotency_key(request: Request, key: ClientIdempotencyKey = None) -> str | None:
+async def scoped_idempotency_key(request: Request, key: ClientIdempotencyKey = None) -> str | None:
     """The client's Idempotency-Key as stored: scoped to the API key that sent it.
 
     Another API key's request with the same Idempotency-Key is a different request: it never

@@ -36,7 +36,7 @@ router = APIRouter(prefix="/v1", tags=["lifecycle"])
 NamePath = Annotated[str, Path(min_length=1, max_length=MAX_LABEL_LENGTH)]
 
 
-def category_name(name: NamePath) -> str:
+async def category_name(name: NamePath) -> str:
     """A category name from the path, validated exactly as a label is (422 for a NUL or any
     other character no label may hold: never a database error), NFC-normalised."""
     return validate_label(name)
