@@ -27,12 +27,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from models.den import DenHead
 from models.novelty import NoveltyModel
+
+if TYPE_CHECKING:
+    from service.settings import Settings
 
 Policy = Literal["auto", "manual"]
 
@@ -54,6 +57,19 @@ class GatePolicy:
     lookalike_max_novelty: float = 1.0
     #: "known" for an active version without a novelty model: the recognize path's rule.
     rejection_threshold: float = 0.5
+
+    @classmethod
+    def from_settings(cls, s: Settings) -> GatePolicy:
+        """The policy the ``DEN3D_PROMOTION_*`` settings (and the rejection threshold) say."""
+        return cls(
+            s.promotion_policy,
+            s.promotion_max_old_drop,
+            s.promotion_min_lost_rows,
+            lookalike_share=s.promotion_lookalike_share,
+            lookalike_min_confidence=s.promotion_lookalike_min_confidence,
+            lookalike_max_novelty=s.promotion_lookalike_max_novelty,
+            rejection_threshold=s.rejection_threshold,
+        )
 
 
 #: A held-out row of a new category whose runner-up old category scores at least this share of

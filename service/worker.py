@@ -403,16 +403,7 @@ class LearningWorker:
         self._written = (version, learned.blob, learned.novelty)
 
     def _policy(self) -> GatePolicy:
-        s = self.settings
-        return GatePolicy(
-            s.promotion_policy,
-            s.promotion_max_old_drop,
-            s.promotion_min_lost_rows,
-            lookalike_share=s.promotion_lookalike_share,
-            lookalike_min_confidence=s.promotion_lookalike_min_confidence,
-            lookalike_max_novelty=s.promotion_lookalike_max_novelty,
-            rejection_threshold=s.rejection_threshold,
-        )
+        return GatePolicy.from_settings(self.settings)
 
     def _recognize_new(
         self, active: DenHead, task: _Task, held: Mapping[str, np.ndarray]

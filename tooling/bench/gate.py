@@ -434,15 +434,7 @@ def default_policy(settings: Any) -> Any:
     """The gate policy the worker builds from ``settings``."""
     from service.gating import GatePolicy
 
-    return GatePolicy(
-        settings.promotion_policy,
-        settings.promotion_max_old_drop,
-        settings.promotion_min_lost_rows,
-        lookalike_share=settings.promotion_lookalike_share,
-        lookalike_min_confidence=settings.promotion_lookalike_min_confidence,
-        lookalike_max_novelty=settings.promotion_lookalike_max_novelty,
-        rejection_threshold=settings.rejection_threshold,
-    )
+    return GatePolicy.from_settings(settings)
 
 
 def chosen_policy(settings: Any, chosen: Mapping[str, Any]) -> Any:
