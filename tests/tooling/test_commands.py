@@ -85,7 +85,10 @@ def test_no_runtime_package_imports_tooling() -> None:
 @pytest.mark.parametrize(
     ("argv", "shown"),
     [
-        (["bench", "--help"], "{service,recognize,learn,scale,backbone,batch,overload}"),
+        (
+            ["bench", "--help"],
+            "{service,recognize,learn,scale,backbone,batch,overload,gate,costs}",
+        ),
         (["bench", "recognize", "--help"], "--clients"),
         (["bench", "learn", "-h"], "--milestones"),
         (["loadtest", "--help"], "--robots"),
@@ -172,7 +175,11 @@ def test_tooling_dependencies_are_extras_not_runtime() -> None:
 def test_the_image_ships_the_runtime_only() -> None:
     dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
     copies = [line for line in dockerfile.splitlines() if line.startswith("COPY")]
-    assert copies and not any("tooling" in line for line in copies)
-    assert "pip install '.[otel]'\n" in dockerfile  # the runtime and its optional tracing
-    ignore = (ROOT / "docker" / "Dockerfile.dockerignore").read_text().split()
-    assert "!tooling/" not in ignore and "!tooling" not in ignore
+    assert copies and not any("tooling" in line or "tests" in line for line in copies)
+    # the runtime dependencies and the optional tracing, read from pyproject.toml
+    assert "['dependencies']" in dockerfile and "['otel']" in dockerfile
+    # docker/build.sh assembles the build context from the runtime's sources only
+    build = (ROOT / "docker" / "build.sh").read_text()
+    context = next(line for line in build.splitlines() if "pyproject.toml README.md" in line)
+    assert "models storage service clients/python" in context
+    assert "tooling" not in context and "tests" not in context

@@ -119,7 +119,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--teaches", type=int, default=4, help="teaches of each kind per world, size")
     p.add_argument("--base", type=int, default=10, help="categories the active version knows")
     p.add_argument("--base-triplets", type=int, default=10, help="triplets each was taught")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the worlds and teaches drawn")
     p.add_argument(
         "--threads",
         type=int,
