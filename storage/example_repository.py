@@ -33,6 +33,16 @@ _T = TypeVar("_T")
 _LIVE = Example.deleted_at.is_(None)
 
 
+#: What a re-embed reads of an example: its id, category, kept views and feature identity.
+_REEMBED_COLUMNS = (
+    Example.id,
+    Category.name,
+    Example.views,
+    Example.views_media_type,
+    Example.feature_identity,
+)
+
+
 def chunked(items: Sequence[_T], size: int = IN_CLAUSE_CHUNK) -> Iterator[Sequence[_T]]:
     """Yield consecutive slices of ``items`` of at most ``size`` elements."""
     for start in range(0, len(items), size):
@@ -285,13 +295,7 @@ def examples_for_reembed(
     re-embed is then not handed out again in the same pass).
     """
     query = (
-        select(
-            Example.id,
-            Category.name,
-            Example.views,
-            Example.views_media_type,
-            Example.feature_identity,
-        )
+        select(*_REEMBED_COLUMNS)
         .join(Category, Category.id == Example.category_id)
         .where(Example.feature_identity != target_identity, Example.views.is_not(None), _LIVE)
         .order_by(Example.id)
@@ -345,13 +349,7 @@ def stored_views(session: Session, ids: Sequence[str]) -> list[ReembedItem]:
     items: list[ReembedItem] = []
     for part in chunked(sorted(ids)):
         rows = session.execute(
-            select(
-                Example.id,
-                Category.name,
-                Example.views,
-                Example.views_media_type,
-                Example.feature_identity,
-            )
+            select(*_REEMBED_COLUMNS)
             .join(Category, Category.id == Example.category_id)
             .where(Example.id.in_(part), Example.views.is_not(None), _LIVE)
             .order_by(Example.id)
