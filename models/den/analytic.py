@@ -1,11 +1,19 @@
-"""The head's analytic output term: streaming ridge regression on the backbone features.
+"""The head's analytic output term: a closed-form streaming classifier on the backbone features.
 
-Every training row the head is taught adds ``x x^T`` to a Gram matrix and ``x`` to its
-category's sum (``x`` unit length); the term scores a row as ``x^T (G + lambda I)^-1 S^T``,
-the exact least-squares fit of one-hot targets to every row taught so far, without replay and
-without forgetting (RanPAC, McDonnell et al. 2023, on the features themselves; with a large
-``lambda`` it tends to a class-mean rule). It costs ``dim x dim`` numbers whatever the number
-of categories, and a task's update costs ``n_rows x dim^2``: flat in the categories.
+Every training row the head is taught adds ``x x^T`` to a Gram matrix ``G`` and ``x`` to its
+category's sum ``S_c`` (``x`` unit length, ``n_c`` rows). The statistics are exact over every
+row taught so far, without replay and without forgetting, cost ``dim x dim`` numbers whatever
+the number of categories, and a task's update costs ``n_rows x dim^2``. Two rules read them:
+
+* ``ridge``: ``x^T (G + lambda I)^-1 S^T``, the least-squares fit of one-hot targets (RanPAC,
+  McDonnell et al. 2023, on the features themselves; a large ``lambda`` tends to class means).
+* ``lda``: linear discriminant analysis with one shared covariance, the within-class scatter
+  ``W = G - sum_c S_c S_c^T / n_c`` over the rows, shrunk towards its mean variance:
+  ``Sigma = W / n + a * tr(W / n) / dim * I``; a category scores
+  ``x^T Sigma^-1 m_c - m_c^T Sigma^-1 m_c / 2`` (``m_c = S_c / n_c``), multiplied by the mean
+  variance ``tr(Sigma) / dim`` so that the scores are in the units of a cosine whatever the
+  spread of the features (a Euclidean class-mean rule when every variance is equal). With one
+  row per category there is no scatter yet and it is that class-mean rule.
 
 The DEN layers (hidden units, cosine outputs) are learned beside it as before; the served score
 adds the two (:meth:`models.den.head.DenHead._forward`). docs/den.md has the measurements.
@@ -14,6 +22,7 @@ adds the two (:meth:`models.den.head.DenHead._forward`). docs/den.md has the mea
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Literal
 
 import numpy as np
 import torch
@@ -24,21 +33,33 @@ from models.errors import HeadFormatError
 _EPS = 1e-8
 
 
-class RidgeTerm:
-    """Streaming ridge statistics over unit-length feature rows, one sum per category.
+AnalyticRule = Literal["ridge", "lda"]
+
+_FLOOR = 1e-3
+"""The least ridge added to the LDA covariance, relative to the rows' mean square per feature
+(``tr(G) / (n dim)``, ``1 / dim`` for unit rows): far below any real within-class variance, far
+above the float32 rounding of a scatter that is zero (one row per category)."""
+
+
+class AnalyticTerm:
+    """Streaming statistics over unit-length feature rows, one sum per category, and the
+    ``rule`` that scores with them (``lam``: the ridge coefficient, or LDA's shrinkage ``a``).
 
     ``gram`` (dim x dim) and ``sums`` (categories x dim) are float32 between tasks (what is
     stored), accumulated in float64 within one :meth:`add`. ``counts`` are rows per category.
     """
 
-    def __init__(self, dim: int, n_categories: int = 0, lam: float = 1.0) -> None:
+    def __init__(
+        self, dim: int, n_categories: int = 0, lam: float = 1.0, rule: AnalyticRule = "ridge"
+    ) -> None:
         self.dim = int(dim)
         self.lam = float(lam)
+        self.rule: AnalyticRule = rule
         self.gram = torch.zeros((dim, dim))
         self.sums = torch.zeros((n_categories, dim))
         self.counts = torch.zeros(n_categories)
-        self._solved: tuple[tuple[int, int, float], torch.Tensor] | None = None
-        """The factor of :meth:`_factor` and the statistics' state it was computed for."""
+        self._solved: tuple[tuple[object, ...], tuple[torch.Tensor, torch.Tensor]] | None = None
+        """What :meth:`_weights` computed, and the statistics' state it was computed for."""
 
     @property
     def num_categories(self) -> int:
@@ -87,10 +108,15 @@ class RidgeTerm:
 
     @classmethod
     def rebuilt(
-        cls, dim: int, lam: float, categories: Sequence[str], rows: Mapping[str, np.ndarray]
-    ) -> RidgeTerm:
+        cls,
+        dim: int,
+        lam: float,
+        categories: Sequence[str],
+        rows: Mapping[str, np.ndarray],
+        rule: AnalyticRule = "ridge",
+    ) -> AnalyticTerm:
         """Statistics of exactly ``rows`` (category -> feature rows), in ``categories`` order."""
-        term = cls(dim, len(categories), lam)
+        term = cls(dim, len(categories), lam, rule)
         for i, name in enumerate(categories):
             x = rows.get(name)
             if x is not None and len(x):
@@ -99,22 +125,55 @@ class RidgeTerm:
         return term
 
     # ------------------------------------------------------------------ scores
-    def _factor(self) -> torch.Tensor:
-        """The Cholesky factor of ``G + lambda I`` (float64), cached until the statistics
-        change: one ``dim^3 / 3`` factorisation per head state, whatever the categories."""
-        key = (id(self.gram), self.gram._version, self.lam)
+    def _weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(A, b)`` (float64) with scores ``z A + b``, cached until the statistics or the
+        rule change: one ``dim^3 / 3`` factorisation per head state, whatever the categories."""
+        key = (
+            id(self.gram),
+            self.gram._version,
+            id(self.sums),
+            self.sums._version,
+            self.lam,
+            self.rule,
+        )
         if self._solved is not None and self._solved[0] == key:
             return self._solved[1]
-        a = self.gram.double() + self.lam * torch.eye(self.dim, dtype=torch.float64)
-        factor = torch.linalg.cholesky(a)
-        self._solved = (key, factor)
-        return factor
+        gram, sums = self.gram.double(), self.sums.double()
+        eye = torch.eye(self.dim, dtype=torch.float64)
+        if self.rule == "ridge":
+            factor = torch.linalg.cholesky(gram + self.lam * eye)
+            weights = (
+                torch.cholesky_solve(sums.T, factor),
+                torch.zeros(len(sums), dtype=torch.float64),
+            )
+        else:
+            weights = self._lda(gram, sums, eye)
+        self._solved = (key, weights)
+        return weights
+
+    def _lda(
+        self, gram: torch.Tensor, sums: torch.Tensor, eye: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        counts = self.counts.double()
+        seen = counts > 0
+        inverse = torch.where(seen, 1.0 / counts.clamp(min=1.0), torch.zeros_like(counts))
+        means = sums * inverse[:, None]
+        scatter = gram - sums.T @ (sums * inverse[:, None])
+        n = max(float(counts.sum()), 1.0)
+        cov = (scatter + scatter.T) / (2 * n)
+        variance = float(torch.trace(cov)) / self.dim
+        ridge = max(self.lam * variance, _FLOOR * float(torch.trace(gram)) / (n * self.dim), 1e-12)
+        factor = torch.linalg.cholesky(cov + ridge * eye)
+        solved = torch.cholesky_solve(means.T, factor)  # Sigma^-1 m_c, one column per category
+        scale = variance + ridge  # tr(Sigma) / dim
+        bias = -0.5 * (solved * means.T).sum(0)
+        return solved * scale, torch.where(seen, bias * scale, torch.zeros_like(bias))
 
     def scores(self, x: torch.Tensor) -> torch.Tensor:
-        """Ridge scores (n x categories) of feature rows ``x`` (any scale)."""
+        """Scores (n x categories) of feature rows ``x`` (any scale) under the term's rule."""
         z = F.normalize(x.double(), dim=1, eps=_EPS)
-        solved = torch.cholesky_solve(z.T, self._factor())  # (G + lambda I)^-1 z^T
-        return (solved.T @ self.sums.double().T).float()
+        weights, bias = self._weights()
+        return (z @ weights + bias).float()
 
     # ------------------------------------------------------------------ bytes
     def tensors(self) -> dict[str, torch.Tensor]:
@@ -128,8 +187,13 @@ class RidgeTerm:
 
     @classmethod
     def from_tensors(
-        cls, tensors: Mapping[str, torch.Tensor], dim: int, n_categories: int, lam: float
-    ) -> RidgeTerm:
+        cls,
+        tensors: Mapping[str, torch.Tensor],
+        dim: int,
+        n_categories: int,
+        lam: float,
+        rule: AnalyticRule = "ridge",
+    ) -> AnalyticTerm:
         """The inverse of :meth:`tensors`; raise HeadFormatError on inconsistent shapes."""
         packed, sums, counts = (tensors[k] for k in ("ridge_gram", "ridge_sums", "ridge_counts"))
         if (
@@ -137,8 +201,8 @@ class RidgeTerm:
             or sums.shape != (n_categories, dim)
             or counts.shape != (n_categories,)
         ):
-            raise HeadFormatError("head ridge statistics have inconsistent shapes")
-        term = cls(dim, n_categories, lam)
+            raise HeadFormatError("head analytic statistics have inconsistent shapes")
+        term = cls(dim, n_categories, lam, rule)
         iu = torch.triu_indices(dim, dim)
         gram = torch.zeros((dim, dim))
         gram[iu[0], iu[1]] = packed

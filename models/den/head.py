@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from models.den import expansion, phases, selection, serialization
-from models.den.analytic import RidgeTerm
+from models.den.analytic import AnalyticTerm
 from models.den.network import accuracy, cosines, hidden, init_weights, outputs
 from models.den.params import DenHyperParams
 from models.den.reports import LearningReport
@@ -73,10 +73,10 @@ class DenHead:
         self.wx = torch.zeros((0, feature_dim if self.hparams.input_skip else 0))
         # True where a W2 connection exists; False for new-h1 -> old-h2 pairs (Algorithm 3).
         self.w2_mask = torch.ones((h2, h1), dtype=torch.bool)
-        # The analytic output term (``analytic='ridge'``): statistics of every row taught.
-        self.ridge: RidgeTerm | None = (
-            RidgeTerm(feature_dim, 0, self.hparams.ridge_lambda)
-            if self.hparams.analytic == "ridge"
+        # The analytic output term (``analytic`` 'ridge' or 'lda'): statistics of every row taught.
+        self.analytic_term: AnalyticTerm | None = (
+            AnalyticTerm(feature_dim, 0, self.hparams.analytic_lambda, self.hparams.analytic_rule)
+            if self.hparams.analytic != "none"
             else None
         )
 
@@ -98,7 +98,7 @@ class DenHead:
         """Parameters that exist (masked-out W2 connections do not), the analytic term's
         statistics included."""
         return int(
-            (self.ridge.param_count() if self.ridge is not None else 0)
+            (self.analytic_term.param_count() if self.analytic_term is not None else 0)
             + self.w1.numel()
             + self.b1.numel()
             + int(self.w2_mask.sum())
@@ -110,8 +110,8 @@ class DenHead:
 
     def nonzero_param_count(self) -> int:
         tensors = [self.w1, self.b1, self.w2, self.b2, self.wo, self.bo, self.wx]
-        if self.ridge is not None:
-            tensors += list(self.ridge.tensors().values())
+        if self.analytic_term is not None:
+            tensors += list(self.analytic_term.tensors().values())
         return sum(int((t != 0).sum()) for t in tensors)
 
     def clone(self) -> DenHead:
@@ -138,14 +138,14 @@ class DenHead:
         net = self._network_forward(x)
         if (
             not analytic
-            or self.ridge is None
+            or self.analytic_term is None
             or self.hparams.analytic == "none"
             or torch.is_grad_enabled()
         ):
             return net
         assert self.hparams.cosine_scale is not None
         weight = self.hparams.cosine_scale * self.hparams.analytic_weight
-        return net + weight * self.ridge.scores(x)
+        return net + weight * self.analytic_term.scores(x)
 
     def _network_forward(self, x: torch.Tensor) -> torch.Tensor:
         _, h2 = hidden(x, self.w1, self.b1, self.w2, self.b2)
@@ -179,7 +179,7 @@ class DenHead:
 
     def logits(self, features: np.ndarray | torch.Tensor, part: ScorePart = "served") -> np.ndarray:
         """Raw output scores (n x categories): the served ones, or one ``part`` of them: the
-        DEN ``network`` alone, or the ``analytic`` term alone (its ridge scores)."""
+        DEN ``network`` alone, or the ``analytic`` term alone (its rule's scores)."""
         if not self.is_trained:
             raise LearningError("the head has not learned two categories yet")
         with torch.inference_mode():
@@ -187,9 +187,9 @@ class DenHead:
             if part == "network":
                 return self._forward(x, analytic=False).numpy()
             if part == "analytic":
-                if self.ridge is None:
+                if self.analytic_term is None:
                     raise LearningError("the head has no analytic term")
-                return self.ridge.scores(x).numpy()
+                return self.analytic_term.scores(x).numpy()
             return self._forward(x).numpy()
 
     def predict(self, features: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -231,8 +231,8 @@ class DenHead:
                 "the first task needs examples of at least two categories; "
                 f"got {sorted(new) or 'none'}"
             )
-        if self.hparams.analytic == "ridge":
-            self._teach_ridge(new, new_names, rehearsal)
+        if self.hparams.analytic != "none":
+            self._teach_analytic(new, new_names, rehearsal)
         subset = self._replay_subset(new, new_names, refined, seed) if not initial else None
         if subset is not None:
             return self._learn_on_subset(new, rehearsal, subset, seed, t0)
@@ -270,7 +270,7 @@ class DenHead:
         report.seconds = time.perf_counter() - t0
         return report
 
-    def _teach_ridge(
+    def _teach_analytic(
         self,
         new: Mapping[str, np.ndarray],
         new_names: Sequence[str],
@@ -280,31 +280,41 @@ class DenHead:
         :meth:`learn` appends their output units). A head without statistics for the
         categories it knows (learned before it had the term) first builds them from every
         stored row of ``rehearsal``."""
-        if self.ridge is None or self.ridge.num_categories != len(self.categories):
+        if self.analytic_term is None or self.analytic_term.num_categories != len(self.categories):
             self.refit_analytic(rehearsal)
-        assert self.ridge is not None
-        self.ridge.lam = self.hparams.ridge_lambda
-        self.ridge.add_categories(len(new_names))
+        assert self.analytic_term is not None
+        self._sync_analytic(self.analytic_term)
+        self.analytic_term.add_categories(len(new_names))
         index = {c: i for i, c in enumerate(self.categories)}
         index.update({c: len(self.categories) + j for j, c in enumerate(new_names)})
         for name in sorted(new):
             x = torch.as_tensor(new[name])
-            self.ridge.add(x, torch.full((len(x),), index[name], dtype=torch.long))
+            self.analytic_term.add(x, torch.full((len(x),), index[name], dtype=torch.long))
 
     def refit_analytic(self, rehearsal: RehearsalSource | None) -> None:
         """Rebuild the analytic term from every row ``rehearsal`` stores for the head's
         categories (none without it): after examples were forgotten, their rows leave the
         statistics too. A no-op for a head without the term."""
-        if self.hparams.analytic != "ridge":
+        if self.hparams.analytic == "none":
             return
         rows: dict[str, np.ndarray] = {}
         if rehearsal is not None and self.categories:
             counts = rehearsal.counts()
             quota = {c: counts[c] for c in self.categories if counts.get(c, 0) > 0}
             rows = rehearsal.sample(quota, self.hparams.seed) if quota else {}
-        self.ridge = RidgeTerm.rebuilt(
-            self.feature_dim, self.hparams.ridge_lambda, self.categories, rows
+        self.analytic_term = AnalyticTerm.rebuilt(
+            self.feature_dim,
+            self.hparams.analytic_lambda,
+            self.categories,
+            rows,
+            self.hparams.analytic_rule,
         )
+
+    def _sync_analytic(self, term: AnalyticTerm) -> None:
+        """Give ``term`` the rule and coefficient of the head's hyper-parameters (the same
+        statistics serve either rule)."""
+        term.lam = self.hparams.analytic_lambda
+        term.rule = self.hparams.analytic_rule
 
     def _replay_subset(
         self,
@@ -353,7 +363,7 @@ class DenHead:
         sub = copy.copy(self)
         sub.categories = list(subset)
         sub.hparams = replace(self.hparams, replay_categories=None, analytic="none")
-        sub.ridge = None  # the whole head's term was taught in learn()
+        sub.analytic_term = None  # the whole head's term was taught in learn()
         sub.wo = self.wo.index_select(0, rows).clone()
         sub.bo = self.bo.index_select(0, rows).clone()
         sub.wx = self.wx.index_select(0, rows).clone()
@@ -463,8 +473,8 @@ class DenHead:
         self.wo = self.wo.index_select(0, index).clone()
         self.bo = self.bo.index_select(0, index).clone()
         self.wx = self.wx.index_select(0, index).clone()
-        if self.ridge is not None:
-            self.ridge.remove_categories(keep)
+        if self.analytic_term is not None:
+            self.analytic_term.remove_categories(keep)
         self.categories = [self.categories[i] for i in keep]
 
     # -- the DEN steps (Algorithms 2 and 3), the functions of selection and expansion -------
@@ -493,7 +503,7 @@ class DenHead:
         head.backbone_identity = decoded.backbone_identity
         head.categories = decoded.categories
         head.tasks_learned = decoded.tasks_learned
-        head.ridge = decoded.ridge
+        head.analytic_term = decoded.analytic_term
         for name, tensor in decoded.tensors.items():
             setattr(head, name, tensor)
         return head
@@ -519,7 +529,7 @@ class DenHead:
         head = self.clone()
         head.hparams = new
         if new.analytic == "none":
-            head.ridge = None
-        elif head.ridge is not None:
-            head.ridge.lam = new.ridge_lambda
+            head.analytic_term = None
+        elif head.analytic_term is not None:
+            head._sync_analytic(head.analytic_term)
         return head

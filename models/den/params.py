@@ -15,7 +15,7 @@ L1Mode = Literal["penalty", "proximal"]
 ValRows = Literal["redrawn", "fixed"]
 OutputSkipRows = Literal["all", "targets"]
 AdamKernel = Literal["foreach", "fused"]
-Analytic = Literal["none", "ridge"]
+Analytic = Literal["none", "ridge", "lda"]
 
 
 @dataclass(frozen=True)
@@ -123,17 +123,20 @@ class DenHyperParams:
     tensor; the same update rounded differently, and less time per task: docs/den.md). Heads
     learned with either are different bytes."""
     analytic: Analytic = "none"
-    """'none': the served score is the DEN network's alone (paper). 'ridge': the head also keeps
-    streaming ridge-regression statistics of every row it is taught (a Gram matrix of the
-    unit-length features and one sum per category, :mod:`models.den.analytic`) and the served
-    score adds ``cosine_scale * analytic_weight`` times the ridge scores to the network's.
+    """'none': the served score is the DEN network's alone (paper). 'ridge' or 'lda': the head
+    also keeps streaming statistics of every row it is taught (a Gram matrix of the
+    unit-length features and one sum per category, :mod:`models.den.analytic`), and the served
+    score adds ``cosine_scale * analytic_weight`` times that rule's scores to the network's
+    (ridge regression, or shrunk linear discriminant analysis).
     The network is learned as before, and its own validation accuracy (without the ridge
     term) decides expansion, so expansion reads the capacity of the hidden layers (not in the
     paper; docs/den.md)."""
     ridge_lambda: float = 1.0
     """Ridge coefficient of the analytic term on unit-length rows (large: a class-mean rule)."""
+    lda_shrinkage: float = 0.1
+    """``a`` of the 'lda' rule: the shared covariance plus ``a`` times its mean variance."""
     analytic_weight: float = 1.0
-    """Weight of the ridge scores against the network's scaled cosines in the served score."""
+    """Weight of the analytic scores against the network's scaled cosines in the served score."""
     seed: int = 0
     """Seed of initialisation, shuffling, sampling and the validation split."""
 
@@ -166,12 +169,22 @@ class DenHyperParams:
             raise ValueError("replay_categories must be >= 2 or None")
         if self.select_mass is not None and not 0.0 < self.select_mass <= 1.0:
             raise ValueError("select_mass must be in (0, 1] or None")
-        if self.analytic not in ("none", "ridge"):
-            raise ValueError("analytic must be 'none' or 'ridge'")
-        if self.ridge_lambda <= 0 or self.analytic_weight < 0:
-            raise ValueError("ridge_lambda must be > 0 and analytic_weight >= 0")
-        if self.analytic == "ridge" and self.cosine_scale is None:
-            raise ValueError("analytic='ridge' needs cosine outputs (cosine_scale)")
+        if self.analytic not in ("none", "ridge", "lda"):
+            raise ValueError("analytic must be 'none', 'ridge' or 'lda'")
+        if self.ridge_lambda <= 0 or self.lda_shrinkage <= 0 or self.analytic_weight < 0:
+            raise ValueError("ridge_lambda and lda_shrinkage must be > 0 and analytic_weight >= 0")
+        if self.analytic != "none" and self.cosine_scale is None:
+            raise ValueError(f"analytic={self.analytic!r} needs cosine outputs (cosine_scale)")
+
+    @property
+    def analytic_lambda(self) -> float:
+        """The coefficient of the analytic rule: ``ridge_lambda`` or ``lda_shrinkage``."""
+        return self.lda_shrinkage if self.analytic == "lda" else self.ridge_lambda
+
+    @property
+    def analytic_rule(self) -> Literal["ridge", "lda"]:
+        """The rule of the analytic term (``'ridge'`` when ``analytic`` is ``'none'``)."""
+        return "lda" if self.analytic == "lda" else "ridge"
 
     @classmethod
     def paper(cls, **overrides: Any) -> DenHyperParams:
@@ -290,6 +303,7 @@ _LATER_FIELDS: dict[str, Any] = {
     "adam": "foreach",
     "analytic": "none",
     "ridge_lambda": 1.0,
+    "lda_shrinkage": 0.1,
     "analytic_weight": 1.0,
 }
 """Fields added after the first heads of format v1, with the default an older head reads as."""
@@ -300,7 +314,7 @@ validation runs behind them found no accuracy difference (docs/evaluation/ablati
 :meth:`DenHyperParams.following` lets a stored head of the same preset take today's values."""
 
 
-ANALYTIC_FIELDS = ("analytic", "ridge_lambda", "analytic_weight")
+ANALYTIC_FIELDS = ("analytic", "ridge_lambda", "lda_shrinkage", "analytic_weight")
 """The analytic output term's fields, which a stored cosine head takes from today's preset
 (:meth:`DenHyperParams.following`)."""
 

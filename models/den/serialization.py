@@ -16,7 +16,7 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from models.den.analytic import RidgeTerm
+from models.den.analytic import AnalyticTerm
 from models.den.params import DenHyperParams
 from models.errors import HeadFormatError
 
@@ -38,8 +38,9 @@ class DecodedHead:
     tasks_learned: int
     tensors: dict[str, torch.Tensor]
     """w1, b1, w2, b2, wo, bo, w2_mask (bool) and wx (zero columns without ``input_skip``)."""
-    ridge: RidgeTerm | None = None
-    """The analytic term's statistics (``analytic='ridge'``; None when it has none yet)."""
+    analytic_term: AnalyticTerm | None = None
+    """The analytic term's statistics (``analytic`` 'ridge' or 'lda'; None when it has none
+    yet). They are stored under the ``ridge_*`` keys whichever rule reads them."""
 
 
 def encode(head: DenHead) -> bytes:
@@ -56,8 +57,8 @@ def encode(head: DenHead) -> bytes:
     tensors["w2_mask"] = head.w2_mask.to(torch.uint8).contiguous()
     if head.wx.shape[1] > 0:
         tensors["wx"] = head.wx.contiguous()
-    if head.ridge is not None:
-        tensors.update(head.ridge.tensors())
+    if head.analytic_term is not None:
+        tensors.update(head.analytic_term.tensors())
     # One metadata key: safetensors stores metadata in a hash map, so several keys would come
     # out in a random order and the same head would not always give the same bytes (sha256).
     return bytes(st_save(tensors, metadata={"den3d": json.dumps(meta, sort_keys=True)}))
@@ -88,7 +89,7 @@ def decode(blob: bytes) -> DecodedHead:
         expected.add("wx")
     ridge_keys = {"ridge_gram", "ridge_sums", "ridge_counts"}
     # A head that adopted the analytic term stores it from its next task on.
-    if hparams.analytic == "ridge" and ridge_keys & set(tensors):
+    if hparams.analytic != "none" and ridge_keys & set(tensors):
         expected |= ridge_keys
     if set(tensors) != expected:
         raise HeadFormatError(f"head tensors {sorted(tensors)} != {sorted(expected)}")
@@ -97,19 +98,20 @@ def decode(blob: bytes) -> DecodedHead:
     if len(set(categories)) != len(categories):
         raise HeadFormatError("head categories contain duplicates")
     _check_tensors(tensors, feature_dim, len(categories), hparams.input_skip)
-    ridge = None
+    term = None
     if "ridge_gram" in expected:
-        ridge = RidgeTerm.from_tensors(
+        term = AnalyticTerm.from_tensors(
             {k: tensors.pop(k) for k in sorted(ridge_keys)},
             feature_dim,
             len(categories),
-            hparams.ridge_lambda,
+            hparams.analytic_lambda,
+            hparams.analytic_rule,
         )
     tensors["w2_mask"] = tensors["w2_mask"].to(torch.bool)
     if not hparams.input_skip:
         tensors["wx"] = torch.zeros((len(categories), 0))
     backbone = meta.get("backbone_identity", "")
-    return DecodedHead(feature_dim, hparams, backbone, categories, tasks, tensors, ridge)
+    return DecodedHead(feature_dim, hparams, backbone, categories, tasks, tensors, term)
 
 
 def _check_tensors(

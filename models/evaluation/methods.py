@@ -10,7 +10,7 @@ to learn from.
 * ``den-no-skip``: ``den`` without the input skip term (the DEN hidden layers alone), so the
   table shows what the skip's cosine class-mean term carries;
 * ``den-no-expansion``: ``den`` that never expands (``tau=0``), the ablation of Algorithm 3;
-* ``den-no-hidden``: ``den``'s analytic term alone (its streaming ridge scores), so the table
+* ``den-no-hidden``: ``den``'s analytic term alone (its streaming closed-form scores), so the table
   shows what the DEN network adds to it;
 * ``den-no-analytic``: ``den`` without the analytic term (the network with its skip term);
 * ``den-fixed``: ``den`` at its final size from the start that never expands (``tau=0``);
@@ -45,7 +45,7 @@ import torch
 import torch.nn.functional as F
 
 from models.den import DenHead, DenHyperParams
-from models.den.analytic import RidgeTerm
+from models.den.analytic import AnalyticTerm
 from models.den.head import ScorePart
 from models.evaluation.features import FeatureKind
 from models.rehearsal import InMemoryRehearsal, rehearsal_quota
@@ -162,20 +162,24 @@ class AnalyticMethod:
 
     def __init__(self, name: str, feature_dim: int, hparams: DenHyperParams) -> None:
         self.name = name
-        self.ridge = RidgeTerm(feature_dim, 0, hparams.ridge_lambda)
+        self.analytic_term = AnalyticTerm(
+            feature_dim, 0, hparams.analytic_lambda, hparams.analytic_rule
+        )
         self.categories: list[str] = []
 
     def learn(self, new: Mapping[str, np.ndarray]) -> TaskInfo:
         fresh = sorted(c for c in new if c not in self.categories)
-        self.ridge.add_categories(len(fresh))
+        self.analytic_term.add_categories(len(fresh))
         self.categories += fresh
         for c in sorted(new):
             x = torch.as_tensor(np.asarray(new[c], np.float32))
-            self.ridge.add(x, torch.full((len(x),), self.categories.index(c), dtype=torch.long))
+            self.analytic_term.add(
+                x, torch.full((len(x),), self.categories.index(c), dtype=torch.long)
+            )
         return TaskInfo()
 
     def logits(self, x: np.ndarray) -> np.ndarray:
-        return self.ridge.scores(torch.as_tensor(np.asarray(x, np.float32))).numpy()
+        return self.analytic_term.scores(torch.as_tensor(np.asarray(x, np.float32))).numpy()
 
     def predict(self, x: np.ndarray) -> list[str]:
         return [self.categories[i] for i in self.logits(x).argmax(1)]
@@ -184,7 +188,7 @@ class AnalyticMethod:
         return None
 
     def param_count(self) -> int:
-        return self.ridge.param_count()
+        return self.analytic_term.param_count()
 
 
 # ----------------------------------------------------------------------------- MLP baselines

@@ -59,14 +59,14 @@ def main(name: str, trials: list[int], overrides: dict[str, object]) -> None:
         for task in tasks_of(orders[t]):
             method.learn({c: np.array(train[c], dtype=np.float32) for c in task})
         head = method.head
-        assert head.ridge is not None
+        assert head.analytic_term is not None
         x = np.concatenate([held[c] for c in head.categories]).astype(np.float32)
         y = np.concatenate([[i] * len(held[c]) for i, c in enumerate(head.categories)])
         net = head.logits(x, "network")
         results.setdefault("network", []).append(float((net.argmax(1) == y).mean()))
         scale = head.hparams.cosine_scale or 1.0
         for lam in LAMBDAS:
-            head.ridge.lam = lam
+            head.analytic_term.lam = lam
             ridge = head.logits(x, "analytic")
             results.setdefault(f"ridge lam={lam}", []).append(float((ridge.argmax(1) == y).mean()))
             for w in WEIGHTS:
