@@ -224,12 +224,13 @@ class DenHyperParams:
           every step made the phase grow with the categories: 0.11 s at 10, 0.47 s at 100),
           and Adam's fused kernel takes about a fifth off a task; learning is then flat
           chosen on validation rows (docs/evaluation/ablation.md).
-        * ``analytic='ridge'``, ``ridge_lambda=0.3``, ``analytic_weight=4``: the served score
-          adds exact streaming ridge regression on the features to the network's; screened
-          on validation rows of synthetic40 and one-triplet COIL-100 (3 orders each,
-          docs/evaluation/ablation.md): the ridge term alone reached 92.5 % and 99.67 %, the
-          network alone 91.3 % and 99.1 %, and smaller weights let the network pull the sum
-          below the term alone.
+        * ``analytic='lda'``, ``lda_shrinkage=0.1``, ``analytic_weight=16``: the served score
+          adds exact streaming shrunk LDA on the features to the network's; the best mean of
+          the validation screen (docs/den.md: synthetic40, synthetic families with 90
+          instances and one-triplet COIL-100, 3 orders each; every rule and weight there within
+          a few rows of each other), and the weight at which a network that has run out of
+          capacity cannot pull the sum below the term (1,000 categories, docs/den.md). With
+          one row per category it is the cosine class-mean rule.
         * hidden 256/128 starts at 384 units instead of 1,280; the rehearsal cap bounds the
           replayed set; normalised inputs make one learning rate fit every backbone; cosine
           outputs with imprinted new weights remove the bias towards the newest category.
@@ -253,9 +254,10 @@ class DenHyperParams:
             "input_skip": True,
             "output_skip_rows": "targets",
             "adam": "fused",
-            "analytic": "ridge",
+            "analytic": "lda",
             "ridge_lambda": 0.3,
-            "analytic_weight": 4.0,
+            "lda_shrinkage": 0.1,
+            "analytic_weight": 16.0,
         }
         base.update(overrides)
         return cls(**base)

@@ -45,7 +45,7 @@ def test_a_head_learned_under_the_options_follows_todays_kernels() -> None:
         ('{"tau": "high"}', 'DEN3D_DEN_OPTIONS: tau="high": Input should be a valid number'),
         ('{"k": 2.5}', "DEN3D_DEN_OPTIONS: k=2.5: Input should be a valid integer"),
         ('{"hidden": [512]}', r"DEN3D_DEN_OPTIONS: hidden=\[512\]: too few elements"),
-        ('{"analytic": "lasso"}', "analytic=\"lasso\": Input should be 'none' or 'ridge'"),
+        ('{"analytic": "lasso"}', "analytic=\"lasso\": Input should be 'none', 'ridge' or 'lda'"),
         ('{"tau": -1}', r"DEN3D_DEN_OPTIONS: tau must be >= 0 .*\(with \{\"tau\": -1\}\)"),
         ('{"hidden": [512, 256]', "DEN3D_DEN_OPTIONS is not valid JSON"),
         ("[512, 256]", "DEN3D_DEN_OPTIONS must be a JSON object .* not a list"),

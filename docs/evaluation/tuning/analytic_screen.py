@@ -1,15 +1,19 @@
-"""Validation screen of ``den``'s analytic term: ``ridge_lambda`` and ``analytic_weight``.
+"""Validation screen of ``den``'s analytic term: its rule (``ridge`` with ``ridge_lambda``,
+``lda`` with ``lda_shrinkage``) and ``analytic_weight``.
 
 The DEN network learns without the analytic term in its loss, so one learning run per order
 serves every (lambda, weight) pair: teach ``den`` the validation split of ``den3d evaluate
 --validation`` in the orders of ``--seed 0``, then score the held-back rows with the network
-alone, the ridge term alone and their sums over the grid. Reads no test split.
+alone, each rule alone and their sums over the grid (both rules read the same statistics).
+Reads no test split.
 
     .venv/bin/python docs/evaluation/tuning/analytic_screen.py synthetic 0,1,2
     .venv/bin/python docs/evaluation/tuning/analytic_screen.py coil-100-1 0,1,2
+    .venv/bin/python docs/evaluation/tuning/analytic_screen.py synthetic-90 0,1,2
     .venv/bin/python docs/evaluation/tuning/analytic_screen.py synthetic 0,1,2 \
         '{"input_skip": false}'
 
+``synthetic-N`` renders N instances per family (``den3d evaluate --synthetic-instances N``).
 The optional third argument is a JSON object of ``den`` hyper-parameter overrides.
 """
 
@@ -30,14 +34,16 @@ from models.evaluation.runner import few_shot, validation_split
 
 FUSION = "per-view-max-colour"
 LAMBDAS = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
-WEIGHTS = (0.25, 0.5, 1.0, 2.0, 4.0)
+WEIGHTS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+SHRINKAGES = (0.01, 0.03, 0.1, 0.3, 1.0)
 
 
 def rows_of(name: str) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     if name.startswith("coil-100"):
         dataset = load_dataset("coil-100", "../shared/datasets/coil-100")
     else:
-        dataset = load_dataset("synthetic")
+        instances = int(name.split("-")[1]) if "-" in name else 30
+        dataset = load_dataset("synthetic", synthetic_instances=instances)
     features = dataset_features(dataset, build_backbone(num_threads=1), FUSION)
     seen, held = validation_split(features.by_category("train"), 0.25)
     if name.endswith("-1"):
@@ -72,6 +78,15 @@ def main(name: str, trials: list[int], overrides: dict[str, object]) -> None:
             for w in WEIGHTS:
                 acc = float(((net + scale * w * ridge).argmax(1) == y).mean())
                 results.setdefault(f"lam={lam} w={w}", []).append(acc)
+        head.analytic_term.rule = "lda"
+        for a in SHRINKAGES:
+            head.analytic_term.lam = a
+            lda = head.logits(x, "analytic")
+            results.setdefault(f"lda a={a}", []).append(float((lda.argmax(1) == y).mean()))
+            for w in WEIGHTS:
+                acc = float(((net + scale * w * lda).argmax(1) == y).mean())
+                results.setdefault(f"lda a={a} w={w}", []).append(acc)
+        head.analytic_term.rule = "ridge"
         print(f"order {t} done", flush=True)
     for key, accs in results.items():
         print(f"{key:24s} {100 * np.mean(accs):6.2f}  {[round(100 * a, 2) for a in accs]}")

@@ -15,7 +15,7 @@ from tests.models.den.helpers import DIM, N_CAT, accuracy, clusters
 
 
 def ridged(**kw: object) -> DenHyperParams:
-    base: dict = {"hidden": (16, 8), "steps_per_phase": 20, "seed": 1}
+    base: dict = {"hidden": (16, 8), "steps_per_phase": 20, "seed": 1, "analytic": "ridge"}
     base.update(kw)
     return DenHyperParams.fast(**base)
 

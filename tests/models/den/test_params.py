@@ -72,6 +72,9 @@ def test_a_stored_head_of_the_same_preset_follows_todays_kernels() -> None:
     # The analytic term sits beside any cosine head: one stored without it takes today's.
     before = replace(stored, analytic="none", ridge_lambda=1.0, analytic_weight=1.0)
     taken = before.following(today)
-    assert (taken.analytic, taken.ridge_lambda, taken.analytic_weight) == ("ridge", 0.3, 4.0)
+    assert (taken.analytic, taken.lda_shrinkage, taken.analytic_weight) == ("lda", 0.1, 16.0)
     assert taken == replace(today, replay_categories=None)
+    # One stored under the ridge rule takes today's rule: the same statistics serve both.
+    ridge = replace(stored, analytic="ridge", ridge_lambda=0.3, analytic_weight=4.0)
+    assert ridge.following(today) == replace(today, replay_categories=None)
     assert DenHyperParams.paper(seed=3).following(today).analytic == "none"
