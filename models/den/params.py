@@ -87,6 +87,9 @@ class DenHyperParams:
     rows for h2, the selected h2 rows for h1). Without L1 every weight is non-zero and
     Algorithm 2 selects every unit; this is the magnitude form of its sparsity (not in the
     paper)."""
+    selective: bool = True
+    """False: selective retraining trains every hidden unit instead of Algorithm 2's selection
+    (the ``den-no-selection`` ablation; the drift penalty still applies)."""
     input_norm: InputNorm = "none"
     """'l2': scale every feature vector to norm sqrt(dim) before the head (not in the paper)."""
     init_std: float | None = None
@@ -300,6 +303,7 @@ class DenHyperParams:
 _LATER_FIELDS: dict[str, Any] = {
     "val_rows": "redrawn",
     "select_mass": None,
+    "selective": True,
     "replay_categories": None,
     "output_skip_rows": "all",
     "adam": "foreach",

@@ -25,8 +25,11 @@ def select_subnetwork(
 
     With ``select_mass`` set, each layer keeps only the fewest of those units that carry that
     share of the absolute weight mass from the layer above (:func:`_by_mass`).
-    Returns boolean masks over h1 and h2 units.
+    Returns boolean masks over h1 and h2 units; every unit without ``selective``.
     """
+    if not head.hparams.selective:
+        h1, h2 = head.hidden_sizes
+        return torch.ones(h1, dtype=torch.bool), torch.ones(h2, dtype=torch.bool)
     q = head.hparams.select_mass
     tgt = torch.as_tensor(list(target_outputs), dtype=torch.long)
     wo = head.wo[tgt].abs()

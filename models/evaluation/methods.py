@@ -10,6 +10,8 @@ to learn from.
 * ``den-no-skip``: ``den`` without the input skip term (the DEN hidden layers alone), so the
   table shows what the skip's cosine class-mean term carries;
 * ``den-no-expansion``: ``den`` that never expands (``tau=0``), the ablation of Algorithm 3;
+* ``den-no-selection``: ``den`` whose selective retraining trains every hidden unit
+  (``selective=False``), the ablation of Algorithm 2;
 * ``den-no-hidden``: ``den``'s analytic term alone (its streaming closed-form scores), so the table
   shows what the DEN network adds to it;
 * ``den-no-analytic``: ``den`` without the analytic term (the network with its skip term);
@@ -54,6 +56,7 @@ METHODS = (
     "den",
     "den-no-skip",
     "den-no-expansion",
+    "den-no-selection",
     "den-no-hidden",
     "den-no-analytic",
     "den-paper",
@@ -670,6 +673,9 @@ def _factory(
     if name == "den-no-expansion":
         never = {**over, "tau": 0.0}
         return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **never))
+    if name == "den-no-selection":
+        every = {**over, "selective": False}
+        return lambda dim, seed: DenMethod(name, dim, DenHyperParams.fast(seed=seed, **every))
     if name == "den-no-hidden":
         return lambda dim, seed: AnalyticMethod(name, dim, DenHyperParams.fast(seed=seed, **over))
     if name == "den-no-analytic":

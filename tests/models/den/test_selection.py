@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from models.den import DenHead
-from tests.models.den.helpers import clusters, skip_head_on_two, snapshot, trained_head
+from models.den import DenHead, DenHyperParams
+from tests.models.den.helpers import DIM, clusters, skip_head_on_two, snapshot, trained_head
 
 
 def test_selective_retraining_changes_nothing_outside_the_subnetwork() -> None:
@@ -98,3 +98,15 @@ def test_mass_selection_keeps_the_fewest_units_carrying_the_share() -> None:
     f1, f2 = full.select_subnetwork([1])
     assert f2.nonzero().flatten().tolist() == [0, 1, 2, 3]
     assert f1.nonzero().flatten().tolist() == [5, 6, 7]
+
+
+def test_without_selective_every_unit_is_retrained() -> None:
+    """``selective=False`` (den-no-selection) selects every unit, even one no weight reaches."""
+    train, _ = clusters(seed=2)
+    head = DenHead(DIM, DenHyperParams.fast(hidden=(12, 6), steps_per_phase=5, selective=False))
+    head.learn({"c0": train["c0"], "c1": train["c1"]})
+    head.wo[:, 2] = 0.0  # h2 unit 2 reaches no output: Algorithm 2 would leave it out
+    s1, s2 = head.select_subnetwork([0])
+    assert bool(s1.all()) and bool(s2.all()) and len(s1) == 12 and len(s2) == 6
+    selective = head.with_hparams(selective=True)
+    assert not bool(selective.select_subnetwork([0])[1][2])
