@@ -1,9 +1,10 @@
 """docker/: what can be checked without a Docker engine (tests/docker/test_image.py builds and
-runs the image where one answers).
+runs the image, tests/docker/test_fleet.py the compose fleet, where one answers).
 
-The fleet in ``docker/compose.yaml`` must run exactly what the fault tests run as real
-processes against the local PostgreSQL (``tests/faults/processes.py``: the same ``den3d``
-sub-commands and arguments, the same fleet settings), with settings the service accepts.
+The fleet in ``docker/compose.yaml`` (every service on the host network, on its own loopback
+port) must run exactly what the fault tests run as real processes against the local PostgreSQL
+(``tests/faults/processes.py``: the same ``den3d`` sub-commands and arguments, the same fleet
+settings), with settings the service accepts.
 The Dockerfile must install the pinned CPU torch, run as a non-root user and check ``/readyz``;
 docker/build.sh must send only the runtime's sources.
 """
@@ -55,27 +56,56 @@ def service_env(compose: dict[str, Any], name: str) -> dict[str, str]:
     return {k: interpolate(str(v), {"DEN3D_API_KEYS": KEYS}) for k, v in raw.items()}
 
 
+def service_command(compose: dict[str, Any], name: str) -> list[str]:
+    return [interpolate(str(word), {}) for word in compose["services"][name]["command"]]
+
+
 def test_the_fleet_is_postgres_two_replicas_and_a_worker(compose: dict[str, Any]) -> None:
     services = compose["services"]
     assert set(services) == {"postgres", *DEN3D_SERVICES}
-    assert str(services["postgres"]["image"]).startswith("postgres:")
+    # PostgreSQL and den3d from the images docker/build.sh builds: nothing to pull or build
+    assert interpolate(services["postgres"]["image"], {}) == "den3d-postgres:15"
     for name in DEN3D_SERVICES:
-        assert services[name]["build"]["dockerfile"] == "docker/Dockerfile"
+        assert interpolate(services[name]["image"], {}) == "den3d:latest"
+        assert "build" not in services[name]
         assert services[name]["depends_on"]["postgres"]["condition"] == "service_healthy"
-    ports = {services[n]["ports"][0] for n in ("api-1", "api-2")}
-    assert len(ports) == 2 and all(p.startswith("127.0.0.1:") for p in ports)
     assert services["worker"]["healthcheck"] == {"disable": True}
+    assert "pgdata" in compose["volumes"]
+
+
+def test_every_service_is_on_the_host_network_on_its_own_loopback_port(
+    compose: dict[str, Any],
+) -> None:
+    """`dockerd --bridge=none` has no bridge: no published ports, no container addresses."""
+    services = compose["services"]
+    for name, service in services.items():
+        assert service["network_mode"] == "host", name
+        assert "ports" not in service and "networks" not in service, name
+    ports = {}
+    for name in ("api-1", "api-2"):
+        command = service_command(compose, name)
+        assert command[command.index("--host") + 1] == "127.0.0.1"
+        ports[name] = int(command[command.index("--port") + 1])
+        # the port the image's HEALTHCHECK probes is the one served
+        assert service_env(compose, name)["DEN3D_PORT"] == str(ports[name])
+    postgres = services["postgres"]
+    ports["postgres"] = int(interpolate(postgres["environment"]["PGPORT"], {}))
+    assert ports == {"api-1": 8001, "api-2": 8002, "postgres": 55432}
+    # each configurable, so a test (or a host with those ports taken) can move them
+    assert "${API_1_PORT:-8001}" in services["api-1"]["command"]
+    assert "${API_2_PORT:-8002}" in services["api-2"]["command"]
+    assert postgres["environment"]["PGPORT"] == "${POSTGRES_PORT:-55432}"
+    assert "127.0.0.1" in postgres["healthcheck"]["test"]
 
 
 def test_commands_are_the_ones_the_fault_tests_run(compose: dict[str, Any]) -> None:
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     assert scripts["den3d"] == "service.cli:main"  # `den3d X` == `python -m service.cli X`
-    services = compose["services"]
-    for name in ("api-1", "api-2"):
-        command = services[name]["command"]
-        assert command == ["den3d", *serve_args("0.0.0.0", 8000)]
+    for name, port in (("api-1", 8001), ("api-2", 8002)):
+        command = service_command(compose, name)
+        assert command == ["den3d", *serve_args("127.0.0.1", port)]
         assert build_parser().parse_args(command[1:]).func is cmd_serve
-    assert services["worker"]["command"] == ["den3d", *WORKER_ARGS]
+    assert service_command(compose, "worker") == ["den3d", *WORKER_ARGS]
     assert build_parser().parse_args(WORKER_ARGS).func is cmd_worker
 
 
@@ -96,16 +126,36 @@ def test_environment_is_the_fleet_settings_and_valid(
     assert settings.keys and not settings.open_access
     url = normalise_url(settings.database_url)
     assert url.drivername == "postgresql+psycopg"  # the driver the fault tests use
-    postgres = compose["services"]["postgres"]["environment"]
-    assert url.host == "postgres" and url.port == 5432
+    postgres = {
+        k: interpolate(v, {}) for k, v in compose["services"]["postgres"]["environment"].items()
+    }
+    assert url.host == "127.0.0.1" and url.port == int(postgres["PGPORT"])
     assert url.database == postgres["POSTGRES_DB"] and url.username == postgres["POSTGRES_USER"]
-    assert url.password == interpolate(postgres["POSTGRES_PASSWORD"], {})
+    assert url.password == postgres["POSTGRES_PASSWORD"]
     assert settings.start_worker is (name == "worker")
 
 
 def test_all_den3d_services_share_one_database(compose: dict[str, Any]) -> None:
     urls = {service_env(compose, n)["DEN3D_DATABASE_URL"] for n in DEN3D_SERVICES}
     assert len(urls) == 1
+
+
+def test_postgres_image_is_debians_package_on_the_same_base_listening_on_loopback() -> None:
+    dockerfile = (DOCKER / "postgres" / "Dockerfile").read_text()
+    assert "FROM ${BASE_IMAGE}" in dockerfile
+    assert re.search(
+        r"apt-get install -y --no-install-recommends\s+\\?\s*\"postgresql-", dockerfile
+    )
+    assert "USER postgres" in dockerfile and "STOPSIGNAL SIGINT" in dockerfile
+    entrypoint = (DOCKER / "postgres" / "entrypoint.sh").read_text()
+    assert "POSTGRES_LISTEN=${POSTGRES_LISTEN:-127.0.0.1}" in entrypoint
+    assert "--auth-host=scram-sha-256" in entrypoint
+    assert (DOCKER / "postgres" / "entrypoint.sh").stat().st_mode & 0o111
+    # docker/build.sh builds it on the base it uses for den3d, with apt-get on the host network
+    script = re.sub(r"\\\n\s*", " ", (DOCKER / "build.sh").read_text())
+    build = re.search(r"docker build --network host -f docker/postgres/Dockerfile [^\n]*", script)
+    assert build and '--build-arg BASE_IMAGE="$BASE"' in build.group(0)
+    assert build.group(0).rstrip().endswith(" docker/postgres")
 
 
 def dockerfile_instructions() -> list[tuple[str, str]]:

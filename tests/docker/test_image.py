@@ -1,62 +1,25 @@
 """den3d's image, really built (docker/build.sh) and run on the host network, loopback only.
 
 Skips when no Docker engine answers (``docker info``), saying so; ``DEN3D_TEST_REQUIRE_DOCKER=1``
-makes that a failure. The build is docker/build.sh's, so with its layer cache a second run
-rebuilds nothing.
+makes that a failure (tests/docker/conftest.py). The build is docker/build.sh's, so with its
+layer cache a second run rebuilds nothing.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
-import subprocess
 import time
 import uuid
 from collections.abc import Iterator
-from pathlib import Path
 
 import httpx
 import pytest
 
+from tests.docker.conftest import DOCKER_TEST_TIMEOUT_S, teach_two_categories
+from tests.docker.conftest import docker as _docker
 from tests.faults.processes import free_port, multipart, synthetic_triplet, wait_until
-from tests.service.conftest import KEYS, READ, TEACH
+from tests.service.conftest import KEYS, READ
 
-ROOT = Path(__file__).resolve().parents[2]
-IMAGE = os.environ.get("DEN3D_IMAGE", "den3d:latest")
-REQUIRE_DOCKER_ENV = "DEN3D_TEST_REQUIRE_DOCKER"
-BUILD_TIMEOUT_S = 1800
-
-
-def _docker(
-    *args: str, timeout: float = 120, check: bool = True
-) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        ["docker", *args], capture_output=True, text=True, timeout=timeout, check=check
-    )
-
-
-@pytest.fixture(scope="module")
-def image() -> str:
-    reason = None
-    if shutil.which("docker") is None:
-        reason = "no docker command (Debian: apt-get install docker.io)"
-    elif _docker("info", check=False, timeout=30).returncode != 0:
-        reason = "no Docker engine answers (docker/build.sh starts one: dockerd --bridge=none)"
-    if reason is not None:
-        reason = f"DOCKER MISSING: {reason}; the image was NOT built or run"
-        if os.environ.get(REQUIRE_DOCKER_ENV, "").strip().lower() in ("1", "true", "yes"):
-            pytest.fail(reason)
-        pytest.skip(reason)
-    built = subprocess.run(
-        ["bash", "docker/build.sh"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=BUILD_TIMEOUT_S,
-        env={**os.environ, "DEN3D_IMAGE": IMAGE},
-    )
-    assert built.returncode == 0, built.stdout[-3000:] + built.stderr[-3000:]
-    return IMAGE
+pytestmark = pytest.mark.timeout(DOCKER_TEST_TIMEOUT_S)
 
 
 @pytest.fixture
@@ -89,15 +52,7 @@ def container(image: str) -> Iterator[str]:
 
 def test_the_image_serves_teaches_and_recognizes(container: str, image: str) -> None:
     with httpx.Client(base_url=container, timeout=60) as client:
-        for category in (0, 1):
-            for variant in range(3):
-                r = client.post(
-                    "/v1/teach",
-                    data={"label": f"cat{category}"},
-                    files=multipart(synthetic_triplet(category, variant)),
-                    headers=TEACH,
-                )
-                assert r.status_code == 202, r.text
+        teach_two_categories(client)
         deadline = time.monotonic() + 240
         while True:  # 409 until the first version is learned and served
             r = client.post("/v1/recognize", files=multipart(synthetic_triplet(1, 5)), headers=READ)
