@@ -150,27 +150,49 @@ def test_the_fleet_teaches_through_one_replica_and_recognizes_through_the_other(
         httpx.Client(base_url=fleet.api_1, timeout=60) as api_1,
         httpx.Client(base_url=fleet.api_2, timeout=60) as api_2,
     ):
-        # No model yet: the replicas are alive but not ready.
-        assert api_2.get("/readyz").status_code == 503
-        teach_two_categories(api_1)
+        try:
+            teach_and_recognize(api_1, api_2)
+        except AssertionError as exc:
+            logs = fleet.run("logs", "--no-color", "--tail", "40", timeout=60).stdout
+            raise AssertionError(f"{exc}\n{logs[-8000:]}") from None
 
-        def activated() -> int | None:  # the worker (a container of its own) learned one
-            r = api_1.get("/v1/models", headers=READ)
-            assert r.status_code == 200, r.text
-            return r.json()["active_version"]
 
-        version = wait_until(activated, LEARN_TIMEOUT_S, "the first active version", every=0.5)
+def teach_and_recognize(api_1: httpx.Client, api_2: httpx.Client) -> None:
+    # No model yet: the replicas are alive but not ready.
+    assert api_2.get("/readyz").status_code == 503
+    teach_two_categories(api_1)
 
-        def recognized() -> httpx.Response | None:  # 409 until replica 2 serves the version
-            r = api_2.post("/v1/recognize", files=multipart(synthetic_triplet(1, 5)), headers=READ)
-            return None if r.status_code == 409 else r
+    def active() -> int | None:
+        r = api_1.get("/v1/models", headers=READ)
+        assert r.status_code == 200, r.text
+        return r.json()["active_version"]
 
-        answer = wait_until(recognized, LEARN_TIMEOUT_S, "replica 2 recognizing", every=0.5)
-        assert answer is not None and answer.status_code == 200, answer and answer.text
-        assert answer.json()["label"] == "cat1"
-        assert answer.json()["model_version"] == version
-        for client in (api_1, api_2):
-            assert client.get("/readyz").status_code == 200
+    def learned() -> int | None:
+        """The active version once the worker (a container of its own) has no job left."""
+        r = api_1.get("/v1/jobs", headers=READ)
+        assert r.status_code == 200, r.text
+        jobs = r.json()["jobs"]
+        assert not [j for j in jobs if j["status"] == "failed"], jobs
+        if not jobs or any(j["status"] in ("queued", "running") for j in jobs):
+            return None
+        return active()
+
+    # The teaches may be learned in one job or more; the first version may be followed by one.
+    wait_until(learned, LEARN_TIMEOUT_S, "the worker's first active version", every=0.5)
+
+    def served() -> httpx.Response | None:
+        """Replica 2's answer once it serves the active version (409 before it serves any)."""
+        version = active()
+        r = api_2.post("/v1/recognize", files=multipart(synthetic_triplet(1, 5)), headers=READ)
+        if r.status_code == 409 or (r.status_code == 200 and r.json()["model_version"] != version):
+            return None
+        return r
+
+    answer = wait_until(served, LEARN_TIMEOUT_S, "replica 2 serving the active version", every=0.5)
+    assert answer is not None and answer.status_code == 200, answer and answer.text
+    assert answer.json()["label"] == "cat1", answer.json()
+    for client in (api_1, api_2):
+        assert client.get("/readyz").status_code == 200
 
 
 def test_every_service_is_on_the_host_network_and_postgres_on_its_own_port(fleet: Fleet) -> None:
