@@ -32,18 +32,25 @@ def light_env() -> dict[str, str]:
 
 def light_python(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The python of the session's light venv, made on first use."""
-    base = tmp_path_factory.getbasetemp() / "light-client-venv"
-    python = base / "venv" / "bin" / "python"
+    return package_venv(tmp_path_factory, "light-client-venv", [CLIENT_SOURCE]) / "python"
+
+
+def package_venv(tmp_path_factory: pytest.TempPathFactory, name: str, sources: list[Path]) -> Path:
+    """The ``bin`` folder of a session venv ``name`` holding only the distributions in
+    ``sources`` (and what they depend on), made on first use."""
+    base = tmp_path_factory.getbasetemp() / name
+    bin_dir = base / "venv" / "bin"
     done = base / "installed"
     if done.exists():
-        return python
+        return bin_dir
     shutil.rmtree(base, ignore_errors=True)
     base.mkdir(parents=True)
-    # A copy: the in-tree build must not write build/ or *.egg-info into the checkout.
-    source = base / "source"
-    shutil.copytree(
-        CLIENT_SOURCE, source, ignore=shutil.ignore_patterns("*.egg-info", "build", "__pycache__")
-    )
+    # Copies: the in-tree builds must not write build/ or *.egg-info into the checkout.
+    copies = [base / "source" / source.name for source in sources]
+    for source, copy in zip(sources, copies, strict=True):
+        shutil.copytree(
+            source, copy, ignore=shutil.ignore_patterns("*.egg-info", "build", "__pycache__")
+        )
     made = subprocess.run(
         [sys.executable, "-m", "venv", str(base / "venv")],
         capture_output=True,
@@ -53,7 +60,7 @@ def light_python(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     assert made.returncode == 0, made.stdout + made.stderr
     installed = subprocess.run(
-        [str(python), "-m", "pip", "install", "--quiet", str(source)],
+        [str(bin_dir / "python"), "-m", "pip", "install", "--quiet", *map(str, copies)],
         capture_output=True,
         text=True,
         timeout=INSTALL_TIMEOUT_S,
@@ -62,7 +69,7 @@ def light_python(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     assert installed.returncode == 0, installed.stdout + installed.stderr
     done.write_text("ok\n")
-    return python
+    return bin_dir
 
 
 def run_light(

@@ -6,9 +6,16 @@ It reads one JSON command a line on stdin and answers each with one JSON line on
   ``sensor_msgs/PointCloud2`` (x, y, z float32 with an rgb field and padding: 20-byte points)
   and answers with the bridge's answer for it (matched by the header's ``frame_id``),
   re-publishing every 2 s until it comes (the first publications may reach no subscriber);
+* ``{"cmd": "views", "family": F, "instance": I}``: publishes that object's three views (the
+  orthographic depth views of its cloud, 128 x 128) as ``sensor_msgs/Image`` on the three
+  image topics (argv[1], comma-separated), one stamp for all three: view 0 ``rgb8``, view 1
+  ``bgr8`` with 5 bytes of row padding, view 2 ``mono8`` with 3; answers as for a cloud.
+  ``"encoding": E`` publishes view 1 in ``E`` instead (a refused encoding: the answer carries
+  the bridge's ``error``);
 * ``{"cmd": "teach", "label": L}``: publishes the label and answers what the bridge taught;
-* ``{"cmd": "rate", "family": F, "instance": I, "frames": N}``: publishes N clouds one after
-  the other, each after the previous answer, and answers ``{"frames": N, "seconds": S}``;
+* ``{"cmd": "rate", "family": F, "instance": I, "frames": N}`` (``"input": "views"`` for
+  triplets): publishes N clouds one after the other, each after the previous answer, and
+  answers ``{"frames": N, "seconds": S}``;
 * ``{"cmd": "quit"}``.
 
 Every wait has a deadline; a missed one answers ``{"error": ...}``.
@@ -25,13 +32,16 @@ from typing import Any
 
 import numpy as np
 
-from examples.ros_bridge import import_ros
+from den3d_ros.bridge import IMAGE_TOPICS, import_ros
+from den3d_ros.image import encode_image
 from models.evaluation.synthetic import instance_points
+from models.views import orthographic_views
 
 WAIT_S = 60.0
 
 
 def main() -> int:
+    image_topics = sys.argv[1].split(",") if len(sys.argv) > 1 else list(IMAGE_TOPICS)
     rospy, sensor_msgs, std_msgs = import_ros()
     rospy.init_node("den3d_test_driver", disable_signals=True)
     answers: queue.Queue[dict[str, Any]] = queue.Queue()
@@ -48,7 +58,8 @@ def main() -> int:
     ]
     clouds = rospy.Publisher("/den3d/cloud", sensor_msgs.PointCloud2, queue_size=1)
     labels = rospy.Publisher("/den3d/teach", std_msgs.String, queue_size=10)
-    topics = [*subscribers, clouds, labels]
+    cameras = [rospy.Publisher(t, sensor_msgs.Image, queue_size=3) for t in image_topics]
+    topics = [*subscribers, clouds, labels, *cameras]
     deadline = time.monotonic() + WAIT_S
     while any(t.get_num_connections() < 1 for t in topics):  # both ways connected to the bridge
         if time.monotonic() > deadline:
@@ -91,12 +102,41 @@ def main() -> int:
         msg.header.stamp = rospy.Time.now()
         return msg
 
-    def answer_for(points: np.ndarray, *, republish: bool = True) -> dict[str, Any]:
+    def images(views: np.ndarray, token: str, encoding: str | None) -> list[Any]:
+        stamp = rospy.Time.now()
+        out = []
+        for i, (view, enc, pad) in enumerate(
+            zip(views, ["rgb8", encoding or "bgr8", "mono8"], [0, 5, 3], strict=True)
+        ):
+            if enc in ("rgb8", "bgr8", "mono8"):
+                data, step = encode_image(view, enc)
+                data, step = encode_image(view, enc, step=step + pad)
+            else:  # a refused encoding: 4 bytes a pixel, say
+                data, step = bytes(4 * view.size), 4 * view.shape[1]
+            msg = sensor_msgs.Image(height=view.shape[0], width=view.shape[1], encoding=enc,
+                                    is_bigendian=0, step=step, data=data)  # fmt: skip
+            msg.header.frame_id = token if i == 0 else f"{token}-cam{i}"
+            msg.header.stamp = stamp
+            out.append(msg)
+        return out
+
+    def answer_for(
+        points: np.ndarray,
+        *,
+        republish: bool = True,
+        views: np.ndarray | None = None,
+        encoding: str = "",
+    ) -> dict[str, Any]:
+        """The answer for a cloud of ``points``, or for ``views`` (3, H, W) when given."""
         token = f"probe-{next(tokens)}"
-        msg = message(points, token)
+        msgs = images(views, token, encoding) if views is not None else [message(points, token)]
         end = time.monotonic() + WAIT_S
         while time.monotonic() < end:
-            clouds.publish(msg)
+            if views is not None:
+                for camera, msg in zip(cameras, msgs, strict=True):
+                    camera.publish(msg)
+            else:
+                clouds.publish(msgs[0])
             resend = time.monotonic() + (2.0 if republish else WAIT_S)
             while time.monotonic() < min(resend, end):
                 try:
@@ -111,10 +151,12 @@ def main() -> int:
         cmd = json.loads(line)
         if cmd["cmd"] == "quit":
             break
-        if cmd["cmd"] in ("cloud", "rate"):
+        if cmd["cmd"] in ("cloud", "views", "rate"):
             points = instance_points(cmd["family"], cmd["instance"], view=0).astype(np.float32)
-        if cmd["cmd"] == "cloud":
-            out = answer_for(points)
+            as_views = cmd["cmd"] == "views" or cmd.get("input") == "views"
+            views = orthographic_views(points) if as_views else None
+        if cmd["cmd"] in ("cloud", "views"):
+            out = answer_for(points, views=views, encoding=cmd.get("encoding", ""))
             if out.get("asked"):  # the question follows the answer on its own topic
                 end = time.monotonic() + 10.0
                 while time.monotonic() < end and not any(
@@ -123,9 +165,11 @@ def main() -> int:
                     time.sleep(0.02)
             out["asks_seen"] = len(asks)
         elif cmd["cmd"] == "rate":
-            answer_for(points)  # warm: connections made, a keep-alive HTTP connection open
+            answer_for(points, views=views)  # warm: connections made, keep-alive HTTP open
             t0 = time.perf_counter()
-            got = [answer_for(points, republish=False) for _ in range(int(cmd["frames"]))]
+            got = [
+                answer_for(points, republish=False, views=views) for _ in range(int(cmd["frames"]))
+            ]
             seconds = time.perf_counter() - t0
             errors = [g for g in got if g.get("error")]
             out = {"frames": len(got), "seconds": seconds, "errors": errors[:3]}

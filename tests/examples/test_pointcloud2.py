@@ -1,18 +1,17 @@
-"""PointCloud2 decoding (examples/pointcloud2.py): every layout the message can describe, checked
-without ROS and, where ROS 1's Python packages are installed, against real ``sensor_msgs``
-messages built and read by ROS's own ``sensor_msgs.point_cloud2``."""
+"""PointCloud2 decoding (``den3d_ros.pointcloud2``, clients/ros): every layout the message can
+describe, checked without ROS and, where ROS 1's Python packages are installed, against real
+``sensor_msgs`` messages built and read by ROS's own ``sensor_msgs.point_cloud2``."""
 
 from __future__ import annotations
 
 import struct
-import sys
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import pytest
 
-from examples.pointcloud2 import (
+from den3d_ros.pointcloud2 import (
     FLOAT32,
     FLOAT64,
     INT16,
@@ -23,7 +22,7 @@ from examples.pointcloud2 import (
     encode_xyz,
     xyz_from_msg,
 )
-from examples.ros_bridge import SYSTEM_ROS_PYTHON
+from tests.examples.ros_helpers import ros_sensor_msgs
 
 RNG = np.random.default_rng(7)
 POINTS = RNG.normal(size=(50, 3)).astype(np.float32)
@@ -169,24 +168,8 @@ def test_a_message_object_with_ros2_s_array_data() -> None:
 # ------------------------------------------------------------ real sensor_msgs messages
 
 
-def _ros() -> Any:
-    try:
-        import sensor_msgs.point_cloud2
-    except ModuleNotFoundError:
-        if SYSTEM_ROS_PYTHON not in sys.path:
-            sys.path.append(SYSTEM_ROS_PYTHON)
-        try:
-            import sensor_msgs.point_cloud2
-        except ModuleNotFoundError:
-            pytest.skip(
-                "ROS 1's sensor_msgs is not installed (Debian: apt-get install ros-core "
-                "python3-rospy python3-sensor-msgs)"
-            )
-    return sensor_msgs
-
-
 def test_a_cloud_built_by_ros_s_own_create_cloud() -> None:
-    sensor_msgs = _ros()
+    sensor_msgs = ros_sensor_msgs()
     from sensor_msgs.msg import PointField
     from std_msgs.msg import Header
 
@@ -204,7 +187,7 @@ def test_a_cloud_built_by_ros_s_own_create_cloud() -> None:
 
 
 def test_a_big_endian_padded_message_reads_as_ros_s_read_points_reads_it() -> None:
-    sensor_msgs = _ros()
+    sensor_msgs = ros_sensor_msgs()
     from sensor_msgs.msg import PointCloud2, PointField
 
     step = 32

@@ -1,9 +1,13 @@
-"""examples/ros_bridge.py against a real roscore and a real ``den3d serve``, all on loopback.
+"""den3d-ros's bridge node (clients/ros) against a real roscore and a real ``den3d serve``, all
+on loopback.
 
-roscore, the bridge node and a driver node (tests/examples/ros_driver.py: sensor and teacher)
-run as processes; the driver publishes ``sensor_msgs/PointCloud2`` clouds of taught and untaught
-synthetic objects and teaches through the label topic when the bridge asks. Skips when ROS 1
-is not installed, saying so; ``DEN3D_TEST_REQUIRE_ROS=1`` makes that a failure.
+roscore, the bridge node (``den3d-ros-bridge`` from a fresh venv holding only den3d-client and
+den3d-ros: tests/examples/ros_venv.py) and a driver node (tests/examples/ros_driver.py: sensor
+and teacher) run as processes. The driver publishes taught and untaught synthetic objects,
+as ``sensor_msgs/PointCloud2`` clouds or as view triplets on three ``sensor_msgs/Image``
+topics (one test each, each with its own server), and teaches through the label topic when the
+bridge asks. Skips when ROS 1 is not installed, saying so; ``DEN3D_TEST_REQUIRE_ROS=1`` makes
+that a failure.
 """
 
 from __future__ import annotations
@@ -16,14 +20,17 @@ import subprocess
 import sys
 import xmlrpc.client
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
 
-from examples.ros_bridge import SYSTEM_ROS_PYTHON
+from den3d_ros.bridge import ROS_PACKAGES, SYSTEM_ROS_PYTHON
+from tests.clients.light_venv import light_env
 from tests.db_helpers import sqlite_url
+from tests.examples.ros_helpers import ros_venv
 from tests.faults.processes import ApiProcess, free_port, serving, wait_until
 from tests.service.conftest import READ
 
@@ -31,13 +38,19 @@ ROOT = Path(__file__).resolve().parents[2]
 TEACH_KEY = "teach-key-0000-0001"
 REQUIRE_ROS_ENV = "DEN3D_TEST_REQUIRE_ROS"
 TAUGHT = ("chair", "torus")
+IMAGE_TOPICS = "/cam0/image,/cam1/image,/cam2/image"
 
 
 def _ros_missing() -> str | None:
     if shutil.which("roscore") is None:
         return "roscore is not installed"
     probe = subprocess.run(
-        [sys.executable, "-c", "from examples.ros_bridge import import_ros; import_ros()"],
+        [
+            sys.executable,
+            "-c",
+            "from den3d_ros.bridge import import_ros, import_message_filters as m; import_ros(); "
+            "assert m(), 'message_filters does not import'",
+        ],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -53,8 +66,8 @@ def ros_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]
     missing = _ros_missing()
     if missing is not None:
         reason = (
-            f"ROS 1 MISSING: {missing} (Debian: apt-get install ros-core python3-rospy "
-            f"python3-sensor-msgs); the ROS bridge's end-to-end test did NOT run"
+            f"ROS 1 MISSING: {missing} (Debian: apt-get install {ROS_PACKAGES}); "
+            f"the ROS bridge's end-to-end test did NOT run"
         )
         if os.environ.get(REQUIRE_ROS_ENV, "").strip().lower() in ("1", "true", "yes"):
             pytest.fail(reason)
@@ -89,12 +102,17 @@ def ros_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]
         wait_until(up, 60, "roscore", every=0.2)
         yield env
     finally:
-        core.terminate()
-        try:
-            core.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            core.kill()
-            core.wait(timeout=10)
+        stop(core)
+
+
+def stop(proc: subprocess.Popen[Any]) -> None:
+    """SIGTERM, then SIGKILL after 20 s."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
 
 
 class Driver:
@@ -104,7 +122,7 @@ class Driver:
         self.log = log
         with log.open("wb") as err:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "tests.examples.ros_driver"],
+                [sys.executable, "-m", "tests.examples.ros_driver", IMAGE_TOPICS],
                 cwd=ROOT,
                 env=env,
                 stdin=subprocess.PIPE,
@@ -113,7 +131,9 @@ class Driver:
                 text=True,
             )
 
-    def __call__(self, timeout: float = 120.0, **cmd: Any) -> dict[str, Any]:
+    def __call__(
+        self, timeout: float = 120.0, allow_error: bool = False, **cmd: Any
+    ) -> dict[str, Any]:
         assert self.proc.stdin is not None and self.proc.stdout is not None
         self.proc.stdin.write(json.dumps(cmd) + "\n")
         self.proc.stdin.flush()
@@ -124,7 +144,7 @@ class Driver:
         line = self.proc.stdout.readline()
         assert line, f"driver exited\n{self.log.read_text()[-3000:]}"
         out: dict[str, Any] = json.loads(line)
-        assert not out.get("error"), (cmd, out)
+        assert allow_error or not out.get("error"), (cmd, out)
         return out
 
     def close(self) -> None:
@@ -151,23 +171,44 @@ def _learned(client: httpx.Client) -> int | None:
     return int(active) if set(TAUGHT) <= set(categories) else None
 
 
-def test_the_bridge_asks_is_taught_over_ros_and_recognizes_published_clouds(
-    ros_env: dict[str, str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@contextmanager
+def bridge_node(bin_dir: Path, url: str, env: dict[str, str], log_path: Path) -> Iterator[None]:
+    """``den3d-ros-bridge`` from the den3d-ros venv, on the test's roscore."""
+    node_env = {**light_env(), **{k: v for k, v in env.items() if k.startswith(("ROS", "DEN3D"))}}
+    with log_path.open("wb") as log:
+        bridge = subprocess.Popen(
+            [str(bin_dir / "den3d-ros-bridge"), "--url", url, "--key", TEACH_KEY,
+             "--image-topics", IMAGE_TOPICS],
+            env=node_env, cwd=log_path.parent, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    try:
+        yield
+    finally:
+        stop(bridge)
+
+
+@pytest.mark.parametrize("kind", ["cloud", "views"])
+def test_the_bridge_asks_is_taught_over_ros_and_recognizes_what_it_sees(
+    kind: str,
+    ros_env: dict[str, str],
+    tmp_path: Path,
+    tmp_path_factory: pytest.TempPathFactory,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
+    """``cloud``: PointCloud2 messages; ``views``: three Image topics (rgb8, padded bgr8,
+    padded mono8), one stamp a triplet. Taught and recognized the same way."""
+    bin_dir = ros_venv(tmp_path_factory)
     api = ApiProcess(
         "api",
         database_url=sqlite_url(tmp_path),
         log_dir=tmp_path,
         env={"DEN3D_START_WORKER": "true"},
     )
-    with serving(api), api.client() as client:
-        bridge_log = tmp_path / "bridge.log"
-        with bridge_log.open("wb") as log:
-            bridge = subprocess.Popen(
-                [sys.executable, str(ROOT / "examples" / "ros_bridge.py"), "--url", api.url,
-                 "--key", TEACH_KEY],
-                env=ros_env, stdout=log, stderr=subprocess.STDOUT,
-            )  # fmt: skip
+    with (
+        serving(api),
+        api.client() as client,
+        bridge_node(bin_dir, api.url, ros_env, tmp_path / "bridge.log"),
+    ):
         driver = Driver(ros_env, tmp_path / "driver.log")
         try:
             # Teaching: the bridge asks (no model yet, or "I don't know"), the teacher answers;
@@ -175,14 +216,18 @@ def test_the_bridge_asks_is_taught_over_ros_and_recognizes_published_clouds(
             asked = 0
             for instance in range(4):
                 for family in TAUGHT:
-                    answer = driver(cmd="cloud", family=family, instance=instance)
-                    assert answer["points"] > 100 and answer["error"] is None, answer
+                    answer = driver(cmd=kind, family=family, instance=instance)
+                    assert answer["input"] == kind and answer["error"] is None, answer
+                    if kind == "cloud":
+                        assert answer["points"] > 100, answer
+                    else:
+                        assert answer["views"] == ["128x128 rgb8", "128x128 bgr8", "128x128 mono8"]
                     if answer["asked"]:
                         asked += 1
                         assert answer["asks_seen"] >= asked
                         taught = driver(cmd="teach", label=family)
                         assert taught["action"] == "taught" and taught["category"] == family
-                        assert taught["examples_stored"] == 1
+                        assert taught["input"] == kind and taught["examples_stored"] == 1
                     elif answer["label"] != family:
                         taught = driver(cmd="teach", label=family)
                         assert taught["action"] == "corrected", taught
@@ -190,18 +235,18 @@ def test_the_bridge_asks_is_taught_over_ros_and_recognizes_published_clouds(
 
             version = wait_until(lambda: _learned(client), 240, "learning both families", 0.5)
             wait_until(  # the replica refreshes its head every few seconds
-                lambda: driver(cmd="cloud", family="chair", instance=9)["model_version"] == version,
+                lambda: driver(cmd=kind, family="chair", instance=9)["model_version"] == version,
                 60,
                 f"the bridge's answers from version {version}",
                 0.5,
             )
 
-            # Held-out clouds of the taught families (see tests/service/test_cloud.py: a head
-            # learned from 4 clouds a family is not certain on every new instance).
+            # Held-out objects of the taught families (see tests/service/test_cloud.py: a head
+            # learned from 4 objects a family is not certain on every new instance).
             for family in TAUGHT:
                 right = 0
                 for instance in (9, 10, 11):
-                    answer = driver(cmd="cloud", family=family, instance=instance)
+                    answer = driver(cmd=kind, family=family, instance=instance)
                     assert answer["model_version"] == version, answer
                     assert isinstance(answer["known"], bool) and answer["recognition_id"]
                     assert isinstance(answer["novelty"], float)
@@ -210,27 +255,33 @@ def test_the_bridge_asks_is_taught_over_ros_and_recognizes_published_clouds(
                 assert right >= 2, (family, right)
 
             # An untaught object: asked about ("I don't know"), or confidently mistaken and
-            # corrected; either way the bridge teaches "mug".
-            answer = driver(cmd="cloud", family="mug", instance=0)
+            # corrected; either way the bridge teaches "mug" (from what it kept: the same views).
+            answer = driver(cmd=kind, family="mug", instance=0)
             assert answer["label"] in TAUGHT
             taught = driver(cmd="teach", label="mug")
             assert taught["action"] == ("taught" if answer["asked"] else "corrected"), taught
-            assert taught["category"] == "mug"
+            assert taught["category"] == "mug" and taught["examples_stored"] == 1
 
-            # Throughput: one cloud after the other, each after the previous answer.
-            rate = driver(cmd="rate", family="chair", instance=10, frames=30, timeout=300)
+            if kind == "views":
+                # A view in an encoding the bridge does not read: answered with the reason, and
+                # the node goes on.
+                bad = driver(cmd="views", family="chair", instance=9, encoding="32FC1",
+                             allow_error=True)  # fmt: skip
+                assert "bad image" in bad["error"] and "floating-point" in bad["error"], bad
+                assert driver(cmd="views", family="chair", instance=9)["error"] is None
+
+            # Throughput: one object after the other, each after the previous answer.
+            rate = driver(cmd="rate", input=kind, family="chair", instance=10, frames=30,
+                          timeout=300)  # fmt: skip
             assert rate["frames"] == 30 and not rate["errors"], rate
             fps = rate["frames"] / rate["seconds"]
-            points = driver(cmd="cloud", family="chair", instance=10)["points"]
+            what = (
+                f"{driver(cmd='cloud', family='chair', instance=10)['points']}-point clouds"
+                if kind == "cloud"
+                else "view triplets of 3 x 128 x 128 images (rgb8, bgr8, mono8)"
+            )
             with capsys.disabled():
-                print(f"\nros bridge: {fps:.1f} frames/s publish -> answer, {points}-point clouds")
+                print(f"\nros bridge: {fps:.1f} frames/s publish -> answer, {what}")
             assert fps > 1.0
         finally:
             driver.close()
-            bridge.terminate()
-            try:
-                bridge.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                bridge.kill()
-                bridge.wait(timeout=10)
-    assert bridge.returncode is not None

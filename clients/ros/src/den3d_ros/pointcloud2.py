@@ -1,7 +1,7 @@
 """Decode the x, y, z of a ``sensor_msgs/PointCloud2`` into an (N, 3) float32 array: pure numpy.
 
 No ROS import: the message's layout is the same in ROS 1 and ROS 2, so this module serves both
-as it is (``examples/ros_bridge.py`` is the ROS 1 node that uses it). :func:`xyz_from_msg` takes
+as it is (:mod:`den3d_ros.bridge` is the ROS 1 node that uses it). :func:`xyz_from_msg` takes
 any object with the message's attributes (``fields``, ``data``, ``width``, ``height``,
 ``point_step``, ``row_step``, ``is_bigendian``); :func:`decode_xyz` takes them one by one.
 
@@ -63,7 +63,7 @@ class CloudLayoutError(ValueError):
     """The message does not describe x, y, z points that its data holds; says what is wrong."""
 
 
-def _buffer(data: Any) -> np.ndarray:
+def message_bytes(data: Any) -> np.ndarray:
     """The message's bytes as uint8, without copying: ROS 1 gives ``bytes``, ROS 2 an
     ``array.array('B')``; a plain list of ints is copied."""
     try:
@@ -127,7 +127,7 @@ def decode_xyz(
             f"row_step {row_step} is shorter than width {width} x point_step {point_step}"
         )
     dtype = point_dtype(fields, point_step, is_bigendian=is_bigendian)
-    raw = _buffer(data)
+    raw = message_bytes(data)
     # The last row need not carry its row_step padding.
     needed = (height - 1) * row_step + width * point_step if height and width else 0
     if raw.size < needed:
