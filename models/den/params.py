@@ -231,9 +231,8 @@ class DenHyperParams:
           adds exact streaming shrunk LDA on the features to the network's; the best mean of
           the validation screen (docs/den.md: synthetic40, synthetic families with 90
           instances and one-triplet COIL-100, 3 orders each; every rule and weight there within
-          a few rows of each other), and the weight at which a network that has run out of
-          capacity cannot pull the sum below the term (1,000 categories, docs/den.md). With
-          one row per category it is the cosine class-mean rule.
+          a few rows of each other); smaller weights let the network pull the sum below the
+          term alone. With one row per category it is the cosine class-mean rule.
         * hidden 256/128 starts at 384 units instead of 1,280; the rehearsal cap bounds the
           replayed set; normalised inputs make one learning rate fit every backbone; cosine
           outputs with imprinted new weights remove the bias towards the newest category.
