@@ -40,6 +40,8 @@ COMPOSE_FILE = ROOT / "docker" / "compose.yaml"
 UP_TIMEOUT_S = 240.0
 #: From the last teach to a version active and served by replica 2.
 LEARN_TIMEOUT_S = 240.0
+#: From replica 2 serving the active version to both replicas ready (each polls on its own).
+READY_TIMEOUT_S = 60.0
 DOWN_TIMEOUT_S = 180.0
 #: Test-only tuning, in a second compose file: one torch thread per process on a shared machine.
 OVERRIDE = """\
@@ -191,8 +193,14 @@ def teach_and_recognize(api_1: httpx.Client, api_2: httpx.Client) -> None:
     answer = wait_until(served, LEARN_TIMEOUT_S, "replica 2 serving the active version", every=0.5)
     assert answer is not None and answer.status_code == 200, answer and answer.text
     assert answer.json()["label"] == "cat1", answer.json()
+    # Each replica follows the active version on its own poll (DEN3D_VERSION_POLL_S): replica 1
+    # may become ready a moment after replica 2 answered.
     for client in (api_1, api_2):
-        assert client.get("/readyz").status_code == 200
+        wait_until(partial(ready, client), READY_TIMEOUT_S, f"{client.base_url} ready", every=0.2)
+
+
+def ready(client: httpx.Client) -> bool:
+    return client.get("/readyz").status_code == 200
 
 
 def test_every_service_is_on_the_host_network_and_postgres_on_its_own_port(fleet: Fleet) -> None:
