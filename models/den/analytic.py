@@ -158,7 +158,7 @@ class AnalyticTerm:
         seen = counts > 0
         inverse = torch.where(seen, 1.0 / counts.clamp(min=1.0), torch.zeros_like(counts))
         means = sums * inverse[:, None]
-        scatter = gram - sums.T @ (sums * inverse[:, None])
+        scatter = gram - sums.T @ means  # within-class: G - sum_c S_c S_c^T / n_c
         n = max(float(counts.sum()), 1.0)
         cov = (scatter + scatter.T) / (2 * n)
         variance = float(torch.trace(cov)) / self.dim

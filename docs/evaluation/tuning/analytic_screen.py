@@ -71,22 +71,23 @@ def main(name: str, trials: list[int], overrides: dict[str, object]) -> None:
         net = head.logits(x, "network")
         results.setdefault("network", []).append(float((net.argmax(1) == y).mean()))
         scale = head.hparams.cosine_scale or 1.0
-        for lam in LAMBDAS:
-            head.analytic_term.lam = lam
-            ridge = head.logits(x, "analytic")
-            results.setdefault(f"ridge lam={lam}", []).append(float((ridge.argmax(1) == y).mean()))
-            for w in WEIGHTS:
-                acc = float(((net + scale * w * ridge).argmax(1) == y).mean())
-                results.setdefault(f"lam={lam} w={w}", []).append(acc)
-        head.analytic_term.rule = "lda"
-        for a in SHRINKAGES:
-            head.analytic_term.lam = a
-            lda = head.logits(x, "analytic")
-            results.setdefault(f"lda a={a}", []).append(float((lda.argmax(1) == y).mean()))
-            for w in WEIGHTS:
-                acc = float(((net + scale * w * lda).argmax(1) == y).mean())
-                results.setdefault(f"lda a={a} w={w}", []).append(acc)
-        head.analytic_term.rule = "ridge"
+        # Both rules read the same statistics: set each one's rule and coefficient explicitly
+        # (the preset's own rule is one of them). Keys: "ridge lam=L", "lam=L w=W", "lda a=A",
+        # "lda a=A w=W".
+        for rule, values, alone, summed in (
+            ("ridge", LAMBDAS, "ridge lam={}", "lam={} w={}"),
+            ("lda", SHRINKAGES, "lda a={}", "lda a={} w={}"),
+        ):
+            head.analytic_term.rule = rule  # type: ignore[assignment]
+            for value in values:
+                head.analytic_term.lam = value
+                term = head.logits(x, "analytic")
+                results.setdefault(alone.format(value), []).append(
+                    float((term.argmax(1) == y).mean())
+                )
+                for w in WEIGHTS:
+                    acc = float(((net + scale * w * term).argmax(1) == y).mean())
+                    results.setdefault(summed.format(value, w), []).append(acc)
         print(f"order {t} done", flush=True)
     for key, accs in results.items():
         print(f"{key:24s} {100 * np.mean(accs):6.2f}  {[round(100 * a, 2) for a in accs]}")
