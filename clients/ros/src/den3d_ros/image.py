@@ -1,10 +1,10 @@
-"""Decode a ``sensor_msgs/Image`` into a uint8 array and encode it as PNG: pure numpy.
+"""Decode a ``sensor_msgs/Image`` into a uint8 array (pure numpy) and encode it as PNG.
 
 No ROS import: ``sensor_msgs/Image`` has the same fields in ROS 1 and ROS 2 (``height``,
 ``width``, ``encoding``, ``is_bigendian``, ``step``, ``data``), so this module serves both as
 it is. :func:`image_from_msg` takes any object with those attributes, :func:`decode_image`
-takes them one by one; :func:`png` encodes the result with the standard library's zlib (no
-pillow), as the light client sends views.
+takes them one by one; :func:`png` encodes the result with Pillow (the light client's
+``images`` extra), as the light client sends views.
 
 Encodings read (the names of ROS's ``sensor_msgs/image_encodings``):
 
@@ -21,8 +21,7 @@ Any ``step`` at least ``width`` x pixel size is honoured (row padding). Every ot
 
 from __future__ import annotations
 
-import struct
-import zlib
+import io
 from dataclasses import dataclass
 from typing import Any
 
@@ -144,40 +143,21 @@ def image_from_msg(msg: Any) -> np.ndarray:
     )
 
 
-def _chunk(kind: bytes, body: bytes) -> bytes:
-    return (
-        struct.pack(">I", len(body))
-        + kind
-        + body
-        + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
-    )
-
-
 def png(pixels: np.ndarray, *, level: int = 1) -> bytes:
     """An 8-bit PNG of ``(H, W)`` grey or ``(H, W, 3)`` RGB uint8 pixels (zlib ``level``:
     1 is fast and still small for camera images)."""
+    from PIL import Image  # the light client's ``images`` extra; decoding needs only numpy
+
     arr = np.asarray(pixels)
     if arr.dtype != np.uint8:
         raise ValueError(f"png needs uint8 pixels, got {arr.dtype}")
-    if arr.ndim == 2:
-        colour = 0
-    elif arr.ndim == 3 and arr.shape[2] == 3:
-        colour = 2
-    else:
+    if not (arr.ndim == 2 or (arr.ndim == 3 and arr.shape[2] == 3)):
         raise ValueError(f"png needs (H, W) or (H, W, 3) pixels, got shape {arr.shape}")
-    height, width = arr.shape[:2]
-    if height == 0 or width == 0:
+    if arr.shape[0] == 0 or arr.shape[1] == 0:
         raise ValueError("png needs at least one pixel")
-    rows = np.ascontiguousarray(arr).reshape(height, -1)
-    # Each scanline starts with its filter type: 0 (none).
-    raw = np.concatenate([np.zeros((height, 1), dtype=np.uint8), rows], axis=1).tobytes()
-    header = struct.pack(">IIBBBBB", width, height, 8, colour, 0, 0, 0)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + _chunk(b"IHDR", header)
-        + _chunk(b"IDAT", zlib.compress(raw, level))
-        + _chunk(b"IEND", b"")
-    )
+    out = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(arr)).save(out, format="PNG", compress_level=level)
+    return out.getvalue()
 
 
 def encode_image(
