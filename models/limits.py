@@ -8,7 +8,7 @@ from __future__ import annotations
 
 MAX_CATEGORY_NAME = 64
 """Longest category name (label), in characters: the head's names, every request's ``label``
-(:mod:`service.schemas`) and the ``categories.name`` column (``storage.tables``, which keeps an
+(:mod:`service.api.schemas`) and the ``categories.name`` column (``storage.tables``, which keeps an
 equal copy because storage never imports models; a test holds the two equal)."""
 DEFAULT_MIN_POINTS = 32
 """Fewer points than this give a meaningless principal frame and mostly empty views."""

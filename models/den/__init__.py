@@ -24,13 +24,20 @@ The modules, by responsibility (docs/den.md has the measurements behind the defa
 
 * :mod:`~models.den.params`: :class:`DenHyperParams` and its presets, category names;
 * :mod:`~models.den.tasks`: a task's examples checked, replayed and split;
-* :mod:`~models.den.network`: the forward arithmetic over the head's tensors;
+* :mod:`~models.den.network`: the arithmetic under the network (initial weights, hidden
+  layers, cosines, accuracy, exact zeros);
+* :mod:`~models.den.weights`: :class:`DenWeights`, the network's tensors and the operations on
+  them (hidden and output layers, adding and dropping output units, expansion, pruning);
 * :mod:`~models.den.training`: the optimisation loop every phase shares;
 * :mod:`~models.den.phases`: Eq. 1 (first task), Eq. 2 (output layer), the masked trainer;
 * :mod:`~models.den.selection`: Algorithm 2 (selection, selective retraining);
-* :mod:`~models.den.expansion`: Algorithm 3 (expansion, training new units, pruning);
+* :mod:`~models.den.expansion`: Algorithm 3's training of the new units (Eq. 4);
 * :mod:`~models.den.serialization`: the ``den3d-head-v1`` safetensors format;
-* :mod:`~models.den.head`: :class:`DenHead`, which holds the tensors and drives the above.
+* :mod:`~models.den.head`: :class:`DenHead`, which holds the categories, hyper-parameters and
+  a :class:`DenWeights`, and drives the above.
+
+The phases are functions of (weights, data, hyper-parameters, generator) that train a
+:class:`DenWeights` in place and return a :class:`PhaseReport`.
 """
 
 from models.den.head import DenHead
@@ -43,12 +50,14 @@ from models.den.params import (
 )
 from models.den.reports import LearningReport, PhaseReport
 from models.den.serialization import FORMAT_VERSION
+from models.den.weights import DenWeights
 
 __all__ = [
     "FORMAT_VERSION",
     "MAX_CATEGORY_NAME",
     "DenHead",
     "DenHyperParams",
+    "DenWeights",
     "InputNorm",
     "L1Mode",
     "LearningReport",

@@ -1,6 +1,6 @@
-"""The head itself: its tensors, inference, and :meth:`DenHead.learn`, the paper's Algorithm 4
-driving the steps in :mod:`models.den.phases`, :mod:`models.den.selection` and
-:mod:`models.den.expansion`."""
+"""The head itself: its categories, hyper-parameters and network (:class:`~models.den.weights.
+DenWeights`), inference, and :meth:`DenHead.learn`, the paper's Algorithm 4 driving the steps
+in :mod:`models.den.phases`, :mod:`models.den.selection` and :mod:`models.den.expansion`."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
-from typing import Any, Literal
+from typing import Any, Literal, overload
 
 import numpy as np
 import torch
@@ -17,10 +17,11 @@ import torch.nn.functional as F
 
 from models.den import expansion, phases, selection, serialization
 from models.den.analytic import AnalyticTerm
-from models.den.network import accuracy, cosines, hidden, init_weights, outputs
+from models.den.network import accuracy, cosines
 from models.den.params import DenHyperParams
-from models.den.reports import LearningReport
+from models.den.reports import LearningReport, PhaseReport
 from models.den.tasks import TaskData, check_examples, sample_replay, split_task
+from models.den.weights import DenWeights
 from models.errors import LearningError
 from models.rehearsal import RehearsalSource
 
@@ -40,12 +41,45 @@ class _OnlyCategories:
         return self._source.sample({k: v for k, v in quota.items() if k in self._names}, seed)
 
 
+class _NetworkTensor:
+    """One tensor of the head's :class:`DenWeights`, read and replaced through the head."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    @overload
+    def __get__(self, head: None, owner: type | None = None) -> _NetworkTensor: ...
+    @overload
+    def __get__(self, head: DenHead, owner: type | None = None) -> torch.Tensor: ...
+    def __get__(
+        self, head: DenHead | None, owner: type | None = None
+    ) -> torch.Tensor | _NetworkTensor:
+        if head is None:
+            return self
+        return getattr(head.weights, self.name)
+
+    def __set__(self, head: DenHead, value: torch.Tensor) -> None:
+        head.weights.update(**{self.name: value})
+
+
 class DenHead:
     """A dynamically expandable classification head over frozen backbone features.
 
     Categories are strings mapped to output units in the order they were learned; that order
     never changes. ``learn`` mutates the head in place; ``clone`` first to keep the parent.
+    The network's tensors live in :attr:`weights`; ``head.w1`` and the others read them.
     """
+
+    w1 = _NetworkTensor()
+    b1 = _NetworkTensor()
+    w2 = _NetworkTensor()
+    b2 = _NetworkTensor()
+    wo = _NetworkTensor()
+    bo = _NetworkTensor()
+    wx = _NetworkTensor()
+    """Skip weights output <- input (``input_skip``); zero columns when off."""
+    w2_mask = _NetworkTensor()
+    """True where a W2 connection exists; False for new-h1 -> old-h2 pairs (Algorithm 3)."""
 
     def __init__(
         self,
@@ -61,18 +95,9 @@ class DenHead:
         self.backbone_identity = backbone_identity
         self.categories: list[str] = []
         self.tasks_learned = 0
-        h1, h2 = self.hparams.hidden
-        gen = torch.Generator().manual_seed(self.hparams.seed)
-        self.w1 = self._init((h1, feature_dim), gen)
-        self.b1 = torch.zeros(h1)
-        self.w2 = self._init((h2, h1), gen)
-        self.b2 = torch.zeros(h2)
-        self.wo = torch.zeros((0, h2))
-        self.bo = torch.zeros(0)
-        # Skip weights output <- input (``input_skip``); zero columns when off.
-        self.wx = torch.zeros((0, feature_dim if self.hparams.input_skip else 0))
-        # True where a W2 connection exists; False for new-h1 -> old-h2 pairs (Algorithm 3).
-        self.w2_mask = torch.ones((h2, h1), dtype=torch.bool)
+        hp = self.hparams
+        gen = torch.Generator().manual_seed(hp.seed)
+        self.weights = DenWeights.initial(feature_dim, hp.hidden, hp.input_skip, gen, hp.init_std)
         # The analytic output term (``analytic`` 'ridge' or 'lda'): statistics of every row taught.
         self.analytic_term: AnalyticTerm | None = (
             AnalyticTerm(feature_dim, 0, self.hparams.analytic_lambda, self.hparams.analytic_rule)
@@ -83,7 +108,7 @@ class DenHead:
     # ------------------------------------------------------------------ basic properties
     @property
     def hidden_sizes(self) -> list[int]:
-        return [int(self.w1.shape[0]), int(self.w2.shape[0])]
+        return self.weights.hidden_sizes
 
     @property
     def num_categories(self) -> int:
@@ -97,22 +122,14 @@ class DenHead:
     def param_count(self) -> int:
         """Parameters that exist (masked-out W2 connections do not), the analytic term's
         statistics included."""
-        return int(
-            (self.analytic_term.param_count() if self.analytic_term is not None else 0)
-            + self.w1.numel()
-            + self.b1.numel()
-            + int(self.w2_mask.sum())
-            + self.b2.numel()
-            + self.wo.numel()
-            + self.bo.numel()
-            + self.wx.numel()
-        )
+        term = self.analytic_term
+        return (term.param_count() if term is not None else 0) + self.weights.param_count()
 
     def nonzero_param_count(self) -> int:
-        tensors = [self.w1, self.b1, self.w2, self.b2, self.wo, self.bo, self.wx]
+        n = self.weights.nonzero_param_count()
         if self.analytic_term is not None:
-            tensors += list(self.analytic_term.tensors().values())
-        return sum(int((t != 0).sum()) for t in tensors)
+            n += sum(int((t != 0).sum()) for t in self.analytic_term.tensors().values())
+        return n
 
     def clone(self) -> DenHead:
         return copy.deepcopy(self)
@@ -135,7 +152,7 @@ class DenHead:
     def _forward(self, x: torch.Tensor, analytic: bool = True) -> torch.Tensor:
         """The served scores; ``analytic`` False: the DEN network's alone (what learning
         validates, so the expansion trigger reads the hidden layers' capacity)."""
-        net = self._network_forward(x)
+        net = self.weights.logits(x, self.hparams.cosine_scale)
         if (
             not analytic
             or self.analytic_term is None
@@ -146,36 +163,6 @@ class DenHead:
         assert self.hparams.cosine_scale is not None
         weight = self.hparams.cosine_scale * self.hparams.analytic_weight
         return net + weight * self.analytic_term.scores(x)
-
-    def _network_forward(self, x: torch.Tensor) -> torch.Tensor:
-        _, h2 = hidden(x, self.w1, self.b1, self.w2, self.b2)
-        scale = self.hparams.cosine_scale
-        if scale is None or torch.is_grad_enabled():
-            return outputs(scale, h2, self.wo, self.bo, x, self.wx)
-        # Inference in cosine mode: the output and skip rows normalised once per weight
-        # state, not on every call (at 1,000 categories that was most of a prediction).
-        wo_n, wx_n = self._normalised_outputs()
-        cos = F.normalize(h2, dim=1, eps=1e-8) @ wo_n.T
-        if wx_n.shape[1] == 0:
-            return scale * cos
-        return (scale / 2) * (cos + F.normalize(x, dim=1, eps=1e-8) @ wx_n.T)
-
-    def _normalised_outputs(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``wo`` and ``wx`` with unit rows, cached until either tensor is replaced or changed
-        in place (the cache holds the tensors themselves, compared by identity, and PyTorch's
-        version counters)."""
-        wo, wx = self.wo, self.wx
-        cached = self.__dict__.get("_normalised")
-        if (
-            cached is not None
-            and cached[0] is wo
-            and cached[1] is wx
-            and cached[2] == (wo._version, wx._version)
-        ):
-            return cached[3]
-        pair = (F.normalize(wo, dim=1, eps=1e-8), F.normalize(wx, dim=1, eps=1e-8))
-        self.__dict__["_normalised"] = (wo, wx, (wo._version, wx._version), pair)
-        return pair
 
     def logits(self, features: np.ndarray | torch.Tensor, part: ScorePart = "served") -> np.ndarray:
         """Raw output scores (n x categories): the served ones, or one ``part`` of them: the
@@ -247,7 +234,7 @@ class DenHead:
         self._grow_outputs(len(new_names), gen)
         data = self._split(new, replay, gen, first_seen=new_names)
         if self.hparams.cosine_scale is not None and new_names:
-            phases.imprint(self, data, [self.categories.index(n) for n in new_names])
+            phases.imprint(self.weights, data, [self.categories.index(n) for n in new_names])
         report = LearningReport(
             kind=kind,
             new_categories=new_names,
@@ -258,7 +245,7 @@ class DenHead:
             rehearsal={k: len(v) for k, v in replay.items()},
         )
         if initial:
-            report.phases.append(phases.train_all(self, data, gen))
+            report.phases.append(phases.train_all(self.weights, data, self.hparams, gen))
             report.val_accuracy = self._accuracy(data.x_val, data.y_val)
         else:
             targets = [self.categories.index(n) for n in new_names + refined]
@@ -333,14 +320,14 @@ class DenHead:
         if k is None or len(others) <= k:
             return None
         rng = np.random.default_rng(seed)
-        n_near = k // 2 if self.wx.shape[1] > 0 else 0
+        n_near = k // 2 if self.weights.has_skip else 0
         near: list[int] = []
         if n_near:
             idx = torch.tensor([self.categories.index(c) for c in others], dtype=torch.long)
             means = torch.stack(
                 [F.normalize(self._prepare(new[n]).mean(0), dim=0) for n in sorted(new)]
             )
-            sims = cosines(means, self.wx.index_select(0, idx)).max(dim=0).values
+            sims = cosines(means, self.weights.wx.index_select(0, idx)).max(dim=0).values
             near = torch.topk(sims, n_near).indices.tolist()
         rest = np.setdiff1d(np.arange(len(others)), np.array(near, dtype=np.int64))
         drawn = rng.choice(rest, size=k - len(near), replace=False).tolist()
@@ -364,24 +351,11 @@ class DenHead:
         sub.categories = list(subset)
         sub.hparams = replace(self.hparams, replay_categories=None, analytic="none")
         sub.analytic_term = None  # the whole head's term was taught in learn()
-        sub.wo = self.wo.index_select(0, rows).clone()
-        sub.bo = self.bo.index_select(0, rows).clone()
-        sub.wx = self.wx.index_select(0, rows).clone()
+        sub.weights = self.weights.with_outputs(rows)
         source = None if rehearsal is None else _OnlyCategories(rehearsal, set(subset))
         report = sub.learn(new, source, seed=seed)
-        h2_old, h2_new = self.wo.shape[1], sub.wo.shape[1]
-        wo = torch.cat([self.wo, torch.zeros((len(self.categories), h2_new - h2_old))], dim=1)
-        wo[rows] = sub.wo[: len(subset)]
-        bo, wx = self.bo.clone(), self.wx.clone()
-        bo[rows] = sub.bo[: len(subset)]
-        wx[rows] = sub.wx[: len(subset)]
-        added = sub.categories[len(subset) :]
-        self.wo = torch.cat([wo, sub.wo[len(subset) :]], dim=0)
-        self.bo = torch.cat([bo, sub.bo[len(subset) :]])
-        self.wx = torch.cat([wx, sub.wx[len(subset) :]], dim=0)
-        for name in ("w1", "b1", "w2", "b2", "w2_mask"):
-            setattr(self, name, getattr(sub, name))
-        self.categories.extend(added)
+        self.weights.write_back(sub.weights, rows)
+        self.categories.extend(sub.categories[len(subset) :])
         self.tasks_learned += 1
         report.replayed_categories = len(subset) - len(report.refined_categories)
         report.hidden_sizes = self.hidden_sizes
@@ -396,7 +370,9 @@ class DenHead:
         """A later task (Algorithm 4): output layer, selective retraining, and expansion with
         pruning when validation accuracy stays below ``tau``."""
         own_rows = targets if self.hparams.output_skip_rows == "targets" else None
-        report.phases.append(phases.train_output_layer(self, data, gen, own_rows))
+        report.phases.append(
+            phases.train_output_layer(self.weights, data, self.hparams, gen, own_rows)
+        )
         s1, s2 = self.select_subnetwork(targets)
         report.selected_units = [int(s1.sum()), int(s2.sum())]
         report.phases.append(self.selective_retrain(data, s1, s2, gen, targets))
@@ -439,15 +415,8 @@ class DenHead:
         with torch.no_grad():
             return accuracy(self._forward(x, analytic=False), y)
 
-    def _init(self, shape: tuple[int, int], gen: torch.Generator) -> torch.Tensor:
-        return init_weights(shape, gen, self.hparams.init_std)
-
     def _grow_outputs(self, n: int, gen: torch.Generator) -> None:
-        if n == 0:
-            return
-        self.wo = torch.cat([self.wo, self._init((n, self.wo.shape[1]), gen)], dim=0)
-        self.bo = torch.cat([self.bo, torch.zeros(n)])
-        self.wx = torch.cat([self.wx, torch.zeros((n, self.wx.shape[1]))], dim=0)
+        self.weights.add_outputs(n, gen, self.hparams.init_std)
 
     # ------------------------------------------------------------------ undo
     def rename_category(self, old: str, new: str) -> None:
@@ -469,29 +438,55 @@ class DenHead:
         if not gone:
             return
         keep = [i for i in range(len(self.categories)) if i not in gone]
-        index = torch.tensor(keep, dtype=torch.long)
-        self.wo = self.wo.index_select(0, index).clone()
-        self.bo = self.bo.index_select(0, index).clone()
-        self.wx = self.wx.index_select(0, index).clone()
+        self.weights.keep_outputs(torch.tensor(keep, dtype=torch.long))
         if self.analytic_term is not None:
             self.analytic_term.remove_categories(keep)
         self.categories = [self.categories[i] for i in keep]
 
-    # -- the DEN steps (Algorithms 2 and 3), the functions of selection and expansion -------
-    select_subnetwork = selection.select_subnetwork
-    selective_retrain = selection.selective_retrain
-    _train_new_units = expansion.train_new_units
-    prune_new_units = expansion.prune_new_units
+    # -- the DEN steps (Algorithms 2 and 3) on the head's network ---------------------------
+    def select_subnetwork(self, target_outputs: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Algorithm 2's selection (:func:`models.den.selection.select_subnetwork`)."""
+        return selection.select_subnetwork(self.weights, self.hparams, target_outputs)
+
+    def selective_retrain(
+        self,
+        data: TaskData,
+        s1: torch.Tensor,
+        s2: torch.Tensor,
+        gen: torch.Generator,
+        targets: Sequence[int] | None = None,
+    ) -> PhaseReport:
+        """Eq. 3 on the units ``s1``, ``s2`` (:func:`models.den.selection.selective_retrain`)."""
+        return selection.selective_retrain(self.weights, data, self.hparams, gen, s1, s2, targets)
+
+    def _train_new_units(
+        self, data: TaskData, added: tuple[int, int], gen: torch.Generator
+    ) -> PhaseReport:
+        return expansion.train_new_units(self.weights, data, self.hparams, gen, added)
+
+    def prune_new_units(self, added: tuple[int, int], eps: float) -> tuple[int, int]:
+        """Remove the new units whose outgoing weights are all below ``eps``."""
+        return self.weights.prune_new_units(added, eps)
 
     def expand(self, k: int, gen: torch.Generator | None = None) -> tuple[int, int]:
         """Add ``k`` units to each hidden layer (Algorithm 3). Old weights are untouched."""
         gen = gen or torch.Generator().manual_seed(self.hparams.seed)
-        return expansion.expand(self, k, gen)
+        return self.weights.expand(k, gen, self.hparams.init_std)
 
     # ------------------------------------------------------------------ serialisation
     def to_bytes(self) -> bytes:
         """Safetensors bytes: six weight tensors, the W2 mask, and JSON metadata. No pickle."""
-        return serialization.encode(self)
+        return serialization.encode(
+            serialization.HeadRecord(
+                self.feature_dim,
+                self.hparams,
+                self.backbone_identity,
+                self.categories,
+                self.tasks_learned,
+                self.weights,
+                self.analytic_term,
+            )
+        )
 
     @classmethod
     def from_bytes(cls, blob: bytes) -> DenHead:
@@ -504,8 +499,7 @@ class DenHead:
         head.categories = decoded.categories
         head.tasks_learned = decoded.tasks_learned
         head.analytic_term = decoded.analytic_term
-        for name, tensor in decoded.tensors.items():
-            setattr(head, name, tensor)
+        head.weights = decoded.weights
         return head
 
     def describe(self) -> dict[str, Any]:

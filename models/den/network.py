@@ -1,6 +1,6 @@
-"""The head's arithmetic, as functions of its tensors: initial weights, the hidden layers, the
-output layer (linear or scaled cosine, with the optional input skip term), accuracy, and the
-exact zeros after a phase. No state: :class:`~models.den.head.DenHead` holds the tensors."""
+"""The arithmetic under the head's network: initial weights, the two hidden layers, cosines,
+accuracy, and the exact zeros after a phase. No state: :class:`~models.den.weights.DenWeights`
+holds the tensors."""
 
 from __future__ import annotations
 
@@ -32,30 +32,6 @@ def hidden(
 def cosines(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Cosine similarity of every row of ``a`` with every row of ``b``."""
     return F.normalize(a, dim=1, eps=_EPS) @ F.normalize(b, dim=1, eps=_EPS).T
-
-
-def outputs(
-    scale: float | None,
-    h2: torch.Tensor,
-    wo: torch.Tensor,
-    bo: torch.Tensor,
-    x: torch.Tensor,
-    wx: torch.Tensor,
-    cos_x: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """The output layer: linear (``scale`` None, paper) or ``scale`` times cosines, plus the
-    input skip term when ``wx`` has columns (``input_skip``). ``cos_x``: the skip term's
-    cosines, when the caller has them (selective retraining)."""
-    skip = wx.shape[1] > 0
-    if scale is None:
-        out = h2 @ wo.T + bo
-        return out + x @ wx.T if skip else out
-    cos = cosines(h2, wo)
-    if not skip:
-        return scale * cos
-    if cos_x is None:
-        cos_x = cosines(x, wx)
-    return (scale / 2) * (cos + cos_x)
 
 
 def accuracy(logits: torch.Tensor, labels: torch.Tensor) -> float:

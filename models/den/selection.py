@@ -6,20 +6,18 @@ train_output_layer`."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import torch
 
+from models.den.params import DenHyperParams
 from models.den.phases import train_masked
 from models.den.reports import PhaseReport
 from models.den.tasks import TaskData
-
-if TYPE_CHECKING:
-    from models.den.head import DenHead
+from models.den.weights import DenWeights
 
 
 def select_subnetwork(
-    head: DenHead, target_outputs: Sequence[int]
+    weights: DenWeights, hp: DenHyperParams, target_outputs: Sequence[int]
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Breadth-first selection over non-zero weights, from the target outputs down.
 
@@ -27,16 +25,16 @@ def select_subnetwork(
     share of the absolute weight mass from the layer above (:func:`_by_mass`).
     Returns boolean masks over h1 and h2 units; every unit without ``selective``.
     """
-    if not head.hparams.selective:
-        h1, h2 = head.hidden_sizes
+    if not hp.selective:
+        h1, h2 = weights.hidden_sizes
         return torch.ones(h1, dtype=torch.bool), torch.ones(h2, dtype=torch.bool)
-    q = head.hparams.select_mass
+    q = hp.select_mass
     tgt = torch.as_tensor(list(target_outputs), dtype=torch.long)
-    wo = head.wo[tgt].abs()
+    wo = weights.wo[tgt].abs()
     s2 = (wo != 0).any(dim=0)
     if q is not None:
         s2 = _by_mass(wo.sum(dim=0), q)
-    w2 = (head.w2[s2] * head.w2_mask[s2]).abs()
+    w2 = (weights.w2[s2] * weights.w2_mask[s2]).abs()
     s1 = (w2 != 0).any(dim=0)
     if q is not None:
         s1 = _by_mass(w2.sum(dim=0), q)
@@ -58,25 +56,28 @@ def _by_mass(mass: torch.Tensor, q: float) -> torch.Tensor:
     return selected & (mass > 0)
 
 
-def subnetwork_masks(head: DenHead, s1: torch.Tensor, s2: torch.Tensor) -> dict[str, torch.Tensor]:
+def subnetwork_masks(
+    weights: DenWeights, s1: torch.Tensor, s2: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """Which entries of the six tensors belong to the sub-network of units ``s1``, ``s2``: the
     selected units' incoming weights and biases, and every output's weights from ``s2``."""
     return {
-        "w1": s1[:, None].expand_as(head.w1).contiguous(),
+        "w1": s1[:, None].expand_as(weights.w1).contiguous(),
         "b1": s1.clone(),
-        "w2": (s2[:, None] & s1[None, :]) & head.w2_mask,
+        "w2": (s2[:, None] & s1[None, :]) & weights.w2_mask,
         "b2": s2.clone(),
-        "wo": s2[None, :].expand_as(head.wo).contiguous(),
-        "bo": torch.ones_like(head.bo, dtype=torch.bool),
+        "wo": s2[None, :].expand_as(weights.wo).contiguous(),
+        "bo": torch.ones_like(weights.bo, dtype=torch.bool),
     }
 
 
 def selective_retrain(
-    head: DenHead,
+    weights: DenWeights,
     data: TaskData,
+    hp: DenHyperParams,
+    gen: torch.Generator,
     s1: torch.Tensor,
     s2: torch.Tensor,
-    gen: torch.Generator,
     targets: Sequence[int] | None = None,
 ) -> PhaseReport:
     """Retrain only the selected sub-network (Eq. 3) with L1 and a drift penalty.
@@ -84,7 +85,14 @@ def selective_retrain(
     ``targets`` (the task's output units): with ``input_skip``, only their skip rows train
     here; the output-layer phase before trains every row, or (``output_skip_rows='targets'``,
     the ``fast`` preset) the same rows."""
-    masks = subnetwork_masks(head, s1, s2)
+    masks = subnetwork_masks(weights, s1, s2)
     return train_masked(
-        head, "selective-retraining", data, masks, gen, drift=True, skip_rows=targets
+        weights,
+        data,
+        hp,
+        gen,
+        name="selective-retraining",
+        masks=masks,
+        drift=True,
+        skip_rows=targets,
     )

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import struct
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 from safetensors.torch import load as st_load
@@ -18,32 +17,29 @@ from safetensors.torch import save as st_save
 
 from models.den.analytic import AnalyticTerm
 from models.den.params import DenHyperParams
+from models.den.weights import TRAINED, DenWeights
 from models.errors import HeadFormatError
 
-if TYPE_CHECKING:
-    from models.den.head import DenHead
-
 FORMAT_VERSION = "den3d-head-v1"
-_WEIGHTS = ("w1", "b1", "w2", "b2", "wo", "bo")
 
 
 @dataclass
-class DecodedHead:
-    """The validated contents of a head blob."""
+class HeadRecord:
+    """What a head blob holds: what :func:`encode` writes and :func:`decode` validates."""
 
     feature_dim: int
     hparams: DenHyperParams
     backbone_identity: str
     categories: list[str]
     tasks_learned: int
-    tensors: dict[str, torch.Tensor]
-    """w1, b1, w2, b2, wo, bo, w2_mask (bool) and wx (zero columns without ``input_skip``)."""
+    weights: DenWeights
+    """The network; ``wx`` has zero columns without ``input_skip``."""
     analytic_term: AnalyticTerm | None = None
     """The analytic term's statistics (``analytic`` 'ridge' or 'lda'; None when it has none
     yet). They are stored under the ``ridge_*`` keys whichever rule reads them."""
 
 
-def encode(head: DenHead) -> bytes:
+def encode(head: HeadRecord) -> bytes:
     """The head's bytes; the same head always gives the same bytes (sha256)."""
     meta = {
         "format": FORMAT_VERSION,
@@ -53,10 +49,11 @@ def encode(head: DenHead) -> bytes:
         "backbone_identity": head.backbone_identity,
         "tasks_learned": str(head.tasks_learned),
     }
-    tensors = {n: getattr(head, n).contiguous() for n in _WEIGHTS}
-    tensors["w2_mask"] = head.w2_mask.to(torch.uint8).contiguous()
-    if head.wx.shape[1] > 0:
-        tensors["wx"] = head.wx.contiguous()
+    weights = head.weights
+    tensors = {n: getattr(weights, n).contiguous() for n in TRAINED}
+    tensors["w2_mask"] = weights.w2_mask.to(torch.uint8).contiguous()
+    if weights.has_skip:
+        tensors["wx"] = weights.wx.contiguous()
     if head.analytic_term is not None:
         tensors.update(head.analytic_term.tensors())
     # One metadata key: safetensors stores metadata in a hash map, so several keys would come
@@ -64,7 +61,7 @@ def encode(head: DenHead) -> bytes:
     return bytes(st_save(tensors, metadata={"den3d": json.dumps(meta, sort_keys=True)}))
 
 
-def decode(blob: bytes) -> DecodedHead:
+def decode(blob: bytes) -> HeadRecord:
     """Parse and validate a blob written by :func:`encode`; raise HeadFormatError if bad."""
     try:
         meta = safetensors_metadata(blob)
@@ -84,7 +81,7 @@ def decode(blob: bytes) -> DecodedHead:
         tasks = int(meta.get("tasks_learned", "0"))
     except (KeyError, ValueError, TypeError) as exc:
         raise HeadFormatError(f"head metadata is incomplete or invalid: {exc}") from exc
-    expected = {*_WEIGHTS, "w2_mask"}
+    expected = {*TRAINED, "w2_mask"}
     if hparams.input_skip:
         expected.add("wx")
     ridge_keys = {"ridge_gram", "ridge_sums", "ridge_counts"}
@@ -111,7 +108,8 @@ def decode(blob: bytes) -> DecodedHead:
     if not hparams.input_skip:
         tensors["wx"] = torch.zeros((len(categories), 0))
     backbone = meta.get("backbone_identity", "")
-    return DecodedHead(feature_dim, hparams, backbone, categories, tasks, tensors, term)
+    weights = DenWeights(**tensors)
+    return HeadRecord(feature_dim, hparams, backbone, categories, tasks, weights, term)
 
 
 def _check_tensors(
@@ -119,7 +117,7 @@ def _check_tensors(
 ) -> None:
     """Shapes consistent with each other, ``feature_dim`` and ``c`` categories; weights finite
     float32."""
-    w1, b1, w2, b2, wo, bo = (tensors[n] for n in _WEIGHTS)
+    w1, b1, w2, b2, wo, bo = (tensors[n] for n in TRAINED)
     h1, h2 = w1.shape[0], w2.shape[0]
     shapes_ok = (
         w1.shape == (h1, feature_dim)

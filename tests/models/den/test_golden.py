@@ -31,8 +31,8 @@ def golden_params(key: str) -> DenHyperParams:
         return DenHyperParams.paper(hidden=(10, 6), batch_size=8, max_epochs=5, tau=1.01, seed=7)
     common = {"hidden": (10, 6), "steps_per_phase": 10, "tau": 1.01, "seed": 7}
     if key == "fast":
-        return DenHyperParams.fast(**common)  # type: ignore[arg-type]
-    return DenHyperParams.fast(replay_categories=2, **common)  # type: ignore[arg-type]
+        return DenHyperParams.fast(**common)
+    return DenHyperParams.fast(replay_categories=2, **common)
 
 
 def golden_data() -> dict[str, np.ndarray]:

@@ -88,7 +88,6 @@ def test_inference_caches_normalised_outputs_and_follows_every_weight_change() -
     import torch
 
     from models.den import DenHyperParams
-    from models.den.network import hidden, outputs
 
     train, test = clusters(seed=2)
     # The network's cached path; the analytic term's scores are tested in test_analytic.py.
@@ -100,8 +99,8 @@ def test_inference_caches_normalised_outputs_and_follows_every_weight_change() -
     def reference() -> np.ndarray:
         xt = head._prepare(x)
         with torch.no_grad():  # grad mode: the uncached path
-            _, h2 = hidden(xt, head.w1, head.b1, head.w2, head.b2)
-            logits = outputs(head.hparams.cosine_scale, h2, head.wo, head.bo, xt, head.wx)
+            _, h2 = head.weights.hidden(xt)
+            logits = head.weights.outputs(head.hparams.cosine_scale, h2, xt)
         return torch.softmax(logits, dim=1).numpy()
 
     assert np.allclose(head.predict(x), reference(), atol=1e-5)

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from models.den import DenHead, DenHyperParams, phases
+from models.den import DenHead, DenHyperParams, PhaseReport, phases
+from models.den.tasks import TaskData
+from models.den.weights import DenWeights
 from models.rehearsal import InMemoryRehearsal
 from tests.models.den.helpers import DIM, clusters, skip_head_on_two, skip_params, small
 
@@ -56,7 +58,7 @@ def test_output_layer_phase_trains_only_the_output_layer() -> None:
     data = head._split({"c0": train["c0"], "c1": train["c1"]}, {}, gen)
     hidden_before = [t.clone() for t in (head.w1, head.b1, head.w2, head.b2)]
     out_before = [t.clone() for t in (head.wo, head.wx)]
-    report = train_output_layer(head, data, gen)
+    report = train_output_layer(head.weights, data, head.hparams, gen)
     assert report.name == "output-layer"
     assert report.trained_params == head.wo.numel() + head.bo.numel() + head.wx.numel()
     for old, now in zip(hidden_before, (head.w1, head.b1, head.w2, head.b2), strict=True):
@@ -76,11 +78,11 @@ def test_the_output_layer_phase_can_train_only_the_task_s_skip_rows() -> None:
     gen = torch.Generator().manual_seed(0)
     data = head._split({"c0": train["c0"], "c1": train["c1"], "c2": train["c2"]}, {}, gen)
     wo, wx = head.wo.clone(), head.wx.clone()
-    report = train_output_layer(head, data, gen, [2])
+    report = train_output_layer(head.weights, data, head.hparams, gen, [2])
     assert report.trained_params == head.wo.numel() + head.bo.numel() + head.wx.shape[1]
     assert torch.equal(head.wx[:2], wx[:2]) and not torch.equal(head.wx[2], wx[2])
     assert all(not torch.equal(head.wo[i], wo[i]) for i in range(3))
-    everything = train_output_layer(head, data, gen)
+    everything = train_output_layer(head.weights, data, head.hparams, gen)
     assert everything.trained_params == head.wo.numel() + head.bo.numel() + head.wx.numel()
     assert not torch.equal(head.wx[:2], wx[:2])
 
@@ -92,9 +94,15 @@ def test_a_head_with_target_skip_rows_keeps_old_skip_rows_through_the_output_pha
     seen: list[object] = []
     real = phases.train_output_layer
 
-    def spy(head: DenHead, data: object, gen: torch.Generator, rows: object = None) -> object:
+    def spy(
+        weights: DenWeights,
+        data: TaskData,
+        hp: DenHyperParams,
+        gen: torch.Generator,
+        rows: list[int] | None = None,
+    ) -> PhaseReport:
         seen.append(rows)
-        return real(head, data, gen, rows)  # type: ignore[arg-type]
+        return real(weights, data, hp, gen, rows)
 
     monkeypatch.setattr(phases, "train_output_layer", spy)
     train, _ = clusters(seed=2)
