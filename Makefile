@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml clients/python/pyproject.toml clients/ros/pyp
 	$(PIP) install --quiet --upgrade pip
 	# torch first and pinned: a CPU wheel sits on local disk; an unpinned torch pulls CUDA.
 	$(PIP) install --quiet torch==2.13.0
-	# the light client (den3d-client, clients/python): service.client is built on it
+	# the light client (den3d-client, clients/python): service.cli.client is built on it
 	$(PIP) install --quiet -e clients/python
 	# den3d-ros (clients/ros): the ROS bridge and its decoding, which tests/examples import
 	$(PIP) install --quiet -e clients/ros

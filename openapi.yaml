@@ -1198,7 +1198,7 @@ components:
       description: 'A move to the configured feature pipeline while the active version serves with its
         own
 
-        (service/upgrade.py).'
+        (service/learning/upgrade.py).'
       properties:
         detail:
           title: Detail

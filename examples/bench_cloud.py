@@ -23,9 +23,9 @@ from fastapi.testclient import TestClient
 
 from models.backbone import build_backbone
 from models.evaluation.synthetic import instance_points
-from service.app import create_app
+from service.api.app import create_app
+from service.learning.worker import LearningWorker
 from service.settings import Settings
-from service.worker import LearningWorker
 
 OCTET, NPY, JSON = "application/octet-stream", "application/x-npy", "application/json"
 

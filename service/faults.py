@@ -16,15 +16,16 @@ lookup on a frozen, empty mapping.
 Points (the only names accepted; anything else stops the process at the first call):
 
 ``teach.committed``
-    :meth:`service.core.Den3dService.teach` after the examples, the job and the idempotency
+    :meth:`service.runtime.core.Den3dService.teach` after the examples, the job and the idempotency
     record were committed, before the HTTP answer is built.
 ``change.writing``
-    Inside a forget / rename / merge transaction (service/changes.py): the examples and the
+    Inside a forget / rename / merge transaction (service/runtime/changes.py): the examples and the
     category are changed and the change row is inserted, but nothing is committed yet.
 ``change.committed``
     After such a transaction committed, before the HTTP answer is built.
 ``worker.learned``
-    :class:`service.worker.LearningWorker` after the head learned, before anything is written.
+    :class:`service.learning.worker.LearningWorker` after the head learned, before anything is
+    written.
 ``worker.writing``
     Inside the worker's write transaction: the new version is inserted and the active pointer
     moved, but nothing is committed yet.

@@ -35,18 +35,49 @@ class Settings(BaseSettings):
         env_prefix="DEN3D_", extra="ignore", frozen=True, hide_input_in_errors=True
     )
 
+    # Server: where ``den3d serve`` listens and the database every process shares.
+    host: str = "127.0.0.1"
+    """Address ``den3d serve`` binds to."""
+    port: int = Field(8000, ge=1, le=65535)
+    """Port ``den3d serve`` binds to."""
     database_url: str = "sqlite:///./var/den3d.db"
     """SQLAlchemy URL: SQLite (default, one machine) or postgresql+psycopg://... (a fleet)."""
+    serve_stale_on_db_error: bool = True
+    """Keep answering recognize from the loaded head while the database is unreachable."""
+
+    # Auth: API keys and their roles, open access (loopback only), the brake on guessing keys.
     api_keys: SecretStr = SecretStr("")
     """Comma-separated ``role:key`` pairs; roles read < teach < admin (``read:K1,admin:K3``).
     Each key: at least 16 characters, 8 of them distinct (``secrets.token_urlsafe(24)``)."""
     auth_disabled: bool = False
     """Run without any key check. Only for local development; refused off loopback."""
-    host: str = "127.0.0.1"
-    """Address ``den3d serve`` binds to."""
-    port: int = Field(8000, ge=1, le=65535)
-    """Port ``den3d serve`` binds to."""
+    auth_failures_per_minute: int = Field(30, ge=1)
+    """Failed key checks one client address may make in a minute before it gets 429 for the rest
+    of that minute (guessing keys online)."""
 
+    @field_validator("api_keys")
+    @classmethod
+    def _keys(cls, v: SecretStr) -> SecretStr:
+        spec = v.get_secret_value()
+        if spec and not parse_api_keys(spec):
+            # ",", " , " or ",,,": someone meant to configure keys; never read that as "open".
+            raise ValueError("DEN3D_API_KEYS is set but holds no 'role:key' entry")
+        return v
+
+    @model_validator(mode="after")
+    def _loopback_without_keys(self) -> Settings:
+        if self.auth_disabled and not is_loopback(self.host):
+            raise ValueError(
+                f"DEN3D_AUTH_DISABLED=true is only allowed on a loopback host, not {self.host!r}"
+            )
+        # Decided on the parsed key set, never on the raw string.
+        if not self.keys and not self.auth_disabled and not is_loopback(self.host):
+            raise ValueError(
+                f"no DEN3D_API_KEYS configured: refusing to serve on non-loopback {self.host!r}"
+            )
+        return self
+
+    # Backbone: how three views become one feature vector, and how recognize calls share it.
     backbone: str = "efficientnet-lite0"
     """Feature extractor spec: efficientnet-lite0 | mobilenet-v2:/path.pth | vgg16:/path.pth."""
     image_size: int = 128
@@ -88,6 +119,16 @@ class Settings(BaseSettings):
     batch_max_wait_ms: float = Field(5.0, ge=0.0, le=1000.0)
     """Longest a recognize waits for others to share its backbone call; only waits while
     recent traffic was concurrent, so a lone client never waits (0: never wait)."""
+
+    @field_validator("image_size")
+    @classmethod
+    def _image_size(cls, v: int) -> int:
+        if v < 32 or v > 1024 or v % 32:
+            raise ValueError("DEN3D_IMAGE_SIZE must be a multiple of 32 between 32 and 1024")
+        return v
+
+    # Learning: the DEN head's hyper-parameters and what one learning task trains on.
+    # (_den_options reads den_preset and learn_seed from info.data: they stay above den_options.)
     den_preset: Literal["fast", "paper"] = "fast"
     """Hyper-parameter preset of the head: bounded-cost 'fast' or the reference 'paper' values."""
     learn_seed: int = 0
@@ -95,26 +136,31 @@ class Settings(BaseSettings):
     den_options: str = ""
     """A JSON object of head hyper-parameters applied over ``den_preset`` for new heads, keys
     the fields of ``models.den.DenHyperParams`` (``{"hidden": [512, 256], "tau": 0}``: a head of
-    that size that never expands); empty: the preset as it is (service/den_options.py)."""
+    that size that never expands); empty: the preset as it is (service/learning/den_options.py)."""
+    replay_categories: int = Field(128, ge=0, le=1_000_000)
+    """Once the head knows more than this many categories, a learning task replays (and trains
+    the output rows of) only this many old ones: half the nearest to what is taught, half at
+    random; every other category keeps its output rows bitwise and shares the hidden layers. A
+    task's cost then stops growing with the categories (0: replay every old category, as the
+    paper; models/den/params.py ``replay_categories``)."""
+    refit_rows_per_category: int = Field(64, ge=1, le=10_000)
+    """Training rows a category touched by a merge or an example's deletion is re-fitted on."""
 
-    recognition_keep_originals_max_bytes: int = Field(256 * 1024, ge=0)
-    """A recognition keeps the client's encoded views as they came when together they are at
-    most this big (no encoding on the writer thread; ``correct`` by id then stores originals a
-    new backbone can re-embed); larger ones, and point clouds, keep the S x 3S grey montage of
-    the preprocessed views. 0: always the montage."""
-    recognize_max_in_flight: int = Field(32, ge=0, le=100_000)
-    """Recognitions (batch items count one each) an API process works on at once; the next
-    is answered 503 with Retry-After at once instead of queueing (0: no limit)."""
-    recognize_latency_budget_ms: float = Field(0.0, ge=0.0, le=600_000.0)
-    """A recognize is refused (503 + Retry-After, at once) when the work in flight ahead of it
-    plus its own would take longer than this, at the recently measured cost of one recognition
-    in flight; a request that finds nothing in flight is always served (0: no budget, only
-    ``recognize_max_in_flight``)."""
-    max_batch_items: int = Field(16, ge=1, le=256)
-    """Most objects one ``POST /v1/recognize/batch`` may carry (422 above)."""
+    @field_validator("den_options")
+    @classmethod
+    def _den_options(cls, v: str, info: ValidationInfo) -> str:
+        if v.strip() and "den_preset" in info.data:  # (a bad preset is reported on its own)
+            from service.learning.den_options import hyper_parameters  # loads torch: only when set
+
+            hyper_parameters(info.data["den_preset"], info.data.get("learn_seed", 0), v)
+        return v
+
+    # Versions: how a candidate is scored and gated before it goes live; following and retention.
     holdout_every: int = Field(5, ge=0, le=1000)
     """Every this-many-th example of a category (the 5th, 10th, ...) is held out: no version
     trains on it, and candidates are scored on it (0: hold nothing out, gate nothing)."""
+    heldout_per_category: int = Field(50, ge=1, le=10_000)
+    """Newest held-out rows per category a candidate is scored on (bounds the worker's cost)."""
     promotion_policy: Literal["auto", "manual"] = "auto"
     """``auto``: a new version goes live unless its old categories' held-out accuracy drops by
     more than ``promotion_max_old_drop`` points (then it is held); ``manual``: every version
@@ -129,7 +175,7 @@ class Settings(BaseSettings):
     promotion_lookalike_share: float = Field(0.5, ge=0.0, lt=1.0)
     """``auto`` also holds a version when more than this share of a category's new examples
     *look like* one other category to the active version, before it learns them (the evidence
-    a teach of one triplet has; service/gating.py ``look_alikes``, docs/gate.md): the same
+    a teach of one triplet has; service/learning/gating.py ``look_alikes``, docs/gate.md): the same
     object under a second name, or views taught under the wrong label."""
     promotion_lookalike_min_confidence: float = Field(0.0, ge=0.0, le=1.0)
     """A new example looks like another category only when the active head answers it with
@@ -140,26 +186,19 @@ class Settings(BaseSettings):
     threshold (1: known, as recognize answers it; lower: known by a margin, fewer new objects
     held and fewer mislabelled views; docs/gate.md has the rates of each, measured with
     ``den3d bench gate``)."""
-    replay_categories: int = Field(128, ge=0, le=1_000_000)
-    """Once the head knows more than this many categories, a learning task replays (and trains
-    the output rows of) only this many old ones: half the nearest to what is taught, half at
-    random; every other category keeps its output rows bitwise and shares the hidden layers. A
-    task's cost then stops growing with the categories (0: replay every old category, as the
-    paper; models/den/params.py ``replay_categories``)."""
+    shadow_fraction: float = Field(0.0, ge=0.0, le=1.0)
+    """Share of live recognitions an API process also answers with the newest candidate or held
+    version, on the recognition writer thread (off the request path); 0: no shadow scoring."""
+    version_poll_s: float = Field(0.5, gt=0.0, le=10.0)
+    """How often an API process checks the active version (swaps within this time)."""
     version_keep_weights: int = Field(30, ge=0, le=1_000_000)
     """Retention: the worker keeps the weights of the newest this-many versions, the active
     one, the pinned ones and those waiting for an admin (held, candidate); older versions keep
     their record but their head and novelty blobs are emptied, so they can no longer be
     activated (0: keep every version's weights). A version grows with the categories (about
     27 MB at 1,000), so without a bound teaching one by one grows the database quadratically."""
-    refit_rows_per_category: int = Field(64, ge=1, le=10_000)
-    """Training rows a category touched by a merge or an example's deletion is re-fitted on."""
-    heldout_per_category: int = Field(50, ge=1, le=10_000)
-    """Newest held-out rows per category a candidate is scored on (bounds the worker's cost)."""
-    shadow_fraction: float = Field(0.0, ge=0.0, le=1.0)
-    """Share of live recognitions an API process also answers with the newest candidate or held
-    version, on the recognition writer thread (off the request path); 0: no shadow scoring."""
 
+    # Novelty: when recognize answers ``known: false``.
     rejection_threshold: float = Field(0.5, ge=0.0, le=1.0)
     """For versions without a novelty model (learned before it existed): confidence below this
     answers ``known: false``."""
@@ -177,6 +216,42 @@ class Settings(BaseSettings):
     """Examples per category a version's novelty model keeps. Its calibration costs
     (categories x this)^2 x 1280 multiply-adds per learned version: 16 at 100 categories is
     ~0.1 s of the worker and 0.3 ms per recognize (32: 0.46 s and 0.6 ms)."""
+
+    # Recognitions: what is kept of each answer for ``correct``, and for how long.
+    recognition_keep_originals_max_bytes: int = Field(256 * 1024, ge=0)
+    """A recognition keeps the client's encoded views as they came when together they are at
+    most this big (no encoding on the writer thread; ``correct`` by id then stores originals a
+    new backbone can re-embed); larger ones, and point clouds, keep the S x 3S grey montage of
+    the preprocessed views. 0: always the montage."""
+    recognition_ttl_s: int = Field(24 * 3600, ge=60)
+    """How long a recognition's features are kept for ``correct``."""
+    recognition_keep: int = Field(10_000, ge=10)
+    """How many recent recognitions are kept at most."""
+    recognition_write_behind: bool = True
+    """Store recognitions on a background thread after answering
+    (service/runtime/recognition_log.py;
+    ~3 ms off every recognize). A crash then loses at most the last few milliseconds of
+    recognitions, whose ids ``correct`` answers with 404 (resend the views). False, or
+    ``serve_stale_on_db_error`` false: stored before the answer."""
+
+    # Load: recognitions in flight and requests per key an API process accepts.
+    recognize_max_in_flight: int = Field(32, ge=0, le=100_000)
+    """Recognitions (batch items count one each) an API process works on at once; the next
+    is answered 503 with Retry-After at once instead of queueing (0: no limit)."""
+    recognize_latency_budget_ms: float = Field(0.0, ge=0.0, le=600_000.0)
+    """A recognize is refused (503 + Retry-After, at once) when the work in flight ahead of it
+    plus its own would take longer than this, at the recently measured cost of one recognition
+    in flight; a request that finds nothing in flight is always served (0: no budget, only
+    ``recognize_max_in_flight``)."""
+    rate_limit_per_key: float = Field(0.0, ge=0.0, le=1_000_000.0)
+    """Requests per second one API key may make to the routes that check a key (in open mode: all
+    local clients together); the excess is answered 429 with Retry-After before the body is
+    read. Per API process. 0: no limit."""
+    rate_limit_burst: int = Field(0, ge=0, le=1_000_000)
+    """Requests one key may make at once above ``rate_limit_per_key`` after being idle (the token
+    bucket's size). 0: one second's worth of the rate (at least 1)."""
+
+    # Request limits: the size of what one request may carry (413 / 422).
     max_body_bytes: int = Field(25 * 1024 * 1024, ge=1024)
     """Largest request body accepted (413 above)."""
     max_image_bytes: int = Field(10 * 1024 * 1024, ge=1024)
@@ -191,79 +266,30 @@ class Settings(BaseSettings):
     """Most pixels one ``/v1/recognize/batch`` request may decode, all views together (counted
     from the headers as for ``max_image_pixels``; the default holds 16 triplets of 1 MP views).
     Items past it are answered with their own 422 and not decoded."""
+    max_batch_items: int = Field(16, ge=1, le=256)
+    """Most objects one ``POST /v1/recognize/batch`` may carry (422 above)."""
+    max_examples_per_request: int = Field(64, ge=1)
+    """Most view triplets one teach request may carry."""
+    max_top_k: int = Field(20, ge=1)
+    """Largest ``top_k`` a recognize may ask for."""
     min_view_side: int = Field(16, ge=1, le=1024)
     """Smallest width or height of a view in pixels (422 below): a 1x1 view carries nothing and
     would be scaled up 128 times."""
     max_view_aspect: float = Field(8.0, ge=1.0)
     """Largest width/height (or height/width) ratio of a view (422 above): a 4000x16 strip
     fitted into a square leaves the object a line a pixel high."""
-    auth_failures_per_minute: int = Field(30, ge=1)
-    """Failed key checks one client address may make in a minute before it gets 429 for the rest
-    of that minute (guessing keys online)."""
-    otel_enabled: bool = False
-    """Trace HTTP requests, SQL statements and worker jobs with OpenTelemetry (the
-    ``den3d[otel]`` extra; service/tracing.py). Off: nothing is imported or sent."""
-    otel_exporter: Literal["otlp", "console"] = "otlp"
-    """Where spans go when tracing is on: an OTLP/HTTP collector (endpoint, headers and service
-    name from the standard ``OTEL_EXPORTER_OTLP_*`` / ``OTEL_SERVICE_NAME`` variables), or
-    standard output (``console``)."""
-    rate_limit_per_key: float = Field(0.0, ge=0.0, le=1_000_000.0)
-    """Requests per second one API key may make to the routes that check a key (in open mode: all
-    local clients together); the excess is answered 429 with Retry-After before the body is
-    read. Per API process. 0: no limit."""
-    rate_limit_burst: int = Field(0, ge=0, le=1_000_000)
-    """Requests one key may make at once above ``rate_limit_per_key`` after being idle (the token
-    bucket's size). 0: one second's worth of the rate (at least 1)."""
-    max_examples_per_request: int = Field(64, ge=1)
-    """Most view triplets one teach request may carry."""
-    max_top_k: int = Field(20, ge=1)
-    """Largest ``top_k`` a recognize may ask for."""
     min_cloud_points: int = Field(DEFAULT_MIN_POINTS, ge=4)
     """Fewest points a point-cloud request may carry (422 below): fewer give no stable frame."""
     max_cloud_points: int = Field(DEFAULT_MAX_POINTS, ge=32)
     """Most points a point-cloud request may carry (413 above); bounds projection work."""
 
-    recognition_ttl_s: int = Field(24 * 3600, ge=60)
-    """How long a recognition's features are kept for ``correct``."""
-    recognition_keep: int = Field(10_000, ge=10)
-    """How many recent recognitions are kept at most."""
-    version_poll_s: float = Field(0.5, gt=0.0, le=10.0)
-    """How often an API process checks the active version (swaps within this time)."""
-    worker_poll_s: float = Field(0.25, gt=0.0, le=10.0)
-    """How often an idle worker looks for a queued job."""
-    job_lease_s: float = Field(60.0, ge=2.0)
-    """A running job whose worker stops heart-beating for this long is re-queued."""
-    job_max_attempts: int = Field(3, ge=1)
-    """Attempts before a job is marked failed."""
-    teach_wait_timeout_s: float = Field(120.0, gt=0.0)
-    """Longest ``?wait=true`` blocks before answering 202 with the job still running."""
-    start_worker: bool = True
-    """``den3d serve`` also starts one learning worker process (and restarts it when it dies)."""
-    worker_restart_backoff_s: float = Field(1.0, gt=0.0, le=60.0)
-    """First delay before ``den3d serve`` restarts a worker that exited; it doubles with each
-    crash inside ``worker_restart_window_s`` (a worker that cannot start does not spin)."""
-    worker_restart_backoff_max_s: float = Field(30.0, gt=0.0, le=600.0)
-    """Longest delay between two restarts of the supervised worker."""
-    worker_restart_max_crashes: int = Field(5, ge=1, le=100)
-    """Crashes within ``worker_restart_window_s`` after which ``den3d serve`` gives up restarting
-    its worker: logged as an error and shown in ``/readyz`` (learning degraded) and
-    ``/metrics``; recognize keeps working, queued jobs wait for a worker."""
-    worker_restart_window_s: float = Field(300.0, gt=0.0)
-    """The window ``worker_restart_max_crashes`` counts crashes in."""
-    worker_heartbeat_s: float = Field(5.0, gt=0.0, le=60.0)
-    """How often every learning worker, idle or busy, records in the database that it is alive."""
-    worker_stale_s: float = Field(20.0, gt=0.0, le=3600.0)
-    """A worker whose last heartbeat is older than this no longer counts as alive (``/readyz``
-    ``learning.workers_alive``, ``den3d_learning_workers_alive``); keep it a few heartbeats."""
-    learning_refresh_s: float = Field(5.0, gt=0.0, le=300.0)
-    """How often one background thread per API process reads the learning-side numbers
-    (workers alive, queued jobs, job durations, rehearsal size) from the database for
-    ``/metrics`` and ``/readyz``; a scrape or probe only reads that cache, never the database."""
-    worker_nice: int = Field(10, ge=0, le=19)
-    """Scheduling niceness the learning worker adds to itself, so that on few cores recognize
-    requests get the CPU first and learning uses what is left (0: same priority)."""
-    serve_stale_on_db_error: bool = True
-    """Keep answering recognize from the loaded head while the database is unreachable."""
+    @model_validator(mode="after")
+    def _cloud_limits(self) -> Settings:
+        if self.min_cloud_points > self.max_cloud_points:
+            raise ValueError("DEN3D_MIN_CLOUD_POINTS must not exceed DEN3D_MAX_CLOUD_POINTS")
+        return self
+
+    # HTTP: uvicorn's parser and loop, connection deadlines and bounds, proxies, TLS.
     http_impl: Literal["auto", "httptools", "h11"] = "auto"
     """uvicorn's HTTP parser (auto: httptools, installed with den3d; h11 is pure Python)."""
     event_loop: Literal["auto", "uvloop", "asyncio"] = "auto"
@@ -294,65 +320,6 @@ class Settings(BaseSettings):
     """PEM certificate chain: ``den3d serve`` terminates TLS itself (set with ``tls_keyfile``)."""
     tls_keyfile: str | None = None
     """PEM private key of ``tls_certfile`` (unencrypted; keep it readable by den3d only)."""
-    recognition_write_behind: bool = True
-    """Store recognitions on a background thread after answering (service/recognition_log.py;
-    ~3 ms off every recognize). A crash then loses at most the last few milliseconds of
-    recognitions, whose ids ``correct`` answers with 404 (resend the views). False, or
-    ``serve_stale_on_db_error`` false: stored before the answer."""
-    log_level: str = "info"
-    """Log level of den3d and uvicorn."""
-
-    @field_validator("image_size")
-    @classmethod
-    def _image_size(cls, v: int) -> int:
-        if v < 32 or v > 1024 or v % 32:
-            raise ValueError("DEN3D_IMAGE_SIZE must be a multiple of 32 between 32 and 1024")
-        return v
-
-    @field_validator("den_options")
-    @classmethod
-    def _den_options(cls, v: str, info: ValidationInfo) -> str:
-        if v.strip() and "den_preset" in info.data:  # (a bad preset is reported on its own)
-            from service.den_options import hyper_parameters  # loads torch: only when set
-
-            hyper_parameters(info.data["den_preset"], info.data.get("learn_seed", 0), v)
-        return v
-
-    @field_validator("api_keys")
-    @classmethod
-    def _keys(cls, v: SecretStr) -> SecretStr:
-        spec = v.get_secret_value()
-        if spec and not parse_api_keys(spec):
-            # ",", " , " or ",,,": someone meant to configure keys; never read that as "open".
-            raise ValueError("DEN3D_API_KEYS is set but holds no 'role:key' entry")
-        return v
-
-    @model_validator(mode="after")
-    def _loopback_without_keys(self) -> Settings:
-        if self.auth_disabled and not is_loopback(self.host):
-            raise ValueError(
-                f"DEN3D_AUTH_DISABLED=true is only allowed on a loopback host, not {self.host!r}"
-            )
-        # Decided on the parsed key set, never on the raw string.
-        if not self.keys and not self.auth_disabled and not is_loopback(self.host):
-            raise ValueError(
-                f"no DEN3D_API_KEYS configured: refusing to serve on non-loopback {self.host!r}"
-            )
-        return self
-
-    @model_validator(mode="after")
-    def _cloud_limits(self) -> Settings:
-        if self.min_cloud_points > self.max_cloud_points:
-            raise ValueError("DEN3D_MIN_CLOUD_POINTS must not exceed DEN3D_MAX_CLOUD_POINTS")
-        return self
-
-    @model_validator(mode="after")
-    def _tls_pair(self) -> Settings:
-        if bool(self.tls_certfile) != bool(self.tls_keyfile):
-            raise ValueError(
-                "DEN3D_TLS_CERTFILE and DEN3D_TLS_KEYFILE go together: set both (TLS) or neither"
-            )
-        return self
 
     @field_validator("trusted_proxies")
     @classmethod
@@ -369,6 +336,45 @@ class Settings(BaseSettings):
         return v
 
     @model_validator(mode="after")
+    def _tls_pair(self) -> Settings:
+        if bool(self.tls_certfile) != bool(self.tls_keyfile):
+            raise ValueError(
+                "DEN3D_TLS_CERTFILE and DEN3D_TLS_KEYFILE go together: set both (TLS) or neither"
+            )
+        return self
+
+    # Worker: the learning worker, its jobs, liveness and supervision by ``den3d serve``.
+    start_worker: bool = True
+    """``den3d serve`` also starts one learning worker process (and restarts it when it dies)."""
+    worker_poll_s: float = Field(0.25, gt=0.0, le=10.0)
+    """How often an idle worker looks for a queued job."""
+    worker_nice: int = Field(10, ge=0, le=19)
+    """Scheduling niceness the learning worker adds to itself, so that on few cores recognize
+    requests get the CPU first and learning uses what is left (0: same priority)."""
+    job_lease_s: float = Field(60.0, ge=2.0)
+    """A running job whose worker stops heart-beating for this long is re-queued."""
+    job_max_attempts: int = Field(3, ge=1)
+    """Attempts before a job is marked failed."""
+    teach_wait_timeout_s: float = Field(120.0, gt=0.0)
+    """Longest ``?wait=true`` blocks before answering 202 with the job still running."""
+    worker_heartbeat_s: float = Field(5.0, gt=0.0, le=60.0)
+    """How often every learning worker, idle or busy, records in the database that it is alive."""
+    worker_stale_s: float = Field(20.0, gt=0.0, le=3600.0)
+    """A worker whose last heartbeat is older than this no longer counts as alive (``/readyz``
+    ``learning.workers_alive``, ``den3d_learning_workers_alive``); keep it a few heartbeats."""
+    worker_restart_backoff_s: float = Field(1.0, gt=0.0, le=60.0)
+    """First delay before ``den3d serve`` restarts a worker that exited; it doubles with each
+    crash inside ``worker_restart_window_s`` (a worker that cannot start does not spin)."""
+    worker_restart_backoff_max_s: float = Field(30.0, gt=0.0, le=600.0)
+    """Longest delay between two restarts of the supervised worker."""
+    worker_restart_max_crashes: int = Field(5, ge=1, le=100)
+    """Crashes within ``worker_restart_window_s`` after which ``den3d serve`` gives up restarting
+    its worker: logged as an error and shown in ``/readyz`` (learning degraded) and
+    ``/metrics``; recognize keeps working, queued jobs wait for a worker."""
+    worker_restart_window_s: float = Field(300.0, gt=0.0)
+    """The window ``worker_restart_max_crashes`` counts crashes in."""
+
+    @model_validator(mode="after")
     def _worker_liveness(self) -> Settings:
         if self.worker_stale_s < 2 * self.worker_heartbeat_s:
             # One late beat (a busy database, a loaded machine) must not read as a dead worker.
@@ -379,6 +385,21 @@ class Settings(BaseSettings):
                 "DEN3D_WORKER_RESTART_BACKOFF_S"
             )
         return self
+
+    # Telemetry: logs, traces, and the learning-side numbers of ``/metrics`` and ``/readyz``.
+    log_level: str = "info"
+    """Log level of den3d and uvicorn."""
+    otel_enabled: bool = False
+    """Trace HTTP requests, SQL statements and worker jobs with OpenTelemetry (the
+    ``den3d[otel]`` extra; service/observability/tracing.py). Off: nothing is imported or sent."""
+    otel_exporter: Literal["otlp", "console"] = "otlp"
+    """Where spans go when tracing is on: an OTLP/HTTP collector (endpoint, headers and service
+    name from the standard ``OTEL_EXPORTER_OTLP_*`` / ``OTEL_SERVICE_NAME`` variables), or
+    standard output (``console``)."""
+    learning_refresh_s: float = Field(5.0, gt=0.0, le=300.0)
+    """How often one background thread per API process reads the learning-side numbers
+    (workers alive, queued jobs, job durations, rehearsal size) from the database for
+    ``/metrics`` and ``/readyz``; a scrape or probe only reads that cache, never the database."""
 
     @cached_property
     def keys(self) -> dict[str, str]:

@@ -43,10 +43,11 @@ NEW_NAME_LOCK_KEY = 0x636174_6E616D6573
 def lock_new_names(session: Session) -> None:
     """Serialise transactions that may create a category until they end.
 
-    A new label is compared with every existing one (look-alikes, service/labels.py) before it
-    is inserted; two transactions doing that at once could each miss the other's insert. On
-    SQLite the write lock (BEGIN IMMEDIATE) already serialises them; on PostgreSQL this takes
-    a transaction-scoped advisory lock, released at commit or rollback.
+    A new label is compared with every existing one (look-alikes,
+    service/runtime/labels.py) before it is inserted; two transactions doing that at once
+    could each miss the other's insert. On SQLite the write lock (BEGIN IMMEDIATE) already
+    serialises them; on PostgreSQL this takes a transaction-scoped advisory lock,
+    released at commit or rollback.
     """
     if session.get_bind().dialect.name == "postgresql":
         session.execute(select(func.pg_advisory_xact_lock(NEW_NAME_LOCK_KEY)))

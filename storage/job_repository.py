@@ -64,7 +64,7 @@ _QUEUED = "den3d.job_queued"  # session.info: this transaction queued (or joined
 
 def on_job_queued(sessions: sessionmaker[Session], callback: Callable[[], None]) -> None:
     """Call ``callback`` after each transaction of ``sessions`` that queued a job commits (not
-    after a rollback): ``den3d serve`` wakes its worker with it (service/wake.py)."""
+    after a rollback): ``den3d serve`` wakes its worker with it (service/learning/wake.py)."""
 
     def committed(session: Session) -> None:
         if session.info.pop(_QUEUED, False):

@@ -69,8 +69,8 @@ class NewRecognition:
 def add_many(session: Session, rows: Sequence[NewRecognition]) -> None:
     """Store several recognitions in one INSERT (executemany), as :func:`add` would one by one.
 
-    The write-behind store (service/recognition_log.py) writes what queued up meanwhile in one
-    transaction; one statement for all of it costs less CPU per row than ORM objects flushed
+    The write-behind store (service/runtime/recognition_log.py) writes what queued up meanwhile
+    in one transaction; one statement for all of it costs less CPU per row than ORM objects flushed
     one at a time (0.27-0.30 vs 0.46-0.50 ms per row with 4 rows on SQLite:
     ``docs/bench/recognition_insert_cost.py``).
     """

@@ -98,7 +98,7 @@ class JobOutcome(StrEnum):
 
 
 class Decision(StrEnum):
-    """What became of a learned version (revision 0004): see ``service.schemas.Decision``."""
+    """What became of a learned version (revision 0004): see ``service.api.schemas.Decision``."""
 
     PROMOTED = "promoted"
     HELD = "held"

@@ -379,7 +379,7 @@ def _service_default_fusion() -> str:
 def _service_novelty(
     target_rate: float | None, calibration: str | None = None, bank: int | None = None
 ) -> Any:
-    """The novelty parameters a service on its defaults would fit (service/worker.py)."""
+    """The novelty parameters a service on its defaults would fit (service/learning/worker.py)."""
     from models.novelty import CalibrationRule, NoveltyParams
     from service.settings import Settings
 

@@ -37,7 +37,7 @@ from typing import Any
 
 import httpx
 
-from service.client import json_examples, multipart_views
+from service.cli.client import json_examples, multipart_views
 from tooling.bench.common import (
     BenchServer,
     coil20_views,

@@ -1,5 +1,5 @@
 # Alert rules for a den3d fleet, on the metrics its API replicas export at /metrics
-# (service/metrics.py, service/learning_monitor.py). Scrape every replica with job="den3d".
+# (service/observability/metrics.py, service/learning/learning_monitor.py). Scrape every replica with job="den3d".
 # The learning-side series (workers, jobs, versions) are read from the shared database, so
 # every replica reports the same values: they are aggregated with max, never sum.
 # Checked by `promtool check rules`, unit-tested by den3d-rules.test.yml (`promtool test rules`).

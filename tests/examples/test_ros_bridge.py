@@ -211,77 +211,98 @@ def test_the_bridge_asks_is_taught_over_ros_and_recognizes_what_it_sees(
     ):
         driver = Driver(ros_env, tmp_path / "driver.log")
         try:
-            # Teaching: the bridge asks (no model yet, or "I don't know"), the teacher answers;
-            # a confident mistake is corrected instead.
-            asked = 0
-            for instance in range(4):
-                for family in TAUGHT:
-                    answer = driver(cmd=kind, family=family, instance=instance)
-                    assert answer["input"] == kind and answer["error"] is None, answer
-                    if kind == "cloud":
-                        assert answer["points"] > 100, answer
-                    else:
-                        assert answer["views"] == ["128x128 rgb8", "128x128 bgr8", "128x128 mono8"]
-                    if answer["asked"]:
-                        asked += 1
-                        assert answer["asks_seen"] >= asked
-                        taught = driver(cmd="teach", label=family)
-                        assert taught["action"] == "taught" and taught["category"] == family
-                        assert taught["input"] == kind and taught["examples_stored"] == 1
-                    elif answer["label"] != family:
-                        taught = driver(cmd="teach", label=family)
-                        assert taught["action"] == "corrected", taught
-            assert asked >= 2  # the cold start: nothing is known before two categories
-
-            version = wait_until(lambda: _learned(client), 240, "learning both families", 0.5)
-            wait_until(  # the replica refreshes its head every few seconds
-                lambda: driver(cmd=kind, family="chair", instance=9)["model_version"] == version,
-                60,
-                f"the bridge's answers from version {version}",
-                0.5,
-            )
-
-            # Held-out objects of the taught families (see tests/service/test_cloud.py: a head
-            # learned from 4 objects a family is not certain on every new instance).
-            for family in TAUGHT:
-                right = 0
-                for instance in (9, 10, 11):
-                    answer = driver(cmd=kind, family=family, instance=instance)
-                    assert answer["model_version"] == version, answer
-                    assert isinstance(answer["known"], bool) and answer["recognition_id"]
-                    assert isinstance(answer["novelty"], float)
-                    assert answer["top_k"][0][0] == answer["label"]
-                    right += answer["label"] == family and answer["known"]
-                assert right >= 2, (family, right)
-
-            # An untaught object: asked about ("I don't know"), or confidently mistaken and
-            # corrected; either way the bridge teaches "mug" (from what it kept: the same views).
-            answer = driver(cmd=kind, family="mug", instance=0)
-            assert answer["label"] in TAUGHT
-            taught = driver(cmd="teach", label="mug")
-            assert taught["action"] == ("taught" if answer["asked"] else "corrected"), taught
-            assert taught["category"] == "mug" and taught["examples_stored"] == 1
-
+            _teach_when_asked(driver, kind)
+            version = _answers_from_learned_version(client, driver, kind)
+            _recognizes_held_out_objects(driver, kind, version)
+            _teaches_an_untaught_object(driver, kind)
             if kind == "views":
-                # A view in an encoding the bridge does not read: answered with the reason, and
-                # the node goes on.
-                bad = driver(cmd="views", family="chair", instance=9, encoding="32FC1",
-                             allow_error=True)  # fmt: skip
-                assert "bad image" in bad["error"] and "floating-point" in bad["error"], bad
-                assert driver(cmd="views", family="chair", instance=9)["error"] is None
-
-            # Throughput: one object after the other, each after the previous answer.
-            rate = driver(cmd="rate", input=kind, family="chair", instance=10, frames=30,
-                          timeout=300)  # fmt: skip
-            assert rate["frames"] == 30 and not rate["errors"], rate
-            fps = rate["frames"] / rate["seconds"]
-            what = (
-                f"{driver(cmd='cloud', family='chair', instance=10)['points']}-point clouds"
-                if kind == "cloud"
-                else "view triplets of 3 x 128 x 128 images (rgb8, bgr8, mono8)"
-            )
-            with capsys.disabled():
-                print(f"\nros bridge: {fps:.1f} frames/s publish -> answer, {what}")
-            assert fps > 1.0
+                _answers_an_unread_encoding_with_the_reason(driver)
+            _answers_one_object_after_the_other(driver, kind, capsys)
         finally:
             driver.close()
+
+
+def _teach_when_asked(driver: Driver, kind: str) -> None:
+    """Teaching: the bridge asks (no model yet, or "I don't know"), the teacher answers; a
+    confident mistake is corrected instead."""
+    asked = 0
+    for instance in range(4):
+        for family in TAUGHT:
+            answer = driver(cmd=kind, family=family, instance=instance)
+            assert answer["input"] == kind and answer["error"] is None, answer
+            if kind == "cloud":
+                assert answer["points"] > 100, answer
+            else:
+                assert answer["views"] == ["128x128 rgb8", "128x128 bgr8", "128x128 mono8"]
+            if answer["asked"]:
+                asked += 1
+                assert answer["asks_seen"] >= asked
+                taught = driver(cmd="teach", label=family)
+                assert taught["action"] == "taught" and taught["category"] == family
+                assert taught["input"] == kind and taught["examples_stored"] == 1
+            elif answer["label"] != family:
+                taught = driver(cmd="teach", label=family)
+                assert taught["action"] == "corrected", taught
+    assert asked >= 2  # the cold start: nothing is known before two categories
+
+
+def _answers_from_learned_version(client: httpx.Client, driver: Driver, kind: str) -> int:
+    """The version that learned both families, once the bridge answers from it."""
+    version = wait_until(lambda: _learned(client), 240, "learning both families", 0.5)
+    wait_until(  # the replica refreshes its head every few seconds
+        lambda: driver(cmd=kind, family="chair", instance=9)["model_version"] == version,
+        60,
+        f"the bridge's answers from version {version}",
+        0.5,
+    )
+    return version
+
+
+def _recognizes_held_out_objects(driver: Driver, kind: str, version: int) -> None:
+    """Held-out objects of the taught families (see tests/service/test_cloud.py: a head learned
+    from 4 objects a family is not certain on every new instance)."""
+    for family in TAUGHT:
+        right = 0
+        for instance in (9, 10, 11):
+            answer = driver(cmd=kind, family=family, instance=instance)
+            assert answer["model_version"] == version, answer
+            assert isinstance(answer["known"], bool) and answer["recognition_id"]
+            assert isinstance(answer["novelty"], float)
+            assert answer["top_k"][0][0] == answer["label"]
+            right += answer["label"] == family and answer["known"]
+        assert right >= 2, (family, right)
+
+
+def _teaches_an_untaught_object(driver: Driver, kind: str) -> None:
+    """An untaught object: asked about ("I don't know"), or confidently mistaken and
+    corrected; either way the bridge teaches "mug" (from what it kept: the same views)."""
+    answer = driver(cmd=kind, family="mug", instance=0)
+    assert answer["label"] in TAUGHT
+    taught = driver(cmd="teach", label="mug")
+    assert taught["action"] == ("taught" if answer["asked"] else "corrected"), taught
+    assert taught["category"] == "mug" and taught["examples_stored"] == 1
+
+
+def _answers_an_unread_encoding_with_the_reason(driver: Driver) -> None:
+    """A view in an encoding the bridge does not read: answered with the reason, and the node
+    goes on."""
+    bad = driver(cmd="views", family="chair", instance=9, encoding="32FC1", allow_error=True)
+    assert "bad image" in bad["error"] and "floating-point" in bad["error"], bad
+    assert driver(cmd="views", family="chair", instance=9)["error"] is None
+
+
+def _answers_one_object_after_the_other(
+    driver: Driver, kind: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Throughput: one object after the other, each after the previous answer."""
+    rate = driver(cmd="rate", input=kind, family="chair", instance=10, frames=30, timeout=300)
+    assert rate["frames"] == 30 and not rate["errors"], rate
+    fps = rate["frames"] / rate["seconds"]
+    what = (
+        f"{driver(cmd='cloud', family='chair', instance=10)['points']}-point clouds"
+        if kind == "cloud"
+        else "view triplets of 3 x 128 x 128 images (rgb8, bgr8, mono8)"
+    )
+    with capsys.disabled():
+        print(f"\nros bridge: {fps:.1f} frames/s publish -> answer, {what}")
+    assert fps > 1.0

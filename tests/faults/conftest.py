@@ -19,7 +19,7 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.backbone import Backbone
-from service.app import create_app
+from service.api.app import create_app
 from service.settings import Settings
 from storage import example_repository, job_repository, model_repository
 from storage.db import make_engine, make_session_factory

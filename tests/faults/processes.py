@@ -263,8 +263,8 @@ def synthetic_triplet(category: int, variant: int = 0, size: int = 96) -> list[b
 
 
 def multipart(views: Iterable[bytes]) -> dict[str, tuple[str, bytes, str]]:
-    """The client's one triplet encoder (service/client.py)."""
-    from service.client import multipart_views
+    """The client's one triplet encoder (service/cli/client.py)."""
+    from service.cli.client import multipart_views
 
     return multipart_views(list(views))
 

@@ -97,7 +97,7 @@ def test_database_outage_readyz_503_recognize_serves_teach_503_then_recovers(
             assert r.status_code == 200, r.text
             assert r.json()["model_version"] == v1 and r.json()["label"] == "cat0"
         # Nothing can be kept for `correct`: once the registry's poll or the write-behind
-        # store (service/recognition_log.py) has seen the outage, answers carry no id.
+        # store (service/runtime/recognition_log.py) has seen the outage, answers carry no id.
         wait_until(
             lambda: (
                 client.post("/v1/recognize", files=views, headers=READ).json()["recognition_id"]

@@ -13,7 +13,7 @@ import pytest
 
 from models.backbone import Backbone
 from service.faults import FAULTS_ENV
-from service.registry import load_head
+from service.runtime.registry import load_head
 from tests.faults.conftest import DbState, Fleet, Seeder, db_state, head_blob
 from tests.faults.processes import wait_until
 from tests.service.conftest import ADMIN

@@ -18,7 +18,7 @@ from collections.abc import Iterator
 import httpx
 import pytest
 
-from service.http_server import ConnectionLimits, build_config, fit_to_open_files
+from service.api.http_server import ConnectionLimits, build_config, fit_to_open_files
 from service.settings import Settings
 from tests.faults.processes import ApiProcess, multipart, synthetic_triplet
 

@@ -22,9 +22,9 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from service import kept_views
-from service.auth import FailureLimiter
-from service.rate_limit import KeyRateLimiter
+from service.runtime import kept_views
+from service.security.auth import FailureLimiter
+from service.security.rate_limit import KeyRateLimiter
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import ADMIN, KEYS, READ, TEACH, multipart, run_worker, service_of
 

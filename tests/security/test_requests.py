@@ -23,8 +23,8 @@ from fastapi.testclient import TestClient
 from PIL import Image
 from pydantic import ValidationError
 
-from service.app import create_app
-from service.logs import escape_controls
+from service.api.app import create_app
+from service.observability.logs import escape_controls
 from service.settings import Settings
 from storage import job_repository
 from tests.faults.processes import synthetic_triplet

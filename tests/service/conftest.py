@@ -11,12 +11,12 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from models.backbone import Backbone
-from service.app import create_app
-from service.client import json_examples, multipart_views
-from service.core import Den3dService
+from service.api.app import create_app
+from service.cli.client import json_examples, multipart_views
+from service.learning.worker import LearningWorker
+from service.observability.tracing import OFF, Tracing
+from service.runtime.core import Den3dService
 from service.settings import Settings
-from service.tracing import OFF, Tracing
-from service.worker import LearningWorker
 from tests.db_helpers import (
     BACKENDS,
     pg_admin_url,

@@ -1,5 +1,5 @@
 """Load shedding: past DEN3D_RECOGNIZE_MAX_IN_FLIGHT recognitions in flight, 503 + Retry-After
-at once (service/admission.py)."""
+at once (service/security/admission.py)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from typing import Any
 
 import pytest
 
-from service.admission import Admission
 from service.errors import Unavailable
+from service.security.admission import Admission
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import READ, b64, multipart, service_of
 from tests.service.test_recognize_batch import learned

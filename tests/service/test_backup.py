@@ -12,8 +12,8 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from service.backup import PG_DUMP_MAGIC, SQLITE_MAGIC
 from service.cli import main
+from service.cli.backup import PG_DUMP_MAGIC, SQLITE_MAGIC
 from storage.db import normalise_url
 from tests.db_helpers import create_pg_database, drop_pg_database, pg_admin_url, sqlite_url
 from tests.faults.processes import synthetic_triplet

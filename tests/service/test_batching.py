@@ -17,8 +17,8 @@ from fastapi.testclient import TestClient
 
 from models.backbone import Backbone, build_backbone
 from models.views import ViewTriplet, stack_tensors
-from service.batching import MicroBatcher
-from service.core import RecognitionResult
+from service.runtime.batching import MicroBatcher
+from service.runtime.core import RecognitionResult
 from tests.conftest import coil20_triplet
 from tests.service.conftest import TEACH, multipart, run_worker, service_of
 

@@ -9,7 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-from service.batching import MicroBatcher
+from service.runtime.batching import MicroBatcher
 
 SIDE = 8
 

@@ -9,11 +9,11 @@ import pytest
 
 from models.backbone import Backbone
 from service import bootstrap
-from service.catalog import Catalog
-from service.core import Den3dService
+from service.api.schemas import Job, ModelVersion, ModelVersionDetail
 from service.errors import Conflict, NotFound, Unavailable
-from service.registry import HeadRegistry
-from service.schemas import Job, ModelVersion, ModelVersionDetail
+from service.runtime.catalog import Catalog
+from service.runtime.core import Den3dService
+from service.runtime.registry import HeadRegistry
 from service.settings import Settings
 from storage.db import make_engine, make_session_factory
 from tests.faults.processes import synthetic_triplet

@@ -110,7 +110,7 @@ def test_a_category_left_out_by_a_rollback_can_be_forgotten(manual: TestClient) 
 def test_den3d_categories_shows_the_state_and_learns(
     manual: TestClient, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import service.client as client_module
+    import service.cli.client as client_module
 
     client = manual
 

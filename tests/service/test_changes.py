@@ -10,7 +10,7 @@ from typing import Any
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from service.auth import key_id
+from service.security.auth import key_id
 from tests.conftest import coil20_triplet
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import ADMIN, READ, TEACH, b64, multipart, run_worker, service_of

@@ -69,7 +69,7 @@ def test_version(capsys: pytest.CaptureFixture[str]) -> None:
     from importlib.metadata import version
 
     from service import __version__
-    from service.openapi_export import openapi_document
+    from service.api.openapi_export import openapi_document
 
     with pytest.raises(SystemExit) as exit_:
         main(["--version"])
@@ -200,7 +200,7 @@ def test_models_and_jobs_on_a_service_database(
     assert run_cli(["models", "show", "2"], monkeypatch, database_url) == (0, "")
     assert "categories: ['ellipse', 'rectangle', 'triangle']" in capsys.readouterr().out
 
-    # activate goes through the API's own check (service.catalog.Catalog.activate).
+    # activate goes through the API's own check (service.runtime.catalog.Catalog.activate).
     code, message = run_cli(["models", "activate", "9"], monkeypatch, database_url)
     assert (code, message) == (1, "den3d: model version 9 not found")
     assert run_cli(["models", "activate", "1"], monkeypatch, database_url) == (0, "")
@@ -271,7 +271,7 @@ class FakeAPI:
 
 @pytest.fixture
 def api(monkeypatch: pytest.MonkeyPatch) -> FakeAPI:
-    import service.client as client_module
+    import service.cli.client as client_module
 
     fake = FakeAPI()
 
@@ -488,7 +488,7 @@ def test_client_commands_against_the_real_routes(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     """The HTTP commands through the app's own routes (in process), and models discard."""
-    import service.client as client_module
+    import service.cli.client as client_module
 
     client = make_client(promotion_policy="manual")
     for label, category in (("ellipse", 0), ("rectangle", 1), ("triangle", 2)):
@@ -536,7 +536,7 @@ def test_client_commands_against_the_real_routes(
     code, out, _ = den3d("recognitions")
     assert (code, out.strip()) == (0, "no recognitions kept yet")
 
-    # models discard: database-direct, like activate (service.catalog.Catalog.discard).
+    # models discard: database-direct, like activate (service.runtime.catalog.Catalog.discard).
     assert run_cli(["models", "discard", "2"], monkeypatch, database_url) == (0, "")
     assert capsys.readouterr().out.startswith("v2 is discarded")
     assert client.get("/v1/models/2", headers=ADMIN).json()["decision"] == "discarded"
@@ -546,7 +546,7 @@ def test_client_commands_against_the_real_routes(
     assert (code, message) == (1, "den3d: model version 9 not found")
     assert run_cli(["models", "list"], monkeypatch, database_url) == (0, "")
     assert "decision=discarded" in capsys.readouterr().out
-    # models pin / unpin: database-direct too (service.catalog.Catalog.pin).
+    # models pin / unpin: database-direct too (service.runtime.catalog.Catalog.pin).
     assert run_cli(["models", "pin", "2"], monkeypatch, database_url) == (0, "")
     assert capsys.readouterr().out.startswith("v2 is pinned")
     assert client.get("/v1/models/2", headers=ADMIN).json()["pinned"] is True
@@ -559,7 +559,7 @@ def test_client_commands_against_the_real_routes(
 # ------------------------------------------------ which deployment a command touches
 def in_process_client(monkeypatch: pytest.MonkeyPatch, client: TestClient) -> list[str]:
     """Route the CLI's HTTP client to ``client``; returns the URLs it was built for."""
-    import service.client as client_module
+    import service.cli.client as client_module
 
     urls: list[str] = []
 

@@ -17,7 +17,8 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 from models.evaluation.synthetic import instance_points
-from service.client import (
+from service.api.schemas import ModelVersionDetail, Recognition, TeachAccepted
+from service.cli.client import (
     AsyncDen3dClient,
     Den3dAPIError,
     Den3dClient,
@@ -25,7 +26,6 @@ from service.client import (
     RetryPolicy,
     retry_after_s,
 )
-from service.schemas import ModelVersionDetail, Recognition, TeachAccepted
 from tests.conftest import coil20_triplet
 from tests.service.conftest import run_worker
 
@@ -377,7 +377,7 @@ def test_a_rename_asked_for_while_a_change_is_being_learned_loses_nothing(
 ) -> None:
     """As an operator clicking quickly in the page: undo an example, then rename another
     category while the worker is still learning the first change."""
-    import service.worker
+    import service.learning.worker
 
     den3d = Den3dClient(api_key=ADMIN_KEY, http=client)
     for label, obj in (("duck", 1), ("block", 2), ("car", 3)):
@@ -387,7 +387,7 @@ def test_a_rename_asked_for_while_a_change_is_being_learned_loses_nothing(
     den3d.forget_example(example)
     fired: list[str] = []
 
-    class RenameMeanwhile(service.worker.DatabaseRehearsal):
+    class RenameMeanwhile(service.learning.worker.DatabaseRehearsal):
         """The worker's store: the rename lands just as the job reads what is stored."""
 
         def sample(self, quota: dict[str, int], seed: int) -> dict[str, np.ndarray]:
@@ -395,7 +395,7 @@ def test_a_rename_asked_for_while_a_change_is_being_learned_loses_nothing(
                 fired.append(den3d.rename_category("block", "wooden block").change.kind)
             return super().sample(quota, seed)
 
-    monkeypatch.setattr(service.worker, "DatabaseRehearsal", RenameMeanwhile)
+    monkeypatch.setattr(service.learning.worker, "DatabaseRehearsal", RenameMeanwhile)
     run_worker(client)
     assert fired == ["rename"]
     assert all(c.applied_version is not None for c in den3d.changes())

@@ -15,14 +15,14 @@ from typing import Any
 import httpx
 import pytest
 
-from service.client import AsyncDen3dClient, Den3dAPIError, Den3dClient, Den3dConnectionError
-from service.schemas import (
+from service.api.schemas import (
     Change,
     ChangeAccepted,
     ExampleList,
     ModelVersionDetail,
     RecentRecognition,
 )
+from service.cli.client import AsyncDen3dClient, Den3dAPIError, Den3dClient, Den3dConnectionError
 
 KEY = "admin-key-0000-0001"
 NOW = "2026-03-01T12:00:00Z"
@@ -455,7 +455,7 @@ def test_a_name_that_is_not_a_string_is_a_type_error() -> None:
 
 
 def test_an_answer_that_is_not_the_schema_is_a_clear_client_error() -> None:
-    from service.client import Den3dClientError
+    from service.cli.client import Den3dClientError
 
     client, _, _ = sync_client(answering({"changes": "nope"}))
     with pytest.raises(Den3dClientError, match="unexpected answer from /v1/changes"):

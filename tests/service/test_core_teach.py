@@ -12,13 +12,13 @@ from models.backbone import Backbone
 from models.den import MAX_CATEGORY_NAME
 from models.errors import PointCloudError
 from models.evaluation.synthetic import instance_points
-from service.core import Den3dService, validate_label
+from service.api.schemas import MAX_LABEL_LENGTH
 from service.errors import Conflict, NotFound, Unprocessable
-from service.kept_views import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, unpack_views
-from service.registry import HeadRegistry
-from service.schemas import MAX_LABEL_LENGTH
+from service.learning.worker import LearningWorker
+from service.runtime.core import Den3dService, validate_label
+from service.runtime.kept_views import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, unpack_views
+from service.runtime.registry import HeadRegistry
 from service.settings import Settings
-from service.worker import LearningWorker
 from storage import job_repository
 from storage.db import make_engine, make_session_factory, run_migrations
 from storage.tables import Category, Example, Job
@@ -107,7 +107,7 @@ def test_teach_views_replays_a_retried_key_and_refuses_its_reuse(core: Den3dServ
 
 
 def test_the_api_label_limit_is_the_category_name_limit() -> None:
-    """``service.schemas`` (the client's) keeps its own copy: it must not load torch."""
+    """``service.api.schemas`` (the client's) keeps its own copy: it must not load torch."""
     assert MAX_LABEL_LENGTH == MAX_CATEGORY_NAME
     with pytest.raises(Unprocessable, match="longer than"):
         validate_label("x" * (MAX_CATEGORY_NAME + 1))

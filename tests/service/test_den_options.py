@@ -10,9 +10,9 @@ from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
 from models.den import DenHyperParams
-from service.den_options import OWNED_ELSEWHERE as OWNED
+from service.learning.den_options import OWNED_ELSEWHERE as OWNED
+from service.learning.worker import hyper_parameters
 from service.settings import Settings, SettingsError, load_settings
-from service.worker import hyper_parameters
 from tests.service.conftest import READ, run_worker, teach_synthetic
 
 FIXED = '{"hidden": [512, 256], "tau": 0}'

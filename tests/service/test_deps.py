@@ -1,4 +1,5 @@
-"""Route dependencies (service/deps.py, service/auth.py): none of them may be a plain ``def``.
+"""Route dependencies (service/api/deps.py, service/security/auth.py): none of them may be a plain
+``def``.
 
 FastAPI runs a synchronous dependency in the threadpool, so one such dependency costs every
 request of its routes a round trip to a worker thread and back before the route starts; on the
@@ -16,7 +17,7 @@ from typing import Any
 from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute, APIRouter
 
-import service.routers
+import service.api.routers
 
 
 def _calls(dependant: Dependant) -> Iterator[Any]:
@@ -34,8 +35,8 @@ def _is_async(call: Any) -> bool:
 
 def test_no_route_dependency_runs_in_the_threadpool() -> None:
     routes = []
-    for info in pkgutil.iter_modules(service.routers.__path__):
-        module = importlib.import_module(f"service.routers.{info.name}")
+    for info in pkgutil.iter_modules(service.api.routers.__path__):
+        module = importlib.import_module(f"service.api.routers.{info.name}")
         router = getattr(module, "router", None)
         if isinstance(router, APIRouter):
             routes += [r for r in router.routes if isinstance(r, APIRoute)]

@@ -19,7 +19,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from models.backbone import Backbone
-from service.app import create_app
+from service.api.app import create_app
 from service.settings import Settings
 from tests.faults.processes import ApiProcess, serving
 from tests.service.test_ui import chromium  # noqa: F401  (the module-scoped browser fixture)
@@ -31,7 +31,7 @@ HTTP_METHODS = {"get", "put", "post", "delete", "patch", "head", "options", "tra
 @pytest.fixture
 def app_client(tmp_path: Path, backbone: Backbone) -> Iterator[TestClient]:
     settings = Settings(database_url=f"sqlite:///{tmp_path / 'den3d.db'}", api_keys="")
-    # Open mode answers loopback Host names only (service/guards.py).
+    # Open mode answers loopback Host names only (service/security/guards.py).
     app = create_app(settings, backbone=backbone)
     with TestClient(app, base_url="http://127.0.0.1") as client:
         yield client

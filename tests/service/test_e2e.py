@@ -192,7 +192,8 @@ def test_teach_recognize_restart_rollback(server: Server, coil20: Path) -> None:
 def test_the_supervised_worker_starts_a_queued_job_without_waiting_for_its_poll(
     tmp_path: Path, coil20: Path
 ) -> None:
-    """den3d serve wakes its worker when a teach commits (service/wake.py): with a 10 s poll,
+    """den3d serve wakes its worker when a teach commits (service/learning/wake.py): with a 10 s
+    poll,
     a job queued just after the worker went idle would otherwise wait nearly 10 s."""
     from datetime import datetime
 

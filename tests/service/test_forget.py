@@ -110,7 +110,7 @@ def test_a_replayed_teach_answers_its_teach_id(client: TestClient) -> None:
 
 def test_forgetting_a_categorys_last_example_forgets_the_category(client: TestClient) -> None:
     """The last live example, forgotten alone, takes its category with it (``<=`` in
-    service/changes.py: one forgotten of one left empties it)."""
+    service/runtime/changes.py: one forgotten of one left empties it)."""
     three_categories(client)
     first, last = example_ids(client, "cone")
     assert client.delete(f"/v1/examples/{first}", headers=ADMIN).status_code == 202
@@ -151,7 +151,7 @@ def test_den3d_examples_forget_teach(
 ) -> None:
     """The CLI: a teach prints its teach id and the command that undoes it; that command is
     one change."""
-    import service.client as client_module
+    import service.cli.client as client_module
 
     class InProcess(client_module.Den3dClient):
         def __init__(self, url: str | None = None, api_key: str | None = None, **kw: Any) -> None:
@@ -181,7 +181,7 @@ def test_the_teach_answer_names_the_undo(
     capsys: pytest.CaptureFixture[str],
     tmp_path: Any,
 ) -> None:
-    import service.client as client_module
+    import service.cli.client as client_module
 
     client = make_client()
 

@@ -1,4 +1,5 @@
-"""The gate's pure functions (service/gating.py) on heads whose answers are fixed, with a real
+"""The gate's pure functions (service/learning/gating.py) on heads whose answers are fixed, with a
+real
 novelty model over the same rows."""
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from models.novelty import NoveltyModel, NoveltyParams
-from service.gating import GatePolicy, decide, evaluate, look_alikes, recognize_new
+from service.learning.gating import GatePolicy, decide, evaluate, look_alikes, recognize_new
 
 AUTO = GatePolicy("auto", max_old_drop=5.0, min_lost_rows=2)
 RNG = np.random.default_rng(0)

@@ -1,4 +1,4 @@
-"""/readyz's learning field and its shared database check (service/routers/health.py)."""
+"""/readyz's learning field and its shared database check (service/api/routers/health.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 from fastapi.testclient import TestClient
 
-from service.routers import health
+from service.api.routers import health
 from storage import worker_repository
 from tests.service.conftest import run_worker, service_of, teach_synthetic
 

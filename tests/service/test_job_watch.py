@@ -1,4 +1,5 @@
-"""service/job_watch.py: one look-up for every waiting request, waking only the finished ones."""
+"""service/runtime/job_watch.py: one look-up for every waiting request, waking only the finished
+ones."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from collections.abc import Collection
 
 import pytest
 
-from service.job_watch import JobWatch
+from service.runtime.job_watch import JobWatch
 
 
 class FakeJobs:

@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 from fastapi.testclient import TestClient
 
-from service.learning_monitor import LearningMonitor
+from service.learning.learning_monitor import LearningMonitor
 from storage import job_repository
 from tests.service.conftest import run_worker, service_of, teach_synthetic
 
@@ -103,7 +103,7 @@ def test_every_request_label_comes_from_a_closed_set(client: TestClient) -> None
     import random
     import string
 
-    from service.metrics import METHODS
+    from service.observability.metrics import METHODS
 
     rng = random.Random(0)
     for _ in range(40):

@@ -12,8 +12,8 @@ from PIL import Image
 from sqlalchemy import select
 
 from models.backbone import Backbone, build_backbone
-from service.app import create_app
-from service.reembed import reembed_all
+from service.api.app import create_app
+from service.learning.reembed import reembed_all
 from service.settings import Settings
 from storage.tables import Example
 from tests.conftest import coil20_triplet

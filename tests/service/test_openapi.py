@@ -6,7 +6,7 @@ from pathlib import Path
 
 import yaml
 
-from service.openapi_export import openapi_document
+from service.api.openapi_export import openapi_document
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_checked_in_openapi_matches_the_app() -> None:
     checked_in = yaml.safe_load((ROOT / "openapi.yaml").read_text(encoding="utf-8"))
     assert checked_in == openapi_document(), (
-        "openapi.yaml is stale: run `.venv/bin/python -m service.openapi_export` and commit it"
+        "openapi.yaml is stale: run `.venv/bin/python -m service.api.openapi_export` and commit it"
     )
 
 

@@ -1,5 +1,5 @@
 """Per-key rate limit: DEN3D_RATE_LIMIT_PER_KEY requests per second per key, the excess
-answered 429 + Retry-After before the body is read (service/rate_limit.py)."""
+answered 429 + Retry-After before the body is read (service/security/rate_limit.py)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from service.client import Den3dClient
-from service.rate_limit import KeyRateLimiter, retry_after_s
+from service.cli.client import Den3dClient
+from service.security.rate_limit import KeyRateLimiter, retry_after_s
 from tests.service.conftest import READ, TEACH
 from tests.service.test_e2e import Server
 

@@ -12,7 +12,7 @@ from sqlalchemy import Engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.views import ViewTriplet
-from service.recognition_log import RecognitionLog
+from service.runtime.recognition_log import RecognitionLog
 from storage import recognition_repository
 from storage.db import make_session_factory
 from storage.errors import NotFoundError

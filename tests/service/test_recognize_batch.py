@@ -92,7 +92,7 @@ def test_no_model_yet_is_one_409(client: TestClient) -> None:
 
 
 def test_the_client_sends_views_and_clouds_in_one_call(client: TestClient) -> None:
-    from service.client import Den3dClient
+    from service.cli.client import Den3dClient
 
     learned(client)
     family = next(iter(FAMILIES))

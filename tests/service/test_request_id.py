@@ -14,8 +14,8 @@ from starlette.requests import Request
 from starlette.responses import PlainTextResponse
 from starlette.routing import Route
 
-from service import logs
-from service.request_id import RequestIdMiddleware, accepted
+from service.observability import logs
+from service.observability.request_id import RequestIdMiddleware, accepted
 from tests.service.conftest import READ
 from tests.service.test_e2e import Server
 

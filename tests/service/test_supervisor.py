@@ -11,8 +11,8 @@ import time
 
 import pytest
 
-from service.learning_monitor import LearningSnapshot, assess
-from service.supervisor import (
+from service.learning.learning_monitor import LearningSnapshot, assess
+from service.learning.supervisor import (
     RestartPolicy,
     SupervisorState,
     WorkerSupervisor,

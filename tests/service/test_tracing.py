@@ -1,4 +1,5 @@
-"""Optional OpenTelemetry tracing (service/tracing.py): off by default and then inert; on, a
+"""Optional OpenTelemetry tracing (service/observability/tracing.py): off by default and then
+inert; on, a
 span per request (continuing the client's trace), per SQL statement and per worker job."""
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from opentelemetry.sdk.trace.export import SimpleSpanProcessor
 from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanExporter
 from sqlalchemy import make_url, text
 
-from service import tracing
+from service.observability import tracing
 from service.settings import Settings
 from storage.db import make_engine
 from tests.db_helpers import pg_admin_url, pg_required, pg_unavailable_reason
@@ -55,9 +56,9 @@ def test_off_by_default_and_neither_sdk_nor_exporter_is_loaded() -> None:
     probe = (
         "import sys\n"
         "from opentelemetry import trace\n"
-        "from service.app import create_app\n"
+        "from service.api.app import create_app\n"
         "from service.settings import Settings\n"
-        "import service.worker\n"
+        "import service.learning.worker\n"
         "create_app(Settings(database_url='sqlite://'))\n"
         "heavy = ('opentelemetry.sdk', 'opentelemetry.exporter', 'opentelemetry.instrumentation')\n"
         "print(sorted(m for m in sys.modules if m.startswith(heavy)))\n"

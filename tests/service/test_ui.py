@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from service.client import Den3dClient
+from service.cli.client import Den3dClient
 from tests.conftest import coil20_triplet
 from tests.service.test_e2e import Server
 

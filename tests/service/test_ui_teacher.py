@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 
 import pytest
 
-from service.client import Den3dClient
+from service.cli.client import Den3dClient
 from tests.conftest import coil20_triplet
 from tests.service.test_e2e import Server
 from tests.service.test_ui import CHROMIUM, CHROMIUM_ARGS, browser_unavailable

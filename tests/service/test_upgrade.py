@@ -3,7 +3,8 @@
 ``fixtures/stacked_store.sqlite`` was written by that release's own code (commit 14dc934,
 schema revision 0003; ``fixtures/make_stacked_store.py`` says how): three synthetic shapes,
 four triplets each with their originals kept, two versions. Today's default view fusion is
-per-view colour, so opening it starts an upgrade (service/upgrade.py): the active version keeps
+per-view colour, so opening it starts an upgrade (service/learning/upgrade.py): the active version
+keeps
 answering with its own pipeline, the worker re-embeds the originals and learns a head on them
 through the promotion gate, and the old pipeline is released when it is promoted.
 """
@@ -23,14 +24,14 @@ from sqlalchemy import select
 
 from models.backbone import Backbone, BackboneUnavailableError, build_backbone
 from service import bootstrap
-from service.app import create_app
-from service.core import Den3dService
+from service.api.app import create_app
 from service.errors import NotReadyError
-from service.pipelines import ServingPipelines, pipeline_settings
-from service.reembed import reembed_all
-from service.registry import HeadRegistry
+from service.learning.reembed import reembed_all
+from service.learning.worker import LearningWorker
+from service.runtime.core import Den3dService
+from service.runtime.pipelines import ServingPipelines, pipeline_settings
+from service.runtime.registry import HeadRegistry
 from service.settings import Settings
-from service.worker import LearningWorker
 from storage.db import alembic_config
 from storage.tables import Example, Job
 from tests.faults.processes import synthetic_triplet

@@ -1,4 +1,4 @@
-"""The wake pipe between ``den3d serve`` and the worker it supervises (service/wake.py)."""
+"""The wake pipe between ``den3d serve`` and the worker it supervises (service/learning/wake.py)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import os
 import sys
 import time
 
-from service.supervisor import RestartPolicy, SupervisorState, WorkerSupervisor
-from service.wake import WAKE_FD_ENV, WakeListener, WakePipe
+from service.learning.supervisor import RestartPolicy, SupervisorState, WorkerSupervisor
+from service.learning.wake import WAKE_FD_ENV, WakeListener, WakePipe
 
 
 def test_a_wake_ends_the_wait_and_is_consumed() -> None:
@@ -63,7 +63,7 @@ def test_from_env_needs_an_open_descriptor() -> None:
 def test_the_supervised_child_inherits_the_pipe_and_is_woken() -> None:
     # A child that exits 0 only when woken within 60 s (7 when it has no pipe, 8 on timeout).
     child = (
-        "import sys; from service.wake import WakeListener; w = WakeListener.from_env(); "
+        "import sys; from service.learning.wake import WakeListener; w = WakeListener.from_env(); "
         "sys.exit(7 if w is None else (0 if w.wait(60) else 8))"
     )
     policy = RestartPolicy(backoff_s=0.05, max_crashes=1, window_s=60)

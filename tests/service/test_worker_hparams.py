@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-import service.worker as worker_module
+import service.learning.worker as worker_module
 from models.den import DenHead
 from storage.tables import ModelVersion
 from tests.service.conftest import run_worker, service_of, teach_synthetic

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from sqlalchemy import select
 
+from service.learning.worker import LearningWorker
 from service.settings import Settings
-from service.worker import LearningWorker
 from storage.db import make_engine, make_session_factory, run_migrations
 from storage.tables import Job
 

@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from models.novelty import NoveltyModel, NoveltyParams
-from service.worker import _kept_blocks
+from service.learning.worker import _kept_blocks
 from storage import example_repository, model_repository
 from tests.service.conftest import ADMIN, make_worker, service_of
 from tests.service.test_changes import teach_synthetic

@@ -222,115 +222,113 @@ def test_learn_source_falls_back_to_synthetic(tmp_path: Path) -> None:
         bench_learn.Source(tmp_path, "coil-100")
 
 
-@pytest.mark.slow
-@pytest.mark.dataset("coil-20", "coil-100")
-def test_bench_recognize_and_learn_run_end_to_end_on_loopback(tmp_path: Path) -> None:
-    coil20, coil100 = SHARED / "coil-20", SHARED / "coil-100"
-    parser = build_parser()
-    out = tmp_path / "recognize.json"
-    args = parser.parse_args(
-        [
-            "recognize",
-            "--data-dir",
-            str(coil20),
-            "--categories",
-            "2",
-            "--requests",
-            "5",
-            "--warmup",
-            "1",
-            "--clients",
-            "1,2",
-            "--duration-s",
-            "1",
-            "--learning-requests",
-            "0",
-            "--out",
-            str(out),
-        ]
-    )
+def _bench(tmp_path: Path, command: str, *options: str) -> dict[str, Any]:
+    """``den3d bench COMMAND OPTIONS --out FILE`` (it must return 0): the JSON it wrote."""
+    out = tmp_path / f"{command}.json"
+    args = build_parser().parse_args([command, *options, "--out", str(out)])
     assert args.func(args) == 0
-    report = json.loads(out.read_text())
+    report: dict[str, Any] = json.loads(out.read_text())
+    return report
+
+
+@pytest.mark.slow
+@pytest.mark.dataset("coil-20")
+def test_bench_recognize_runs_end_to_end_on_loopback(tmp_path: Path) -> None:
+    report = _bench(
+        tmp_path,
+        "recognize",
+        "--data-dir",
+        str(SHARED / "coil-20"),
+        "--categories",
+        "2",
+        "--requests",
+        "5",
+        "--warmup",
+        "1",
+        "--clients",
+        "1,2",
+        "--duration-s",
+        "1",
+        "--learning-requests",
+        "0",
+    )
     (variant,) = report["variants"].values()
     assert variant["png_1_client"]["errors"] == 0 and variant["png_1_client"]["latency_ms"]["n"]
     assert [t["clients"] for t in variant["throughput"]] == [1, 2]
     assert "cloud_1_client" in variant
     floor = variant["http_floor"]
     assert floor["errors"] == 0 and floor["latency_ms"]["n"] == 5
-    out = tmp_path / "learn.json"
-    args = parser.parse_args(
-        [
-            "learn",
-            "--data-dir",
-            str(coil100),
-            "--milestones",
-            "2,3",
-            "--examples",
-            "1",
-            "--window",
-            "1",
-            "--test-per-category",
-            "1",
-            "--out",
-            str(out),
-        ]
+
+
+@pytest.mark.slow
+@pytest.mark.dataset("coil-100")
+def test_bench_learn_runs_end_to_end_on_loopback(tmp_path: Path) -> None:
+    learn = _bench(
+        tmp_path,
+        "learn",
+        "--data-dir",
+        str(SHARED / "coil-100"),
+        "--milestones",
+        "2,3",
+        "--examples",
+        "1",
+        "--window",
+        "1",
+        "--test-per-category",
+        "1",
     )
-    assert args.func(args) == 0
-    learn = json.loads(out.read_text())
     assert [m["category"] for m in learn["milestones"]] == [2, 3]
     assert all(m["teach_to_active_s"] > 0 for m in learn["milestones"])
     assert learn["worker_peak_rss_mb"] > 50  # a real worker process with torch loaded
-    out = tmp_path / "batch.json"
-    args = parser.parse_args(
-        [
-            "batch",
-            "--data-dir",
-            str(coil20),
-            "--categories",
-            "2",
-            "--items",
-            "3",
-            "--rounds",
-            "2",
-            "--warmup",
-            "1",
-            "--out",
-            str(out),
-        ]
+
+
+@pytest.mark.slow
+@pytest.mark.dataset("coil-20")
+def test_bench_batch_runs_end_to_end_on_loopback(tmp_path: Path) -> None:
+    batch = _bench(
+        tmp_path,
+        "batch",
+        "--data-dir",
+        str(SHARED / "coil-20"),
+        "--categories",
+        "2",
+        "--items",
+        "3",
+        "--rounds",
+        "2",
+        "--warmup",
+        "1",
     )
-    assert args.func(args) == 0
-    batch = json.loads(out.read_text())
     assert batch["errors"] == 0 and batch["batch_median_ms"] > 0 and batch["ratio"] > 0
-    out = tmp_path / "overload.json"
-    args = parser.parse_args(
-        [
-            "overload",
-            "--data-dir",
-            str(coil20),
-            "--categories",
-            "2",
-            "--requests",
-            "5",
-            "--capacity-clients",
-            "2",
-            "--capacity-s",
-            "1",
-            "--senders",
-            "4",
-            "--sender-processes",
-            "2",
-            "--duration-s",
-            "1",
-            "--offered-per-s",
-            "30",
-            "--env",
-            "DEN3D_RECOGNIZE_LATENCY_BUDGET_MS=50",
-            "--out",
-            str(out),
-        ]
+
+
+@pytest.mark.slow
+@pytest.mark.dataset("coil-20")
+def test_bench_overload_runs_end_to_end_on_loopback(tmp_path: Path) -> None:
+    overload = _bench(
+        tmp_path,
+        "overload",
+        "--data-dir",
+        str(SHARED / "coil-20"),
+        "--categories",
+        "2",
+        "--requests",
+        "5",
+        "--capacity-clients",
+        "2",
+        "--capacity-s",
+        "1",
+        "--senders",
+        "4",
+        "--sender-processes",
+        "2",
+        "--duration-s",
+        "1",
+        "--offered-per-s",
+        "30",
+        "--env",
+        "DEN3D_RECOGNIZE_LATENCY_BUDGET_MS=50",
     )
-    assert args.func(args) == 0
-    overload = json.loads(out.read_text())
     assert overload["server_env"] == {"DEN3D_RECOGNIZE_LATENCY_BUDGET_MS": "50"}
     assert overload["capacity_per_s"] > 0 and overload["errors"] == 0
     assert overload["accepted"] + overload["refused"] > 0

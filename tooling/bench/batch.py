@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from service.client import json_examples
+from service.cli.client import json_examples
 from tooling.bench.common import coil20_views, print_table, real_server, write_json
 
 TARGET_RATIO = 0.5

@@ -3,9 +3,9 @@
 The helpers (:func:`real_server`, :class:`BenchServer`, :func:`latency_summary`, COIL-20
 triplets, tables, JSON) are the one place that starts a real server for a benchmark; the other
 commands (``bench recognize|learn|backbone``, in ``tooling/bench/``) and ``den3d loadtest``
-import them. Requests are encoded by the client's :func:`service.client.multipart_views` and
-:func:`service.client.json_examples`; they are sent with a plain ``httpx`` client, not
-:class:`service.client.Den3dClient`, whose retries of 429/503 would hide errors and stretch
+import them. Requests are encoded by the client's :func:`service.cli.client.multipart_views` and
+:func:`service.cli.client.json_examples`; they are sent with a plain ``httpx`` client, not
+:class:`service.cli.client.Den3dClient`, whose retries of 429/503 would hide errors and stretch
 the latencies measured.
 
 ``den3d bench service``: latency of a real server on loopback (bounded, then it stops).
@@ -36,7 +36,7 @@ from typing import Any
 
 import httpx
 
-from service.client import multipart_views
+from service.cli.client import multipart_views
 
 KEY = "bench-admin-key-0000-0001"
 STARTUP_TIMEOUT_S = 300.0

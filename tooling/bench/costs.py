@@ -32,7 +32,7 @@ from typing import Any
 
 import httpx
 
-from service.client import multipart_views
+from service.cli.client import multipart_views
 from tooling.bench.common import (
     BenchServer,
     add_env_argument,
@@ -44,7 +44,7 @@ from tooling.bench.common import (
 
 PROBES = ("slow-body", "bomb", "metrics")
 
-#: ``/metrics`` reuses its rendered page this long (service/routers/health.py).
+#: ``/metrics`` reuses its rendered page this long (service/api/routers/health.py).
 METRICS_PAGE_REUSE_S = 1.0
 
 

@@ -5,7 +5,7 @@ view fusion), with the service's DEN head and novelty model. A **world** is an a
 as a robot builds one: ``--base`` categories taught ``--base-triplets`` triplets each (every
 ``DEN3D_HOLDOUT_EVERY``-th held out, as the service does), its head learned and its novelty
 model fitted with the service's settings. Then one teach of 1, 3 or 8 triplets (``--sizes``)
-is gated as the worker gates it (service/gating.py: what the active version answers for the
+is gated as the worker gates it (service/learning/gating.py: what the active version answers for the
 new examples before learning them, then the candidate learned on them and scored on the
 held-out rows). These kinds of teach per world and size, ``--teaches`` of each:
 
@@ -142,9 +142,7 @@ def run(args: argparse.Namespace) -> int:
     from service.settings import Settings
 
     torch.set_num_threads(max(1, args.threads))
-    sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
-    if not sizes or min(sizes) < 1:
-        raise SystemExit("--sizes wants positive integers, e.g. 1,3,8")
+    sizes = _sizes(args.sizes)
     settings = Settings(database_url="sqlite://")
     load_before = list(os.getloadavg())
     t0, cpu0 = time.perf_counter(), time.process_time()
@@ -162,23 +160,9 @@ def run(args: argparse.Namespace) -> int:
     grid = sweep(dev, settings)
     per_dataset = {d: choose(grid, dataset=d) for d in sorted({t.dataset for t in dev})}
     both = choose(grid)
-    # Real photographs of the objects a robot was taught, seen again, are the case the service
-    # is for; on the synthetic families no grid point holds more than about 90 % of the
-    # mislabelled teaches (docs/gate.md), so a compromise over both only gives that case away.
-    chosen = per_dataset.get(REFERENCE, both)
-    print(
-        f"chosen on the dev part of {REFERENCE if REFERENCE in per_dataset else 'every dataset'}: "
-        f"min confidence {chosen['min_confidence']}, max novelty {chosen['max_novelty']} "
-        f"(smallest margin to the targets {chosen['margin']:+.3f})",
-        flush=True,
-    )
+    chosen = _print_chosen(per_dataset, both)
     learn = not args.no_learn
-    policies = {"chosen": chosen_policy(settings, chosen)}
-    if default_policy(settings) != policies["chosen"]:
-        policies["defaults"] = default_policy(settings)
-    policies["chosen on every dataset"] = chosen_policy(settings, both)
-    for name, point in per_dataset.items():
-        policies[f"chosen on {name}"] = chosen_policy(settings, point)
+    policies = _policies(settings, chosen, both, per_dataset)
     # The candidates do not depend on the look-alike thresholds: learned once (where some
     # policy needs them), decided per policy.
     held_out = [
@@ -187,39 +171,14 @@ def run(args: argparse.Namespace) -> int:
         if p.side == "report"
         for t in gate_part(p, settings, config, learn, list(policies.values()))
     ]
-    report: dict[str, Any] = {}
-    for name, policy in policies.items():
-        teaches = held_out
-        report[name] = {
-            "thresholds": _policy_json(policy),
-            "rates": rates(teaches, policy, learned=learn),
-            "rates_before_learning": rates(teaches, policy, learned=False),
-            "reasons": _examples(teaches, policy) if learn else {},
-        }
-        _print_rates(name, report[name]["rates"])
+    report = _report(held_out, policies, learn)
     result = {
         "command": _command(args),
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "load_average_before": load_before,
-            "load_average_after": list(os.getloadavg()),
-        },
+        "machine": _machine(load_before),
         "seconds": round(time.perf_counter() - t0, 1),
         # This process's CPU seconds: the wall time depends on what else the machine runs.
         "cpu_seconds": round(time.process_time() - cpu0, 1),
-        "protocol": {
-            "worlds": config.worlds,
-            "base_categories": config.base,
-            "base_triplets": config.base_triplets,
-            "teaches_per_kind": config.teaches,
-            "sizes": list(config.sizes),
-            "holdout_every": settings.holdout_every,
-            "dev": {p.dataset: p.categories for p in parts if p.side == "dev"},
-            "report": {p.dataset: p.categories for p in parts if p.side == "report"},
-            "learned_candidates": learn,
-        },
+        "protocol": _protocol(config, settings, parts, learn),
         "targets": {"mislabelled_held": TARGET_HELD_MISLABELLED, "new_held": TARGET_HELD_GENUINE},
         "chosen": chosen,
         "chosen_on": REFERENCE if REFERENCE in per_dataset else "every dataset",
@@ -231,6 +190,90 @@ def run(args: argparse.Namespace) -> int:
     print(f"{result['seconds']:.0f} s in all ({result['cpu_seconds']:.0f} s of CPU)")
     write_json(args.out or None, result)
     return 0
+
+
+def _sizes(value: object) -> list[int]:
+    """``--sizes``: positive integers, comma-separated."""
+    sizes = [int(s) for s in str(value).split(",") if s.strip()]
+    if not sizes or min(sizes) < 1:
+        raise SystemExit("--sizes wants positive integers, e.g. 1,3,8")
+    return sizes
+
+
+def _print_chosen(
+    per_dataset: Mapping[str, dict[str, Any]], both: dict[str, Any]
+) -> dict[str, Any]:
+    """The thresholds the settings take (:data:`REFERENCE`'s dev point when it was measured,
+    else the point over every dataset), printed."""
+    # Real photographs of the objects a robot was taught, seen again, are the case the service
+    # is for; on the synthetic families no grid point holds more than about 90 % of the
+    # mislabelled teaches (docs/gate.md), so a compromise over both only gives that case away.
+    chosen = per_dataset.get(REFERENCE, both)
+    print(
+        f"chosen on the dev part of {REFERENCE if REFERENCE in per_dataset else 'every dataset'}: "
+        f"min confidence {chosen['min_confidence']}, max novelty {chosen['max_novelty']} "
+        f"(smallest margin to the targets {chosen['margin']:+.3f})",
+        flush=True,
+    )
+    return chosen
+
+
+def _policies(
+    settings: Any,
+    chosen: Mapping[str, Any],
+    both: Mapping[str, Any],
+    per_dataset: Mapping[str, Mapping[str, Any]],
+) -> dict[str, Any]:
+    """The policies reported, by name: the chosen one, the settings' defaults (when they
+    differ), and the points chosen over every dataset and on each one."""
+    policies = {"chosen": chosen_policy(settings, chosen)}
+    if default_policy(settings) != policies["chosen"]:
+        policies["defaults"] = default_policy(settings)
+    policies["chosen on every dataset"] = chosen_policy(settings, both)
+    for name, point in per_dataset.items():
+        policies[f"chosen on {name}"] = chosen_policy(settings, point)
+    return policies
+
+
+def _report(teaches: Sequence[Teach], policies: Mapping[str, Any], learn: bool) -> dict[str, Any]:
+    """Each policy's thresholds, rates and reasons on the report part's ``teaches``, its rates
+    printed."""
+    report: dict[str, Any] = {}
+    for name, policy in policies.items():
+        report[name] = {
+            "thresholds": _policy_json(policy),
+            "rates": rates(teaches, policy, learned=learn),
+            "rates_before_learning": rates(teaches, policy, learned=False),
+            "reasons": _examples(teaches, policy) if learn else {},
+        }
+        _print_rates(name, report[name]["rates"])
+    return report
+
+
+def _machine(load_before: list[float]) -> dict[str, Any]:
+    return {
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "load_average_before": load_before,
+        "load_average_after": list(os.getloadavg()),
+    }
+
+
+def _protocol(
+    config: WorldConfig, settings: Any, parts: Sequence[Part], learn: bool
+) -> dict[str, Any]:
+    return {
+        "worlds": config.worlds,
+        "base_categories": config.base,
+        "base_triplets": config.base_triplets,
+        "teaches_per_kind": config.teaches,
+        "sizes": list(config.sizes),
+        "holdout_every": settings.holdout_every,
+        "dev": {p.dataset: p.categories for p in parts if p.side == "dev"},
+        "report": {p.dataset: p.categories for p in parts if p.side == "report"},
+        "learned_candidates": learn,
+    }
 
 
 # ----------------------------------------------------------------------------- data
@@ -329,8 +372,8 @@ def gate_part(
     from models.den import DenHead
     from models.novelty import NoveltyModel, NoveltyParams
     from models.rehearsal import InMemoryRehearsal
-    from service.gating import evaluate, recognize_new
-    from service.worker import hyper_parameters
+    from service.learning.gating import evaluate, recognize_new
+    from service.learning.worker import hyper_parameters
 
     policy = default_policy(settings)
     params = NoveltyParams(
@@ -432,7 +475,7 @@ def _teaches(
 
 def default_policy(settings: Any) -> Any:
     """The gate policy the worker builds from ``settings``."""
-    from service.gating import GatePolicy
+    from service.learning.gating import GatePolicy
 
     return GatePolicy.from_settings(settings)
 
@@ -467,7 +510,7 @@ def _policy_json(policy: Any) -> dict[str, Any]:
 
 def held_before_learning(teach: Teach, policy: Any) -> bool:
     """Whether the before-learning evidence alone holds ``teach`` under ``policy``."""
-    from service.gating import look_alikes
+    from service.learning.gating import look_alikes
 
     return any(c["held"] for c in look_alikes(teach.recognized, policy))
 
@@ -475,7 +518,7 @@ def held_before_learning(teach: Teach, policy: Any) -> bool:
 def decision(teach: Teach, policy: Any) -> tuple[str, str]:
     """The gate's (decision, reason) for a learned ``teach`` under ``policy``, as the worker
     decides it (the look-alikes of its before-learning answers, then the held-out rules)."""
-    from service.gating import decide, look_alikes
+    from service.learning.gating import decide, look_alikes
 
     found = look_alikes(teach.recognized, policy)
     if teach.evaluation is None:  # not learned: held before learning (gate_part's policies)

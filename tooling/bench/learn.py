@@ -43,7 +43,7 @@ from typing import Any
 
 import httpx
 
-from service.client import json_examples, multipart_views
+from service.cli.client import json_examples, multipart_views
 from tooling.bench.common import milestones_arg, print_table, real_server, write_json
 
 Triplet = list[bytes]

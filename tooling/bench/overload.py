@@ -25,14 +25,18 @@ import multiprocessing
 import os
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import httpx
 
-from service.client import json_examples, multipart_views
+from service.cli.client import json_examples, multipart_views
 from tooling.bench.common import (
+    BenchServer,
     add_env_argument,
     coil20_views,
     latency_summary,
@@ -174,56 +178,134 @@ def _open_loop_in_processes(
     return merged, start, cpu
 
 
-def run(args: argparse.Namespace) -> int:
-    root = Path(args.data_dir)
-    if not (root / "obj1__0.png").exists():
-        raise SystemExit(f"COIL-20 images not found in {root}")
-    objects = list(range(1, args.categories + 1))
-    bodies = [_body(coil20_views(root, objects[i % len(objects)], 3 + i % 20)) for i in range(40)]
-    env = server_env(args.env)
-    result: dict[str, Any] = {"load_before": os.getloadavg()[0], "server_env": env}
-    cpu0 = time.process_time()
-    with real_server(env) as server, server.client() as client:
-        for obj in objects:
-            body = {
-                "label": f"obj{obj}",
-                "examples": json_examples([coil20_views(root, obj, s) for s in (0, 6, 12)]),
-            }
-            client.post("/v1/teach?wait=true", json=body).raise_for_status()
-        server.wait_active(client, len(objects) - 1)
-        for content, media in bodies[:5]:  # warm-up
-            client.post("/v1/recognize", content=content, headers={"Content-Type": media})
-        unloaded = []
-        for i in range(args.requests):
-            content, media = bodies[i % len(bodies)]
-            t0 = time.monotonic()
-            r = client.post("/v1/recognize", content=content, headers={"Content-Type": media})
-            r.raise_for_status()
-            unloaded.append((time.monotonic() - t0) * 1000)
-        capacity = _closed_loop(
-            server.url, server.headers, bodies, args.capacity_clients, args.capacity_s
+@dataclass
+class _Overload:
+    """What one run measured: the phases' raw figures, before rounding."""
+
+    unloaded_ms: list[float]
+    capacity: float
+    answers: dict[str, list[Any]]
+    seconds: float
+    taught: list[int]
+    stored: int
+    failed_jobs: int
+
+    @property
+    def offered(self) -> int:
+        return sum(len(self.answers[kind]) for kind in ("accepted", "refused", "errors"))
+
+    @property
+    def p99_ratio(self) -> float | None:
+        """Accepted p99 over unloaded p99 (None when nothing was accepted)."""
+        if not self.answers["accepted"]:
+            return None
+        accepted = latency_summary(self.answers["accepted"])
+        return accepted["p99"] / latency_summary(self.unloaded_ms)["p99"]
+
+    @property
+    def target_met(self) -> bool:
+        ratio = self.p99_ratio
+        return (
+            ratio is not None
+            and ratio <= P99_RATIO_TARGET
+            and not self.answers["errors"]
+            and self.stored == len(self.taught)
+            and set(self.taught) <= {202}
+            and self.failed_jobs == 0
         )
-        before = {
-            c["name"]: c["example_count"] for c in client.get("/v1/categories").json()["categories"]
+
+
+def _teach_first(client: httpx.Client, root: Path, objects: list[int]) -> None:
+    """Teach each object three COIL-20 triplets, waiting for each learning job."""
+    for obj in objects:
+        body = {
+            "label": f"obj{obj}",
+            "examples": json_examples([coil20_views(root, obj, s) for s in (0, 6, 12)]),
         }
-        taught: list[int] = []
-        stop = threading.Event()
+        client.post("/v1/teach?wait=true", json=body).raise_for_status()
 
-        def teacher() -> None:  # learning must not lose anything while recognize is shed
-            with server.client() as c:
-                n = 0
-                while not stop.is_set():
-                    obj = objects[n % len(objects)]
-                    body = {
-                        "label": f"obj{obj}",
-                        "examples": json_examples([coil20_views(root, obj, 15 + n % 8)]),
-                    }
-                    taught.append(c.post("/v1/teach", json=body).status_code)
-                    n += 1
-                    stop.wait(1.0)
 
-        teach_thread = threading.Thread(target=teacher)
-        teach_thread.start()
+def _unloaded_ms(
+    client: httpx.Client, bodies: list[tuple[bytes, str]], requests: int
+) -> list[float]:
+    """Latencies of ``requests`` sequential recognize requests, after 5 warm-up ones."""
+    for content, media in bodies[:5]:  # warm-up
+        client.post("/v1/recognize", content=content, headers={"Content-Type": media})
+    unloaded = []
+    for i in range(requests):
+        content, media = bodies[i % len(bodies)]
+        t0 = time.monotonic()
+        r = client.post("/v1/recognize", content=content, headers={"Content-Type": media})
+        r.raise_for_status()
+        unloaded.append((time.monotonic() - t0) * 1000)
+    return unloaded
+
+
+def _example_counts(client: httpx.Client) -> dict[str, int]:
+    return {
+        c["name"]: c["example_count"] for c in client.get("/v1/categories").json()["categories"]
+    }
+
+
+@contextmanager
+def _teaching(server: BenchServer, root: Path, objects: list[int]) -> Iterator[list[int]]:
+    """A teacher storing one example a second while the block runs (learning must not lose
+    anything while recognize is shed); yields the status codes of its teaches."""
+    taught: list[int] = []
+    stop = threading.Event()
+
+    def teacher() -> None:
+        with server.client() as c:
+            n = 0
+            while not stop.is_set():
+                obj = objects[n % len(objects)]
+                body = {
+                    "label": f"obj{obj}",
+                    "examples": json_examples([coil20_views(root, obj, 15 + n % 8)]),
+                }
+                taught.append(c.post("/v1/teach", json=body).status_code)
+                n += 1
+                stop.wait(1.0)
+
+    teach_thread = threading.Thread(target=teacher)
+    teach_thread.start()
+    try:
+        yield taught
+    finally:
+        stop.set()
+        teach_thread.join()
+
+
+def _wait_for_jobs(client: httpx.Client, timeout_s: float) -> None:
+    """Until no learning job is queued or running (at most ``timeout_s``)."""
+    deadline = time.monotonic() + timeout_s
+    while (
+        client.get("/v1/jobs?status=queued").json()["jobs"]
+        or client.get("/v1/jobs?status=running").json()["jobs"]
+    ):
+        if time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+
+
+def _measure(
+    args: argparse.Namespace,
+    server: BenchServer,
+    client: httpx.Client,
+    root: Path,
+    objects: list[int],
+    bodies: list[tuple[bytes, str]],
+) -> tuple[_Overload, float, float]:
+    """The three phases on ``server``: (the figures, the overload's start, the senders' CPU
+    seconds)."""
+    _teach_first(client, root, objects)
+    server.wait_active(client, len(objects) - 1)
+    unloaded = _unloaded_ms(client, bodies, args.requests)
+    capacity = _closed_loop(
+        server.url, server.headers, bodies, args.capacity_clients, args.capacity_s
+    )
+    before = _example_counts(client)
+    with _teaching(server, root, objects) as taught:
         over, t_over, sender_cpu = _open_loop_in_processes(
             server.url,
             server.headers,
@@ -234,73 +316,74 @@ def run(args: argparse.Namespace) -> int:
             args.sender_processes,
         )
         over_s = time.monotonic() - t_over
-        stop.set()
-        teach_thread.join()
-        # Everything taught during the overload is stored and then learned.
-        deadline = time.monotonic() + 300
-        while (
-            client.get("/v1/jobs?status=queued").json()["jobs"]
-            or client.get("/v1/jobs?status=running").json()["jobs"]
-        ):
-            if time.monotonic() > deadline:
-                break
-            time.sleep(0.5)
-        after = {
-            c["name"]: c["example_count"] for c in client.get("/v1/categories").json()["categories"]
-        }
-        pending = sum(1 for j in client.get("/v1/jobs?status=failed").json()["jobs"])
-    cpu = time.process_time() - cpu0 + sender_cpu
+    # Everything taught during the overload is stored and then learned.
+    _wait_for_jobs(client, 300)
+    after = _example_counts(client)
+    failed = len(client.get("/v1/jobs?status=failed").json()["jobs"])
     stored = sum(after.values()) - sum(before.values())
-    un = latency_summary(unloaded)
-    acc = latency_summary(over["accepted"])
-    ref = latency_summary(over["refused"])
-    offered = len(over["accepted"]) + len(over["refused"]) + len(over["errors"])
-    ratio = acc["p99"] / un["p99"] if over["accepted"] else None
-    result.update(
-        {
-            "unloaded_ms": un,
-            "capacity_per_s": round(capacity, 1),
-            "offered_per_s": round(offered / over_s, 1),
-            "accepted": len(over["accepted"]),
-            "refused": len(over["refused"]),
-            "errors": len(over["errors"]),
-            "error_samples": over["errors"][:5],
-            "accepted_ms": acc,
-            "refused_ms": ref,
-            "accepted_p99_ratio": None if ratio is None else round(ratio, 2),
-            "taught_during_overload": len(taught),
-            "teach_answers": sorted(set(taught)),
-            "examples_stored": stored,
-            "failed_jobs": pending,
-            "client_cpu_share_of_machine": round(cpu / (time.monotonic() - t_over) / 2, 2),
-        }
-    )
-    met = (
-        ratio is not None
-        and ratio <= P99_RATIO_TARGET
-        and not over["errors"]
-        and stored == len(taught)
-        and set(taught) <= {202}
-        and pending == 0
-    )
-    result["target_met"] = met
+    measured = _Overload(unloaded, capacity, over, over_s, taught, stored, failed)
+    return measured, t_over, sender_cpu
+
+
+def _figures(m: _Overload) -> dict[str, Any]:
+    ratio = m.p99_ratio
+    return {
+        "unloaded_ms": latency_summary(m.unloaded_ms),
+        "capacity_per_s": round(m.capacity, 1),
+        "offered_per_s": round(m.offered / m.seconds, 1),
+        "accepted": len(m.answers["accepted"]),
+        "refused": len(m.answers["refused"]),
+        "errors": len(m.answers["errors"]),
+        "error_samples": m.answers["errors"][:5],
+        "accepted_ms": latency_summary(m.answers["accepted"]),
+        "refused_ms": latency_summary(m.answers["refused"]),
+        "accepted_p99_ratio": None if ratio is None else round(ratio, 2),
+        "taught_during_overload": len(m.taught),
+        "teach_answers": sorted(set(m.taught)),
+        "examples_stored": m.stored,
+        "failed_jobs": m.failed_jobs,
+    }
+
+
+def _print_figures(m: _Overload) -> None:
+    un = latency_summary(m.unloaded_ms)
+    acc = latency_summary(m.answers["accepted"])
+    ref = latency_summary(m.answers["refused"])
+    ratio = m.p99_ratio
+    per_s = m.offered / m.seconds
+    counts = [len(m.answers[kind]) for kind in ("accepted", "refused", "errors")]
     print_table(
         ["figure", "value"],
         [
             ["unloaded p50 / p99 ms", f"{un['p50']:.1f} / {un['p99']:.1f}"],
-            ["capacity (closed loop)", f"{capacity:.1f}/s"],
-            ["offered", f"{offered / over_s:.1f}/s ({offered / over_s / capacity:.1f}x)"],
-            [
-                "accepted / refused / errors",
-                f"{len(over['accepted'])} / {len(over['refused'])} / {len(over['errors'])}",
-            ],
+            ["capacity (closed loop)", f"{m.capacity:.1f}/s"],
+            ["offered", f"{per_s:.1f}/s ({per_s / m.capacity:.1f}x)"],
+            ["accepted / refused / errors", " / ".join(str(n) for n in counts)],
             ["accepted p50 / p99 ms", f"{acc.get('p50', 0):.1f} / {acc.get('p99', 0):.1f}"],
             ["accepted p99 / unloaded p99", f"{ratio:.2f}x (target <= 2x)" if ratio else "-"],
             ["refused p50 / p99 ms", f"{ref.get('p50', 0):.1f} / {ref.get('p99', 0):.1f}"],
-            ["taught during overload / stored", f"{len(taught)} / {stored}"],
+            ["taught during overload / stored", f"{len(m.taught)} / {m.stored}"],
         ],
     )
-    print("target:", "met" if met else "MISSED")
+    print("target:", "met" if m.target_met else "MISSED")
+
+
+def run(args: argparse.Namespace) -> int:
+    root = Path(args.data_dir)
+    if not (root / "obj1__0.png").exists():
+        raise SystemExit(f"COIL-20 images not found in {root}")
+    objects = list(range(1, args.categories + 1))
+    bodies = [_body(coil20_views(root, objects[i % len(objects)], 3 + i % 20)) for i in range(40)]
+    env = server_env(args.env)
+    result: dict[str, Any] = {"load_before": os.getloadavg()[0], "server_env": env}
+    cpu0 = time.process_time()
+    with real_server(env) as server, server.client() as client:
+        measured, t_over, sender_cpu = _measure(args, server, client, root, objects, bodies)
+    cpu = time.process_time() - cpu0 + sender_cpu
+    result.update(_figures(measured))
+    result["client_cpu_share_of_machine"] = round(cpu / (time.monotonic() - t_over) / 2, 2)
+    result["target_met"] = measured.target_met
+    _print_figures(measured)
     write_json(args.out, result)
     return 0
 

@@ -49,7 +49,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.client import json_examples, multipart_views
+from service.cli.client import json_examples, multipart_views
 from tooling.bench.common import (
     coil20_views,
     latency_summary,
@@ -563,6 +563,18 @@ def print_results(name: str, res: dict[str, Any], yardstick: dict[str, Any]) -> 
         f"yardstick around this server: batch 1 {b1} ms, batch 8 {yardstick['batch8_ms']} ms "
         f"({len(yardstick.get('runs', []))} measurements)"
     )
+    _print_latency(res, b1)
+    print()
+    _print_throughput(res, b8)
+    _print_cpu_and_learning(res)
+    print("\ntargets (ratios to this run's yardstick):")
+    for t in res["targets"]:
+        verdict = "not measured" if t["met"] is None else ("met" if t["met"] else "MISSED")
+        print(f"  {verdict:>12}  {t['target']}: {t['value']}")
+
+
+def _print_latency(res: dict[str, Any], b1: float) -> None:
+    """The 1-client phases' latencies (x the yardstick's batch-1 ms) and the HTTP floor."""
     rows = []
     for phase in ("png_1_client", "cloud_1_client", "png_1_client_while_learning"):
         if phase not in res:
@@ -597,7 +609,10 @@ def print_results(name: str, res: dict[str, Any], yardstick: dict[str, Any]) -> 
             f"({_x(floor['p50'], b1)}), p99 {floor['p99']} ms; PNG framework median above "
             f"it: {rest}"
         )
-    print()
+
+
+def _print_throughput(res: dict[str, Any], b8: float) -> None:
+    """Triplets per second by clients (x the yardstick's batch-8 triplets per second)."""
     print(f"throughput (x yardstick batch-8 {b8} triplets/s)")
     print_table(
         [
@@ -624,6 +639,10 @@ def print_results(name: str, res: dict[str, Any], yardstick: dict[str, Any]) -> 
             for t in res["throughput"]
         ],
     )
+
+
+def _print_cpu_and_learning(res: dict[str, Any]) -> None:
+    """CPU per request of the 1-client phase, and its p99 while learning over the idle one."""
     cpu = res["png_1_client"].get("cpu")
     if cpu:
         print(
@@ -638,10 +657,6 @@ def print_results(name: str, res: dict[str, Any], yardstick: dict[str, Any]) -> 
             f"({learning['teach_jobs_meanwhile']} teach jobs meanwhile; a job was running "
             f"{100 * learning['learning_busy_fraction']:.0f} % of the phase)"
         )
-    print("\ntargets (ratios to this run's yardstick):")
-    for t in res["targets"]:
-        verdict = "not measured" if t["met"] is None else ("met" if t["met"] else "MISSED")
-        print(f"  {verdict:>12}  {t['target']}: {t['value']}")
 
 
 def print_yardstick(y: dict[str, Any]) -> None:

@@ -61,7 +61,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.client import json_examples, multipart_views
+from service.cli.client import json_examples, multipart_views
 from storage import example_repository, model_repository, recognition_repository
 from storage.db import copy_sqlite_file, make_engine, make_session_factory
 from storage.tables import Split

@@ -3,7 +3,7 @@
 The transport (one keep-alive httpx pool, timeouts, retries, problem errors) and every method
 are written once, in :class:`SyncClient` and :class:`AsyncClient`, generic in their result
 types: a concrete client names its :class:`~den3d_client.results.Results`. This package's
-clients answer with its dataclasses; the den3d server package (``service.client``) subclasses
+clients answer with its dataclasses; the den3d server package (``service.cli.client``) subclasses
 the same bases with its pydantic models.
 """
 

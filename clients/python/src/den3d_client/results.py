@@ -111,7 +111,7 @@ class TeachAccepted:
 class LearnAccepted:
     """A category the active version lacks was queued to be learned into the next version.
 
-    Both clients (this package's and ``service.client``) answer with this dataclass."""
+    Both clients (this package's and ``service.cli.client``) answer with this dataclass."""
 
     category: str
     examples_queued: int

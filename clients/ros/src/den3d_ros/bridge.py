@@ -411,9 +411,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    rospy, sensor_msgs, std_msgs = import_ros()
+def _message_filters(args: argparse.Namespace) -> Any:
+    """ROS 1's message_filters when view triplets are on, else None. Without it, asked-for
+    ``--image-topics`` stop the node; the default ones are turned off (said once it logs)."""
     message_filters: Any = import_message_filters() if args.image_topics else None
     if args.image_topics and message_filters is None:
         if args.image_topics_given:
@@ -421,22 +421,21 @@ def main(argv: list[str] | None = None) -> int:
                 "den3d-ros-bridge: --image-topics needs ROS 1's message_filters "
                 "(Debian: apt-get install python3-message-filters)"
             )
-        args.image_topics = []  # said below, once the node logs
-    rospy.init_node(args.node_name)
+        args.image_topics = []
+    return message_filters
 
-    def publisher(topic: str) -> Publish:
-        pub = rospy.Publisher(topic, std_msgs.String, queue_size=10, latch=False)
-        return lambda obj: pub.publish(std_msgs.String(data=json.dumps(obj)))
 
-    client = Den3dClient(args.url, api_key=args.key)
-    core = BridgeCore(
-        client,
-        publish_answer=publisher(args.answer_topic),
-        publish_ask=publisher(args.ask_topic),
-        publish_taught=publisher(args.taught_topic),
-        top_k=args.top_k,
-        wait=args.wait,
-    )
+def _publisher(rospy: Any, std_msgs: Any, topic: str) -> Publish:
+    """Publishes an object as JSON in a ``std_msgs/String`` on ``topic``."""
+    pub = rospy.Publisher(topic, std_msgs.String, queue_size=10, latch=False)
+    return lambda obj: pub.publish(std_msgs.String(data=json.dumps(obj)))
+
+
+def _subscribe_clouds_and_labels(
+    rospy: Any, sensor_msgs: Any, std_msgs: Any, core: BridgeCore, args: argparse.Namespace
+) -> None:
+    """Clouds on ``--cloud-topic`` to ``core.on_cloud`` (a cloud it cannot decode is answered
+    with the reason), labels on ``--teach-topic`` to ``core.on_label``."""
 
     def on_cloud(msg: Any) -> None:
         header = msg.header
@@ -461,51 +460,85 @@ def main(argv: list[str] | None = None) -> int:
     rospy.Subscriber(args.teach_topic, std_msgs.String, on_label, queue_size=10)
     rospy.loginfo("den3d bridge: %s -> %s", args.cloud_topic, args.answer_topic)
 
+
+def _answer_triplets(rospy: Any, core: BridgeCore, triplets: Newest, stop: threading.Event) -> None:
+    """Answer the newest paired triplet, one at a time, until ``stop`` or ROS shuts down (a
+    view it cannot decode is answered with the reason)."""
+    while not stop.is_set() and not rospy.is_shutdown():
+        msgs = triplets.take(timeout=0.5)
+        if msgs is None:
+            continue
+        header = msgs[0].header
+        meta: dict[str, Any] = {
+            "seq": int(header.seq),
+            "frame_id": str(header.frame_id),
+            "stamp": stamp_s(header),
+        }
+        try:
+            views = [image_from_msg(m) for m in msgs]
+        except ImageEncodingError as exc:
+            rospy.logwarn("den3d bridge: views %s refused: %s", header.seq, exc)
+            core.publish_answer({"input": "views", **meta, "error": f"bad image: {exc}"})
+            continue
+        core.on_views(views, encodings=[str(m.encoding) for m in msgs], **meta)
+
+
+def _start_views(
+    rospy: Any,
+    sensor_msgs: Any,
+    message_filters: Any,
+    core: BridgeCore,
+    args: argparse.Namespace,
+    stop: threading.Event,
+) -> threading.Thread | None:
+    """Pair the ``--image-topics`` by stamp and answer the triplets in a thread (returned);
+    None when view triplets are off."""
+    if not args.image_topics:
+        if not args.image_topics_given:
+            rospy.logwarn(
+                "den3d bridge: view triplets off: message_filters is not installed "
+                "(Debian: apt-get install python3-message-filters)"
+            )
+        return None
     triplets = Newest()
+    subs = [
+        message_filters.Subscriber(topic, sensor_msgs.Image, queue_size=1, buff_size=2**24)
+        for topic in args.image_topics
+    ]
+    sync = message_filters.ApproximateTimeSynchronizer(
+        subs, queue_size=args.image_queue, slop=args.image_slop
+    )
+    sync.registerCallback(lambda *msgs: triplets.put(msgs))
+    worker = threading.Thread(
+        target=_answer_triplets, args=(rospy, core, triplets, stop), name="den3d-views", daemon=True
+    )
+    worker.start()
+    rospy.loginfo(
+        "den3d bridge: views %s (stamps within %.3f s) -> %s",
+        ", ".join(args.image_topics),
+        args.image_slop,
+        args.answer_topic,
+    )
+    return worker
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    rospy, sensor_msgs, std_msgs = import_ros()
+    message_filters = _message_filters(args)
+    rospy.init_node(args.node_name)
+    client = Den3dClient(args.url, api_key=args.key)
+    core = BridgeCore(
+        client,
+        publish_answer=_publisher(rospy, std_msgs, args.answer_topic),
+        publish_ask=_publisher(rospy, std_msgs, args.ask_topic),
+        publish_taught=_publisher(rospy, std_msgs, args.taught_topic),
+        top_k=args.top_k,
+        wait=args.wait,
+    )
+    _subscribe_clouds_and_labels(rospy, sensor_msgs, std_msgs, core, args)
     stop = threading.Event()
-
-    def answer_triplets() -> None:
-        while not stop.is_set() and not rospy.is_shutdown():
-            msgs = triplets.take(timeout=0.5)
-            if msgs is None:
-                continue
-            header = msgs[0].header
-            meta: dict[str, Any] = {
-                "seq": int(header.seq),
-                "frame_id": str(header.frame_id),
-                "stamp": stamp_s(header),
-            }
-            try:
-                views = [image_from_msg(m) for m in msgs]
-            except ImageEncodingError as exc:
-                rospy.logwarn("den3d bridge: views %s refused: %s", header.seq, exc)
-                core.publish_answer({"input": "views", **meta, "error": f"bad image: {exc}"})
-                continue
-            core.on_views(views, encodings=[str(m.encoding) for m in msgs], **meta)
-
-    worker = None
-    if args.image_topics:
-        subs = [
-            message_filters.Subscriber(topic, sensor_msgs.Image, queue_size=1, buff_size=2**24)
-            for topic in args.image_topics
-        ]
-        sync = message_filters.ApproximateTimeSynchronizer(
-            subs, queue_size=args.image_queue, slop=args.image_slop
-        )
-        sync.registerCallback(lambda *msgs: triplets.put(msgs))
-        worker = threading.Thread(target=answer_triplets, name="den3d-views", daemon=True)
-        worker.start()
-        rospy.loginfo(
-            "den3d bridge: views %s (stamps within %.3f s) -> %s",
-            ", ".join(args.image_topics),
-            args.image_slop,
-            args.answer_topic,
-        )
-    elif not args.image_topics_given:
-        rospy.logwarn(
-            "den3d bridge: view triplets off: message_filters is not installed "
-            "(Debian: apt-get install python3-message-filters)"
-        )
+    worker = _start_views(rospy, sensor_msgs, message_filters, core, args, stop)
     try:
         rospy.spin()
     finally:
