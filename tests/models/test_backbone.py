@@ -13,12 +13,12 @@ import torch
 from skimage import color, data, transform
 from torch import nn
 
-from models import backbone as backbone_module
 from models.backbone import (
     ARCHITECTURES,
     EFFICIENTNET_LITE0_SHA256,
     Backbone,
     build_backbone,
+    extractor,
     load_imagenet_classifier,
     parse_backbone_spec,
 )
@@ -542,7 +542,7 @@ def test_bad_build_arguments_are_explained(kwargs: dict[str, Any]) -> None:
 
 def test_num_threads_is_passed_to_torch(monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[int] = []
-    monkeypatch.setattr(backbone_module.torch, "set_num_threads", calls.append)
+    monkeypatch.setattr(extractor.torch, "set_num_threads", calls.append)
     build_backbone(preprocessing=PREPROCESSING, num_threads=2)
     build_backbone(preprocessing=PREPROCESSING)
     assert calls == [2]

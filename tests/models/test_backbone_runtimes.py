@@ -104,7 +104,7 @@ def test_static_int8_calibrates_on_rendered_shapes_by_default(eager: Backbone) -
 def test_int8_kernels_name_the_integer_arithmetic_of_this_cpu(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    import models.backbone as backbone
+    import models.backbone.runtimes as backbone
 
     def kernels(machine: str, flags: str | None) -> str:
         cpuinfo = tmp_path / "cpuinfo"
@@ -139,6 +139,7 @@ def test_int8_weights_are_7_bit_where_pair_sums_saturate(monkeypatch: pytest.Mon
     from onnxruntime import quantization as oq
 
     import models.backbone as backbone
+    from models.backbone import runtimes
 
     assert [int8_reduce_range(k) for k in ("avx2", "vnni", "aarch64")] == [True, False, False]
     assert 255 * 64 * 2 < 2**15 <= 255 * 128 * 2  # why 7 bits suffice and 8 do not
@@ -151,7 +152,7 @@ def test_int8_weights_are_7_bit_where_pair_sums_saturate(monkeypatch: pytest.Mon
 
     monkeypatch.setattr(oq, "quantize_static", spy)
     for name in ("avx2", "vnni"):
-        monkeypatch.setattr(backbone, "cpu_int8_kernels", lambda name=name: name)
+        monkeypatch.setattr(runtimes, "cpu_int8_kernels", lambda name=name: name)
         bb = build_backbone(
             preprocessing=PREPROCESSING,
             runtime="onnxruntime-int8-static",
@@ -219,10 +220,10 @@ def test_openvino_bf16_refuses_a_cpu_without_bf16(monkeypatch: pytest.MonkeyPatc
 
 
 def test_auto_is_bf16_only_where_the_cpu_computes_it(monkeypatch: pytest.MonkeyPatch) -> None:
-    from models import backbone
+    from models.backbone import runtimes
 
     for has_bf16, expected in ((True, "openvino-bf16"), (False, "onnxruntime")):
-        monkeypatch.setattr(backbone, "cpu_computes_bf16", lambda has=has_bf16: has)
+        monkeypatch.setattr(runtimes, "cpu_computes_bf16", lambda has=has_bf16: has)
         assert resolve_runtime("auto") == expected
         assert identity_equivalent_runtime("auto") == identity_equivalent_runtime(expected)
         identity, _ = backbone_identity(preprocessing=PREPROCESSING, runtime="auto")
