@@ -212,74 +212,17 @@ class NoveltyModel:
             raise LearningError("a novelty model needs at least one category")
         rng = np.random.default_rng(seed)
         categories = list(features)
-        index_of = {name: i for i, name in enumerate(categories)}
-        banks, labels, halves, keys, held, best = [], [], [], [], [], []
-        drawn: list[int] = []  # categories whose rows are new to this fit
-        bank_ids: list[str] | None = []
-        for index, name in enumerate(categories):
-            block = _block(name, features[name], None if ids is None else ids.get(name))
-            if not isinstance(features[name], BankBlock):
-                block = _fresh_block(block, params, rng)
-            n = len(block.rows)
-            block_keys, block_held = block.keys, block.held
-            if block_keys is None:
-                block_keys = rng.random(n, dtype=np.float32)
-            block_best = np.full(n, -1, dtype=np.int32)
-            if block_held is None or block.best is None:
-                drawn.append(index)  # rows new to this fit: nothing carried from an earlier one
-                block_held = np.full(n, np.nan, dtype=np.float32)
-            else:
-                block_best = np.array([index_of.get(b, -1) if b else -1 for b in block.best])
-            banks.append(block.rows)
-            labels.append(np.full(n, index, dtype=np.int32))
-            halves.append(block.halves)
-            keys.append(block_keys)
-            held.append(block_held)
-            best.append(block_best.astype(np.int32))
-            if bank_ids is not None and block.ids is not None:
-                bank_ids.extend(block.ids)
-            else:
-                bank_ids = None
-        if len({b.shape[1] for b in banks}) != 1:
-            raise LearningError("novelty features of all categories must have one dimension")
-        # Every block holds what a version stores (float16 values, :data:`BANK_DTYPE`): fresh
-        # rows are rounded when drawn, a kept block's rows came from a stored bank. So the
-        # threshold is calibrated on exactly the bank the API serves.
-        bank = np.concatenate(banks)
-        bank_labels = np.concatenate(labels)
-        bank_halves = np.concatenate(halves).astype(np.int8)
-        bank_keys = np.concatenate(keys).astype(np.float32)
-        groups = _groups(bank_labels, bank_halves, len(categories), params.calibration)
-        bank_held, bank_best = _update_held_out(
-            params.kind,
-            bank,
-            bank_labels,
-            len(categories),
-            groups,
-            _calibration_rows(groups, bank_keys, params.max_calibration_rows),
-            np.concatenate(held).astype(np.float32),
-            np.concatenate(best),
-            np.asarray(drawn, dtype=np.int64),
-        )
-        scores = bank_held[~np.isnan(bank_held)]
-        calibration = _calibrate(scores, params)
-        if not calibration.calibrated and len(categories) >= 2:
-            # Too few examples per category (one-shot teaching): no within-category evidence,
-            # but the categories themselves show how different an *other* object looks.
-            between = _between_category_scores(params.kind, bank, bank_labels, len(categories))
-            fallback = min(params.fallback_threshold, float(np.quantile(between, 0.1)))
-            calibration = Calibration(
-                fallback, params.target_rate, None, calibration.rows, False, params.calibration
-            )
+        bank = _assemble_bank(categories, features, params, rng, ids)
+        calibration, bank_held, bank_best = _calibrate_bank(bank, len(categories), params)
         return cls(
             params.kind,
             categories,
-            bank,
-            bank_labels,
+            bank.rows,
+            bank.labels,
             calibration,
-            halves=bank_halves,
-            bank_ids=bank_ids,
-            keys=bank_keys,
+            halves=bank.halves,
+            bank_ids=bank.ids,
+            keys=bank.keys,
             held=bank_held,
             best=bank_best,
         )
@@ -466,6 +409,107 @@ def _fresh_block(block: BankBlock, params: NoveltyParams, rng: np.random.Generat
     if params.calibration == "split" and len(rows) >= 2:
         halves = _two_means(rows).astype(np.int8)
     return BankBlock(rows, halves, ids)
+
+
+@dataclass(frozen=True)
+class _Bank:
+    """The blocks of one fit put together, row for row, before the held-out scores are updated."""
+
+    rows: NDArray[np.float32]
+    labels: NDArray[np.int32]
+    halves: NDArray[np.int8]
+    keys: NDArray[np.float32]
+    held: NDArray[np.float32]
+    """Scores carried from the fit that made each block (NaN: not scored there)."""
+    best: NDArray[np.int32]
+    drawn: NDArray[np.int64]
+    """The categories whose rows are new to this fit."""
+    ids: list[str] | None
+
+
+def _assemble_bank(
+    categories: list[str],
+    features: Mapping[str, NDArray[np.floating] | BankBlock],
+    params: NoveltyParams,
+    rng: np.random.Generator,
+    ids: Mapping[str, Sequence[str]] | None,
+) -> _Bank:
+    """Each category's block (a :class:`BankBlock` as given, raw rows drawn and split), in the
+    order of ``categories``, concatenated into one bank (:meth:`NoveltyModel.fit`)."""
+    index_of = {name: i for i, name in enumerate(categories)}
+    banks, labels, halves, keys, held, best = [], [], [], [], [], []
+    drawn: list[int] = []  # categories whose rows are new to this fit
+    bank_ids: list[str] | None = []
+    for index, name in enumerate(categories):
+        block = _block(name, features[name], None if ids is None else ids.get(name))
+        if not isinstance(features[name], BankBlock):
+            block = _fresh_block(block, params, rng)
+        n = len(block.rows)
+        block_keys, block_held = block.keys, block.held
+        if block_keys is None:
+            block_keys = rng.random(n, dtype=np.float32)
+        block_best = np.full(n, -1, dtype=np.int32)
+        if block_held is None or block.best is None:
+            drawn.append(index)  # rows new to this fit: nothing carried from an earlier one
+            block_held = np.full(n, np.nan, dtype=np.float32)
+        else:
+            block_best = np.array([index_of.get(b, -1) if b else -1 for b in block.best])
+        banks.append(block.rows)
+        labels.append(np.full(n, index, dtype=np.int32))
+        halves.append(block.halves)
+        keys.append(block_keys)
+        held.append(block_held)
+        best.append(block_best.astype(np.int32))
+        if bank_ids is not None and block.ids is not None:
+            bank_ids.extend(block.ids)
+        else:
+            bank_ids = None
+    if len({b.shape[1] for b in banks}) != 1:
+        raise LearningError("novelty features of all categories must have one dimension")
+    # Every block holds what a version stores (float16 values, :data:`BANK_DTYPE`): fresh
+    # rows are rounded when drawn, a kept block's rows came from a stored bank. So the
+    # threshold is calibrated on exactly the bank the API serves.
+    return _Bank(
+        rows=np.concatenate(banks),
+        labels=np.concatenate(labels),
+        halves=np.concatenate(halves).astype(np.int8),
+        keys=np.concatenate(keys).astype(np.float32),
+        held=np.concatenate(held).astype(np.float32),
+        best=np.concatenate(best),
+        drawn=np.asarray(drawn, dtype=np.int64),
+        ids=bank_ids,
+    )
+
+
+def _calibrate_bank(
+    bank: _Bank, n_categories: int, params: NoveltyParams
+) -> tuple[Calibration, NDArray[np.float32], NDArray[np.int32]]:
+    """The threshold's calibration on ``bank``'s held-out scores, with those scores and the
+    category each came from (:func:`_update_held_out`); the between-category fallback when
+    too few scores exist."""
+    groups = _groups(bank.labels, bank.halves, n_categories, params.calibration)
+    bank_held, bank_best = _update_held_out(
+        params.kind,
+        bank.rows,
+        bank.labels,
+        n_categories,
+        groups,
+        _calibration_rows(groups, bank.keys, params.max_calibration_rows),
+        bank.held,
+        bank.best,
+        bank.drawn,
+    )
+    scores = bank_held[~np.isnan(bank_held)]
+    calibration = _calibrate(scores, params)
+    if not calibration.calibrated and n_categories >= 2:
+        # Too few examples per category (one-shot teaching): no within-category evidence,
+        # but the categories themselves show how different an *other* object looks.
+        between = _between_category_scores(params.kind, bank.rows, bank.labels, n_categories)
+        fallback = min(params.fallback_threshold, float(np.quantile(between, 0.1)))
+        calibration = Calibration(
+            fallback, params.target_rate, None, calibration.rows, False, params.calibration
+        )
+    return calibration, bank_held, bank_best
 
 
 def _groups(
