@@ -3,7 +3,7 @@
 Not part of the runtime: the Docker image ships ``service/``, ``models/`` and ``storage/`` only,
 and what the tooling alone needs comes with the extras (``pip install 'den3d[bench]'``,
 ``'den3d[eval]'``). It is a client of :mod:`service`; nothing in :mod:`service` imports it:
-``den3d bench|loadtest|evaluate`` (service/cli.py) import it only when they run.
+``den3d bench|loadtest|evaluate`` (service/cli/tools.py) import it only when they run.
 """
 
 from __future__ import annotations

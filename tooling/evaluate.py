@@ -459,7 +459,7 @@ def command_line(argv: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``den3d evaluate`` (service/cli.py hands it the arguments after ``evaluate``) and
+    """``den3d evaluate`` (service/cli/tools.py hands it the arguments after ``evaluate``) and
     ``python -m tooling.evaluate``."""
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(

@@ -380,7 +380,7 @@ def _print_summary(args: argparse.Namespace, results: dict[str, Any], ratio: flo
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``den3d loadtest`` (service/cli.py hands it the arguments after ``loadtest``)."""
+    """``den3d loadtest`` (service/cli/tools.py hands it the arguments after ``loadtest``)."""
     parser = argparse.ArgumentParser(
         prog="den3d loadtest", description=(__doc__ or "").split("\n")[0]
     )

@@ -2,7 +2,8 @@
 (``reduce_range``) weights, on this CPU, against fp32.
 
 On x86 CPUs without VNNI ONNX Runtime's int8 convolutions sum pairs of uint8 x int8 products in
-saturating 16 bits; 7-bit weights keep those sums in range (``models.backbone.int8_reduce_range``).
+saturating 16 bits; 7-bit weights keep those sums in range
+(``models.backbone.runtimes.int8_reduce_range``).
 Both variants are calibrated as ``den3d serve`` calibrates them (rendered shapes); the 8-bit one
 is built by switching ``int8_reduce_range`` off for its build. Prints, per variant, top-1
 agreement of a fp32-fitted nearest-class-mean probe with fp32's answers (COIL-100: one training
@@ -26,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-import models.backbone as backbone_module
+import models.backbone.runtimes as backbone_module
 from models.backbone import Backbone, build_backbone, cpu_int8_kernels
 from models.views import ViewTriplet
 from tooling.bench.common import coil20_views

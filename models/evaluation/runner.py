@@ -1,6 +1,6 @@
 """One evaluation run end to end: dataset -> cached features -> every method -> report files.
 
-Transport-agnostic (the CLI in ``service/evaluate_command.py`` only parses arguments and calls
+Transport-agnostic (the CLI in ``tooling/evaluate.py`` only parses arguments and calls
 :func:`run_evaluation`), and the backbone is passed in, so tests run it with a fake one.
 
 Two kinds of run, never mixed in one report:

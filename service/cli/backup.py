@@ -221,7 +221,7 @@ def restore(path: Path, database_url: str, *, force: bool = False) -> BackupResu
 
 
 def cmd_backup(args: argparse.Namespace) -> int:
-    from service.cli import _database_target
+    from service.cli.common import _database_target
 
     target = _database_target(args.database_url)
     target.announce()
@@ -235,7 +235,7 @@ def cmd_backup(args: argparse.Namespace) -> int:
 
 
 def cmd_restore(args: argparse.Namespace) -> int:
-    from service.cli import _database_target
+    from service.cli.common import _database_target
 
     target = _database_target(args.database_url)
     target.announce()
@@ -248,7 +248,7 @@ def cmd_restore(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_commands(sub: Any) -> None:
+def register(sub: Any) -> None:
     """Register ``backup`` and ``restore`` on the ``den3d`` command's subparsers."""
     b = sub.add_parser(
         "backup",

@@ -122,6 +122,7 @@ class LearningMonitor:
         *,
         interval_s: float,
         stale_after_s: float,
+        on_refresh: Callable[[], None] | None = None,
     ) -> None:
         self._catalog = catalog
         self._metrics = metrics
@@ -137,7 +138,7 @@ class LearningMonitor:
         self.collector = LearningCollector(self)
         self.refreshes = 0
         #: Called after each successful read (the app drops its rendered /metrics page).
-        self.on_refresh: Callable[[], None] | None = None
+        self.on_refresh = on_refresh
 
     @property
     def snapshot(self) -> LearningSnapshot | None:

@@ -465,32 +465,7 @@ class LearningWorker:
         goes live ungated (the admin asked); examples clients taught meanwhile are learned by
         the next job, gated as usual."""
         head, active = task.head, task.head.clone()
-        rename: dict[str, str | None] = {}  # the active head's names -> today's (None: gone)
-
-        def follow(name: str, to: str | None) -> None:
-            for old, now in list(rename.items()):
-                if now == name:
-                    rename[old] = to
-            rename.setdefault(name, to)
-
-        refit: set[str] = set()
-        for change in task.changes:
-            if change.kind == ChangeKind.RENAME.value and change.target is not None:
-                if change.category in head.categories and change.target not in head.categories:
-                    head.rename_category(change.category, change.target)
-                refit = {change.target if c == change.category else c for c in refit}
-                follow(change.category, change.target)
-            elif change.kind == ChangeKind.MERGE.value and change.target is not None:
-                head.remove_categories([change.category])
-                refit.discard(change.category)
-                refit.add(change.target)
-                follow(change.category, change.target)
-            elif change.kind == ChangeKind.FORGET_CATEGORY.value:
-                head.remove_categories([change.category])
-                refit.discard(change.category)
-                follow(change.category, None)
-            else:  # forget_examples: re-fit the category on what is left of it
-                refit.add(change.category)
+        rename, refit = _replay_changes(head, task.changes)
         # Only the changes read with the task are applied, and nothing is inferred from the
         # stored examples' names: a change committed while this job runs (a rename, say) would
         # make them disagree with the head; the next job applies it.
@@ -502,26 +477,7 @@ class LearningWorker:
             raise RuntimeError(
                 f"the changes leave {head.num_categories} category in the head; a model needs two"
             )
-        report: LearningReport | None = None
-        refit_ids: list[str] = []
-        if refit:
-            quota = dict.fromkeys(sorted(refit), self.settings.refit_rows_per_category)
-            rows = store.sample(quota, seed=self.settings.learn_seed + head.tasks_learned)
-            refit = set(rows)  # a category renamed since the task was read is re-fitted later
-        if refit:
-            with self.sessions() as session:
-                refit_ids = [
-                    i
-                    for ids in example_repository.example_ids_by_category(
-                        session, self.identity, sorted(refit), split="train"
-                    ).values()
-                    for i in ids
-                ]
-            report = head.learn(
-                rows,
-                DatabaseRehearsal(self.sessions, self.identity, split="train"),
-                seed=self.settings.learn_seed + head.tasks_learned,
-            )
+        report, refit, refit_ids = self._refit_categories(head, store, refit)
         # The analytic term holds every taught row: rebuilt from the rows that remain, the
         # re-fitted categories' (merged rows wait as pending under their new name) included.
         taught = DatabaseRehearsal(self.sessions, self.identity, split="train")
@@ -559,6 +515,33 @@ class LearningWorker:
         new_version = self._persist_version(job_id, task, learned)
         self._remember(new_version, learned)
         return f"version {new_version}: applied {ids}"
+
+    def _refit_categories(
+        self, head: DenHead, store: DatabaseRehearsal, refit: set[str]
+    ) -> tuple[LearningReport | None, set[str], list[str]]:
+        """Re-fit ``refit`` on their remaining training rows: (the report, the categories that
+        still had rows, their example ids)."""
+        if not refit:
+            return None, refit, []
+        quota = dict.fromkeys(sorted(refit), self.settings.refit_rows_per_category)
+        rows = store.sample(quota, seed=self.settings.learn_seed + head.tasks_learned)
+        refit = set(rows)  # a category renamed since the task was read is re-fitted later
+        if not refit:
+            return None, refit, []
+        with self.sessions() as session:
+            refit_ids = [
+                i
+                for ids in example_repository.example_ids_by_category(
+                    session, self.identity, sorted(refit), split="train"
+                ).values()
+                for i in ids
+            ]
+        report = head.learn(
+            rows,
+            DatabaseRehearsal(self.sessions, self.identity, split="train"),
+            seed=self.settings.learn_seed + head.tasks_learned,
+        )
+        return report, refit, refit_ids
 
     def _load_task(self) -> _Task:
         """The active version's head (a fresh one on a new backbone), the pending training
@@ -860,6 +843,40 @@ class _ChangeRow:
     @classmethod
     def of(cls, row: Any) -> _ChangeRow:
         return cls(row.id, row.kind, row.category, row.target, row.requested_by)
+
+
+def _replay_changes(
+    head: DenHead, changes: Sequence[_ChangeRow]
+) -> tuple[dict[str, str | None], set[str]]:
+    """Apply renames, merges and forgotten categories to ``head`` in order: (the head's names
+    before -> after, None for gone; the categories to re-fit on what is left of them)."""
+    rename: dict[str, str | None] = {}
+
+    def follow(name: str, to: str | None) -> None:
+        for old, now in list(rename.items()):
+            if now == name:
+                rename[old] = to
+        rename.setdefault(name, to)
+
+    refit: set[str] = set()
+    for change in changes:
+        if change.kind == ChangeKind.RENAME.value and change.target is not None:
+            if change.category in head.categories and change.target not in head.categories:
+                head.rename_category(change.category, change.target)
+            refit = {change.target if c == change.category else c for c in refit}
+            follow(change.category, change.target)
+        elif change.kind == ChangeKind.MERGE.value and change.target is not None:
+            head.remove_categories([change.category])
+            refit.discard(change.category)
+            refit.add(change.target)
+            follow(change.category, change.target)
+        elif change.kind == ChangeKind.FORGET_CATEGORY.value:
+            head.remove_categories([change.category])
+            refit.discard(change.category)
+            follow(change.category, None)
+        else:  # forget_examples: re-fit the category on what is left of it
+            refit.add(change.category)
+    return rename, refit
 
 
 def _change_json(c: _ChangeRow) -> dict[str, Any]:

@@ -133,8 +133,9 @@ class MetricsMiddleware:
     CPU on every recognize request.
     """
 
-    def __init__(self, app: ASGIApp) -> None:
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         self.app = app
+        self.metrics = metrics
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -153,7 +154,7 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_status)
         finally:
             request = Request(scope)
-            metrics: Metrics = request.app.state.metrics
+            metrics = self.metrics
             route = route_template(request)
             method = method_label(str(scope["method"]))
             metrics.requests.labels(route, method, status_label(status)).inc()

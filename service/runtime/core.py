@@ -45,7 +45,7 @@ from service.runtime.labels import normalise as normalise_label
 from service.runtime.pipelines import ServingPipelines
 from service.runtime.recognition_log import RecognitionLog
 from service.runtime.records import CategoryRecord, VersionDetail
-from service.runtime.registry import HeadRegistry
+from service.runtime.registry import HeadRegistry, LoadedHead
 from service.runtime.shadow import ShadowScorer
 from service.security.admission import Admission
 from service.settings import Settings
@@ -143,10 +143,10 @@ class AnswerWindow:
     """How often this process answered ``known: false`` over its last ``size`` recognitions:
     the "ask rate" the dashboard and ``/readyz`` show (per process, in memory)."""
 
-    def __init__(self, size: int = 500) -> None:
+    def __init__(self, size: int = 500, on_answer: Callable[[bool], None] | None = None) -> None:
         self._answers: deque[bool] = deque(maxlen=size)
         self._lock = threading.Lock()
-        self.on_answer: Callable[[bool], None] | None = None  # a metrics counter, by the app
+        self.on_answer = on_answer  # a metrics counter (the composition root's)
 
     def record(self, known: bool) -> None:
         with self._lock:
@@ -162,6 +162,26 @@ class AnswerWindow:
         return n, (unknown / n if n else None)
 
 
+@dataclass(frozen=True)
+class RuntimeParts:
+    """What a :class:`Den3dService` works with besides the database, built once at start-up
+    (:func:`service.bootstrap.build_service`, the composition root) and passed in."""
+
+    catalog: Catalog
+    admission: Admission
+    """Recognitions in flight and the latency budget (503 when over)."""
+    recognition_log: RecognitionLog
+    """Stores each answer for ``correct`` (write-behind unless recognize must not answer
+    without storing)."""
+    batcher: MicroBatcher
+    """Concurrent recognize requests share backbone calls (service/runtime/batching.py)."""
+    answers: AnswerWindow
+    shadow: ShadowScorer | None = None
+    """Scores candidates on live recognitions (``shadow_fraction`` > 0)."""
+    pipelines: ServingPipelines | None = None
+    """Other pipelines than the backbone's the active head may read (an upgrade under way)."""
+
+
 class Den3dService:
     """One API process's view of den3d: a backbone, the active head and the database (its
     :attr:`catalog` answers everything that needs no backbone)."""
@@ -172,51 +192,23 @@ class Den3dService:
         backbone: Backbone,
         session_factory: sessionmaker[Session],
         registry: HeadRegistry,
-        *,
-        catalog: Catalog | None = None,
-        pipelines: ServingPipelines | None = None,
+        parts: RuntimeParts,
     ) -> None:
         self.settings = settings
         self.backbone = backbone
-        #: Other pipelines than ``backbone``'s the active head may read (an upgrade under way).
-        self.pipelines = pipelines
-        self._upgrade: tuple[float, tuple[int, str], UpgradeStatus | None] | None = None
-        self._upgrade_lock = threading.Lock()
         self.sessions = session_factory
         self.registry = registry
-        self.catalog = catalog if catalog is not None else Catalog(session_factory)
+        self.catalog = parts.catalog
+        self.pipelines = parts.pipelines
+        self.admission = parts.admission
+        self.recognition_log = parts.recognition_log
+        self.batcher = parts.batcher
+        self.answers = parts.answers
+        self.shadow = parts.shadow
         self.changes = ChangeDesk(session_factory, validate_label)
         self.job_watch = JobWatch(self.catalog.finished_jobs)  # ?wait=true teaches and changes
-        self.shadow: ShadowScorer | None = None
-        self.admission = Admission(
-            settings.recognize_max_in_flight,
-            latency_budget_ms=settings.recognize_latency_budget_ms,
-        )
-        # Recognitions are stored after the answer (service/runtime/recognition_log.py) unless the
-        # settings say recognize must not answer without storing.
-        self.answers = AnswerWindow()
-        self.recognition_log = RecognitionLog(
-            session_factory,
-            ttl_s=settings.recognition_ttl_s,
-            keep=settings.recognition_keep,
-            write_behind=settings.recognition_write_behind and settings.serve_stale_on_db_error,
-        )
-        if settings.shadow_fraction > 0:
-            self.shadow = ShadowScorer(
-                session_factory,
-                fraction=settings.shadow_fraction,
-                feature_identity=backbone.identity,
-                feature_dim=backbone.feature_dim,
-            )
-            self.recognition_log.after_write = self.shadow.observe
-        # Concurrent recognize requests share backbone calls (service/runtime/batching.py); a batch
-        # is
-        # the fusion's (n, V, 3, S, S) views, so a per-view fusion's 3n views go in one call.
-        self.batcher = MicroBatcher(
-            backbone.embed_fused,
-            max_size=settings.batch_max_size,
-            max_wait_ms=settings.batch_max_wait_ms,
-        )
+        self._upgrade: tuple[float, tuple[int, str], UpgradeStatus | None] | None = None
+        self._upgrade_lock = threading.Lock()
 
     def close(self) -> None:
         """Finish queued recognize work and stop the micro-batching and recognition threads."""
@@ -309,14 +301,9 @@ class Den3dService:
             order = np.argsort(-probs)
             best = int(order[0])
             confidence = float(probs[best])
-            novelty: float | None = None
-            if loaded.novelty is not None and scores is not None:
-                novelty = float(scores[i])
-                known = novelty <= loaded.novelty.threshold
-                threshold: float | None = loaded.novelty.threshold
-            else:  # a version learned before novelty models existed
-                known = confidence >= self.settings.rejection_threshold
-                threshold = None
+            known, novelty, threshold = self._known(
+                loaded, confidence, float(scores[i]) if scores is not None else None
+            )
             self.answers.record(known)
             kept = originals[i] if originals is not None else None
             if kept is not None and sum(len(o) for o in kept) > limit:
@@ -355,6 +342,15 @@ class Den3dService:
                 )
             )
         return results
+
+    def _known(
+        self, loaded: LoadedHead, confidence: float, score: float | None
+    ) -> tuple[bool, float | None, float | None]:
+        """(known, novelty score, its threshold) of one answer: the version's novelty model
+        decides; a version learned before novelty models existed, the confidence."""
+        if loaded.novelty is not None and score is not None:
+            return score <= loaded.novelty.threshold, score, loaded.novelty.threshold
+        return confidence >= self.settings.rejection_threshold, None, None
 
     def not_ready_message(self) -> str:
         rejected = self.registry.last_error

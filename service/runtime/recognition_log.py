@@ -81,6 +81,7 @@ class RecognitionLog:
         max_queue: int = 2048,
         prune_every: int = 500,
         on_drop: Callable[[], None] | None = None,
+        after_write: Callable[[list[PendingRecognition]], None] | None = None,
         write_behind: bool = True,
     ) -> None:
         self.sessions = sessions
@@ -96,7 +97,7 @@ class RecognitionLog:
         """False from a failed write until a write succeeds: meanwhile each submission is
         stored synchronously (as without write-behind), so an answer carries an id only if its
         row was kept."""
-        self.after_write: Callable[[list[PendingRecognition]], None] | None = None
+        self.after_write = after_write
         """Called on the writer thread with each batch stored: off the request path."""
         self._thread = threading.Thread(target=self._run, name="den3d-recognitions", daemon=True)
         if write_behind:

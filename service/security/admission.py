@@ -42,6 +42,7 @@ class Admission:
         retry_after_s: int = 1,
         latency_budget_ms: float = 0.0,
         clock: Callable[[], float] = time.perf_counter,
+        on_refuse: Callable[[], None] | None = None,
     ) -> None:
         self.limit = limit  # 0: no limit
         self._clock = clock
@@ -53,7 +54,7 @@ class Admission:
         self._busy_s = 0.0  # busy time since the last completion
         self._changed_at = clock()
         self.refused = 0
-        self.on_refuse: list[object] = []  # a metrics counter's inc, set by the app
+        self.on_refuse = on_refuse  # a metrics counter's inc (the composition root's)
 
     @property
     def in_flight(self) -> int:
@@ -88,8 +89,8 @@ class Admission:
             else:
                 self.refused += 1
         if reason is not None:
-            for inc in self.on_refuse:
-                inc()  # type: ignore[operator]
+            if self.on_refuse is not None:
+                self.on_refuse()
             raise Unavailable(
                 f"overloaded: {reason}; retry in {self.retry_after_s} s",
                 retry_after=self.retry_after_s,

@@ -1,8 +1,8 @@
 """API keys with roles. Keys are kept only as SHA-256 digests and compared in constant time.
 
-The check is an ``async`` dependency: it runs on the event loop before the route reads a byte of
-the body (no route declares a FastAPI body parameter; ``tests/security`` asserts it), and never
-waits for a thread-pool slot behind slow work, so a 401 costs the same under load as idle.
+:func:`grant` is the whole check; the API's ``async`` role dependencies
+(:mod:`service.api.deps`) call it on the event loop before the route reads a byte of the body,
+so a 401 costs the same under load as idle.
 """
 
 from __future__ import annotations
@@ -12,10 +12,8 @@ import hmac
 import threading
 import time
 from collections import OrderedDict
-from typing import Annotated
-
-from fastapi import Depends, Request
-from fastapi.security import HTTPBearer
+from collections.abc import Callable
+from dataclasses import dataclass
 
 from service.errors import AuthError, ForbiddenError, TooManyRequests
 from service.security.rate_limit import KeyRateLimiter, retry_after_s
@@ -27,15 +25,22 @@ _RANK = {role: i for i, role in enumerate(ROLES)}
 #: (:func:`service.observability.logs.redact_query_secrets`).
 KEY_QUERY_NAMES = frozenset({"api_key", "apikey", "key", "token", "access_token"})
 
-#: Declares the Bearer scheme on every operation that checks a key, so ``/docs`` has an
-#: Authorize button and generated clients send the header. It never raises by itself.
-BEARER = HTTPBearer(auto_error=False, description="Authorization: Bearer <key>")
+
+@dataclass(frozen=True)
+class Grant:
+    """A request's admitted role, and the id of the key that proved it (None in open mode)."""
+
+    role: str
+    key_id: str | None
 
 
 class KeyRing:
     """Digests of the configured keys and their roles; never holds a key in clear."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(
+        self, settings: Settings, on_rate_limited: Callable[[], None] | None = None
+    ) -> None:
+        self.on_rate_limited = on_rate_limited  # a metrics counter (the app's)
         self.open = settings.open_access
         self._digests = [(_digest(key), role) for key, role in settings.keys.items()]
         self.failures = FailureLimiter(settings.auth_failures_per_minute)
@@ -108,68 +113,55 @@ def key_id(key: str) -> str:
     return _digest(key)[:4].hex()
 
 
-def requested_by(request: Request, role: str) -> str:
-    """Who asked, as recorded on a change and its version: ``api:<role>:key-<id>`` (no key)."""
-    kid = getattr(request.state, "key_id", None)
-    return f"api:{role}:key-{kid}" if kid else f"api:{role}:open-mode"
+def grant(ring: KeyRing, header: str, client: str, query_names: list[str], needed: str) -> Grant:
+    """Check a request's ``Authorization`` header against ``ring`` for the role ``needed``.
 
-
-def require(role: str):  # type: ignore[no-untyped-def]
-    """A dependency that admits a bearer key whose role is at least ``role``."""
-
-    async def check(request: Request, _scheme: object = Depends(BEARER)) -> str:
-        ring: KeyRing = request.app.state.keyring
-        if ring.open:
-            _limit_rate(request, ring, "open-mode")
-            return "admin"
-        client = request.client.host if request.client else "?"
-        wait = ring.failures.blocked_for(client)
-        if wait > 0:
-            after = retry_after_s(wait)
-            raise TooManyRequests(
-                "too many requests with a missing or unknown API key from this address; "
-                f"retry in {after} s",
-                retry_after=after,
+    Raises 401 (no or unknown key; the failure counts against ``client``'s address), 403 (a key
+    of a lower role) or 429 (an address guessing keys, or a key over its rate).
+    ``query_names``: the request's query parameter names, to say why a key there is not read.
+    """
+    if ring.open:
+        _limit_rate(ring, "open-mode")
+        return Grant("admin", None)
+    wait = ring.failures.blocked_for(client)
+    if wait > 0:
+        after = retry_after_s(wait)
+        raise TooManyRequests(
+            "too many requests with a missing or unknown API key from this address; "
+            f"retry in {after} s",
+            retry_after=after,
+        )
+    scheme, _, key = header.partition(" ")
+    if scheme.lower() != "bearer" or not key.strip():
+        ring.failures.record_failure(client)
+        if any(name.lower() in KEY_QUERY_NAMES for name in query_names):
+            raise AuthError(
+                "missing API key: keys are read only from the 'Authorization: Bearer <key>' "
+                "header, never from the URL's query string (which lands in access logs)"
             )
-        header = request.headers.get("authorization", "")
-        scheme, _, key = header.partition(" ")
-        if scheme.lower() != "bearer" or not key.strip():
-            ring.failures.record_failure(client)
-            if any(name.lower() in KEY_QUERY_NAMES for name in request.query_params):
-                raise AuthError(
-                    "missing API key: keys are read only from the 'Authorization: Bearer <key>' "
-                    "header, never from the URL's query string (which lands in access logs)"
-                )
-            raise AuthError("missing API key: send 'Authorization: Bearer <key>'")
-        have = ring.role_of(key.strip())
-        if have is None:
-            ring.failures.record_failure(client)
-            raise AuthError("unknown API key")
-        kid = key_id(key.strip())
-        _limit_rate(request, ring, f"key-{kid}")
-        if _RANK[have] < _RANK[role]:
-            raise ForbiddenError(f"this operation needs the '{role}' role; the key has '{have}'")
-        request.state.key_id = kid
-        return have
-
-    return check
+        raise AuthError("missing API key: send 'Authorization: Bearer <key>'")
+    have = ring.role_of(key.strip())
+    if have is None:
+        ring.failures.record_failure(client)
+        raise AuthError("unknown API key")
+    kid = key_id(key.strip())
+    _limit_rate(ring, f"key-{kid}")
+    if _RANK[have] < _RANK[needed]:
+        raise ForbiddenError(f"this operation needs the '{needed}' role; the key has '{have}'")
+    return Grant(have, kid)
 
 
-def _limit_rate(request: Request, ring: KeyRing, who: str) -> None:
+def _limit_rate(ring: KeyRing, who: str) -> None:
     """429 with Retry-After when ``who`` (a key's id, or open mode) is over its rate."""
     if not ring.rate.enabled:
         return
     wait = ring.rate.wait_s(who)
     if wait > 0:
-        request.app.state.metrics.rate_limited.inc()
+        if ring.on_rate_limited is not None:
+            ring.on_rate_limited()
         after = retry_after_s(wait)
         raise TooManyRequests(
             f"rate limit: this key may make {ring.rate.per_s:g} requests per second "
             f"(DEN3D_RATE_LIMIT_PER_KEY, burst {ring.rate.burst:g}); retry in {after} s",
             retry_after=after,
         )
-
-
-ReadRole = Annotated[str, Depends(require("read"))]
-TeachRole = Annotated[str, Depends(require("teach"))]
-AdminRole = Annotated[str, Depends(require("admin"))]

@@ -6,7 +6,7 @@ protects every client from one: a robot stuck in a loop, or a fleet that shares 
 requests per second refill a bucket of ``DEN3D_RATE_LIMIT_BURST`` (default: one second of
 requests, at least 1), so short bursts pass and a sustained rate above the limit does not.
 
-It is checked in the key check (:func:`service.security.auth.require`), on the event loop, before
+It is checked in the key check (:func:`service.api.deps.require`), on the event loop, before
 the
 route reads a byte of the body, so a refused request costs the same under load as idle. Every
 request that checks a key counts one, whatever its route or body (a batch recognize counts one,

@@ -3,7 +3,7 @@ backbone, batch, overload, costs).
 
 :mod:`tooling.bench.common` holds ``bench service`` and the helpers every target shares (a real
 ``den3d serve`` on loopback, latency summaries, tables, JSON). ``den3d bench ...`` calls
-:func:`main` with the arguments after ``bench``; this parser, not service/cli.py, knows the
+:func:`main` with the arguments after ``bench``; this parser, not service/cli/, knows the
 targets and their options.
 """
 

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import ServiceDep
+from service.api.deps import AdminRole, ReadRole, ServiceDep, requested_by
 from service.api.http_input import read_json, require_media
 from service.api.routers.common import (
     ACCEPTED,
@@ -34,7 +34,6 @@ from service.api.schemas import (
     RenameIn,
 )
 from service.runtime.core import validate_label
-from service.security.auth import AdminRole, ReadRole, requested_by
 
 router = APIRouter(prefix="/v1")
 

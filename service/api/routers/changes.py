@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Query
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import ServiceDep
+from service.api.deps import ReadRole, ServiceDep
 from service.api.routers.common import (
     ERRORS,
     as_schema,
@@ -14,7 +14,6 @@ from service.api.schemas import (
     Change,
     ChangeList,
 )
-from service.security.auth import ReadRole
 
 router = APIRouter(prefix="/v1")
 

@@ -10,7 +10,7 @@ from starlette.concurrency import run_in_threadpool
 
 from models.den import MAX_CATEGORY_NAME
 from service.api.cloud_input import cloud_body, read_cloud
-from service.api.deps import ServiceDep
+from service.api.deps import AdminRole, ReadRole, ServiceDep, TeachRole, requested_by
 from service.api.http_input import (
     decode_b64_views,
     parse_json,
@@ -43,7 +43,6 @@ from service.api.schemas import (
 )
 from service.errors import Unprocessable
 from service.runtime.core import request_digest
-from service.security.auth import AdminRole, ReadRole, TeachRole, requested_by
 
 router = APIRouter(prefix="/v1")
 

@@ -2,12 +2,12 @@
 
 None of them may cost the serving path anything measurable, however often they are called:
 ``/metrics`` renders the app's registry, whose database-derived series are cached
-by :class:`service.learning.learning_monitor.LearningMonitor`; ``/readyz`` reads the same cache for
-its
-``learning`` field, and its database round trip is shared: at most one is in flight per process
-and its answer is reused for :data:`DB_CHECK_REUSE_S`. Nothing here waits on the thread pool
-that recognize and teach use, except that one shared connectivity check and, only while an
-upgrade moves the stored examples to a new feature pipeline, its cached status (``upgrade``).
+by :class:`service.learning.learning_monitor.LearningMonitor`; ``/readyz`` reads the same cache
+for its ``learning`` field, and its database round trip is shared: at most one is in flight per
+process and its answer is reused for :data:`service.api.probes.DB_CHECK_REUSE_S`. Nothing here
+waits on the thread pool that recognize and teach use, except that one shared connectivity
+check and, only while an upgrade moves the stored examples to a new feature pipeline, its
+cached status (``upgrade``).
 
 Readiness (HTTP 200 vs 503) is the database, the backbone and an active head: what recognize
 needs. The learning side (workers alive, queued jobs, a supervisor that gave up) is reported in
@@ -19,90 +19,23 @@ cure nothing, since no API replica can start a worker elsewhere. Alert on
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import logging
-import time
-from collections.abc import Callable
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.concurrency import run_in_threadpool
 
+from service.api.deps import DbCheckDep, LearningMonitorDep, MetricsPageDep, ServiceDep
 from service.api.schemas import Health, Learning, Ready, Upgrade
-from service.errors import Unavailable
-from service.learning.learning_monitor import LearningHealth, LearningMonitor
-from service.observability.metrics import Metrics
+from service.learning.learning_monitor import LearningHealth
 from service.runtime.core import Den3dService
 
 log = logging.getLogger("den3d.app")
 
 router = APIRouter(tags=["health"])
-
-#: How long one database connectivity answer serves every ``/readyz`` that asks.
-DB_CHECK_REUSE_S = 1.0
-
-#: How long one rendering of the registry serves every ``/metrics`` that asks. A render costs
-#: ~3 ms of event-loop CPU (process_* reads /proc); scrapers poll every 5-60 s, so reuse within
-#: a second is invisible to them and caps what looping scrapers can take from recognize.
-METRICS_REUSE_S = 1.0
-
-
-class MetricsPage:
-    """The rendered registry, reused for :data:`METRICS_REUSE_S` (or until :meth:`invalidate`)."""
-
-    def __init__(self, metrics: Metrics, reuse_s: float = METRICS_REUSE_S) -> None:
-        self._metrics = metrics
-        self._reuse_s = reuse_s
-        self._at = float("-inf")
-        self._body = b""
-
-    def invalidate(self) -> None:
-        """Render afresh on the next scrape (new learning numbers were read)."""
-        self._at = float("-inf")
-
-    def body(self, service: Den3dService) -> bytes:
-        now = time.monotonic()
-        if now - self._at >= self._reuse_s:
-            loaded = service.registry.current
-            self._metrics.active_version.set(loaded.version if loaded else 0)
-            self._metrics.categories.set(loaded.head.num_categories if loaded else 0)
-            self._body, self._at = generate_latest(self._metrics.registry), now
-        return self._body
-
-
-class ConnectivityCheck:
-    """``SELECT 1`` shared by concurrent probes: one in flight, its answer reused ~1 s.
-
-    ``check`` is the catalog's round trip
-    (:meth:`service.runtime.catalog.Catalog.check_connection`).
-    """
-
-    def __init__(self, check: Callable[[], None], reuse_s: float = DB_CHECK_REUSE_S) -> None:
-        self._check = check
-        self._reuse_s = reuse_s
-        self._lock = asyncio.Lock()
-        self._at = float("-inf")
-        self._ok = False
-        self.checks = 0  # round trips actually made (tests)
-
-    async def ok(self) -> bool:
-        if time.monotonic() - self._at < self._reuse_s:
-            return self._ok
-        async with self._lock:  # the others wait here as coroutines, not as pool threads
-            if time.monotonic() - self._at < self._reuse_s:
-                return self._ok
-            self.checks += 1
-            try:
-                await run_in_threadpool(self._check)
-                self._ok = True
-            except Unavailable as exc:
-                self._ok = False
-                log.debug("readyz: %s", exc)
-            self._at = time.monotonic()
-            return self._ok
 
 
 def learning_body(health: LearningHealth) -> Learning:
@@ -137,12 +70,9 @@ async def healthz() -> Health:
     response_model=Ready,
     responses={503: {"model": Ready, "description": "not ready"}},
 )
-async def readyz(request: Request) -> Any:
+async def readyz(service: ServiceDep, check: DbCheckDep, monitor: LearningMonitorDep) -> Any:
     """Database reachable, backbone and an active head loaded; ``learning`` reports workers
     and queued jobs without affecting readiness (degraded learning still answers 200)."""
-    service: Den3dService = request.app.state.service
-    check: ConnectivityCheck = request.app.state.db_check
-    monitor: LearningMonitor = request.app.state.learning_monitor
     db_ok = await check.ok()
     # Unauthenticated endpoint: say what is wrong, not where the database lives.
     detail = None if db_ok else "database unavailable (the server log says why)"
@@ -170,8 +100,7 @@ async def readyz(request: Request) -> Any:
 
 
 @router.get("/metrics", operation_id="metrics", response_class=Response)
-async def metrics(request: Request) -> Response:
+async def metrics(service: ServiceDep, page: MetricsPageDep) -> Response:
     """Prometheus metrics (rendered from memory at most once a second; database-derived series
     are refreshed by one background thread every ``learning_refresh_s``)."""
-    page: MetricsPage = request.app.state.metrics_page
-    return Response(page.body(request.app.state.service), media_type=CONTENT_TYPE_LATEST)
+    return Response(page.body(service), media_type=CONTENT_TYPE_LATEST)

@@ -7,7 +7,7 @@ from typing import Literal
 from fastapi import APIRouter, Query
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import ServiceDep
+from service.api.deps import ReadRole, ServiceDep
 from service.api.routers.common import (
     ERRORS,
     NOT_FOUND,
@@ -18,7 +18,6 @@ from service.api.schemas import (
     Job,
     JobList,
 )
-from service.security.auth import ReadRole
 
 router = APIRouter(prefix="/v1")
 

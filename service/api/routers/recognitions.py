@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from models.views import ViewTriplet, decoded_pixels
 from service.api.cloud_input import cloud_body, read_cloud
-from service.api.deps import ServiceDep
+from service.api.deps import AdminRole, ReadRole, ServiceDep, requested_by
 from service.api.http_input import (
     decode_b64_views,
     int_field,
@@ -52,7 +52,6 @@ from service.api.schemas import (
 )
 from service.errors import Unprocessable
 from service.runtime.core import RecognitionResult
-from service.security.auth import AdminRole, ReadRole, requested_by
 
 router = APIRouter(prefix="/v1")
 

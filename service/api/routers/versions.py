@@ -10,7 +10,7 @@ from fastapi import APIRouter, Path, Query
 from pydantic import BeforeValidator
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import ServiceDep
+from service.api.deps import AdminRole, ReadRole, ServiceDep
 from service.api.routers.common import (
     ERRORS,
     NOT_FOUND,
@@ -21,7 +21,6 @@ from service.api.schemas import (
     ModelVersionDetail,
     Problem,
 )
-from service.security.auth import AdminRole, ReadRole
 
 router = APIRouter(prefix="/v1")
 
