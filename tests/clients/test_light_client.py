@@ -17,7 +17,7 @@ import pytest
 from models.evaluation.synthetic import instance_points
 from tests.clients.light_venv import HEAVY, light_python, run_light
 from tests.faults.processes import synthetic_triplet
-from tests.service.test_e2e import Server
+from tests.support.server import Server
 
 TEACH_KEY = "e2e-teach-key-00001"
 

@@ -23,7 +23,7 @@ from examples.robot_bridge import Bridge, label_from_mapping
 from models.evaluation.synthetic import instance_points
 from tests.clients.light_venv import light_python, run_light
 from tests.conftest import coil20_triplet
-from tests.service.test_e2e import READ, Server
+from tests.support.server import READ, Server
 
 ROOT = Path(__file__).resolve().parents[2]
 TEACH_KEY, READ_KEY = "e2e-teach-key-00001", "e2e-read-key-00001"

@@ -29,10 +29,10 @@ import pytest
 
 from den3d_ros.bridge import ROS_PACKAGES, SYSTEM_ROS_PYTHON
 from tests.clients.light_venv import light_env
-from tests.db_helpers import sqlite_url
 from tests.examples.ros_helpers import ros_venv
 from tests.faults.processes import ApiProcess, free_port, serving, wait_until
 from tests.service.conftest import READ
+from tests.support.db import sqlite_url
 
 ROOT = Path(__file__).resolve().parents[2]
 TEACH_KEY = "teach-key-0000-0001"

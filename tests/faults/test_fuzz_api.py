@@ -33,10 +33,10 @@ from schemathesis.checks import (
 )
 
 from models.backbone import Backbone
-from tests.db_helpers import sqlite_url
 from tests.faults.conftest import Seeder
 from tests.faults.processes import ApiProcess
 from tests.service.conftest import ADMIN
+from tests.support.db import sqlite_url
 
 pytestmark = [pytest.mark.faults, pytest.mark.timeout(400)]
 

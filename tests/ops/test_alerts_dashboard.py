@@ -17,9 +17,9 @@ import pytest
 import yaml
 from prometheus_client.parser import text_string_to_metric_families
 
-from tests.db_helpers import sqlite_url
 from tests.faults.processes import ApiProcess, multipart, serving, synthetic_triplet
 from tests.service.conftest import READ, TEACH
+from tests.support.db import sqlite_url
 
 OPS = Path(__file__).resolve().parents[2] / "ops"
 RULES = OPS / "prometheus" / "den3d-rules.yml"

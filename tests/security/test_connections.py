@@ -21,9 +21,7 @@ import pytest
 from service.api.http_server import ConnectionLimits, build_config, fit_to_open_files
 from service.settings import Settings
 from tests.faults.processes import ApiProcess, multipart, synthetic_triplet
-
-KEYS = "read:security-read-key-0001,teach:security-teach-key-0001,admin:security-admin-key-01"
-READ_KEY = "security-read-key-0001"
+from tests.support.security import KEYS, READ_KEY
 
 MAX_HEADER_BYTES = 16 * 1024
 HEADER_TIMEOUT_S = 1.5

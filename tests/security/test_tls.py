@@ -25,7 +25,7 @@ from pydantic import ValidationError
 
 from service.settings import Settings
 from tests.faults.processes import START_TIMEOUT_S, Den3dProcess, free_port, serve_args, wait_until
-from tests.security.test_connections import KEYS, READ_KEY
+from tests.support.security import KEYS, READ_KEY
 
 #: Set to 1 (``.ci/run`` does, after installing openssl) to fail instead of skipping when the
 #: openssl command line is missing.

@@ -17,7 +17,8 @@ from service.learning.worker import LearningWorker
 from service.observability.tracing import OFF, Tracing
 from service.runtime.core import Den3dService
 from service.settings import Settings
-from tests.db_helpers import (
+from tests.support.browser import chromium  # noqa: F401  (module-scoped, for the page tests)
+from tests.support.db import (
     BACKENDS,
     pg_admin_url,
     pg_required,

@@ -11,7 +11,7 @@ from service.errors import Unavailable
 from service.security.admission import Admission
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import READ, b64, multipart, service_of
-from tests.service.test_recognize_batch import learned
+from tests.support.teaching import learned
 
 
 def test_slots_are_counted_weighed_and_given_back() -> None:

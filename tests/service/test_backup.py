@@ -15,9 +15,9 @@ from fastapi.testclient import TestClient
 from service.cli import main
 from service.cli.backup import PG_DUMP_MAGIC, SQLITE_MAGIC
 from storage.db import normalise_url
-from tests.db_helpers import create_pg_database, drop_pg_database, pg_admin_url, sqlite_url
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import READ, TEACH, multipart, run_worker, teach_synthetic
+from tests.support.db import create_pg_database, drop_pg_database, pg_admin_url, sqlite_url
 
 
 def _total_examples(client: TestClient) -> int:
@@ -56,22 +56,10 @@ def _fresh_target(database_url: str, tmp_path: Path) -> Iterator[str]:
         drop_pg_database(url, pg_admin_url())
 
 
-def test_a_backup_taken_while_teaching_restores_with_every_version_and_the_same_answers(
-    make_client: Callable[..., TestClient],
-    database_url: str,
-    tmp_path: Path,
-    capsys: pytest.CaptureFixture[str],
+def _backup_while_a_teacher_stores_examples(
+    live: TestClient, database_url: str, backup_file: Path
 ) -> None:
-    live = make_client()
-    teach_synthetic(live, 0)
-    teach_synthetic(live, 1)
-    run_worker(live)
-    teach_synthetic(live, 2)
-    run_worker(live)
-    models = live.get("/v1/models", headers=READ).json()
-    assert models["active_version"] == 2
-
-    # Traffic during the backup: a teacher keeps storing examples (and queueing jobs).
+    """``den3d backup`` taken mid-traffic: a teacher keeps storing examples (and queueing jobs)."""
     stop = threading.Event()
     taught: list[int] = []
     failures: list[str] = []
@@ -91,20 +79,38 @@ def test_a_backup_taken_while_teaching_restores_with_every_version_and_the_same_
             taught.append(variant)
             variant += 1
 
-    before_examples = _total_examples(live)
-    before_changes = len(_changes(live))
     thread = threading.Thread(target=teacher)
     thread.start()
     try:
         while len(taught) < 2 and not failures:  # the backup starts mid-traffic
             stop.wait(0.01)
-        backup_file = tmp_path / "backups" / "den3d.backup"
         assert main(["backup", str(backup_file), "--database-url", database_url]) == 0
     finally:
         stop.set()
         thread.join(timeout=60)
     assert not failures, failures
     assert not thread.is_alive()
+
+
+def test_a_backup_taken_while_teaching_restores_with_every_version_and_the_same_answers(
+    make_client: Callable[..., TestClient],
+    database_url: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    live = make_client()
+    teach_synthetic(live, 0)
+    teach_synthetic(live, 1)
+    run_worker(live)
+    teach_synthetic(live, 2)
+    run_worker(live)
+    models = live.get("/v1/models", headers=READ).json()
+    assert models["active_version"] == 2
+
+    before_examples = _total_examples(live)
+    before_changes = len(_changes(live))
+    backup_file = tmp_path / "backups" / "den3d.backup"
+    _backup_while_a_teacher_stores_examples(live, database_url, backup_file)
     after_examples = _total_examples(live)
     assert after_examples > before_examples
     magic = SQLITE_MAGIC if database_url.startswith("sqlite") else PG_DUMP_MAGIC

@@ -17,7 +17,7 @@ from service.runtime.registry import HeadRegistry
 from service.settings import Settings
 from storage.db import make_engine, make_session_factory
 from tests.faults.processes import synthetic_triplet
-from tests.service.test_core_teach import learn
+from tests.support.teaching import learn
 
 
 @pytest.fixture

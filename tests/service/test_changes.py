@@ -14,6 +14,7 @@ from service.security.auth import key_id
 from tests.conftest import coil20_triplet
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import ADMIN, READ, TEACH, b64, multipart, run_worker, service_of
+from tests.support.teaching import teach_synthetic
 
 ADMIN_KEY = ADMIN["Authorization"].split()[1]
 
@@ -24,17 +25,6 @@ def teach(client: TestClient, label: str, triplets: list[list[bytes]]) -> dict[s
     r = client.post("/v1/teach", json=body, headers=TEACH)
     assert r.status_code == 202, r.text
     return dict(r.json())
-
-
-def teach_synthetic(client: TestClient, label: str, category: int, n: int = 2) -> None:
-    for variant in range(n):
-        r = client.post(
-            "/v1/teach",
-            data={"label": label},
-            files=multipart(synthetic_triplet(category, variant)),
-            headers=TEACH,
-        )
-        assert r.status_code == 202, r.text
 
 
 def active(client: TestClient) -> dict[str, Any]:

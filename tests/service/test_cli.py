@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +17,7 @@ from fastapi.testclient import TestClient
 from service.cli import build_parser, main
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import ADMIN, b64, run_worker
+from tests.support.cli import walk
 
 #: Every command that reads or changes the service's database (never creates it).
 DB_COMMANDS = (
@@ -40,15 +40,6 @@ def run_cli(args: list[str], monkeypatch: pytest.MonkeyPatch, database_url: str)
     if isinstance(code, str):  # SystemExit("message"): printed to stderr, status 1
         return 1, code
     return int(code or 0), ""
-
-
-def walk(parser: argparse.ArgumentParser, path: str) -> Iterator[tuple[str, argparse.Action]]:
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            for name, sub in action.choices.items():
-                yield from walk(sub, f"{path} {name}")
-        elif not isinstance(action, argparse._HelpAction):
-            yield path, action
 
 
 def test_every_argument_of_every_command_has_help() -> None:
@@ -744,7 +735,7 @@ def missing_pg_database_url() -> str:
 
     from sqlalchemy.engine import make_url
 
-    from tests.db_helpers import pg_admin_url, pg_required, pg_unavailable_reason
+    from tests.support.db import pg_admin_url, pg_required, pg_unavailable_reason
 
     admin = pg_admin_url()
     reason = pg_unavailable_reason(admin)

@@ -14,7 +14,6 @@ from models.errors import PointCloudError
 from models.evaluation.synthetic import instance_points
 from service.api.schemas import MAX_LABEL_LENGTH
 from service.errors import Conflict, NotFound, Unprocessable
-from service.learning.worker import LearningWorker
 from service.runtime.core import Den3dService, validate_label
 from service.runtime.kept_views import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, unpack_views
 from service.runtime.registry import HeadRegistry
@@ -23,6 +22,7 @@ from storage import job_repository
 from storage.db import make_engine, make_session_factory, run_migrations
 from storage.tables import Category, Example, Job
 from tests.faults.processes import synthetic_triplet
+from tests.support.teaching import learn
 
 
 @pytest.fixture
@@ -53,19 +53,6 @@ def stored(core: Den3dService) -> list[tuple[str, str, str | None]]:
             .order_by(Example.created_at, Example.id)
         )
         return [(name, source, media) for name, source, media in rows]
-
-
-def learn(core: Den3dService) -> None:
-    worker = LearningWorker(
-        core.settings,
-        core.sessions,
-        feature_identity=core.feature_identity,
-        feature_dim=core.backbone.feature_dim,
-        worker_id="core-test",
-    )
-    while worker.run_once():
-        pass
-    core.registry.refresh()
 
 
 def test_teach_views_stores_the_originals_and_queues_one_job(core: Den3dService) -> None:

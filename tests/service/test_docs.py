@@ -1,9 +1,10 @@
 """``/docs`` works with no network: Swagger UI from this server's own assets, in real chromium.
 
-The browser half drives Debian's chromium through playwright like ``test_ui.py`` (its
-``chromium`` fixture: skipped with BROWSER TEST SKIPPED where there is none, a failure under
-``DEN3D_TEST_REQUIRE_BROWSER=1``), with every request that leaves 127.0.0.1 aborted and
-recorded, so a CDN reference fails the test instead of loading from the internet.
+The browser half drives Debian's chromium through playwright like ``test_ui.py`` (the
+``chromium`` fixture of :mod:`tests.support.browser`: skipped with BROWSER TEST SKIPPED where
+there is none, a failure under ``DEN3D_TEST_REQUIRE_BROWSER=1``), with every request that leaves
+127.0.0.1 aborted and recorded, so a CDN reference fails the test instead of loading from the
+internet.
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ from models.backbone import Backbone
 from service.api.app import create_app
 from service.settings import Settings
 from tests.faults.processes import ApiProcess, serving
-from tests.service.test_ui import chromium  # noqa: F401  (the module-scoped browser fixture)
 
 EXTERNAL_URL = re.compile(r"""(?:src|href|url)\s*[=:(]\s*["']?\s*(?:https?:)?//""", re.I)
 HTTP_METHODS = {"get", "put", "post", "delete", "patch", "head", "options", "trace"}
@@ -63,7 +63,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ApiProcess]:
 
 
 def test_swagger_ui_renders_every_operation_offline(
-    chromium: Any,  # noqa: F811 (the fixture imported above)
+    chromium: Any,
     server: ApiProcess,
 ) -> None:
     spec = httpx.get(f"{server.url}/openapi.json", timeout=30).json()

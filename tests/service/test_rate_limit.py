@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from service.cli.client import Den3dClient
 from service.security.rate_limit import KeyRateLimiter, retry_after_s
 from tests.service.conftest import READ, TEACH
-from tests.service.test_e2e import Server
+from tests.support.server import Server
 
 
 def test_a_bucket_lets_a_burst_through_then_refills_at_the_rate() -> None:

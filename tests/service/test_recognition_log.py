@@ -17,8 +17,8 @@ from storage import recognition_repository
 from storage.db import make_session_factory
 from storage.errors import NotFoundError
 from storage.features import decode_features
-from tests.db_helpers import migrated_engine, sqlite_url
 from tests.storage.builders import IDENTITY, add_one_version
+from tests.support.db import migrated_engine, sqlite_url
 
 
 def triplet(seed: int) -> ViewTriplet:

@@ -9,14 +9,8 @@ from fastapi.testclient import TestClient
 
 from models.evaluation.synthetic import FAMILIES, instance_points
 from tests.faults.processes import synthetic_triplet
-from tests.service.conftest import ADMIN, READ, b64, multipart, run_worker
-from tests.service.test_changes import teach_synthetic
-
-
-def learned(client: TestClient) -> None:
-    for i, label in enumerate(["ring", "box", "cone"]):
-        teach_synthetic(client, label, i)
-    run_worker(client)
+from tests.service.conftest import ADMIN, READ, b64, multipart
+from tests.support.teaching import learned
 
 
 def test_items_are_answered_in_order_with_per_item_errors(client: TestClient) -> None:

@@ -17,7 +17,7 @@ from starlette.routing import Route
 from service.observability import logs
 from service.observability.request_id import RequestIdMiddleware, accepted
 from tests.service.conftest import READ
-from tests.service.test_e2e import Server
+from tests.support.server import Server
 
 
 def test_ids_are_answered_kept_when_well_formed_and_replaced_otherwise(client: TestClient) -> None:

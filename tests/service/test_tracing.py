@@ -20,7 +20,6 @@ from sqlalchemy import make_url, text
 from service.observability import tracing
 from service.settings import Settings
 from storage.db import make_engine
-from tests.db_helpers import pg_admin_url, pg_required, pg_unavailable_reason
 from tests.faults.processes import synthetic_triplet
 from tests.service.conftest import (
     READ,
@@ -30,7 +29,8 @@ from tests.service.conftest import (
     service_of,
     teach_synthetic,
 )
-from tests.service.test_e2e import Server
+from tests.support.db import pg_admin_url, pg_required, pg_unavailable_reason
+from tests.support.server import Server
 
 TRACE_ID = "4bf92f3577b34da6a3ce929d0e0e4736"
 

@@ -22,47 +22,10 @@ from fastapi.testclient import TestClient
 
 from service.cli.client import Den3dClient
 from tests.conftest import coil20_triplet
-from tests.service.test_e2e import Server
+from tests.support.browser import CHROMIUM, watch
+from tests.support.server import ADMIN_KEY, READ_KEY, TEACH_KEY, Server
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-READ_KEY, TEACH_KEY, ADMIN_KEY = "e2e-read-key-00001", "e2e-teach-key-00001", "e2e-admin-key-00001"
 TAUGHT = {"duck": 1, "block": 2, "car": 3}
-
-
-def browser_unavailable() -> str | None:
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        return "the playwright package is not installed (pip install -e '.[dev]')"
-    if not CHROMIUM.exists():
-        return f"{CHROMIUM} is missing (apt-get install chromium; .ci/run does this)"
-    return None
-
-
-@pytest.fixture(scope="module")
-def chromium() -> Iterator[Any]:
-    reason = browser_unavailable()
-    if reason is not None:
-        if os.environ.get("DEN3D_TEST_REQUIRE_BROWSER") == "1":
-            pytest.fail(f"browser test required but {reason}")
-        pytest.skip(f"BROWSER TEST SKIPPED: {reason}")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS, timeout=60_000
-        )
-        yield browser
-        browser.close()
 
 
 @pytest.fixture(scope="module")
@@ -94,36 +57,8 @@ def test_dashboard_is_one_self_contained_page_pinned_by_its_csp(client: TestClie
     assert client.get("/v1/models").status_code == 401  # ...but its data calls need a key
 
 
-def test_dashboard_shows_the_real_versions_and_activates_one(
-    chromium: Any, taught_server: Server, tmp_path: Path, coil20: Path
-) -> None:
-    from playwright.sync_api import expect
-
-    api = Den3dClient(taught_server.url, ADMIN_KEY)
-    models = api.models()
-    assert [v.version for v in models.versions] == [2, 1] and models.active_version == 2
-
-    page = chromium.new_page(viewport={"width": 1280, "height": 900})
-    problems: list[str] = []
-    page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-    page.on(
-        "console",
-        lambda m: (
-            problems.append(m.text)
-            if m.type == "error" and "Failed to load resource" not in m.text
-            else None
-        ),
-    )
-    page.set_default_timeout(20_000)
-    page.goto(f"{taught_server.url}/ui")
-
-    # Keys are configured: without one the page says what to do instead of showing nothing.
-    page.wait_for_selector("#status.error")
-    assert "needs an API key" in page.inner_text("#status")
-
-    page.fill("#key", READ_KEY)
-    page.click("#save-key")
-    page.wait_for_selector("body[data-loaded=true]")
+def _the_tables_show_what_the_api_says(page: Any, api: Den3dClient, models: Any) -> None:
+    """The active version, the versions table and chart, the categories and jobs, as the API."""
     assert page.inner_text("#active-version") == "v2"
     rows = page.locator("#versions tbody tr")
     assert rows.count() == 2
@@ -149,6 +84,30 @@ def test_dashboard_shows_the_real_versions_and_activates_one(
     assert page.locator("#jobs tbody tr").count() == len(jobs)
     first_done = page.locator(f'#jobs tr[data-job="{jobs[0].id}"] td').all_inner_texts()
     assert first_done[1] == "succeeded" and re.fullmatch(r"\d+\.\d s", first_done[3])
+
+
+def test_dashboard_shows_the_real_versions_and_activates_one(
+    chromium: Any, taught_server: Server, tmp_path: Path, coil20: Path
+) -> None:
+    from playwright.sync_api import expect
+
+    api = Den3dClient(taught_server.url, ADMIN_KEY)
+    models = api.models()
+    assert [v.version for v in models.versions] == [2, 1] and models.active_version == 2
+
+    page = chromium.new_page(viewport={"width": 1280, "height": 900})
+    problems = watch(page)
+    page.set_default_timeout(20_000)
+    page.goto(f"{taught_server.url}/ui")
+
+    # Keys are configured: without one the page says what to do instead of showing nothing.
+    page.wait_for_selector("#status.error")
+    assert "needs an API key" in page.inner_text("#status")
+
+    page.fill("#key", READ_KEY)
+    page.click("#save-key")
+    page.wait_for_selector("body[data-loaded=true]")
+    _the_tables_show_what_the_api_says(page, api, models)
     assert page.evaluate("sessionStorage.getItem('den3d.key')") == READ_KEY
     assert page.evaluate("localStorage.length") == 0
 

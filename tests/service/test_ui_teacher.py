@@ -21,10 +21,9 @@ import pytest
 
 from service.cli.client import Den3dClient
 from tests.conftest import coil20_triplet
-from tests.service.test_e2e import Server
-from tests.service.test_ui import CHROMIUM, CHROMIUM_ARGS, browser_unavailable
+from tests.support.browser import watch
+from tests.support.server import ADMIN_KEY, READ_KEY, TEACH_KEY, Server
 
-READ_KEY, TEACH_KEY, ADMIN_KEY = "e2e-read-key-00001", "e2e-teach-key-00001", "e2e-admin-key-00001"
 T = TypeVar("T")
 
 
@@ -38,23 +37,6 @@ def until(probe: Callable[[], T | None], what: str, timeout_s: float = 90.0) -> 
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.25)
-
-
-@pytest.fixture(scope="module")
-def chromium() -> Iterator[Any]:
-    reason = browser_unavailable()
-    if reason is not None:
-        if os.environ.get("DEN3D_TEST_REQUIRE_BROWSER") == "1":
-            pytest.fail(f"browser test required but {reason}")
-        pytest.skip(f"BROWSER TEST SKIPPED: {reason}")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS, timeout=60_000
-        )
-        yield browser
-        browser.close()
 
 
 @pytest.fixture
@@ -77,38 +59,10 @@ def manual_server(
         srv.stop()
 
 
-def watch(page: Any) -> list[str]:
-    problems: list[str] = []
-    page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-    page.on(
-        "console",
-        lambda m: (
-            problems.append(m.text)
-            if m.type == "error" and "Failed to load resource" not in m.text
-            else None
-        ),
-    )
-    return problems
-
-
-def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
-    chromium: Any, manual_server: Server, coil20: Path
-) -> None:
+def _teach_car_from_three_uploaded_images(page: Any, api: Den3dClient, coil20: Path) -> Any:
+    """Teach a category from three uploaded images (and wait for its job)."""
     from playwright.sync_api import expect
 
-    api = Den3dClient(manual_server.url, ADMIN_KEY, wait_timeout_s=180)
-    assert api.models().active_version == 1
-
-    page = chromium.new_page(viewport={"width": 1400, "height": 1000})
-    problems = watch(page)
-    page.set_default_timeout(30_000)
-    page.goto(f"{manual_server.url}/ui")
-    page.fill("#key", ADMIN_KEY)
-    page.click("#save-key")
-    page.wait_for_selector("body[data-loaded=true]")
-    expect(page.locator("#candidates")).to_contain_text("no candidate or held version")
-
-    # ---- teach a category from three uploaded images (and wait for its job)
     page.fill("#teach-label", "car")
     for i, view in enumerate((0, 24, 48)):
         page.set_input_files(f"#teach-view-{i}", str(coil20 / f"obj3__{view}.png"))
@@ -123,8 +77,13 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     v2 = api.model(2)
     assert v2.decision == "candidate" and not v2.active and "car" in v2.categories
     assert page.input_value("#teach-label") == ""  # the form is reset for the next object
+    return v2
 
-    # ---- the candidate, compared per category with the active version, then promoted
+
+def _compare_the_candidate_and_promote_it(page: Any, api: Den3dClient, v2: Any) -> None:
+    """The candidate, compared per category with the active version, then promoted."""
+    from playwright.sync_api import expect
+
     card = page.locator('#candidates [data-candidate="2"]')
     expect(card).to_be_visible(timeout=20_000)
     expect(card).to_contain_text("manual promotion policy")
@@ -145,8 +104,14 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     expect(page.locator("#active-version")).to_have_text("v2")
     expect(page.locator("#candidates")).to_contain_text("no candidate or held version")
 
-    # ---- a recognition with its views, corrected in one click
-    with Den3dClient(manual_server.url, READ_KEY) as robot:
+
+def _review_a_recognition_and_correct_it(
+    page: Any, api: Den3dClient, url: str, coil20: Path
+) -> tuple[str, Any]:
+    """A recognition with its views, corrected in one click."""
+    from playwright.sync_api import expect
+
+    with Den3dClient(url, READ_KEY) as robot:
         seen = robot.recognize(coil20_triplet(coil20, 4, 5))  # a cat: never taught
     assert seen.recognition_id is not None
     rid = seen.recognition_id
@@ -168,8 +133,13 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     listed = api.category_examples("cat")
     assert listed.total == 1 and listed.examples[0].recognition_id == rid
     assert listed.examples[0].source == "correct"
+    return rid, listed
 
-    # ---- the candidate that correction made: discarded
+
+def _discard_the_candidate_the_correction_made(page: Any, api: Den3dClient) -> None:
+    """The candidate that correction made: discarded."""
+    from playwright.sync_api import expect
+
     v3 = until(
         lambda: next((v for v in api.models().versions if "cat" in v.categories), None),
         "the version learned from the correction",
@@ -187,7 +157,11 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     row = page.locator(f'#versions tr[data-version="{v3.version}"] td')
     expect(row.nth(6)).to_have_text("discarded")
 
-    # ---- and the correction itself undone (an admin change: a new version, not gated)
+
+def _undo_the_correction(page: Any, api: Den3dClient, rid: str, listed: Any) -> None:
+    """The correction itself undone (an admin change: a new version, not gated)."""
+    from playwright.sync_api import expect
+
     page.click(f'button[data-undo-correct="{rid}"]')
     expect(page.locator("#status")).to_contain_text('forget 1 example of "cat"')
     undo = [c for c in api.changes() if c.category == "cat"]
@@ -201,7 +175,11 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
         lambda: all(c.applied_version for c in api.changes()), "the undo applied by a new version"
     )
 
-    # ---- rename a category (then its name, with a space and a slash, travels percent-encoded)
+
+def _rename_a_category(page: Any, api: Den3dClient) -> None:
+    """Rename a category (then its name, with a space and a slash, travels percent-encoded)."""
+    from playwright.sync_api import expect
+
     page.fill('input[data-draft="rename:block"]', "wooden block/large")
     page.click('button[data-rename="block"]')
     expect(page.locator("#status")).to_contain_text('rename "block" → "wooden block/large"')
@@ -216,8 +194,14 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     expect(page.locator('#categories tr[data-category="wooden block/large"]')).to_be_visible()
     expect(page.locator('#categories tr[data-category="block"]')).to_have_count(0)
 
-    # ---- merge: one object taught under two names
-    with Den3dClient(manual_server.url, TEACH_KEY, wait_timeout_s=180) as teacher:
+
+def _merge_one_object_taught_under_two_names(
+    page: Any, api: Den3dClient, url: str, coil20: Path
+) -> None:
+    """Merge: one object taught under two names."""
+    from playwright.sync_api import expect
+
+    with Den3dClient(url, TEACH_KEY, wait_timeout_s=180) as teacher:
         examples = [coil20_triplet(coil20, 1, s) for s in range(1, 8, 2)]
         done = teacher.teach("duckie", examples=examples, wait=True)
     assert done.job is not None and done.job.result_version is not None
@@ -237,7 +221,11 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     expect(page.locator('#categories tr[data-category="duckie"]')).to_have_count(0)
     expect(page.locator('#categories tr[data-category="duck"] td').nth(1)).to_have_text("14")
 
-    # ---- a category's stored examples, with their views
+
+def _list_a_categorys_examples(page: Any, api: Den3dClient) -> None:
+    """A category's stored examples, with their views."""
+    from playwright.sync_api import expect
+
     page.click('button[data-examples="wooden block/large"]')
     examples = api.category_examples("wooden block/large", limit=100)
     expect(page.locator("#examples tbody tr")).to_have_count(len(examples.examples))
@@ -247,7 +235,11 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     expect(page.locator("#examples img.thumb[data-loaded=true]").first).to_be_visible()
     page.click("#examples-close")
 
-    # ---- delete a category: the first click only arms the button
+
+def _delete_a_category_in_two_clicks(page: Any, api: Den3dClient) -> None:
+    """Delete a category: the first click only arms the button."""
+    from playwright.sync_api import expect
+
     delete = page.locator('button[data-delete="car"]')
     delete.click()
     expect(delete).to_have_text("Click again to delete")
@@ -272,6 +264,35 @@ def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
     expect(page.locator('#categories tr[data-category="car"]')).to_have_count(0)
     shown = page.locator('#changes tr[data-kind="forget_category"]', has_text='forget "car"')
     expect(shown).to_have_count(1)
+
+
+def test_teach_review_correct_promote_discard_rename_delete_in_the_page(
+    chromium: Any, manual_server: Server, coil20: Path
+) -> None:
+    from playwright.sync_api import expect
+
+    api = Den3dClient(manual_server.url, ADMIN_KEY, wait_timeout_s=180)
+    assert api.models().active_version == 1
+
+    page = chromium.new_page(viewport={"width": 1400, "height": 1000})
+    problems = watch(page)
+    page.set_default_timeout(30_000)
+    page.goto(f"{manual_server.url}/ui")
+    page.fill("#key", ADMIN_KEY)
+    page.click("#save-key")
+    page.wait_for_selector("body[data-loaded=true]")
+    expect(page.locator("#candidates")).to_contain_text("no candidate or held version")
+
+    # One scenario on one page, stage by stage: each stage starts where the one before left off.
+    v2 = _teach_car_from_three_uploaded_images(page, api, coil20)
+    _compare_the_candidate_and_promote_it(page, api, v2)
+    rid, listed = _review_a_recognition_and_correct_it(page, api, manual_server.url, coil20)
+    _discard_the_candidate_the_correction_made(page, api)
+    _undo_the_correction(page, api, rid, listed)
+    _rename_a_category(page, api)
+    _merge_one_object_taught_under_two_names(page, api, manual_server.url, coil20)
+    _list_a_categorys_examples(page, api)
+    _delete_a_category_in_two_clicks(page, api)
 
     # The key never reaches the page's text or markup; a refused change shows the reason.
     assert ADMIN_KEY not in page.content() and ADMIN_KEY not in page.inner_text("body")

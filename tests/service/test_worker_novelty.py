@@ -14,7 +14,7 @@ from models.novelty import NoveltyModel, NoveltyParams
 from service.learning.worker import _kept_blocks
 from storage import example_repository, model_repository
 from tests.service.conftest import ADMIN, make_worker, service_of
-from tests.service.test_changes import teach_synthetic
+from tests.support.teaching import teach_synthetic
 
 DIM = 16
 

@@ -1,6 +1,6 @@
 """Fixtures: every storage test runs once on SQLite (temp file) and once on PostgreSQL.
 
-A fresh database per test keeps tests independent; see :mod:`tests.db_helpers`.
+A fresh database per test keeps tests independent; see :mod:`tests.support.db`.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from storage.db import make_engine, make_session_factory
-from tests.db_helpers import (
+from tests.support.db import (
     BACKENDS,
     create_migrated_pg_template,
     drop_pg_database,

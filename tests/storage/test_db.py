@@ -23,7 +23,7 @@ from storage.db import (
 )
 from storage.errors import IntegrityViolation, StorageUnavailableError
 from storage.tables import Category, Example
-from tests.db_helpers import migrated_engine, sqlite_url
+from tests.support.db import migrated_engine, sqlite_url
 
 
 def test_sqlite_engine_creates_parent_dir_and_sets_pragmas(tmp_path: Path) -> None:

@@ -18,8 +18,8 @@ from sqlalchemy.orm import Session
 
 from storage import example_repository, model_repository
 from storage.db import make_session_factory
-from tests.db_helpers import migrated_engine, temporary_database_url
 from tests.storage.builders import IDENTITY, record_statements
+from tests.support.db import migrated_engine, temporary_database_url
 
 WIDE_TABLES = ("examples", "model_versions")
 

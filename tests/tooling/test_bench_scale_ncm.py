@@ -12,8 +12,8 @@ import pytest
 from storage import category_repository, example_repository, recognition_repository
 from storage.db import make_session_factory
 from storage.features import encode_features
-from tests.db_helpers import migrated_engine, sqlite_url
 from tests.storage.builders import IDENTITY, OTHER_IDENTITY, add_one_version, new_example
+from tests.support.db import migrated_engine, sqlite_url
 from tooling.bench.scale import TripletAnswer, _ncm_top1, _ratios, ncm_right
 
 

@@ -13,7 +13,7 @@ import pytest
 
 import tooling
 from service import cli
-from tests.service.test_cli import walk
+from tests.support.cli import walk
 from tooling import bench, evaluate, loadtest
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -2,7 +2,7 @@
 
 ``tests/storage/conftest.py`` wraps these in fixtures; service tests can do the same::
 
-    from tests.db_helpers import temporary_database_url, migrated_engine
+    from tests.support.db import temporary_database_url, migrated_engine
 
 PostgreSQL: each call creates a fresh database (``den3d_test_<uuid8>``) through an AUTOCOMMIT
 connection to the admin URL and drops it afterwards. The admin URL defaults to the local test
