@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from models.backbone import Backbone
 from service.api.app import create_app
+from service.api.state import app_state
 from service.cli.client import json_examples, multipart_views
 from service.learning.worker import LearningWorker
 from service.observability.tracing import OFF, Tracing
@@ -70,7 +71,7 @@ def client(make_client: Callable[..., TestClient]) -> TestClient:
 
 def service_of(client: TestClient) -> Den3dService:
     app: FastAPI = client.app  # type: ignore[assignment]
-    svc: Den3dService = app.state.service
+    svc: Den3dService = app_state(app).live.service
     return svc
 
 
@@ -99,7 +100,7 @@ def run_worker(client: TestClient, *, refresh: bool = True, tracing: Tracing = O
     if refresh:
         svc.registry.refresh()
         # /metrics and /readyz read the learning side from a cache refreshed every few seconds.
-        client.app.state.learning_monitor.refresh()  # type: ignore[attr-defined]
+        app_state(client.app).live.learning_monitor.refresh()  # type: ignore[arg-type]
     return n
 
 

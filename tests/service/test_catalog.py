@@ -9,10 +9,10 @@ import pytest
 
 from models.backbone import Backbone
 from service import bootstrap
-from service.api.schemas import Job, ModelVersion, ModelVersionDetail
 from service.errors import Conflict, NotFound, Unavailable
 from service.runtime.catalog import Catalog
 from service.runtime.core import Den3dService
+from service.runtime.records import JobRecord, VersionDetail, VersionRecord
 from service.runtime.registry import HeadRegistry
 from service.settings import Settings
 from storage.db import make_engine, make_session_factory
@@ -32,7 +32,9 @@ def core(database_url: str, backbone: Backbone) -> Iterator[Den3dService]:
         poll_s=settings.version_poll_s,
     )
     catalog = Catalog(database.sessions, database.engine)
-    service = Den3dService(settings, backbone, database.sessions, registry, catalog=catalog)
+    service = bootstrap.build_service(
+        settings, backbone, database.sessions, registry, catalog=catalog
+    )
     yield service
     service.close()
     database.dispose()
@@ -73,7 +75,7 @@ def test_versions_jobs_and_categories(core: Den3dService) -> None:
     third = teach_and_learn(core, "triangle", 2)  # v2
 
     jobs = catalog.jobs()
-    assert all(isinstance(j, Job) for j in jobs)
+    assert all(isinstance(j, JobRecord) for j in jobs)
     assert [j.result_version for j in jobs] == [2, 1, None]  # newest first
     assert catalog.job(first).outcome == "waiting_for_second_category"
     assert catalog.job(third).status == "succeeded"
@@ -82,11 +84,11 @@ def test_versions_jobs_and_categories(core: Den3dService) -> None:
 
     listed = catalog.models()
     assert listed.active_version == 2
-    assert all(isinstance(v, ModelVersion) for v in listed.versions)
+    assert all(isinstance(v, VersionRecord) for v in listed.versions)
     assert [v.version for v in listed.versions] == [2, 1]
     assert [v.version for v in catalog.models(limit=1, offset=1).versions] == [1]
     detail = catalog.model(2)
-    assert isinstance(detail, ModelVersionDetail)
+    assert isinstance(detail, VersionDetail)
     assert (detail.active, detail.parent_version) == (True, 1)
     assert detail.categories == ["ellipse", "rectangle", "triangle"]
     assert detail.novelty is not None and detail.report is not None

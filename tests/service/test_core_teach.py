@@ -13,6 +13,7 @@ from models.den import MAX_CATEGORY_NAME
 from models.errors import PointCloudError
 from models.evaluation.synthetic import instance_points
 from service.api.schemas import MAX_LABEL_LENGTH
+from service.bootstrap import build_service
 from service.errors import Conflict, NotFound, Unprocessable
 from service.runtime.core import Den3dService, validate_label
 from service.runtime.kept_views import MONTAGE_MEDIA_TYPE, VIEWS_MEDIA_TYPE, unpack_views
@@ -38,7 +39,7 @@ def core(database_url: str, backbone: Backbone) -> Iterator[Den3dService]:
         feature_dim=backbone.feature_dim,
         poll_s=settings.version_poll_s,
     )
-    service = Den3dService(settings, backbone, sessions, registry)
+    service = build_service(settings, backbone, sessions, registry)
     yield service
     service.close()
     engine.dispose()

@@ -10,6 +10,7 @@ from collections.abc import Callable
 from fastapi.testclient import TestClient
 
 from service.api.routers import health
+from service.api.state import app_state
 from storage import worker_repository
 from tests.service.conftest import run_worker, service_of, teach_synthetic
 
@@ -25,7 +26,7 @@ def test_no_live_worker_degrades_learning_but_not_readiness(
         teach_synthetic(client, category)
     run_worker(client)  # in-process: learns, but is not a heart-beating worker
     teach_synthetic(client, 2)
-    client.app.state.learning_monitor.refresh()  # type: ignore[attr-defined]
+    app_state(client.app).live.learning_monitor.refresh()  # type: ignore[arg-type]
     r = client.get("/readyz")
     assert r.status_code == 200 and r.json()["status"] == "ready"  # recognize works
     learning = r.json()["learning"]
@@ -35,7 +36,7 @@ def test_no_live_worker_degrades_learning_but_not_readiness(
     # A worker's heartbeat anywhere in the fleet makes learning ok.
     with service_of(client).sessions.begin() as s:
         worker_repository.beat(s, "elsewhere:1", host="elsewhere", pid=1, state="idle")
-    client.app.state.learning_monitor.refresh()  # type: ignore[attr-defined]
+    app_state(client.app).live.learning_monitor.refresh()  # type: ignore[arg-type]
     learning = client.get("/readyz").json()["learning"]
     assert (learning["status"], learning["workers_alive"], learning["detail"]) == ("ok", 1, None)
     assert 0 <= learning["read_age_s"] < 60

@@ -9,13 +9,14 @@ from collections.abc import Callable
 
 from fastapi.testclient import TestClient
 
+from service.api.state import app_state
 from service.learning.learning_monitor import LearningMonitor
 from storage import job_repository
 from tests.service.conftest import run_worker, service_of, teach_synthetic
 
 
 def _monitor(client: TestClient) -> LearningMonitor:
-    monitor: LearningMonitor = client.app.state.learning_monitor  # type: ignore[attr-defined]
+    monitor: LearningMonitor = app_state(client.app).live.learning_monitor  # type: ignore[arg-type]
     return monitor
 
 
@@ -60,7 +61,7 @@ def test_learning_job_seconds_is_a_histogram_fed_from_the_jobs_table(
 def test_a_scrape_never_touches_the_database(make_client: Callable[..., TestClient]) -> None:
     client = make_client(learning_refresh_s=300)  # only the start-up read
     teach_synthetic(client, 0)  # one queued job, which the cache has not seen yet
-    engine = client.app.state.database.engine  # type: ignore[attr-defined]
+    engine = app_state(client.app).live.database.engine  # type: ignore[arg-type]
     statements: list[str] = []
     lock = threading.Lock()
 

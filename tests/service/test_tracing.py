@@ -17,6 +17,7 @@ from opentelemetry.sdk.trace.export import SimpleSpanProcessor
 from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanExporter
 from sqlalchemy import make_url, text
 
+from service.api.state import app_state
 from service.observability import tracing
 from service.settings import Settings
 from storage.db import make_engine
@@ -43,7 +44,7 @@ def exported(monkeypatch: pytest.MonkeyPatch) -> Iterator[InMemorySpanExporter]:
 
 
 def spans_of(client: TestClient, memory: InMemorySpanExporter) -> list[ReadableSpan]:
-    provider = client.app.state.tracing.provider  # type: ignore[attr-defined]
+    provider = app_state(client.app).tracing.provider  # type: ignore[arg-type]
     assert provider is not None
     provider.force_flush()
     return list(memory.get_finished_spans())

@@ -28,7 +28,6 @@ from service.api.app import create_app
 from service.errors import NotReadyError
 from service.learning.reembed import reembed_all
 from service.learning.worker import LearningWorker
-from service.runtime.core import Den3dService
 from service.runtime.pipelines import ServingPipelines, pipeline_settings
 from service.runtime.registry import HeadRegistry
 from service.settings import Settings
@@ -334,7 +333,9 @@ def test_an_active_version_whose_pipeline_cannot_be_built_names_den3d_reembed(
         poll_s=settings.version_poll_s,
         pipelines=pipelines,
     )
-    service = Den3dService(settings, backbone, database.sessions, registry, pipelines=pipelines)
+    service = bootstrap.build_service(
+        settings, backbone, database.sessions, registry, pipelines=pipelines
+    )
     try:
         assert registry.refresh() is False and registry.current is None
         message = service.not_ready_message()

@@ -66,7 +66,7 @@ def _imports(path: Path) -> set[str]:
 
 
 def test_no_runtime_package_imports_tooling() -> None:
-    """service/cli.py names the modules in TOOLS and imports them by name when one runs."""
+    """service/cli/tools.py names the modules in TOOLS and imports them by name when one runs."""
     offenders = [
         f"{path.relative_to(ROOT)}: {name}"
         for package in ("service", "models", "storage")
