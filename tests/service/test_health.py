@@ -1,4 +1,5 @@
-"""/readyz's learning field and its shared database check (service/api/routers/health.py)."""
+"""/readyz's learning field (service/api/routers/health.py) and its shared database check
+(service/api/probes.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from collections.abc import Callable
 
 from fastapi.testclient import TestClient
 
-from service.api.routers import health
+from service.api import probes
 from service.api.state import app_state
 from storage import worker_repository
 from tests.service.conftest import run_worker, service_of, teach_synthetic
@@ -51,7 +52,7 @@ def test_concurrent_probes_share_one_database_check() -> None:
             calls.append(time.monotonic())
         time.sleep(0.3)
 
-    check = health.ConnectivityCheck(slow_check, reuse_s=1.0)
+    check = probes.ConnectivityCheck(slow_check, reuse_s=1.0)
 
     async def scenario() -> None:
         async def probes(n: int) -> list[bool]:
