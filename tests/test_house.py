@@ -55,8 +55,11 @@ BELOW_THE_API = ("runtime", "learning", "security", "observability")
 
 
 def python_files(*folders: str) -> Iterator[Path]:
+    """The tracked kind of source: hidden folders (build contexts, caches) are left out."""
     for folder in folders:
-        yield from sorted((ROOT / folder).rglob("*.py"))
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            if not any(part.startswith(".") for part in path.relative_to(ROOT).parts):
+                yield path
 
 
 def module_of(path: Path) -> str:
@@ -160,7 +163,7 @@ def long_functions() -> list[str]:
     found = []
     for path in python_files(*SOURCE_FOLDERS):
         rel = path.relative_to(ROOT)
-        if rel.parts[:2] == ("storage", "migrations"):
+        if "migrations" in rel.parts:
             continue
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
