@@ -23,7 +23,8 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support.imports import ROOT, imports
+
 MAX_TOP_LEVEL_SERVICE_MODULES = 12
 MAX_FUNCTION_LINES = 80
 ROUTERS = {
@@ -62,29 +63,13 @@ def python_files(*folders: str) -> Iterator[Path]:
                 yield path
 
 
-def module_of(path: Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
-    if parts[-1] == "__init__":
-        parts.pop()
-    return ".".join(parts)
-
-
 def imported(path: Path) -> set[str]:
     """Every module name ``path`` imports (``from a import b`` gives ``a`` and ``a.b``)."""
-    module = module_of(path)
-    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     out: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-        if isinstance(node, ast.Import):
-            out.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                parts = package.split(".")
-                anchor = ".".join(parts[: len(parts) - node.level + 1])
-                base = f"{anchor}.{base}" if base else anchor
-            out.add(base)
-            out.update(f"{base}.{alias.name}" for alias in node.names)
+    for base, name in imports(path):
+        out.add(base)
+        if name is not None:
+            out.add(f"{base}.{name}")
     return out
 
 

@@ -1,5 +1,5 @@
-"""The modules of ``models`` import one another without cycles, and never ``storage`` or
-``service`` (shared/docs/style.md: imports run one way).
+"""The modules of ``models`` import one another without cycles (that ``models`` never imports
+``storage`` or ``service`` is one of the layout's rules, in ``tests/test_house.py``).
 
 Every import statement counts, those inside functions and ``TYPE_CHECKING`` blocks included.
 An import names the most specific module it loads: ``from models.den import phases`` the
@@ -9,40 +9,14 @@ module ``models.den.phases``, ``from models.den import DenHead`` the package ``m
 
 from __future__ import annotations
 
-import ast
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-FORBIDDEN = ("storage", "service")
+from tests.support.imports import ROOT, imports, module_of
 
 
 def module_files() -> dict[str, Path]:
     """Every module of ``models`` by dotted name (a package by its own name)."""
-    out: dict[str, Path] = {}
-    for path in sorted((ROOT / "models").rglob("*.py")):
-        parts = list(path.relative_to(ROOT).with_suffix("").parts)
-        if parts[-1] == "__init__":
-            parts.pop()
-        out[".".join(parts)] = path
-    return out
-
-
-def imports(module: str, path: Path) -> list[tuple[str, str | None]]:
-    """Each ``(from, name)`` that ``module`` imports: ``import a.b`` gives ``("a.b", None)``,
-    ``from a import b`` gives ``("a", "b")`` (relative imports resolved)."""
-    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-    out: list[tuple[str, str | None]] = []
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-        if isinstance(node, ast.Import):
-            out.extend((alias.name, None) for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                parts = package.split(".")
-                anchor = ".".join(parts[: len(parts) - node.level + 1])
-                base = f"{anchor}.{base}" if base else anchor
-            out.extend((base, alias.name) for alias in node.names)
-    return out
+    return {module_of(path): path for path in sorted((ROOT / "models").rglob("*.py"))}
 
 
 def import_graph() -> dict[str, set[str]]:
@@ -51,7 +25,7 @@ def import_graph() -> dict[str, set[str]]:
     graph: dict[str, set[str]] = {}
     for module, path in files.items():
         edges: set[str] = set()
-        for base, name in imports(module, path):
+        for base, name in imports(path):
             if name is not None and f"{base}.{name}" in files:
                 edges.add(f"{base}.{name}")
                 continue
@@ -92,14 +66,6 @@ def test_the_modules_of_models_import_each_other_without_a_cycle() -> None:
     graph = import_graph()
     assert "models.den.head" in graph and "models.den.phases" in graph["models.den.head"]
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph) or [])
-
-
-def test_models_imports_neither_storage_nor_service() -> None:
-    offenders = {
-        module: sorted(base for base, _ in imports(module, path) if base.split(".")[0] in FORBIDDEN)
-        for module, path in module_files().items()
-    }
-    assert not {m: names for m, names in offenders.items() if names}
 
 
 def test_the_cycle_finder_finds_a_two_way_import() -> None:

@@ -8,6 +8,7 @@
 - :mod:`tests.support.browser`: Debian's headless chromium, the module-scoped ``chromium``
   fixture (registered for tests/service in its conftest) and ``watch`` for a page's errors.
 - :mod:`tests.support.cli`: walk every argument of the ``den3d`` command line.
+- :mod:`tests.support.imports`: what a source file imports, for the layout checks.
 
 Nothing here is collected as a test (no ``test_*.py`` files).
 """
